@@ -1,0 +1,482 @@
+"""The predicted distribution over bins: statistics of a PMF (numpy and torch).
+
+A model with ``K`` outputs per sample (per pixel) defines the PMF ``p = softmax(eta)``
+over bins ``B_k = (t_{k-1}, t_k]`` (see :mod:`bayesrisk.bins`). Conventions follow
+ALGORITHMS.md section 2, which corrects the paper's printed equations:
+
+- prediction ``y_hat = sum_k p_k c_k`` with bin **centres** ``c_k``;
+- data uncertainty ``U_d = sum_k p_k (c_k - y_hat)**2`` (a variance, target units
+  squared; the paper's formula has a spurious ``1/K`` and a missing square);
+  optionally ``+ sum_k p_k w_k**2 / 12``, the within-bin variance;
+- central interval at level ``c``: ``k_lo = min{k : F_k >= (1-c)/2}``,
+  ``k_hi = min{k : F_k >= (1+c)/2}``, interval ``[t_{k_lo-1}, t_{k_hi}]`` (bin edges,
+  conservative). An interpolated interval is also offered.
+
+For the continuous operations (:meth:`BinnedDistribution.cdf`,
+:meth:`BinnedDistribution.ppf`, interpolated intervals) the PMF is read as a
+piecewise-uniform density: mass ``p_k`` spread evenly over bin ``k``. Its CDF is
+piecewise linear and equals ``F_k`` at edge ``t_k``; its mean is ``y_hat`` and its
+variance is ``var(within_bin=True)``.
+
+:class:`BinnedDistribution` is the numpy object returned by estimators; the torch
+functions ``pmf_moments``, ``pmf_interval``, ``pmf_entropy`` and ``pmf_confidence``
+work directly on logits with the class axis at ``dim`` (e.g. ``(B, K, H, W)`` stereo
+cost volumes, ``dim=1``), are vectorised and stable for logits of magnitude ``1e4``.
+"""
+from __future__ import annotations
+
+import numbers
+
+import numpy as np
+from scipy.special import entr, softmax
+
+from .bins import check_bin_edges
+
+__all__ = [
+    "BinnedDistribution",
+    "pmf_moments",
+    "pmf_interval",
+    "pmf_entropy",
+    "pmf_confidence",
+]
+
+
+def _check_confidence_level(confidence_level):
+    if isinstance(confidence_level, bool) or not isinstance(confidence_level, numbers.Real):
+        raise TypeError(f"confidence_level must be a real number, got {confidence_level!r}")
+    if not 0.0 < float(confidence_level) < 1.0:
+        raise ValueError(f"confidence_level must be in (0, 1), got {confidence_level!r}")
+    return float(confidence_level)
+
+
+class BinnedDistribution:
+    """A discrete distribution over bins, one per sample (or pixel).
+
+    Parameters
+    ----------
+    pmf : array-like of shape (..., K)
+        Probabilities over the ``K`` bins, non-negative and summing to 1 on the last
+        axis (to within ``1e-6``; they are renormalised exactly). The leading axes are
+        the batch shape (``(n_samples,)``, ``(H, W)``, ...).
+    edges : array-like of shape (K + 1,)
+        Strictly increasing bin edges, target units.
+
+    Attributes
+    ----------
+    pmf : ndarray of shape (..., K), float64
+    edges : ndarray of shape (K + 1,), float64
+    centers, widths : ndarray of shape (K,), float64
+    n_bins : int
+    shape : tuple
+        The batch shape ``pmf.shape[:-1]``.
+
+    Notes
+    -----
+    Continuous operations (``cdf``, ``ppf``, ``interval(interpolate=True)``) treat
+    the PMF as a piecewise-uniform density over the bins.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from bayesrisk.distribution import BinnedDistribution
+    >>> d = BinnedDistribution([[0.25, 0.5, 0.25]], edges=[0.0, 1.0, 2.0, 3.0])
+    >>> d.mean()
+    array([1.5])
+    >>> d.var()
+    array([0.5])
+    >>> d.interval(0.5)
+    (array([0.]), array([2.]))
+    >>> d.interval(0.5, interpolate=True)
+    (array([1.]), array([2.]))
+    """
+
+    def __init__(self, pmf, edges):
+        edges = check_bin_edges(edges)
+        pmf = np.asarray(pmf, dtype=np.float64)
+        n_bins = edges.shape[0] - 1
+        if pmf.ndim < 1 or pmf.shape[-1] != n_bins:
+            raise ValueError(
+                f"pmf must have the bins on its last axis with K = len(edges) - 1 = {n_bins} "
+                f"entries, got pmf of shape {pmf.shape}"
+            )
+        if not np.all(np.isfinite(pmf)):
+            raise ValueError("pmf must be finite (no NaN or inf)")
+        if np.any(pmf < 0):
+            raise ValueError(f"pmf must be non-negative, got a minimum of {pmf.min()!r}")
+        total = pmf.sum(axis=-1, keepdims=True)
+        if pmf.size and not np.allclose(total, 1.0, rtol=0.0, atol=1e-6):
+            worst = float(np.max(np.abs(total - 1.0)))
+            raise ValueError(
+                f"pmf must sum to 1 over the last axis (largest deviation {worst:.3g}); "
+                "use BinnedDistribution.from_logits for unnormalised scores"
+            )
+        self._pmf = pmf / total if pmf.size else pmf
+        self._edges = edges
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def from_logits(cls, logits, edges):
+        """Build from unnormalised log-probabilities with a stable softmax.
+
+        Parameters
+        ----------
+        logits : array-like of shape (..., K)
+            Logits over the bins (last axis); finite.
+        edges : array-like of shape (K + 1,)
+            Bin edges, target units.
+
+        Returns
+        -------
+        BinnedDistribution
+
+        Examples
+        --------
+        >>> d = BinnedDistribution.from_logits([[1e4, 0.0]], [0.0, 1.0, 2.0])
+        >>> d.pmf
+        array([[1., 0.]])
+        """
+        logits = np.asarray(logits, dtype=np.float64)
+        if not np.all(np.isfinite(logits)):
+            raise ValueError("logits must be finite (no NaN or inf)")
+        if logits.ndim < 1:
+            raise ValueError(f"logits must have at least 1 dimension, got shape {logits.shape}")
+        return cls(softmax(logits, axis=-1), edges)
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def pmf(self):
+        """Probabilities, ndarray of shape (..., K)."""
+        return self._pmf
+
+    @property
+    def edges(self):
+        """Bin edges, ndarray of shape (K + 1,), target units."""
+        return self._edges
+
+    @property
+    def centers(self):
+        """Bin centres, ndarray of shape (K,), target units."""
+        return 0.5 * (self._edges[:-1] + self._edges[1:])
+
+    @property
+    def widths(self):
+        """Bin widths, ndarray of shape (K,), target units."""
+        return np.diff(self._edges)
+
+    @property
+    def n_bins(self):
+        """Number of bins ``K``."""
+        return self._edges.shape[0] - 1
+
+    @property
+    def shape(self):
+        """Batch shape ``pmf.shape[:-1]``."""
+        return self._pmf.shape[:-1]
+
+    def __repr__(self):
+        return (
+            f"BinnedDistribution(shape={self.shape}, n_bins={self.n_bins}, "
+            f"range=[{self._edges[0]:g}, {self._edges[-1]:g}])"
+        )
+
+    def _cumulative(self):
+        """CDF at the upper edges, shape (..., K), with ``F_K = 1`` exactly."""
+        F = np.cumsum(self._pmf, axis=-1)
+        F[..., -1] = 1.0
+        return F
+
+    # ------------------------------------------------------------------ statistics
+    def mean(self):
+        """Expected value ``sum_k p_k c_k``.
+
+        Returns
+        -------
+        ndarray of shape (...), target units.
+        """
+        return self._pmf @ self.centers
+
+    def var(self, within_bin=False):
+        """Variance ``sum_k p_k (c_k - mean)**2`` (the data uncertainty ``U_d``).
+
+        Parameters
+        ----------
+        within_bin : bool, default=False
+            Add ``sum_k p_k w_k**2 / 12``, the variance of a uniform density inside each
+            bin (then the result is the variance of the piecewise-uniform density).
+
+        Returns
+        -------
+        ndarray of shape (...), target units squared, >= 0.
+        """
+        centers = self.centers
+        dev = centers - self.mean()[..., None]
+        out = np.einsum("...k,...k->...", self._pmf, dev * dev)
+        if within_bin:
+            out = out + self._pmf @ (self.widths**2 / 12.0)
+        return out
+
+    def std(self, within_bin=False):
+        """Standard deviation ``sqrt(var(within_bin))``, target units, shape (...)."""
+        return np.sqrt(self.var(within_bin=within_bin))
+
+    def entropy(self):
+        """Shannon entropy of the PMF, ``-sum_k p_k log p_k`` (nats, ``0 log 0 = 0``).
+
+        This is the discrete entropy over bins (not a differential entropy), shape (...).
+        """
+        return entr(self._pmf).sum(axis=-1)
+
+    def confidence(self):
+        """Largest bin probability ``max_k p_k``, shape (...). Its negative is the
+        "conf" data-uncertainty baseline."""
+        return self._pmf.max(axis=-1)
+
+    # ------------------------------------------------------------------ cdf / quantiles
+    def cdf(self, y):
+        """CDF of the piecewise-uniform density at ``y``.
+
+        Parameters
+        ----------
+        y : array-like, broadcastable to the batch shape ``(...)``
+            Target units. Values below ``edges[0]`` give 0, above ``edges[-1]`` give 1.
+
+        Returns
+        -------
+        ndarray of the broadcast shape, in [0, 1]. Equals ``F_k = sum_{j<=k} p_j`` at
+        ``y = t_k``.
+        """
+        y = np.asarray(y, dtype=np.float64)
+        frac = np.clip((y[..., None] - self._edges[:-1]) / self.widths, 0.0, 1.0)
+        out = np.clip(np.einsum("...k,...k->...", self._pmf, frac), 0.0, 1.0)
+        return np.where(y >= self._edges[-1], 1.0, out)
+
+    def ppf(self, q):
+        """Quantile function (inverse of :meth:`cdf`), linear inside each bin.
+
+        Parameters
+        ----------
+        q : array-like, broadcastable to the batch shape ``(...)``
+            Probabilities in [0, 1].
+
+        Returns
+        -------
+        ndarray of the broadcast shape, target units, in ``[edges[0], edges[-1]]``.
+        ``ppf(q) = inf{y : cdf(y) >= q}`` (for ``q = 0``, ``edges[0]``).
+        """
+        q = np.asarray(q, dtype=np.float64)
+        if np.any(~np.isfinite(q)) or np.any((q < 0) | (q > 1)):
+            raise ValueError("q must contain probabilities in [0, 1]")
+        F = self._cumulative()
+        qb = q[..., None]
+        F, qb = np.broadcast_arrays(F, qb)
+        # j = index of the bin where the CDF reaches q: F_{j-1} < q <= F_j
+        j = np.minimum(np.sum(F[..., :-1] < qb[..., :-1], axis=-1), self.n_bins - 1)
+        pmf = np.broadcast_to(self._pmf, F.shape)
+        p_j = np.take_along_axis(pmf, j[..., None], axis=-1)[..., 0]
+        F_j = np.take_along_axis(F, j[..., None], axis=-1)[..., 0]
+        q = qb[..., 0]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            frac = np.where(p_j > 0, (q - (F_j - p_j)) / p_j, 0.0)
+        frac = np.clip(frac, 0.0, 1.0)
+        return self._edges[j] + frac * self.widths[j]
+
+    def interval(self, confidence_level=0.95, interpolate=False):
+        """Central interval holding ``confidence_level`` of the mass.
+
+        Parameters
+        ----------
+        confidence_level : float in (0, 1), default=0.95
+            Nominal coverage ``c``.
+        interpolate : bool, default=False
+            ``False``: the paper's edge interval ``[t_{k_lo-1}, t_{k_hi}]`` with
+            ``k_lo = min{k : F_k >= (1-c)/2}``, ``k_hi = min{k : F_k >= (1+c)/2}``
+            (conservative: it contains the interpolated one). ``True``:
+            ``[ppf((1-c)/2), ppf((1+c)/2)]`` of the piecewise-uniform density.
+
+        Returns
+        -------
+        lo, hi : ndarray of shape (...)
+            Interval bounds, target units, ``lo <= hi``.
+        """
+        c = _check_confidence_level(confidence_level)
+        a, b = (1.0 - c) / 2.0, (1.0 + c) / 2.0
+        if interpolate:
+            return self.ppf(a), self.ppf(b)
+        F = self._cumulative()[..., :-1]
+        lo_idx = np.sum(F < a, axis=-1)
+        hi_idx = np.sum(F < b, axis=-1) + 1
+        return self._edges[lo_idx], self._edges[hi_idx]
+
+
+# ====================================================================== torch functions
+def _torch():
+    import torch
+
+    return torch
+
+
+def _along(values, logits, dim, name):
+    """Turn a (K,) vector into a tensor broadcasting along ``dim`` of ``logits``."""
+    torch = _torch()
+    values = torch.as_tensor(np.asarray(values) if not torch.is_tensor(values) else values)
+    values = values.to(device=logits.device, dtype=logits.dtype)
+    if values.ndim != 1:
+        raise ValueError(f"{name} must be 1-D, got shape {tuple(values.shape)}")
+    shape = [1] * logits.ndim
+    shape[dim] = -1
+    return values.reshape(shape)
+
+
+def _norm_dim(logits, dim):
+    torch = _torch()
+    if not torch.is_tensor(logits):
+        raise TypeError(f"logits must be a torch.Tensor, got {type(logits).__name__}")
+    if not logits.is_floating_point():
+        raise TypeError(f"logits must be a floating-point tensor, got dtype {logits.dtype}")
+    if logits.ndim == 0:
+        raise ValueError("logits must have at least one dimension (the bins)")
+    if not -logits.ndim <= dim < logits.ndim:
+        raise ValueError(f"dim={dim} is out of range for logits with {logits.ndim} dimensions")
+    return dim % logits.ndim
+
+
+def pmf_moments(logits, centers, dim=-1, widths=None):
+    """Mean and variance of ``softmax(logits)`` over bin centres (differentiable).
+
+    Parameters
+    ----------
+    logits : torch.Tensor of shape (..., K, ...)
+        Logits with the bins on axis ``dim``, floating point.
+    centers : torch.Tensor or array-like of shape (K,)
+        Bin centres, target units.
+    dim : int, default=-1
+        The bin axis.
+    widths : torch.Tensor or array-like of shape (K,), optional
+        Bin widths; when given, the within-bin variance ``sum_k p_k w_k**2 / 12`` is
+        added to ``var``.
+
+    Returns
+    -------
+    mean : torch.Tensor, logits' shape without ``dim``, target units.
+    var : torch.Tensor, same shape, target units squared (``>= 0``).
+
+    Examples
+    --------
+    >>> import torch
+    >>> from bayesrisk.distribution import pmf_moments
+    >>> logits = torch.zeros(2, 4, 3, 5)                    # (B, K, H, W)
+    >>> mean, var = pmf_moments(logits, torch.arange(4.0), dim=1)
+    >>> mean.shape, float(mean[0, 0, 0]), float(var[0, 0, 0])
+    (torch.Size([2, 3, 5]), 1.5, 1.25)
+    """
+    torch = _torch()
+    dim = _norm_dim(logits, dim)
+    c = _along(centers, logits, dim, "centers")
+    if c.shape[dim] != logits.shape[dim]:
+        raise ValueError(f"centers has {c.shape[dim]} entries but logits has {logits.shape[dim]} bins")
+    p = torch.softmax(logits, dim=dim)
+    mean = (p * c).sum(dim)
+    var = (p * (c - mean.unsqueeze(dim)).square()).sum(dim)
+    if widths is not None:
+        w = _along(widths, logits, dim, "widths")
+        if w.shape[dim] != logits.shape[dim]:
+            raise ValueError(f"widths has {w.shape[dim]} entries but logits has {logits.shape[dim]} bins")
+        var = var + (p * (w.square() / 12.0)).sum(dim)
+    return mean, var
+
+
+def pmf_interval(logits, edges, confidence_level=0.95, dim=-1):
+    """Central edge interval of ``softmax(logits)`` (ALGORITHMS.md section 2).
+
+    ``k_lo = min{k : F_k >= (1-c)/2}``, ``k_hi = min{k : F_k >= (1+c)/2}``; the
+    interval is ``[t_{k_lo-1}, t_{k_hi}]``. Not differentiable (computed without
+    gradient tracking).
+
+    Parameters
+    ----------
+    logits : torch.Tensor of shape (..., K, ...)
+        Logits with the bins on axis ``dim``.
+    edges : torch.Tensor or array-like of shape (K + 1,)
+        Bin edges, target units.
+    confidence_level : float in (0, 1), default=0.95
+    dim : int, default=-1
+
+    Returns
+    -------
+    lo, hi : torch.Tensor, logits' shape without ``dim``, target units.
+
+    Examples
+    --------
+    >>> import torch
+    >>> from bayesrisk.distribution import pmf_interval
+    >>> logits = torch.log(torch.tensor([[0.01, 0.98, 0.01]]))
+    >>> pmf_interval(logits, torch.tensor([0.0, 1.0, 2.0, 3.0]))
+    (tensor([1.]), tensor([2.]))
+    """
+    torch = _torch()
+    dim = _norm_dim(logits, dim)
+    c = _check_confidence_level(confidence_level)
+    a, b = (1.0 - c) / 2.0, (1.0 + c) / 2.0
+    n_bins = logits.shape[dim]
+    e = torch.as_tensor(np.asarray(edges) if not torch.is_tensor(edges) else edges)
+    e = e.to(device=logits.device, dtype=logits.dtype)
+    if e.ndim != 1 or e.shape[0] != n_bins + 1:
+        raise ValueError(f"edges must have shape ({n_bins + 1},) for {n_bins} bins, got {tuple(e.shape)}")
+    with torch.no_grad():
+        F = torch.softmax(logits, dim=dim).cumsum_(dim).narrow(dim, 0, n_bins - 1)
+        lo_idx = (F < a).sum(dim)
+        hi_idx = (F < b).sum(dim) + 1
+        return e[lo_idx], e[hi_idx]
+
+
+def pmf_entropy(logits, dim=-1):
+    """Entropy ``-sum_k p_k log p_k`` of ``softmax(logits)`` in nats (differentiable).
+
+    Stable for large logits (uses ``log_softmax``); bins with ``p_k = 0`` (e.g. logits of
+    ``-inf``) contribute 0.
+
+    Parameters
+    ----------
+    logits : torch.Tensor of shape (..., K, ...)
+    dim : int, default=-1
+
+    Returns
+    -------
+    torch.Tensor, logits' shape without ``dim``, nats, in ``[0, log K]``.
+
+    Examples
+    --------
+    >>> import torch
+    >>> from bayesrisk.distribution import pmf_entropy
+    >>> round(float(pmf_entropy(torch.zeros(4))), 6) == round(float(torch.log(torch.tensor(4.0))), 6)
+    True
+    """
+    torch = _torch()
+    dim = _norm_dim(logits, dim)
+    logp = torch.log_softmax(logits, dim=dim)
+    p = logp.exp()
+    return -(p * logp.masked_fill(p == 0, 0.0)).sum(dim)
+
+
+def pmf_confidence(logits, dim=-1):
+    """Largest probability ``max_k softmax(logits)_k`` (differentiable, stable).
+
+    Parameters
+    ----------
+    logits : torch.Tensor of shape (..., K, ...)
+    dim : int, default=-1
+
+    Returns
+    -------
+    torch.Tensor, logits' shape without ``dim``, in ``(0, 1]``.
+
+    Examples
+    --------
+    >>> import torch
+    >>> from bayesrisk.distribution import pmf_confidence
+    >>> float(pmf_confidence(torch.tensor([0.0, 0.0])))
+    0.5
+    """
+    torch = _torch()
+    dim = _norm_dim(logits, dim)
+    return torch.exp(logits.amax(dim) - torch.logsumexp(logits, dim))

@@ -1,0 +1,384 @@
+"""Exact k-nearest-neighbour search backends used by NUQ.
+
+All backends share one small interface::
+
+    index = Backend(...).fit(X)               # X: (n_samples, n_features)
+    sq_dist, idx = index.kneighbors(Q, k)     # both (n_queries, k), sorted ascending
+
+``sq_dist`` are **squared Euclidean** distances in float64, recomputed exactly
+from the selected indices (``sum((q - x)**2)``, no cancellation), and rows are
+sorted by them. Backends:
+
+- :class:`TorchBruteForce`: blocked exact brute force on torch (CPU or CUDA).
+- :class:`SklearnNeighbors`: scikit-learn ``NearestNeighbors`` (kd_tree,
+  ball_tree, brute).
+- :class:`CustomNeighbors`: adapter for any user object with a
+  scikit-learn-style ``kneighbors(X, n_neighbors)`` returning ``(dist, idx)``.
+
+Examples
+--------
+>>> import numpy as np
+>>> X = np.arange(10.0).reshape(5, 2)
+>>> sq, idx = TorchBruteForce().fit(X).kneighbors(X[:1] + 0.1, 2)
+>>> idx.tolist(), np.round(sq, 2).tolist()
+([[0, 1]], [[0.02, 7.22]])
+"""
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+from joblib import Parallel, delayed, effective_n_jobs
+
+__all__ = [
+    "TorchBruteForce",
+    "SklearnNeighbors",
+    "CustomNeighbors",
+    "make_neighbors",
+    "exact_sq_dist",
+]
+
+
+def exact_sq_dist(Q, X, idx, block=256):
+    """Squared distances ``||Q[i] - X[idx[i, j]]||^2`` in float64, computed directly.
+
+    Parameters
+    ----------
+    Q : ndarray of shape (n_queries, n_features)
+    X : ndarray of shape (n_samples, n_features)
+    idx : int ndarray of shape (n_queries, k)
+    block : int, default=256
+        Queries per step (memory ``block * k * n_features`` floats).
+
+    Returns
+    -------
+    sq_dist : ndarray of shape (n_queries, k), float64
+    """
+    Q = np.asarray(Q, dtype=np.float64)
+    out = np.empty(idx.shape, dtype=np.float64)
+    for s in range(0, len(Q), block):
+        diff = X[idx[s:s + block]] - Q[s:s + block, None, :]
+        out[s:s + block] = np.einsum("ijk,ijk->ij", diff, diff)
+    return out
+
+
+def _sort_rows(sq_dist, idx, k):
+    order = np.argsort(sq_dist, axis=1, kind="stable")[:, :k]
+    return (np.take_along_axis(sq_dist, order, axis=1),
+            np.take_along_axis(idx, order, axis=1))
+
+
+def _check_k(k, n_samples):
+    if not (isinstance(k, (int, np.integer)) and 1 <= k <= n_samples):
+        raise ValueError(
+            f"n_neighbors must be an integer in [1, n_samples={n_samples}], got {k!r}"
+        )
+
+
+class TorchBruteForce:
+    """Exact blocked brute-force k-NN on torch.
+
+    Candidates are ranked in float32 by ``||x||^2 - 2 <q, x>`` (``||q||^2`` is
+    constant per query and left out), computed by one GEMM of the augmented
+    rows ``[-2q, 1]`` and ``[x, ||x||^2]``, on features centred on the index
+    mean to limit cancellation. Each index block is reduced with an exact
+    two-stage selection (minimum over ``group`` interleaved columns, the best
+    ``k'`` groups, then ``topk`` among their members) and the blocks are merged
+    with ``topk``. ``k' = k + margin`` candidates are then re-ranked by float64
+    distances computed directly (``sum((q - x)**2)``, always >= 0), so float32
+    rounding cannot change the returned set except for near-ties below float32
+    resolution of the ranking key. Memory per worker is ``query_block *
+    index_block`` float32 values (4 MiB by default).
+
+    Parameters
+    ----------
+    device : str or torch.device, default="cpu"
+    query_block : int, default=128
+        Queries per block.
+    index_block : int, default=8192
+        Indexed points per block (with ``query_block``: a 4 MiB block that stays
+        in cache).
+    margin : int, default=8
+        Spare float32 candidates re-ranked in float64.
+    group : int, default=16
+        Columns per group in the two-stage selection.
+    n_jobs : int or None, default=None
+        CPU only: query blocks are spread over this many threads, each running
+        torch with one intra-op thread (``torch.set_num_threads(1)`` while the
+        search runs, restored afterwards; so do not run two searches from
+        different threads at once); much faster than torch's own per-op
+        threading for cache-sized blocks. ``None`` means ``torch.get_num_threads()``
+        workers, -1 all cores.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> X = np.random.default_rng(0).normal(size=(100, 3))
+    >>> sq, idx = TorchBruteForce().fit(X).kneighbors(X[:2], 1)
+    >>> idx.ravel().tolist(), sq.ravel().tolist()
+    ([0, 1], [0.0, 0.0])
+    """
+
+    def __init__(self, device="cpu", query_block=128, index_block=8192, margin=8, group=16,
+                 n_jobs=None):
+        self.device = device
+        self.n_jobs = n_jobs
+        self.query_block = query_block
+        self.index_block = index_block
+        self.margin = margin
+        self.group = group
+
+    def fit(self, X):
+        import torch
+
+        X = np.ascontiguousarray(X, dtype=np.float64)
+        self.n_samples_, self.n_features_ = X.shape
+        self._X = X
+        self._center = X.mean(axis=0)
+        dev = torch.device(self.device)
+        Xc = X - self._center
+        # augmented rows [x, ||x||^2] so that one GEMM with [-2q, 1] gives the ranking key
+        aug = np.empty((len(X), X.shape[1] + 1), dtype=np.float32)
+        aug[:, :-1] = Xc
+        aug[:, -1] = np.einsum("ij,ij->i", Xc, Xc)
+        self._Xaug = torch.as_tensor(aug, device=dev)
+        return self
+
+    def _n_workers(self):
+        import torch
+
+        if self.n_jobs is None:
+            return torch.get_num_threads()
+        return effective_n_jobs(self.n_jobs)
+
+    def __getstate__(self):
+        state = self.__dict__.copy()
+        for key in ("_Xaug",):
+            if key in state:
+                state[key] = state[key].cpu()
+        return state
+
+    def _search_block(self, q, k2):
+        """float32 candidate indices (b, k2) for the augmented queries ``q`` (b, d+1)."""
+        import torch
+
+        Xaug, N = self._Xaug, self.n_samples_
+        b = q.shape[0]
+        g = self.group
+        M = max(g, (min(self.index_block, N) + g - 1) // g * g)  # multiple of g
+        width = M // g
+        buf = torch.empty((b, M), dtype=torch.float32, device=q.device)
+        offsets = torch.arange(g, device=q.device) * width
+        best_d, best_i = [], []
+        for s in range(0, N, M):
+            e = min(s + M, N)
+            m = e - s
+            kk = min(k2, m)
+            if m == M:
+                D, w, offs = buf, width, offsets
+            else:  # last, shorter block: pad to a multiple of g with +inf
+                w = (m + g - 1) // g
+                D = torch.full((b, w * g), float("inf"), dtype=torch.float32, device=q.device)
+                offs = torch.arange(g, device=q.device) * w
+            torch.mm(q, Xaug[s:e].T, out=D[:, :m])
+            if w >= 2 * kk:
+                # exact two-stage top-kk: every one of the kk smallest entries lies in
+                # one of the kk groups (columns j, j + w, ...) with the smallest minima
+                G = D.view(b, g, w).amin(1)
+                gi = torch.topk(G, kk, dim=1, largest=False, sorted=False).indices
+                cols = (gi[:, :, None] + offs[None, None, :]).reshape(b, -1)
+                v, j = torch.topk(D.gather(1, cols), kk, dim=1, largest=False, sorted=False)
+                i = cols.gather(1, j)
+            else:
+                v, i = torch.topk(D[:, :m], kk, dim=1, largest=False, sorted=False)
+            keep = i < m  # padded columns can only be picked when m < kk groups
+            if not bool(keep.all()):
+                v = torch.where(keep, v, torch.full_like(v, float("inf")))
+                i = torch.where(keep, i, torch.zeros_like(i))
+            best_d.append(v)
+            best_i.append(i + s)
+        d = torch.cat(best_d, 1)
+        i = torch.cat(best_i, 1)
+        if d.shape[1] > k2:
+            d, j = torch.topk(d, k2, dim=1, largest=False, sorted=False)
+            i = i.gather(1, j)
+        return i
+
+    def kneighbors(self, Q, k):
+        """Return ``(sq_dist, idx)`` of the ``k`` nearest indexed points to each query.
+
+        Parameters
+        ----------
+        Q : ndarray of shape (n_queries, n_features)
+        k : int
+
+        Returns
+        -------
+        sq_dist : ndarray of shape (n_queries, k), float64, squared distances
+        idx : ndarray of shape (n_queries, k), int64
+        """
+        import torch
+
+        _check_k(k, self.n_samples_)
+        Q = np.ascontiguousarray(Q, dtype=np.float64)
+        k2 = min(self.n_samples_, k + self.margin)
+        out_i = np.empty((len(Q), k2), dtype=np.int64)
+
+        def work(starts):
+            for s in starts:
+                Qc = Q[s:s + self.query_block] - self._center
+                qa = np.empty((len(Qc), Qc.shape[1] + 1), dtype=np.float32)
+                qa[:, :-1] = -2.0 * Qc
+                qa[:, -1] = 1.0
+                with torch.no_grad():
+                    q = torch.as_tensor(qa, device=self._Xaug.device)
+                    out_i[s:s + len(q)] = self._search_block(q, k2).cpu().numpy()
+
+        starts = list(range(0, len(Q), self.query_block))
+        if self._Xaug.device.type != "cpu":
+            work(starts)
+        else:
+            # one torch thread per worker: cache-sized blocks without fork/join per op
+            n_workers = min(self._n_workers(), len(starts))
+            old = torch.get_num_threads()
+            torch.set_num_threads(1)
+            try:
+                if n_workers <= 1:
+                    work(starts)
+                else:
+                    Parallel(n_jobs=n_workers, prefer="threads")(
+                        delayed(work)(starts[w::n_workers]) for w in range(n_workers))
+            finally:
+                torch.set_num_threads(old)
+        sq = exact_sq_dist(Q, self._X, out_i)
+        return _sort_rows(sq, out_i, k)
+
+
+class SklearnNeighbors:
+    """scikit-learn ``NearestNeighbors`` behind the backend interface.
+
+    Parameters
+    ----------
+    algorithm : {"kd_tree", "ball_tree", "brute"}, default="kd_tree"
+    leaf_size : int, default=30
+    n_jobs : int or None, default=None
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> X = np.arange(6.0).reshape(3, 2)
+    >>> SklearnNeighbors().fit(X).kneighbors(X[:1], 2)[1].tolist()
+    [[0, 1]]
+    """
+
+    def __init__(self, algorithm="kd_tree", leaf_size=30, n_jobs=None):
+        self.algorithm = algorithm
+        self.leaf_size = leaf_size
+        self.n_jobs = n_jobs
+
+    def fit(self, X):
+        from sklearn.neighbors import NearestNeighbors
+
+        self._X = np.ascontiguousarray(X, dtype=np.float64)
+        self.n_samples_ = len(self._X)
+        self._nn = NearestNeighbors(algorithm=self.algorithm, leaf_size=self.leaf_size,
+                                    n_jobs=self.n_jobs).fit(self._X)
+        return self
+
+    def kneighbors(self, Q, k):
+        """See :meth:`TorchBruteForce.kneighbors`."""
+        _check_k(k, self.n_samples_)
+        idx = self._nn.kneighbors(Q, n_neighbors=k, return_distance=False)
+        return _sort_rows(exact_sq_dist(Q, self._X, idx), idx, k)
+
+
+class CustomNeighbors:
+    """Adapter for a user neighbour object (e.g. a faiss or annoy wrapper).
+
+    The object needs ``kneighbors(X, n_neighbors) -> (dist, idx)`` in the
+    scikit-learn convention; ``fit(X)`` is called when present (on a copy:
+    ``sklearn.base.clone`` for estimators, ``copy.deepcopy`` otherwise). Only
+    ``idx`` is used: distances are recomputed as exact squared Euclidean
+    distances, so an approximate search gives approximate neighbours but exact
+    kernel weights for them.
+
+    Parameters
+    ----------
+    obj : object with ``kneighbors``
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from sklearn.neighbors import NearestNeighbors
+    >>> X = np.arange(6.0).reshape(3, 2)
+    >>> CustomNeighbors(NearestNeighbors()).fit(X).kneighbors(X[:1], 1)[1].tolist()
+    [[0]]
+    """
+
+    def __init__(self, obj):
+        self.obj = obj
+
+    def fit(self, X):
+        self._X = np.ascontiguousarray(X, dtype=np.float64)
+        self.n_samples_ = len(self._X)
+        if hasattr(self.obj, "get_params"):
+            from sklearn.base import clone
+
+            obj = clone(self.obj)
+        else:
+            obj = copy.deepcopy(self.obj)
+        if hasattr(obj, "fit"):
+            obj.fit(self._X)
+        self.obj_ = obj
+        return self
+
+    def kneighbors(self, Q, k):
+        """See :meth:`TorchBruteForce.kneighbors`."""
+        _check_k(k, self.n_samples_)
+        res = self.obj_.kneighbors(Q, n_neighbors=k)
+        idx = res[1] if isinstance(res, tuple) else res
+        idx = np.asarray(idx, dtype=np.int64)
+        if idx.shape != (len(Q), k) or idx.min() < 0 or idx.max() >= self.n_samples_:
+            raise ValueError(
+                f"the neighbours object returned indices of shape {idx.shape} or out of "
+                f"range; expected shape {(len(Q), k)} with values in [0, {self.n_samples_})"
+            )
+        return _sort_rows(exact_sq_dist(Q, self._X, idx), idx, k)
+
+
+_ALGORITHMS = ("auto", "torch", "brute", "kd_tree", "ball_tree")
+
+
+def make_neighbors(algorithm="auto", device="cpu", n_jobs=None):
+    """Build an (unfitted) backend from NUQ's ``algorithm`` parameter.
+
+    Parameters
+    ----------
+    algorithm : {"auto", "torch", "brute", "kd_tree", "ball_tree"} or object
+        ``"auto"`` and ``"torch"``: :class:`TorchBruteForce` (exact, blocked, fastest
+        for the 16--512-dimensional embeddings NUQ is meant for; trees are only
+        competitive below ~15 dimensions). ``"brute"``, ``"kd_tree"``,
+        ``"ball_tree"``: :class:`SklearnNeighbors`. A backend of this module: a copy of
+        it. Any other object with ``kneighbors``: :class:`CustomNeighbors`.
+    device : str, default="cpu"
+        Torch device of :class:`TorchBruteForce`.
+    n_jobs : int or None
+        Threads of the torch search, or passed to scikit-learn's search.
+    """
+    if isinstance(algorithm, str):
+        if algorithm in ("auto", "torch"):
+            return TorchBruteForce(device=device, n_jobs=n_jobs)
+        if algorithm in ("brute", "kd_tree", "ball_tree"):
+            return SklearnNeighbors(algorithm=algorithm, n_jobs=n_jobs)
+        raise ValueError(
+            f"algorithm={algorithm!r} is not supported; expected one of {_ALGORITHMS} "
+            "or an object with a kneighbors method"
+        )
+    if isinstance(algorithm, (TorchBruteForce, SklearnNeighbors)):
+        return copy.deepcopy(algorithm)
+    if hasattr(algorithm, "kneighbors"):
+        return CustomNeighbors(algorithm)
+    raise TypeError(
+        f"algorithm must be a string in {_ALGORITHMS} or an object with a kneighbors "
+        f"method, got {type(algorithm).__name__}"
+    )

@@ -1,0 +1,116 @@
+"""Versioned, checksummed, atomically written files for models and checkpoints.
+
+A bayesrisk file is a small torch "envelope" dict::
+
+    {"format": "bayesrisk", "kind": <str>, "format_version": <int>,
+     "library_version": <str>, "sha256": <hex of payload bytes>, "payload": uint8 tensor}
+
+where ``payload`` is itself a ``torch.save`` of plain tensors, numbers, strings, lists and
+dicts. Both levels are read with ``torch.load(weights_only=True)``: loading never runs
+pickled code. Writes go to a temporary file in the same folder, are flushed to disk, then
+renamed over the target, so an interrupted write never leaves a half-written file behind.
+"""
+from __future__ import annotations
+
+import hashlib
+import io
+import os
+from pathlib import Path
+
+import torch
+
+from . import __version__
+
+__all__ = ["FORMAT_VERSION", "save_checked", "load_checked", "atomic_write_bytes"]
+
+FORMAT_NAME = "bayesrisk"
+#: Bumped whenever the payload layout changes incompatibly.
+FORMAT_VERSION = 1
+
+
+def atomic_write_bytes(data: bytes, path, *, overwrite: bool = False) -> Path:
+    """Write ``data`` to ``path`` atomically (temporary file + fsync + rename).
+
+    Raises FileExistsError when ``path`` exists and ``overwrite`` is False.
+    """
+    path = Path(path)
+    if path.exists() and not overwrite:
+        raise FileExistsError(f"{path} already exists; pass overwrite=True to replace it")
+    if path.is_dir():
+        raise IsADirectoryError(f"{path} is a directory, expected a file path")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        with open(tmp, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return path
+
+
+def save_checked(payload: dict, path, *, kind: str, overwrite: bool = False) -> Path:
+    """Save ``payload`` (tensors and plain Python values only) as a checked bayesrisk file.
+
+    Parameters
+    ----------
+    payload : dict
+        Content; must be loadable with ``torch.load(weights_only=True)``.
+    path : str or Path
+        Target file.
+    kind : str
+        What the file holds (e.g. ``"stereo-pipeline"``, ``"stereo-checkpoint"``); checked
+        on load so that one kind of file is never mistaken for another.
+    overwrite : bool
+        Replace an existing file. Default False: an existing file raises FileExistsError.
+    """
+    buf = io.BytesIO()
+    torch.save(payload, buf)
+    data = buf.getvalue()
+    envelope = {
+        "format": FORMAT_NAME,
+        "kind": kind,
+        "format_version": FORMAT_VERSION,
+        "library_version": __version__,
+        "sha256": hashlib.sha256(data).hexdigest(),
+        "payload": torch.frombuffer(bytearray(data), dtype=torch.uint8),
+    }
+    out = io.BytesIO()
+    torch.save(envelope, out)
+    return atomic_write_bytes(out.getvalue(), path, overwrite=overwrite)
+
+
+def load_checked(path, *, kind: str, map_location="cpu") -> dict:
+    """Load a file written by :func:`save_checked`, verifying format, kind, version and checksum.
+
+    Raises FileNotFoundError for a missing file and ValueError, naming the file and the
+    problem, for anything that is not an intact bayesrisk file of this ``kind`` and a
+    supported format version.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no bayesrisk file at {path}")
+    try:
+        envelope = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises several types for damaged archives
+        raise ValueError(f"{path} is not a readable bayesrisk file (damaged or another format): {exc}") from exc
+    if not isinstance(envelope, dict) or envelope.get("format") != FORMAT_NAME:
+        raise ValueError(f"{path} is not a bayesrisk file (no 'format': 'bayesrisk' header)")
+    if envelope.get("kind") != kind:
+        raise ValueError(f"{path} holds a {envelope.get('kind')!r}, expected a {kind!r}")
+    version = envelope.get("format_version")
+    if not isinstance(version, int) or version > FORMAT_VERSION or version < 1:
+        raise ValueError(
+            f"{path} has format version {version!r} (written by bayesrisk "
+            f"{envelope.get('library_version')}); this bayesrisk {__version__} reads version "
+            f"1..{FORMAT_VERSION}. Upgrade bayesrisk to load it."
+        )
+    data = envelope["payload"].numpy().tobytes()
+    if hashlib.sha256(data).hexdigest() != envelope.get("sha256"):
+        raise ValueError(f"{path} is damaged: its checksum does not match its content")
+    payload = torch.load(io.BytesIO(data), map_location=map_location, weights_only=True)
+    payload["_library_version"] = envelope.get("library_version")
+    return payload

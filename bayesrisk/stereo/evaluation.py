@@ -1,0 +1,158 @@
+"""Per-image stereo evaluation and the paper's table columns, aggregated over a dataset.
+
+Columns: EPE (px), D1 (fraction), AUSE of data / model / total uncertainty, 95CI (fraction of
+valid ground truths inside the 95 % interval), mean data uncertainty (px**2) and mean model
+uncertainty U_m (px), as in the paper's tables. Aggregates are pixel-weighted means over images
+(for AUSE this is the paper's protocol: per image, then weighted by valid pixels).
+"""
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..decomposition import HALF_GAUSSIAN_FACTOR
+from ..metrics import ause_score, coverage_score, d1_error, epe, sparsification_curve
+
+__all__ = ["evaluate_maps", "evaluate_prediction", "StereoEvaluation", "COLUMNS"]
+
+#: (key, header, format) of the table columns, in the paper's order.
+COLUMNS = (
+    ("epe", "EPE (px)", "{:.3f}"),
+    ("d1", "D1 (%)", "{:.2f}"),
+    ("ause_data", "AUSE data", "{:.4f}"),
+    ("ause_model", "AUSE model", "{:.4f}"),
+    ("ause_total", "AUSE total", "{:.4f}"),
+    ("ci95", "95CI (%)", "{:.2f}"),
+    ("mean_data", "mean U_d (px²)", "{:.3f}"),
+    ("mean_model", "mean U_m (px)", "{:.3f}"),
+)
+_PERCENT = {"d1", "ci95"}
+
+
+def evaluate_maps(gt, valid, disparity, *, data=None, model=None, lower=None, upper=None,
+                  name="", seconds=float("nan"), curves=True) -> dict:
+    """Metrics of one image's maps against its ground truth.
+
+    Parameters
+    ----------
+    gt : (H, W) ground-truth disparity, px. valid : (H, W) bool mask of usable ground truth.
+    disparity : (H, W) prediction, px.
+    data, model : (H, W) data and model uncertainty as variances (px**2), or None.
+    lower, upper : (H, W) interval bounds (px), or None.
+
+    Returns a dict with the :data:`COLUMNS` keys (NaN where an input is missing), ``n_valid``,
+    ``name``, ``seconds`` and, when ``curves``, sparsification curves of each uncertainty.
+    """
+    gt = np.asarray(gt, dtype=np.float64)
+    valid = np.asarray(valid, dtype=bool) & np.isfinite(gt)
+    disparity = np.asarray(disparity, dtype=np.float64)
+    if gt.shape != disparity.shape or gt.shape != valid.shape:
+        raise ValueError(f"shape mismatch: gt {gt.shape}, valid {valid.shape}, disparity {disparity.shape}")
+    row = {"name": name, "n_valid": int(valid.sum()), "seconds": float(seconds)}
+    nan = float("nan")
+    if row["n_valid"] == 0:
+        row.update({key: nan for key, _, _ in COLUMNS})
+        return row
+    y, p = gt[valid], disparity[valid]
+    row["epe"] = float(epe(y, p))
+    row["d1"] = float(d1_error(y, p))
+    parts = {"data": data, "model": model}
+    if data is not None and model is not None:
+        parts["total"] = np.asarray(data, dtype=np.float64) + np.asarray(model, dtype=np.float64)
+    elif data is not None:
+        parts["total"] = data
+    row_curves = {}
+    for kind in ("data", "model", "total"):
+        u = parts.get(kind)
+        if u is None:
+            row[f"ause_{kind}"] = nan
+            continue
+        u = np.asarray(u, dtype=np.float64)[valid]
+        row[f"ause_{kind}"] = float(ause_score(y, p, u))
+        if curves:
+            fr, curve, oracle = sparsification_curve(y, p, u)
+            row_curves[kind] = {"fractions": np.asarray(fr).tolist(), "curve": np.asarray(curve).tolist(),
+                                "oracle": np.asarray(oracle).tolist()}
+    row["ci95"] = float(coverage_score(y, np.asarray(lower)[valid], np.asarray(upper)[valid])) \
+        if lower is not None and upper is not None else nan
+    row["mean_data"] = float(np.mean(np.asarray(data, dtype=np.float64)[valid])) if data is not None else nan
+    row["mean_model"] = float(np.mean(HALF_GAUSSIAN_FACTOR * np.sqrt(np.asarray(model, dtype=np.float64)[valid]))) \
+        if model is not None else nan
+    if curves:
+        row["curves"] = row_curves
+    return row
+
+
+def evaluate_prediction(pred, gt, valid, *, name="", seconds=float("nan"), curves=True) -> dict:
+    """:func:`evaluate_maps` for a :class:`~bayesrisk.stereo.pipeline.StereoPrediction`."""
+    return evaluate_maps(gt, valid, pred.disparity, data=pred.data_uncertainty, model=pred.model_uncertainty,
+                         lower=pred.lower, upper=pred.upper, name=name, seconds=seconds, curves=curves)
+
+
+@dataclass
+class StereoEvaluation:
+    """Rows of per-image metrics and their pixel-weighted aggregate."""
+
+    rows: list = field(default_factory=list)
+    predictions: list = field(default_factory=list)
+
+    def add(self, row: dict, prediction=None) -> None:
+        self.rows.append(row)
+        if prediction is not None:
+            self.predictions.append(prediction)
+
+    def summary(self) -> dict:
+        """Pixel-weighted mean of every column over the images with valid ground truth."""
+        out = {"n_images": len(self.rows), "n_valid": int(sum(r["n_valid"] for r in self.rows))}
+        for key, _, _ in COLUMNS:
+            vals = [(r[key], r["n_valid"]) for r in self.rows if r["n_valid"] and not math.isnan(r[key])]
+            weight = sum(n for _, n in vals)
+            out[key] = float(sum(v * n for v, n in vals) / weight) if weight else float("nan")
+        out["seconds_per_image"] = float(np.nanmean([r["seconds"] for r in self.rows])) if self.rows else float("nan")
+        return out
+
+    def table_rows(self, *, per_image=True, label="all"):
+        rows = [dict(r) for r in self.rows] if per_image else []
+        total = self.summary()
+        total["name"] = label
+        rows.append(total)
+        return rows
+
+    def to_markdown(self, *, per_image=True, label="all") -> str:
+        return format_markdown_table(self.table_rows(per_image=per_image, label=label), first="image")
+
+    def to_csv(self) -> str:
+        buf = io.StringIO()
+        keys = ["name", "n_valid"] + [k for k, _, _ in COLUMNS] + ["seconds"]
+        writer = csv.DictWriter(buf, fieldnames=keys, extrasaction="ignore")
+        writer.writeheader()
+        for row in self.table_rows():
+            writer.writerow({k: row.get(k, row.get("seconds_per_image")) for k in keys})
+        return buf.getvalue()
+
+    def to_dict(self) -> dict:
+        return {"per_image": self.rows, "summary": self.summary()}
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, default=float)
+
+
+def format_markdown_table(rows, *, first="method") -> str:
+    """Markdown table of metric rows (dicts with 'name' and the :data:`COLUMNS` keys)."""
+    header = f"| {first} | " + " | ".join(h for _, h, _ in COLUMNS) + " |"
+    lines = [header, "|" + "---|" * (len(COLUMNS) + 1)]
+    for row in rows:
+        cells = []
+        for key, _, fmt in COLUMNS:
+            v = row.get(key, float("nan"))
+            if v is None or (isinstance(v, float) and math.isnan(v)):
+                cells.append("–")
+            else:
+                cells.append(fmt.format(100 * v if key in _PERCENT else v))
+        lines.append(f"| {row.get('name', '')} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)

@@ -1,0 +1,301 @@
+"""Training loop for the stereo models: OR loss (or smooth-L1), TSUD, checkpoints, resume.
+
+Reproducibility is by construction: the sample order of epoch ``e`` and every random crop are
+pure functions of ``(seed, e, index)``, and torch's global generator is reseeded at the start
+of each epoch (dropout). Resuming from the checkpoint written at the end of epoch ``e`` therefore
+replays exactly what an uninterrupted run would have done, so a run killed in the middle of
+an epoch and resumed ends with the same weights.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset
+
+from ..distribution import pmf_moments
+from ..losses import ordinal_regression_loss, smooth_l1_loss, tsud_mask
+from ..persistence import load_checked, save_checked
+
+__all__ = ["TrainConfig", "EpochSeededCrops", "train_stereo_model", "CHECKPOINT_KIND"]
+
+CHECKPOINT_KIND = "stereo-checkpoint"
+
+
+@dataclass
+class TrainConfig:
+    """Optimisation settings for :func:`train_stereo_model`.
+
+    ``tsud_quantile`` None disables TSUD; otherwise from epoch ``ceil(tsud_start * epochs)``
+    on, each batch drops the valid pixels whose detached data variance is above the
+    ``tsud_quantile`` of the batch (ALGORITHMS.md section 2).
+    """
+
+    epochs: int = 10
+    batch_size: int = 2
+    lr: float = 1e-3
+    weight_decay: float = 0.0
+    optimizer: str = "adam"
+    lr_decay_epochs: tuple = ()
+    lr_decay_factor: float = 0.5
+    tsud_quantile: float | None = 0.95
+    tsud_start: float = 0.5
+    grad_clip: float | None = None
+    seed: int = 0
+    device: str = "cpu"
+    num_workers: int = 0
+
+    def __post_init__(self):
+        if int(self.epochs) < 1:
+            raise ValueError(f"epochs must be >= 1, got {self.epochs}")
+        if int(self.batch_size) < 1:
+            raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
+        if not self.lr > 0:
+            raise ValueError(f"lr must be > 0, got {self.lr}")
+        if self.optimizer not in ("adam", "adamw", "sgd"):
+            raise ValueError(f"optimizer must be 'adam', 'adamw' or 'sgd', got {self.optimizer!r}")
+        if self.tsud_quantile is not None and not 0 < self.tsud_quantile <= 1:
+            raise ValueError(f"tsud_quantile must be in (0, 1] or None, got {self.tsud_quantile}")
+        if not 0 <= self.tsud_start <= 1:
+            raise ValueError(f"tsud_start must be a fraction in [0, 1], got {self.tsud_start}")
+        self.lr_decay_epochs = tuple(int(e) for e in self.lr_decay_epochs)
+
+    @property
+    def tsud_first_epoch(self) -> int | None:
+        """Index of the first epoch trained with TSUD (None when TSUD is off)."""
+        if self.tsud_quantile is None:
+            return None
+        return int(math.ceil(self.tsud_start * self.epochs))
+
+    def to_dict(self) -> dict:
+        out = asdict(self)
+        out["lr_decay_epochs"] = list(self.lr_decay_epochs)
+        return out
+
+
+class EpochSeededCrops(Dataset):
+    """Random crops of a stereo dataset whose offsets depend only on (seed, epoch, index).
+
+    Items keep only the stereo-contract keys (left, right, disparity, valid, name) and an
+    optional per-pixel loss ``weight`` (H, W). Call
+    :meth:`set_epoch` before each epoch. Samples smaller than ``crop_size`` raise a
+    ValueError naming the sample and both sizes.
+    """
+
+    def __init__(self, dataset, crop_size, seed=0):
+        self.dataset = dataset
+        self.crop_size = (int(crop_size[0]), int(crop_size[1]))
+        self.seed = int(seed)
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    def __len__(self):
+        return len(self.dataset)
+
+    def __getitem__(self, index):
+        sample = self.dataset[index]
+        ch, cw = self.crop_size
+        h, w = sample["left"].shape[-2:]
+        if h < ch or w < cw:
+            raise ValueError(
+                f"sample {sample.get('name', index)!r} is {h}x{w} (HxW), smaller than the "
+                f"crop size {ch}x{cw}; lower crop_size or upscale the data"
+            )
+        rng = np.random.default_rng([self.seed, self.epoch, int(index)])
+        top = int(rng.integers(0, h - ch + 1))
+        left = int(rng.integers(0, w - cw + 1))
+        # only the contract's keys, so that datasets with extra entries can be mixed in a batch
+        out = {"name": str(sample.get("name", index))}
+        for key in ("left", "right", "disparity", "valid", "weight"):
+            if key in sample:
+                out[key] = sample[key][..., top : top + ch, left : left + cw]
+        return out
+
+
+def _resumable(cfg_dict: dict) -> dict:
+    """The settings that must match for a resumed run to equal an uninterrupted one."""
+    return {k: v for k, v in cfg_dict.items() if k not in ("device", "num_workers")}
+
+
+def _make_optimizer(model, cfg: TrainConfig):
+    params = [p for p in model.parameters() if p.requires_grad]
+    if cfg.optimizer == "adam":
+        return torch.optim.Adam(params, lr=cfg.lr, betas=(0.9, 0.999), weight_decay=cfg.weight_decay)
+    if cfg.optimizer == "adamw":
+        return torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    return torch.optim.SGD(params, lr=cfg.lr, momentum=0.9, weight_decay=cfg.weight_decay)
+
+
+def _lr_for_epoch(cfg: TrainConfig, epoch: int) -> float:
+    n_decays = sum(1 for e in cfg.lr_decay_epochs if epoch >= e)
+    return cfg.lr * cfg.lr_decay_factor**n_decays
+
+
+def stereo_loss(outputs, disparity, valid, edges, head_weights, *, head="ordinal", tsud_q=None,
+                pixel_weight=None):
+    """Weighted loss over the model's heads; returns (loss, n_pixels_used, n_valid).
+
+    ``outputs["logits"]`` is a list of (B, K, H, W) logits (last = final head). With
+    ``tsud_q`` the mask keeps the valid pixels whose final-head data variance is at most the
+    batch's ``tsud_q`` quantile, and that mask is used for every head. ``pixel_weight``
+    (B, H, W) multiplies each pixel's loss (multiplier bootstrap); the loss is then the
+    weighted sum over the used pixels divided by their number.
+    """
+    logits = outputs["logits"]
+    weights = list(head_weights)[-len(logits):] if head_weights else [1.0] * len(logits)
+    mask = valid
+    if tsud_q is not None:
+        with torch.no_grad():
+            centers = 0.5 * (edges[1:] + edges[:-1])
+            _, var = pmf_moments(logits[-1].detach(), centers, dim=1)
+        mask = tsud_mask(var, valid, tsud_q)
+    total = logits[-1].new_zeros(())
+    for i, (w, lg) in enumerate(zip(weights, logits)):
+        reduction = "mean" if pixel_weight is None else "none"
+        if head == "ordinal":
+            term = ordinal_regression_loss(lg, disparity, edges, dim=1, mask=mask, reduction=reduction)
+        else:
+            term = smooth_l1_loss(outputs["disparity"][i], disparity, mask=mask, reduction=reduction)
+        if pixel_weight is not None:
+            term = (term * pixel_weight * mask).sum() / mask.sum().clamp_min(1)
+        total = total + w * term
+    return total, int(mask.sum()), int(valid.sum())
+
+
+def train_stereo_model(
+    model,
+    dataset,
+    edges,
+    config: TrainConfig,
+    *,
+    head: str = "ordinal",
+    checkpoint_path=None,
+    resume: bool = False,
+    verbose: int = 1,
+    extra_state: dict | None = None,
+) -> list[dict]:
+    """Train ``model`` on ``dataset`` (items follow the stereo sample contract).
+
+    Parameters
+    ----------
+    model : torch.nn.Module
+        A stereo model whose forward returns ``{"logits": [...], ...}`` (GwcNet contract).
+    dataset : Dataset
+        Training samples of equal size within a batch (use :class:`EpochSeededCrops`).
+    edges : torch.Tensor of shape (K+1,)
+        Bin edges in px for the OR loss.
+    config : TrainConfig
+    head : {"ordinal", "regression"}
+    checkpoint_path : path or None
+        Written atomically at the end of every epoch (model, optimiser, history).
+    resume : bool
+        Continue from ``checkpoint_path`` if it exists.
+    extra_state : dict or None
+        Plain values stored in the checkpoint (e.g. the pipeline configuration).
+
+    Returns
+    -------
+    history : list of dict, one per epoch (loss, tsud, pixels used, seconds).
+    """
+    from tqdm.auto import tqdm
+
+    cfg = config
+    device = torch.device(cfg.device)
+    model.to(device)
+    edges = torch.as_tensor(edges, dtype=torch.float32, device=device)
+    optimizer = _make_optimizer(model, cfg)
+    history: list[dict] = []
+    start_epoch = 0
+    if checkpoint_path is not None and resume and Path(checkpoint_path).exists():
+        state = load_checked(checkpoint_path, kind=CHECKPOINT_KIND, map_location=device)
+        if _resumable(state["train_config"]) != _resumable(cfg.to_dict()):
+            raise ValueError(
+                f"{checkpoint_path} was written with a different training configuration "
+                f"({state['train_config']}); resume with the same settings or start a new run"
+            )
+        model.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        history = list(state["history"])
+        start_epoch = int(state["epoch"]) + 1
+    if len(dataset) == 0:
+        raise ValueError("the training dataset is empty")
+    head_weights = getattr(model, "heads_weights", None)
+
+    for epoch in range(start_epoch, cfg.epochs):
+        t0 = time.perf_counter()
+        torch.manual_seed(cfg.seed * 1_000_003 + epoch)
+        if hasattr(dataset, "set_epoch"):
+            dataset.set_epoch(epoch)
+        order = torch.randperm(len(dataset), generator=torch.Generator().manual_seed(cfg.seed * 7919 + epoch))
+        loader = DataLoader(
+            dataset, batch_size=cfg.batch_size, sampler=order.tolist(), num_workers=cfg.num_workers, drop_last=False
+        )
+        for group in optimizer.param_groups:
+            group["lr"] = _lr_for_epoch(cfg, epoch)
+        use_tsud = cfg.tsud_first_epoch is not None and epoch >= cfg.tsud_first_epoch
+        model.train()
+        losses, used, valid_total = [], 0, 0
+        bar = tqdm(loader, desc=f"epoch {epoch + 1}/{cfg.epochs}", disable=not verbose, leave=False, unit="batch")
+        for batch in bar:
+            left = batch["left"].to(device)
+            right = batch["right"].to(device)
+            disparity = batch["disparity"].to(device)
+            valid = batch["valid"].to(device)
+            if not bool(valid.any()):
+                continue
+            outputs = model(left, right)
+            weight = batch["weight"].to(device) if "weight" in batch else None
+            loss, n_used, n_valid = stereo_loss(
+                outputs, disparity, valid, edges, head_weights, head=head,
+                tsud_q=cfg.tsud_quantile if use_tsud else None, pixel_weight=weight,
+            )
+            if not torch.isfinite(loss):
+                raise FloatingPointError(
+                    f"non-finite training loss at epoch {epoch + 1}; lower lr (now {cfg.lr}) or check the data"
+                )
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            if cfg.grad_clip is not None:
+                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            optimizer.step()
+            losses.append(float(loss.detach()))
+            used += n_used
+            valid_total += n_valid
+            bar.set_postfix(loss=f"{losses[-1]:.4f}")
+        record = {
+            "epoch": epoch,
+            "loss": float(np.mean(losses)) if losses else float("nan"),
+            "tsud": bool(use_tsud),
+            "pixels_used": used,
+            "pixels_valid": valid_total,
+            "lr": _lr_for_epoch(cfg, epoch),
+            "seconds": time.perf_counter() - t0,
+        }
+        history.append(record)
+        if verbose:
+            tqdm.write(
+                f"epoch {epoch + 1}/{cfg.epochs}: loss {record['loss']:.4f}"
+                + (f", TSUD kept {used / max(valid_total, 1):.1%} of valid pixels" if use_tsud else "")
+                + f" ({record['seconds']:.1f} s)"
+            )
+        if checkpoint_path is not None:
+            save_checked(
+                {
+                    "model": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+                    "optimizer": optimizer.state_dict(),
+                    "epoch": epoch,
+                    "history": history,
+                    "train_config": cfg.to_dict(),
+                    "extra": extra_state or {},
+                },
+                checkpoint_path,
+                kind=CHECKPOINT_KIND,
+                overwrite=True,
+            )
+    return history

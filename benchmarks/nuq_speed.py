@@ -1,0 +1,111 @@
+"""NUQ speed: NUQKernelRegressor vs scikit-learn KNeighborsRegressor with RBF weights.
+
+Both compute the same truncated Nadaraya--Watson prediction (k = 20 neighbours, RBF
+weights ``exp(-d^2 / 2h^2)``, NUQ with ``prior_count=0``) on the same data in the
+same run; NUQ also computes the local and model variances. Prints fit / predict
+times, the speed ratio and the max abs difference of the predictions.
+
+Usage::
+
+    python benchmarks/nuq_speed.py --sizes small            # N=100k, d=64, 20k queries
+    python benchmarks/nuq_speed.py --sizes large            # N=1M,  d=32, 100k queries
+    python benchmarks/nuq_speed.py --sizes all --repeat 3
+    python benchmarks/nuq_speed.py --sizes large --scale 0.1   # 10x fewer points/queries
+"""
+from __future__ import annotations
+
+import argparse
+import time
+import warnings
+
+import numpy as np
+from sklearn.neighbors import KNeighborsRegressor
+
+from bayesrisk.nuq import NUQKernelRegressor, TruncationWarning
+
+SIZES = {
+    "small": dict(n=100_000, d=64, n_queries=20_000, k=20),
+    "large": dict(n=1_000_000, d=32, n_queries=100_000, k=20),
+}
+
+
+def make_data(n, d, n_queries, seed=0):
+    rng = np.random.default_rng(seed)
+    X = rng.standard_normal((n, d), dtype=np.float32).astype(np.float64)
+    w = rng.standard_normal(d) / np.sqrt(d)
+    y = np.sin(X @ w * 3) + 0.1 * rng.standard_normal(n)
+    Q = rng.standard_normal((n_queries, d), dtype=np.float32).astype(np.float64)
+    return X, y, Q
+
+
+def rbf_weights(h):
+    def weights(dist):
+        # dist: Euclidean distances (not squared), shape (n_queries, k)
+        return np.exp(-0.5 * (dist / h) ** 2)
+
+    return weights
+
+
+def timed(fn):
+    t0 = time.perf_counter()
+    out = fn()
+    return time.perf_counter() - t0, out
+
+
+def run(name, n, d, n_queries, k, repeat):
+    X, y, Q = make_data(n, d, n_queries)
+    # bandwidth ~ typical k-NN distance so the weights are neither all 1 nor all 0
+    h = float(np.sqrt(d))
+    print(f"\n[{name}] N={n} d={d} queries={n_queries} k={k} h={h:.3g}")
+    best = {}
+    for r in range(repeat):
+        nuq = NUQKernelRegressor(bandwidth=h, n_neighbors=k, prior_count=0.0)
+        knn = KNeighborsRegressor(n_neighbors=k, weights=rbf_weights(h))
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", TruncationWarning)
+            t_fit_nuq, _ = timed(lambda: nuq.fit(X, y))
+        t_pred_nuq, res = timed(lambda: nuq.predict_uncertainty(Q))
+        t_fit_knn, _ = timed(lambda: knn.fit(X, y))
+        t_pred_knn, pred_knn = timed(lambda: knn.predict(Q))
+        diff = float(np.max(np.abs(res.mean - pred_knn)))
+        times = dict(nuq_fit=t_fit_nuq, nuq_predict=t_pred_nuq,
+                     knn_fit=t_fit_knn, knn_predict=t_pred_knn)
+        for key, val in times.items():
+            best[key] = min(best.get(key, np.inf), val)
+        print(f"  run {r + 1}: NUQ fit {t_fit_nuq:.2f}s predict {t_pred_nuq:.2f}s | "
+              f"KNN fit {t_fit_knn:.2f}s predict {t_pred_knn:.2f}s | max|diff| {diff:.2e}")
+        assert np.all(np.isfinite(res.model)), "non-finite model uncertainty"
+    nuq_total = best["nuq_fit"] + best["nuq_predict"]
+    knn_total = best["knn_fit"] + best["knn_predict"]
+    print(f"  best: NUQ {nuq_total:.2f}s (fit {best['nuq_fit']:.2f} + predict "
+          f"{best['nuq_predict']:.2f}), KNeighborsRegressor {knn_total:.2f}s "
+          f"(fit {best['knn_fit']:.2f} + predict {best['knn_predict']:.2f}); "
+          f"speed-up x{knn_total / nuq_total:.2f}; NUQ truncation_ratio_ "
+          f"{nuq.truncation_ratio_:.3g}; max|diff| {diff:.2e}")
+    return dict(name=name, nuq=nuq_total, knn=knn_total, ratio=knn_total / nuq_total, diff=diff)
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sizes", choices=["small", "large", "all"], default="small")
+    parser.add_argument("--repeat", type=int, default=1, help="runs per size (best is kept)")
+    parser.add_argument("--scale", type=float, default=1.0,
+                        help="multiply N and the number of queries (e.g. 0.1 on a busy machine)")
+    args = parser.parse_args(argv)
+    names = ["small", "large"] if args.sizes == "all" else [args.sizes]
+    import torch
+
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
+    results = []
+    for name in names:
+        cfg = dict(SIZES[name])
+        cfg["n"] = max(cfg["k"], int(cfg["n"] * args.scale))
+        cfg["n_queries"] = max(1, int(cfg["n_queries"] * args.scale))
+        results.append(run(name, repeat=args.repeat, **cfg))
+    print("\nsize   NUQ[s]  KNN[s]  speed-up  max|diff|")
+    for r in results:
+        print(f"{r['name']:<6} {r['nuq']:7.2f} {r['knn']:7.2f}  x{r['ratio']:6.2f}  {r['diff']:.1e}")
+
+
+if __name__ == "__main__":
+    main()

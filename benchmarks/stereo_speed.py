@@ -1,0 +1,192 @@
+"""Speed and memory of the GwcNet presets (bayesrisk.stereo.models).
+
+Every measurement runs in a fresh subprocess so that peak memory is that run's alone:
+
+- CPU: ``resource.getrusage(RUSAGE_SELF).ru_maxrss`` after the timed passes minus its value after
+  building the model and the inputs (the peak resident memory the forward pass adds);
+- CUDA: ``torch.cuda.max_memory_allocated`` over the timed passes.
+
+Usage::
+
+    python benchmarks/stereo_speed.py                       # KITTI 384x1248, small:64 paper:64 paper:192
+    python benchmarks/stereo_speed.py --configs small:64 --height 128 --width 160 --train-step --batch 2
+    python benchmarks/stereo_speed.py --device cuda --repeats 10
+    python benchmarks/stereo_speed.py --with-uncertainty     # + data and model uncertainty overhead
+
+``--with-uncertainty`` times, after the final-head forward, ``pmf_moments`` + ``pmf_interval`` on the
+logits (data uncertainty) and ``NUQKernelRegressor.predict_uncertainty`` on the 1/4-grid embedding
+(model uncertainty, NUQ fitted on ``--nuq-train`` random embeddings), and prints their overhead as a
+percentage of the forward pass.  Parts whose modules are missing are reported as skipped.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import subprocess
+import sys
+import time
+
+
+def _maxrss_mib() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0   # Linux: KiB
+
+
+def _sync(device):
+    import torch
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def _timed(fn, device, repeats):
+    times = []
+    for _ in range(repeats):
+        _sync(device)
+        t0 = time.perf_counter()
+        result = fn()
+        _sync(device)
+        times.append(time.perf_counter() - t0)
+    return result, times
+
+
+def _uncertainty(args, model, out, device):
+    """Time data (PMF) and model (NUQ) uncertainty on one forward output; returns a dict."""
+    import numpy as np
+    import torch
+    res = {}
+    logits = out["logits"][-1]
+    try:
+        from bayesrisk.bins import bin_centers, make_bin_edges
+        from bayesrisk.distribution import pmf_interval, pmf_moments
+    except ImportError as exc:
+        res["data_skipped"] = str(exc)
+    else:
+        edges_np = make_bin_edges(model.max_disp, 0, model.max_disp)
+        edges = torch.as_tensor(edges_np, dtype=logits.dtype, device=device)
+        centers = torch.as_tensor(bin_centers(edges_np), dtype=logits.dtype, device=device)
+
+        def data():
+            with torch.no_grad():
+                return pmf_moments(logits, centers, dim=1), pmf_interval(logits, edges, 0.95, dim=1)
+        data()
+        _, t = _timed(data, device, args.repeats)
+        res["data_s"] = min(t)
+    try:
+        from bayesrisk.nuq import NUQKernelRegressor
+    except ImportError as exc:
+        res["model_skipped"] = str(exc)
+        return res
+    emb = out["embedding"][0]                                    # (E, h, w)
+    queries = emb.permute(1, 2, 0).reshape(-1, emb.shape[0]).float().cpu().numpy()
+    rng = np.random.default_rng(0)
+    scale = queries.std(axis=0, keepdims=True) + 1e-6
+    train = (queries.mean(axis=0, keepdims=True)
+             + scale * rng.standard_normal((args.nuq_train, queries.shape[1]))).astype(np.float32)
+    target = rng.uniform(0, model.max_disp, args.nuq_train)
+    import inspect
+    kwargs = {}
+    if "device" in inspect.signature(NUQKernelRegressor).parameters:
+        kwargs["device"] = args.device                            # NUQ's own torch backend
+    nuq = NUQKernelRegressor(**kwargs).fit(train, target)
+    nuq.predict_uncertainty(queries[:64])
+    _, t = _timed(lambda: nuq.predict_uncertainty(queries), device, max(1, args.repeats // 2))
+    res["model_s"] = min(t)
+    res["nuq_queries"] = int(queries.shape[0])
+    return res
+
+
+def child(args):
+    """One measurement in this process; prints a JSON line."""
+    import torch
+    from bayesrisk.stereo.models import GwcNet, GwcNetConfig
+
+    torch.set_num_threads(args.threads)
+    device = torch.device(args.device)
+    preset, max_disp = args.child.split(":")
+    torch.manual_seed(0)
+    model = GwcNet(GwcNetConfig.preset(preset, max_disp=int(max_disp))).to(device)
+    left = torch.rand(args.batch, 3, args.height, args.width, device=device)
+    right = torch.rand_like(left)
+    n_params = sum(p.numel() for p in model.parameters())
+    base = _maxrss_mib()
+    if device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats(device)
+        base_cuda = torch.cuda.memory_allocated(device)
+    if args.train_step:
+        model.train()
+        opt = torch.optim.Adam(model.parameters(), lr=1e-4)
+
+        def step():
+            out = model(left, right)
+            loss = sum(w * lg.mean() for w, lg in zip(model.heads_weights, out["logits"]))
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            return out
+        fn = step
+    else:
+        model.eval()
+
+        def fn():
+            with torch.no_grad():
+                return model(left, right)
+    fn()                                                        # warm-up
+    out, times = _timed(fn, device, args.repeats)
+    res = dict(config=args.child, mode="train_step" if args.train_step else "forward",
+               device=str(device), threads=args.threads, input=list(left.shape),
+               params=n_params, embedding=list(out["embedding"].shape),
+               time_s=min(times), time_median_s=sorted(times)[len(times) // 2],
+               peak_mib=(_maxrss_mib() - base))
+    if device.type == "cuda":
+        res["peak_mib"] = (torch.cuda.max_memory_allocated(device) - base_cuda) / 2 ** 20
+    if args.with_uncertainty and not args.train_step:
+        res.update(_uncertainty(args, model, out, device))
+    print(json.dumps(res))
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--configs", nargs="+", default=["small:64", "paper:64", "paper:192"],
+                   help="preset:max_disp entries")
+    p.add_argument("--batch", type=int, default=1)
+    p.add_argument("--height", type=int, default=384)
+    p.add_argument("--width", type=int, default=1248)
+    p.add_argument("--repeats", type=int, default=2)
+    p.add_argument("--train-step", action="store_true",
+                   help="time forward + backward + Adam step in train mode (all heads)")
+    p.add_argument("--with-uncertainty", action="store_true")
+    p.add_argument("--nuq-train", type=int, default=50_000)
+    p.add_argument("--child", help=argparse.SUPPRESS)
+    args = p.parse_args(argv)
+    if args.child:
+        return child(args)
+    passthrough = [a for a in (argv if argv is not None else sys.argv[1:])]
+    rows = []
+    for cfg in args.configs:
+        cmd = [sys.executable, __file__, *passthrough, "--child", cfg]
+        proc = subprocess.run(cmd, capture_output=True, text=True)
+        if proc.returncode != 0:
+            print(f"{cfg}: failed\n{proc.stderr[-2000:]}", file=sys.stderr)
+            continue
+        row = json.loads(proc.stdout.strip().splitlines()[-1])
+        rows.append(row)
+        line = (f"{row['config']:>10} {row['mode']:>10} {row['device']} x{row['threads']} "
+                f"input {tuple(row['input'])} params {row['params'] / 1e6:.2f}M "
+                f"E {row['embedding'][1]}: {row['time_s']:.3f} s (median {row['time_median_s']:.3f}), "
+                f"peak +{row['peak_mib']:.0f} MiB")
+        if "data_s" in row:
+            line += f" | data unc {row['data_s']:.3f} s ({100 * row['data_s'] / row['time_s']:.1f} %)"
+        if "model_s" in row:
+            line += (f" | model unc (NUQ, {row['nuq_queries']} queries) {row['model_s']:.3f} s "
+                     f"({100 * row['model_s'] / row['time_s']:.1f} %)")
+        for key in ("data_skipped", "model_skipped"):
+            if key in row:
+                line += f" | {key}: {row[key]}"
+        print(line, flush=True)
+    return rows
+
+
+if __name__ == "__main__":
+    main()

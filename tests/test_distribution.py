@@ -1,0 +1,215 @@
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
+
+from bayesrisk.bins import bin_centers, bin_widths, make_bin_edges
+from bayesrisk.distribution import (
+    BinnedDistribution,
+    pmf_confidence,
+    pmf_entropy,
+    pmf_interval,
+    pmf_moments,
+)
+
+torch.set_num_threads(1)
+LEVELS = (0.5, 0.8, 0.9, 0.95, 0.99)
+
+
+def _random_dist(seed, shape=(7,), n_bins=9, scale=3.0, spacing="uniform"):
+    rng = np.random.RandomState(seed)
+    logits = scale * rng.randn(*shape, n_bins)
+    logits[..., rng.rand(n_bins) < 0.2] -= 50.0  # some (nearly) empty bins
+    return BinnedDistribution.from_logits(logits, make_bin_edges(n_bins, -2.0, 5.0, spacing=spacing))
+
+
+def test_docstring_example_values():
+    d = BinnedDistribution([[0.25, 0.5, 0.25]], edges=[0.0, 1.0, 2.0, 3.0])
+    np.testing.assert_allclose(d.mean(), [1.5])
+    np.testing.assert_allclose(d.var(), [0.5])
+    np.testing.assert_allclose(d.var(within_bin=True), [0.5 + 1 / 12])
+    np.testing.assert_allclose(d.std(), [np.sqrt(0.5)])
+    np.testing.assert_allclose(d.entropy(), [-(0.5 * np.log(0.25) + 0.5 * np.log(0.5))])
+    np.testing.assert_allclose(d.confidence(), [0.5])
+    assert d.shape == (1,) and d.n_bins == 3
+    np.testing.assert_allclose(d.centers, [0.5, 1.5, 2.5])
+    np.testing.assert_allclose(d.widths, [1, 1, 1])
+
+
+def test_edge_interval_matches_definition_by_loop():
+    d = _random_dist(0, shape=(50,))
+    F = np.cumsum(d.pmf, axis=-1)
+    for c in LEVELS:
+        lo, hi = d.interval(c)
+        for i in range(50):
+            k_lo = min(k for k in range(1, d.n_bins + 1) if k == d.n_bins or F[i, k - 1] >= (1 - c) / 2)
+            k_hi = min(k for k in range(1, d.n_bins + 1) if k == d.n_bins or F[i, k - 1] >= (1 + c) / 2)
+            assert lo[i] == d.edges[k_lo - 1]
+            assert hi[i] == d.edges[k_hi]
+
+
+def test_within_bin_variance_of_single_bin():
+    d = BinnedDistribution([0.0, 1.0, 0.0], [0.0, 1.0, 3.0, 4.0])
+    assert d.var() == 0.0
+    np.testing.assert_allclose(d.var(within_bin=True), 4.0 / 12.0)
+    # the piecewise-uniform density is uniform on (1, 3]
+    np.testing.assert_allclose(d.cdf([1.0, 2.0, 2.5, 3.0]), [0.0, 0.5, 0.75, 1.0])
+    np.testing.assert_allclose(d.interval(0.5, interpolate=True), (1.5, 2.5))
+    np.testing.assert_allclose(d.interval(0.5), (1.0, 3.0))
+
+
+def test_from_logits_is_stable():
+    d = BinnedDistribution.from_logits([[1e4, -1e4, 0.0], [-1e4, -1e4, -1e4]], [0, 1, 2, 3])
+    np.testing.assert_allclose(d.pmf, [[1, 0, 0], [1 / 3, 1 / 3, 1 / 3]])
+    assert np.all(np.isfinite(d.entropy())) and np.all(np.isfinite(d.var()))
+
+
+@pytest.mark.parametrize(
+    "pmf, edges, match",
+    [
+        ([0.5, 0.5], [0, 1, 2, 3], "K = len\\(edges\\) - 1 = 3"),
+        ([0.5, 0.6], [0, 1, 2], "sum to 1"),
+        ([1.5, -0.5], [0, 1, 2], "non-negative"),
+        ([np.nan, 1.0], [0, 1, 2], "finite"),
+        ([0.5, 0.5], [0, 2, 1], "strictly increasing"),
+    ],
+)
+def test_bad_input(pmf, edges, match):
+    with pytest.raises(ValueError, match=match):
+        BinnedDistribution(pmf, edges)
+
+
+def test_bad_levels_and_quantiles():
+    d = _random_dist(1)
+    for c in (0.0, 1.0, 1.5, -0.1):
+        with pytest.raises(ValueError, match="confidence_level must be in"):
+            d.interval(c)
+    with pytest.raises(ValueError, match="probabilities in"):
+        d.ppf(1.2)
+    with pytest.raises(ValueError, match="finite"):
+        BinnedDistribution.from_logits([np.inf, 0.0], [0, 1, 2])
+
+
+def test_batch_shapes():
+    d = _random_dist(2, shape=(3, 4, 5))
+    assert d.mean().shape == (3, 4, 5)
+    assert d.cdf(0.5).shape == (3, 4, 5)
+    assert d.ppf(np.full((3, 4, 5), 0.3)).shape == (3, 4, 5)
+    lo, hi = d.interval(0.9, interpolate=True)
+    assert lo.shape == hi.shape == (3, 4, 5)
+
+
+# --------------------------------------------------------------- hypothesis properties
+dist_strategy = st.builds(
+    lambda logits, n_bins, spacing: BinnedDistribution.from_logits(
+        logits[:, :n_bins], make_bin_edges(n_bins, 0.0, 10.0, spacing=spacing)
+    ),
+    arrays(np.float64, (4, 12), elements=st.floats(-30, 30)),
+    st.integers(1, 12),
+    st.sampled_from(["uniform", "log"]),
+)
+
+
+@settings(max_examples=80, deadline=None)
+@given(d=dist_strategy)
+def test_moment_properties(d):
+    mean, var = d.mean(), d.var()
+    assert np.all(mean >= d.edges[0]) and np.all(mean <= d.edges[-1])
+    assert np.all(mean >= d.centers[0] - 1e-9) and np.all(mean <= d.centers[-1] + 1e-9)
+    assert np.all(var >= 0) and np.all(d.var(within_bin=True) >= var)
+    assert np.all(d.entropy() >= -1e-12) and np.all(d.entropy() <= np.log(d.n_bins) + 1e-9)
+    assert np.all(d.confidence() >= 1 / d.n_bins - 1e-12)
+
+
+@settings(max_examples=80, deadline=None)
+@given(d=dist_strategy, y=arrays(np.float64, 20, elements=st.floats(-1, 11)))
+def test_cdf_properties(d, y):
+    ys = np.sort(y)
+    F = d.cdf(ys[:, None])  # (20, 4)
+    assert np.all(np.diff(F, axis=0) >= -1e-12)
+    assert np.all((F >= 0) & (F <= 1))
+    np.testing.assert_allclose(d.cdf(d.edges[:, None]).T[:, 1:], np.cumsum(d.pmf, -1), atol=1e-12)
+    assert np.all(d.cdf(-1.0) == 0) and np.all(d.cdf(11.0) == 1)
+
+
+@settings(max_examples=80, deadline=None)
+@given(d=dist_strategy, q=arrays(np.float64, 15, elements=st.floats(0, 1)))
+def test_ppf_cdf_consistency(d, q):
+    qs = np.sort(q)[:, None]
+    y = d.ppf(qs)  # (15, 4)
+    assert np.all(np.diff(y, axis=0) >= 0)
+    assert np.all((y >= d.edges[0]) & (y <= d.edges[-1]))
+    np.testing.assert_allclose(d.cdf(y), np.broadcast_to(qs, y.shape), atol=1e-9)
+
+
+@settings(max_examples=80, deadline=None)
+@given(d=dist_strategy)
+def test_intervals_nested_and_edge_contains_interpolated(d):
+    prev = None
+    for c in LEVELS:
+        lo, hi = d.interval(c)
+        ilo, ihi = d.interval(c, interpolate=True)
+        assert np.all(lo <= ilo + 1e-12) and np.all(ihi <= hi + 1e-12)
+        assert np.all(lo < hi) and np.all(ilo <= ihi)
+        assert np.all(np.isin(lo, d.edges)) and np.all(np.isin(hi, d.edges))
+        if prev is not None:
+            assert np.all(lo <= prev[0]) and np.all(hi >= prev[1])
+            assert np.all(ilo <= prev[2] + 1e-12) and np.all(ihi >= prev[3] - 1e-12)
+        prev = (lo, hi, ilo, ihi)
+
+
+# --------------------------------------------------------------- torch functions
+@pytest.mark.parametrize("spacing", ["uniform", "log"])
+def test_torch_matches_numpy_on_stereo_layout(spacing):
+    rng = np.random.RandomState(3)
+    B, K, H, W = 2, 16, 3, 5
+    edges = make_bin_edges(K, 0.0, 15.0, spacing=spacing)
+    logits = torch.from_numpy(4 * rng.randn(B, K, H, W))  # float64
+    d = BinnedDistribution.from_logits(logits.movedim(1, -1).numpy(), edges)
+    mean, var = pmf_moments(logits, bin_centers(edges), dim=1)
+    np.testing.assert_allclose(mean.numpy(), d.mean(), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(var.numpy(), d.var(), rtol=1e-10, atol=1e-12)
+    _, var_w = pmf_moments(logits, torch.from_numpy(bin_centers(edges)), dim=1, widths=bin_widths(edges))
+    np.testing.assert_allclose(var_w.numpy(), d.var(within_bin=True), rtol=1e-10)
+    for c in LEVELS:
+        lo, hi = pmf_interval(logits, edges, confidence_level=c, dim=1)
+        nlo, nhi = d.interval(c)
+        np.testing.assert_array_equal(lo.numpy(), nlo)
+        np.testing.assert_array_equal(hi.numpy(), nhi)
+    np.testing.assert_allclose(pmf_entropy(logits, dim=1).numpy(), d.entropy(), atol=1e-12)
+    np.testing.assert_allclose(pmf_confidence(logits, dim=1).numpy(), d.confidence(), rtol=1e-12)
+
+
+def test_torch_functions_stable_at_extreme_logits():
+    K = 64
+    edges = torch.from_numpy(make_bin_edges(K, 0.0, 63.0)).float()
+    centers = 0.5 * (edges[1:] + edges[:-1])
+    logits = (1e4 * torch.randn(2, K, 4, 4, generator=torch.Generator().manual_seed(0))).requires_grad_()
+    mean, var = pmf_moments(logits, centers, dim=1)
+    ent = pmf_entropy(logits, dim=1)
+    conf = pmf_confidence(logits, dim=1)
+    (mean.sum() + var.sum() + ent.sum() + conf.sum()).backward()
+    for t in (mean, var, ent, conf, logits.grad):
+        assert torch.isfinite(t).all()
+    assert (var >= 0).all()
+    lo, hi = pmf_interval(logits, edges, dim=1)
+    assert (lo < hi).all()
+    # -inf logits (masked bins): entropy and its gradient stay finite
+    masked = torch.tensor([0.0, -float("inf"), 1.0], requires_grad=True)
+    e = pmf_entropy(masked)
+    e.backward()
+    assert torch.isfinite(e) and torch.isfinite(masked.grad).all()
+
+
+def test_torch_argument_errors():
+    logits = torch.zeros(2, 4)
+    with pytest.raises(ValueError, match="centers has 3 entries"):
+        pmf_moments(logits, torch.zeros(3))
+    with pytest.raises(ValueError, match="edges must have shape \\(5,\\)"):
+        pmf_interval(logits, torch.arange(4.0))
+    with pytest.raises(ValueError, match="dim=2 is out of range"):
+        pmf_entropy(logits, dim=2)
+    with pytest.raises(TypeError, match="floating-point"):
+        pmf_confidence(torch.zeros(2, 4, dtype=torch.long))
