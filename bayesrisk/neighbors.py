@@ -88,16 +88,15 @@ class TorchBruteForce:
     distances computed directly (``sum((q - x)**2)``, always >= 0), so float32
     rounding cannot change the returned set except for near-ties below float32
     resolution of the ranking key. Memory per worker is ``query_block *
-    index_block`` float32 values (4 MiB by default).
+    index_block`` float32 values (16 MiB by default).
 
     Parameters
     ----------
     device : str or torch.device, default="cpu"
-    query_block : int, default=128
+    query_block : int, default=256
         Queries per block.
-    index_block : int, default=8192
-        Indexed points per block (with ``query_block``: a 4 MiB block that stays
-        in cache).
+    index_block : int, default=16384
+        Indexed points per block (with ``query_block``: a 16 MiB block per worker).
     margin : int, default=8
         Spare float32 candidates re-ranked in float64.
     group : int, default=16
@@ -119,7 +118,7 @@ class TorchBruteForce:
     ([0, 1], [0.0, 0.0])
     """
 
-    def __init__(self, device="cpu", query_block=128, index_block=8192, margin=8, group=16,
+    def __init__(self, device="cpu", query_block=256, index_block=16384, margin=8, group=16,
                  n_jobs=None):
         self.device = device
         self.n_jobs = n_jobs

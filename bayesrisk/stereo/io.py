@@ -158,6 +158,8 @@ def read_pfm(path) -> np.ndarray:
                 f"{path}: malformed PFM header, expected 'width height', got {dims[:32]!r}"
             )
         width, height = int(m.group(1)), int(m.group(2))
+        if width == 0 or height == 0:
+            raise StereoFileError(f"{path}: PFM header gives an empty image ({width}x{height})")
         scale_line = fh.readline()
         try:
             scale = float(scale_line.strip())
@@ -169,6 +171,13 @@ def read_pfm(path) -> np.ndarray:
             raise StereoFileError(f"{path}: PFM scale must be finite and non-zero, got {scale}")
         dtype = np.dtype("<f4") if scale < 0 else np.dtype(">f4")
         count = width * height * channels
+        # compare with the bytes left before reading: a corrupt header must not allocate gigabytes
+        available = os.fstat(fh.fileno()).st_size - fh.tell()
+        if available < count * 4:
+            raise StereoFileError(
+                f"{path}: truncated PFM data, expected {count * 4} bytes for {width}x{height}x"
+                f"{channels} float32, got {available}"
+            )
         raw = fh.read(count * 4)
     if len(raw) < count * 4:
         raise StereoFileError(

@@ -1,0 +1,133 @@
+"""Experiment profiles (sizes and settings) and the datasets they use.
+
+``laptop``: the demo's CPU recipe (GwcNet "small", max_disp 64, synthetic scenes with natural
+textures + the bundled Middlebury scenes Cloth3/Reindeer/Wood2 at half size for training,
+cones/teddy/tsukuba/venus for evaluation). ``paper``: GwcNet-gc ("paper" preset), max_disp 64
+(K = 64 one-pixel bins), a real dataset (``dataset``/``root``), CUDA. ``quick``: the same code
+on tiny settings (32x64 synthetic scenes, max_disp 16, 1 epoch) to check that every table is
+produced.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, replace
+
+__all__ = ["Profile", "get_profile", "build_stereo_data", "pipeline_params"]
+
+TRAIN_SCENES = ("Cloth3", "Reindeer", "Wood2")
+EVAL_SCENES = ("cones", "teddy", "tsukuba", "venus")
+
+
+@dataclass
+class Profile:
+    """Settings shared by every stereo table (units: px, seconds)."""
+
+    name: str = "laptop"
+    preset: str = "small"
+    max_disp: int = 64
+    epochs: int = 8
+    batch_size: int = 4
+    lr: float = 2e-3
+    crop_size: tuple | None = (128, 192)
+    n_synthetic: int = 160
+    synthetic_size: tuple = (160, 224)
+    real_repeats: int = 8
+    eval_scenes: tuple = EVAL_SCENES
+    eval_downscale: float | None = None
+    n_eval_synthetic: int = 0
+    nuq_pixels_per_image: int = 600
+    n_members: int = 4
+    finetune_epochs: int = 1
+    bootstrap_kind: str = "wild"
+    mc_dropout: float = 0.2
+    mc_samples: int = 8
+    sednet_epochs: int = 30
+    dataset: str | None = None
+    root: str | None = None
+    eval_every: int = 5
+    device: str = "cpu"
+    seed: int = 0
+    tsud_quantiles: tuple = (0.5, 0.75, 0.9, 0.95, 0.99, 1.0)
+    fractions: tuple = (0.25, 0.5, 1.0)
+    bandwidths: tuple = (0.5, 1.0, 2.0)
+    tabular_samples: int = 600
+    tabular_epochs: int = 60
+    quick: bool = False
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def get_profile(name="laptop", quick=False, **overrides) -> Profile:
+    """The named profile; ``quick`` shrinks it to seconds per table; overrides replace fields."""
+    if name == "laptop":
+        prof = Profile()
+    elif name == "paper":
+        prof = Profile(name="paper", preset="paper", max_disp=64, epochs=20, batch_size=4, lr=1e-3,
+                       crop_size=(256, 512), nuq_pixels_per_image=2000, dataset="kitti2015", device="cuda",
+                       n_members=4, finetune_epochs=2, sednet_epochs=50, tabular_samples=2000,
+                       tabular_epochs=200)
+    else:
+        raise ValueError(f"unknown profile {name!r}; choose 'laptop' or 'paper'")
+    if quick:
+        prof = replace(prof, preset="small", max_disp=16, epochs=1, batch_size=3, crop_size=None, n_synthetic=3,
+                       synthetic_size=(32, 64), real_repeats=0, eval_scenes=(), n_eval_synthetic=2,
+                       nuq_pixels_per_image=100, n_members=2, finetune_epochs=1, mc_samples=2, sednet_epochs=2,
+                       dataset=None, device="cpu" if prof.device == "cuda" else prof.device,
+                       tsud_quantiles=(0.5, 1.0), fractions=(0.5, 1.0), bandwidths=(1.0,), tabular_samples=120,
+                       tabular_epochs=2, quick=True)
+    return replace(prof, **overrides)
+
+
+def pipeline_params(prof: Profile) -> dict:
+    """Keyword arguments of :class:`StereoUncertaintyPipeline` common to every row."""
+    decay = (max(1, int(prof.epochs * 0.75)),) if prof.epochs > 1 else ()
+    return dict(preset=prof.preset, max_disp=prof.max_disp, epochs=prof.epochs, batch_size=prof.batch_size,
+                crop_size=prof.crop_size, lr=prof.lr, lr_decay_epochs=decay,
+                nuq_pixels_per_image=prof.nuq_pixels_per_image, device=prof.device, random_state=prof.seed,
+                verbose=0)
+
+
+def build_stereo_data(prof: Profile, fraction: float = 1.0):
+    """``(train_set, distinct_train_set, eval_set)``.
+
+    ``train_set`` may repeat the real scenes (``real_repeats``); ``distinct_train_set`` holds
+    each training image once (NUQ and SEDNet are fitted on it). ``fraction`` < 1 keeps a
+    seeded subset of the distinct training images (and repeats the kept real scenes).
+    """
+    import numpy as np
+    from torch.utils.data import ConcatDataset, Subset
+
+    from ..stereo.datasets import BundledMiddlebury, bundled_left_images, make_dataset
+    from ..stereo.synthetic import SyntheticStereo
+
+    def subset(ds, seed_offset):
+        if fraction >= 1.0:
+            return ds
+        n = max(1, int(round(fraction * len(ds))))
+        keep = np.sort(np.random.default_rng([prof.seed, seed_offset]).permutation(len(ds))[:n])
+        return Subset(ds, keep.tolist())
+
+    if prof.dataset is not None:
+        full = make_dataset(prof.dataset, prof.root, max_disp=prof.max_disp)
+        idx = np.arange(len(full))
+        eval_idx = idx[:: int(prof.eval_every)]
+        train = subset(Subset(full, np.setdiff1d(idx, eval_idx).tolist()), 1)
+        return train, train, Subset(full, eval_idx.tolist())
+    h, w = prof.synthetic_size
+    textures = bundled_left_images(TRAIN_SCENES)
+    synthetic = subset(SyntheticStereo(prof.n_synthetic, height=h, width=w, max_disp=prof.max_disp, seed=prof.seed,
+                                       texture_images=textures), 2)
+    parts = [synthetic]
+    distinct = [synthetic]
+    if prof.real_repeats > 0:
+        real = subset(BundledMiddlebury(TRAIN_SCENES, max_disp=prof.max_disp, downscale=2.0), 3)
+        parts += [real] * int(prof.real_repeats)
+        distinct.append(real)
+    if prof.eval_scenes:
+        eval_set = BundledMiddlebury(list(prof.eval_scenes), max_disp=prof.max_disp, downscale=prof.eval_downscale)
+    else:
+        eval_set = SyntheticStereo(max(1, prof.n_eval_synthetic), height=h, width=w, max_disp=prof.max_disp,
+                                   seed=prof.seed + 10_000, texture_images=textures)
+    train = parts[0] if len(parts) == 1 else ConcatDataset(parts)
+    nuq = distinct[0] if len(distinct) == 1 else ConcatDataset(distinct)
+    return train, nuq, eval_set

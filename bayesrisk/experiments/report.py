@@ -1,0 +1,165 @@
+"""Writing tables (markdown, CSV, JSON), sparsification plots and run metadata."""
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["run_metadata", "format_table", "write_table", "plot_sparsification", "STEREO_COLUMNS"]
+
+#: (key, header, format) of the stereo tables: the evaluation columns plus timings.
+STEREO_COLUMNS = (
+    ("epe", "EPE (px)", "{:.3f}"),
+    ("d1", "D1 (%)", "{:.2f}"),
+    ("ause_data", "AUSE data", "{:.4f}"),
+    ("ause_model", "AUSE model", "{:.4f}"),
+    ("ause_total", "AUSE total", "{:.4f}"),
+    ("ci95", "95CI (%)", "{:.2f}"),
+    ("mean_data", "mean data", "{:.3f}"),
+    ("mean_model", "mean U_m (px)", "{:.3f}"),
+    ("fit_seconds", "fit (s)", "{:.1f}"),
+    ("seconds_per_image", "predict (s/img)", "{:.3f}"),
+)
+_PERCENT = {"d1", "ci95", "coverage"}
+
+
+def _version(name):
+    try:
+        from importlib.metadata import version
+
+        return version(name)
+    except Exception:  # noqa: BLE001 - any failure means "not installed"
+        return None
+
+
+def run_metadata(profile, seconds, extra=None) -> dict:
+    """Seeds, versions, machine and wall time of a run."""
+    import torch
+
+    from .. import __version__
+
+    meta = {
+        "profile": profile.to_dict(),
+        "seed": profile.seed,
+        "wall_seconds": float(seconds),
+        "finished": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
+        "command": " ".join(sys.argv),
+        "versions": {"bayesrisk": __version__, "python": platform.python_version(), "torch": torch.__version__,
+                     "numpy": np.__version__, "scikit-learn": _version("scikit-learn"),
+                     "scipy": _version("scipy"), "opencv": _version("opencv-python-headless") or _version("opencv-python"),
+                     "mapie": _version("mapie"), "ngboost": _version("ngboost")},
+        "machine": {"platform": platform.platform(), "machine": platform.machine(),
+                    "processor": platform.processor(), "cpu_count": os.cpu_count(),
+                    "torch_threads": torch.get_num_threads(),
+                    "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None},
+    }
+    if extra:
+        meta.update(extra)
+    return meta
+
+
+def _cell(value, fmt, key):
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return "–"
+    if isinstance(value, str):
+        return value
+    return fmt.format(100 * value if key in _PERCENT else value)
+
+
+def format_table(rows, columns, first=("name", "method")) -> str:
+    """Markdown table of ``rows`` (dicts) with ``columns`` = (key, header, format)."""
+    key0, head0 = first
+    lines = [f"| {head0} | " + " | ".join(h for _, h, _ in columns) + " |", "|" + "---|" * (len(columns) + 1)]
+    for row in rows:
+        lines.append(f"| {row.get(key0, '')} | " + " | ".join(_cell(row.get(k), f, k) for k, _, f in columns) + " |")
+    return "\n".join(lines)
+
+
+def _plain(obj):
+    if isinstance(obj, dict):
+        return {k: _plain(v) for k, v in obj.items() if k != "curves"}
+    if isinstance(obj, (list, tuple)):
+        return [_plain(v) for v in obj]
+    if isinstance(obj, (np.floating, np.integer)):
+        return obj.item()
+    return obj
+
+
+def write_table(out, name, rows, columns, meta, *, title="", notes=(), first=("name", "method")) -> dict:
+    """Write ``<out>/<name>.md``, ``.csv`` and ``.json``; returns the paths."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    table = format_table(rows, columns, first)
+    v = meta["versions"]
+    md = [f"# {title or name}", "", table, ""]
+    md += [f"- {n}" for n in notes]
+    md += ["", f"Profile `{meta['profile']['name']}`{' (quick)' if meta['profile']['quick'] else ''}, seed "
+           f"{meta['seed']}, wall time {meta['wall_seconds']:.1f} s; bayesrisk {v['bayesrisk']}, torch {v['torch']}, "
+           f"scikit-learn {v['scikit-learn']}; {meta['machine']['platform']}, {meta['machine']['cpu_count']} CPUs, "
+           f"{meta['machine']['torch_threads']} torch threads"
+           + (f", GPU {meta['machine']['cuda']}" if meta['machine']['cuda'] else "") + ".", ""]
+    paths = {"md": out / f"{name}.md", "csv": out / f"{name}.csv", "json": out / f"{name}.json"}
+    paths["md"].write_text("\n".join(md))
+    buf = io.StringIO()
+    keys = [first[0]] + [k for k, _, _ in columns]
+    writer = csv.DictWriter(buf, fieldnames=keys, extrasaction="ignore")
+    writer.writeheader()
+    for row in rows:
+        writer.writerow({k: row.get(k) for k in keys})
+    paths["csv"].write_text(buf.getvalue())
+    paths["json"].write_text(json.dumps({"table": name, "rows": _plain(rows), "meta": meta, "notes": list(notes)},
+                                        indent=2, default=float))
+    return paths
+
+
+def mean_curve(evaluation, kind):
+    """Pixel-weighted mean sparsification curve and oracle of ``kind`` over an evaluation's images."""
+    curves, oracles, weights, fr = [], [], [], None
+    for r in evaluation.rows:
+        c = r.get("curves", {}).get(kind)
+        if c is None or not r["n_valid"]:
+            continue
+        fr = np.asarray(c["fractions"])
+        curves.append(c["curve"])
+        oracles.append(c["oracle"])
+        weights.append(r["n_valid"])
+    if fr is None:
+        return None
+    w = np.asarray(weights, dtype=float)
+    return fr, np.average(curves, axis=0, weights=w), np.average(oracles, axis=0, weights=w)
+
+
+def plot_sparsification(path, named_evaluations, kind="total", title=""):
+    """One figure with the mean sparsification curve of each method (and the oracle)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    oracle_done = False
+    for name, ev in named_evaluations:
+        res = mean_curve(ev, kind) or mean_curve(ev, "data")
+        if res is None:
+            continue
+        fr, curve, oracle = res
+        ax.plot(fr, curve, label=name, lw=1.2)
+        if not oracle_done:
+            ax.plot(fr, oracle, "k--", label="oracle", lw=1.2)
+            oracle_done = True
+    ax.set_xlabel("fraction of pixels removed")
+    ax.set_ylabel("mean error / EPE")
+    ax.set_title(title or f"sparsification ({kind} uncertainty)")
+    ax.legend(fontsize=6)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path

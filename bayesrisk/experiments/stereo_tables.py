@@ -1,0 +1,237 @@
+"""Stereo tables: the main comparison and the ablations (TSUD, data fraction, kernels, cost).
+
+Every table trains what it needs through a shared :class:`Context`, so that running several
+tables in one process trains each network once.
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from sklearn.base import clone
+
+from ..nuq import NUQKernelRegressor
+from ..stereo.baselines import SEDNetHead, StereoBootstrapEnsemble, make_recipe, sgbm_left_right
+from ..stereo.evaluation import StereoEvaluation, evaluate_maps
+from .profiles import build_stereo_data, pipeline_params
+from .report import STEREO_COLUMNS, plot_sparsification
+
+__all__ = ["Context", "main_table", "tsud_table", "fraction_table", "kernels_table", "cost_table"]
+
+
+class Context:
+    """Trained models and datasets of one run, built on first use."""
+
+    def __init__(self, profile):
+        self.profile = profile
+        self.params = pipeline_params(profile)
+        self.train, self.distinct, self.eval = build_stereo_data(profile)
+        self._cache = {}
+
+    def get(self, key, build):
+        if key not in self._cache:
+            t0 = time.perf_counter()
+            model = build()
+            self._cache[key] = (model, time.perf_counter() - t0)
+        return self._cache[key]
+
+    def regression(self):
+        """GwcNet trained with smooth-L1 on the soft-argmin (no model uncertainty)."""
+        return self.get("regression", lambda: make_recipe("gwcnet_var", **self.params).fit(self.train))
+
+    def ours(self, tsud_quantile=None, key=None, train=None, distinct=None):
+        """The paper's method: OR head + NUQ (TSUD when ``tsud_quantile`` is set)."""
+        key = key or f"ours_q{tsud_quantile}"
+        recipe = "ours" if tsud_quantile is None else "ours_tsud"
+        params = dict(self.params)
+        if tsud_quantile is not None:
+            params["tsud_quantile"] = float(tsud_quantile)
+        return self.get(key, lambda: make_recipe(recipe, **params).fit(
+            self.train if train is None else train, nuq_dataset=self.distinct if distinct is None else distinct))
+
+    def bootstrap(self, kind, base_recipe="gwcnet_var", base=None):
+        p = self.profile
+        key = f"bootstrap_{kind}_{base_recipe}"
+        ens = StereoBootstrapEnsemble(make_recipe(base_recipe, **self.params), n_members=p.n_members, kind=kind,
+                                      finetune_epochs=p.finetune_epochs, random_state=p.seed)
+        return self.get(key, lambda: ens.fit(self.train, base=base))
+
+    def sednet(self, loss, tsud_quantile=None):
+        reg, _ = self.regression()
+        p = self.profile
+        head = SEDNetHead(loss=loss, epochs=p.sednet_epochs, tsud_quantile=tsud_quantile, random_state=p.seed)
+        return self.get(f"sednet_{loss}_{tsud_quantile}", lambda: head.fit(reg, self.distinct))
+
+
+def _row(name, evaluation, fit_seconds=float("nan"), **extra):
+    row = dict(evaluation.summary(), name=name, fit_seconds=fit_seconds)
+    row.update(extra)
+    return row
+
+
+def _sgbm_evaluation(ctx):
+    ev = StereoEvaluation()
+    for i in range(len(ctx.eval)):
+        s = ctx.eval[i]
+        t0 = time.perf_counter()
+        disp, lr, _ = sgbm_left_right(s["left"].permute(1, 2, 0).numpy(), s["right"].permute(1, 2, 0).numpy(),
+                                      max_disp=ctx.profile.max_disp)
+        ev.add(evaluate_maps(s["disparity"].numpy(), s["valid"].numpy(), disp, data=lr.astype(np.float64) ** 2,
+                             name=str(s.get("name", i)), seconds=time.perf_counter() - t0))
+    return ev
+
+
+def main_table(ctx):
+    """Rows of the paper's main table. Returns (rows, notes, named evaluations for plots)."""
+    reg, reg_s = ctx.regression()
+    evals = []
+
+    def add(name, ev, fit_s):
+        evals.append((name, ev))
+        rows.append(_row(name, ev, fit_s))
+
+    rows = []
+    for kind, label in (("variance", "var"), ("entropy", "E"), ("confidence", "conf")):
+        reg.set_params(data_uncertainty=kind)
+        add(f"GwcNet + {label}", reg.evaluate(ctx.eval), reg_s)
+    reg.set_params(data_uncertainty="variance")
+    kind = ctx.profile.bootstrap_kind
+    ens, ens_s = ctx.bootstrap(kind, base=reg)
+    for dkind, label in (("variance", "var"), ("entropy", "E"), ("confidence", "conf")):
+        ens.set_data_uncertainty(dkind)
+        add(f"GwcNet + {label} + BS ({kind}, M={ctx.profile.n_members})", ens.evaluate(ctx.eval), reg_s + ens_s)
+    ens.set_data_uncertainty("variance")
+    for loss, label in (("smooth_l1", "smooth-L1"), ("kg", "KG"), ("uc", "UC")):
+        head, s = ctx.sednet(loss)
+        add(f"SEDNet ({label})", head.evaluate(ctx.eval), reg_s + s)
+    head, s = ctx.sednet("uc", tsud_quantile=0.95)
+    add("SEDNet (UC) + TSUD", head.evaluate(ctx.eval), reg_s + s)
+    ours, s = ctx.ours(None)
+    add("ours (OR + NUQ)", ours.evaluate(ctx.eval), s)
+    ours_t, s = ctx.ours(0.95)
+    add("ours + TSUD", ours_t.evaluate(ctx.eval), s)
+    sg = _sgbm_evaluation(ctx)
+    rows.append(_row("OpenCV StereoSGBM (data = LR-check²)", sg, 0.0))
+    notes = [
+        "BS rows: members fine-tuned from the smooth-L1 GwcNet; data = mean of the members' data maps, model = "
+        "variance of their means (px²); U_m = 2√(2/π)·√model.",
+        "'mean data' is px² for var rows, SEDNet (2σ², Laplace variance) and ours; nats for E rows; 1 − max p for conf rows.",
+        "SEDNet heads are trained on top of the frozen smooth-L1 GwcNet (not jointly), so all SEDNet rows share its "
+        "disparity; the smooth-L1 row has no uncertainty; TSUD there acts on the σ head's training pixels.",
+        "SGBM: the LR-consistency map |d_L − d_R(x − d_L)| (second SGBM run on the mirrored pair) squared, a heuristic.",
+        "AUSE per image, pixel-weighted over images; 95CI from the PMF (mixture PMF for BS; Laplace for SEDNet).",
+    ]
+    return rows, notes, evals
+
+
+def tsud_table(ctx):
+    rows = []
+    for q in ctx.profile.tsud_quantiles:
+        pipe, s = ctx.ours(q)
+        hist = pipe.history_
+        kept = [h["pixels_used"] / max(h["pixels_valid"], 1) for h in hist if h["tsud"]]
+        rows.append(_row(f"q = {100 * q:g} %", pipe.evaluate(ctx.eval), s,
+                         kept=float(np.mean(kept)) if kept else float("nan")))
+    notes = ["TSUD from epoch ceil(tsud_start · epochs) on (tsud_start 0.5); q = 100 % trains on all pixels "
+             "(TSUD on but keeping every pixel); 'kept' = fraction of valid pixels trained on in the TSUD epochs."]
+    return rows, notes, None
+
+
+def fraction_table(ctx):
+    rows = []
+    for f in ctx.profile.fractions:
+        train, distinct, _ = build_stereo_data(ctx.profile, fraction=f)
+        pipe, s = ctx.ours(None, key=f"ours_fraction{f}", train=train, distinct=distinct)
+        rows.append(_row(f"{100 * f:g} % of training data", pipe.evaluate(ctx.eval), s,
+                         n_train=len(train), n_nuq=int(len(pipe.nuq_train_targets_))))
+    notes = ["Same recipe (ours, no TSUD) on a seeded subset of the distinct training images; the model uncertainty "
+             "(mean U_m) should fall as the data grows."]
+    return rows, notes, None
+
+
+def kernels_table(ctx):
+    """NUQ kernels x bandwidths on the embeddings of the trained ordinal network, plus GridSearchCV."""
+    from sklearn.model_selection import GridSearchCV
+
+    from ..scorers import make_ause_scorer
+
+    ours, base_s = ctx.ours(None)
+    X, y = ours.nuq_train_embeddings_, ours.nuq_train_targets_
+    scott = NUQKernelRegressor(bandwidth="scott").fit(X, y).bandwidth_
+    h0 = float(np.median(scott))
+    original = ours.nuq_
+    rows = []
+    configs = []
+    for kernel in ("rbf", "epanechnikov"):
+        for m in ctx.profile.bandwidths:
+            configs.append((f"{kernel}, h = {m:g} × Scott ({m * h0:.3g})", dict(kernel=kernel, bandwidth=m * h0)))
+    for degree, coef0 in ((2, 1.0), (3, 1.0)):
+        configs.append((f"poly, degree {degree}, coef0 {coef0:g}", dict(kernel="poly", degree=degree, coef0=coef0)))
+    try:
+        for name, params in configs:
+            t0 = time.perf_counter()
+            ours.nuq_ = NUQKernelRegressor(**params).fit(X, y)
+            s = time.perf_counter() - t0
+            rows.append(_row(name, ours.evaluate(ctx.eval), s))
+        grid = {"kernel": ["rbf", "epanechnikov"], "bandwidth": [m * h0 for m in ctx.profile.bandwidths]}
+        t0 = time.perf_counter()
+        search = GridSearchCV(NUQKernelRegressor(), grid, scoring=make_ause_scorer(kind="model"), cv=3).fit(X, y)
+        s = time.perf_counter() - t0
+        ours.nuq_ = search.best_estimator_
+        best = search.best_params_
+        rows.append(_row(f"GridSearchCV(-AUSE model, cv=3) → {best['kernel']}, h = {best['bandwidth']:.3g}",
+                         ours.evaluate(ctx.eval), s, cv_ause_model=float(-search.best_score_)))
+    finally:
+        ours.nuq_ = original
+    notes = [f"One trained OR network; only NUQ is refitted on its {len(y)} training embeddings "
+             f"(dimension {X.shape[1]}). Scott bandwidth median {h0:.3g}. 'fit (s)' is the NUQ fit (or the grid "
+             "search). The polynomial kernel is not integrable; its constant is 1 (see bayesrisk.kernels).",
+             "GridSearchCV scores NUQ's own AUSE of its model uncertainty against its own kernel prediction on the "
+             "embedding targets (3 folds); the table then evaluates the chosen NUQ inside the stereo pipeline."]
+    return rows, notes, None
+
+
+def cost_table(ctx):
+    """Cost (time) and AUSE of NUQ vs wild/multiplier bootstrap vs MC dropout on the OR network."""
+    p = ctx.profile
+    rows = []
+    ours, s = ctx.ours(None)
+    base_train = ours.train_seconds_
+    ev = ours.evaluate(ctx.eval)
+    rows.append(_row("NUQ", ev, s, extra_fit_seconds=ours.nuq_seconds_))
+    base_ord = clone(ours).set_params(model_uncertainty=None)
+    base_ord.model_, base_ord.model_config_, base_ord.bin_edges_ = ours.model_, ours.model_config_, ours.bin_edges_
+    base_ord.history_ = ours.history_
+    for kind in ("wild", "multiplier"):
+        ens, es = ctx.bootstrap(kind, base_recipe="ours", base=base_ord)
+        rows.append(_row(f"{kind} bootstrap (M={p.n_members}, {p.finetune_epochs} ep.)", ens.evaluate(ctx.eval),
+                         base_train + es, extra_fit_seconds=es))
+    params = dict(ctx.params, model_params={"dropout": p.mc_dropout}, mc_samples=p.mc_samples)
+    mc, ms = ctx.get("mc_dropout", lambda: make_recipe("ours", **params).set_params(model_uncertainty="mc_dropout")
+                     .fit(ctx.train))
+    rows.append(_row(f"MC dropout (p={p.mc_dropout:g}, T={p.mc_samples})", mc.evaluate(ctx.eval), ms,
+                     extra_fit_seconds=0.0))
+    notes = ["All on the ordinal (OR) network; bootstrap members fine-tuned from the same OR weights as NUQ; MC dropout "
+             "needs its own training with dropout after each hourglass. 'extra fit' = time beyond training the base "
+             "network; 'predict' includes the model-uncertainty passes."]
+    return rows, notes, None
+
+
+STEREO_EXTRA_COLUMNS = {
+    "tsud": (("kept", "kept (%)", "{:.1f}"),),
+    "fraction": (("n_train", "train items", "{:d}"), ("n_nuq", "NUQ points", "{:d}")),
+    "kernels": (("cv_ause_model", "CV AUSE model", "{:.4f}"),),
+    "cost": (("extra_fit_seconds", "extra fit (s)", "{:.1f}"),),
+}
+
+
+def columns_for(table):
+    extra = STEREO_EXTRA_COLUMNS.get(table, ())
+    cols = list(STEREO_COLUMNS) + list(extra)
+    if table == "tsud":
+        cols = [c if c[0] != "kept" else ("kept", "kept (%)", "{:.1f}") for c in cols]
+    return tuple(cols)
+
+
+def plot_main(path, evals):
+    return plot_sparsification(path, evals, kind="total", title="sparsification of the total uncertainty")

@@ -1,0 +1,426 @@
+"""Stereo baselines of the paper's tables, built around :class:`StereoUncertaintyPipeline`.
+
+- :data:`RECIPES` / :func:`make_recipe`: named pipeline configurations, e.g. GwcNet trained
+  with smooth-L1 whose softmax gives the data uncertainty as variance ("gwcnet_var"), entropy
+  ("gwcnet_entropy") or 1 - max probability ("gwcnet_conf"), and the paper's method ("ours",
+  "ours_tsud");
+- :class:`StereoBootstrapEnsemble`: wild / multiplier bootstrap members fine-tuned from a base
+  network, or an ensemble of independent trainings; data = mean of the members' data maps,
+  model = variance of their means;
+- :class:`SEDNetHead`: SEDNet's per-pixel uncertainty MLP on the pairwise differences of the
+  network's intermediate disparity estimates, trained on top of a *frozen* backbone with the
+  KG (Laplace NLL on inliers) or UC (KG + histogram KL) loss; data = 2 sigma**2 (Laplace
+  variance, px**2);
+- :func:`sgbm_left_right`: OpenCV StereoSGBM with a left-right consistency map
+  ``|d_L(x) - d_R(x - d_L(x))|`` from a second SGBM run on the mirrored, swapped pair.
+"""
+from __future__ import annotations
+
+import itertools
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from scipy.stats import norm
+from sklearn.base import clone
+from torch import nn
+from torch.utils.data import Dataset
+
+from ..baselines._ensemble import member_seeds
+from ..distribution import pmf_interval, pmf_moments
+from ..losses import laplace_nll_loss
+from .evaluation import StereoEvaluation, evaluate_maps
+from .pipeline import StereoPrediction, StereoUncertaintyPipeline, _to_image_tensor
+from .sgbm import sgbm_disparity
+
+__all__ = [
+    "RECIPES", "make_recipe", "WildBootstrapTargets", "MultiplierWeights",
+    "StereoBootstrapEnsemble", "SEDNetHead", "sgbm_left_right", "evaluate_predictor",
+]
+
+#: Named :class:`StereoUncertaintyPipeline` parameter sets (ALGORITHMS.md section 5).
+RECIPES = {
+    "gwcnet_var": dict(head="regression", data_uncertainty="variance", model_uncertainty=None, tsud_quantile=None),
+    "gwcnet_entropy": dict(head="regression", data_uncertainty="entropy", model_uncertainty=None, tsud_quantile=None),
+    "gwcnet_conf": dict(head="regression", data_uncertainty="confidence", model_uncertainty=None, tsud_quantile=None),
+    "gwcnet_mc_dropout": dict(head="regression", data_uncertainty="variance", model_uncertainty="mc_dropout",
+                              tsud_quantile=None, model_params={"dropout": 0.2}),
+    "ours": dict(head="ordinal", data_uncertainty="variance", model_uncertainty="nuq", tsud_quantile=None),
+    "ours_tsud": dict(head="ordinal", data_uncertainty="variance", model_uncertainty="nuq", tsud_quantile=0.95),
+}
+
+
+def make_recipe(name, **params) -> StereoUncertaintyPipeline:
+    """A pipeline configured as the named baseline; ``params`` override/extend the recipe.
+
+    ``model_params`` are merged (recipe first, then yours).
+    """
+    if name not in RECIPES:
+        raise ValueError(f"unknown recipe {name!r}; choose from {sorted(RECIPES)}")
+    cfg = dict(RECIPES[name])
+    if "model_params" in params and "model_params" in cfg:
+        params = dict(params, model_params={**cfg["model_params"], **(params["model_params"] or {})})
+    cfg.update(params)
+    return StereoUncertaintyPipeline(**cfg)
+
+
+def _centers(max_disp):
+    return torch.arange(int(max_disp), dtype=torch.float32) + 0.5
+
+
+@torch.no_grad()
+def _all_head_means(pipe, left, right):
+    """Every head's PMF mean (soft-argmin for the regression head), (B, n_heads, H, W) px,
+    and the final head's logits (B, K, H, W), for (B, 3, H, W) images of any size."""
+    model = pipe.model_.eval()
+    mult = int(model.size_multiple)
+    h, w = left.shape[-2:]
+    pad = (0, (-w) % mult, 0, (-h) % mult)
+    device = torch.device(pipe.device)
+    lp = F.pad(left, pad, mode="replicate").to(device)
+    rp = F.pad(right, pad, mode="replicate").to(device)
+    out = model.to(device)(lp, rp, all_heads=True)
+    centers = _centers(pipe.max_disp).to(device)
+    means = torch.stack([pmf_moments(lg, centers, dim=1)[0] for lg in out["logits"]], dim=1)
+    return means[..., :h, :w].cpu(), out["logits"][-1][..., :h, :w].cpu()
+
+
+# ---------------------------------------------------------------------------------- datasets
+class WildBootstrapTargets(Dataset):
+    """Replace the ground truth by wild-bootstrap pseudo-targets ``y_hat + v * r``.
+
+    ``y_hat`` is the base pipeline's disparity (computed once per item, cached), ``r = y -
+    y_hat`` on valid pixels and ``v`` i.i.d. per pixel, Rademacher or N(0, 1), seeded by
+    ``(seed, index)``. The ``valid`` mask is kept; pseudo-targets are clipped to
+    ``[0.01, max_disp - 0.01]`` px so that they stay inside the bins.
+    """
+
+    def __init__(self, dataset, base, seed=0, distribution="rademacher"):
+        if distribution not in ("rademacher", "normal"):
+            raise ValueError(f"distribution must be 'rademacher' or 'normal', got {distribution!r}")
+        self.dataset, self.base, self.seed, self.distribution = dataset, base, int(seed), distribution
+        self._cache = {}
+
+    def __len__(self):
+        return len(self.dataset)
+
+    def __getitem__(self, index):
+        sample = dict(self.dataset[index])
+        if index not in self._cache:
+            pred = self.base.predict(sample["left"], sample["right"])
+            self._cache[index] = torch.from_numpy(np.asarray(pred.disparity, dtype=np.float32))
+        y_hat = self._cache[index]
+        y, valid = sample["disparity"].float(), sample["valid"]
+        rng = np.random.default_rng([self.seed, int(index)])
+        shape = tuple(y.shape)
+        v = rng.choice(np.array([-1.0, 1.0], np.float32), size=shape) if self.distribution == "rademacher" \
+            else rng.standard_normal(shape).astype(np.float32)
+        pseudo = y_hat + torch.from_numpy(v) * (y - y_hat)
+        hi = float(self.base.max_disp) - 0.01
+        sample["disparity"] = torch.where(valid, pseudo.clamp(0.01, hi), y)
+        return sample
+
+
+class MultiplierWeights(Dataset):
+    """Add a multiplier-bootstrap loss ``weight`` map, i.i.d. Exp(1) (mean 1, variance 1).
+
+    ``per="pixel"`` draws one weight per pixel, ``per="image"`` one per item, seeded by
+    ``(seed, index)`` so that a member sees the same weights in every epoch.
+    """
+
+    def __init__(self, dataset, seed=0, per="pixel"):
+        if per not in ("pixel", "image"):
+            raise ValueError(f"per must be 'pixel' or 'image', got {per!r}")
+        self.dataset, self.seed, self.per = dataset, int(seed), per
+
+    def __len__(self):
+        return len(self.dataset)
+
+    def __getitem__(self, index):
+        sample = dict(self.dataset[index])
+        rng = np.random.default_rng([self.seed, int(index)])
+        shape = tuple(sample["left"].shape[-2:])
+        if self.per == "pixel":
+            weight = rng.exponential(1.0, size=shape).astype(np.float32)
+        else:
+            weight = np.full(shape, rng.exponential(1.0), dtype=np.float32)
+        sample["weight"] = torch.from_numpy(weight)
+        return sample
+
+
+# ---------------------------------------------------------------------------------- ensembles
+class StereoBootstrapEnsemble:
+    """Bootstrap (or independent) ensemble of stereo pipelines.
+
+    Parameters
+    ----------
+    base : StereoUncertaintyPipeline
+        Configuration of the base network and the members (cloned). Its
+        ``data_uncertainty`` chooses the members' data maps; members never fit NUQ.
+    n_members : int, default=4
+    kind : {"wild", "multiplier", "ensemble"}, default="wild"
+        "wild"/"multiplier": train the base, then fine-tune ``n_members`` copies from its
+        weights for ``finetune_epochs`` on wild pseudo-targets or with Exp(1) loss weights.
+        "ensemble": ``n_members`` independent trainings with different seeds (no base).
+    finetune_epochs : int, default=1
+    weight_per : {"pixel", "image"}, default="pixel"
+        Multiplier weights per pixel or per image.
+    wild_distribution : {"rademacher", "normal"}, default="rademacher"
+    random_state : int, default=0
+
+    Attributes
+    ----------
+    base_ : fitted base pipeline (the first member for "ensemble")
+    members_ : list of fitted pipelines
+    fit_seconds_ : float, wall time of :meth:`fit` (base included)
+    """
+
+    def __init__(self, base, n_members=4, kind="wild", finetune_epochs=1, weight_per="pixel",
+                 wild_distribution="rademacher", random_state=0):
+        self.base, self.n_members, self.kind = base, n_members, kind
+        self.finetune_epochs, self.weight_per = finetune_epochs, weight_per
+        self.wild_distribution, self.random_state = wild_distribution, random_state
+
+    def fit(self, dataset, *, base=None):
+        """Train the base (unless a fitted ``base`` pipeline is given) and the members."""
+        if self.kind not in ("wild", "multiplier", "ensemble"):
+            raise ValueError(f"kind must be 'wild', 'multiplier' or 'ensemble', got {self.kind!r}")
+        if int(self.n_members) < 2:
+            raise ValueError(f"n_members must be >= 2, got {self.n_members}")
+        t0 = time.perf_counter()
+        seeds = member_seeds(self.random_state, int(self.n_members) + 1)
+        template = clone(self.base).set_params(model_uncertainty=None)
+        self.members_ = []
+        if self.kind == "ensemble":
+            for s in seeds[: int(self.n_members)]:
+                self.members_.append(clone(template).set_params(random_state=s).fit(dataset))
+            self.base_ = self.members_[0]
+        else:
+            self.base_ = base if base is not None else clone(template).set_params(random_state=seeds[-1]).fit(dataset)
+            state = {k: v.detach().clone() for k, v in self.base_.model_.state_dict().items()}
+            for s in seeds[: int(self.n_members)]:
+                wrapped = (WildBootstrapTargets(dataset, self.base_, s, self.wild_distribution) if self.kind == "wild"
+                           else MultiplierWeights(dataset, s, self.weight_per))
+                member = clone(template).set_params(random_state=s, epochs=int(self.finetune_epochs))
+                self.members_.append(member.fit(wrapped, initial_state_dict=state))
+        self.fit_seconds_ = time.perf_counter() - t0
+        return self
+
+    def set_data_uncertainty(self, kind):
+        """Switch the members' data map ("variance", "entropy", "confidence") without refitting."""
+        for m in self.members_:
+            m.set_params(data_uncertainty=kind)
+        return self
+
+    @torch.no_grad()
+    def predict(self, left, right, *, confidence_level=0.95) -> StereoPrediction:
+        """Mean of the members' means (px), mean of their data maps, variance of their means
+        (px**2); the interval is the central interval of the members' mixture PMF."""
+        preds = [m.predict(left, right, return_pmf=True) for m in self.members_]
+        means = np.stack([p.disparity for p in preds]).astype(np.float64)
+        mean = means.mean(0)
+        model = ((means - mean) ** 2).mean(0)
+        data = np.mean([p.data_uncertainty for p in preds], axis=0)
+        mix = np.mean([p.pmf for p in preds], axis=0)
+        k_axis = 0 if mix.ndim == 3 else 1
+        edges = torch.as_tensor(self.members_[0].bin_edges_, dtype=torch.float32)
+        lo, hi = pmf_interval(torch.log(torch.from_numpy(mix).clamp_min(1e-30)), edges, confidence_level, dim=k_axis)
+        f32 = lambda a: np.asarray(a, dtype=np.float32)  # noqa: E731
+        return StereoPrediction(disparity=f32(mean), data_uncertainty=f32(data), model_uncertainty=f32(model),
+                                lower=f32(lo.numpy()), upper=f32(hi.numpy()), confidence_level=float(confidence_level))
+
+    def evaluate(self, dataset) -> StereoEvaluation:
+        """Per-image metrics (:func:`~bayesrisk.stereo.evaluation.evaluate_maps`)."""
+        return evaluate_predictor(self.predict, dataset)
+
+
+def evaluate_predictor(predict, dataset, name_prefix="") -> StereoEvaluation:
+    """Evaluate any ``predict(left, right) -> StereoPrediction``-like callable on ``dataset``."""
+    evaluation = StereoEvaluation()
+    for i in range(len(dataset)):
+        s = dataset[i]
+        t0 = time.perf_counter()
+        p = predict(s["left"], s["right"])
+        sec = time.perf_counter() - t0
+        evaluation.add(evaluate_maps(s["disparity"].numpy(), s["valid"].numpy(), p.disparity,
+                                     data=p.data_uncertainty, model=p.model_uncertainty, lower=p.lower,
+                                     upper=p.upper, name=name_prefix + str(s.get("name", i)), seconds=sec))
+    return evaluation
+
+
+# ---------------------------------------------------------------------------------- SEDNet
+def _soft_histogram(x, centers, bandwidth):
+    """Normalised Gaussian soft histogram of the values ``x`` (n,) over ``centers`` (J,)."""
+    w = torch.exp(-0.5 * ((x[:, None] - centers[None, :]) / bandwidth) ** 2)
+    h = w.sum(0) + 1e-8
+    return h / h.sum()
+
+
+class _SigmaMLP(nn.Module):
+    def __init__(self, n_in, hidden):
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(n_in, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
+                                 nn.Linear(hidden, 1))
+
+    def forward(self, x):
+        return self.net(x).squeeze(-1)
+
+
+class SEDNetHead:
+    """SEDNet-style uncertainty on top of a frozen, fitted regression (or ordinal) pipeline.
+
+    Features per pixel: the signed and absolute pairwise differences of the heads' disparity
+    estimates (soft-argmin / PMF means of ``forward(all_heads=True)``; ``n_heads =
+    num_hourglasses + 1``). A small MLP predicts ``log sigma`` (px). The backbone is not
+    updated (SEDNet trains jointly; here only the uncertainty head is learnt, so all
+    SEDNet rows share the disparity of their backbone).
+
+    Parameters
+    ----------
+    loss : {"smooth_l1", "kg", "uc"}
+        "smooth_l1": no uncertainty head (SEDNet's smooth-L1 row: disparity only, data=None).
+        "kg": Laplace NLL ``|y_hat - y| / sigma + log sigma`` on inliers (errors within the
+        ``inlier_quantile`` of the batch). "uc": KG + ``uc_weight`` * KL(hist(|e|) || hist(sigma))
+        between soft histograms of the absolute errors and of sigma over ``n_hist_bins`` bins.
+    hidden : int, epochs : int, lr : float, batch_pixels : int
+        MLP width, passes over the collected pixels, Adam step size, pixels per step.
+    pixels_per_image : int
+        Valid pixels sampled per training image (seeded).
+    tsud_quantile : float or None
+        TSUD for the head: from half of ``epochs`` on, drop the pixels whose predicted sigma
+        is above this batch quantile (the backbone is frozen, so TSUD acts on the head only).
+    random_state : int
+
+    Notes
+    -----
+    Data uncertainty = ``2 sigma**2``, the variance of a Laplace law of scale sigma (px**2).
+    """
+
+    def __init__(self, loss="uc", hidden=32, epochs=20, lr=1e-2, batch_pixels=4096, pixels_per_image=2000,
+                 inlier_quantile=0.95, uc_weight=1.0, n_hist_bins=32, tsud_quantile=None, random_state=0):
+        self.loss, self.hidden, self.epochs, self.lr = loss, hidden, epochs, lr
+        self.batch_pixels, self.pixels_per_image = batch_pixels, pixels_per_image
+        self.inlier_quantile, self.uc_weight, self.n_hist_bins = inlier_quantile, uc_weight, n_hist_bins
+        self.tsud_quantile, self.random_state = tsud_quantile, random_state
+
+    @staticmethod
+    def features(head_means):
+        """(B, n_heads, H, W) head estimates -> (B, F, H, W), F = 2 * C(n_heads, 2) (>= 1)."""
+        n = head_means.shape[1]
+        pairs = list(itertools.combinations(range(n), 2))
+        if not pairs:
+            return head_means.new_zeros(head_means.shape[0], 1, *head_means.shape[2:])
+        diffs = torch.stack([head_means[:, i] - head_means[:, j] for i, j in pairs], dim=1)
+        return torch.cat([diffs, diffs.abs()], dim=1)
+
+    def fit(self, backbone, dataset):
+        """Collect per-pixel features of ``dataset`` with the frozen ``backbone`` and train the MLP."""
+        if self.loss not in ("smooth_l1", "kg", "uc"):
+            raise ValueError(f"loss must be 'smooth_l1', 'kg' or 'uc', got {self.loss!r}")
+        self.backbone_ = backbone
+        t0 = time.perf_counter()
+        self.mlp_ = None
+        if self.loss == "smooth_l1":
+            self.fit_seconds_ = 0.0
+            return self
+        feats, errs = [], []
+        for i in range(len(dataset)):
+            s = dataset[i]
+            means, _ = _all_head_means(backbone, s["left"][None], s["right"][None])
+            f = self.features(means)[0]
+            err = (means[0, -1] - s["disparity"]).abs()
+            idx = torch.nonzero(s["valid"].flatten()).squeeze(1)
+            if len(idx) == 0:
+                continue
+            rng = np.random.default_rng([int(self.random_state), i])
+            pick = torch.from_numpy(rng.choice(len(idx), min(int(self.pixels_per_image), len(idx)), replace=False))
+            idx = idx[pick]
+            feats.append(f.flatten(1)[:, idx].T)
+            errs.append(err.flatten()[idx])
+        X, e = torch.cat(feats), torch.cat(errs)
+        self.x_scale_ = X.std(0).clamp_min(1e-3)
+        X = X / self.x_scale_
+        gen = torch.Generator().manual_seed(int(self.random_state))
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(int(self.random_state))
+            mlp = _SigmaMLP(X.shape[1], int(self.hidden))
+        opt = torch.optim.Adam(mlp.parameters(), lr=float(self.lr))
+        hist_centers = torch.linspace(0, float(torch.quantile(e, 0.99)) + 1e-3, int(self.n_hist_bins))
+        bw = float(hist_centers[1] - hist_centers[0])
+        self.loss_curve_ = []
+        for epoch in range(int(self.epochs)):
+            perm = torch.randperm(len(e), generator=gen)
+            tsud = self.tsud_quantile is not None and epoch >= math.ceil(0.5 * int(self.epochs))
+            total = 0.0
+            for start in range(0, len(e), int(self.batch_pixels)):
+                b = perm[start:start + int(self.batch_pixels)]
+                log_sigma = mlp(X[b])
+                eb = e[b]
+                mask = eb <= torch.quantile(eb, float(self.inlier_quantile))
+                if tsud:
+                    mask &= log_sigma.detach() <= torch.quantile(log_sigma.detach(), float(self.tsud_quantile))
+                # Laplace NLL of the fixed prediction: only |e| matters, so pred = e, target = 0
+                loss = laplace_nll_loss(eb, log_sigma, torch.zeros_like(eb), mask=mask)
+                if self.loss == "uc":
+                    h_err = _soft_histogram(eb[mask], hist_centers, bw)
+                    h_sig = _soft_histogram(torch.exp(log_sigma[mask]), hist_centers, bw)
+                    loss = loss + float(self.uc_weight) * torch.sum(h_err * (torch.log(h_err) - torch.log(h_sig)))
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+                total += float(loss.detach()) * len(b)
+            self.loss_curve_.append(total / len(e))
+        self.mlp_ = mlp.eval()
+        self.fit_seconds_ = time.perf_counter() - t0
+        return self
+
+    @torch.no_grad()
+    def predict(self, left, right, *, confidence_level=0.95) -> StereoPrediction:
+        """Backbone disparity (px), data = 2 sigma**2 (px**2), Laplace interval; model=None."""
+        lt, rt = _to_image_tensor(left, "left"), _to_image_tensor(right, "right")
+        means, logits = _all_head_means(self.backbone_, lt, rt)
+        disp = means[0, -1]
+        if self.mlp_ is None:
+            edges = torch.as_tensor(self.backbone_.bin_edges_, dtype=torch.float32)
+            lo, hi = pmf_interval(logits, edges, confidence_level, dim=1)
+            return StereoPrediction(disparity=disp.numpy(), data_uncertainty=None, model_uncertainty=None,
+                                    lower=lo[0].numpy(), upper=hi[0].numpy(), confidence_level=confidence_level)
+        f = self.features(means)[0]
+        x = f.flatten(1).T / self.x_scale_
+        sigma = torch.exp(self.mlp_(x)).reshape(disp.shape)
+        half = -sigma * math.log(1.0 - float(confidence_level))  # Laplace central interval
+        return StereoPrediction(disparity=disp.numpy(), data_uncertainty=(2 * sigma**2).numpy(),
+                                model_uncertainty=None, lower=(disp - half).numpy(), upper=(disp + half).numpy(),
+                                confidence_level=float(confidence_level))
+
+    def evaluate(self, dataset) -> StereoEvaluation:
+        return evaluate_predictor(self.predict, dataset)
+
+
+# ---------------------------------------------------------------------------------- SGBM
+def sgbm_left_right(left, right, max_disp=64, **kwargs):
+    """StereoSGBM disparity with a left-right consistency uncertainty.
+
+    The right view's disparity comes from SGBM on the horizontally mirrored, swapped pair.
+
+    Returns
+    -------
+    disparity : (H, W) float32 px; lr_error : (H, W) float32 px, ``|d_L(x) - d_R(x - d_L(x))|``
+    (a cost-free heuristic, not a variance; large where matching is inconsistent);
+    matched : (H, W) bool.
+    """
+    as_hwc = lambda a: np.moveaxis(np.asarray(a), 0, -1) if np.asarray(a).ndim == 3 and np.asarray(a).shape[0] == 3 else np.asarray(a)  # noqa: E731
+    left, right = as_hwc(left), as_hwc(right)
+    d_l, matched = sgbm_disparity(left, right, max_disp, **kwargs)
+    d_r_flip, _ = sgbm_disparity(np.ascontiguousarray(right[:, ::-1]), np.ascontiguousarray(left[:, ::-1]),
+                                 max_disp, **kwargs)
+    d_r = d_r_flip[:, ::-1]
+    h, w = d_l.shape
+    xs = np.arange(w)[None, :] - np.round(d_l).astype(int)
+    inside = xs >= 0
+    rows = np.repeat(np.arange(h)[:, None], w, axis=1)
+    lr = np.where(inside, np.abs(d_l - d_r[rows, np.clip(xs, 0, w - 1)]), float(max_disp))
+    return d_l, lr.astype(np.float32), matched
