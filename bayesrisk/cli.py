@@ -21,9 +21,9 @@ def _cmd_demo(args) -> int:
 
 def _dataset_kwargs(args, *, train: bool) -> dict:
     kw = {"max_disp": args.max_disp}
-    if getattr(args, "subset", None):
+    if getattr(args, "subset", None) is not None:
         kw["subset"] = args.subset
-    if getattr(args, "downscale", None):
+    if getattr(args, "downscale", None) is not None:
         kw["downscale"] = args.downscale
     if getattr(args, "seed", None) is not None:
         kw["seed"] = args.seed
@@ -48,7 +48,7 @@ def _cmd_train(args) -> int:
     dataset = make_dataset(args.dataset, args.root, **_dataset_kwargs(args, train=True))
     pipe = StereoUncertaintyPipeline(
         preset=args.preset, max_disp=args.max_disp, epochs=args.epochs, batch_size=args.batch_size,
-        crop_size=tuple(args.crop) if args.crop else None, lr=args.lr, tsud_quantile=None if args.no_tsud else 0.95,
+        crop_size=tuple(args.crop) if args.crop is not None else None, lr=args.lr, tsud_quantile=None if args.no_tsud else 0.95,
         nuq_pixels_per_image=args.nuq_pixels, device=args.device, random_state=args.seed,
         verbose=0 if args.quiet else 1,
     )
@@ -203,7 +203,8 @@ def main(argv=None) -> int:
             parser.error(f"unknown --formats {sorted(bad)}; use npy, pfm, png")
     try:
         return int(args.func(args) or 0)
-    except (FileNotFoundError, FileExistsError, ValueError, KeyError, TypeError) as exc:
+    except (FileNotFoundError, FileExistsError, ValueError, KeyError, TypeError, FloatingPointError,
+            RuntimeError) as exc:
         if args.debug:
             raise
         print(f"error: {exc}", file=sys.stderr)

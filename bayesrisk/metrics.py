@@ -548,7 +548,8 @@ def coverage_score(y_true, lower, upper, mask=None, sample_weight=None) -> float
     _check_no_nan("sample_weight", w)
     if np.any(w < 0) or w.sum() <= 0:
         raise ValueError("sample_weight must be non-negative with a positive sum")
-    return float(np.dot(inside, w) / w.sum())
+    # rounding of the weighted sum can exceed 1 by an ulp: keep the documented [0, 1] range
+    return float(min(1.0, np.dot(inside, w) / w.sum()))
 
 
 def ci95_score(y_true, lower, upper, mask=None) -> float:

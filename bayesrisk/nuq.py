@@ -76,6 +76,33 @@ def _kernel_moments(log_w, y_nb, log_prior, y_mean, y_var, log_c):
     return mean, var, tau2, log_mass
 
 
+def _predict_chunk(est, Xc):
+    """Module-level task (picklable for process and cluster joblib backends)."""
+    return est._chunk(Xc)
+
+
+def _use_joblib_over_chunks(est, n_chunks):
+    """Whether :meth:`NUQKernelRegressor._compute` dispatches its chunks through joblib.
+
+    The torch search threads inside each chunk, so its chunks go through joblib only
+    when a process or cluster backend (dask, ray, multiprocessing, ...) has been chosen
+    with ``joblib.parallel_config(backend=...)``; the other searches use joblib (threads
+    by default) whenever ``n_jobs`` asks for more than one worker.
+    """
+    if n_chunks <= 1:
+        return False
+    from joblib.parallel import LokyBackend, SequentialBackend, ThreadingBackend
+    from joblib.parallel import get_active_backend
+
+    backend = get_active_backend()[0]
+    custom = not isinstance(backend, (LokyBackend, ThreadingBackend, SequentialBackend))
+    if custom:
+        return True
+    if isinstance(est.neighbors_, TorchBruteForce):
+        return False
+    return est.n_jobs is not None and est.n_jobs != 1
+
+
 class NUQKernelRegressor(RegressorMixin, BaseEstimator):
     """Kernel (Nadaraya--Watson) regression on the k nearest neighbours, with
     data and model uncertainty (NUQ, ALGORITHMS.md section 3).
@@ -121,18 +148,27 @@ class NUQKernelRegressor(RegressorMixin, BaseEstimator):
         the plain truncated Nadaraya--Watson one; a query with zero kernel mass
         (compact kernels only) then gets the global mean, the global variance and
         an infinite model variance.
-    algorithm : {"auto", "torch", "brute", "kd_tree", "ball_tree"} or object, default="auto"
+    algorithm : {"auto", "torch", "brute", "kd_tree", "ball_tree", "faiss-flat", \
+            "faiss-ivf", "faiss-hnsw"} or object, default="auto"
         Neighbour search (:mod:`bayesrisk.neighbors`). "auto"/"torch": exact
-        blocked brute force on torch; the others: scikit-learn
-        ``NearestNeighbors``; an object with ``kneighbors(X, n_neighbors)`` is
-        copied, fitted on the scaled features and used as is.
+        blocked brute force on torch; "brute", "kd_tree", "ball_tree":
+        scikit-learn ``NearestNeighbors``; "faiss-*": faiss flat (exact), IVF or
+        HNSW (approximate neighbour sets, exact distances to them; needs the
+        ``scale`` extra), tuned by passing a
+        ``bayesrisk.neighbors.FaissNeighbors("ivf", nlist=..., nprobe=...)`` object.
+        An object with ``kneighbors(X, n_neighbors)`` is copied, fitted on the
+        scaled features and used as is.
     batch_size : int, default=10000
-        Queries per chunk; prediction memory is bounded by one chunk.
+        Queries per chunk; prediction memory is one chunk's work plus the
+        outputs (float32 queries are cast to float64 one chunk at a time).
     n_jobs : int or None, default=None
-        Parallel threads. With the torch search: threads over query blocks inside
+        Parallel workers. With the torch search: threads over query blocks inside
         each chunk, each with one torch intra-op thread (``None``: as many as
         ``torch.get_num_threads()``); with the other searches: chunks processed in
-        parallel joblib threads (``None`` means one).
+        parallel joblib threads (``None`` means one). Inside
+        ``joblib.parallel_config(backend="dask" | "ray" | "multiprocessing")`` (a process
+        or cluster backend), chunks are sent to that backend's workers whatever the
+        search (see docs/scaling.md).
     device : str, default="cpu"
         Torch device of the "torch" search ("cuda" if available).
 
@@ -345,7 +381,7 @@ class NUQKernelRegressor(RegressorMixin, BaseEstimator):
 
     # -------------------------------------------------------------- predict
     def _chunk(self, Xc):
-        Q = Xc / self.bandwidth_
+        Q = np.asarray(Xc, dtype=np.float64) / self.bandwidth_
         sq, idx = self._search(Q, self.n_neighbors_)
         log_w = self._log_weights(Q, sq, idx)
         log_prior = math.log(self.prior_count) if self.prior_count > 0 else -np.inf
@@ -354,17 +390,38 @@ class NUQKernelRegressor(RegressorMixin, BaseEstimator):
 
     def _compute(self, X):
         check_is_fitted(self)
-        X = validate_data(self, X, dtype=np.float64, reset=False)
-        bs = self.batch_size
-        chunks = [X[s:s + bs] for s in range(0, len(X), bs)]
-        # the torch search parallelises inside each chunk (threads over query blocks)
-        inner = isinstance(self.neighbors_, TorchBruteForce)
-        if inner or self.n_jobs is None or self.n_jobs == 1 or len(chunks) == 1:
-            parts = [self._chunk(c) for c in chunks]
+        # float32 input stays float32 here (no full float64 copy): chunks are cast one at
+        # a time, so memory is the outputs (4 floats per query) plus one chunk's work
+        X = validate_data(self, X, dtype=(np.float64, np.float32), reset=False)
+        n, bs = len(X), self.batch_size
+        out = tuple(np.empty(n) for _ in range(4))
+        starts = range(0, n, bs)
+
+        def store(s, part):
+            for o, p in zip(out, part):
+                o[s:s + len(p)] = p
+
+        if _use_joblib_over_chunks(self, len(starts)):
+            # a joblib backend (threads, or dask/ray/... via joblib.parallel_config) over
+            # chunks; results are consumed as they come, so memory stays bounded
+            results = Parallel(n_jobs=self.n_jobs, prefer="threads", return_as="generator")(
+                delayed(_predict_chunk)(self, X[s:s + bs]) for s in starts)
+            for s, part in zip(starts, results):
+                store(s, part)
         else:
-            parts = Parallel(n_jobs=self.n_jobs, prefer="threads")(
-                delayed(self._chunk)(c) for c in chunks)
-        return tuple(np.concatenate([p[i] for p in parts]) for i in range(4))
+            # the torch search parallelises inside each chunk (threads over query blocks)
+            for s in starts:
+                store(s, self._chunk(X[s:s + bs]))
+        return out
+
+    def __sizeof__(self):
+        # lets dask's joblib backend see the fitted estimator as large and scatter it once
+        size = object.__sizeof__(self)
+        for name in ("_X_scaled", "_y"):
+            arr = self.__dict__.get(name)
+            if arr is not None:
+                size += arr.nbytes
+        return size
 
     def predict(self, X, return_std=False):
         """Kernel-regression prediction.
@@ -420,10 +477,10 @@ class NUQKernelRegressor(RegressorMixin, BaseEstimator):
         ndarray of shape (n_queries,)
         """
         check_is_fitted(self)
-        X = validate_data(self, X, dtype=np.float64, reset=False)
+        X = validate_data(self, X, dtype=(np.float64, np.float32), reset=False)
         out = np.empty(len(X))
         for s in range(0, len(X), self.batch_size):
-            Q = X[s:s + self.batch_size] / self.bandwidth_
+            Q = np.asarray(X[s:s + self.batch_size], dtype=np.float64) / self.bandwidth_
             sq, idx = self._search(Q, self.n_neighbors_)
             log_w = self._log_weights(Q, sq, idx)
             top = log_w.max(axis=1)

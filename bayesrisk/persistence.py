@@ -111,6 +111,11 @@ def load_checked(path, *, kind: str, map_location="cpu") -> dict:
     data = envelope["payload"].numpy().tobytes()
     if hashlib.sha256(data).hexdigest() != envelope.get("sha256"):
         raise ValueError(f"{path} is damaged: its checksum does not match its content")
-    payload = torch.load(io.BytesIO(data), map_location=map_location, weights_only=True)
+    try:
+        payload = torch.load(io.BytesIO(data), map_location=map_location, weights_only=True)
+    except Exception as exc:
+        raise ValueError(f"{path}: payload cannot be loaded safely ({exc})") from exc
+    if not isinstance(payload, dict):
+        raise ValueError(f"{path}: payload is a {type(payload).__name__}, expected a dict")
     payload["_library_version"] = envelope.get("library_version")
     return payload

@@ -72,7 +72,23 @@ def _check_level(confidence_level) -> float:
     return level
 
 
+def _unwrap_pipeline(estimator, X):
+    """For a fitted sklearn Pipeline: its final step and X transformed by the steps before it.
+
+    Lets the scorers reach ``predict_uncertainty``/``predict_interval`` of e.g.
+    ``make_pipeline(StandardScaler(), BayesRiskRegressor(...))``.
+    """
+    from sklearn.pipeline import Pipeline
+
+    while isinstance(estimator, Pipeline):
+        if len(estimator) > 1:
+            X = estimator[:-1].transform(X)
+        estimator = estimator[-1]
+    return estimator, X
+
+
 def _predict_uncertainty(estimator, X):
+    estimator, X = _unwrap_pipeline(estimator, X)
     if not hasattr(estimator, "predict_uncertainty"):
         raise TypeError(
             f"{type(estimator).__name__} has no predict_uncertainty(X); AUSE scorers need an "
@@ -83,6 +99,9 @@ def _predict_uncertainty(estimator, X):
 
 def predict_interval(estimator, X, confidence_level=0.95):
     """Prediction interval of any estimator, by the first method it supports.
+
+    A fitted ``Pipeline`` is unwrapped: X goes through its transformers, the methods below
+    are those of its final step.
 
     1. ``estimator.predict_interval(X, confidence_level=...)``;
     2. a Gaussian interval ``mean -+ z * sqrt(total)`` from ``predict_uncertainty``;
@@ -102,6 +121,7 @@ def predict_interval(estimator, X, confidence_level=0.95):
         Interval bounds in target units.
     """
     level = _check_level(confidence_level)
+    estimator, X = _unwrap_pipeline(estimator, X)
     if hasattr(estimator, "predict_interval"):
         lo, hi = estimator.predict_interval(X, confidence_level=level)
         return np.asarray(lo), np.asarray(hi)

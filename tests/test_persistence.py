@@ -134,8 +134,6 @@ def test_pickled_code_is_never_run(tmp_path):
         load_checked(p, kind="test")
 
 
-@pytest.mark.xfail(strict=True, reason="persistence.load_checked lets the inner torch.load error escape "
-                   "unwrapped; it should raise ValueError naming the file (lead's file)")
 def test_inner_payload_error_names_file(tmp_path):
     p = tmp_path / "inner.bayesrisk"
     torch.save(_envelope({"x": _Evil()}), p)
@@ -240,7 +238,10 @@ def test_pipeline_save_load_identical(tiny_pipeline, tmp_path):
     s = ds[1]
     a, b = pipe.predict(s["left"], s["right"]), loaded.predict(s["left"], s["right"])
     for name, arr in a.maps().items():
-        np.testing.assert_array_equal(arr, b.maps()[name], err_msg=name)
+        if name in ("disparity", "data_uncertainty", "lower", "upper"):  # network outputs: bitwise
+            np.testing.assert_array_equal(arr, b.maps()[name], err_msg=name)
+        else:  # NUQ is refitted on load from the stored embeddings: equal up to float64 rounding
+            np.testing.assert_allclose(arr, b.maps()[name], rtol=1e-9, atol=0, err_msg=name)
     sd1, sd2 = pipe.model_.state_dict(), loaded.model_.state_dict()
     assert sd1.keys() == sd2.keys() and all(torch.equal(sd1[k], sd2[k]) for k in sd1)
 

@@ -18,7 +18,7 @@ def test_predict_maps_shapes_units_and_identities(tiny_pipeline, tiny_stereo):
     assert isinstance(pred, StereoPrediction)
     for name, arr in pred.maps().items():
         assert arr.shape == (32, 64), name
-        assert arr.dtype == np.float32, name
+        assert arr.dtype == (np.float64 if "model" in name or "total" in name else np.float32), name
         assert np.isfinite(arr).all(), name
     assert (pred.data_uncertainty >= 0).all() and (pred.model_uncertainty >= 0).all()
     np.testing.assert_allclose(pred.total_uncertainty, pred.data_uncertainty + pred.model_uncertainty)
@@ -105,7 +105,11 @@ def test_save_load_roundtrip_identical(tiny_pipeline, tiny_stereo, tmp_path):
     a = tiny_pipeline.predict(*_pair(tiny_stereo))
     b = loaded.predict(*_pair(tiny_stereo))
     for (name, x), y in zip(a.maps().items(), b.maps().values()):
-        np.testing.assert_array_equal(x, y, err_msg=name)
+        if "model" in name or "total" in name:
+            # NUQ is refitted from the stored embeddings on load: equal up to float64 rounding
+            np.testing.assert_allclose(x, y, rtol=1e-12, atol=0, err_msg=name)
+        else:
+            np.testing.assert_array_equal(x, y, err_msg=name)
     with pytest.raises(FileExistsError):
         tiny_pipeline.save(path)
     tiny_pipeline.save(path, overwrite=True)

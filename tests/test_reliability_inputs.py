@@ -350,20 +350,16 @@ def test_pipeline_fit_nan_image_raises():
         _tiny().fit(_Modified(nan_left))
 
 
-@pytest.mark.xfail(strict=True, reason="pipeline.fit/train_stereo_model do not check the ground truth: NaN "
-                   "disparity marked valid trains silently, then NUQ fails with sklearn's 'Input y contains NaN'")
 def test_pipeline_fit_nan_gt_marked_valid_named_before_training():
     with pytest.raises(ValueError, match=r"disparity.*(NaN|non-finite).*valid"):
         _tiny().fit(_Modified(_gt_value(float("nan"))))
 
 
-@pytest.mark.xfail(strict=True, reason="pipeline.fit trains silently on negative disparities marked valid")
 def test_pipeline_fit_negative_gt_marked_valid_raises():
     with pytest.raises(ValueError, match=r"disparity.*negative"):
         _tiny().fit(_Modified(_gt_value(-3.0)))
 
 
-@pytest.mark.xfail(strict=True, reason="evaluation.evaluate_maps counts negative ground truth as valid")
 def test_evaluate_negative_gt_raises(pipe):
     from bayesrisk.stereo.evaluation import evaluate_prediction
 
@@ -385,8 +381,6 @@ def test_evaluate_nonfinite_gt_is_excluded(pipe):
         evaluate_prediction(pred, gt[:10], np.ones((10, 64), bool))
 
 
-@pytest.mark.xfail(strict=True, reason="evaluation.evaluate_maps returns an all-NaN row without a warning "
-                   "when an image has no valid ground truth")
 def test_evaluate_image_without_valid_gt_warns(pipe):
     from bayesrisk.stereo.evaluation import evaluate_prediction
 
@@ -395,8 +389,6 @@ def test_evaluate_image_without_valid_gt_warns(pipe):
         evaluate_prediction(pred, np.zeros((32, 64), np.float32), np.zeros((32, 64), bool), name="x")
 
 
-@pytest.mark.xfail(strict=True, reason="pipeline._to_image_tensor expands a grayscale left silently even when "
-                   "right is colour: a mismatched pair should warn")
 def test_pipeline_gray_left_colour_right_warns(pipe):
     with pytest.warns(UserWarning, match="grayscale"):
         pipe.predict(IMG[..., 0], IMG)

@@ -68,3 +68,85 @@ def test_kill_mid_epoch_and_resume_gives_same_weights(tmp_path):
     assert worst <= 1e-6, f"resumed weights differ from the uninterrupted run by {worst:g}"
     assert [h["epoch"] for h in res.history_] == [0, 1, 2]
     assert torch.equal(torch.as_tensor(ref.nuq_train_targets_), torch.as_tensor(res.nuq_train_targets_))
+
+
+# --------------------------------------------------------------------------- CLI train faults (fast)
+TINY = ["train", "--dataset", "bundled", "--downscale", "4", "--crop", "32", "64", "--max-disp", "32",
+        "--epochs", "1", "--batch-size", "2", "--nuq-pixels", "20", "--quiet"]
+
+
+def test_resume_from_damaged_checkpoint_exits_2(tmp_path, capsys):
+    from bayesrisk.cli import main
+
+    (tmp_path / "checkpoint.bayesrisk").write_bytes(b"\x00" * 100)
+    assert main([*TINY, "--out", str(tmp_path), "--resume"]) == 2
+    err = capsys.readouterr().err
+    assert "checkpoint.bayesrisk" in err and "not a readable bayesrisk file" in err
+    assert (tmp_path / "checkpoint.bayesrisk").read_bytes() == b"\x00" * 100  # left for inspection
+
+
+def test_resume_with_other_settings_exits_2(tmp_path, capsys):
+    from bayesrisk.cli import main
+    from bayesrisk.persistence import save_checked
+    from bayesrisk.stereo.training import TrainConfig
+
+    cfg = TrainConfig(epochs=1, batch_size=2, lr=0.5).to_dict()
+    save_checked({"train_config": cfg, "model": {}, "optimizer": {}, "history": [], "epoch": 0, "extra": {}},
+                 tmp_path / "checkpoint.bayesrisk", kind="stereo-checkpoint")
+    assert main([*TINY, "--out", str(tmp_path), "--resume"]) == 2
+    assert "different training configuration" in capsys.readouterr().err
+
+
+def test_model_file_of_another_kind_as_checkpoint_exits_2(tmp_path, capsys):
+    from bayesrisk.cli import main
+    from bayesrisk.persistence import save_checked
+
+    save_checked({"x": 1}, tmp_path / "checkpoint.bayesrisk", kind="stereo-pipeline")
+    assert main([*TINY, "--out", str(tmp_path), "--resume"]) == 2
+    assert "holds a 'stereo-pipeline', expected a 'stereo-checkpoint'" in capsys.readouterr().err
+
+
+def test_train_refuses_to_overwrite(tmp_path, capsys):
+    from bayesrisk.cli import main
+
+    (tmp_path / "model.bayesrisk").write_bytes(b"old model")
+    assert main([*TINY, "--out", str(tmp_path)]) == 2
+    assert "--overwrite" in capsys.readouterr().err
+    assert (tmp_path / "model.bayesrisk").read_bytes() == b"old model"
+
+
+@pytest.mark.parametrize("args, match", [
+    (["--epochs", "0"], "epochs must be >= 1"),
+    (["--batch-size", "0"], "batch_size must be >= 1"),
+    (["--max-disp", "20"], "max_disp must be a positive multiple of 16"),
+    (["--downscale", "-1"], "downscale factor must be >= 1"),
+    (["--lr", "nan"], "lr must be > 0"),
+])
+def test_train_bad_arguments_exit_2(tmp_path, capsys, args, match):
+    from bayesrisk.cli import main
+
+    assert main([*TINY, "--out", str(tmp_path / "o"), *args]) == 2
+    assert match in capsys.readouterr().err
+    assert not (tmp_path / "o" / "model.bayesrisk").exists()
+
+
+def test_train_zero_crop_exit_2(tmp_path, capsys):
+    from bayesrisk.cli import main
+
+    assert main([*TINY, "--out", str(tmp_path / "o"), "--crop", "0", "0"]) == 2
+    assert "crop" in capsys.readouterr().err
+
+
+def test_train_subset_zero_exit_2(tmp_path, capsys):
+    from bayesrisk.cli import main
+
+    assert main([*TINY, "--out", str(tmp_path / "o"), "--subset", "0"]) == 2
+    assert "subset" in capsys.readouterr().err
+
+
+def test_train_bad_nuq_pixels_fails_before_training(tmp_path, capsys):
+    from bayesrisk.cli import main
+
+    assert main([*TINY, "--out", str(tmp_path / "o"), "--nuq-pixels", "0"]) == 2
+    assert "nuq_pixels_per_image" in capsys.readouterr().err
+    assert not (tmp_path / "o" / "checkpoint.bayesrisk").exists()

@@ -204,3 +204,26 @@ def test_negative_variance_is_clear(data):
         coverage95_scorer(est, X, y)
     # AUSE only ranks, so a shifted (negative) score is still accepted
     assert np.isfinite(ause_total_scorer(est, X, y))
+
+
+def test_scorers_reach_through_a_pipeline_with_a_scaler():
+    """make_pipeline(StandardScaler(), BayesRiskRegressor(...)) can be scored and grid-searched."""
+    from sklearn.model_selection import GridSearchCV
+    from sklearn.pipeline import make_pipeline
+    from sklearn.preprocessing import StandardScaler
+
+    from bayesrisk.meta import BayesRiskRegressor
+    from bayesrisk.nuq import NUQKernelRegressor
+    from bayesrisk.scorers import make_ause_scorer, make_coverage_scorer
+
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(300, 3)) * [1.0, 10.0, 100.0]
+    y = X[:, 0] + rng.normal(scale=0.1 + 0.5 * (X[:, 1] > 0), size=300)
+    pipe = make_pipeline(StandardScaler(), BayesRiskRegressor(nuq=NUQKernelRegressor(bandwidth=0.5, n_neighbors=30)))
+    pipe.fit(X, y)
+    assert np.isfinite(make_ause_scorer(kind="total")(pipe, X, y))
+    assert 0.0 <= make_coverage_scorer()(pipe, X, y) <= 1.0
+    search = GridSearchCV(pipe, {"bayesriskregressor__nuq__bandwidth": [0.3, 1.0]},
+                          scoring={"ause": make_ause_scorer(kind="total"), "cov": make_coverage_scorer()},
+                          refit="ause", cv=2).fit(X, y)
+    assert search.best_params_["bayesriskregressor__nuq__bandwidth"] in (0.3, 1.0)

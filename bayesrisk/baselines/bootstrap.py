@@ -20,7 +20,7 @@ import numpy as np
 from sklearn.base import BaseEstimator, MetaEstimatorMixin, RegressorMixin, clone
 from sklearn.utils.validation import check_is_fitted, has_fit_parameter, validate_data
 
-from ._ensemble import EnsembleUncertaintyMixin, member_moments, member_seeds, set_seed
+from ._ensemble import EnsembleUncertaintyMixin, _accepts, member_moments, member_seeds, set_seed
 
 __all__ = ["BootstrapRegressor", "DeepEnsembleRegressor"]
 
@@ -137,8 +137,7 @@ class BootstrapRegressor(_MemberEnsemble):
         n = len(y)
         self.base_estimator_ = None
         self.residual_variance_ = float("nan")
-        gives_data = hasattr(template, "predict_uncertainty") or "return_std" in str(
-            getattr(template.predict, "__doc__", "") or "")
+        gives_data = hasattr(template, "predict_uncertainty") or _accepts(template.predict, "return_std")
         need_base = (self.kind == "wild" or self.data_uncertainty == "residual"
                      or (self.data_uncertainty == "auto" and not gives_data))
         if need_base:

@@ -37,6 +37,7 @@ class Profile:
     nuq_pixels_per_image: int = 600
     n_members: int = 4
     finetune_epochs: int = 1
+    finetune_lr: float | None = None
     bootstrap_kind: str = "wild"
     mc_dropout: float = 0.2
     mc_samples: int = 8
@@ -69,12 +70,15 @@ def get_profile(name="laptop", quick=False, **overrides) -> Profile:
     else:
         raise ValueError(f"unknown profile {name!r}; choose 'laptop' or 'paper'")
     if quick:
-        prof = replace(prof, preset="small", max_disp=16, epochs=1, batch_size=3, crop_size=None, n_synthetic=3,
+        prof = replace(prof, preset="small", max_disp=16, epochs=2, batch_size=3, crop_size=None, n_synthetic=3,
                        synthetic_size=(32, 64), real_repeats=0, eval_scenes=(), n_eval_synthetic=2,
                        nuq_pixels_per_image=100, n_members=2, finetune_epochs=1, mc_samples=2, sednet_epochs=2,
                        dataset=None, device="cpu" if prof.device == "cuda" else prof.device,
                        tsud_quantiles=(0.5, 1.0), fractions=(0.5, 1.0), bandwidths=(1.0,), tabular_samples=120,
                        tabular_epochs=2, quick=True)
+    unknown = set(overrides) - set(Profile.__dataclass_fields__)
+    if unknown:
+        raise ValueError(f"unknown profile field(s) {sorted(unknown)}; fields: {sorted(Profile.__dataclass_fields__)}")
     return replace(prof, **overrides)
 
 

@@ -28,7 +28,7 @@ STEREO_COLUMNS = (
     ("fit_seconds", "fit (s)", "{:.1f}"),
     ("seconds_per_image", "predict (s/img)", "{:.3f}"),
 )
-_PERCENT = {"d1", "ci95", "coverage"}
+_PERCENT = {"d1", "ci95", "coverage", "kept"}
 
 
 def _version(name):

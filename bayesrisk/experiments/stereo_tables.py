@@ -16,20 +16,24 @@ from ..stereo.evaluation import StereoEvaluation, evaluate_maps
 from .profiles import build_stereo_data, pipeline_params
 from .report import STEREO_COLUMNS, plot_sparsification
 
+_VERBOSE = False
+
 __all__ = ["Context", "main_table", "tsud_table", "fraction_table", "kernels_table", "cost_table"]
 
 
 class Context:
     """Trained models and datasets of one run, built on first use."""
 
-    def __init__(self, profile):
+    def __init__(self, profile, say=None):
         self.profile = profile
+        self.say = say or (lambda *a, **k: None)
         self.params = pipeline_params(profile)
         self.train, self.distinct, self.eval = build_stereo_data(profile)
         self._cache = {}
 
     def get(self, key, build):
         if key not in self._cache:
+            self.say(f"  training {key} ...", flush=True)
             t0 = time.perf_counter()
             model = build()
             self._cache[key] = (model, time.perf_counter() - t0)
@@ -53,7 +57,8 @@ class Context:
         p = self.profile
         key = f"bootstrap_{kind}_{base_recipe}"
         ens = StereoBootstrapEnsemble(make_recipe(base_recipe, **self.params), n_members=p.n_members, kind=kind,
-                                      finetune_epochs=p.finetune_epochs, random_state=p.seed)
+                                      finetune_epochs=p.finetune_epochs, finetune_lr=p.finetune_lr,
+                                      random_state=p.seed)
         return self.get(key, lambda: ens.fit(self.train, base=base))
 
     def sednet(self, loss, tsud_quantile=None):
@@ -65,6 +70,8 @@ class Context:
 
 def _row(name, evaluation, fit_seconds=float("nan"), **extra):
     row = dict(evaluation.summary(), name=name, fit_seconds=fit_seconds)
+    if _VERBOSE:
+        print(f"  {name}: EPE {row['epe']:.3f} px, AUSE total {row['ause_total']:.4f}", flush=True)
     row.update(extra)
     return row
 

@@ -166,6 +166,8 @@ class StereoBootstrapEnsemble:
         weights for ``finetune_epochs`` on wild pseudo-targets or with Exp(1) loss weights.
         "ensemble": ``n_members`` independent trainings with different seeds (no base).
     finetune_epochs : int, default=1
+    finetune_lr : float or None, default=None
+        Learning rate of the fine-tuning (None: the base's ``lr``).
     weight_per : {"pixel", "image"}, default="pixel"
         Multiplier weights per pixel or per image.
     wild_distribution : {"rademacher", "normal"}, default="rademacher"
@@ -178,9 +180,10 @@ class StereoBootstrapEnsemble:
     fit_seconds_ : float, wall time of :meth:`fit` (base included)
     """
 
-    def __init__(self, base, n_members=4, kind="wild", finetune_epochs=1, weight_per="pixel",
+    def __init__(self, base, n_members=4, kind="wild", finetune_epochs=1, finetune_lr=None, weight_per="pixel",
                  wild_distribution="rademacher", random_state=0):
         self.base, self.n_members, self.kind = base, n_members, kind
+        self.finetune_lr = finetune_lr
         self.finetune_epochs, self.weight_per = finetune_epochs, weight_per
         self.wild_distribution, self.random_state = wild_distribution, random_state
 
@@ -204,7 +207,10 @@ class StereoBootstrapEnsemble:
             for s in seeds[: int(self.n_members)]:
                 wrapped = (WildBootstrapTargets(dataset, self.base_, s, self.wild_distribution) if self.kind == "wild"
                            else MultiplierWeights(dataset, s, self.weight_per))
-                member = clone(template).set_params(random_state=s, epochs=int(self.finetune_epochs))
+                member = clone(template).set_params(random_state=s, epochs=int(self.finetune_epochs),
+                                                    lr_decay_epochs=())
+                if self.finetune_lr is not None:
+                    member.set_params(lr=float(self.finetune_lr))
                 self.members_.append(member.fit(wrapped, initial_state_dict=state))
         self.fit_seconds_ = time.perf_counter() - t0
         return self

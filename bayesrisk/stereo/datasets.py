@@ -132,7 +132,8 @@ class StereoDataset(Dataset):
             subset = int(subset)
             if not 0 < subset <= len(records):
                 raise ValueError(
-                    f"{self.dataset_name}: subset={subset} but only {len(records)} pairs exist"
+                    f"{self.dataset_name}: subset must be between 1 and the {len(records)} pairs "
+                    f"found, got subset={subset}"
                 )
             keep = np.random.default_rng(seed).choice(len(records), size=subset, replace=False)
             records = [records[i] for i in sorted(keep)]

@@ -52,10 +52,13 @@ def _training_set(cfg: DemoConfig):
     from .datasets import BundledMiddlebury, bundled_left_images
     from .synthetic import SyntheticStereo
 
+    from .training import CachedDataset
+
     textures = bundled_left_images(TRAIN_SCENES)
-    synthetic = SyntheticStereo(cfg.n_synthetic, height=cfg.synthetic_size[0], width=cfg.synthetic_size[1],
-                                max_disp=cfg.max_disp, seed=cfg.seed, texture_images=textures)
-    real = BundledMiddlebury(TRAIN_SCENES, max_disp=cfg.max_disp, downscale=2.0)
+    synthetic = CachedDataset(SyntheticStereo(cfg.n_synthetic, height=cfg.synthetic_size[0],
+                                              width=cfg.synthetic_size[1], max_disp=cfg.max_disp,
+                                              seed=cfg.seed, texture_images=textures, with_occluded=False))
+    real = CachedDataset(BundledMiddlebury(TRAIN_SCENES, max_disp=cfg.max_disp, downscale=2.0))
     return ConcatDataset([synthetic] + [real] * cfg.real_repeats), synthetic, real
 
 

@@ -11,6 +11,7 @@ import csv
 import io
 import json
 import math
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -28,8 +29,8 @@ COLUMNS = (
     ("ause_model", "AUSE model", "{:.4f}"),
     ("ause_total", "AUSE total", "{:.4f}"),
     ("ci95", "95CI (%)", "{:.2f}"),
-    ("mean_data", "mean U_d (px²)", "{:.3f}"),
-    ("mean_model", "mean U_m (px)", "{:.3f}"),
+    ("mean_data", "mean U_d (px²)", "{:.4g}"),
+    ("mean_model", "mean U_m (px)", "{:.4g}"),
 )
 _PERCENT = {"d1", "ci95"}
 
@@ -53,9 +54,14 @@ def evaluate_maps(gt, valid, disparity, *, data=None, model=None, lower=None, up
     disparity = np.asarray(disparity, dtype=np.float64)
     if gt.shape != disparity.shape or gt.shape != valid.shape:
         raise ValueError(f"shape mismatch: gt {gt.shape}, valid {valid.shape}, disparity {disparity.shape}")
+    negative = valid & (gt < 0)
+    if negative.any():
+        raise ValueError(f"gt has {int(negative.sum())} negative values marked valid{f' in {name}' if name else ''}")
     row = {"name": name, "n_valid": int(valid.sum()), "seconds": float(seconds)}
     nan = float("nan")
     if row["n_valid"] == 0:
+        warnings.warn(f"{name or 'image'}: no valid ground truth; its metrics are NaN and it is left out of "
+                      "the aggregate", UserWarning, stacklevel=2)
         row.update({key: nan for key, _, _ in COLUMNS})
         return row
     y, p = gt[valid], disparity[valid]

@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -26,7 +27,7 @@ from ..nuq import NUQKernelRegressor
 from ..persistence import load_checked, save_checked
 from .evaluation import StereoEvaluation, evaluate_prediction
 from .models.gwcnet import GwcNet, GwcNetConfig
-from .training import EpochSeededCrops, TrainConfig, train_stereo_model
+from .training import EpochSeededCrops, TrainConfig, check_ground_truth, train_stereo_model
 
 __all__ = ["StereoUncertaintyPipeline", "StereoPrediction", "PIPELINE_KIND"]
 
@@ -37,13 +38,14 @@ PIPELINE_KIND = "stereo-pipeline"
 class StereoPrediction:
     """Per-pixel prediction of :class:`StereoUncertaintyPipeline`.
 
-    All maps have shape (H, W) for one pair or (B, H, W) for a batch, float32.
+    All maps have shape (H, W) for one pair or (B, H, W) for a batch; float32 except the
+    model-uncertainty maps (and the total), which are float64.
 
     Attributes
     ----------
     disparity : PMF mean, px.
     data_uncertainty : PMF variance, px**2.
-    model_uncertainty : NUQ model variance tau**2, px**2.
+    model_uncertainty : NUQ model variance tau**2, px**2 (float64: it can be tiny, see the user guide).
     model_uncertainty_bound : the paper's U_m = 2 sqrt(2/pi) tau, px.
     total_uncertainty : data + model variance, px**2 (squared-loss Bayes risk).
     lower, upper : central interval of the PMF at ``confidence_level`` (bin edges), px.
@@ -62,7 +64,7 @@ class StereoPrediction:
     def model_uncertainty_bound(self) -> np.ndarray | None:
         if self.model_uncertainty is None:
             return None
-        return (HALF_GAUSSIAN_FACTOR * np.sqrt(self.model_uncertainty)).astype(np.float32)
+        return HALF_GAUSSIAN_FACTOR * np.sqrt(self.model_uncertainty)
 
     @property
     def total_uncertainty(self) -> np.ndarray:
@@ -86,6 +88,12 @@ class StereoPrediction:
             "upper": self.upper,
         }
         return {k: v for k, v in maps.items() if v is not None}
+
+
+def _is_gray(image) -> bool:
+    if torch.is_tensor(image):
+        return image.ndim >= 3 and image.shape[-3] == 1
+    return np.ndim(image) == 2
 
 
 def _to_image_tensor(image, name: str) -> torch.Tensor:
@@ -300,6 +308,16 @@ class StereoUncertaintyPipeline(BaseEstimator):
         for key in ("left", "right", "disparity", "valid"):
             if key not in first:
                 raise ValueError(f"training samples need a {key!r} entry (stereo sample contract); got {sorted(first)}")
+        check_ground_truth(first["disparity"], first["valid"], float(self.max_disp),
+                           name=f"sample {first.get('name', 0)!r}")
+        for name in ("nuq_pixels_per_image", "nuq_max_pixels"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        if self.crop_size is not None:
+            crop = tuple(self.crop_size)
+            if len(crop) != 2 or any(int(c) < 16 or int(c) % 16 for c in crop):
+                raise ValueError(f"crop_size must be two positive multiples of 16 (H, W), got {self.crop_size!r}")
         config = self._model_config()
         self._check_strategies(config)
         train_cfg = self._train_config()
@@ -455,6 +473,9 @@ class StereoUncertaintyPipeline(BaseEstimator):
         if not 0 < confidence_level < 1:
             raise ValueError(f"confidence_level must be in (0, 1), got {confidence_level}")
         single = not (torch.is_tensor(left) and left.ndim == 4)
+        if _is_gray(left) != _is_gray(right):
+            warnings.warn(f"{'left' if _is_gray(left) else 'right'} image is grayscale and the other is colour; "
+                          "the grayscale one is expanded to three channels", UserWarning, stacklevel=2)
         lt, rt = _to_image_tensor(left, "left"), _to_image_tensor(right, "right")
         if lt.shape != rt.shape:
             raise ValueError(f"left and right images differ in shape: {tuple(lt.shape)} vs {tuple(rt.shape)}")
@@ -472,14 +493,14 @@ class StereoUncertaintyPipeline(BaseEstimator):
             mean, data, model, logits = self._mc_dropout_maps(lt, rt, centers)
         lo, hi = pmf_interval(logits, edges, confidence_level, dim=1)
 
-        def out(t):
+        def out(t, dtype=np.float32):
             if t is None:
                 return None
-            a = t.numpy().astype(np.float32, copy=False)
+            a = t.numpy().astype(dtype, copy=False)
             return a[0] if single else a
 
         return StereoPrediction(
-            disparity=out(mean), data_uncertainty=out(data), model_uncertainty=out(model),
+            disparity=out(mean), data_uncertainty=out(data), model_uncertainty=out(model, np.float64),
             lower=out(lo), upper=out(hi), confidence_level=float(confidence_level),
             pmf=out(torch.softmax(logits, dim=1)) if return_pmf else None,
         )
@@ -497,7 +518,9 @@ class StereoUncertaintyPipeline(BaseEstimator):
         """NUQ model variance tau**2 (px**2) on the 1/4 grid, bilinearly upsampled to ``size``."""
         b, e, gh, gw = emb.shape
         flat = emb.permute(0, 2, 3, 1).reshape(-1, e).numpy()
-        tau2 = np.asarray(self.nuq_.predict_uncertainty(flat).model, dtype=np.float32)
+        # float64: with d-dimensional RBF embeddings tau**2 carries a 2**(-d/2) constant and
+        # would underflow float32 (ranking ties at 0) for d >= ~250
+        tau2 = np.asarray(self.nuq_.predict_uncertainty(flat).model, dtype=np.float64)
         tau2 = torch.from_numpy(tau2).reshape(b, 1, gh, gw)
         tau2 = F.interpolate(tau2, size=(gh * 4, gw * 4), mode="bilinear", align_corners=False)
         return tau2[:, 0, : size[0], : size[1]].clamp_min(0)

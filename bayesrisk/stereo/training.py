@@ -21,7 +21,7 @@ from ..distribution import pmf_moments
 from ..losses import ordinal_regression_loss, smooth_l1_loss, tsud_mask
 from ..persistence import load_checked, save_checked
 
-__all__ = ["TrainConfig", "EpochSeededCrops", "train_stereo_model", "CHECKPOINT_KIND"]
+__all__ = ["TrainConfig", "EpochSeededCrops", "CachedDataset", "train_stereo_model", "CHECKPOINT_KIND"]
 
 CHECKPOINT_KIND = "stereo-checkpoint"
 
@@ -77,6 +77,27 @@ class TrainConfig:
         return out
 
 
+class CachedDataset(Dataset):
+    """Keep the items of a deterministic dataset in memory after their first load.
+
+    For small training sets whose items are expensive to decode or render (synthetic scenes,
+    downscaled PNGs) and are a pure function of their index. Memory: one copy of every item.
+    """
+
+    def __init__(self, dataset):
+        self.dataset = dataset
+        self._items = {}
+
+    def __len__(self):
+        return len(self.dataset)
+
+    def __getitem__(self, index):
+        index = int(index)
+        if index not in self._items:
+            self._items[index] = self.dataset[index]
+        return self._items[index]
+
+
 class EpochSeededCrops(Dataset):
     """Random crops of a stereo dataset whose offsets depend only on (seed, epoch, index).
 
@@ -116,6 +137,26 @@ class EpochSeededCrops(Dataset):
             if key in sample:
                 out[key] = sample[key][..., top : top + ch, left : left + cw]
         return out
+
+
+def check_ground_truth(disparity, valid, max_disp, name="sample") -> None:
+    """Raise ValueError when ground truth marked valid is not finite or not in (0, max_disp).
+
+    Datasets mark ``valid = isfinite(d) & 0 < d < max_disp``; a dataset that does not would
+    otherwise train silently on NaN or out-of-range targets.
+    """
+    valid = valid.bool()
+    bad_nan = valid & ~torch.isfinite(disparity)
+    if bool(bad_nan.any()):
+        raise ValueError(f"{name}: disparity has {int(bad_nan.sum())} NaN/non-finite values marked valid")
+    bad_neg = valid & (disparity <= 0)
+    if bool(bad_neg.any()):
+        raise ValueError(f"{name}: disparity has {int(bad_neg.sum())} negative or zero values marked valid "
+                         "(valid ground truth must satisfy 0 < d < max_disp)")
+    bad_big = valid & (disparity >= max_disp)
+    if bool(bad_big.any()):
+        raise ValueError(f"{name}: disparity has {int(bad_big.sum())} values >= max_disp={max_disp:g} marked "
+                         "valid; raise max_disp or mark them invalid")
 
 
 def _resumable(cfg_dict: dict) -> dict:
@@ -249,6 +290,7 @@ def train_stereo_model(
             valid = batch["valid"].to(device)
             if not bool(valid.any()):
                 continue
+            check_ground_truth(disparity, valid, float(edges[-1]), name=f"batch {list(batch.get('name', []))}")
             outputs = model(left, right)
             weight = batch["weight"].to(device) if "weight" in batch else None
             loss, n_used, n_valid = stereo_loss(

@@ -1,0 +1,16 @@
+"""Running bayesrisk at scale: training-set sampling, Dask helpers, DDP training.
+
+- :mod:`bayesrisk.scale.sampling`: seeded per-image pixel budgets ("random", or
+  "stratified" by disparity or error) for building NUQ training sets.
+- :mod:`bayesrisk.scale.dask`: :func:`predict_uncertainty_blockwise` over a row-chunked
+  ``dask.array`` (needs the ``scale`` extra).
+- :mod:`bayesrisk.scale.distributed`: DistributedDataParallel training of the stereo model
+  under ``torchrun`` (:func:`train_distributed`, :class:`DistributedEpochBatches`).
+
+Parallel NUQ prediction on Dask or Ray needs no code from here: NUQ's chunks go through
+joblib, so ``with joblib.parallel_config(backend="dask"): nuq.predict_uncertainty(X)`` works.
+See docs/scaling.md.
+"""
+from .sampling import sample_pixels
+
+__all__ = ["sample_pixels"]

@@ -1,0 +1,357 @@
+"""DistributedDataParallel training of the stereo model (torchrun; gloo on CPU, NCCL on GPU).
+
+The single-process loop (:func:`bayesrisk.stereo.training.train_stereo_model`) visits epoch
+``e`` in the order ``torch.randperm(n, generator=seed * 7919 + e)`` in batches of
+``batch_size``. :class:`DistributedEpochBatches` splits *each of those global batches*
+into ``world_size`` contiguous pieces, so that the union of what the ranks see in step
+``t`` is exactly the single-process batch ``t``, and :func:`train_distributed` weights
+each rank's loss so that the averaged DDP gradient is the gradient of the single-process
+batch loss (a mean over the batch's used pixels):
+
+    loss_r = mean_r * n_r * world_size / sum_r' n_r'
+
+TSUD uses the global batch quantile (the ranks' data variances are gathered), not a
+per-rank one. With these, one epoch on ``W`` processes equals one epoch on one process up
+to float rounding -- except for layers whose output depends on the per-process batch:
+
+- **BatchNorm** in training mode normalises with per-rank statistics. On CUDA the model is
+  converted to ``SyncBatchNorm`` (``sync_batchnorm="auto"``), which makes the statistics
+  global. PyTorch's SyncBatchNorm does not run on the CPU, so on gloo/CPU the statistics
+  are per rank (each rank normalises its ``batch_size / W`` samples); the test of
+  equality therefore uses a model without BatchNorm. Running statistics follow DDP's
+  default (rank 0's buffers are broadcast at each forward).
+- **Dropout** masks are drawn from the same reseeded generator on every rank, so they
+  differ from the single-process masks (the GwcNet presets have no dropout by default).
+
+Checkpoints (same format and kind as ``train_stereo_model``, so either loop can resume
+the other's) are written by rank 0 only, followed by a barrier.
+
+Command line (synthetic data; for a real dataset call :func:`train_distributed` from your
+own script under torchrun)::
+
+    python -m torch.distributed.run --nproc_per_node 2 -m bayesrisk.scale.distributed \\
+        --synthetic 8 --height 64 --width 96 --max-disp 16 --epochs 1 --batch-size 4 \\
+        --checkpoint ddp.pt
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch.utils.data import DataLoader
+
+from ..distribution import pmf_moments
+from ..losses import tsud_mask
+from ..persistence import load_checked, save_checked
+from ..stereo.training import (CHECKPOINT_KIND, EpochSeededCrops, TrainConfig, _lr_for_epoch,
+                               _make_optimizer, _resumable, stereo_loss)
+
+__all__ = ["DistributedEpochBatches", "train_distributed", "init_distributed", "main"]
+
+
+class DistributedEpochBatches:
+    """Per-rank pieces of the single-process seeded batches (a DistributedSampler analogue).
+
+    Epoch ``e``'s order is ``torch.randperm(n, generator=manual_seed(seed * 7919 + e))``,
+    as in ``train_stereo_model``; global batch ``t`` is ``order[t*B:(t+1)*B]`` and rank
+    ``r`` gets its ``r``-th piece of ``numpy.array_split(batch, world_size)`` (contiguous;
+    equal sizes ``B / W`` when ``W`` divides ``B``). A rank whose piece of the last,
+    short batch is empty gets an empty list. Iterating yields one list of dataset indices
+    per global batch; every rank yields the same number of lists.
+
+    Examples
+    --------
+    >>> b0 = DistributedEpochBatches(5, 4, rank=0, world_size=2, seed=0)
+    >>> b1 = DistributedEpochBatches(5, 4, rank=1, world_size=2, seed=0)
+    >>> [p + q for p, q in zip(b0, b1)] == [list(g) for g in b0.global_batches()]
+    True
+    """
+
+    def __init__(self, n_samples, batch_size, rank=None, world_size=None, seed=0):
+        if rank is None or world_size is None:
+            initialised = dist.is_available() and dist.is_initialized()
+            rank = dist.get_rank() if (rank is None and initialised) else (rank or 0)
+            world_size = (dist.get_world_size() if (world_size is None and initialised)
+                          else (world_size or 1))
+        if not 0 <= int(rank) < int(world_size):
+            raise ValueError(f"rank must be in [0, world_size={world_size}), got {rank}")
+        self.n_samples = int(n_samples)
+        self.batch_size = int(batch_size)
+        self.rank = int(rank)
+        self.world_size = int(world_size)
+        self.seed = int(seed)
+        self.epoch = 0
+
+    def set_epoch(self, epoch):
+        self.epoch = int(epoch)
+
+    def order(self):
+        g = torch.Generator().manual_seed(self.seed * 7919 + self.epoch)
+        return torch.randperm(self.n_samples, generator=g).tolist()
+
+    def global_batches(self):
+        order = self.order()
+        return [order[s:s + self.batch_size] for s in range(0, self.n_samples, self.batch_size)]
+
+    def __iter__(self):
+        for batch in self.global_batches():
+            yield [int(i) for i in np.array_split(np.asarray(batch, dtype=np.int64),
+                                                  self.world_size)[self.rank]]
+
+    def __len__(self):
+        return -(-self.n_samples // self.batch_size)
+
+
+def init_distributed(device="cpu"):
+    """Initialise the default process group from torchrun's environment if needed.
+
+    Backend NCCL for CUDA devices, gloo otherwise. Returns ``(rank, world_size,
+    device)`` with the CUDA device set to ``cuda:LOCAL_RANK``.
+    """
+    dev = torch.device(device)
+    if dev.type == "cuda":
+        local = int(os.environ.get("LOCAL_RANK", 0))
+        dev = torch.device("cuda", local)
+        torch.cuda.set_device(dev)
+    if not dist.is_initialized():
+        dist.init_process_group(backend="nccl" if dev.type == "cuda" else "gloo")
+    return dist.get_rank(), dist.get_world_size(), dev
+
+
+def _global_threshold(var, valid, quantile):
+    """The TSUD threshold over the valid variances of all ranks (as ``tsud_mask``)."""
+    vals = var[valid & torch.isfinite(var)].detach().float()
+    n = torch.tensor([vals.numel()], device=var.device)
+    sizes = [torch.zeros_like(n) for _ in range(dist.get_world_size())]
+    dist.all_gather(sizes, n)
+    top = int(max(int(s) for s in sizes))
+    pad = torch.full((max(top, 1),), float("inf"), device=var.device)
+    pad[: vals.numel()] = vals
+    parts = [torch.empty_like(pad) for _ in sizes]
+    dist.all_gather(parts, pad)
+    allv = torch.cat([p[: int(s)] for p, s in zip(parts, sizes)])
+    if allv.numel() == 0:
+        return None
+    keep = tsud_mask(allv, None, quantile)
+    return allv[keep].max()  # u <= this  <=>  u <= tsud's interpolated threshold
+
+
+def _has_batchnorm(model):
+    return any(isinstance(m, torch.nn.modules.batchnorm._BatchNorm) for m in model.modules())
+
+
+def train_distributed(
+    model,
+    dataset,
+    edges,
+    config: TrainConfig,
+    *,
+    head: str = "ordinal",
+    checkpoint_path=None,
+    resume: bool = False,
+    verbose: int = 1,
+    extra_state: dict | None = None,
+    sync_batchnorm="auto",
+) -> list[dict]:
+    """``train_stereo_model`` with DistributedDataParallel; call on every rank.
+
+    Same arguments, history and checkpoint format as
+    :func:`bayesrisk.stereo.training.train_stereo_model`; ``config.batch_size`` is the
+    **global** batch (each rank processes ``batch_size / world_size`` samples per step).
+    The process group is initialised from the torchrun environment when it is not yet
+    (gloo for ``config.device="cpu"``, NCCL for "cuda"; each rank uses
+    ``cuda:LOCAL_RANK``).
+
+    Parameters
+    ----------
+    sync_batchnorm : {"auto", True, False}
+        Convert BatchNorm layers to ``SyncBatchNorm`` ("auto": on CUDA only; PyTorch's
+        SyncBatchNorm has no CPU kernel, so True on the CPU raises). Without it, a model
+        with BatchNorm trains with per-rank batch statistics and differs from the
+        single-process run (a warning says so).
+
+    Returns
+    -------
+    history : list of dict (identical on every rank; losses are global batch means).
+    """
+    from torch.nn.parallel import DistributedDataParallel as DDP
+
+    cfg = config
+    rank, world, device = init_distributed(cfg.device)
+    model.to(device)
+    if sync_batchnorm is True and device.type == "cpu":
+        raise ValueError("SyncBatchNorm needs CUDA in PyTorch; use sync_batchnorm=False on the CPU")
+    if _has_batchnorm(model) and world > 1:
+        if sync_batchnorm is True or (sync_batchnorm == "auto" and device.type == "cuda"):
+            model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)
+        elif rank == 0:
+            warnings.warn(
+                "the model has BatchNorm layers and they are not synchronised (SyncBatchNorm "
+                "needs CUDA): each rank normalises with the statistics of its own "
+                f"batch_size/{world} samples, so results differ from a single-process run",
+                UserWarning, stacklevel=2)
+    ddp = DDP(model, device_ids=[device.index] if device.type == "cuda" else None)
+    module = ddp.module
+    edges = torch.as_tensor(edges, dtype=torch.float32, device=device)
+    centers = 0.5 * (edges[1:] + edges[:-1])
+    optimizer = _make_optimizer(module, cfg)
+    history: list[dict] = []
+    start_epoch = 0
+    if checkpoint_path is not None and resume and Path(checkpoint_path).exists():
+        state = load_checked(checkpoint_path, kind=CHECKPOINT_KIND, map_location=device)
+        if _resumable(state["train_config"]) != _resumable(cfg.to_dict()):
+            raise ValueError(
+                f"{checkpoint_path} was written with a different training configuration "
+                f"({state['train_config']}); resume with the same settings or start a new run")
+        module.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        history = list(state["history"])
+        start_epoch = int(state["epoch"]) + 1
+    if len(dataset) == 0:
+        raise ValueError("the training dataset is empty")
+    head_weights = getattr(module, "heads_weights", None)
+    batches = DistributedEpochBatches(len(dataset), cfg.batch_size, rank, world, cfg.seed)
+
+    def allsum(*values):
+        t = torch.tensor([float(v) for v in values], dtype=torch.float64, device=device)
+        dist.all_reduce(t)
+        return t.tolist()
+
+    for epoch in range(start_epoch, cfg.epochs):
+        t0 = time.perf_counter()
+        torch.manual_seed(cfg.seed * 1_000_003 + epoch)
+        if hasattr(dataset, "set_epoch"):
+            dataset.set_epoch(epoch)
+        batches.set_epoch(epoch)
+        pieces = list(batches)
+        firsts = [g[0] for g in batches.global_batches()]
+        # a rank with an empty piece still runs forward/backward (on a stand-in sample,
+        # weight 0) so that DDP's gradient all-reduce sees every rank
+        dummy = [len(p) == 0 for p in pieces]
+        sampler = [p if p else [f] for p, f in zip(pieces, firsts)]
+        loader = DataLoader(dataset, batch_sampler=sampler, num_workers=cfg.num_workers)
+        for group in optimizer.param_groups:
+            group["lr"] = _lr_for_epoch(cfg, epoch)
+        use_tsud = cfg.tsud_first_epoch is not None and epoch >= cfg.tsud_first_epoch
+        ddp.train()
+        losses, used, valid_total = [], 0, 0
+        for batch, is_dummy in zip(loader, dummy):
+            left = batch["left"].to(device)
+            right = batch["right"].to(device)
+            disparity = batch["disparity"].to(device)
+            valid = batch["valid"].to(device)
+            if is_dummy:
+                valid = torch.zeros_like(valid)
+            (n_valid_all,) = allsum(valid.sum())
+            if n_valid_all == 0:  # the single-process loop skips such a batch
+                continue
+            outputs = ddp(left, right)
+            mask = valid
+            if use_tsud:
+                with torch.no_grad():
+                    _, var = pmf_moments(outputs["logits"][-1].detach(), centers, dim=1)
+                    thr = _global_threshold(var, valid, cfg.tsud_quantile)
+                mask = valid & torch.isfinite(var) & (var <= thr)
+            weight = batch["weight"].to(device) if "weight" in batch else None
+            n_used = int(mask.sum())
+            if n_used:
+                mean_r, _, _ = stereo_loss(outputs, disparity, mask, edges, head_weights,
+                                           head=head, tsud_q=None, pixel_weight=weight)
+            else:  # keep the graph (DDP needs every parameter's gradient), value 0
+                mean_r = sum(lg.sum() for lg in outputs["logits"]) * 0.0
+            n_used_all, loss_sum = allsum(n_used, float(mean_r.detach()) * n_used)
+            loss_global = loss_sum / max(n_used_all, 1.0)
+            if not np.isfinite(loss_global):
+                raise FloatingPointError(
+                    f"non-finite training loss at epoch {epoch + 1}; lower lr (now {cfg.lr}) or check the data")
+            loss = mean_r * (n_used * world / max(n_used_all, 1.0))
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            if cfg.grad_clip is not None:
+                torch.nn.utils.clip_grad_norm_(module.parameters(), cfg.grad_clip)
+            optimizer.step()
+            losses.append(loss_global)
+            used += int(n_used_all)
+            valid_total += int(n_valid_all)
+        record = {
+            "epoch": epoch,
+            "loss": float(np.mean(losses)) if losses else float("nan"),
+            "tsud": bool(use_tsud),
+            "pixels_used": used,
+            "pixels_valid": valid_total,
+            "lr": _lr_for_epoch(cfg, epoch),
+            "seconds": time.perf_counter() - t0,
+            "world_size": world,
+        }
+        history.append(record)
+        if verbose and rank == 0:
+            print(f"epoch {epoch + 1}/{cfg.epochs}: loss {record['loss']:.4f} "
+                  f"({record['seconds']:.1f} s, {world} processes)", flush=True)
+        if checkpoint_path is not None:
+            if rank == 0:
+                save_checked(
+                    {
+                        "model": {k: v.detach().cpu() for k, v in module.state_dict().items()},
+                        "optimizer": optimizer.state_dict(),
+                        "epoch": epoch,
+                        "history": history,
+                        "train_config": cfg.to_dict(),
+                        "extra": extra_state or {},
+                    },
+                    checkpoint_path, kind=CHECKPOINT_KIND, overwrite=True)
+            dist.barrier()
+    return history
+
+
+def main(argv=None):
+    """Command line: DDP training of a GwcNet on synthetic scenes (run under torchrun)."""
+    from ..bins import make_bin_edges
+    from ..stereo.models.gwcnet import GwcNet, GwcNetConfig
+    from ..stereo.synthetic import SyntheticStereo
+
+    p = argparse.ArgumentParser(prog="python -m torch.distributed.run --nproc_per_node N -m bayesrisk.scale.distributed",
+                                description=__doc__.splitlines()[0])
+    p.add_argument("--synthetic", type=int, default=8, help="number of synthetic scenes")
+    p.add_argument("--height", type=int, default=64)
+    p.add_argument("--width", type=int, default=96)
+    p.add_argument("--crop", type=int, nargs=2, default=None, metavar=("H", "W"))
+    p.add_argument("--max-disp", type=int, default=16)
+    p.add_argument("--preset", default="small")
+    p.add_argument("--epochs", type=int, default=1)
+    p.add_argument("--batch-size", type=int, default=2, help="global batch size")
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--tsud-quantile", type=float, default=None)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--checkpoint", default=None)
+    p.add_argument("--resume", action="store_true")
+    p.add_argument("--history", default=None, help="write the history as JSON (rank 0)")
+    args = p.parse_args(argv)
+    torch.manual_seed(args.seed)
+    model = GwcNet(GwcNetConfig.preset(args.preset, max_disp=args.max_disp))
+    data = SyntheticStereo(args.synthetic, height=args.height, width=args.width,
+                           max_disp=args.max_disp, seed=args.seed)
+    if args.crop:
+        data = EpochSeededCrops(data, tuple(args.crop), args.seed)
+    cfg = TrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
+                      tsud_quantile=args.tsud_quantile, seed=args.seed, device=args.device)
+    edges = make_bin_edges(args.max_disp, 0.0, float(args.max_disp))
+    hist = train_distributed(model, data, edges, cfg, checkpoint_path=args.checkpoint,
+                             resume=args.resume, extra_state={"model_config": model.config.to_dict()}
+                             if hasattr(model, "config") else None)
+    if dist.get_rank() == 0 and args.history:
+        Path(args.history).write_text(json.dumps(hist, indent=1))
+    dist.barrier()
+    dist.destroy_process_group()
+    return hist
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,54 @@
+"""Experiment runner: profiles, table writing and every table under --quick."""
+import json
+
+import pytest
+
+from bayesrisk.experiments import TABLES, get_profile, run_tables
+from bayesrisk.experiments.__main__ import main as cli_main
+from bayesrisk.experiments.report import format_table, run_metadata, write_table
+
+
+def test_profiles():
+    paper = get_profile("paper")
+    assert paper.preset == "paper" and paper.max_disp == 64 and paper.device == "cuda"
+    quick = get_profile("paper", quick=True)
+    assert quick.max_disp == 16 and quick.device == "cpu" and quick.quick
+    assert get_profile("laptop", n_members=3).n_members == 3
+    with pytest.raises(ValueError, match="unknown profile field"):
+        get_profile("laptop", bogus=1)
+    with pytest.raises(ValueError, match="unknown profile"):
+        get_profile("desktop")
+
+
+def test_write_table(tmp_path):
+    rows = [{"name": "a", "epe": 1.0, "ci95": 0.5}, {"name": "b", "epe": float("nan")}]
+    cols = (("epe", "EPE", "{:.2f}"), ("ci95", "95CI (%)", "{:.1f}"))
+    assert "| a | 1.00 | 50.0 |" in format_table(rows, cols)
+    paths = write_table(tmp_path, "t", rows, cols, run_metadata(get_profile("laptop", quick=True), 1.0))
+    assert all(p.exists() for p in paths.values())
+    meta = json.loads(paths["json"].read_text())["meta"]
+    assert meta["seed"] == 0 and meta["versions"]["torch"] and meta["machine"]["cpu_count"]
+    assert paths["csv"].read_text().splitlines()[0] == "name,epe,ci95"
+
+
+def test_bins_quick(tmp_path):
+    res = run_tables(["bins"], quick=True, out=tmp_path, verbose=0)
+    assert (tmp_path / "bins.md").exists() and len(res["bins"]["rows"]) == 8
+
+
+def test_cli_rejects_unknown_table(tmp_path):
+    with pytest.raises(SystemExit):
+        cli_main(["nope", "--quick", "--out", str(tmp_path)])
+    with pytest.raises(ValueError, match="unknown table"):
+        run_tables(["nope"], quick=True, out=tmp_path)
+
+
+@pytest.mark.slow
+def test_every_table_quick(tmp_path):
+    assert cli_main(["all", "--quick", "--quiet", "--out", str(tmp_path)]) == 0
+    for name in TABLES:
+        for ext in ("md", "csv", "json"):
+            assert (tmp_path / f"{name}.{ext}").stat().st_size > 0, (name, ext)
+    assert (tmp_path / "main_sparsification.png").exists()
+    rows = json.loads((tmp_path / "main.json").read_text())["rows"]
+    assert any(r["name"].startswith("ours") for r in rows) and any("SEDNet" in r["name"] for r in rows)

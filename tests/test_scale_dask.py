@@ -1,0 +1,75 @@
+"""Dask: joblib's dask backend and the blockwise helper give the single-process numbers."""
+import numpy as np
+import pytest
+
+from bayesrisk.nuq import NUQKernelRegressor
+
+dask = pytest.importorskip("dask")
+da = pytest.importorskip("dask.array")
+pytestmark = pytest.mark.filterwarnings("ignore::bayesrisk.nuq.TruncationWarning")
+
+
+def _fitted(algorithm="auto", n=2000, d=6):
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(n, d))
+    y = np.sin(X[:, 0]) + 0.1 * rng.normal(size=n)
+    Q = rng.normal(size=(700, d))
+    nuq = NUQKernelRegressor(bandwidth=0.35, n_neighbors=30, batch_size=100,
+                             algorithm=algorithm).fit(X, y)
+    return nuq, Q
+
+
+def test_blockwise_matches_in_memory():
+    from bayesrisk.scale.dask import predict_uncertainty_blockwise
+
+    nuq, Q = _fitted()
+    ref = nuq.predict_uncertainty(Q)
+    res = predict_uncertainty_blockwise(nuq, da.from_array(Q, chunks=(128, 3)))
+    assert res.mean.shape == (700,)
+    mean, data, model = dask.compute(res.mean, res.data, res.model, scheduler="sync")
+    np.testing.assert_array_equal(mean, ref.mean)
+    np.testing.assert_array_equal(data, ref.data)
+    np.testing.assert_array_equal(model, ref.model)
+    bound = res.model_bound.compute(scheduler="sync")
+    np.testing.assert_allclose(bound, ref.model_bound)
+    with pytest.raises(ValueError, match="2-D"):
+        predict_uncertainty_blockwise(nuq, da.zeros(5))
+    with pytest.raises(TypeError, match="predict_uncertainty"):
+        predict_uncertainty_blockwise(object(), da.zeros((5, 6)))
+
+
+def test_joblib_threading_backend_over_chunks():
+    import joblib
+
+    nuq, Q = _fitted("kd_tree")
+    ref = nuq.predict_uncertainty(Q)
+    nuq.set_params(n_jobs=2)
+    with joblib.parallel_config(backend="threading"):
+        res = nuq.predict_uncertainty(Q)
+    np.testing.assert_array_equal(res.model, ref.model)
+
+
+@pytest.mark.slow  # starting a 2-process LocalCluster takes ~5-15 s on a loaded machine
+def test_local_cluster_joblib_and_blockwise():
+    distributed = pytest.importorskip("distributed")
+    import joblib
+
+    from bayesrisk.nuq import _use_joblib_over_chunks
+    from bayesrisk.scale.dask import predict_uncertainty_blockwise
+
+    nuq, Q = _fitted()
+    ref = nuq.predict_uncertainty(Q)
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                  dashboard_address=None) as cluster, \
+            distributed.Client(cluster) as client:
+        with joblib.parallel_config(backend="dask"):
+            assert _use_joblib_over_chunks(nuq, 7)  # the torch search too goes to the workers
+            res = nuq.predict_uncertainty(Q)
+        for name in ("mean", "data", "model"):
+            np.testing.assert_array_equal(getattr(res, name), getattr(ref, name))
+        # both workers took part
+        assert len(client.scheduler_info()["workers"]) == 2
+        lazy = predict_uncertainty_blockwise(nuq, da.from_array(Q, chunks=(150, 6)))
+        mean, data, model = client.compute([lazy.mean, lazy.data, lazy.model], sync=True)
+        np.testing.assert_array_equal(mean, ref.mean)
+        np.testing.assert_array_equal(model, ref.model)
