@@ -3,7 +3,7 @@
 Public names are imported lazily so that ``import bayesrisk`` stays fast (torch is only
 imported when a torch-backed estimator is first used).
 """
-from importlib import import_module
+from bayesrisk._lazy import lazy_exports
 
 __version__ = "0.1.0"
 
@@ -30,12 +30,4 @@ _EXPORTS = {
 __all__ = ["__version__", *_EXPORTS]
 
 
-def __getattr__(name):
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module 'bayesrisk' has no attribute {name!r}")
-    return getattr(import_module(module), name)
-
-
-def __dir__():
-    return sorted(__all__)
+__getattr__, __dir__ = lazy_exports('bayesrisk', _EXPORTS)

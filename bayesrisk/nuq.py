@@ -31,7 +31,7 @@ from sklearn.utils.validation import check_is_fitted, validate_data
 
 from .decomposition import UncertaintyDecomposition
 from .kernels import get_kernel
-from .neighbors import TorchBruteForce, make_neighbors
+from .neighbors import FaissNeighbors, TorchBruteForce, make_neighbors
 
 __all__ = ["NUQKernelRegressor", "TruncationWarning", "TRUNCATION_WARN_THRESHOLD"]
 
@@ -84,7 +84,7 @@ def _predict_chunk(est, Xc):
 def _use_joblib_over_chunks(est, n_chunks):
     """Whether :meth:`NUQKernelRegressor._compute` dispatches its chunks through joblib.
 
-    The torch search threads inside each chunk, so its chunks go through joblib only
+    The torch and faiss searches thread inside each chunk, so their chunks go through joblib only
     when a process or cluster backend (dask, ray, multiprocessing, ...) has been chosen
     with ``joblib.parallel_config(backend=...)``; the other searches use joblib (threads
     by default) whenever ``n_jobs`` asks for more than one worker.
@@ -95,11 +95,13 @@ def _use_joblib_over_chunks(est, n_chunks):
     from joblib.parallel import get_active_backend
 
     backend = get_active_backend()[0]
-    custom = not isinstance(backend, (LokyBackend, ThreadingBackend, SequentialBackend))
+    # exact types: subclasses (Ray's backend derives from joblib's multiprocessing one,
+    # user backends from any of them) count as chosen on purpose
+    custom = type(backend) not in (LokyBackend, ThreadingBackend, SequentialBackend)
     if custom:
         return True
-    if isinstance(est.neighbors_, TorchBruteForce):
-        return False
+    if isinstance(est.neighbors_, (TorchBruteForce, FaissNeighbors)):
+        return False  # these parallelise inside each chunk
     return est.n_jobs is not None and est.n_jobs != 1
 
 
@@ -164,7 +166,8 @@ class NUQKernelRegressor(RegressorMixin, BaseEstimator):
     n_jobs : int or None, default=None
         Parallel workers. With the torch search: threads over query blocks inside
         each chunk, each with one torch intra-op thread (``None``: as many as
-        ``torch.get_num_threads()``); with the other searches: chunks processed in
+        ``torch.get_num_threads()``); with faiss: its OpenMP threads (``None``: faiss's
+        default); with the other searches: chunks processed in
         parallel joblib threads (``None`` means one). Inside
         ``joblib.parallel_config(backend="dask" | "ray" | "multiprocessing")`` (a process
         or cluster backend), chunks are sent to that backend's workers whatever the

@@ -1,7 +1,6 @@
 """Shared fixtures: tiny stereo data and a tiny fitted pipeline (module-scoped, seconds)."""
 import numpy as np
 import pytest
-import torch
 
 
 @pytest.fixture(scope="session")

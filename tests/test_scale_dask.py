@@ -49,6 +49,30 @@ def test_joblib_threading_backend_over_chunks():
     np.testing.assert_array_equal(res.model, ref.model)
 
 
+def test_registered_joblib_backend_receives_the_chunks(monkeypatch):
+    """Any registered joblib backend (Ray's is a subclass of joblib's multiprocessing one)
+    gets NUQ's chunks, the torch search included."""
+    import joblib
+    from joblib.parallel import ThreadingBackend
+
+    import bayesrisk.nuq as nuq_mod
+
+    class CustomBackend(ThreadingBackend):
+        pass
+
+    joblib.register_parallel_backend("bayesrisk-test", CustomBackend)
+    calls = []
+    real = nuq_mod._predict_chunk
+    monkeypatch.setattr(nuq_mod, "_predict_chunk", lambda est, Xc: calls.append(len(Xc)) or real(est, Xc))
+    nuq, Q = _fitted()
+    ref = nuq.predict_uncertainty(Q)
+    assert calls == []  # default: the torch search threads inside each chunk
+    with joblib.parallel_config(backend="bayesrisk-test", n_jobs=2):
+        res = nuq.predict_uncertainty(Q)
+    assert calls == [100] * 7
+    np.testing.assert_array_equal(res.model, ref.model)
+
+
 @pytest.mark.slow  # starting a 2-process LocalCluster takes ~5-15 s on a loaded machine
 def test_local_cluster_joblib_and_blockwise():
     distributed = pytest.importorskip("distributed")

@@ -1,5 +1,4 @@
 """Training loop: seeded crops, TSUD schedule, weighted loss, crash-and-resume equality."""
-import numpy as np
 import pytest
 import torch
 

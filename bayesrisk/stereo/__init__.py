@@ -3,7 +3,7 @@
 Names are imported lazily; ``bayesrisk.stereo.io`` and ``bayesrisk.stereo.datasets`` never
 import the model.
 """
-from importlib import import_module
+from bayesrisk._lazy import lazy_exports
 
 _EXPORTS = {
     "StereoUncertaintyPipeline": "bayesrisk.stereo.pipeline",
@@ -28,12 +28,4 @@ _EXPORTS = {
 __all__ = list(_EXPORTS)
 
 
-def __getattr__(name):
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module 'bayesrisk.stereo' has no attribute {name!r}")
-    return getattr(import_module(module), name)
-
-
-def __dir__():
-    return sorted(__all__)
+__getattr__, __dir__ = lazy_exports('bayesrisk.stereo', _EXPORTS)

@@ -6,11 +6,9 @@ their total as a variance, data + tau**2 (px**2). See ALGORITHMS.md sections 2-4
 """
 from __future__ import annotations
 
-import dataclasses
 import json
 import time
 import warnings
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -21,113 +19,17 @@ from sklearn.utils.validation import check_is_fitted
 
 from .. import __version__
 from ..bins import make_bin_edges
-from ..decomposition import HALF_GAUSSIAN_FACTOR, UncertaintyDecomposition
 from ..distribution import pmf_confidence, pmf_entropy, pmf_interval, pmf_moments
 from ..nuq import NUQKernelRegressor
 from ..persistence import load_checked, save_checked
 from .evaluation import StereoEvaluation, evaluate_prediction
+from .prediction import StereoPrediction, is_grayscale, to_image_tensor
 from .models.gwcnet import GwcNet, GwcNetConfig
 from .training import EpochSeededCrops, TrainConfig, check_ground_truth, train_stereo_model
 
 __all__ = ["StereoUncertaintyPipeline", "StereoPrediction", "PIPELINE_KIND"]
 
 PIPELINE_KIND = "stereo-pipeline"
-
-
-@dataclass
-class StereoPrediction:
-    """Per-pixel prediction of :class:`StereoUncertaintyPipeline`.
-
-    All maps have shape (H, W) for one pair or (B, H, W) for a batch; float32 except the
-    model-uncertainty maps (and the total), which are float64.
-
-    Attributes
-    ----------
-    disparity : PMF mean, px.
-    data_uncertainty : PMF variance, px**2.
-    model_uncertainty : NUQ model variance tau**2, px**2 (float64: it can be tiny, see the user guide).
-    model_uncertainty_bound : the paper's U_m = 2 sqrt(2/pi) tau, px.
-    total_uncertainty : data + model variance, px**2 (squared-loss Bayes risk).
-    lower, upper : central interval of the PMF at ``confidence_level`` (bin edges), px.
-    pmf : (K, H, W) or (B, K, H, W) probabilities, only when asked for.
-    """
-
-    disparity: np.ndarray
-    data_uncertainty: np.ndarray
-    model_uncertainty: np.ndarray | None
-    lower: np.ndarray
-    upper: np.ndarray
-    confidence_level: float
-    pmf: np.ndarray | None = None
-
-    @property
-    def model_uncertainty_bound(self) -> np.ndarray | None:
-        if self.model_uncertainty is None:
-            return None
-        return HALF_GAUSSIAN_FACTOR * np.sqrt(self.model_uncertainty)
-
-    @property
-    def total_uncertainty(self) -> np.ndarray:
-        if self.model_uncertainty is None:
-            return self.data_uncertainty
-        return self.data_uncertainty + self.model_uncertainty
-
-    @property
-    def decomposition(self) -> UncertaintyDecomposition:
-        return UncertaintyDecomposition(mean=self.disparity, data=self.data_uncertainty, model=self.model_uncertainty)
-
-    def maps(self) -> dict:
-        """The named maps (those that exist), for writing to disk."""
-        maps = {
-            "disparity": self.disparity,
-            "data_uncertainty": self.data_uncertainty,
-            "model_uncertainty": self.model_uncertainty,
-            "model_uncertainty_bound": self.model_uncertainty_bound,
-            "total_uncertainty": self.total_uncertainty,
-            "lower": self.lower,
-            "upper": self.upper,
-        }
-        return {k: v for k, v in maps.items() if v is not None}
-
-
-def _is_gray(image) -> bool:
-    if torch.is_tensor(image):
-        return image.ndim >= 3 and image.shape[-3] == 1
-    return np.ndim(image) == 2
-
-
-def _to_image_tensor(image, name: str) -> torch.Tensor:
-    """(H, W), (H, W, 3) uint8/float array or (3, H, W)/(B, 3, H, W) tensor -> (B, 3, H, W) in [0, 1]."""
-    if torch.is_tensor(image):
-        t = image.detach().to("cpu")
-        if t.ndim == 3:
-            t = t.unsqueeze(0)
-        if t.ndim != 4 or t.shape[1] not in (1, 3):
-            raise ValueError(f"{name} tensor must be (3, H, W) or (B, 3, H, W), got shape {tuple(image.shape)}")
-        t = t.float()
-        if t.shape[1] == 1:
-            t = t.expand(-1, 3, -1, -1)
-    else:
-        arr = np.asarray(image)
-        if arr.dtype == object or not (np.issubdtype(arr.dtype, np.number) or arr.dtype == bool):
-            raise TypeError(f"{name} must be a numeric image array, got dtype {arr.dtype}")
-        if arr.ndim == 2:
-            arr = np.repeat(arr[..., None], 3, axis=2)
-        if arr.ndim != 3 or arr.shape[2] not in (3, 4):
-            raise ValueError(f"{name} must be an (H, W) or (H, W, 3) image array, got shape {arr.shape}")
-        arr = arr[..., :3]
-        scale = 255.0 if arr.dtype == np.uint8 else (65535.0 if arr.dtype == np.uint16 else 1.0)
-        t = torch.from_numpy(np.ascontiguousarray(arr, dtype=np.float32) / scale).permute(2, 0, 1).unsqueeze(0)
-    if t.shape[-2] == 0 or t.shape[-1] == 0:
-        raise ValueError(f"{name} is empty (shape {tuple(t.shape)})")
-    if not torch.isfinite(t).all():
-        raise ValueError(f"{name} contains NaN or inf values")
-    if t.min() < 0 or t.max() > 1:
-        raise ValueError(
-            f"{name} float values must lie in [0, 1] (got {float(t.min()):.3g}..{float(t.max()):.3g}); "
-            "pass uint8 images or divide by 255"
-        )
-    return t
 
 
 class StereoUncertaintyPipeline(BaseEstimator):
@@ -473,10 +375,10 @@ class StereoUncertaintyPipeline(BaseEstimator):
         if not 0 < confidence_level < 1:
             raise ValueError(f"confidence_level must be in (0, 1), got {confidence_level}")
         single = not (torch.is_tensor(left) and left.ndim == 4)
-        if _is_gray(left) != _is_gray(right):
-            warnings.warn(f"{'left' if _is_gray(left) else 'right'} image is grayscale and the other is colour; "
+        if is_grayscale(left) != is_grayscale(right):
+            warnings.warn(f"{'left' if is_grayscale(left) else 'right'} image is grayscale and the other is colour; "
                           "the grayscale one is expanded to three channels", UserWarning, stacklevel=2)
-        lt, rt = _to_image_tensor(left, "left"), _to_image_tensor(right, "right")
+        lt, rt = to_image_tensor(left, "left"), to_image_tensor(right, "right")
         if lt.shape != rt.shape:
             raise ValueError(f"left and right images differ in shape: {tuple(lt.shape)} vs {tuple(rt.shape)}")
         h, w = lt.shape[-2:]

@@ -1,0 +1,107 @@
+"""The per-pixel result of a stereo prediction, and the conversion of user images to tensors."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from ..decomposition import HALF_GAUSSIAN_FACTOR, UncertaintyDecomposition
+
+__all__ = ["StereoPrediction", "to_image_tensor", "is_grayscale"]
+
+
+@dataclass
+class StereoPrediction:
+    """Per-pixel prediction of :class:`StereoUncertaintyPipeline`.
+
+    All maps have shape (H, W) for one pair or (B, H, W) for a batch; float32 except the
+    model-uncertainty maps (and the total), which are float64.
+
+    Attributes
+    ----------
+    disparity : PMF mean, px.
+    data_uncertainty : PMF variance, px**2.
+    model_uncertainty : NUQ model variance tau**2, px**2 (float64: it can be tiny, see the user guide).
+    model_uncertainty_bound : the paper's U_m = 2 sqrt(2/pi) tau, px.
+    total_uncertainty : data + model variance, px**2 (squared-loss Bayes risk).
+    lower, upper : central interval of the PMF at ``confidence_level`` (bin edges), px.
+    pmf : (K, H, W) or (B, K, H, W) probabilities, only when asked for.
+    """
+
+    disparity: np.ndarray
+    data_uncertainty: np.ndarray
+    model_uncertainty: np.ndarray | None
+    lower: np.ndarray
+    upper: np.ndarray
+    confidence_level: float
+    pmf: np.ndarray | None = None
+
+    @property
+    def model_uncertainty_bound(self) -> np.ndarray | None:
+        if self.model_uncertainty is None:
+            return None
+        return HALF_GAUSSIAN_FACTOR * np.sqrt(self.model_uncertainty)
+
+    @property
+    def total_uncertainty(self) -> np.ndarray:
+        if self.model_uncertainty is None:
+            return self.data_uncertainty
+        return self.data_uncertainty + self.model_uncertainty
+
+    @property
+    def decomposition(self) -> UncertaintyDecomposition:
+        return UncertaintyDecomposition(mean=self.disparity, data=self.data_uncertainty, model=self.model_uncertainty)
+
+    def maps(self) -> dict:
+        """The named maps (those that exist), for writing to disk."""
+        maps = {
+            "disparity": self.disparity,
+            "data_uncertainty": self.data_uncertainty,
+            "model_uncertainty": self.model_uncertainty,
+            "model_uncertainty_bound": self.model_uncertainty_bound,
+            "total_uncertainty": self.total_uncertainty,
+            "lower": self.lower,
+            "upper": self.upper,
+        }
+        return {k: v for k, v in maps.items() if v is not None}
+
+
+def is_grayscale(image) -> bool:
+    if torch.is_tensor(image):
+        return image.ndim >= 3 and image.shape[-3] == 1
+    return np.ndim(image) == 2
+
+
+def to_image_tensor(image, name: str) -> torch.Tensor:
+    """(H, W), (H, W, 3) uint8/float array or (3, H, W)/(B, 3, H, W) tensor -> (B, 3, H, W) in [0, 1]."""
+    if torch.is_tensor(image):
+        t = image.detach().to("cpu")
+        if t.ndim == 3:
+            t = t.unsqueeze(0)
+        if t.ndim != 4 or t.shape[1] not in (1, 3):
+            raise ValueError(f"{name} tensor must be (3, H, W) or (B, 3, H, W), got shape {tuple(image.shape)}")
+        t = t.float()
+        if t.shape[1] == 1:
+            t = t.expand(-1, 3, -1, -1)
+    else:
+        arr = np.asarray(image)
+        if arr.dtype == object or not (np.issubdtype(arr.dtype, np.number) or arr.dtype == bool):
+            raise TypeError(f"{name} must be a numeric image array, got dtype {arr.dtype}")
+        if arr.ndim == 2:
+            arr = np.repeat(arr[..., None], 3, axis=2)
+        if arr.ndim != 3 or arr.shape[2] not in (3, 4):
+            raise ValueError(f"{name} must be an (H, W) or (H, W, 3) image array, got shape {arr.shape}")
+        arr = arr[..., :3]
+        scale = 255.0 if arr.dtype == np.uint8 else (65535.0 if arr.dtype == np.uint16 else 1.0)
+        t = torch.from_numpy(np.ascontiguousarray(arr, dtype=np.float32) / scale).permute(2, 0, 1).unsqueeze(0)
+    if t.shape[-2] == 0 or t.shape[-1] == 0:
+        raise ValueError(f"{name} is empty (shape {tuple(t.shape)})")
+    if not torch.isfinite(t).all():
+        raise ValueError(f"{name} contains NaN or inf values")
+    if t.min() < 0 or t.max() > 1:
+        raise ValueError(
+            f"{name} float values must lie in [0, 1] (got {float(t.min()):.3g}..{float(t.max()):.3g}); "
+            "pass uint8 images or divide by 255"
+        )
+    return t
