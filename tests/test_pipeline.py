@@ -185,3 +185,21 @@ def test_unfitted_pipeline_refuses_to_predict(tiny_stereo):
 
     with pytest.raises(NotFittedError):
         StereoUncertaintyPipeline().predict(*_pair(tiny_stereo))
+
+
+def test_nuq_bandwidth_selected_by_grid_search_with_the_ause_scorer(tiny_stereo, tmp_path):
+    from sklearn.model_selection import GridSearchCV
+
+    from bayesrisk.nuq import NUQKernelRegressor
+    from bayesrisk.scorers import make_ause_scorer
+
+    search = GridSearchCV(NUQKernelRegressor(n_neighbors=10), {"bandwidth": ["scott", 5.0]},
+                          scoring=make_ause_scorer(kind="model"), cv=2)
+    pipe = StereoUncertaintyPipeline(max_disp=16, epochs=1, crop_size=None, nuq=search, nuq_pixels_per_image=40,
+                                     verbose=0).fit(tiny_stereo)
+    assert isinstance(pipe.nuq_, NUQKernelRegressor)
+    assert pipe.nuq_.bandwidth == pipe.nuq_search_.best_params_["bandwidth"]
+    pred = pipe.predict(*_pair(tiny_stereo))
+    assert np.isfinite(pred.model_uncertainty).all()
+    loaded = StereoUncertaintyPipeline.load(pipe.save(tmp_path / "g.bayesrisk"))
+    assert loaded.nuq_.bandwidth == pipe.nuq_.bandwidth

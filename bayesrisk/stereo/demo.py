@@ -28,14 +28,14 @@ class DemoConfig:
     """Sizes of the demo run; :meth:`quick` is the under-a-minute smoke run."""
 
     max_disp: int = 64
-    n_synthetic: int = 160
-    synthetic_size: tuple = (160, 224)
-    crop_size: tuple = (128, 192)
-    real_repeats: int = 8
-    epochs: int = 8
+    n_synthetic: int = 120
+    synthetic_size: tuple = (128, 224)
+    crop_size: tuple = (96, 192)
+    real_repeats: int = 12
+    epochs: int = 6
     batch_size: int = 4
     lr: float = 2e-3
-    nuq_pixels_per_image: int = 600
+    nuq_pixels_per_image: int = 400
     eval_scenes: tuple = EVAL_SCENES
     eval_downscale: float | None = None
     seed: int = 0

@@ -67,9 +67,11 @@ class StereoUncertaintyPipeline(BaseEstimator):
         TSUD keeps the pixels whose data variance is within this batch quantile (None: off).
     tsud_start : float
         Fraction of the epochs trained on all pixels before TSUD starts.
-    nuq : NUQKernelRegressor or None
+    nuq : NUQKernelRegressor, a search over one, or None
         Model-uncertainty estimator (cloned in fit). None: ``NUQKernelRegressor()`` with
-        ``bandwidth="scott"``.
+        ``bandwidth="scott"``. A ``GridSearchCV(NUQKernelRegressor(), {"bandwidth": [...]},
+        scoring=make_ause_scorer(kind="model"))`` selects the bandwidth on the training
+        embeddings; its ``best_estimator_`` becomes ``nuq_``.
     nuq_pixels_per_image : int
         Valid 1/4-grid cells sampled per training image for NUQ.
     nuq_max_pixels : int
@@ -171,8 +173,10 @@ class StereoUncertaintyPipeline(BaseEstimator):
     def _make_nuq(self):
         if self.nuq is None:
             return NUQKernelRegressor(bandwidth="scott")
-        if not hasattr(self.nuq, "predict_uncertainty"):
-            raise TypeError("nuq must be an estimator with fit and predict_uncertainty (e.g. NUQKernelRegressor)")
+        inner = getattr(self.nuq, "estimator", self.nuq)  # a GridSearchCV over a NUQ estimator
+        if not hasattr(inner, "predict_uncertainty"):
+            raise TypeError("nuq must be an estimator with fit and predict_uncertainty (e.g. NUQKernelRegressor), "
+                            "or a GridSearchCV/RandomizedSearchCV over one")
         return clone(self.nuq)
 
     # ------------------------------------------------------------------ fitting
@@ -249,7 +253,10 @@ class StereoUncertaintyPipeline(BaseEstimator):
         self.nuq_ = self.nuq_train_embeddings_ = self.nuq_train_targets_ = None
         if self.model_uncertainty == "nuq":
             embeddings, targets = self.extract_embeddings(dataset if nuq_dataset is None else nuq_dataset)
-            self.nuq_ = self._make_nuq().fit(embeddings, targets)
+            fitted = self._make_nuq().fit(embeddings, targets)
+            # a hyper-parameter search is replaced by its refitted best estimator
+            self.nuq_ = getattr(fitted, "best_estimator_", fitted)
+            self.nuq_search_ = fitted if fitted is not self.nuq_ else None
             self.nuq_train_embeddings_ = embeddings
             self.nuq_train_targets_ = targets
         self.nuq_seconds_ = time.perf_counter() - t1
