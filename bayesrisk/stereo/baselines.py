@@ -33,7 +33,8 @@ from ..baselines._ensemble import member_seeds
 from ..distribution import pmf_interval, pmf_moments
 from ..losses import laplace_nll_loss
 from .evaluation import StereoEvaluation, evaluate_maps
-from .pipeline import StereoPrediction, StereoUncertaintyPipeline, _to_image_tensor
+from .pipeline import StereoUncertaintyPipeline
+from .prediction import StereoPrediction, to_image_tensor
 from .sgbm import sgbm_disparity
 
 __all__ = [
@@ -386,7 +387,7 @@ class SEDNetHead:
     @torch.no_grad()
     def predict(self, left, right, *, confidence_level=0.95) -> StereoPrediction:
         """Backbone disparity (px), data = 2 sigma**2 (px**2), Laplace interval; model=None."""
-        lt, rt = _to_image_tensor(left, "left"), _to_image_tensor(right, "right")
+        lt, rt = to_image_tensor(left, "left"), to_image_tensor(right, "right")
         means, logits = _all_head_means(self.backbone_, lt, rt)
         disp = means[0, -1]
         if self.mlp_ is None:
