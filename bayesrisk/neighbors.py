@@ -35,13 +35,13 @@ import numpy as np
 from joblib import Parallel, delayed, effective_n_jobs
 
 __all__ = [
-    "TorchBruteForce",
-    "SklearnNeighbors",
     "CustomNeighbors",
     "FaissNeighbors",
-    "make_neighbors",
-    "import_faiss",
+    "SklearnNeighbors",
+    "TorchBruteForce",
     "exact_sq_dist",
+    "import_faiss",
+    "make_neighbors",
 ]
 
 
@@ -354,7 +354,7 @@ class CustomNeighbors:
 def import_faiss():
     """Import faiss, or raise an ImportError that names the ``scale`` extra."""
     try:
-        import faiss  # noqa: F401
+        import faiss
     except ImportError as exc:  # pragma: no cover - depends on the environment
         raise ImportError(
             "the faiss neighbour backends ('faiss-flat', 'faiss-ivf', 'faiss-hnsw') need "
@@ -563,8 +563,7 @@ class FaissNeighbors:
                 ivf.nprobe = old
             if (idx >= 0).all():
                 return idx
-        sq, idx = SklearnNeighbors("brute").fit(self._X).kneighbors(Q, kk)
-        return idx
+        return SklearnNeighbors("brute").fit(self._X).kneighbors(Q, kk)[1]
 
 
 _ALGORITHMS = ("auto", "torch", "brute", "kd_tree", "ball_tree", "faiss-flat", "faiss-ivf",

@@ -33,7 +33,7 @@ from .decomposition import UncertaintyDecomposition
 from .kernels import get_kernel
 from .neighbors import FaissNeighbors, TorchBruteForce, make_neighbors
 
-__all__ = ["NUQKernelRegressor", "TruncationWarning", "TRUNCATION_WARN_THRESHOLD"]
+__all__ = ["TRUNCATION_WARN_THRESHOLD", "NUQKernelRegressor", "TruncationWarning"]
 
 #: fit warns when the median ``K(k-th neighbour) / K(nearest)`` exceeds this
 TRUNCATION_WARN_THRESHOLD = 0.05
@@ -91,8 +91,12 @@ def _use_joblib_over_chunks(est, n_chunks):
     """
     if n_chunks <= 1:
         return False
-    from joblib.parallel import LokyBackend, SequentialBackend, ThreadingBackend
-    from joblib.parallel import get_active_backend
+    from joblib.parallel import (
+        LokyBackend,
+        SequentialBackend,
+        ThreadingBackend,
+        get_active_backend,
+    )
 
     backend = get_active_backend()[0]
     # exact types: subclasses (Ray's backend derives from joblib's multiprocessing one,
@@ -312,6 +316,7 @@ class NUQKernelRegressor(RegressorMixin, BaseEstimator):
         self : NUQKernelRegressor
         """
         self._check_params()
+        X_in = X
         X, y = validate_data(self, X, y, dtype=np.float64, y_numeric=True, reset=True)
         n, d = X.shape
         self.bandwidth_ = self._resolve_bandwidth(X)
@@ -328,7 +333,11 @@ class NUQKernelRegressor(RegressorMixin, BaseEstimator):
                 stacklevel=2,
             )
         self.n_neighbors_ = int(min(self.n_neighbors, n))
-        self._X_scaled = np.ascontiguousarray(X / self.bandwidth_)
+        if np.may_share_memory(X, X_in) or not X.flags.c_contiguous:
+            self._X_scaled = np.ascontiguousarray(X / self.bandwidth_)
+        else:  # X is validate_data's own float64 copy: scale it in place (saves N*d*8 bytes)
+            X /= self.bandwidth_
+            self._X_scaled = X
         self._y = np.asarray(y, dtype=np.float64)
         self.y_mean_ = float(self._y.mean())
         self.y_var_ = float(self._y.var())

@@ -19,6 +19,7 @@ Usage::
     python benchmarks/nuq_scale.py --sizes 1e5,3e5,1e6 --queries 1e4
     python benchmarks/nuq_scale.py --backends torch,faiss-ivf --sizes 1e5 --queries 2e3
     python benchmarks/nuq_scale.py --memory-check 2e6             # peak RSS growth of predict
+    python benchmarks/nuq_scale.py --memory-check 2e6 --legacy-compute   # the previous code path
     python benchmarks/nuq_scale.py --pca-study synthetic          # AUSE raw vs PCA(n) embeddings
     python benchmarks/nuq_scale.py --pca-study stereo             # same on a tiny GwcNet
 
@@ -41,6 +42,7 @@ import numpy as np
 
 BACKENDS = ("torch", "faiss-flat", "faiss-ivf", "faiss-hnsw")
 TREE_MAX_N = 1_000_000
+NLIST = None  # IVF lists (None: FaissNeighbors default, round(4 sqrt(N)))
 
 
 def make_data(n, d, n_queries, kind="clustered", seed=0):
@@ -70,7 +72,7 @@ def _algorithm(name, n):
     from bayesrisk.neighbors import FaissNeighbors
 
     if name == "faiss-ivf":
-        return FaissNeighbors("ivf", nprobe=16)
+        return FaissNeighbors("ivf", nprobe=16, nlist=NLIST)
     if name == "faiss-hnsw":
         return FaissNeighbors("hnsw", M=32, ef_search=64, ef_construction=80)
     return name
@@ -78,6 +80,8 @@ def _algorithm(name, n):
 
 def worker(cfg):
     """One configuration in this process; prints one JSON line."""
+    global NLIST
+    NLIST = cfg.get("nlist")
     from bayesrisk.neighbors import TorchBruteForce
     from bayesrisk.nuq import NUQKernelRegressor, TruncationWarning
 
@@ -123,8 +127,22 @@ def worker(cfg):
     print("RESULT " + json.dumps(out), flush=True)
 
 
-def memory_check(n_queries, n=2000, d=64, batch_size=10000):
+def _legacy_compute(self, X):
+    """NUQ's previous ``_compute`` (for the memory comparison): float64 copy of all
+    queries, a list of per-chunk results, then ``np.concatenate``."""
+    from sklearn.utils.validation import check_is_fitted, validate_data
+
+    check_is_fitted(self)
+    X = validate_data(self, X, dtype=np.float64, reset=False)
+    bs = self.batch_size
+    parts = [self._chunk(X[s:s + bs]) for s in range(0, len(X), bs)]
+    return tuple(np.concatenate([p[i] for p in parts]) for i in range(4))
+
+
+def memory_check(n_queries, n=2000, d=64, batch_size=10000, legacy=False):
     """Peak RSS growth of predict_uncertainty on n_queries float32 queries (this process)."""
+    import types
+
     from bayesrisk.nuq import NUQKernelRegressor, TruncationWarning
 
     warnings.simplefilter("ignore", TruncationWarning)
@@ -134,6 +152,8 @@ def memory_check(n_queries, n=2000, d=64, batch_size=10000):
     for s in range(0, n_queries, 1 << 18):
         Q[s:s + (1 << 18)] = X[rng.integers(0, n, min(1 << 18, n_queries - s))]
     est = NUQKernelRegressor(bandwidth=3.0, n_neighbors=20, batch_size=batch_size).fit(X, y)
+    if legacy:
+        est._compute = types.MethodType(_legacy_compute, est)
     est.predict_uncertainty(Q[:batch_size])  # warm-up (torch allocator, thread pools)
     before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     t0 = time.perf_counter()
@@ -142,10 +162,10 @@ def memory_check(n_queries, n=2000, d=64, batch_size=10000):
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     outputs = 4 * 8 * n_queries / 2**20
     old_style = (n_queries * d * 8 + 2 * 4 * 8 * n_queries) / 2**20  # float64 copy + parts + concat
-    print(json.dumps(dict(n_queries=n_queries, n_train=n, d=d, batch_size=batch_size,
-                          query_array_mib=Q.nbytes / 2**20, peak_growth_mib=peak - before,
-                          outputs_mib=outputs, full_float64_copy_plus_concat_mib=old_style,
-                          predict_s=dt, finite=bool(np.isfinite(res.model).all()))))
+    print(json.dumps({"legacy_compute": legacy, "n_queries": n_queries, "n_train": n, "d": d, "batch_size": batch_size,
+                          "query_array_mib": Q.nbytes / 2**20, "peak_growth_mib": peak - before,
+                          "outputs_mib": outputs, "full_float64_copy_plus_concat_mib": old_style,
+                          "predict_s": dt, "finite": bool(np.isfinite(res.model).all())}))
 
 
 def _median_knn_bandwidth(X, k=20):
@@ -178,12 +198,12 @@ def _pca_rows(X, y, Q, yq, components, k, label):
             res = est[-1].predict_uncertainty(est[:-1].transform(Q))
             explained = float(est[0].explained_variance_ratio_.sum())
         dt = time.perf_counter() - t0
-        rows.append(dict(study=label, n_components=nc or X.shape[1], bandwidth=h,
-                         ause_model=ause_score(yq, res.mean, res.model),
-                         ause_total=ause_score(yq, res.mean, res.total),
-                         ause_data=ause_score(yq, res.mean, res.data),
-                         mae=float(np.mean(np.abs(yq - res.mean))), seconds=dt,
-                         explained=explained))
+        rows.append({"study": label, "n_components": nc or X.shape[1], "bandwidth": h,
+                         "ause_model": ause_score(yq, res.mean, res.model),
+                         "ause_total": ause_score(yq, res.mean, res.total),
+                         "ause_data": ause_score(yq, res.mean, res.data),
+                         "mae": float(np.mean(np.abs(yq - res.mean))), "seconds": dt,
+                         "explained": explained})
     return rows
 
 
@@ -244,8 +264,11 @@ def main(argv=None):
     p.add_argument("--data", choices=("clustered", "gaussian"), default="clustered")
     p.add_argument("--recall-queries", type=int, default=1000)
     p.add_argument("--batch-size", type=int, default=10000)
+    p.add_argument("--nlist", type=int, default=None, help="IVF lists (default round(4 sqrt(N)))")
     p.add_argument("--json", default=None, help="append every result as a JSON line here")
     p.add_argument("--memory-check", default=None, metavar="N_QUERIES")
+    p.add_argument("--legacy-compute", action="store_true",
+                   help="with --memory-check: measure NUQ's previous predict path")
     p.add_argument("--pca-study", choices=("synthetic", "stereo"), default=None,
                    help="AUSE of NUQ on raw vs PCA-reduced embeddings")
     p.add_argument("--_worker", default=None, help=argparse.SUPPRESS)
@@ -255,7 +278,8 @@ def main(argv=None):
     if args.pca_study:
         return pca_study(args.pca_study, k=args.k)
     if args.memory_check:
-        return memory_check(_num(args.memory_check), batch_size=args.batch_size)
+        return memory_check(_num(args.memory_check), batch_size=args.batch_size,
+                            legacy=args.legacy_compute)
     sizes = [_num(s) for s in args.sizes.split(",")]
     results = []
     for backend in args.backends.split(","):
@@ -264,11 +288,11 @@ def main(argv=None):
                 print(f"skip {backend} at N={n:.0e}: trees degrade to brute force in {args.dim} "
                       "dimensions and are far slower than the torch search")
                 continue
-            cfg = dict(backend=backend, n=n, d=args.dim, queries=_num(args.queries), k=args.k,
-                       data=args.data, recall_queries=args.recall_queries,
-                       batch_size=args.batch_size)
+            cfg = {"backend": backend, "n": n, "d": args.dim, "queries": _num(args.queries), "k": args.k,
+                       "data": args.data, "recall_queries": args.recall_queries,
+                       "batch_size": args.batch_size, "nlist": args.nlist}
             proc = subprocess.run([sys.executable, os.path.abspath(__file__), "--_worker",
-                                   json.dumps(cfg)], capture_output=True, text=True)
+                                   json.dumps(cfg)], capture_output=True, text=True, check=False)
             line = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
             if proc.returncode or not line:
                 print(f"{backend} N={n}: failed (rc {proc.returncode})\n{proc.stderr[-2000:]}")

@@ -94,6 +94,6 @@ def test_local_cluster_joblib_and_blockwise():
         # both workers took part
         assert len(client.scheduler_info()["workers"]) == 2
         lazy = predict_uncertainty_blockwise(nuq, da.from_array(Q, chunks=(150, 6)))
-        mean, data, model = client.compute([lazy.mean, lazy.data, lazy.model], sync=True)
+        mean, _, model = client.compute([lazy.mean, lazy.data, lazy.model], sync=True)
         np.testing.assert_array_equal(mean, ref.mean)
         np.testing.assert_array_equal(model, ref.model)

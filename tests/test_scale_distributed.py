@@ -3,7 +3,6 @@ import os
 import subprocess
 import sys
 
-import numpy as np
 import pytest
 import torch
 import torch.distributed as dist
@@ -61,7 +60,7 @@ def test_batches_split_the_single_process_batches():
         ref = DistributedEpochBatches(n, b, 0, 1, seed=1)
         assert all(len(p) == len(ref) for p in parts)
         order = torch.randperm(n, generator=torch.Generator().manual_seed(1 * 7919 + 0)).tolist()
-        glob = [sum((p[t] for p in parts), []) for t in range(len(ref))]
+        glob = [[i for p in parts for i in p[t]] for t in range(len(ref))]
         assert glob == [order[s:s + b] for s in range(0, n, b)]
 
 
@@ -93,7 +92,7 @@ def test_torchrun_cli(tmp_path):
            "--master_port", "29517", "-m", "bayesrisk.scale.distributed", "--synthetic", "4",
            "--height", "32", "--width", "64", "--max-disp", "16", "--batch-size", "2",
            "--checkpoint", str(tmp_path / "c.pt"), "--history", str(tmp_path / "h.json")]
-    out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300, check=False)
     assert out.returncode == 0, out.stderr[-3000:]
     assert load_checked(tmp_path / "c.pt", kind=CHECKPOINT_KIND)["epoch"] == 0
     assert (tmp_path / "h.json").exists()

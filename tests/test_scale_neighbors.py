@@ -62,7 +62,7 @@ def test_ivf_short_rows_fall_back_to_exhaustive():
 def test_nuq_with_faiss_algorithms(data):
     X, Q = data
     y = np.sin(X[:, 0])
-    kw = dict(bandwidth=1.0, n_neighbors=15)
+    kw = {"bandwidth": 1.0, "n_neighbors": 15}
     ref = NUQKernelRegressor(**kw).fit(X, y).predict_uncertainty(Q)
     flat = NUQKernelRegressor(algorithm="faiss-flat", **kw).fit(X, y).predict_uncertainty(Q)
     np.testing.assert_allclose(flat.mean, ref.mean, rtol=1e-12)
@@ -93,15 +93,14 @@ def test_chunked_predict_memory_is_bounded():
     rng = np.random.default_rng(0)
     X = rng.normal(size=(3000, 8))
     y = X[:, 0]
-    nuq = NUQKernelRegressor(bandwidth=0.8, n_neighbors=20, batch_size=5000,
-                             algorithm="kd_tree").fit(X, y)
-    Q = rng.normal(size=(200_000, 8)).astype(np.float32)
+    nuq = NUQKernelRegressor(bandwidth=0.5, n_neighbors=20, batch_size=2000).fit(X, y)
+    Q = rng.normal(size=(100_000, 8)).astype(np.float32)
     ref = nuq.predict_uncertainty(Q[:5000].astype(np.float64))
     tracemalloc.start()
     res = nuq.predict_uncertainty(Q)
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
-    outputs = 4 * 8 * len(Q)               # mean, var, tau2, log mass: 6.4 MB
-    full_knn = len(Q) * 20 * 8             # one (n, k) float64 array: 32 MB
-    assert peak < outputs + 8e6 < full_knn, peak
+    outputs = 4 * 8 * len(Q)               # mean, var, tau2, log mass: 3.2 MB
+    full_knn = len(Q) * 20 * 8             # one (n, k) float64 array: 16 MB
+    assert peak < outputs + 4e6 < full_knn, peak  # one 2000-query chunk: ~2.5 MB
     np.testing.assert_allclose(res.model[:5000], ref.model, rtol=1e-12)

@@ -42,13 +42,13 @@ def test_stratified_redistributes_small_strata():
 
 
 @pytest.mark.parametrize("kw,match", [
-    (dict(budget=0), "budget"), (dict(strategy="grid"), "strategy"),
-    (dict(strategy="stratified"), "values"),
-    (dict(strategy="stratified", values=np.arange(10.0), bins="log"), "bins"),
-    (dict(strategy="stratified", values=np.arange(10.0), bins=[3, 1]), "increasing"),
+    ({"budget": 0}, "budget"), ({"strategy": "grid"}, "strategy"),
+    ({"strategy": "stratified"}, "values"),
+    ({"strategy": "stratified", "values": np.arange(10.0), "bins": "log"}, "bins"),
+    ({"strategy": "stratified", "values": np.arange(10.0), "bins": [3, 1]}, "increasing"),
 ])
 def test_bad_arguments(kw, match):
-    args = dict(valid=np.ones(10, bool), budget=3)
+    args = {"valid": np.ones(10, bool), "budget": 3}
     args.update(kw)
     with pytest.raises(ValueError, match=match):
         sample_pixels(**args)

@@ -50,10 +50,17 @@ from torch.utils.data import DataLoader
 from ..distribution import pmf_moments
 from ..losses import tsud_mask
 from ..persistence import load_checked, save_checked
-from ..stereo.training import (CHECKPOINT_KIND, EpochSeededCrops, TrainConfig, _lr_for_epoch,
-                               _make_optimizer, _resumable, stereo_loss)
+from ..stereo.training import (
+    CHECKPOINT_KIND,
+    EpochSeededCrops,
+    TrainConfig,
+    _lr_for_epoch,
+    _make_optimizer,
+    _resumable,
+    stereo_loss,
+)
 
-__all__ = ["DistributedEpochBatches", "train_distributed", "init_distributed", "main"]
+__all__ = ["DistributedEpochBatches", "init_distributed", "main", "train_distributed"]
 
 
 class DistributedEpochBatches:
@@ -106,7 +113,7 @@ class DistributedEpochBatches:
                                                   self.world_size)[self.rank]]
 
     def __len__(self):
-        return -(-self.n_samples // self.batch_size)
+        return (self.n_samples + self.batch_size - 1) // self.batch_size
 
 
 def init_distributed(device="cpu"):
@@ -117,7 +124,7 @@ def init_distributed(device="cpu"):
     """
     dev = torch.device(device)
     if dev.type == "cuda":
-        local = int(os.environ.get("LOCAL_RANK", 0))
+        local = int(os.environ.get("LOCAL_RANK", "0"))
         dev = torch.device("cuda", local)
         torch.cuda.set_device(dev)
     if not dist.is_initialized():
