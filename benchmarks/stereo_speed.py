@@ -84,7 +84,7 @@ def _uncertainty(args, model, out, device):
              + scale * rng.standard_normal((args.nuq_train, queries.shape[1]))).astype(np.float32)
     target = rng.uniform(0, model.max_disp, args.nuq_train)
     import inspect
-    kwargs = {}
+    kwargs = {"algorithm": args.nuq_algorithm}
     if "device" in inspect.signature(NUQKernelRegressor).parameters:
         kwargs["device"] = args.device                            # NUQ's own torch backend
     nuq = NUQKernelRegressor(**kwargs).fit(train, target)
@@ -158,6 +158,8 @@ def main(argv=None):
                    help="time forward + backward + Adam step in train mode (all heads)")
     p.add_argument("--with-uncertainty", action="store_true")
     p.add_argument("--nuq-train", type=int, default=50_000)
+    p.add_argument("--nuq-algorithm", default="auto",
+                   help="NUQ neighbour search: auto, torch, faiss-ivf, faiss-hnsw, ... (see bayesrisk.neighbors)")
     p.add_argument("--child", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.child:
