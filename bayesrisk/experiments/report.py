@@ -13,18 +13,15 @@ from pathlib import Path
 
 import numpy as np
 
+from ..stereo.evaluation import COLUMNS as EVALUATION_COLUMNS
+
 __all__ = ["run_metadata", "format_table", "write_table", "plot_sparsification", "STEREO_COLUMNS"]
 
-#: (key, header, format) of the stereo tables: the evaluation columns plus timings.
-STEREO_COLUMNS = (
-    ("epe", "EPE (px)", "{:.3f}"),
-    ("d1", "D1 (%)", "{:.2f}"),
-    ("ause_data", "AUSE data", "{:.4f}"),
-    ("ause_model", "AUSE model", "{:.4f}"),
-    ("ause_total", "AUSE total", "{:.4f}"),
-    ("ci95", "95CI (%)", "{:.2f}"),
-    ("mean_data", "mean data", "{:.3f}"),
-    ("mean_model", "mean U_m (px)", "{:.3f}"),
+#: (key, header, format) of the stereo tables: the evaluation columns plus timings. The data
+#: column is headed "mean data" because its unit depends on the row (px² for variances, nats
+#: for entropy, a probability for confidence).
+STEREO_COLUMNS = tuple((key, "mean data" if key == "mean_data" else header, fmt)
+                       for key, header, fmt in EVALUATION_COLUMNS) + (
     ("fit_seconds", "fit (s)", "{:.1f}"),
     ("seconds_per_image", "predict (s/img)", "{:.3f}"),
 )

@@ -32,10 +32,11 @@ class DemoConfig:
     synthetic_size: tuple = (128, 224)
     crop_size: tuple = (96, 192)
     real_repeats: int = 12
-    epochs: int = 6
+    epochs: int = 14
     batch_size: int = 4
     lr: float = 2e-3
     nuq_pixels_per_image: int = 400
+    nuq_bandwidths: tuple = (2.0, 4.0, 8.0)
     eval_scenes: tuple = EVAL_SCENES
     eval_downscale: float | None = None
     seed: int = 0
@@ -43,7 +44,8 @@ class DemoConfig:
     @classmethod
     def quick(cls) -> "DemoConfig":
         return cls(n_synthetic=8, synthetic_size=(64, 96), crop_size=(64, 96), real_repeats=1, epochs=2,
-                   batch_size=4, nuq_pixels_per_image=100, eval_scenes=("tsukuba",), eval_downscale=2.0)
+                   batch_size=4, nuq_pixels_per_image=100, nuq_bandwidths=(4.0,), eval_scenes=("tsukuba",),
+                   eval_downscale=2.0)
 
 
 def _training_set(cfg: DemoConfig):
@@ -60,6 +62,19 @@ def _training_set(cfg: DemoConfig):
                                               seed=cfg.seed, texture_images=textures, with_occluded=False))
     real = CachedDataset(BundledMiddlebury(TRAIN_SCENES, max_disp=cfg.max_disp, downscale=2.0))
     return ConcatDataset([synthetic] + [real] * cfg.real_repeats), synthetic, real
+
+
+def _nuq_estimator(cfg: DemoConfig):
+    """NUQ with its bandwidth chosen by 3-fold GridSearchCV and the AUSE(model) scorer."""
+    from sklearn.model_selection import GridSearchCV
+
+    from ..nuq import NUQKernelRegressor
+    from ..scorers import make_ause_scorer
+
+    if len(cfg.nuq_bandwidths) == 1:
+        return NUQKernelRegressor(bandwidth=cfg.nuq_bandwidths[0])
+    return GridSearchCV(NUQKernelRegressor(), {"bandwidth": list(cfg.nuq_bandwidths)},
+                        scoring=make_ause_scorer(kind="model"), cv=3)
 
 
 def _prepare_output(out: Path, overwrite: bool) -> Path:
@@ -97,7 +112,8 @@ def run_demo(out="bayesrisk-report", *, quick=False, config: DemoConfig | None =
     pipe = StereoUncertaintyPipeline(
         preset="small", max_disp=cfg.max_disp, epochs=cfg.epochs, batch_size=cfg.batch_size,
         crop_size=cfg.crop_size, lr=cfg.lr, lr_decay_epochs=(max(1, int(cfg.epochs * 0.75)),),
-        nuq_pixels_per_image=cfg.nuq_pixels_per_image, random_state=cfg.seed, verbose=verbose,
+        nuq=_nuq_estimator(cfg), nuq_pixels_per_image=cfg.nuq_pixels_per_image, random_state=cfg.seed,
+        verbose=verbose,
     )
     # NUQ is fitted on the distinct training images, not on the repeats
     pipe.fit(train_set, nuq_dataset=torch.utils.data.ConcatDataset([synthetic, real]))
@@ -138,6 +154,10 @@ def run_demo(out="bayesrisk-report", *, quick=False, config: DemoConfig | None =
         "torch_threads": torch.get_num_threads(), "quick": quick, "config": asdict(cfg),
         "train_seconds": train_seconds, "total_seconds": total_seconds,
         "nuq_training_points": int(len(pipe.nuq_train_targets_)),
+        "nuq_bandwidth": pipe.nuq_.bandwidth,
+        "nuq_search": (None if pipe.nuq_search_ is None else
+                       {"bandwidths": list(cfg.nuq_bandwidths),
+                        "mean_test_score": pipe.nuq_search_.cv_results_["mean_test_score"].tolist()}),
         "history": pipe.history_,
     }
     results = {"ours": ours.to_dict(), "sgbm": sgbm.to_dict(), "meta": meta}
@@ -153,7 +173,9 @@ def run_demo(out="bayesrisk-report", *, quick=False, config: DemoConfig | None =
         f"Training: {len(synthetic)} synthetic scenes and the bundled Middlebury scenes {', '.join(TRAIN_SCENES)} "
         f"(half size); {cfg.epochs} epochs, crops {cfg.crop_size[0]}x{cfg.crop_size[1]}, max_disp {cfg.max_disp}, "
         f"TSUD q=0.95 from epoch {int(np.ceil(0.5 * cfg.epochs)) + 1}. NUQ on {meta['nuq_training_points']} "
-        "embeddings of valid training pixels (1/4 grid).",
+        f"embeddings of valid training pixels (1/4 grid), RBF bandwidth {meta['nuq_bandwidth']}"
+        + (f" chosen by 3-fold GridSearchCV with the AUSE(model) scorer among {list(cfg.nuq_bandwidths)}."
+           if meta["nuq_search"] else "."),
         f"Evaluation: the bundled scenes not used for training: {', '.join(cfg.eval_scenes)}.",
         "",
         "## Summary",

@@ -250,7 +250,7 @@ class StereoUncertaintyPipeline(BaseEstimator):
         self.model_config_ = config
         self.bin_edges_ = np.asarray(edges, dtype=np.float64)
         t1 = time.perf_counter()
-        self.nuq_ = self.nuq_train_embeddings_ = self.nuq_train_targets_ = None
+        self.nuq_ = self.nuq_train_embeddings_ = self.nuq_train_targets_ = self.nuq_search_ = None
         if self.model_uncertainty == "nuq":
             embeddings, targets = self.extract_embeddings(dataset if nuq_dataset is None else nuq_dataset)
             fitted = self._make_nuq().fit(embeddings, targets)
@@ -528,7 +528,7 @@ class StereoUncertaintyPipeline(BaseEstimator):
         pipe.model_ = model.eval()
         pipe.model_config_ = config
         pipe.bin_edges_ = payload["bin_edges"].numpy().astype(np.float64)
-        pipe.nuq_ = pipe.nuq_train_embeddings_ = pipe.nuq_train_targets_ = None
+        pipe.nuq_ = pipe.nuq_train_embeddings_ = pipe.nuq_train_targets_ = pipe.nuq_search_ = None
         if nuq is not None:
             pipe.nuq_train_embeddings_ = payload["nuq_X"].numpy()
             pipe.nuq_train_targets_ = payload["nuq_y"].numpy()

@@ -37,7 +37,8 @@ def colorize(values, *, cmap="magma", vmin=None, vmax=None, mask=None, robust=Tr
         return np.zeros(values.shape + (3,), np.uint8)
     lo = vmin if vmin is not None else (np.percentile(finite, 1) if robust else finite.min())
     hi = vmax if vmax is not None else (np.percentile(finite, 99) if robust else finite.max())
-    scaled = np.clip((values - lo) / max(hi - lo, 1e-12), 0, 1)
+    span = max(hi - lo, 1e-12 * max(abs(hi), abs(lo)), np.finfo(np.float64).tiny)
+    scaled = np.clip((values - lo) / span, 0, 1)
     rgb = (matplotlib.colormaps[cmap](scaled)[..., :3] * 255).astype(np.uint8)
     rgb[~ok] = 0
     return rgb
@@ -79,7 +80,10 @@ def uncertainty_figure(left, gt, valid, prediction, path=None, *, title=None):
         ("prediction (px)", colorize(prediction.disparity, cmap="turbo", vmin=0, vmax=dmax), None),
         ("|error| (px)", colorize(err, cmap="inferno", mask=valid, vmin=0, vmax=max(3.0, float(np.percentile(err[valid], 99)) if valid.any() else 3.0)), None),
         ("data uncertainty U_d (px²)", colorize(np.log1p(prediction.data_uncertainty), cmap="magma"), None),
-        ("model uncertainty τ² (px²)", colorize(np.log1p(prediction.model_uncertainty), cmap="magma"), None),
+        # tau**2 can be ~1e-35 px**2 for high-dimensional embeddings: show its log (same ranking)
+        ("model uncertainty log₁₀ τ² (px²)",
+         colorize(np.log10(np.maximum(prediction.model_uncertainty, 1e-300)), cmap="magma")
+         if prediction.model_uncertainty is not None else np.zeros(gt.shape + (3,), np.uint8), None),
         ("total U_d + τ² (px²)", colorize(np.log1p(prediction.total_uncertainty), cmap="magma"), None),
     ]
     h, w = gt.shape
