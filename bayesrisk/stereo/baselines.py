@@ -19,12 +19,10 @@ from __future__ import annotations
 import itertools
 import math
 import time
-from dataclasses import dataclass
 
 import numpy as np
 import torch
 import torch.nn.functional as F
-from scipy.stats import norm
 from sklearn.base import clone
 from torch import nn
 from torch.utils.data import Dataset
