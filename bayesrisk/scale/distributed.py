@@ -49,14 +49,14 @@ from torch.utils.data import DataLoader
 
 from ..distribution import pmf_moments
 from ..losses import tsud_mask
-from ..persistence import load_checked, save_checked
 from ..stereo.training import (
-    CHECKPOINT_KIND,
     EpochSeededCrops,
     TrainConfig,
-    _lr_for_epoch,
     _make_optimizer,
-    _resumable,
+    begin_epoch,
+    epoch_record,
+    resume_state,
+    save_checkpoint,
     stereo_loss,
 )
 
@@ -209,18 +209,7 @@ def train_distributed(
     edges = torch.as_tensor(edges, dtype=torch.float32, device=device)
     centers = 0.5 * (edges[1:] + edges[:-1])
     optimizer = _make_optimizer(module, cfg)
-    history: list[dict] = []
-    start_epoch = 0
-    if checkpoint_path is not None and resume and Path(checkpoint_path).exists():
-        state = load_checked(checkpoint_path, kind=CHECKPOINT_KIND, map_location=device)
-        if _resumable(state["train_config"]) != _resumable(cfg.to_dict()):
-            raise ValueError(
-                f"{checkpoint_path} was written with a different training configuration "
-                f"({state['train_config']}); resume with the same settings or start a new run")
-        module.load_state_dict(state["model"])
-        optimizer.load_state_dict(state["optimizer"])
-        history = list(state["history"])
-        start_epoch = int(state["epoch"]) + 1
+    history, start_epoch = resume_state(checkpoint_path, resume, cfg, module, optimizer, device)
     if len(dataset) == 0:
         raise ValueError("the training dataset is empty")
     head_weights = getattr(module, "heads_weights", None)
@@ -233,9 +222,7 @@ def train_distributed(
 
     for epoch in range(start_epoch, cfg.epochs):
         t0 = time.perf_counter()
-        torch.manual_seed(cfg.seed * 1_000_003 + epoch)
-        if hasattr(dataset, "set_epoch"):
-            dataset.set_epoch(epoch)
+        use_tsud = begin_epoch(dataset, optimizer, cfg, epoch)
         batches.set_epoch(epoch)
         pieces = list(batches)
         firsts = [g[0] for g in batches.global_batches()]
@@ -244,9 +231,6 @@ def train_distributed(
         dummy = [len(p) == 0 for p in pieces]
         sampler = [p if p else [f] for p, f in zip(pieces, firsts)]
         loader = DataLoader(dataset, batch_sampler=sampler, num_workers=cfg.num_workers)
-        for group in optimizer.param_groups:
-            group["lr"] = _lr_for_epoch(cfg, epoch)
-        use_tsud = cfg.tsud_first_epoch is not None and epoch >= cfg.tsud_first_epoch
         ddp.train()
         losses, used, valid_total = [], 0, 0
         for batch, is_dummy in zip(loader, dummy):
@@ -287,32 +271,14 @@ def train_distributed(
             losses.append(loss_global)
             used += int(n_used_all)
             valid_total += int(n_valid_all)
-        record = {
-            "epoch": epoch,
-            "loss": float(np.mean(losses)) if losses else float("nan"),
-            "tsud": bool(use_tsud),
-            "pixels_used": used,
-            "pixels_valid": valid_total,
-            "lr": _lr_for_epoch(cfg, epoch),
-            "seconds": time.perf_counter() - t0,
-            "world_size": world,
-        }
+        record = dict(epoch_record(epoch, losses, use_tsud, used, valid_total, cfg, t0), world_size=world)
         history.append(record)
         if verbose and rank == 0:
             print(f"epoch {epoch + 1}/{cfg.epochs}: loss {record['loss']:.4f} "
                   f"({record['seconds']:.1f} s, {world} processes)", flush=True)
         if checkpoint_path is not None:
             if rank == 0:
-                save_checked(
-                    {
-                        "model": {k: v.detach().cpu() for k, v in module.state_dict().items()},
-                        "optimizer": optimizer.state_dict(),
-                        "epoch": epoch,
-                        "history": history,
-                        "train_config": cfg.to_dict(),
-                        "extra": extra_state or {},
-                    },
-                    checkpoint_path, kind=CHECKPOINT_KIND, overwrite=True)
+                save_checkpoint(checkpoint_path, module, optimizer, epoch, history, cfg, extra_state)
             dist.barrier()
     return history
 

@@ -21,7 +21,9 @@ from ..distribution import pmf_moments
 from ..losses import ordinal_regression_loss, smooth_l1_loss, tsud_mask
 from ..persistence import load_checked, save_checked
 
-__all__ = ["TrainConfig", "EpochSeededCrops", "CachedDataset", "train_stereo_model", "CHECKPOINT_KIND"]
+__all__ = ["TrainConfig", "EpochSeededCrops", "CachedDataset", "train_stereo_model", "stereo_loss",
+           "check_ground_truth", "resume_state", "begin_epoch", "epoch_record", "save_checkpoint",
+           "CHECKPOINT_KIND"]
 
 CHECKPOINT_KIND = "stereo-checkpoint"
 
@@ -209,6 +211,65 @@ def stereo_loss(outputs, disparity, valid, edges, head_weights, *, head="ordinal
     return total, int(mask.sum()), int(valid.sum())
 
 
+def resume_state(checkpoint_path, resume, cfg: TrainConfig, model, optimizer, device):
+    """Load model and optimiser state from ``checkpoint_path`` when resuming.
+
+    Returns ``(history, start_epoch)``: ``([], 0)`` for a fresh run. Raises ValueError when
+    the checkpoint was written with settings that would make the resumed run differ.
+    """
+    if checkpoint_path is None or not resume or not Path(checkpoint_path).exists():
+        return [], 0
+    state = load_checked(checkpoint_path, kind=CHECKPOINT_KIND, map_location=device)
+    if _resumable(state["train_config"]) != _resumable(cfg.to_dict()):
+        raise ValueError(
+            f"{checkpoint_path} was written with a different training configuration "
+            f"({state['train_config']}); resume with the same settings or start a new run"
+        )
+    model.load_state_dict(state["model"])
+    optimizer.load_state_dict(state["optimizer"])
+    return list(state["history"]), int(state["epoch"]) + 1
+
+
+def begin_epoch(dataset, optimizer, cfg: TrainConfig, epoch: int) -> bool:
+    """Reseed, set the dataset's epoch and the learning rate; returns whether TSUD is on."""
+    torch.manual_seed(cfg.seed * 1_000_003 + epoch)
+    if hasattr(dataset, "set_epoch"):
+        dataset.set_epoch(epoch)
+    for group in optimizer.param_groups:
+        group["lr"] = _lr_for_epoch(cfg, epoch)
+    return cfg.tsud_first_epoch is not None and epoch >= cfg.tsud_first_epoch
+
+
+def epoch_record(epoch, losses, use_tsud, used, valid_total, cfg: TrainConfig, t0) -> dict:
+    """One entry of the training history."""
+    return {
+        "epoch": epoch,
+        "loss": float(np.mean(losses)) if losses else float("nan"),
+        "tsud": bool(use_tsud),
+        "pixels_used": used,
+        "pixels_valid": valid_total,
+        "lr": _lr_for_epoch(cfg, epoch),
+        "seconds": time.perf_counter() - t0,
+    }
+
+
+def save_checkpoint(path, model, optimizer, epoch, history, cfg: TrainConfig, extra_state=None):
+    """Write the end-of-epoch checkpoint atomically (overwriting the previous one)."""
+    save_checked(
+        {
+            "model": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+            "optimizer": optimizer.state_dict(),
+            "epoch": epoch,
+            "history": history,
+            "train_config": cfg.to_dict(),
+            "extra": extra_state or {},
+        },
+        path,
+        kind=CHECKPOINT_KIND,
+        overwrite=True,
+    )
+
+
 def train_stereo_model(
     model,
     dataset,
@@ -251,35 +312,18 @@ def train_stereo_model(
     model.to(device)
     edges = torch.as_tensor(edges, dtype=torch.float32, device=device)
     optimizer = _make_optimizer(model, cfg)
-    history: list[dict] = []
-    start_epoch = 0
-    if checkpoint_path is not None and resume and Path(checkpoint_path).exists():
-        state = load_checked(checkpoint_path, kind=CHECKPOINT_KIND, map_location=device)
-        if _resumable(state["train_config"]) != _resumable(cfg.to_dict()):
-            raise ValueError(
-                f"{checkpoint_path} was written with a different training configuration "
-                f"({state['train_config']}); resume with the same settings or start a new run"
-            )
-        model.load_state_dict(state["model"])
-        optimizer.load_state_dict(state["optimizer"])
-        history = list(state["history"])
-        start_epoch = int(state["epoch"]) + 1
+    history, start_epoch = resume_state(checkpoint_path, resume, cfg, model, optimizer, device)
     if len(dataset) == 0:
         raise ValueError("the training dataset is empty")
     head_weights = getattr(model, "heads_weights", None)
 
     for epoch in range(start_epoch, cfg.epochs):
         t0 = time.perf_counter()
-        torch.manual_seed(cfg.seed * 1_000_003 + epoch)
-        if hasattr(dataset, "set_epoch"):
-            dataset.set_epoch(epoch)
+        use_tsud = begin_epoch(dataset, optimizer, cfg, epoch)
         order = torch.randperm(len(dataset), generator=torch.Generator().manual_seed(cfg.seed * 7919 + epoch))
         loader = DataLoader(
             dataset, batch_size=cfg.batch_size, sampler=order.tolist(), num_workers=cfg.num_workers, drop_last=False
         )
-        for group in optimizer.param_groups:
-            group["lr"] = _lr_for_epoch(cfg, epoch)
-        use_tsud = cfg.tsud_first_epoch is not None and epoch >= cfg.tsud_first_epoch
         model.train()
         losses, used, valid_total = [], 0, 0
         bar = tqdm(loader, desc=f"epoch {epoch + 1}/{cfg.epochs}", disable=not verbose, leave=False, unit="batch")
@@ -310,15 +354,7 @@ def train_stereo_model(
             used += n_used
             valid_total += n_valid
             bar.set_postfix(loss=f"{losses[-1]:.4f}")
-        record = {
-            "epoch": epoch,
-            "loss": float(np.mean(losses)) if losses else float("nan"),
-            "tsud": bool(use_tsud),
-            "pixels_used": used,
-            "pixels_valid": valid_total,
-            "lr": _lr_for_epoch(cfg, epoch),
-            "seconds": time.perf_counter() - t0,
-        }
+        record = epoch_record(epoch, losses, use_tsud, used, valid_total, cfg, t0)
         history.append(record)
         if verbose:
             tqdm.write(
@@ -327,17 +363,5 @@ def train_stereo_model(
                 + f" ({record['seconds']:.1f} s)"
             )
         if checkpoint_path is not None:
-            save_checked(
-                {
-                    "model": {k: v.detach().cpu() for k, v in model.state_dict().items()},
-                    "optimizer": optimizer.state_dict(),
-                    "epoch": epoch,
-                    "history": history,
-                    "train_config": cfg.to_dict(),
-                    "extra": extra_state or {},
-                },
-                checkpoint_path,
-                kind=CHECKPOINT_KIND,
-                overwrite=True,
-            )
+            save_checkpoint(checkpoint_path, model, optimizer, epoch, history, cfg, extra_state)
     return history
