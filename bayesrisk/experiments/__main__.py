@@ -21,6 +21,8 @@ def main(argv=None) -> int:
     parser.add_argument("--epochs", type=int, default=None)
     parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                         help="override any Profile field (Python literal), e.g. --set n_members=2")
+    parser.add_argument("--no-cache", action="store_true",
+                        help="do not save/reuse fitted pipelines in OUT/models (default: reuse same-profile models)")
     parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args(argv)
     overrides = {k: v for k, v in (("dataset", args.dataset), ("root", args.root), ("device", args.device),
@@ -36,7 +38,7 @@ def main(argv=None) -> int:
     if args.profile == "paper" and not args.quick and overrides.get("root") is None:
         parser.error("--profile paper needs --root (and --dataset, default kitti2015)")
     run_tables(args.tables, profile=args.profile, quick=args.quick, out=args.out, verbose=0 if args.quiet else 1,
-               **overrides)
+               cache=not args.no_cache, **overrides)
     return 0
 
 

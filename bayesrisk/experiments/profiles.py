@@ -1,8 +1,9 @@
 """Experiment profiles (sizes and settings) and the datasets they use.
 
-``laptop``: the demo's CPU recipe (GwcNet "small", max_disp 64, synthetic scenes with natural
-textures + the bundled Middlebury scenes Cloth3/Reindeer/Wood2 at half size for training,
-cones/teddy/tsukuba/venus for evaluation). ``paper``: GwcNet-gc ("paper" preset), max_disp 64
+``laptop``: the demo's CPU recipe (GwcNet "small", max_disp 64, 120 synthetic scenes with
+natural textures + the bundled Middlebury scenes Cloth3/Reindeer/Wood2 at half size, repeated,
+for training; cones/teddy/tsukuba/venus for evaluation; NUQ bandwidth chosen by GridSearchCV
+with the AUSE(model) scorer), 12 epochs instead of the demo's 14. ``paper``: GwcNet-gc ("paper" preset), max_disp 64
 (K = 64 one-pixel bins), a real dataset (``dataset``/``root``), CUDA. ``quick``: the same code
 on tiny settings (32x64 synthetic scenes, max_disp 16, 1 epoch) to check that every table is
 produced.
@@ -11,7 +12,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, replace
 
-__all__ = ["Profile", "get_profile", "build_stereo_data", "pipeline_params"]
+__all__ = ["Profile", "get_profile", "build_stereo_data", "pipeline_params", "nuq_estimator"]
 
 TRAIN_SCENES = ("Cloth3", "Reindeer", "Wood2")
 EVAL_SCENES = ("cones", "teddy", "tsukuba", "venus")
@@ -24,17 +25,18 @@ class Profile:
     name: str = "laptop"
     preset: str = "small"
     max_disp: int = 64
-    epochs: int = 8
+    epochs: int = 12
     batch_size: int = 4
     lr: float = 2e-3
-    crop_size: tuple | None = (128, 192)
-    n_synthetic: int = 160
-    synthetic_size: tuple = (160, 224)
-    real_repeats: int = 8
+    crop_size: tuple | None = (96, 192)
+    n_synthetic: int = 120
+    synthetic_size: tuple = (128, 224)
+    real_repeats: int = 12
     eval_scenes: tuple = EVAL_SCENES
     eval_downscale: float | None = None
     n_eval_synthetic: int = 0
-    nuq_pixels_per_image: int = 600
+    nuq_pixels_per_image: int = 400
+    nuq_bandwidths: tuple = (2.0, 4.0, 8.0)
     n_members: int = 4
     finetune_epochs: int = 1
     finetune_lr: float | None = None
@@ -49,7 +51,7 @@ class Profile:
     seed: int = 0
     tsud_quantiles: tuple = (0.5, 0.75, 0.9, 0.95, 0.99, 1.0)
     fractions: tuple = (0.25, 0.5, 1.0)
-    bandwidths: tuple = (0.5, 1.0, 2.0)
+    bandwidths: tuple = (1.0, 2.0, 4.0, 8.0, 16.0)
     tabular_samples: int = 600
     tabular_epochs: int = 60
     quick: bool = False
@@ -72,7 +74,7 @@ def get_profile(name="laptop", quick=False, **overrides) -> Profile:
     if quick:
         prof = replace(prof, preset="small", max_disp=16, epochs=2, batch_size=3, crop_size=None, n_synthetic=3,
                        synthetic_size=(32, 64), real_repeats=0, eval_scenes=(), n_eval_synthetic=2,
-                       nuq_pixels_per_image=100, n_members=2, finetune_epochs=1, mc_samples=2, sednet_epochs=2,
+                       nuq_pixels_per_image=100, nuq_bandwidths=(), n_members=2, finetune_epochs=1, mc_samples=2, sednet_epochs=2,
                        dataset=None, device="cpu" if prof.device == "cuda" else prof.device,
                        tsud_quantiles=(0.5, 1.0), fractions=(0.5, 1.0), bandwidths=(1.0,), tabular_samples=120,
                        tabular_epochs=2, quick=True)
@@ -82,11 +84,27 @@ def get_profile(name="laptop", quick=False, **overrides) -> Profile:
     return replace(prof, **overrides)
 
 
+def nuq_estimator(prof: Profile):
+    """NUQ of the "ours" rows: a 3-fold GridSearchCV over ``nuq_bandwidths`` scored by the
+    AUSE of the model uncertainty (as in the demo); one bandwidth: that one; none: Scott's rule."""
+    from sklearn.model_selection import GridSearchCV
+
+    from ..nuq import NUQKernelRegressor
+    from ..scorers import make_ause_scorer
+
+    bandwidths = [float(b) for b in prof.nuq_bandwidths]
+    if not bandwidths:
+        return None
+    if len(bandwidths) == 1:
+        return NUQKernelRegressor(bandwidth=bandwidths[0])
+    return GridSearchCV(NUQKernelRegressor(), {"bandwidth": bandwidths}, scoring=make_ause_scorer(kind="model"), cv=3)
+
+
 def pipeline_params(prof: Profile) -> dict:
     """Keyword arguments of :class:`StereoUncertaintyPipeline` common to every row."""
     decay = (max(1, int(prof.epochs * 0.75)),) if prof.epochs > 1 else ()
     return dict(preset=prof.preset, max_disp=prof.max_disp, epochs=prof.epochs, batch_size=prof.batch_size,
-                crop_size=prof.crop_size, lr=prof.lr, lr_decay_epochs=decay,
+                crop_size=prof.crop_size, lr=prof.lr, lr_decay_epochs=decay, nuq=nuq_estimator(prof),
                 nuq_pixels_per_image=prof.nuq_pixels_per_image, device=prof.device, random_state=prof.seed,
                 verbose=0)
 
@@ -103,6 +121,7 @@ def build_stereo_data(prof: Profile, fraction: float = 1.0):
 
     from ..stereo.datasets import BundledMiddlebury, bundled_left_images, make_dataset
     from ..stereo.synthetic import SyntheticStereo
+    from ..stereo.training import CachedDataset
 
     def subset(ds, seed_offset):
         if fraction >= 1.0:
@@ -119,12 +138,15 @@ def build_stereo_data(prof: Profile, fraction: float = 1.0):
         return train, train, Subset(full, eval_idx.tolist())
     h, w = prof.synthetic_size
     textures = bundled_left_images(TRAIN_SCENES)
-    synthetic = subset(SyntheticStereo(prof.n_synthetic, height=h, width=w, max_disp=prof.max_disp, seed=prof.seed,
-                                       texture_images=textures), 2)
+    # training scenes: rendered / decoded once (CachedDataset); occluded pixels are not
+    # supervised (as in the demo), the evaluation scenes keep every pixel with ground truth
+    synthetic = subset(CachedDataset(SyntheticStereo(prof.n_synthetic, height=h, width=w, max_disp=prof.max_disp,
+                                                     seed=prof.seed, texture_images=textures,
+                                                     with_occluded=False)), 2)
     parts = [synthetic]
     distinct = [synthetic]
     if prof.real_repeats > 0:
-        real = subset(BundledMiddlebury(TRAIN_SCENES, max_disp=prof.max_disp, downscale=2.0), 3)
+        real = subset(CachedDataset(BundledMiddlebury(TRAIN_SCENES, max_disp=prof.max_disp, downscale=2.0)), 3)
         parts += [real] * int(prof.real_repeats)
         distinct.append(real)
     if prof.eval_scenes:

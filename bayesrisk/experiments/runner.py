@@ -23,7 +23,8 @@ _TITLES = {
 }
 
 
-def run_tables(tables=("main",), profile="laptop", quick=False, out="bayesrisk-experiments", verbose=1, **overrides):
+def run_tables(tables=("main",), profile="laptop", quick=False, out="bayesrisk-experiments", verbose=1, cache=True,
+               **overrides):
     """Run ``tables`` under ``profile`` and write ``<out>/<table>.{md,csv,json}`` (+ plots).
 
     Parameters
@@ -34,6 +35,9 @@ def run_tables(tables=("main",), profile="laptop", quick=False, out="bayesrisk-e
     quick : bool
         Tiny settings: every table in seconds (checks the code path, numbers meaningless).
     out : path
+    cache : bool
+        Save fitted stereo pipelines in ``<out>/models`` and reuse them in later runs of the
+        same profile (tables run in separate processes then train each network once).
     **overrides : Profile fields (e.g. ``dataset="kitti2015", root="/data/kitti", device="cuda"``).
 
     Returns
@@ -65,8 +69,12 @@ def run_tables(tables=("main",), profile="laptop", quick=False, out="bayesrisk-e
 
             st._VERBOSE = bool(verbose)
             if ctx is None:
-                ctx = st.Context(prof, say=say)
+                ctx = st.Context(prof, say=say, cache_dir=out / "models" if cache else None)
+            n_loaded = len(ctx.loaded)
             rows, notes, evals = getattr(st, f"{name}_table")(ctx)
+            if len(ctx.loaded) > n_loaded:
+                notes = list(notes) + [f"Loaded from {out / 'models'} (trained by an earlier run of this profile; "
+                                       f"fit times are from that run): {', '.join(ctx.loaded[n_loaded:])}."]
             columns = st.columns_for(name)
         seconds = time.perf_counter() - t0
         meta = run_metadata(prof, seconds)

@@ -1,11 +1,15 @@
 """Stereo tables: the main comparison and the ablations (TSUD, data fraction, kernels, cost).
 
 Every table trains what it needs through a shared :class:`Context`, so that running several
-tables in one process trains each network once.
+tables in one process trains each network once. With a ``cache_dir`` the fitted pipelines are
+also saved there (one file per model and profile) and reused by later runs of the same profile.
 """
 from __future__ import annotations
 
+import hashlib
+import json
 import time
+from pathlib import Path
 
 import numpy as np
 from sklearn.base import clone
@@ -22,21 +26,75 @@ __all__ = ["Context", "main_table", "tsud_table", "fraction_table", "kernels_tab
 
 
 class Context:
-    """Trained models and datasets of one run, built on first use."""
+    """Trained models and datasets of one run, built on first use.
 
-    def __init__(self, profile, say=None):
+    Parameters
+    ----------
+    profile : Profile
+    say : callable or None
+        Progress printer.
+    cache_dir : path or None
+        Where fitted :class:`StereoUncertaintyPipeline` models are saved as
+        ``<key>-<profile hash>.bayesrisk`` (+ ``.json`` with the profile and fit times) and
+        loaded from on later runs of the *same* profile. Existing files are never replaced;
+        delete the folder to retrain after changing the code.
+    """
+
+    def __init__(self, profile, say=None, cache_dir=None):
         self.profile = profile
         self.say = say or (lambda *a, **k: None)
         self.params = pipeline_params(profile)
         self.train, self.distinct, self.eval = build_stereo_data(profile)
+        self.cache_dir = None if cache_dir is None else Path(cache_dir)
+        self.loaded = []
         self._cache = {}
+
+    def _cache_path(self, key):
+        text = json.dumps(self.profile.to_dict(), sort_keys=True, default=str)
+        digest = hashlib.sha256(text.encode()).hexdigest()[:10]
+        safe = "".join(c if c.isalnum() or c in "._-" else "_" for c in key)
+        return self.cache_dir / f"{safe}-{digest}.bayesrisk"
+
+    def _load_cached(self, key):
+        from ..stereo.pipeline import StereoUncertaintyPipeline
+
+        if self.cache_dir is None:
+            return None
+        path = self._cache_path(key)
+        meta_path = path.with_suffix(".json")
+        if not (path.exists() and meta_path.exists()):
+            return None
+        meta = json.loads(meta_path.read_text())
+        model = StereoUncertaintyPipeline.load(path, device=self.profile.device)
+        model.train_seconds_, model.nuq_seconds_ = meta["train_seconds"], meta["nuq_seconds"]
+        self.loaded.append(key)
+        self.say(f"  loaded {key} from {path}", flush=True)
+        return model, float(meta["fit_seconds"])
+
+    def _store(self, key, model, seconds):
+        from ..stereo.pipeline import StereoUncertaintyPipeline
+
+        if self.cache_dir is None or not isinstance(model, StereoUncertaintyPipeline):
+            return
+        path = self._cache_path(key)
+        if path.exists():
+            return
+        self.cache_dir.mkdir(parents=True, exist_ok=True)
+        model.save(path)
+        meta = {"key": key, "profile": self.profile.to_dict(), "fit_seconds": seconds,
+                "train_seconds": model.train_seconds_, "nuq_seconds": model.nuq_seconds_}
+        path.with_suffix(".json").write_text(json.dumps(meta, indent=1, default=str))
 
     def get(self, key, build):
         if key not in self._cache:
-            self.say(f"  training {key} ...", flush=True)
-            t0 = time.perf_counter()
-            model = build()
-            self._cache[key] = (model, time.perf_counter() - t0)
+            cached = self._load_cached(key)
+            if cached is None:
+                self.say(f"  training {key} ...", flush=True)
+                t0 = time.perf_counter()
+                model = build()
+                cached = (model, time.perf_counter() - t0)
+                self._store(key, *cached)
+            self._cache[key] = cached
         return self._cache[key]
 
     def regression(self):
