@@ -175,7 +175,9 @@ class NUQKernelRegressor(RegressorMixin, BaseEstimator):
         parallel joblib threads (``None`` means one). Inside
         ``joblib.parallel_config(backend="dask" | "ray" | "multiprocessing")`` (a process
         or cluster backend), chunks are sent to that backend's workers whatever the
-        search (see docs/scaling.md).
+        search; give that backend its worker count (``parallel_config(backend="ray",
+        n_jobs=-1)``), otherwise joblib may run every chunk in the calling process
+        (see docs/scaling.md).
     device : str, default="cpu"
         Torch device of the "torch" search ("cuda" if available).
 
@@ -415,9 +417,15 @@ class NUQKernelRegressor(RegressorMixin, BaseEstimator):
 
         if _use_joblib_over_chunks(self, len(starts)):
             # a joblib backend (threads, or dask/ray/... via joblib.parallel_config) over
-            # chunks; results are consumed as they come, so memory stays bounded
-            results = Parallel(n_jobs=self.n_jobs, prefer="threads", return_as="generator")(
-                delayed(_predict_chunk)(self, X[s:s + bs]) for s in starts)
+            # chunks; results are consumed as they come, so memory stays bounded, except on
+            # backends that cannot return a generator (joblib's multiprocessing and Ray's,
+            # a MultiprocessingBackend subclass): there the chunks' results are collected
+            # in a list first (the outputs twice)
+            try:
+                parallel = Parallel(n_jobs=self.n_jobs, prefer="threads", return_as="generator")
+            except ValueError:  # multiprocessing and Ray's backend cannot return a generator
+                parallel = Parallel(n_jobs=self.n_jobs, prefer="threads", return_as="list")
+            results = parallel(delayed(_predict_chunk)(self, X[s:s + bs]) for s in starts)
             for s, part in zip(starts, results):
                 store(s, part)
         else:

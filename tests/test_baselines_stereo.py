@@ -3,9 +3,17 @@ import numpy as np
 import pytest
 import torch
 
-from bayesrisk.stereo.baselines import (MultiplierWeights, SEDNetHead, StereoBootstrapEnsemble,
-                                        WildBootstrapTargets, make_recipe, sgbm_left_right)
+from bayesrisk.stereo.baselines import (
+    MultiplierWeights,
+    SEDNetHead,
+    StereoBootstrapEnsemble,
+    TSUDWeights,
+    WildBootstrapTargets,
+    make_recipe,
+    sgbm_left_right,
+)
 from bayesrisk.stereo.synthetic import SyntheticStereo
+from bayesrisk.stereo.training import EpochSeededCrops
 
 
 @pytest.fixture(scope="module")
@@ -52,10 +60,66 @@ def test_bootstrap_ensemble(tiny, kind):
 @pytest.mark.parametrize("loss", ["smooth_l1", "kg", "uc"])
 def test_sednet(tiny, loss):
     ds, base = tiny
-    head = SEDNetHead(loss=loss, epochs=2, pixels_per_image=300, tsud_quantile=0.9 if loss == "uc" else None)
+    head = SEDNetHead(loss=loss, epochs=2, pixels_per_image=300)
     summary = head.fit(base, ds).evaluate(ds).summary()
-    assert np.isfinite(summary["epe"])
+    assert np.isfinite(summary["epe"]) and head.backbone_ is base and head.finetune_seconds_ == 0.0
     assert np.isnan(summary["ause_data"]) if loss == "smooth_l1" else np.isfinite(summary["ause_data"])
+
+
+def test_tsud_weights(tiny):
+    ds, _ = tiny
+    def score(left, right):  # an (H, W) map: the red channel
+        return left[0]
+
+    wrapped = TSUDWeights(ds, score, 0.75)
+    s, w = ds[0], wrapped[0]["weight"]
+    assert w.shape == (32, 64) and set(w.unique().tolist()) <= {0.0, 1.0}
+    assert float(w[~s["valid"]].sum()) == 0.0
+    kept = s["valid"] & (w == 1)
+    assert float(s["left"][0][kept].max()) <= float(s["left"][0][s["valid"] & (w == 0)].min())
+    assert wrapped.dropped_fraction == pytest.approx(0.25, abs=0.01)
+    crop = EpochSeededCrops(wrapped, (16, 32), seed=0)[0]
+    assert crop["weight"].shape == (16, 32)
+    with pytest.raises(ValueError, match="quantile"):
+        TSUDWeights(ds, score, 0.0)
+
+
+def _mean_sigma(head, ds):
+    return float(np.mean([np.sqrt(head.predict(ds[i]["left"], ds[i]["right"]).data_uncertainty / 2).mean()
+                          for i in range(len(ds))]))
+
+
+def test_sednet_tsud_finetunes_a_copy(tiny):
+    ds, base = tiny
+    before = {k: v.clone() for k, v in base.model_.state_dict().items()}
+    kw = {"loss": "uc", "epochs": 40, "batch_pixels": 1024, "pixels_per_image": 2000}
+    plain = SEDNetHead(**kw).fit(base, ds)
+    head = SEDNetHead(tsud_quantile=0.5, tsud_finetune_epochs=1, **kw).fit(base, ds, train_dataset=ds)
+    after = base.model_.state_dict()
+    assert all(torch.equal(before[k], after[k]) for k in before)  # the passed backbone is untouched
+    assert head.backbone_ is not base
+    assert any(not torch.equal(before[k], v) for k, v in head.backbone_.model_.state_dict().items())
+    assert head.tsud_dropped_ == pytest.approx(0.5, abs=0.02) and head.finetune_seconds_ > 0
+    pred = head.predict(ds[0]["left"], ds[0]["right"])
+    for m in (pred.disparity, pred.data_uncertainty, pred.lower, pred.upper):
+        assert m.shape == (32, 64) and np.isfinite(m).all()
+    # masking the head's own loss let sigma run away on the dropped pixels (about 3x here);
+    # TSUD on the disparity loss keeps sigma at the plain head's scale
+    assert _mean_sigma(head, ds) < 2.0 * _mean_sigma(plain, ds)
+    summary = head.evaluate(ds).summary()
+    assert np.isfinite(summary["epe"]) and np.isfinite(summary["ause_data"])
+
+
+def test_sednet_bad_params(tiny):
+    ds, base = tiny
+    with pytest.raises(ValueError, match="loss must be"):
+        SEDNetHead(loss="l2").fit(base, ds)
+    with pytest.raises(ValueError, match="tsud_quantile"):
+        SEDNetHead(tsud_quantile=1.5).fit(base, ds)
+    with pytest.raises(ValueError, match="sigma head"):
+        SEDNetHead(loss="smooth_l1", tsud_quantile=0.9).fit(base, ds)
+    with pytest.raises(ValueError, match="tsud_finetune_epochs"):
+        SEDNetHead(tsud_quantile=0.9, tsud_finetune_epochs=0).fit(base, ds)
 
 
 def test_sgbm_left_right(tiny):

@@ -25,3 +25,17 @@ def test_examples_run(doc, tmp_path, monkeypatch):
     namespace = {"__name__": "__doc_example__"}
     for i, code in enumerate(blocks):
         exec(compile(code, f"<{doc} block {i}>", "exec"), namespace)
+
+
+def test_results_tables_are_the_generated_files():
+    """docs/results.md shows each table exactly as the experiment runner wrote it."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("gen_results", ROOT / "docs" / "gen_results.py")
+    gen = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(gen)
+    text = (ROOT / "docs" / "results.md").read_text()
+    blocks = list(gen.BLOCK.finditer(text))
+    assert blocks, "docs/results.md has no generated table block"
+    for m in blocks:
+        assert m.group("body") == gen.table_body(m.group("name")), f"table {m.group('name')} differs from its file"

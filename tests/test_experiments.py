@@ -31,9 +31,9 @@ def test_write_table(tmp_path):
     assert paths["csv"].read_text().splitlines()[0] == "name,epe,ci95"
 
 
-def test_bins_quick(tmp_path):
-    res = run_tables(["bins"], quick=True, out=tmp_path, verbose=0)
-    assert (tmp_path / "bins.md").exists() and len(res["bins"]["rows"]) == 8
+def test_bins_tabular_quick(tmp_path):
+    res = run_tables(["bins_tabular"], quick=True, out=tmp_path, verbose=0)
+    assert (tmp_path / "bins_tabular.md").exists() and len(res["bins_tabular"]["rows"]) == 8
 
 
 def test_cli_rejects_unknown_table(tmp_path):
@@ -52,3 +52,29 @@ def test_every_table_quick(tmp_path):
     assert (tmp_path / "main_sparsification.png").exists()
     rows = json.loads((tmp_path / "main.json").read_text())["rows"]
     assert any(r["name"].startswith("ours") for r in rows) and any("SEDNet" in r["name"] for r in rows)
+
+
+def test_fitted_pipelines_are_cached_per_profile(tmp_path):
+    first = run_tables(["kernels"], quick=True, out=tmp_path, verbose=0)
+    saved = sorted(p.name for p in (tmp_path / "models").iterdir())
+    assert any(n.startswith("ours_qNone-") and n.endswith(".bayesrisk") for n in saved)
+    second = run_tables(["kernels"], quick=True, out=tmp_path, verbose=0)
+    notes = json.loads((tmp_path / "kernels.json").read_text())["notes"]
+    assert any("Loaded from" in n and "ours_qNone" in n for n in notes)
+    assert sorted(p.name for p in (tmp_path / "models").iterdir()) == saved  # nothing rewritten
+    for a, b in zip(first["kernels"]["rows"], second["kernels"]["rows"]):
+        assert a["epe"] == b["epe"]  # the same network
+        assert a["ause_model"] == pytest.approx(b["ause_model"], rel=1e-4)  # NUQ is refitted on load
+    # another profile (different seed) does not reuse the file
+    run_tables(["kernels"], quick=True, out=tmp_path, verbose=0, seed=1)
+    assert len(list((tmp_path / "models").glob("ours_qNone-*.bayesrisk"))) == 2
+    run_tables(["kernels"], quick=True, out=tmp_path / "nocache", verbose=0, cache=False)
+    assert not (tmp_path / "nocache" / "models").exists()
+
+
+def test_stereo_bins_quick(tmp_path):
+    res = run_tables(["bins"], quick=True, out=tmp_path, verbose=0)
+    rows = res["bins"]["rows"]
+    assert [(r["n_bins"], r["spacing"]) for r in rows] == [(8, "uniform"), (16, "uniform"), (8, "log"), (16, "log")]
+    assert rows[2]["min_width"] < rows[0]["min_width"] == rows[0]["max_width"] == 2.0
+    assert all(r["epe"] == r["epe"] for r in rows)  # finite

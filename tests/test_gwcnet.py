@@ -1,6 +1,8 @@
 """Fast tests of the GwcNet stereo model (bayesrisk.stereo.models)."""
 import json
+import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -210,3 +212,89 @@ def test_small_preset_overfits_one_pair(head):
         opt.step()
         losses.append(loss.item())
     assert sum(losses[-3:]) / 3 < 0.5 * sum(losses[:3]) / 3, losses
+
+
+# -- bins: default path, K uniform / log bins --------------------------------------------------
+def _final_costs_and_logits(model, left, right):
+    """The final classifier's 1/4-grid costs (by a forward hook) and the model's final logits."""
+    seen = {}
+    hook = model.classifiers[-1].register_forward_hook(lambda m, i, o: seen.setdefault("costs", o))
+    try:
+        with torch.no_grad():
+            logits = model(left, right)["logits"][-1]
+    finally:
+        hook.remove()
+    return seen["costs"], logits
+
+
+@pytest.mark.parametrize("n_bins", [None, 32])
+def test_default_bins_keep_the_trilinear_upsampling_bit_for_bit(n_bins):
+    torch.manual_seed(3)
+    model = _model(n_bins=n_bins).eval()
+    assert model.config.uses_default_bins and model.head.edges is None and model.num_bins == 32
+    left, right = _pair(h=32, w=64)
+    costs, logits = _final_costs_and_logits(model, left, right)
+    # the head before n_bins existed: trilinear upsampling of the costs to max_disp planes
+    old = torch.nn.functional.interpolate(costs.unsqueeze(1), size=(32, 32, 64), mode="trilinear",
+                                          align_corners=False).squeeze(1)
+    assert torch.equal(logits, old)
+    torch.manual_seed(3)
+    other = _model(n_bins=None if n_bins else 32).eval()   # the other spelling of the default
+    assert torch.equal(other(left, right)["logits"][-1], logits)
+
+
+def test_bin_centre_sampling_is_the_trilinear_interpolant():
+    from bayesrisk.bins import make_bin_edges
+    from bayesrisk.stereo.models.heads import OrdinalHead, cost_sample_positions, upsample_costs
+
+    costs = torch.randn(2, 8, 8, 16)
+    # generic path at the default bins: same values as trilinear upsampling (rounding only)
+    generic = OrdinalHead(32, make_bin_edges(32, 0, 32))
+    torch.testing.assert_close(generic(costs, (32, 64))["logits"], upsample_costs(costs, (32, 32, 64)),
+                               rtol=0, atol=1e-5)
+    # disparity d reads plane (d - 2) / 4, clamped to [0, D4 - 1]
+    lower, upper, frac = cost_sample_positions(torch.tensor([0.5, 2.0, 7.0, 29.0, 31.5]), 8)
+    assert lower.tolist() == [0, 0, 1, 6, 7] and upper.tolist() == [1, 1, 2, 7, 7]
+    torch.testing.assert_close(frac, torch.tensor([0.0, 0.0, 0.25, 0.75, 0.0]))
+    # uniform 2-px bins: the interpolant at the centres 2k + 1, plus log 2 (a constant). The
+    # interpolant is linear between its knots at 4j + 2 px, so C(2k + 1) is the mean of the
+    # default channels 2k and 2k + 1 (centres 2k + 0.5 and 2k + 1.5, never on either side of a knot)
+    coarse = OrdinalHead(32, make_bin_edges(16, 0, 32))(costs, (32, 64))["logits"]
+    one_px = upsample_costs(costs, (32, 32, 64))
+    torch.testing.assert_close(coarse - math.log(2.0), 0.5 * (one_px[:, 0::2] + one_px[:, 1::2]),
+                               rtol=0, atol=1e-5)
+
+
+@pytest.mark.parametrize("spacing", ["uniform", "log"])
+def test_k_bins_shapes_state_dict_and_gradients(spacing):
+    from bayesrisk.bins import make_bin_edges
+
+    model = _model(n_bins=8, bin_spacing=spacing).train()
+    assert model.num_bins == 8 and not model.config.uses_default_bins
+    np.testing.assert_array_equal(model.config.bin_edges(), make_bin_edges(8, 0, 32, spacing))
+    np.testing.assert_array_equal(model.head.edges, model.config.bin_edges())
+    # the bins are derived from the config, so the weights are interchangeable with the default model
+    assert model.state_dict().keys() == _model().state_dict().keys()
+    left, right = _pair(h=32, w=64)
+    out = model(left, right)
+    assert [tuple(t.shape) for t in out["logits"]] == [(1, 8, 32, 64)] * len(model.heads_weights)
+    loss = sum(w * lg.logsumexp(1).mean() for w, lg in zip(model.heads_weights, out["logits"]))
+    (loss + out["embedding"].mean()).backward()
+    assert not [n for n, p in model.named_parameters() if p.grad is None]
+
+
+def test_bin_config_round_trip_and_validation():
+    cfg = GwcNetConfig.preset("small", max_disp=64, n_bins=32, bin_spacing="log")
+    assert GwcNetConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
+    old = GwcNetConfig.preset("small").to_dict()
+    del old["n_bins"], old["bin_spacing"]          # a config saved before the bins options
+    back = GwcNetConfig.from_dict(old)
+    assert back.n_bins is None and back.bin_spacing == "uniform" and back.uses_default_bins
+    assert GwcNetConfig.preset("small", n_bins=64).uses_default_bins
+    assert not GwcNetConfig.preset("small", n_bins=64, bin_spacing="log").uses_default_bins
+    for bad, match in ((dict(n_bins=1), "n_bins"), (dict(n_bins=8.0), "n_bins"), (dict(n_bins=True), "n_bins"),
+                       (dict(bin_spacing="linear"), "bin_spacing"),
+                       (dict(head="regression", n_bins=32), "regression"),
+                       (dict(head="regression", bin_spacing="log"), "regression")):
+        with pytest.raises(ValueError, match=match):
+            GwcNetConfig.preset("small", **bad)

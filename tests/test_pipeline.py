@@ -203,3 +203,144 @@ def test_nuq_bandwidth_selected_by_grid_search_with_the_ause_scorer(tiny_stereo,
     assert np.isfinite(pred.model_uncertainty).all()
     loaded = StereoUncertaintyPipeline.load(pipe.save(tmp_path / "g.bayesrisk"))
     assert loaded.nuq_.bandwidth == pipe.nuq_.bandwidth
+
+
+# -- bins: n_bins / bin_spacing ----------------------------------------------------------------
+_MAPS = ("disparity", "data_uncertainty", "model_uncertainty", "lower", "upper", "pmf")
+
+
+def test_default_bins_are_bit_for_bit_the_one_pixel_head(tiny_pipeline, tiny_stereo):
+    from bayesrisk.bins import make_bin_edges
+
+    assert tiny_pipeline.n_bins is None and tiny_pipeline.bin_spacing == "uniform"
+    assert tiny_pipeline.model_config_.uses_default_bins and tiny_pipeline.model_.head.edges is None
+    np.testing.assert_array_equal(tiny_pipeline.bin_edges_, np.arange(17.0))
+    # n_bins = max_disp spelled out: the same training and the same outputs, bit for bit
+    explicit = clone(tiny_pipeline).set_params(n_bins=16, bin_spacing="uniform").fit(tiny_stereo)
+    assert explicit.model_.head.edges is None
+    np.testing.assert_array_equal(explicit.bin_edges_, make_bin_edges(16, 0.0, 16.0))
+    assert [h["loss"] for h in explicit.history_] == [h["loss"] for h in tiny_pipeline.history_]
+    a = tiny_pipeline.predict(*_pair(tiny_stereo, 1), return_pmf=True)
+    b = explicit.predict(*_pair(tiny_stereo, 1), return_pmf=True)
+    for name in _MAPS:
+        x, y = getattr(a, name), getattr(b, name)
+        assert x.dtype == y.dtype and x.shape == y.shape, name
+        np.testing.assert_array_equal(x, y, err_msg=name)
+
+
+@pytest.fixture(scope="module", params=["uniform", "log"])
+def k8_pipeline(request, tiny_stereo):
+    pipe = StereoUncertaintyPipeline(max_disp=16, n_bins=8, bin_spacing=request.param, epochs=2, batch_size=2,
+                                     crop_size=None, nuq_pixels_per_image=40, random_state=0, verbose=0)
+    return pipe.fit(tiny_stereo)
+
+
+def test_k_bins_fit_and_predict_on_their_edges(k8_pipeline, tiny_stereo):
+    from bayesrisk.bins import bin_centers, make_bin_edges
+
+    pipe = k8_pipeline
+    edges = make_bin_edges(8, 0.0, 16.0, spacing=pipe.bin_spacing)
+    np.testing.assert_array_equal(pipe.bin_edges_, edges)
+    assert pipe.model_.num_bins == 8 and pipe.model_.head.edges is not None
+    assert [h["tsud"] for h in pipe.history_] == [False, True]
+    assert all(np.isfinite(h["loss"]) for h in pipe.history_)
+    pred = pipe.predict(*_pair(tiny_stereo), return_pmf=True)
+    for name, arr in pred.maps().items():
+        assert arr.shape == (32, 64) and np.isfinite(arr).all(), name
+    assert pred.pmf.shape == (8, 32, 64)
+    np.testing.assert_allclose(pred.pmf.sum(0), 1.0, atol=1e-5)
+    centers = bin_centers(edges)
+    mean = (pred.pmf * centers[:, None, None]).sum(0)
+    np.testing.assert_allclose(mean, pred.disparity, atol=1e-4)
+    np.testing.assert_allclose((pred.pmf * (centers[:, None, None] - mean) ** 2).sum(0), pred.data_uncertainty,
+                               rtol=1e-3, atol=1e-3)
+    assert ((pred.disparity >= 0) & (pred.disparity <= 16)).all()
+    assert ((pred.lower <= pred.disparity) & (pred.disparity <= pred.upper)).all()
+    assert np.isin(pred.lower, edges.astype(np.float32)).all() and np.isin(pred.upper, edges.astype(np.float32)).all()
+    assert (pred.model_uncertainty >= 0).all()
+    assert np.isfinite(pipe.evaluate(tiny_stereo).summary()["epe"])
+
+
+def test_k_bins_strips_and_batches(k8_pipeline, tiny_stereo):
+    from bayesrisk.stereo.synthetic import SyntheticStereo
+
+    tall = SyntheticStereo(1, height=160, width=64, max_disp=16, seed=5)[0]
+    pipe = clone(k8_pipeline).set_params(max_forward_pixels=96 * 64)
+    for attr in ("model_", "model_config_", "bin_edges_", "nuq_"):
+        setattr(pipe, attr, getattr(k8_pipeline, attr))
+    strips = pipe.predict(tall["left"], tall["right"], return_pmf=True)
+    assert strips.pmf.shape == (8, 160, 64) and np.isfinite(strips.disparity).all()
+    l2 = torch.stack([tiny_stereo[0]["left"], tiny_stereo[1]["left"]])
+    r2 = torch.stack([tiny_stereo[0]["right"], tiny_stereo[1]["right"]])
+    assert k8_pipeline.predict(l2, r2, return_pmf=True).pmf.shape == (2, 8, 32, 64)
+
+
+def test_k_bins_save_load_params_and_clone(k8_pipeline, tiny_stereo, tmp_path):
+    params = k8_pipeline.get_params()
+    assert params["n_bins"] == 8 and params["bin_spacing"] == k8_pipeline.bin_spacing
+    assert clone(k8_pipeline).get_params() == params
+    loaded = StereoUncertaintyPipeline.load(k8_pipeline.save(tmp_path / "k8.bayesrisk"))
+    assert loaded.n_bins == 8 and loaded.bin_spacing == k8_pipeline.bin_spacing
+    assert loaded.model_config_ == k8_pipeline.model_config_
+    np.testing.assert_array_equal(loaded.bin_edges_, k8_pipeline.bin_edges_)
+    a = k8_pipeline.predict(*_pair(tiny_stereo), return_pmf=True)
+    b = loaded.predict(*_pair(tiny_stereo), return_pmf=True)
+    for name in _MAPS:
+        if name == "model_uncertainty":   # NUQ is refitted from the stored embeddings
+            np.testing.assert_allclose(a.model_uncertainty, b.model_uncertainty, rtol=1e-12, atol=0)
+        else:
+            np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+
+
+def test_files_without_the_bins_parameters_load_as_default_bins(tiny_pipeline, tiny_stereo, tmp_path):
+    import json
+
+    from bayesrisk.persistence import load_checked, save_checked
+    from bayesrisk.stereo.pipeline import PIPELINE_KIND
+
+    path = tiny_pipeline.save(tmp_path / "new.bayesrisk")
+    payload = load_checked(path, kind=PIPELINE_KIND)
+    params, config = json.loads(payload["pipeline_params"]), json.loads(payload["model_config"])
+    for d in (params, config):
+        del d["n_bins"], d["bin_spacing"]
+    payload["pipeline_params"], payload["model_config"] = json.dumps(params), json.dumps(config)
+    old = save_checked(payload, tmp_path / "old.bayesrisk", kind=PIPELINE_KIND)
+    loaded = StereoUncertaintyPipeline.load(old)
+    assert loaded.n_bins is None and loaded.bin_spacing == "uniform" and loaded.model_.head.edges is None
+    np.testing.assert_array_equal(loaded.predict(*_pair(tiny_stereo)).disparity,
+                                  tiny_pipeline.predict(*_pair(tiny_stereo)).disparity)
+    # edges that do not match the configuration are refused
+    payload["bin_edges"] = torch.linspace(0, 16, 9, dtype=torch.float64)
+    bad = save_checked(payload, tmp_path / "bad.bayesrisk", kind=PIPELINE_KIND)
+    with pytest.raises(ValueError, match="bin edges"):
+        StereoUncertaintyPipeline.load(bad)
+
+
+def test_k_bins_with_mc_dropout(tiny_stereo):
+    pipe = StereoUncertaintyPipeline(max_disp=16, n_bins=8, bin_spacing="log", epochs=1, crop_size=None,
+                                     model_uncertainty="mc_dropout", mc_samples=2, model_params={"dropout": 0.3},
+                                     verbose=0).fit(tiny_stereo)
+    pred = pipe.predict(*_pair(tiny_stereo))
+    assert pred.disparity.shape == (32, 64) and (pred.model_uncertainty >= 0).all()
+    assert ((pred.disparity >= 0) & (pred.disparity <= 16)).all()
+
+
+@pytest.mark.parametrize(
+    "params, match",
+    [
+        ({"n_bins": 1}, "n_bins"),
+        ({"n_bins": 8.0}, "n_bins"),
+        ({"n_bins": True}, "n_bins"),
+        ({"n_bins": "8"}, "n_bins"),
+        ({"bin_spacing": "linear"}, "bin_spacing"),
+        ({"head": "regression", "n_bins": 8}, "n_bins"),
+        ({"head": "regression", "bin_spacing": "log"}, "bin_spacing"),
+        ({"model_params": {"n_bins": 8}}, "pipeline parameter"),
+        ({"model_params": {"bin_spacing": "log"}}, "pipeline parameter"),
+    ],
+)
+def test_bad_bins_parameters_are_named(tiny_stereo, params, match):
+    pipe = StereoUncertaintyPipeline(verbose=0, **{"max_disp": 16, **params})
+    assert pipe.get_params()["n_bins"] == params.get("n_bins")  # __init__ stores them untouched
+    with pytest.raises(ValueError, match=match):
+        pipe.fit(tiny_stereo)

@@ -54,6 +54,70 @@ def _worker(rank, world, tmp):
     dist.destroy_process_group()
 
 
+class _BadGroundTruth(torch.utils.data.Dataset):
+    """``base`` with one valid pixel of sample ``index`` set to ``value`` (NaN, >= max_disp)."""
+
+    def __init__(self, base, index, value):
+        self.base, self.index, self.value = base, index, value
+
+    def __len__(self):
+        return len(self.base)
+
+    def __getitem__(self, i):
+        item = dict(self.base[i])
+        if i == self.index:
+            disparity = item["disparity"].clone()
+            r, c = torch.nonzero(item["valid"])[0].tolist()
+            disparity[r, c] = self.value
+            item["disparity"] = disparity
+        return item
+
+
+def _bad_worker(rank, world, tmp, value):
+    """Rank 0's piece of the first batch is bad; every rank must stop, none may hang."""
+    torch.set_num_threads(1)
+    dist.init_process_group("gloo", init_method=f"file://{tmp}/rendezvous", rank=rank,
+                            world_size=world)
+    model, data, edges, cfg = _setup()
+    first = DistributedEpochBatches(len(data), cfg.batch_size, 0, world, cfg.seed)
+    data = _BadGroundTruth(data, next(iter(first))[0], value)
+    try:
+        train_distributed(model, data, edges, cfg, verbose=0)
+        msg = "no error"
+    except ValueError as exc:
+        msg = str(exc)
+    with open(f"{tmp}/err{rank}.txt", "w") as f:
+        f.write(msg)
+    dist.destroy_process_group()
+
+
+@pytest.mark.parametrize("value,match", [(float("nan"), "NaN/non-finite values marked valid"),
+                                         (MAX_DISP + 4.0, "values >= max_disp=16 marked valid")])
+def test_bad_ground_truth_raises_in_the_distributed_loop(tmp_path, value, match):
+    """The single-process loop's check_ground_truth, here on one in-process rank (gloo)."""
+    model, data, edges, cfg = _setup()
+    bad = _BadGroundTruth(data, 2, value)
+    with pytest.raises(ValueError, match=match):
+        train_stereo_model(model, bad, edges, cfg, verbose=0)
+    dist.init_process_group("gloo", init_method=f"file://{tmp_path}/rendezvous", rank=0,
+                            world_size=1)
+    try:
+        model, _, _, _ = _setup()
+        with pytest.raises(ValueError, match=rf"batch \[.*'{data[2]['name']}'.*\] \(rank 0\): .*{match}"):
+            train_distributed(model, bad, edges, cfg, verbose=0)
+    finally:
+        dist.destroy_process_group()
+
+
+@pytest.mark.slow  # ~10-25 s: two spawned processes importing torch
+def test_bad_ground_truth_on_one_rank_stops_both(tmp_path):
+    mp.spawn(_bad_worker, args=(2, str(tmp_path), float("nan")), nprocs=2, join=True)
+    err0 = (tmp_path / "err0.txt").read_text()
+    err1 = (tmp_path / "err1.txt").read_text()
+    assert "(rank 0)" in err0 and "NaN" in err0
+    assert "other rank(s)" in err1 and "rank 1" in err1
+
+
 def test_batches_split_the_single_process_batches():
     for n, b, w in [(10, 4, 2), (7, 3, 2), (5, 4, 3)]:
         parts = [list(DistributedEpochBatches(n, b, r, w, seed=1)) for r in range(w)]

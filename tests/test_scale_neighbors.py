@@ -1,7 +1,11 @@
-"""faiss backends, NUQ's algorithm options at scale, memory-bounded chunked prediction."""
+"""faiss backends, NUQ's algorithm options at scale, memory-bounded chunked prediction,
+and a smoke run of benchmarks/nuq_approx_ause.py on a tiny trained pipeline."""
+import importlib.util
+import json
 import pickle
 import sys
 import tracemalloc
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -10,7 +14,11 @@ from sklearn.base import clone
 from bayesrisk.neighbors import FaissNeighbors, TorchBruteForce, make_neighbors
 from bayesrisk.nuq import NUQKernelRegressor
 
-faiss = pytest.importorskip("faiss")
+try:
+    import faiss
+except ImportError:
+    faiss = None
+needs_faiss = pytest.mark.skipif(faiss is None, reason="faiss is not installed (pip install 'bayesrisk[scale]')")
 pytestmark = pytest.mark.filterwarnings("ignore::bayesrisk.nuq.TruncationWarning")
 
 
@@ -26,6 +34,7 @@ def _recall(idx, ref):
     return np.mean([len(set(a) & set(b)) / len(b) for a, b in zip(idx, ref)])
 
 
+@needs_faiss
 def test_faiss_flat_is_exact(data):
     X, Q = data
     sq0, i0 = TorchBruteForce().fit(X).kneighbors(Q, 10)
@@ -34,6 +43,7 @@ def test_faiss_flat_is_exact(data):
     np.testing.assert_allclose(sq, sq0, rtol=1e-12)
 
 
+@needs_faiss
 @pytest.mark.parametrize("backend,min_recall", [
     (FaissNeighbors("ivf", nlist=32, nprobe=8), 0.8),
     (FaissNeighbors("hnsw", M=16, ef_search=64), 0.9),
@@ -51,6 +61,7 @@ def test_approximate_backends(data, backend, min_recall):
     np.testing.assert_array_equal(again, idx)
 
 
+@needs_faiss
 def test_ivf_short_rows_fall_back_to_exhaustive():
     X = np.random.default_rng(1).normal(size=(400, 4))
     b = FaissNeighbors("ivf", nlist=40, nprobe=1).fit(X)  # lists of ~10 points, k = 30
@@ -59,6 +70,7 @@ def test_ivf_short_rows_fall_back_to_exhaustive():
     assert len(np.unique(idx[0])) == 30
 
 
+@needs_faiss
 def test_nuq_with_faiss_algorithms(data):
     X, Q = data
     y = np.sin(X[:, 0])
@@ -104,3 +116,59 @@ def test_chunked_predict_memory_is_bounded():
     full_knn = len(Q) * 20 * 8             # one (n, k) float64 array: 16 MB
     assert peak < outputs + 4e6 < full_knn, peak  # one 2000-query chunk: ~2.5 MB
     np.testing.assert_allclose(res.model[:5000], ref.model, rtol=1e-12)
+
+
+BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "nuq_approx_ause.py"
+
+
+def _load_benchmark():
+    spec = importlib.util.spec_from_file_location("nuq_approx_ause", BENCH)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def tiny_saved_pipeline(tmp_path_factory):
+    from bayesrisk.stereo.pipeline import StereoUncertaintyPipeline
+    from bayesrisk.stereo.synthetic import SyntheticStereo
+
+    train = SyntheticStereo(4, height=32, width=64, max_disp=16, seed=0, with_occluded=False)
+    pipe = StereoUncertaintyPipeline(max_disp=16, epochs=1, batch_size=2, crop_size=None,
+                                     nuq_pixels_per_image=40, random_state=0, verbose=0).fit(train)
+    return pipe.save(tmp_path_factory.mktemp("approx") / "tiny.pt")
+
+
+def test_approx_ause_benchmark_smoke(tiny_saved_pipeline, tmp_path, capsys):
+    from bayesrisk.stereo.datasets import BundledMiddlebury
+    from bayesrisk.stereo.pipeline import StereoUncertaintyPipeline
+
+    bench = _load_benchmark()
+    out = tmp_path / "approx.json"
+    res = bench.main(["--model", str(tiny_saved_pipeline), "--quick", "--json", str(out)])
+    assert json.loads(out.read_text())["rows"] == json.loads(json.dumps(res["rows"]))
+    assert "| backend |" in capsys.readouterr().out
+    rows = {r["backend"]: r for r in res["rows"]}
+    expected = ["torch"] + (["faiss-flat", "faiss-ivf", "faiss-hnsw"] if faiss is not None else [])
+    assert list(rows) == expected
+    assert res["skipped"] == ([] if faiss is not None else ["faiss-flat", "faiss-ivf", "faiss-hnsw"])
+    assert res["n_train"] == 160 and res["recall_queries"] > 0
+    for r in rows.values():
+        assert r["fit_s"] >= 0 and r["predict_s"] > 0 and 0 <= r["recall_at_k"] <= 1
+        assert np.isfinite([r["ause_model"], r["ause_total"], r["median_model_ratio"]]).all()
+    # the exact row is the pipeline's own evaluation of the same scenes
+    pipe = StereoUncertaintyPipeline.load(tiny_saved_pipeline)
+    summary = pipe.evaluate(BundledMiddlebury(list(bench.QUICK_SCENES), max_disp=16, downscale=4.0)).summary()
+    for key in ("ause_model", "ause_total", "ause_data"):
+        assert rows["torch"][key] == pytest.approx(summary[key], rel=1e-12, abs=1e-12)
+    if faiss is not None:  # faiss-flat is exact too
+        flat = rows["faiss-flat"]
+        assert flat["recall_at_k"] == 1.0 and flat["median_model_ratio"] == pytest.approx(1.0, rel=1e-9)
+        assert flat["ause_model"] == pytest.approx(rows["torch"]["ause_model"], rel=1e-6)
+
+
+def test_approx_ause_benchmark_without_faiss(tiny_saved_pipeline, monkeypatch):
+    monkeypatch.setitem(sys.modules, "faiss", None)
+    res = _load_benchmark().main(["--model", str(tiny_saved_pipeline), "--quick",
+                                  "--scenes", "tsukuba", "--backends", "faiss-ivf"])
+    assert [r["backend"] for r in res["rows"]] == ["torch"] and res["skipped"] == ["faiss-ivf"]

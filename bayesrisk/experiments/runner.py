@@ -10,7 +10,7 @@ from .report import run_metadata, write_table
 __all__ = ["TABLES", "run_tables"]
 
 #: Table names in the order ``all`` runs them.
-TABLES = ("main", "tsud", "fraction", "kernels", "cost", "bins", "tabular")
+TABLES = ("main", "tsud", "fraction", "kernels", "cost", "bins", "bins_tabular", "tabular")
 
 _TITLES = {
     "main": "Main table: data and model uncertainty of stereo baselines and ours",
@@ -18,7 +18,8 @@ _TITLES = {
     "fraction": "Ablation: fraction of the training data",
     "kernels": "Ablation: NUQ kernel and bandwidth",
     "cost": "Cost of the model-uncertainty estimators",
-    "bins": "Ablation: number and spacing of the ordinal bins (tabular)",
+    "bins": "Ablation: number and spacing of the ordinal bins (stereo)",
+    "bins_tabular": "Ablation: number and spacing of the ordinal bins (tabular ODR)",
     "tabular": "Tabular regression: ODR + NUQ against standard uncertainty regressors",
 }
 
@@ -59,11 +60,11 @@ def run_tables(tables=("main",), profile="laptop", quick=False, out="bayesrisk-e
     for name in tables:
         t0 = time.perf_counter()
         say(f"[bayesrisk.experiments] {name} (profile {prof.name}{', quick' if prof.quick else ''}) ...", flush=True)
-        if name in ("bins", "tabular"):
+        if name in ("bins_tabular", "tabular"):
             from .tabular import BINS_COLUMNS, TABULAR_COLUMNS, bins_table, tabular_table
 
-            rows, notes = (bins_table if name == "bins" else tabular_table)(prof)
-            columns, evals = (BINS_COLUMNS if name == "bins" else TABULAR_COLUMNS), None
+            rows, notes = (bins_table if name == "bins_tabular" else tabular_table)(prof)
+            columns, evals = (BINS_COLUMNS if name == "bins_tabular" else TABULAR_COLUMNS), None
         else:
             from . import stereo_tables as st
 

@@ -17,12 +17,13 @@ from sklearn.base import clone
 from ..nuq import NUQKernelRegressor
 from ..stereo.baselines import SEDNetHead, StereoBootstrapEnsemble, make_recipe, sgbm_left_right
 from ..stereo.evaluation import StereoEvaluation, evaluate_maps
+from ..stereo.sgbm import sgbm_cost_uncertainty
 from .profiles import build_stereo_data, pipeline_params
 from .report import STEREO_COLUMNS, plot_sparsification
 
 _VERBOSE = False
 
-__all__ = ["Context", "main_table", "tsud_table", "fraction_table", "kernels_table", "cost_table"]
+__all__ = ["Context", "bins_table", "cost_table", "fraction_table", "kernels_table", "main_table", "tsud_table"]
 
 
 class Context:
@@ -101,11 +102,12 @@ class Context:
         """GwcNet trained with smooth-L1 on the soft-argmin (no model uncertainty)."""
         return self.get("regression", lambda: make_recipe("gwcnet_var", **self.params).fit(self.train))
 
-    def ours(self, tsud_quantile=None, key=None, train=None, distinct=None):
-        """The paper's method: OR head + NUQ (TSUD when ``tsud_quantile`` is set)."""
+    def ours(self, tsud_quantile=None, key=None, train=None, distinct=None, **params):
+        """The paper's method: OR head + NUQ (TSUD when ``tsud_quantile`` is set); ``params``
+        override pipeline parameters (e.g. ``n_bins``, ``bin_spacing``)."""
         key = key or f"ours_q{tsud_quantile}"
         recipe = "ours" if tsud_quantile is None else "ours_tsud"
-        params = dict(self.params)
+        params = {**self.params, **params}
         if tsud_quantile is not None:
             params["tsud_quantile"] = float(tsud_quantile)
         return self.get(key, lambda: make_recipe(recipe, **params).fit(
@@ -122,8 +124,10 @@ class Context:
     def sednet(self, loss, tsud_quantile=None):
         reg, _ = self.regression()
         p = self.profile
-        head = SEDNetHead(loss=loss, epochs=p.sednet_epochs, tsud_quantile=tsud_quantile, random_state=p.seed)
-        return self.get(f"sednet_{loss}_{tsud_quantile}", lambda: head.fit(reg, self.distinct))
+        head = SEDNetHead(loss=loss, epochs=p.sednet_epochs, tsud_quantile=tsud_quantile,
+                          tsud_finetune_epochs=p.finetune_epochs, tsud_finetune_lr=p.finetune_lr, random_state=p.seed)
+        return self.get(f"sednet_{loss}_{tsud_quantile}",
+                        lambda: head.fit(reg, self.distinct, train_dataset=self.train))
 
 
 def _row(name, evaluation, fit_seconds=float("nan"), **extra):
@@ -134,16 +138,23 @@ def _row(name, evaluation, fit_seconds=float("nan"), **extra):
     return row
 
 
-def _sgbm_evaluation(ctx):
-    ev = StereoEvaluation()
+def _sgbm_evaluations(ctx):
+    """StereoSGBM scored by its left-right check² and by the cost-based PKRN ratio."""
+    lr_check, pkrn = StereoEvaluation(), StereoEvaluation()
+    max_disp = ctx.profile.max_disp
     for i in range(len(ctx.eval)):
         s = ctx.eval[i]
+        left, right = s["left"].permute(1, 2, 0).numpy(), s["right"].permute(1, 2, 0).numpy()
+        gt, valid, name = s["disparity"].numpy(), s["valid"].numpy(), str(s.get("name", i))
         t0 = time.perf_counter()
-        disp, lr, _ = sgbm_left_right(s["left"].permute(1, 2, 0).numpy(), s["right"].permute(1, 2, 0).numpy(),
-                                      max_disp=ctx.profile.max_disp)
-        ev.add(evaluate_maps(s["disparity"].numpy(), s["valid"].numpy(), disp, data=lr.astype(np.float64) ** 2,
-                             name=str(s.get("name", i)), seconds=time.perf_counter() - t0))
-    return ev
+        disp, lr, matched = sgbm_left_right(left, right, max_disp=max_disp)
+        t1 = time.perf_counter()
+        score = sgbm_cost_uncertainty(left, right, disp, max_disp, matched=matched)
+        t2 = time.perf_counter()
+        lr_check.add(evaluate_maps(gt, valid, disp, data=lr.astype(np.float64) ** 2, name=name, seconds=t1 - t0))
+        pkrn.add(evaluate_maps(gt, valid, disp, data=score.astype(np.float64), name=name,
+                               seconds=(t1 - t0) / 2 + (t2 - t1)))
+    return lr_check, pkrn
 
 
 def main_table(ctx):
@@ -175,15 +186,21 @@ def main_table(ctx):
     add("ours (OR + NUQ)", ours.evaluate(ctx.eval), s)
     ours_t, s = ctx.ours(0.95)
     add("ours + TSUD", ours_t.evaluate(ctx.eval), s)
-    sg = _sgbm_evaluation(ctx)
-    rows.append(_row("OpenCV StereoSGBM (data = LR-check²)", sg, 0.0))
+    lr_check, pkrn = _sgbm_evaluations(ctx)
+    rows.append(_row("OpenCV StereoSGBM (score = LR-check²)", lr_check, 0.0))
+    rows.append(_row("OpenCV StereoSGBM (score = census PKRN)", pkrn, 0.0))
     notes = [
         "BS rows: members fine-tuned from the smooth-L1 GwcNet; data = mean of the members' data maps, model = "
         "variance of their means (px²); U_m = 2√(2/π)·√model.",
         "'mean data' is px² for var rows, SEDNet (2σ², Laplace variance) and ours; nats for E rows; 1 − max p for conf rows.",
-        "SEDNet heads are trained on top of the frozen smooth-L1 GwcNet (not jointly), so all SEDNet rows share its "
-        "disparity; the smooth-L1 row has no uncertainty; TSUD there acts on the σ head's training pixels.",
-        "SGBM: the LR-consistency map |d_L − d_R(x − d_L)| (second SGBM run on the mirrored pair) squared, a heuristic.",
+        "SEDNet heads are trained on top of the frozen smooth-L1 GwcNet (not jointly), so the smooth-L1/KG/UC rows "
+        "share its disparity; the smooth-L1 row has no uncertainty. SEDNet (UC) + TSUD: a copy of the backbone is "
+        f"fine-tuned {ctx.profile.finetune_epochs} epoch(s) without the pixels above the per-image 95 % quantile of "
+        "σ, then the UC head is refitted on it (a two-stage stand-in for joint training).",
+        "SGBM rows: unit-free ranking scores, not variances ('mean data' and 95CI mean nothing there): the "
+        "LR-consistency |d_L − d_R(x − d_L)|² (second SGBM run on the mirrored pair), and the census 7×7 / 9×9-box "
+        "matching cost's peak ratio at SGBM's disparity (bayesrisk.stereo.sgbm.sgbm_cost_uncertainty; SGBM's "
+        "unmatched pixels first); predict time of the PKRN row = half the LR run + the cost volume.",
         "AUSE per image, pixel-weighted over images; 95CI from the PMF (mixture PMF for BS; Laplace for SEDNet).",
     ]
     return rows, notes, evals
@@ -282,7 +299,29 @@ def cost_table(ctx):
     return rows, notes, None
 
 
+def bins_table(ctx):
+    """The ordinal head with K = max_disp/2 and max_disp bins, uniform or log spaced over [0, max_disp]."""
+    max_disp = int(ctx.profile.max_disp)
+    rows = []
+    for spacing in ("uniform", "log"):
+        for k in (max_disp // 2, max_disp):
+            if spacing == "uniform" and k == max_disp:
+                pipe, s = ctx.ours(None)  # the default head: K = max_disp one-pixel bins
+            else:
+                pipe, s = ctx.ours(None, key=f"ours_bins{k}_{spacing}", n_bins=k, bin_spacing=spacing)
+            widths = np.diff(pipe.bin_edges_)
+            rows.append(_row(f"K = {k}, {spacing}", pipe.evaluate(ctx.eval), s, n_bins=k, spacing=spacing,
+                             min_width=float(widths.min()), max_width=float(widths.max())))
+    notes = [f"Recipe 'ours' (OR + NUQ, no TSUD); bins cover [0, {max_disp}] px; log bins are uniform in "
+             "log(d + 1). K = max_disp uniform is the default one-pixel head (the same network as the main table's "
+             "'ours'); other heads read the aggregated cost volume's interpolant at the bin centres plus log(bin "
+             "width), so exp(cost) acts as a density over disparity (docs/stereo_model.md)."]
+    return rows, notes, None
+
+
 STEREO_EXTRA_COLUMNS = {
+    "bins": (("n_bins", "K", "{:d}"), ("spacing", "spacing", "{}"), ("min_width", "min width (px)", "{:.3g}"),
+             ("max_width", "max width (px)", "{:.3g}")),
     "tsud": (("kept", "kept (%)", "{:.1f}"),),
     "fraction": (("n_train", "train items", "{:d}"), ("n_nuq", "NUQ points", "{:d}")),
     "kernels": (("cv_ause_model", "CV AUSE model", "{:.4f}"),),

@@ -235,6 +235,6 @@ def bins_table(prof):
                 fit_s = time.perf_counter() - t0
                 rows.append(dict(_evaluate(est, Xte, yte, ood), name=f"ODR + NUQ, K={k}, {spacing}",
                                  problem=problem, n_bins=k, spacing=spacing, fit_seconds=fit_s))
-    notes = ["The stereo pipeline fixes K = max_disp one-pixel bins, so the bins ablation runs on the ordinal "
-             "regressor of the tabular problems (log bins with the default offset 1 − min y)."]
+    notes = ["The same ablation as the stereo 'bins' table on the ordinal regressor of the tabular problems "
+             "(log bins with the default offset 1 − min y)."]
     return rows, notes

@@ -8,8 +8,9 @@
   under ``torchrun`` (:func:`train_distributed`, :class:`DistributedEpochBatches`).
 
 Parallel NUQ prediction on Dask or Ray needs no code from here: NUQ's chunks go through
-joblib, so ``with joblib.parallel_config(backend="dask"): nuq.predict_uncertainty(X)`` works.
-See docs/scaling.md.
+joblib, so ``with joblib.parallel_config(backend="dask"): nuq.predict_uncertainty(X)`` works,
+and so does ``backend="ray"`` after ``ray.util.joblib.register_ray()`` (give ``n_jobs=-1``:
+Ray's backend runs ``n_jobs=None`` in the calling process). See docs/scaling.md.
 """
 from .sampling import sample_pixels
 

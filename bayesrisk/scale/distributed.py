@@ -23,6 +23,13 @@ to float rounding -- except for layers whose output depends on the per-process b
 - **Dropout** masks are drawn from the same reseeded generator on every rank, so they
   differ from the single-process masks (the GwcNet presets have no dropout by default).
 
+Each rank validates its piece of every batch with the single-process loop's
+:func:`~bayesrisk.stereo.training.check_ground_truth` (finite, ``0 < d < max_disp`` on
+valid pixels); the verdict is all-reduced with the batch's valid-pixel count, so a bad
+sample on one rank raises a ValueError on every rank (naming the samples on the rank that
+holds them) instead of leaving the others waiting in a collective. The loss is
+:func:`~bayesrisk.stereo.training.stereo_loss`, as in the single-process loop.
+
 Checkpoints (same format and kind as ``train_stereo_model``, so either loop can resume
 the other's) are written by rank 0 only, followed by a barrier.
 
@@ -54,6 +61,7 @@ from ..stereo.training import (
     TrainConfig,
     _make_optimizer,
     begin_epoch,
+    check_ground_truth,
     epoch_record,
     resume_state,
     save_checkpoint,
@@ -240,7 +248,22 @@ def train_distributed(
             valid = batch["valid"].to(device)
             if is_dummy:
                 valid = torch.zeros_like(valid)
-            (n_valid_all,) = allsum(valid.sum())
+            # the single-process loop's ground-truth check, on each rank's piece; the
+            # verdict rides on the valid-pixel all-reduce, so a bad piece on one rank
+            # stops every rank (no rank is left waiting in a collective)
+            try:
+                check_ground_truth(disparity, valid, float(edges[-1]),
+                                   name=f"batch {list(batch.get('name', []))} (rank {rank})")
+                bad = None
+            except ValueError as exc:
+                bad = exc
+            n_valid_all, n_bad = allsum(valid.sum(), bad is not None)
+            if n_bad:
+                if bad is not None:
+                    raise bad
+                raise ValueError(
+                    f"invalid ground truth in epoch {epoch + 1} on {int(n_bad)} other rank(s) "
+                    f"of {world} (this is rank {rank}); their error names the samples")
             if n_valid_all == 0:  # the single-process loop skips such a batch
                 continue
             outputs = ddp(left, right)

@@ -18,7 +18,7 @@ from sklearn.base import BaseEstimator, clone
 from sklearn.utils.validation import check_is_fitted
 
 from .. import __version__
-from ..bins import make_bin_edges
+from ..bins import SPACINGS
 from ..distribution import pmf_confidence, pmf_entropy, pmf_interval, pmf_moments
 from ..nuq import NUQKernelRegressor
 from ..persistence import load_checked, save_checked
@@ -44,8 +44,15 @@ class StereoUncertaintyPipeline(BaseEstimator):
     preset : {"small", "paper"}
         Backbone size: "small" trains in minutes on a CPU, "paper" is GwcNet-gc for GPUs.
     max_disp : int
-        Largest disparity in px; the ordinal head has K = max_disp one-pixel bins
-        (k, k+1], centres k + 0.5.
+        Largest disparity in px; the bins cover [0, max_disp]. By default the ordinal head has
+        K = max_disp one-pixel bins (k, k+1], centres k + 0.5.
+    n_bins : int or None
+        Number of bins K >= 2 (None: K = max_disp). With other bins than the default the
+        head samples the interpolated cost volume at the bin centres (docs/stereo_model.md).
+    bin_spacing : {"uniform", "log"}
+        Bin spacing, as in :func:`bayesrisk.bins.make_bin_edges` ("log": offset 1, narrow bins
+        at small disparities). ``bin_edges_`` holds the edges in use. ``head="regression"``
+        supports only the default bins.
     model_params : dict or None
         Overrides of :class:`~bayesrisk.stereo.models.gwcnet.GwcNetConfig` fields.
     head : {"ordinal", "regression"}
@@ -98,6 +105,8 @@ class StereoUncertaintyPipeline(BaseEstimator):
         self,
         preset="small",
         max_disp=64,
+        n_bins=None,
+        bin_spacing="uniform",
         model_params=None,
         head="ordinal",
         data_uncertainty="variance",
@@ -122,6 +131,8 @@ class StereoUncertaintyPipeline(BaseEstimator):
     ):
         self.preset = preset
         self.max_disp = max_disp
+        self.n_bins = n_bins
+        self.bin_spacing = bin_spacing
         self.model_params = model_params
         self.head = head
         self.data_uncertainty = data_uncertainty
@@ -150,11 +161,23 @@ class StereoUncertaintyPipeline(BaseEstimator):
             raise ValueError(f"max_disp must be a positive multiple of 16 (the hourglasses halve D/4 twice), got {self.max_disp}")
         if self.head not in ("ordinal", "regression"):
             raise ValueError(f"head must be 'ordinal' or 'regression', got {self.head!r}")
+        n_bins = self.n_bins
+        if n_bins is not None:
+            if isinstance(n_bins, bool) or not isinstance(n_bins, (int, np.integer)) or n_bins < 2:
+                raise ValueError(f"n_bins must be None (K = max_disp) or an integer >= 2, got {n_bins!r}")
+            n_bins = int(n_bins)
+        if self.bin_spacing not in SPACINGS:
+            raise ValueError(f"bin_spacing must be one of {SPACINGS}, got {self.bin_spacing!r}")
+        if self.head == "regression" and not (self.bin_spacing == "uniform" and n_bins in (None, int(self.max_disp))):
+            raise ValueError(f"head='regression' (soft-argmin, smooth-L1) supports only the default bins: "
+                             f"n_bins=None (or max_disp) and bin_spacing='uniform', got n_bins={self.n_bins!r}, "
+                             f"bin_spacing={self.bin_spacing!r}")
         overrides = dict(self.model_params or {})
-        for key in ("max_disp", "head"):
+        for key in ("max_disp", "head", "n_bins", "bin_spacing"):
             if key in overrides:
                 raise ValueError(f"set {key!r} as a pipeline parameter, not in model_params")
-        return GwcNetConfig.preset(self.preset, max_disp=int(self.max_disp), head=self.head, **overrides)
+        return GwcNetConfig.preset(self.preset, max_disp=int(self.max_disp), head=self.head, n_bins=n_bins,
+                                   bin_spacing=self.bin_spacing, **overrides)
 
     def _train_config(self) -> TrainConfig:
         return TrainConfig(
@@ -231,7 +254,7 @@ class StereoUncertaintyPipeline(BaseEstimator):
         model = GwcNet(config)
         if initial_state_dict is not None:
             model.load_state_dict(initial_state_dict)
-        edges = make_bin_edges(int(self.max_disp), 0.0, float(self.max_disp))
+        edges = config.bin_edges()  # default: make_bin_edges(max_disp, 0, max_disp), one-pixel bins
         train_set = dataset if self.crop_size is None else EpochSeededCrops(dataset, self.crop_size, int(self.random_state))
         t0 = time.perf_counter()
         self.history_ = train_stereo_model(
@@ -316,7 +339,8 @@ class StereoUncertaintyPipeline(BaseEstimator):
 
     # ------------------------------------------------------------------ inference
     def _forward(self, left: torch.Tensor, right: torch.Tensor):
-        """Final-head logits (B, K, H, W) and embeddings (B, E, ceil(H/4), ceil(W/4)) on CPU.
+        """Final-head logits (B, K, H, W), K = len(bin_edges_) - 1, and embeddings
+        (B, E, ceil(H/4), ceil(W/4)) on CPU.
 
         The pair is padded at the bottom and on the right (replicated edge) to the network's
         size multiple, so image pixel (y, x) lies in embedding cell (y // 4, x // 4).
@@ -376,7 +400,8 @@ class StereoUncertaintyPipeline(BaseEstimator):
         confidence_level : float in (0, 1)
             Level of the ``lower``/``upper`` interval.
         return_pmf : bool
-            Also return the (K, H, W) probabilities (memory: 4*K bytes per pixel).
+            Also return the (K, H, W) probabilities over the bins ``bin_edges_`` (memory: 4*K
+            bytes per pixel).
         """
         check_is_fitted(self, "model_")
         if not 0 < confidence_level < 1:
@@ -528,6 +553,11 @@ class StereoUncertaintyPipeline(BaseEstimator):
         pipe.model_ = model.eval()
         pipe.model_config_ = config
         pipe.bin_edges_ = payload["bin_edges"].numpy().astype(np.float64)
+        # files written before n_bins/bin_spacing existed have neither (defaults: K = max_disp, uniform)
+        expected = config.bin_edges()
+        if pipe.bin_edges_.shape != expected.shape or not np.allclose(pipe.bin_edges_, expected, rtol=1e-9, atol=1e-9):
+            raise ValueError(f"{path}: the stored bin edges do not match the model configuration "
+                             f"(n_bins={config.n_bins}, bin_spacing={config.bin_spacing!r})")
         pipe.nuq_ = pipe.nuq_train_embeddings_ = pipe.nuq_train_targets_ = pipe.nuq_search_ = None
         if nuq is not None:
             pipe.nuq_train_embeddings_ = payload["nuq_X"].numpy()

@@ -3,12 +3,16 @@
 OpenCV returns 16x fixed-point disparities; invalid pixels are ``(minDisparity - 1) * 16``
 (ALGORITHMS.md section 5). They are returned here as NaN-free float32 px with a validity mask;
 invalid pixels are filled from the left neighbour so that EPE is defined everywhere.
+
+OpenCV does not expose SGBM's cost volume, so :func:`sgbm_cost_uncertainty` recomputes a
+simple windowed matching cost (census or ZNCC, :func:`matching_cost_volume`) and scores a
+disparity map by its cost or peak ratio there: a heuristic ranking score, not a variance.
 """
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["sgbm_disparity"]
+__all__ = ["matching_cost_volume", "sgbm_cost_uncertainty", "sgbm_disparity"]
 
 
 def _to_gray_uint8(image, name):
@@ -72,3 +76,163 @@ def sgbm_disparity(left, right, max_disp=64, *, block_size=5, fill_invalid=True)
     else:
         disp[~matched] = 0.0
     return disp.astype(np.float32), matched
+
+
+_MEASURES = ("pkrn", "cost")
+_COSTS = ("census", "zncc")
+
+
+def _census(gray, size):
+    """Census transform, (H, W) uint64 codes of ``size x size`` windows (bit = neighbour < centre)."""
+    r = size // 2
+    img = gray.astype(np.int16)
+    pad = np.pad(img, r, mode="edge")
+    h, w = gray.shape
+    code = np.zeros((h, w), np.uint64)
+    bit = 0
+    for dy in range(size):
+        for dx in range(size):
+            if dy == r and dx == r:
+                continue
+            code |= (pad[dy:dy + h, dx:dx + w] < img).astype(np.uint64) << np.uint64(bit)
+            bit += 1
+    return code, bit
+
+
+def _box(volume, window):
+    """Mean over ``window x window`` boxes of each (H, W) slice of a (D, H, W) float32 volume."""
+    import cv2
+
+    out = np.empty_like(volume)
+    for d in range(volume.shape[0]):
+        cv2.boxFilter(volume[d], -1, (window, window), dst=out[d], borderType=cv2.BORDER_REFLECT)
+    return out
+
+
+def matching_cost_volume(left, right, max_disp, *, window=9, cost="census", census_size=7):
+    """Windowed matching cost of every disparity ``0 .. max_disp - 1`` of a rectified pair.
+
+    Parameters
+    ----------
+    left, right : (H, W[, 3]) uint8, (H, W, 3) or (3, H, W) float in [0, 1]
+    max_disp : int
+        Number of disparities D (px).
+    window : int
+        Odd side (px) of the square box over which the pixel costs are averaged.
+    cost : {"census", "zncc"}
+        "census": Hamming distance of ``census_size x census_size`` census codes divided by
+        the number of bits; "zncc": ``(1 - ZNCC) / 2`` of the grey levels over the window.
+    census_size : int
+        Odd census window side (px), at most 7 (48 bits).
+
+    Returns
+    -------
+    (D, H, W) float32 in [0, 1], lower = better match. Disparities whose match ``x - d``
+    falls outside the right image get cost 1.
+    """
+    import cv2
+
+    gl, gr = _to_gray_uint8(left, "left"), _to_gray_uint8(right, "right")
+    if gl.shape != gr.shape:
+        raise ValueError(f"left and right differ in shape: {gl.shape} vs {gr.shape}")
+    h, w = gl.shape
+    if isinstance(max_disp, bool) or int(max_disp) != max_disp or not 2 <= int(max_disp) <= w:
+        raise ValueError(f"max_disp must be an integer in [2, image width {w}], got {max_disp!r}")
+    if isinstance(window, bool) or int(window) != window or window < 1 or window % 2 == 0:
+        raise ValueError(f"window must be a positive odd integer (px), got {window!r}")
+    if cost not in _COSTS:
+        raise ValueError(f"cost must be one of {_COSTS}, got {cost!r}")
+    n_disp, window = int(max_disp), int(window)
+    vol = np.ones((n_disp, h, w), np.float32)
+    if cost == "census":
+        if isinstance(census_size, bool) or census_size not in (3, 5, 7):
+            raise ValueError(f"census_size must be 3, 5 or 7, got {census_size!r}")
+        cl, n_bits = _census(gl, int(census_size))
+        cr, _ = _census(gr, int(census_size))
+        for d in range(n_disp):
+            vol[d, :, d:] = np.bitwise_count(cl[:, d:] ^ cr[:, : w - d]) / np.float32(n_bits)
+        vol = _box(vol, window)
+    else:
+        fl, fr = gl.astype(np.float32) / 255, gr.astype(np.float32) / 255
+        def box(a):
+            return cv2.boxFilter(a, -1, (window, window), borderType=cv2.BORDER_REFLECT)
+
+        mu_l = box(fl)
+        var_l = np.maximum(box(fl * fl) - mu_l**2, 0)
+        for d in range(n_disp):
+            shifted = np.empty_like(fr)
+            shifted[:, d:] = fr[:, : w - d]
+            shifted[:, :d] = fr[:, :1]
+            mu_r = box(shifted)
+            var_r = np.maximum(box(shifted * shifted) - mu_r**2, 0)
+            cov = box(fl * shifted) - mu_l * mu_r
+            zncc = cov / np.sqrt(var_l * var_r + 1e-8)
+            vol[d] = np.clip((1 - zncc) / 2, 0, 1)
+    for d in range(1, n_disp):
+        vol[d, :, :d] = 1.0
+    return vol
+
+
+def sgbm_cost_uncertainty(left, right, disparity, max_disp=64, *, window=9, measure="pkrn", cost="census",
+                          census_size=7, matched=None, eps=1e-3):
+    """Cost-based confidence of a disparity map (e.g. SGBM's), larger = less sure.
+
+    OpenCV's StereoSGBM does not expose its cost volume, so a simple windowed matching cost
+    is recomputed here (:func:`matching_cost_volume`) and read at the given disparity
+    ``d_hat`` (rounded to the nearest integer, clipped to ``0 .. max_disp - 1``). The
+    defaults (census 7x7, 9x9 box, ``measure="pkrn"``, with SGBM's ``matched`` mask passed)
+    had the lowest AUSE on the bundled training scenes Cloth3 / Reindeer / Wood2
+    (docs/baselines.md); without the mask ``measure="cost"`` with ``window=21`` did better.
+
+    Parameters
+    ----------
+    left, right : (H, W[, 3]) uint8, (H, W, 3) or (3, H, W) float in [0, 1]
+    disparity : (H, W) float, px
+        The disparity to score (e.g. ``sgbm_disparity(...)[0]``).
+    max_disp : int
+        Disparities searched: ``0 .. max_disp - 1`` px.
+    window, cost, census_size
+        Cost volume settings (:func:`matching_cost_volume`).
+    measure : {"pkrn", "cost"}
+        "pkrn": peak ratio ``(c(d_hat) + eps) / (c2 + eps)`` with ``c2`` the lowest cost of
+        the disparities more than 1 px away from ``d_hat`` (non-adjacent second minimum):
+        about 1 or more where another disparity matches as well or better, small where
+        ``d_hat`` is a clear, distinct minimum. "cost": ``c(d_hat)`` in [0, 1], the
+        matching cost at the scored disparity.
+    matched : (H, W) bool or None
+        SGBM's match mask (``sgbm_disparity(...)[1]``); pixels without a match are ranked
+        above every matched pixel (their score is raised by ``1 + max score``).
+    eps : float
+        "pkrn" only: added to both costs of the ratio; keeps textureless areas, where
+        every cost is near 0, at a ratio near 1.
+
+    Returns
+    -------
+    (H, W) float32, finite, >= 0: a heuristic *ranking score* (unit-free), not a variance.
+    """
+    d = np.asarray(disparity)
+    if measure not in _MEASURES:
+        raise ValueError(f"measure must be one of {_MEASURES}, got {measure!r}")
+    if not eps > 0:
+        raise ValueError(f"eps must be > 0, got {eps}")
+    vol = matching_cost_volume(left, right, max_disp, window=window, cost=cost, census_size=census_size)
+    if d.shape != vol.shape[1:]:
+        raise ValueError(f"disparity must be an (H, W) map of the image size {vol.shape[1:]}, got shape {d.shape}")
+    if matched is not None and np.shape(matched) != d.shape:
+        raise ValueError(f"matched must be an (H, W) mask of the image size {d.shape}, got shape {np.shape(matched)}")
+    if not np.isfinite(d).all():
+        raise ValueError("disparity contains NaN or inf values")
+    n_disp = vol.shape[0]
+    d_hat = np.clip(np.rint(d), 0, n_disp - 1).astype(np.int64)[None]
+    c_hat = np.take_along_axis(vol, d_hat, axis=0)[0]
+    if measure == "cost":
+        score = c_hat
+    else:
+        for off in (-1, 0, 1):  # hide d_hat and its neighbours, then take the minimum
+            np.put_along_axis(vol, np.clip(d_hat + off, 0, n_disp - 1), np.inf, axis=0)
+        c2 = vol.min(axis=0)
+        c2 = np.where(np.isfinite(c2), c2, 1.0)  # under 4 disparities: no second minimum
+        score = (c_hat + eps) / (c2 + eps)
+    if matched is not None:
+        score = np.where(np.asarray(matched, dtype=bool), score, score + 1.0 + float(score.max()))
+    return score.astype(np.float32)

@@ -5,8 +5,8 @@ Reads like figure 1 of Guo et al. (CVPR 2019) with the heads of the bayesrisk pa
     left, right in [0, 1] --ImageNet norm--> FeatureExtractor (shared)    1/4 grid
         -> build_cost_volume: group-wise correlation (+ concatenation)    (B, G + 2Cc, D/4, H/4, W/4)
         -> CostAggregation: pre-hourglass + N hourglasses                 (B, C, D/4, H/4, W/4) each
-        -> CostClassifier per aggregated volume -> trilinear upsampling  (B, D, H, W) logits
-        -> OrdinalHead (PMF over bins (k, k+1]) | RegressionHead (soft-argmin)
+        -> CostClassifier per aggregated volume -> trilinear upsampling  (B, K, H, W) logits
+        -> OrdinalHead (PMF over bins (k, k+1], or K uniform / log bins) | RegressionHead (soft-argmin)
         -> embedding from the last aggregated volume (model uncertainty, NUQ)
 
 See ``docs/stereo_model.md`` for presets, shapes and measured costs.
@@ -14,12 +14,15 @@ See ``docs/stereo_model.md`` for presets, shapes and measured costs.
 from __future__ import annotations
 
 import dataclasses
+import numbers
 from dataclasses import dataclass
 from typing import Any, Dict, Optional, Tuple
 
+import numpy as np
 import torch
 from torch import nn
 
+from ...bins import SPACINGS, make_bin_edges
 from .aggregation import CostAggregation
 from .cost_volume import build_cost_volume
 from .feature import FeatureExtractor
@@ -39,8 +42,15 @@ class GwcNetConfig:
     Parameters
     ----------
     max_disp : int
-        Number of disparity bins ``D`` (bins (k, k+1], k < D); multiple of 16 (of 4 without
-        hourglasses).
+        Disparity range ``[0, D]`` px, D = ``max_disp``; multiple of 16 (of 4 without
+        hourglasses).  By default also the number of bins (bins (k, k+1], k < D).
+    n_bins : int or None
+        Number of ordinal bins ``K >= 2`` on ``[0, max_disp]``; None: ``K = max_disp``.
+    bin_spacing : {"uniform", "log"}
+        Spacing of the bins, as in :func:`bayesrisk.bins.make_bin_edges` (log: offset 1, bins
+        narrow at small disparities).  Anything but the default bins (``n_bins`` None or
+        ``max_disp`` and "uniform") samples the cost interpolant at the bin centres (see
+        ``heads.py``) and needs ``head="ordinal"``.
     num_groups : int
         Groups ``G`` of the group-wise correlation (paper 40); divides the unary channels.
     use_concat_volume : bool
@@ -76,6 +86,8 @@ class GwcNetConfig:
     """
 
     max_disp: int = 192
+    n_bins: Optional[int] = None
+    bin_spacing: str = "uniform"
     num_groups: int = 40
     use_concat_volume: bool = True
     concat_channels: int = 12
@@ -114,8 +126,33 @@ class GwcNetConfig:
             raise ValueError(f"embedding must be 'cost_volume' or 'logits', got {self.embedding!r}")
         if self.head not in ("ordinal", "regression"):
             raise ValueError(f"head must be 'ordinal' or 'regression', got {self.head!r}")
+        if self.n_bins is not None:
+            if isinstance(self.n_bins, bool) or not isinstance(self.n_bins, numbers.Integral) \
+                    or self.n_bins < 2:
+                raise ValueError(f"n_bins must be an integer >= 2 or None, got {self.n_bins!r}")
+            self.n_bins = int(self.n_bins)
+        if self.bin_spacing not in SPACINGS:
+            raise ValueError(f"bin_spacing must be one of {SPACINGS}, got {self.bin_spacing!r}")
+        if self.head == "regression" and not self.uses_default_bins:
+            raise ValueError(f"head='regression' (soft-argmin) supports only the default bins "
+                             f"(n_bins=None or max_disp, bin_spacing='uniform'), got "
+                             f"n_bins={self.n_bins!r}, bin_spacing={self.bin_spacing!r}")
         if self.embedding_channels is not None:
             self.embedding_groups  # validates
+
+    @property
+    def uses_default_bins(self) -> bool:
+        """True for the K = max_disp one-pixel uniform bins (the trilinear-upsampling head)."""
+        return self.bin_spacing == "uniform" and self.n_bins in (None, self.max_disp)
+
+    @property
+    def num_bins(self) -> int:
+        """K, logit channels of the head."""
+        return self.max_disp if self.n_bins is None else self.n_bins
+
+    def bin_edges(self) -> np.ndarray:
+        """The (K + 1,) float64 bin edges in px, ``make_bin_edges(K, 0, max_disp, bin_spacing)``."""
+        return make_bin_edges(self.num_bins, 0.0, float(self.max_disp), spacing=self.bin_spacing)
 
     @property
     def disp_multiple(self) -> int:
@@ -201,7 +238,8 @@ class GwcNet(nn.Module):
                                            config.mc_dropout)
         self.classifiers = nn.ModuleList(CostClassifier(config.aggregation_channels)
                                          for _ in range(config.num_hourglasses + 1))
-        self.head = make_head(config.head, config.max_disp)
+        self.head = make_head(config.head, config.max_disp,
+                              None if config.uses_default_bins else config.bin_edges())
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
         self.reset_parameters()
@@ -225,6 +263,11 @@ class GwcNet(nn.Module):
     @property
     def max_disp(self) -> int:
         return self.config.max_disp
+
+    @property
+    def num_bins(self) -> int:
+        """K, channels of ``out["logits"]`` (``max_disp`` with the default bins)."""
+        return self.config.num_bins
 
     def reset_parameters(self) -> None:
         """GwcNet init: N(0, sqrt(2 / (prod(kernel) * out_channels))) for Conv2d/Conv3d weights,
@@ -290,8 +333,9 @@ class GwcNet(nn.Module):
         Returns
         -------
         dict
-            ``"logits"``: list of (B, max_disp, H, W), one per computed head, last = final;
-            channel k is the bin (k, k+1] (centre k + 0.5).
+            ``"logits"``: list of (B, K, H, W), one per computed head, last = final; K =
+            ``num_bins``; channel k is bin k of ``config.bin_edges()`` (default bins: (k, k+1],
+            centre k + 0.5).
             ``"disparity"`` (regression head only): list of (B, H, W) soft-argmin maps, px.
             ``"embedding"``: (B, E, H/4, W/4) on the native 1/4 grid, E = ``embedding_dim``,
             channel index ``c * G + g`` (aggregation channel c, disparity group g).  Not detached.
