@@ -344,3 +344,28 @@ def test_bad_bins_parameters_are_named(tiny_stereo, params, match):
     assert pipe.get_params()["n_bins"] == params.get("n_bins")  # __init__ stores them untouched
     with pytest.raises(ValueError, match=match):
         pipe.fit(tiny_stereo)
+
+
+def test_refit_nuq_changes_only_the_model_uncertainty(tiny_pipeline, tiny_stereo):
+    import copy
+
+    from bayesrisk.nuq import NUQKernelRegressor
+
+    s = tiny_stereo[0]
+    before = tiny_pipeline.predict(s["left"], s["right"])
+    view = copy.copy(tiny_pipeline)  # shares the network; the session fixture stays untouched
+    view.refit_nuq(NUQKernelRegressor(bandwidth=0.5))
+    after = view.predict(s["left"], s["right"])
+    assert np.array_equal(before.disparity, after.disparity)
+    assert np.array_equal(before.data_uncertainty, after.data_uncertainty)
+    assert not np.allclose(before.model_uncertainty, after.model_uncertainty)
+    assert view.nuq_.bandwidth == 0.5 and tiny_pipeline.nuq_ is not view.nuq_
+    # refitting with the original estimator gives back the original maps
+    view.refit_nuq(tiny_pipeline.nuq_)
+    assert np.allclose(view.predict(s["left"], s["right"]).model_uncertainty, before.model_uncertainty, rtol=1e-10)
+
+
+def test_refit_nuq_needs_stored_embeddings(tiny_stereo):
+    pipe = StereoUncertaintyPipeline(max_disp=16, epochs=1, crop_size=None, model_uncertainty=None, verbose=0)
+    with pytest.raises(ValueError, match="model_uncertainty='nuq'"):
+        pipe.fit(tiny_stereo).refit_nuq()

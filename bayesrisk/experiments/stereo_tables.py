@@ -6,6 +6,7 @@ also saved there (one file per model and profile) and reused by later runs of th
 """
 from __future__ import annotations
 
+import copy
 import hashlib
 import json
 import time
@@ -162,24 +163,27 @@ def main_table(ctx):
     reg, reg_s = ctx.regression()
     evals = []
 
-    def add(name, ev, fit_s):
+    def add(name, ev, fit_s, unit="px²"):
         evals.append((name, ev))
-        rows.append(_row(name, ev, fit_s))
+        rows.append(_row(name, ev, fit_s, data_unit=unit))
+
+    units = {"variance": "px²", "entropy": "nats", "confidence": "1 − max p"}
 
     rows = []
     for kind, label in (("variance", "var"), ("entropy", "E"), ("confidence", "conf")):
         reg.set_params(data_uncertainty=kind)
-        add(f"GwcNet + {label}", reg.evaluate(ctx.eval), reg_s)
+        add(f"GwcNet + {label}", reg.evaluate(ctx.eval), reg_s, units[kind])
     reg.set_params(data_uncertainty="variance")
     kind = ctx.profile.bootstrap_kind
     ens, ens_s = ctx.bootstrap(kind, base=reg)
     for dkind, label in (("variance", "var"), ("entropy", "E"), ("confidence", "conf")):
         ens.set_data_uncertainty(dkind)
-        add(f"GwcNet + {label} + BS ({kind}, M={ctx.profile.n_members})", ens.evaluate(ctx.eval), reg_s + ens_s)
+        add(f"GwcNet + {label} + BS ({kind}, M={ctx.profile.n_members})", ens.evaluate(ctx.eval), reg_s + ens_s,
+            units[dkind])
     ens.set_data_uncertainty("variance")
     for loss, label in (("smooth_l1", "smooth-L1"), ("kg", "KG"), ("uc", "UC")):
         head, s = ctx.sednet(loss)
-        add(f"SEDNet ({label})", head.evaluate(ctx.eval), reg_s + s)
+        add(f"SEDNet ({label})", head.evaluate(ctx.eval), reg_s + s, "–" if loss == "smooth_l1" else "px²")
     head, s = ctx.sednet("uc", tsud_quantile=0.95)
     add("SEDNet (UC) + TSUD", head.evaluate(ctx.eval), reg_s + s)
     ours, s = ctx.ours(None)
@@ -187,12 +191,13 @@ def main_table(ctx):
     ours_t, s = ctx.ours(0.95)
     add("ours + TSUD", ours_t.evaluate(ctx.eval), s)
     lr_check, pkrn = _sgbm_evaluations(ctx)
-    rows.append(_row("OpenCV StereoSGBM (score = LR-check²)", lr_check, 0.0))
-    rows.append(_row("OpenCV StereoSGBM (score = census PKRN)", pkrn, 0.0))
+    rows.append(_row("OpenCV StereoSGBM (score = LR-check²)", lr_check, 0.0, data_unit="px² (score)"))
+    rows.append(_row("OpenCV StereoSGBM (score = census PKRN)", pkrn, 0.0, data_unit="ratio (score)"))
     notes = [
         "BS rows: members fine-tuned from the smooth-L1 GwcNet; data = mean of the members' data maps, model = "
         "variance of their means (px²); U_m = 2√(2/π)·√model.",
-        "'mean data' is px² for var rows, SEDNet (2σ², Laplace variance) and ours; nats for E rows; 1 − max p for conf rows.",
+        "'mean data' is in the row's 'data unit': px² for var rows, SEDNet (2σ², Laplace variance) and ours; nats for "
+        "E rows; 1 − max p for conf rows.",
         "SEDNet heads are trained on top of the frozen smooth-L1 GwcNet (not jointly), so the smooth-L1/KG/UC rows "
         "share its disparity; the smooth-L1 row has no uncertainty. SEDNet (UC) + TSUD: a copy of the backbone is "
         f"fine-tuned {ctx.profile.finetune_epochs} epoch(s) without the pixels above the per-image 95 % quantile of "
@@ -237,34 +242,29 @@ def kernels_table(ctx):
 
     from ..scorers import make_ause_scorer
 
-    ours, base_s = ctx.ours(None)
+    ours, _ = ctx.ours(None)
     X, y = ours.nuq_train_embeddings_, ours.nuq_train_targets_
     scott = NUQKernelRegressor(bandwidth="scott").fit(X, y).bandwidth_
     h0 = float(np.median(scott))
-    original = ours.nuq_
+    view = copy.copy(ours)  # shares the network and its stored embeddings; only NUQ is refitted
     rows = []
     configs = []
     for kernel in ("rbf", "epanechnikov"):
         for m in ctx.profile.bandwidths:
-            configs.append((f"{kernel}, h = {m:g} × Scott ({m * h0:.3g})", dict(kernel=kernel, bandwidth=m * h0)))
+            configs.append((f"{kernel}, h = {m:g} × Scott ({m * h0:.3g})", {"kernel": kernel, "bandwidth": m * h0}))
     for degree, coef0 in ((2, 1.0), (3, 1.0)):
-        configs.append((f"poly, degree {degree}, coef0 {coef0:g}", dict(kernel="poly", degree=degree, coef0=coef0)))
-    try:
-        for name, params in configs:
-            t0 = time.perf_counter()
-            ours.nuq_ = NUQKernelRegressor(**params).fit(X, y)
-            s = time.perf_counter() - t0
-            rows.append(_row(name, ours.evaluate(ctx.eval), s))
-        grid = {"kernel": ["rbf", "epanechnikov"], "bandwidth": [m * h0 for m in ctx.profile.bandwidths]}
-        t0 = time.perf_counter()
-        search = GridSearchCV(NUQKernelRegressor(), grid, scoring=make_ause_scorer(kind="model"), cv=3).fit(X, y)
-        s = time.perf_counter() - t0
-        ours.nuq_ = search.best_estimator_
-        best = search.best_params_
-        rows.append(_row(f"GridSearchCV(-AUSE model, cv=3) → {best['kernel']}, h = {best['bandwidth']:.3g}",
-                         ours.evaluate(ctx.eval), s, cv_ause_model=float(-search.best_score_)))
-    finally:
-        ours.nuq_ = original
+        configs.append((f"poly, degree {degree}, coef0 {coef0:g}", {"kernel": "poly", "degree": degree, "coef0": coef0}))
+    bw = np.atleast_1d(ours.nuq_.bandwidth_)
+    rows.append(_row(f"as trained ({ours.nuq_.kernel}, h = {float(np.median(bw)):.3g}; the main table's NUQ)",
+                     ours.evaluate(ctx.eval), ours.nuq_seconds_))
+    for name, params in configs:
+        view.refit_nuq(NUQKernelRegressor(**params))
+        rows.append(_row(name, view.evaluate(ctx.eval), view.nuq_seconds_))
+    grid = {"kernel": ["rbf", "epanechnikov"], "bandwidth": [m * h0 for m in ctx.profile.bandwidths]}
+    view.refit_nuq(GridSearchCV(NUQKernelRegressor(), grid, scoring=make_ause_scorer(kind="model"), cv=3))
+    best = view.nuq_search_.best_params_
+    rows.append(_row(f"GridSearchCV(-AUSE model, cv=3) → {best['kernel']}, h = {best['bandwidth']:.3g}",
+                     view.evaluate(ctx.eval), view.nuq_seconds_, cv_ause_model=float(-view.nuq_search_.best_score_)))
     notes = [f"One trained OR network; only NUQ is refitted on its {len(y)} training embeddings "
              f"(dimension {X.shape[1]}). Scott bandwidth median {h0:.3g}. 'fit (s)' is the NUQ fit (or the grid "
              "search). The polynomial kernel is not integrable; its constant is 1 (see bayesrisk.kernels).",
@@ -320,6 +320,7 @@ def bins_table(ctx):
 
 
 STEREO_EXTRA_COLUMNS = {
+    "main": (("data_unit", "data unit", "{}"),),
     "bins": (("n_bins", "K", "{:d}"), ("spacing", "spacing", "{}"), ("min_width", "min width (px)", "{:.3g}"),
              ("max_width", "max width (px)", "{:.3g}")),
     "tsud": (("kept", "kept (%)", "{:.1f}"),),

@@ -285,6 +285,26 @@ class StereoUncertaintyPipeline(BaseEstimator):
         self.nuq_seconds_ = time.perf_counter() - t1
         return self
 
+    def refit_nuq(self, nuq=None):
+        """Refit the model-uncertainty estimator on the stored training embeddings.
+
+        The network is kept; only ``nuq_`` (and ``nuq`` / ``nuq_search_``) change, e.g. to try
+        another kernel, bandwidth or neighbour backend without retraining. ``nuq``: a
+        :class:`~bayesrisk.nuq.NUQKernelRegressor` or a search over one (cloned), None = the
+        current ``nuq`` parameter. Returns self.
+        """
+        check_is_fitted(self, "model_")
+        if self.nuq_train_embeddings_ is None:
+            raise ValueError("refit_nuq needs a pipeline fitted with model_uncertainty='nuq' (no stored embeddings)")
+        if nuq is not None:
+            self.set_params(nuq=nuq)
+        t0 = time.perf_counter()
+        fitted = self._make_nuq().fit(self.nuq_train_embeddings_, self.nuq_train_targets_)
+        self.nuq_ = getattr(fitted, "best_estimator_", fitted)
+        self.nuq_search_ = fitted if fitted is not self.nuq_ else None
+        self.nuq_seconds_ = time.perf_counter() - t0
+        return self
+
     @torch.no_grad()
     def extract_embeddings(self, dataset, *, pixels_per_image=None):
         """Embeddings and target disparities of valid 1/4-grid cells of ``dataset``.
