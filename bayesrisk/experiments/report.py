@@ -37,6 +37,21 @@ def _version(name):
         return None
 
 
+def _source_commit():
+    """Git commit of the bayesrisk source tree (``+dirty`` with local changes), None outside git."""
+    import subprocess
+
+    root = Path(__file__).resolve().parents[2]
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True,
+                                timeout=10, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
+                               capture_output=True, text=True, timeout=10, check=True).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return commit + ("+dirty" if dirty else "") if commit else None
+
+
 def run_metadata(profile, seconds, extra=None) -> dict:
     """Seeds, versions, machine and wall time of a run."""
     import torch
@@ -49,6 +64,7 @@ def run_metadata(profile, seconds, extra=None) -> dict:
         "wall_seconds": float(seconds),
         "finished": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
         "command": " ".join(sys.argv),
+        "source_commit": _source_commit(),
         "versions": {"bayesrisk": __version__, "python": platform.python_version(), "torch": torch.__version__,
                      "numpy": np.__version__, "scikit-learn": _version("scikit-learn"),
                      "scipy": _version("scipy"), "opencv": _version("opencv-python-headless") or _version("opencv-python"),
@@ -102,7 +118,9 @@ def write_table(out, name, rows, columns, meta, *, title="", notes=(), first=("n
            f"{meta['seed']}, wall time {meta['wall_seconds']:.1f} s; bayesrisk {v['bayesrisk']}, torch {v['torch']}, "
            f"scikit-learn {v['scikit-learn']}; {meta['machine']['platform']}, {meta['machine']['cpu_count']} CPUs, "
            f"{meta['machine']['torch_threads']} torch threads"
-           + (f", GPU {meta['machine']['cuda']}" if meta['machine']['cuda'] else "") + ".", ""]
+           + (f", GPU {meta['machine']['cuda']}" if meta['machine']['cuda'] else "")
+           + (f"; source {meta['source_commit'][:12]}{'+dirty' if meta['source_commit'].endswith('+dirty') else ''}"
+              if meta.get("source_commit") else "") + ".", ""]
     paths = {"md": out / f"{name}.md", "csv": out / f"{name}.csv", "json": out / f"{name}.json"}
     paths["md"].write_text("\n".join(md))
     buf = io.StringIO()
