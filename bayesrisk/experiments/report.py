@@ -161,12 +161,14 @@ def plot_sparsification(path, named_evaluations, kind="total", title=""):
 
     fig, ax = plt.subplots(figsize=(6, 4))
     oracle_done = False
-    for name, ev in named_evaluations:
+    colors = plt.get_cmap("tab20").colors  # 20 distinct colours, then line styles tell curves apart
+    for i, (name, ev) in enumerate(named_evaluations):
         res = mean_curve(ev, kind) or mean_curve(ev, "data")
         if res is None:
             continue
         fr, curve, oracle = res
-        ax.plot(fr, curve, label=name, lw=1.2)
+        ax.plot(fr, curve, label=name, color=colors[(2 * i) % 20 + (i // 10) % 2],
+                ls=("-", "-.", ":")[(i // 20) % 3], lw=2.0 if name.startswith("ours") else 1.2)
         if not oracle_done:
             ax.plot(fr, oracle, "k--", label="oracle", lw=1.2)
             oracle_done = True

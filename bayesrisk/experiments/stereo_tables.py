@@ -227,8 +227,12 @@ def tsud_table(ctx):
 def fraction_table(ctx):
     rows = []
     for f in ctx.profile.fractions:
-        train, distinct, _ = build_stereo_data(ctx.profile, fraction=f)
-        pipe, s = ctx.ours(None, key=f"ours_fraction{f}", train=train, distinct=distinct)
+        if f >= 1.0:  # all the data: the main table's network
+            train, pipe_s = ctx.train, ctx.ours(None)
+        else:
+            train, distinct, _ = build_stereo_data(ctx.profile, fraction=f)
+            pipe_s = ctx.ours(None, key=f"ours_fraction{f}", train=train, distinct=distinct)
+        pipe, s = pipe_s
         rows.append(_row(f"{100 * f:g} % of training data", pipe.evaluate(ctx.eval), s,
                          n_train=len(train), n_nuq=int(len(pipe.nuq_train_targets_))))
     notes = ["Same recipe (ours, no TSUD) on a seeded subset of the distinct training images; the model uncertainty "
