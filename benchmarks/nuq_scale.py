@@ -94,7 +94,8 @@ def worker(cfg):
     del probe
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # MiB
     est = NUQKernelRegressor(bandwidth=h, n_neighbors=k, prior_count=1e-3,
-                             algorithm=_algorithm(cfg["backend"], n), batch_size=cfg["batch_size"])
+                             algorithm=_algorithm(cfg["backend"], n), batch_size=cfg["batch_size"],
+                             device=cfg.get("device", "cpu"))
     t0 = time.perf_counter()
     est.fit(X, y)
     t_fit = time.perf_counter() - t0
@@ -264,6 +265,7 @@ def main(argv=None):
     p.add_argument("--data", choices=("clustered", "gaussian"), default="clustered")
     p.add_argument("--recall-queries", type=int, default=1000)
     p.add_argument("--batch-size", type=int, default=10000)
+    p.add_argument("--device", default="cpu", help="torch device of the 'torch' search (e.g. cuda)")
     p.add_argument("--nlist", type=int, default=None, help="IVF lists (default round(4 sqrt(N)))")
     p.add_argument("--json", default=None, help="append every result as a JSON line here")
     p.add_argument("--memory-check", default=None, metavar="N_QUERIES")
@@ -290,7 +292,7 @@ def main(argv=None):
                 continue
             cfg = {"backend": backend, "n": n, "d": args.dim, "queries": _num(args.queries), "k": args.k,
                        "data": args.data, "recall_queries": args.recall_queries,
-                       "batch_size": args.batch_size, "nlist": args.nlist}
+                       "batch_size": args.batch_size, "nlist": args.nlist, "device": args.device}
             proc = subprocess.run([sys.executable, os.path.abspath(__file__), "--_worker",
                                    json.dumps(cfg)], capture_output=True, text=True, check=False)
             line = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
