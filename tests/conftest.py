@@ -22,3 +22,15 @@ def tiny_pipeline(tiny_stereo):
 @pytest.fixture
 def rng():
     return np.random.default_rng(0)
+
+
+def small_fitted_nuq(algorithm="auto", n=2000, d=6):
+    """A NUQ fitted on a seeded 1-D-signal problem and 700 queries, chunked by 100 (engine tests)."""
+    from bayesrisk.nuq import NUQKernelRegressor
+
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(n, d))
+    y = np.sin(X[:, 0]) + 0.1 * rng.normal(size=n)
+    Q = rng.normal(size=(700, d))
+    nuq = NUQKernelRegressor(bandwidth=0.35, n_neighbors=30, batch_size=100, algorithm=algorithm).fit(X, y)
+    return nuq, Q

@@ -1,28 +1,17 @@
 """Dask: joblib's dask backend and the blockwise helper give the single-process numbers."""
 import numpy as np
 import pytest
-
-from bayesrisk.nuq import NUQKernelRegressor
+from conftest import small_fitted_nuq
 
 dask = pytest.importorskip("dask")
 da = pytest.importorskip("dask.array")
 pytestmark = pytest.mark.filterwarnings("ignore::bayesrisk.nuq.TruncationWarning")
 
 
-def _fitted(algorithm="auto", n=2000, d=6):
-    rng = np.random.default_rng(0)
-    X = rng.normal(size=(n, d))
-    y = np.sin(X[:, 0]) + 0.1 * rng.normal(size=n)
-    Q = rng.normal(size=(700, d))
-    nuq = NUQKernelRegressor(bandwidth=0.35, n_neighbors=30, batch_size=100,
-                             algorithm=algorithm).fit(X, y)
-    return nuq, Q
-
-
 def test_blockwise_matches_in_memory():
     from bayesrisk.scale.dask import predict_uncertainty_blockwise
 
-    nuq, Q = _fitted()
+    nuq, Q = small_fitted_nuq()
     ref = nuq.predict_uncertainty(Q)
     res = predict_uncertainty_blockwise(nuq, da.from_array(Q, chunks=(128, 3)))
     assert res.mean.shape == (700,)
@@ -41,7 +30,7 @@ def test_blockwise_matches_in_memory():
 def test_joblib_threading_backend_over_chunks():
     import joblib
 
-    nuq, Q = _fitted("kd_tree")
+    nuq, Q = small_fitted_nuq("kd_tree")
     ref = nuq.predict_uncertainty(Q)
     nuq.set_params(n_jobs=2)
     with joblib.parallel_config(backend="threading"):
@@ -64,7 +53,7 @@ def test_registered_joblib_backend_receives_the_chunks(monkeypatch):
     calls = []
     real = nuq_mod._predict_chunk
     monkeypatch.setattr(nuq_mod, "_predict_chunk", lambda est, Xc: calls.append(len(Xc)) or real(est, Xc))
-    nuq, Q = _fitted()
+    nuq, Q = small_fitted_nuq()
     ref = nuq.predict_uncertainty(Q)
     assert calls == []  # default: the torch search threads inside each chunk
     with joblib.parallel_config(backend="bayesrisk-test", n_jobs=2):
@@ -81,7 +70,7 @@ def test_local_cluster_joblib_and_blockwise():
     from bayesrisk.nuq import _use_joblib_over_chunks
     from bayesrisk.scale.dask import predict_uncertainty_blockwise
 
-    nuq, Q = _fitted()
+    nuq, Q = small_fitted_nuq()
     ref = nuq.predict_uncertainty(Q)
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
                                   dashboard_address=None) as cluster, \

@@ -8,20 +8,11 @@ import os
 import joblib
 import numpy as np
 import pytest
+from conftest import small_fitted_nuq
 
-from bayesrisk.nuq import NUQKernelRegressor, _use_joblib_over_chunks
+from bayesrisk.nuq import _use_joblib_over_chunks
 
 pytestmark = pytest.mark.filterwarnings("ignore::bayesrisk.nuq.TruncationWarning")
-
-
-def _fitted(algorithm="auto", n=2000, d=6):
-    rng = np.random.default_rng(0)
-    X = rng.normal(size=(n, d))
-    y = np.sin(X[:, 0]) + 0.1 * rng.normal(size=n)
-    Q = rng.normal(size=(700, d))
-    nuq = NUQKernelRegressor(bandwidth=0.35, n_neighbors=30, batch_size=100,
-                             algorithm=algorithm).fit(X, y)
-    return nuq, Q
 
 
 def _assert_same(res, ref):
@@ -31,7 +22,7 @@ def _assert_same(res, ref):
 
 def test_joblib_multiprocessing_backend():
     """No generator support in this backend: the chunks come back as a list (~1-3 s)."""
-    nuq, Q = _fitted("kd_tree")  # no torch threads inside forked workers
+    nuq, Q = small_fitted_nuq("kd_tree")  # no torch threads inside forked workers
     ref = nuq.predict_uncertainty(Q)
     with joblib.parallel_config(backend="multiprocessing", n_jobs=2):
         assert _use_joblib_over_chunks(nuq, 7)
@@ -46,7 +37,7 @@ def test_ray_joblib_backend_matches_one_process(monkeypatch):
 
     import bayesrisk.nuq as nuq_mod
 
-    nuq, Q = _fitted()  # the torch search
+    nuq, Q = small_fitted_nuq()  # the torch search
     ref = nuq.predict_uncertainty(Q)
     driver, real = os.getpid(), nuq_mod._predict_chunk
 
