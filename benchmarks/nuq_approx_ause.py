@@ -117,18 +117,15 @@ def _flat_cells(images):
                            for im in images])
 
 
-def run_backend(pipe, images, name, algorithm, X, y, recall_queries, reference=None):
+def run_backend(pipe, images, name, algorithm, recall_queries, reference=None):
     """Refit NUQ with ``algorithm``, predict the maps, score them. Returns (row, extras)."""
     from bayesrisk.nuq import NUQKernelRegressor
     from bayesrisk.stereo.evaluation import StereoEvaluation, evaluate_maps
 
     params = pipe.nuq_.get_params(deep=False)
     params["algorithm"] = algorithm
-    t0 = time.perf_counter()
-    est = NUQKernelRegressor(**params).fit(X, y)
-    fit_s = time.perf_counter() - t0
-    view = copy.copy(pipe)  # shares the network; only its NUQ differs
-    view.nuq_ = est
+    view = copy.copy(pipe).refit_nuq(NUQKernelRegressor(**params))  # shares the network; only NUQ differs
+    est, fit_s = view.nuq_, view.nuq_seconds_
     evaluation, models, predict_s = StereoEvaluation(), [], 0.0
     for im in images:
         t0 = time.perf_counter()
@@ -215,7 +212,6 @@ def main(argv=None):
     if pipe.nuq_ is None:
         raise SystemExit(f"{args.model}: the pipeline has no NUQ (model_uncertainty={pipe.model_uncertainty!r})")
     X = np.asarray(pipe.nuq_train_embeddings_)
-    y = np.asarray(pipe.nuq_train_targets_)
     print(f"pipeline {args.model}: max_disp {pipe.max_disp}, NUQ {pipe.nuq_!r} fitted on {len(X)} cells, "
           f"E = {X.shape[1]}; torch threads {torch.get_num_threads()}")
     dataset = BundledMiddlebury(scenes, max_disp=pipe.max_disp, downscale=downscale)
@@ -239,7 +235,7 @@ def main(argv=None):
     for name in names:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", category=UserWarning)  # truncation, as in the pipeline's fit
-            row, (idx, models) = run_backend(pipe, images, name, _algorithm(name, args), X, y, recall_q, reference)
+            row, (idx, models) = run_backend(pipe, images, name, _algorithm(name, args), recall_q, reference)
         if reference is None:
             reference = (idx, models, row)
         rows.append(row)

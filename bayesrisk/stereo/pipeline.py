@@ -275,13 +275,9 @@ class StereoUncertaintyPipeline(BaseEstimator):
         t1 = time.perf_counter()
         self.nuq_ = self.nuq_train_embeddings_ = self.nuq_train_targets_ = self.nuq_search_ = None
         if self.model_uncertainty == "nuq":
-            embeddings, targets = self.extract_embeddings(dataset if nuq_dataset is None else nuq_dataset)
-            fitted = self._make_nuq().fit(embeddings, targets)
-            # a hyper-parameter search is replaced by its refitted best estimator
-            self.nuq_ = getattr(fitted, "best_estimator_", fitted)
-            self.nuq_search_ = fitted if fitted is not self.nuq_ else None
-            self.nuq_train_embeddings_ = embeddings
-            self.nuq_train_targets_ = targets
+            self.nuq_train_embeddings_, self.nuq_train_targets_ = self.extract_embeddings(
+                dataset if nuq_dataset is None else nuq_dataset)
+            self._fit_nuq()
         self.nuq_seconds_ = time.perf_counter() - t1
         return self
 
@@ -299,11 +295,16 @@ class StereoUncertaintyPipeline(BaseEstimator):
         if nuq is not None:
             self.set_params(nuq=nuq)
         t0 = time.perf_counter()
+        self._fit_nuq()
+        self.nuq_seconds_ = time.perf_counter() - t0
+        return self
+
+    def _fit_nuq(self):
+        """Fit ``nuq_`` on the stored embeddings; a hyper-parameter search is replaced by its
+        refitted best estimator (kept as ``nuq_search_``)."""
         fitted = self._make_nuq().fit(self.nuq_train_embeddings_, self.nuq_train_targets_)
         self.nuq_ = getattr(fitted, "best_estimator_", fitted)
         self.nuq_search_ = fitted if fitted is not self.nuq_ else None
-        self.nuq_seconds_ = time.perf_counter() - t0
-        return self
 
     @torch.no_grad()
     def extract_embeddings(self, dataset, *, pixels_per_image=None):
