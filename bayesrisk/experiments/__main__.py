@@ -1,4 +1,8 @@
-"""``python -m bayesrisk.experiments TABLE [TABLE ...] --profile laptop|paper [--quick] [--out DIR]``."""
+"""``python -m bayesrisk.experiments TABLE [TABLE ...] --profile laptop|paper [--quick] [--out DIR]``.
+
+``python -m bayesrisk.experiments pretrain --data-root DIR`` runs the shipped model's recipe
+(:mod:`bayesrisk.experiments.pretrain`).
+"""
 from __future__ import annotations
 
 import argparse
@@ -9,6 +13,11 @@ from .runner import TABLES, run_tables
 
 
 def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["pretrain"]:
+        from .pretrain import main as pretrain_main
+
+        return pretrain_main(argv[1:])
     parser = argparse.ArgumentParser(prog="python -m bayesrisk.experiments", description=__doc__)
     parser.add_argument("tables", nargs="+", choices=list(TABLES) + ["all"], help="tables to generate")
     parser.add_argument("--profile", default="laptop", choices=("laptop", "paper"))

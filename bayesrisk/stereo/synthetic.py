@@ -135,11 +135,23 @@ def _shape_mask(rng, h, w, x_range, y_range, size_range) -> np.ndarray:
     return mask
 
 
+def _thin_mask(rng, h, w) -> np.ndarray:
+    """uint8 mask (h, w) of a thin, nearly vertical bar (a pole, a branch, a chair leg)."""
+    mask = np.zeros((h, w), np.uint8)
+    x0, y0 = rng.uniform(0, w), rng.uniform(0, h)
+    length = rng.uniform(0.3, 0.9) * h
+    angle = np.pi / 2 + rng.uniform(-0.35, 0.35)
+    x1, y1 = x0 + length * np.cos(angle), y0 + length * np.sin(angle)
+    thickness = int(rng.integers(2, 7))
+    cv2.line(mask, (int(x0), int(y0)), (int(x1), int(y1)), 1, thickness, cv2.LINE_8)
+    return mask
+
+
 # --------------------------------------------------------------------------- rendering
 def render_scene(rng: np.random.Generator, height: int = 128, width: int = 160,
                  max_disp: float = 48, textures="natural", texture_images=None,
                  n_objects=(3, 8), textureless_prob=0.15, repeated_prob=0.15,
-                 slant_prob=0.5, photometric=True) -> dict:
+                 slant_prob=0.5, photometric=True, ground_prob=0.0, thin_prob=0.0) -> dict:
     """Render one random scene.
 
     Parameters
@@ -161,6 +173,14 @@ def render_scene(rng: np.random.Generator, height: int = 128, width: int = 160,
         Per-layer probability of a slanted (rather than fronto-parallel) disparity plane.
     photometric : bool
         Apply gain/colour cast, blur and noise independently per view.
+    ground_prob : float
+        Probability that the background is a ground plane seen in perspective: its disparity
+        grows linearly from a horizon row (far) to the bottom of the image (near, up to
+        ~``max_disp``), with the region above the horizon at the smallest disparity (sky), as in
+        street scenes. 0 (default) keeps the older generator exactly.
+    thin_prob : float
+        Per-object probability of a thin bar (2-6 px wide) instead of a blob. 0 (default) keeps
+        the older generator exactly.
 
     Returns
     -------
@@ -201,7 +221,13 @@ def render_scene(rng: np.random.Generator, height: int = 128, width: int = 160,
 
     k = int(rng.integers(n_objects[0], n_objects[1] + 1))
     bg_base = rng.uniform(d_lo + 1, d_lo + 0.3 * (d_hi - d_lo))
-    layers = [plane(bg_base)]
+    if ground_prob > 0 and rng.random() < ground_prob:
+        horizon = rng.uniform(0.15, 0.5) * h
+        d_bottom = rng.uniform(0.5, 0.97) * d_hi
+        slope = (d_bottom - bg_base) / max(h - horizon, 1.0)
+        layers = [(bg_base + slope * (cy - horizon), 0.0, slope)]  # d(y) = bg_base at the horizon
+    else:
+        layers = [plane(bg_base)]
     for _ in range(k):
         layers.append(plane(rng.uniform(bg_base + 1, d_hi)))
     n = len(layers)
@@ -215,6 +241,8 @@ def render_scene(rng: np.random.Generator, height: int = 128, width: int = 160,
         tex[i] = cv2.GaussianBlur(texture(h, wc), (0, 0), 0.8)
         if i == 0:
             masks[i] = 1.0
+        elif thin_prob > 0 and rng.random() < thin_prob:
+            masks[i] = _thin_mask(rng, h, wc)
         else:
             s = min(h, w)
             masks[i] = _shape_mask(rng, h, wc, (0, wc), (0, h), (0.1 * s, 0.45 * s))
@@ -303,6 +331,8 @@ class SyntheticStereo(Dataset):
     textureless_prob, repeated_prob : float, default 0.15
     slant_prob : float, default 0.5
     photometric : bool, default True
+    ground_prob, thin_prob : float, default 0
+        Street-like ground plane backgrounds and thin bars (see :func:`render_scene`).
     with_occluded : bool, default True
         Add the ``occluded`` mask to each item (set False to yield only the contract's keys,
         e.g. to batch synthetic and real samples together with the default collate).
@@ -326,7 +356,7 @@ class SyntheticStereo(Dataset):
     def __init__(self, n_scenes, height=128, width=160, max_disp=48, seed=0,
                  textures="natural", texture_images=None, n_objects=(3, 8),
                  textureless_prob=0.15, repeated_prob=0.15, slant_prob=0.5,
-                 photometric=True, with_occluded=True, transform=None):
+                 photometric=True, with_occluded=True, transform=None, ground_prob=0.0, thin_prob=0.0):
         if int(n_scenes) < 1:
             raise ValueError(f"n_scenes must be >= 1, got {n_scenes}")
         if textures not in ("natural", "noise"):
@@ -349,6 +379,8 @@ class SyntheticStereo(Dataset):
         self.repeated_prob = float(repeated_prob)
         self.slant_prob = float(slant_prob)
         self.photometric = bool(photometric)
+        self.ground_prob = float(ground_prob)
+        self.thin_prob = float(thin_prob)
         self.with_occluded = bool(with_occluded)
         self.transform = transform
 
@@ -362,7 +394,8 @@ class SyntheticStereo(Dataset):
         rng = np.random.default_rng([self.seed, int(index)])
         return render_scene(rng, self.height, self.width, self.max_disp, self.textures,
                             self.texture_images, self.n_objects, self.textureless_prob,
-                            self.repeated_prob, self.slant_prob, self.photometric)
+                            self.repeated_prob, self.slant_prob, self.photometric,
+                            self.ground_prob, self.thin_prob)
 
     def __getitem__(self, index: int) -> dict:
         if -self.n_scenes <= index < 0:

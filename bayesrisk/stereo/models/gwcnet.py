@@ -21,6 +21,7 @@ from typing import Any, Dict, Optional, Tuple
 import numpy as np
 import torch
 from torch import nn
+import torch.nn.functional as F
 
 from ...bins import SPACINGS, make_bin_edges
 from .aggregation import CostAggregation
@@ -83,6 +84,14 @@ class GwcNetConfig:
         ``None``: the last ``N + 1`` of GwcNet's (0.5, 0.5, 0.7, 1.0), padded in front with 0.5.
     cost_volume_method : {"loop", "unfold"}
         Group-wise correlation implementation (identical results, see ``cost_volume.py``).
+    input_norm : {"imagenet", "instance"}
+        "imagenet": GwcNet's fixed ImageNet mean/std. "instance": each view is normalised by
+        its own per-channel mean and std, which removes gain/offset differences between the
+        views and between datasets (exposure, white balance): a domain-robust input.
+    correlation : {"dot", "cosine"}
+        "dot": GwcNet's group-wise mean product. "cosine": each group's feature vector is
+        L2-normalised per pixel before the product (values in [-1, 1]): a matching cost that
+        does not depend on feature magnitude, as in domain-normalised stereo networks.
     """
 
     max_disp: int = 192
@@ -103,6 +112,8 @@ class GwcNetConfig:
     head: str = "ordinal"
     head_weights: Optional[Tuple[float, ...]] = None
     cost_volume_method: str = "loop"
+    input_norm: str = "imagenet"
+    correlation: str = "dot"
 
     def __post_init__(self):
         self.feature_widths = tuple(int(w) for w in self.feature_widths)
@@ -126,6 +137,10 @@ class GwcNetConfig:
             raise ValueError(f"embedding must be 'cost_volume' or 'logits', got {self.embedding!r}")
         if self.head not in ("ordinal", "regression"):
             raise ValueError(f"head must be 'ordinal' or 'regression', got {self.head!r}")
+        if self.input_norm not in ("imagenet", "instance"):
+            raise ValueError(f"input_norm must be 'imagenet' or 'instance', got {self.input_norm!r}")
+        if self.correlation not in ("dot", "cosine"):
+            raise ValueError(f"correlation must be 'dot' or 'cosine', got {self.correlation!r}")
         if self.n_bins is not None:
             if isinstance(self.n_bins, bool) or not isinstance(self.n_bins, numbers.Integral) \
                     or self.n_bins < 2:
@@ -308,6 +323,14 @@ class GwcNet(nn.Module):
                              f"got {h}x{w}; pad the images, e.g. to "
                              f"{-(-h // m) * m}x{-(-w // m) * m}")
 
+    def _normalize_input(self, images: torch.Tensor) -> torch.Tensor:
+        """(2B, 3, H, W) in [0, 1] -> network input (``config.input_norm``)."""
+        if self.config.input_norm == "instance":
+            mean = images.mean(dim=(2, 3), keepdim=True)
+            std = images.std(dim=(2, 3), keepdim=True)
+            return (images - mean) / (std + 1e-2)
+        return (images - self.mean) / self.std
+
     def _embedding(self, volume: torch.Tensor, costs: torch.Tensor) -> torch.Tensor:
         cfg = self.config
         x = volume if cfg.embedding == "cost_volume" else costs.unsqueeze(1)   # (B, C, D4, h, w)
@@ -344,9 +367,13 @@ class GwcNet(nn.Module):
         all_heads = self.training if all_heads is None else bool(all_heads)
         image_size = tuple(left.shape[-2:])
         b = left.shape[0]
-        images = (torch.cat((left, right), dim=0) - self.mean) / self.std
-        feats = self.feature(images)                    # one pass for both views
-        gwc_l, gwc_r = feats["gwc"][:b], feats["gwc"][b:]
+        feats = self.feature(self._normalize_input(torch.cat((left, right), dim=0)))  # both views
+        gwc = feats["gwc"]
+        if self.config.correlation == "cosine":
+            g = self.config.num_groups
+            gwc = F.normalize(gwc.view(2 * b, g, -1, *gwc.shape[-2:]), dim=2, eps=1e-6)
+            gwc = gwc.view(2 * b, -1, *gwc.shape[-2:]) * float(gwc.shape[2]) ** 0.5
+        gwc_l, gwc_r = gwc[:b], gwc[b:]
         cat_l = cat_r = None
         if "concat" in feats:
             cat_l, cat_r = feats["concat"][:b], feats["concat"][b:]

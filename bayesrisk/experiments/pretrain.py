@@ -1,0 +1,162 @@
+"""The recipe of the shipped stereo model: train on real + synthetic scenes, fit NUQ, calibrate, ship.
+
+``python -m bayesrisk.experiments pretrain --data-root ../shared/data [--work DIR]`` runs both
+stages; ``pretrain train`` and ``pretrain finalize`` run one. Training writes a checkpoint after
+every epoch into ``--work`` and resumes from it when run again with the same recipe (a changed
+recipe is refused), so the hours-long CPU run can be stopped and continued. ``finalize`` loads the
+last checkpoint, fits NUQ on embeddings of the distinct training images, calibrates the
+uncertainty on held-out training crops, evaluates on the validation split and writes the model
+file (``--ship`` also installs it as the package's pretrained model).
+
+Data split (named in docs/pretrained.md; nothing of the validation or test split is trained on):
+
+- ``train``: :data:`TRAIN_SCENES` of ``<data-root>/real`` (Middlebury 2005/2006 HalfSize, one
+  ETH3D scene), the bundled Middlebury scenes Cloth3, Reindeer, Wood2, and procedural synthetic
+  scenes textured with the left images of those training scenes only.
+- ``val-real``: :data:`VAL_SCENES` (three Middlebury 2005/2006 scenes, one ETH3D scene, the KITTI
+  2012 frame): model and inference choices are measured here.
+- ``test``: the bundled scenes cones, teddy, tsukuba, venus (the demo's evaluation scenes).
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+__all__ = ["PretrainRecipe", "TRAIN_SCENES", "VAL_SCENES", "TEST_SCENES", "BUNDLED_TRAIN_SCENES",
+           "training_set", "train", "main"]
+
+TRAIN_SCENES = (
+    "ETH3D/terrace_2s",
+    "Middlebury2005/Art_half_v2", "Middlebury2005/Books_half_v2", "Middlebury2005/Dolls_half_v2",
+    "Middlebury2005/Moebius_half_v2",
+    "Middlebury2006/Baby1_half", "Middlebury2006/Cloth1_half", "Middlebury2006/Cloth4_half",
+    "Middlebury2006/Flowerpots_half", "Middlebury2006/Midd1_half", "Middlebury2006/Rocks1_half",
+)
+VAL_SCENES = (
+    "Middlebury2005/Laundry_half", "Middlebury2006/Aloe_half", "Middlebury2006/Bowling1_half",
+    "ETH3D/playground_1l", "KITTI2012/000070_10",
+)
+BUNDLED_TRAIN_SCENES = ("Cloth3", "Reindeer", "Wood2")
+TEST_SCENES = ("cones", "teddy", "tsukuba", "venus")
+#: the collection's note: these integer-quantised ground truths warp best +0.5 px further
+GT_OFFSETS = {s: 0.5 for s in ("Middlebury2005/Art_half_v2", "Middlebury2005/Books_half_v2",
+                               "Middlebury2005/Dolls_half_v2", "Middlebury2005/Moebius_half_v2")}
+
+
+@dataclass
+class PretrainRecipe:
+    """Everything that defines the shipped model's training run (stored in the model file)."""
+
+    name: str = "real-v1"
+    max_disp: int = 128
+    model_params: dict = field(default_factory=lambda: {"input_norm": "instance", "correlation": "cosine"})
+    epochs: int = 20
+    batch_size: int = 4
+    lr: float = 1e-3
+    crop_size: tuple = (96, 256)
+    scale_range: tuple = (0.6, 1.1)
+    n_synthetic: int = 200
+    synthetic_size: tuple = (192, 384)
+    ground_prob: float = 0.3
+    thin_prob: float = 0.15
+    real_repeats: int = 8
+    tsud_quantile: float = 0.95
+    seed: int = 0
+
+    def to_dict(self) -> dict:
+        return json.loads(json.dumps(dataclasses.asdict(self)))
+
+
+def _real_sets(data_root, recipe: PretrainRecipe):
+    from ..stereo.datasets import BundledMiddlebury, RealScenes
+
+    real = RealScenes(Path(data_root) / "real", scenes=TRAIN_SCENES, offsets=GT_OFFSETS, max_disp=recipe.max_disp)
+    bundled = BundledMiddlebury(BUNDLED_TRAIN_SCENES, max_disp=recipe.max_disp)
+    return real, bundled
+
+
+def training_set(data_root, recipe: PretrainRecipe):
+    """(augmented training set, distinct training images for NUQ, description dict)."""
+    from torch.utils.data import ConcatDataset
+
+    from ..stereo.augment import AugmentedCrops, StereoAugment
+    from ..stereo.io import read_image
+    from ..stereo.synthetic import SyntheticStereo
+    from ..stereo.training import CachedDataset
+
+    real, bundled = _real_sets(data_root, recipe)
+    textures = [read_image(r.left) for r in real.records] + [read_image(r.left) for r in bundled.records]
+    synthetic = CachedDataset(SyntheticStereo(
+        recipe.n_synthetic, height=recipe.synthetic_size[0], width=recipe.synthetic_size[1],
+        max_disp=recipe.max_disp, seed=recipe.seed, texture_images=textures, with_occluded=False,
+        ground_prob=recipe.ground_prob, thin_prob=recipe.thin_prob))
+    real_cached = CachedDataset(ConcatDataset([real, bundled]))
+    pool = ConcatDataset([synthetic] + [real_cached] * recipe.real_repeats)
+    augment = StereoAugment(recipe.crop_size, scale_range=recipe.scale_range, max_disp=recipe.max_disp)
+    described = {
+        "real_scenes": list(TRAIN_SCENES), "bundled_scenes": list(BUNDLED_TRAIN_SCENES),
+        "synthetic_scenes": recipe.n_synthetic, "gt_offsets": GT_OFFSETS,
+        "validation_scenes": list(VAL_SCENES), "test_scenes": list(TEST_SCENES),
+    }
+    return AugmentedCrops(pool, augment, seed=recipe.seed), ConcatDataset([synthetic, real_cached]), described
+
+
+def make_pipeline(recipe: PretrainRecipe, *, verbose=1, device="cpu"):
+    from ..stereo.pipeline import StereoUncertaintyPipeline
+
+    return StereoUncertaintyPipeline(
+        preset="small", max_disp=recipe.max_disp, model_params=dict(recipe.model_params),
+        epochs=recipe.epochs, batch_size=recipe.batch_size, crop_size=None, lr=recipe.lr,
+        lr_decay_epochs=(max(1, int(recipe.epochs * 0.75)),), tsud_quantile=recipe.tsud_quantile,
+        model_uncertainty=None, random_state=recipe.seed, verbose=verbose, device=device)
+
+
+def train(data_root, work, recipe: PretrainRecipe | None = None, *, verbose=1, device="cpu"):
+    """Train (or resume) the network; the checkpoint is ``<work>/checkpoint.bayesrisk``."""
+    recipe = recipe or PretrainRecipe()
+    work = Path(work)
+    work.mkdir(parents=True, exist_ok=True)
+    recipe_file = work / "recipe.json"
+    if recipe_file.exists():
+        stored = json.loads(recipe_file.read_text())
+        if stored != recipe.to_dict():
+            changed = sorted(k for k in set(stored) | set(recipe.to_dict()) if stored.get(k) != recipe.to_dict().get(k))
+            raise ValueError(f"{work} holds a run of another recipe (fields differ: {changed}); "
+                             "use another --work folder")
+    else:
+        recipe_file.write_text(json.dumps(recipe.to_dict(), indent=1))
+    train_set, _, described = training_set(data_root, recipe)
+    (work / "data.json").write_text(json.dumps(described, indent=1))
+    pipe = make_pipeline(recipe, verbose=verbose, device=device)
+    t0 = time.perf_counter()
+    pipe.fit(train_set, checkpoint_path=work / "checkpoint.bayesrisk", resume=True)
+    print(f"training finished in {(time.perf_counter() - t0) / 60:.1f} min; checkpoint {work / 'checkpoint.bayesrisk'}")
+    return pipe
+
+
+def main(argv=None) -> int:
+    import argparse
+
+    import torch
+
+    parser = argparse.ArgumentParser(prog="python -m bayesrisk.experiments pretrain", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("stage", nargs="?", default="all", choices=("all", "train", "finalize"))
+    parser.add_argument("--data-root", required=True, help="folder holding real/ (the real stereo scenes)")
+    parser.add_argument("--work", default="pretrain-work", help="checkpoint and log folder (resumable)")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    parser.add_argument("--device", default="cpu")
+    args = parser.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    recipe = PretrainRecipe()
+    if args.stage in ("all", "train"):
+        train(args.data_root, args.work, recipe, device=args.device)
+    if args.stage in ("all", "finalize"):
+        from .pretrain_finalize import finalize
+
+        finalize(args.data_root, args.work, recipe)
+    return 0
