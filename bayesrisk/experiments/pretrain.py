@@ -13,6 +13,8 @@ Data split (named in docs/pretrained.md; nothing of the validation or test split
 - ``train``: :data:`TRAIN_SCENES` of ``<data-root>/real`` (Middlebury 2005/2006 HalfSize, one
   ETH3D scene), the bundled Middlebury scenes Cloth3, Reindeer, Wood2, and procedural synthetic
   scenes textured with the left images of those training scenes only.
+- ``calibration``: :data:`CALIBRATION_SCENES` (two Middlebury 2006 scenes) and held-out
+  synthetic scenes: not trained on; the risk scales and the conformal quantile are fitted here.
 - ``val-real``: :data:`VAL_SCENES` (three Middlebury 2005/2006 scenes, one ETH3D scene, the KITTI
   2012 frame): model and inference choices are measured here.
 - ``test``: the bundled scenes cones, teddy, tsukuba, venus (the demo's evaluation scenes).
@@ -25,16 +27,18 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-__all__ = ["PretrainRecipe", "TRAIN_SCENES", "VAL_SCENES", "TEST_SCENES", "BUNDLED_TRAIN_SCENES",
+__all__ = ["PretrainRecipe", "TRAIN_SCENES", "CALIBRATION_SCENES", "VAL_SCENES", "TEST_SCENES", "BUNDLED_TRAIN_SCENES",
            "training_set", "train", "main"]
 
 TRAIN_SCENES = (
     "ETH3D/terrace_2s",
     "Middlebury2005/Art_half_v2", "Middlebury2005/Books_half_v2", "Middlebury2005/Dolls_half_v2",
     "Middlebury2005/Moebius_half_v2",
-    "Middlebury2006/Baby1_half", "Middlebury2006/Cloth1_half", "Middlebury2006/Cloth4_half",
-    "Middlebury2006/Flowerpots_half", "Middlebury2006/Midd1_half", "Middlebury2006/Rocks1_half",
+    "Middlebury2006/Baby1_half", "Middlebury2006/Cloth1_half", "Middlebury2006/Flowerpots_half",
+    "Middlebury2006/Rocks1_half",
 )
+#: held out from network training; the uncertainty calibration is fitted on them (never evaluated on)
+CALIBRATION_SCENES = ("Middlebury2006/Cloth4_half", "Middlebury2006/Midd1_half")
 VAL_SCENES = (
     "Middlebury2005/Laundry_half", "Middlebury2006/Aloe_half", "Middlebury2006/Bowling1_half",
     "ETH3D/playground_1l", "KITTI2012/000070_10",
@@ -99,6 +103,7 @@ def training_set(data_root, recipe: PretrainRecipe):
     described = {
         "real_scenes": list(TRAIN_SCENES), "bundled_scenes": list(BUNDLED_TRAIN_SCENES),
         "synthetic_scenes": recipe.n_synthetic, "gt_offsets": GT_OFFSETS,
+        "calibration_scenes": list(CALIBRATION_SCENES),
         "validation_scenes": list(VAL_SCENES), "test_scenes": list(TEST_SCENES),
     }
     return AugmentedCrops(pool, augment, seed=recipe.seed), ConcatDataset([synthetic, real_cached]), described
