@@ -79,7 +79,12 @@ def _cmd_predict(args) -> int:
 
     import numpy as np
 
-    pipe = StereoUncertaintyPipeline.load(args.model, device=args.device)
+    if args.model is None:
+        pipe = StereoUncertaintyPipeline.pretrained(device=args.device)
+    else:
+        pipe = StereoUncertaintyPipeline.load(args.model, device=args.device)
+    if args.scale is not None:
+        pipe.set_params(inference_scale=args.scale if args.scale == "auto" else float(args.scale))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     failures = 0
@@ -167,12 +172,15 @@ def build_parser() -> argparse.ArgumentParser:
     train.set_defaults(func=_cmd_train)
 
     predict = sub.add_parser("predict", help="disparity and uncertainty maps for a pair or two folders of pairs")
-    predict.add_argument("model")
+    predict.add_argument("model", nargs="?", default=None,
+                         help="model file from `bayesrisk train`/`demo` (default: the shipped pretrained model)")
     predict.add_argument("left", help="left image, or a folder of left images")
     predict.add_argument("right", help="right image, or a folder with right images of the same names")
     predict.add_argument("--out", default="predictions")
     predict.add_argument("--formats", default="npy,png", help="comma list of npy, pfm, png (default: %(default)s)")
     predict.add_argument("--device", default=None)
+    predict.add_argument("--scale", default=None,
+                         help="inference scale in (0, 1] or 'auto' (default: the model's setting); maps are always in px of the input")
     predict.add_argument("--overwrite", action="store_true")
     predict.set_defaults(func=_cmd_predict)
 

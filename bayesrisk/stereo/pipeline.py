@@ -30,6 +30,23 @@ from .training import EpochSeededCrops, TrainConfig, check_ground_truth, train_s
 __all__ = ["StereoUncertaintyPipeline", "StereoPrediction", "PIPELINE_KIND"]
 
 PIPELINE_KIND = "stereo-pipeline"
+#: Folder of the shipped pretrained models (``<name>.bayesrisk``; docs/pretrained.md).
+PRETRAINED_DIR = Path(__file__).resolve().parent / "data" / "pretrained"
+#: The model :meth:`StereoUncertaintyPipeline.pretrained` loads by default.
+DEFAULT_PRETRAINED = "real-v1"
+
+
+def _resize(images: torch.Tensor, scale: float) -> torch.Tensor:
+    """(B, 3, H, W) images resized by ``scale`` (antialiased bilinear), at least 16x16."""
+    h, w = images.shape[-2:]
+    size = (max(16, round(h * scale)), max(16, round(w * scale)))
+    return F.interpolate(images, size=size, mode="bilinear", antialias=True, align_corners=False).clamp_(0, 1)
+
+
+def _resize_map(maps: torch.Tensor, size) -> torch.Tensor:
+    """(B, h, w) maps bilinearly resampled to ``size`` (values unchanged: rescale them yourself)."""
+    return F.interpolate(maps[:, None].double() if maps.dtype == torch.float64 else maps[:, None].float(),
+                         size=tuple(size), mode="bilinear", align_corners=False)[:, 0].to(maps.dtype)
 
 
 class StereoUncertaintyPipeline(BaseEstimator):
@@ -83,8 +100,23 @@ class StereoUncertaintyPipeline(BaseEstimator):
         Valid 1/4-grid cells sampled per training image for NUQ.
     nuq_max_pixels : int
         Upper bound on NUQ's training set (uniform subsample beyond it).
+    nuq_components : int or None
+        Project the embeddings on their first principal components (PCA fitted on NUQ's
+        training embeddings) before NUQ, and keep the projected training set in float16: a
+        compact model file and a faster neighbour search. None: the raw E-dim embeddings.
+    nuq_query_stride : int
+        Query NUQ on every ``stride``-th cell of the 1/4 grid in each direction and upsample
+        tau**2 bilinearly (1: every cell). tau**2 varies slowly; 2 queries 4x fewer points.
     max_forward_pixels : int or None
         Images with more padded pixels are processed in horizontal strips (bounded memory).
+    inference_scale : float in (0, 1] or "auto"
+        Predict on the pair resized by this factor, then bring every map back to the input
+        size: disparities and interval bounds are divided by the horizontal factor, variances
+        by its square, so outputs are always in px (px**2) of the input. Use it when the
+        scene's disparities exceed ``max_disp`` or to trade accuracy for speed. "auto" runs a
+        coarse pass at half size, estimates the 98th percentile of the disparity and picks the
+        largest factor <= 1 that brings it to 80 % of ``max_disp``
+        (``prediction.inference_scale`` reports the factor used).
     device : str
         Torch device for training and inference ("cpu", "cuda").
     random_state : int
@@ -124,7 +156,10 @@ class StereoUncertaintyPipeline(BaseEstimator):
         nuq=None,
         nuq_pixels_per_image=2000,
         nuq_max_pixels=200_000,
+        nuq_components=None,
+        nuq_query_stride=1,
         max_forward_pixels=None,
+        inference_scale=1.0,
         device="cpu",
         random_state=0,
         verbose=1,
@@ -150,7 +185,10 @@ class StereoUncertaintyPipeline(BaseEstimator):
         self.nuq = nuq
         self.nuq_pixels_per_image = nuq_pixels_per_image
         self.nuq_max_pixels = nuq_max_pixels
+        self.nuq_components = nuq_components
+        self.nuq_query_stride = nuq_query_stride
         self.max_forward_pixels = max_forward_pixels
+        self.inference_scale = inference_scale
         self.device = device
         self.random_state = random_state
         self.verbose = verbose
@@ -273,13 +311,68 @@ class StereoUncertaintyPipeline(BaseEstimator):
         self.model_config_ = config
         self.bin_edges_ = np.asarray(edges, dtype=np.float64)
         t1 = time.perf_counter()
-        self.nuq_ = self.nuq_train_embeddings_ = self.nuq_train_targets_ = self.nuq_search_ = None
-        if self.model_uncertainty == "nuq":
-            self.nuq_train_embeddings_, self.nuq_train_targets_ = self.extract_embeddings(
-                dataset if nuq_dataset is None else nuq_dataset)
-            self._fit_nuq()
+        self.fit_uncertainty(dataset if nuq_dataset is None else nuq_dataset)
         self.nuq_seconds_ = time.perf_counter() - t1
         return self
+
+    def fit_uncertainty(self, nuq_dataset):
+        """Fit the model-uncertainty stage (NUQ on embeddings of ``nuq_dataset``) on the trained
+        network; the network is not changed. Returns self."""
+        check_is_fitted(self, "model_")
+        self.nuq_ = self.nuq_train_embeddings_ = self.nuq_train_targets_ = self.nuq_search_ = None
+        self.embedding_projection_ = None
+        if self.model_uncertainty == "nuq":
+            X, self.nuq_train_targets_ = self.extract_embeddings(nuq_dataset)
+            if self.nuq_components is not None:
+                X = self._fit_projection(X)
+            self.nuq_train_embeddings_ = X
+            self._fit_nuq()
+        return self
+
+    def _fit_projection(self, X):
+        """Fit the PCA of ``nuq_components`` on X; returns X projected and rounded to float16."""
+        from sklearn.decomposition import PCA
+
+        n = self.nuq_components
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not 1 <= n <= X.shape[1]:
+            raise ValueError(f"nuq_components must be None or an integer in [1, {X.shape[1]}] (the "
+                             f"embedding dimension), got {n!r}")
+        pca = PCA(n_components=int(n), random_state=int(self.random_state)).fit(X)
+        self.embedding_projection_ = {"mean": pca.mean_.astype(np.float32),
+                                      "components": pca.components_.astype(np.float32)}
+        return self._project(X)
+
+    def _project(self, X):
+        """Embeddings (n, E) -> NUQ features: PCA-projected and float16-rounded when configured."""
+        proj = getattr(self, "embedding_projection_", None)
+        if proj is None:
+            return X
+        Z = (np.asarray(X, np.float32) - proj["mean"]) @ proj["components"].T
+        return Z.astype(np.float16).astype(np.float32)
+
+    @classmethod
+    def from_checkpoint(cls, path, **params) -> "StereoUncertaintyPipeline":
+        """A pipeline around the network of a training checkpoint (:func:`train_stereo_model`).
+
+        ``params`` are pipeline parameters (the network configuration comes from the
+        checkpoint). Call :meth:`fit_uncertainty` next to fit NUQ.
+        """
+        from .training import CHECKPOINT_KIND
+
+        state = load_checked(path, kind=CHECKPOINT_KIND)
+        extra = state.get("extra") or {}
+        if "model_config" not in extra:
+            raise ValueError(f"{path}: the checkpoint does not record its model configuration")
+        config = GwcNetConfig.from_dict(extra["model_config"])
+        pipe = cls(**{"max_disp": config.max_disp, "head": config.head, **params})
+        model = GwcNet(config)
+        model.load_state_dict(state["model"])
+        pipe.model_ = model.eval()
+        pipe.model_config_ = config
+        pipe.bin_edges_ = np.asarray(config.bin_edges(), dtype=np.float64)
+        pipe.history_ = list(state["history"])
+        pipe.nuq_ = pipe.nuq_train_embeddings_ = pipe.nuq_train_targets_ = pipe.nuq_search_ = None
+        return pipe
 
     def refit_nuq(self, nuq=None):
         """Refit the model-uncertainty estimator on the stored training embeddings.
@@ -439,14 +532,25 @@ class StereoUncertaintyPipeline(BaseEstimator):
             raise ValueError(f"images must be at least 16x16 px, got {h}x{w}")
         edges = torch.as_tensor(self.bin_edges_, dtype=torch.float32)
         centers = 0.5 * (edges[1:] + edges[:-1])
+        scale = self._resolve_scale(lt, rt, centers)
+        if scale != 1.0 and return_pmf:
+            raise ValueError("return_pmf=True needs inference_scale=1 (the PMF lives on the bins of the "
+                             f"resized pair); this prediction used inference_scale={scale:.3g}")
+        if scale != 1.0:
+            lt, rt = _resize(lt, scale), _resize(rt, scale)
         logits, emb = self._forward(lt, rt)
         mean, data = self._data_maps(logits, centers)
         model = None
         if self.model_uncertainty == "nuq":
-            model = self._nuq_maps(emb, (h, w))
+            model = self._nuq_maps(emb, tuple(lt.shape[-2:]))
         elif self.model_uncertainty == "mc_dropout":
             mean, data, model, logits = self._mc_dropout_maps(lt, rt, centers)
         lo, hi = pmf_interval(logits, edges, confidence_level, dim=1)
+        if scale != 1.0:
+            factor = w / lt.shape[-1]  # px of the input per px of the resized pair, horizontally
+            mean, lo, hi = (_resize_map(t, (h, w)) * factor for t in (mean, lo, hi))
+            data = _resize_map(data, (h, w)) * (factor ** 2 if self.data_uncertainty == "variance" else 1.0)
+            model = None if model is None else _resize_map(model, (h, w)) * factor ** 2
 
         def out(t, dtype=np.float32):
             if t is None:
@@ -457,8 +561,28 @@ class StereoUncertaintyPipeline(BaseEstimator):
         return StereoPrediction(
             disparity=out(mean), data_uncertainty=out(data), model_uncertainty=out(model, np.float64),
             lower=out(lo), upper=out(hi), confidence_level=float(confidence_level),
-            pmf=out(torch.softmax(logits, dim=1)) if return_pmf else None,
+            pmf=out(torch.softmax(logits, dim=1)) if return_pmf else None, inference_scale=scale,
         )
+
+    def _resolve_scale(self, lt, rt, centers) -> float:
+        """The resize factor of this prediction (``inference_scale``; "auto": see the class doc)."""
+        s = self.inference_scale
+        if isinstance(s, str):
+            if s != "auto":
+                raise ValueError(f"inference_scale must be a number in (0, 1] or 'auto', got {s!r}")
+            h, w = lt.shape[-2:]
+            coarse = 0.5
+            if min(h, w) * coarse < 32:
+                return 1.0
+            logits, _ = self._forward(_resize(lt, coarse), _resize(rt, coarse))
+            mean, _ = pmf_moments(logits, centers, dim=1)
+            p98 = float(torch.quantile(mean.flatten()[:: max(1, mean.numel() // 200_000)], 0.98)) / coarse
+            s = min(1.0, 0.8 * float(self.max_disp) / max(p98, 1e-6))
+            s = max(s, 32.0 / min(h, w), 0.2)
+            return 1.0 if s >= 0.9 else float(s)
+        if isinstance(s, bool) or not isinstance(s, (int, float, np.integer, np.floating)) or not 0 < s <= 1:
+            raise ValueError(f"inference_scale must be a number in (0, 1] or 'auto', got {s!r}")
+        return float(s)
 
     def _data_maps(self, logits, centers):
         """PMF mean (px) and the data-uncertainty map chosen by ``data_uncertainty``."""
@@ -471,12 +595,17 @@ class StereoUncertaintyPipeline(BaseEstimator):
 
     def _nuq_maps(self, emb, size):
         """NUQ model variance tau**2 (px**2) on the 1/4 grid, bilinearly upsampled to ``size``."""
-        b, e, gh, gw = emb.shape
-        flat = emb.permute(0, 2, 3, 1).reshape(-1, e).numpy()
-        # float64: with d-dimensional RBF embeddings tau**2 carries a 2**(-d/2) constant and
-        # would underflow float32 (ranking ties at 0) for d >= ~250
+        stride = self.nuq_query_stride
+        if isinstance(stride, bool) or not isinstance(stride, (int, np.integer)) or stride < 1:
+            raise ValueError(f"nuq_query_stride must be a positive integer, got {stride!r}")
+        _, _, gh, gw = emb.shape
+        emb = emb[:, :, :: int(stride), :: int(stride)]
+        b, e, qh, qw = emb.shape
+        flat = self._project(emb.permute(0, 2, 3, 1).reshape(-1, e).numpy())
         tau2 = np.asarray(self.nuq_.predict_uncertainty(flat).model, dtype=np.float64)
-        tau2 = torch.from_numpy(tau2).reshape(b, 1, gh, gw)
+        tau2 = torch.from_numpy(tau2).reshape(b, 1, qh, qw)
+        if stride > 1:
+            tau2 = F.interpolate(tau2, size=(gh, gw), mode="bilinear", align_corners=False)
         tau2 = F.interpolate(tau2, size=(gh * 4, gw * 4), mode="bilinear", align_corners=False)
         return tau2[:, 0, : size[0], : size[1]].clamp_min(0)
 
@@ -546,13 +675,28 @@ class StereoUncertaintyPipeline(BaseEstimator):
             "history": json.dumps(self.history_),
         }
         if self.nuq_ is not None:
+            projection = getattr(self, "embedding_projection_", None)
+            X = np.ascontiguousarray(self.nuq_train_embeddings_)
             payload.update({
                 "nuq_class": type(self.nuq_).__name__,
                 "nuq_params": nuq_json,
-                "nuq_X": torch.from_numpy(np.ascontiguousarray(self.nuq_train_embeddings_)),
+                # projected embeddings are float16-exact by construction: stored losslessly in half
+                "nuq_X": torch.from_numpy(X.astype(np.float16) if projection is not None else X),
                 "nuq_y": torch.from_numpy(np.ascontiguousarray(self.nuq_train_targets_)),
             })
+            if projection is not None:
+                payload["embedding_projection"] = {k: torch.from_numpy(v) for k, v in projection.items()}
         return save_checked(payload, path, kind=PIPELINE_KIND, overwrite=overwrite)
+
+    @classmethod
+    def pretrained(cls, name=DEFAULT_PRETRAINED, *, device=None) -> "StereoUncertaintyPipeline":
+        """The model shipped with the package (trained on real + synthetic scenes, NUQ fitted,
+        uncertainty calibrated; recipe and data in docs/pretrained.md and in ``training_info_``)."""
+        path = PRETRAINED_DIR / f"{name}.bayesrisk"
+        if not path.is_file():
+            available = sorted(p.stem for p in PRETRAINED_DIR.glob("*.bayesrisk")) if PRETRAINED_DIR.is_dir() else []
+            raise FileNotFoundError(f"no pretrained model {name!r} in {PRETRAINED_DIR} (available: {available or 'none'})")
+        return cls.load(path, device=device)
 
     @classmethod
     def load(cls, path, *, device=None) -> "StereoUncertaintyPipeline":
@@ -580,8 +724,11 @@ class StereoUncertaintyPipeline(BaseEstimator):
             raise ValueError(f"{path}: the stored bin edges do not match the model configuration "
                              f"(n_bins={config.n_bins}, bin_spacing={config.bin_spacing!r})")
         pipe.nuq_ = pipe.nuq_train_embeddings_ = pipe.nuq_train_targets_ = pipe.nuq_search_ = None
+        pipe.embedding_projection_ = None
+        if "embedding_projection" in payload:
+            pipe.embedding_projection_ = {k: v.numpy().astype(np.float32) for k, v in payload["embedding_projection"].items()}
         if nuq is not None:
-            pipe.nuq_train_embeddings_ = payload["nuq_X"].numpy()
+            pipe.nuq_train_embeddings_ = payload["nuq_X"].numpy().astype(np.float32)
             pipe.nuq_train_targets_ = payload["nuq_y"].numpy()
             pipe.nuq_ = clone(nuq).fit(pipe.nuq_train_embeddings_, pipe.nuq_train_targets_)
         pipe.history_ = json.loads(payload["history"])

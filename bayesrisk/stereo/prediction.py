@@ -27,6 +27,8 @@ class StereoPrediction:
     total_uncertainty : data + model variance, px**2 (squared-loss Bayes risk).
     lower, upper : central interval of the PMF at ``confidence_level`` (bin edges), px.
     pmf : (K, H, W) or (B, K, H, W) probabilities, only when asked for.
+    inference_scale : the resize factor the network ran at (1 = input size); every map is
+        nevertheless in px (px**2) of the input images.
     """
 
     disparity: np.ndarray
@@ -36,6 +38,7 @@ class StereoPrediction:
     upper: np.ndarray
     confidence_level: float
     pmf: np.ndarray | None = None
+    inference_scale: float = 1.0
 
     @property
     def model_uncertainty_bound(self) -> np.ndarray | None:
