@@ -27,7 +27,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-__all__ = ["PretrainRecipe", "TRAIN_SCENES", "CALIBRATION_SCENES", "VAL_SCENES", "TEST_SCENES", "BUNDLED_TRAIN_SCENES",
+__all__ = ["PretrainRecipe", "finalize", "calibration_set", "tune_sgbm", "EVAL_GROUPS", "TRAIN_SCENES", "CALIBRATION_SCENES", "VAL_SCENES", "TEST_SCENES", "BUNDLED_TRAIN_SCENES",
            "training_set", "train", "main"]
 
 TRAIN_SCENES = (
@@ -142,6 +142,123 @@ def train(data_root, work, recipe: PretrainRecipe | None = None, *, verbose=1, d
     return pipe
 
 
+#: evaluation groups of the shipped-model table: name -> (source, scenes)
+EVAL_GROUPS = {
+    "Middlebury 2005/06 (val-real)": ("real", VAL_SCENES[:3]),
+    "ETH3D (val-real)": ("real", ("ETH3D/playground_1l",)),
+    "KITTI 2012 (val-real)": ("real", ("KITTI2012/000070_10",)),
+    "bundled test": ("bundled", TEST_SCENES),
+}
+SGBM_RANGE = 192  # search range of every StereoSGBM row, px (covers all scenes above)
+SGBM_BLOCK_SIZES = (3, 5, 7, 9, 11)
+NUQ_SETTINGS = {"nuq_pixels_per_image": 1500, "nuq_max_pixels": 60_000, "nuq_components": 32, "nuq_query_stride": 2}
+
+
+def _group_dataset(data_root, source, scenes):
+    from ..stereo.datasets import BundledMiddlebury, RealScenes
+
+    if source == "bundled":
+        return BundledMiddlebury(list(scenes), max_disp=1e4)
+    return RealScenes(Path(data_root) / "real", scenes=list(scenes), max_disp=1e4)
+
+
+def calibration_set(data_root, recipe: PretrainRecipe):
+    """The held-out calibration scenes plus 24 synthetic scenes of another seed (never trained on)."""
+    from torch.utils.data import ConcatDataset
+
+    from ..stereo.datasets import RealScenes
+    from ..stereo.synthetic import SyntheticStereo
+
+    real = RealScenes(Path(data_root) / "real", scenes=CALIBRATION_SCENES, max_disp=recipe.max_disp)
+    synthetic = SyntheticStereo(24, height=recipe.synthetic_size[0], width=recipe.synthetic_size[1],
+                                max_disp=recipe.max_disp, seed=recipe.seed + 1000, with_occluded=False,
+                                ground_prob=recipe.ground_prob, thin_prob=recipe.thin_prob)
+    return ConcatDataset([real, synthetic])
+
+
+def _sgbm_rows(dataset, block_size):
+    from ..stereo.evaluation import StereoEvaluation, evaluate_maps
+    from ..stereo.sgbm import sgbm_disparity
+
+    ev = StereoEvaluation()
+    for i in range(len(dataset)):
+        s = dataset[i]
+        t0 = time.perf_counter()
+        disp, _ = sgbm_disparity(s["left"].permute(1, 2, 0).numpy(), s["right"].permute(1, 2, 0).numpy(),
+                                 max_disp=SGBM_RANGE, block_size=block_size)
+        ev.add(evaluate_maps(s["disparity"].numpy(), s["valid"].numpy(), disp, name=s["name"],
+                             seconds=time.perf_counter() - t0, curves=False))
+    return ev
+
+
+def tune_sgbm(data_root, recipe: PretrainRecipe) -> tuple[int, dict]:
+    """Block size of StereoSGBM with the lowest EPE on the real training scenes."""
+    real, bundled = _real_sets(data_root, recipe)
+    from torch.utils.data import ConcatDataset
+
+    scores = {b: _sgbm_rows(ConcatDataset([real, bundled]), b).summary()["epe"] for b in SGBM_BLOCK_SIZES}
+    return min(scores, key=scores.get), scores
+
+
+def finalize(data_root, work, recipe: PretrainRecipe | None = None, *, ship=False, out_model=None, verbose=1):
+    """NUQ + calibration on the trained network, the evaluation table, and the model file."""
+    import subprocess
+
+    import torch
+
+    from ..stereo.evaluation import format_markdown_table
+    from ..stereo.pipeline import DEFAULT_PRETRAINED, PRETRAINED_DIR, StereoUncertaintyPipeline
+
+    recipe = recipe or PretrainRecipe()
+    work = Path(work)
+    t0 = time.perf_counter()
+    params = make_pipeline(recipe, verbose=verbose).get_params()
+    params.update(model_uncertainty="nuq", inference_scale="auto", **NUQ_SETTINGS)
+    for key in ("max_disp", "head"):
+        params.pop(key)
+    pipe = StereoUncertaintyPipeline.from_checkpoint(work / "checkpoint.bayesrisk", **params)
+    _, nuq_set, described = training_set(data_root, recipe)
+    pipe.fit_uncertainty(nuq_set)
+    nuq_seconds = time.perf_counter() - t0
+    pipe.calibrate(calibration_set(data_root, recipe))
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
+                                cwd=Path(__file__).resolve().parent).stdout.strip() or None
+    except OSError:
+        commit = None
+    trained_commit = (work / "commit.txt").read_text().strip() if (work / "commit.txt").exists() else None
+    pipe.training_info_ = {
+        "recipe": recipe.to_dict(), "data": described, "epochs_trained": len(pipe.history_),
+        "training_commit": trained_commit, "finalize_commit": commit,
+        "training_hours": sum(h["seconds"] for h in pipe.history_) / 3600, "torch": torch.__version__,
+    }
+    block, sgbm_scores = tune_sgbm(data_root, recipe)
+    rows, per_group = [], {}
+    for group, (source, scenes) in EVAL_GROUPS.items():
+        ds = _group_dataset(data_root, source, scenes)
+        ours = pipe.evaluate(ds)
+        rows.append(dict(ours.summary(), name=f"{group}: ours ({DEFAULT_PRETRAINED})"))
+        rows.append(dict(_sgbm_rows(ds, 5).summary(), name=f"{group}: StereoSGBM (library, block 5)"))
+        rows.append(dict(_sgbm_rows(ds, block).summary(), name=f"{group}: StereoSGBM (tuned, block {block})"))
+        per_group[group] = ours.to_markdown(label="all (pixel-weighted)")
+    table = format_markdown_table(rows)
+    cal = pipe.calibration_
+    result = {"table": table, "per_group": per_group, "sgbm_block_epe": sgbm_scores, "sgbm_block": block,
+              "calibration": {k: v for k, v in cal.items() if k != "scores"},
+              "nuq_seconds": nuq_seconds, "training_info": pipe.training_info_,
+              "seconds_per_pair": {r["name"]: r.get("seconds") for r in rows}}
+    (work / "finalize.json").write_text(json.dumps(result, indent=1, default=float))
+    target = Path(out_model) if out_model else work / f"{DEFAULT_PRETRAINED}.bayesrisk"
+    pipe.save(target, overwrite=True)
+    if ship:
+        PRETRAINED_DIR.mkdir(parents=True, exist_ok=True)
+        pipe.save(PRETRAINED_DIR / f"{DEFAULT_PRETRAINED}.bayesrisk", overwrite=True)
+    print(table)
+    print(f"calibration: a = {cal['data_scale']:.4g}, b = {cal['model_scale']:.4g} on {cal['n_pixels']} pixels; "
+          f"model file {target} ({target.stat().st_size / 1e6:.1f} MB)")
+    return pipe, result
+
+
 def main(argv=None) -> int:
     import argparse
 
@@ -154,6 +271,8 @@ def main(argv=None) -> int:
     parser.add_argument("--work", default="pretrain-work", help="checkpoint and log folder (resumable)")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     parser.add_argument("--device", default="cpu")
+    parser.add_argument("--ship", action="store_true",
+                        help="finalize: also install the model as the package's pretrained model")
     args = parser.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -161,7 +280,5 @@ def main(argv=None) -> int:
     if args.stage in ("all", "train"):
         train(args.data_root, args.work, recipe, device=args.device)
     if args.stage in ("all", "finalize"):
-        from .pretrain_finalize import finalize
-
-        finalize(args.data_root, args.work, recipe)
+        finalize(args.data_root, args.work, recipe, ship=args.ship)
     return 0

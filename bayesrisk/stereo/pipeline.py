@@ -252,7 +252,8 @@ class StereoUncertaintyPipeline(BaseEstimator):
             if int(self.mc_samples) < 2:
                 raise ValueError(f"mc_samples must be >= 2, got {self.mc_samples}")
 
-    def fit(self, dataset, *, nuq_dataset=None, checkpoint_path=None, resume=False, initial_state_dict=None):
+    def fit(self, dataset, *, nuq_dataset=None, calibration_dataset=None, checkpoint_path=None, resume=False,
+            initial_state_dict=None):
         """Train the OR network on ``dataset`` and fit NUQ on its embeddings.
 
         Parameters
@@ -262,6 +263,9 @@ class StereoUncertaintyPipeline(BaseEstimator):
             Samples whose embeddings train NUQ (default: ``dataset``). Pass the distinct
             training images when ``dataset`` repeats samples, since duplicates inflate the
             kernel mass and shrink the model uncertainty.
+        calibration_dataset : Dataset or None
+            Held-out training scenes (not in ``dataset``, never the evaluation scenes) on which
+            :meth:`calibrate` fits the risk scales and the conformal interval. None: uncalibrated.
         checkpoint_path : path or None
             Training checkpoint written atomically after every epoch.
         resume : bool
@@ -313,6 +317,8 @@ class StereoUncertaintyPipeline(BaseEstimator):
         t1 = time.perf_counter()
         self.fit_uncertainty(dataset if nuq_dataset is None else nuq_dataset)
         self.nuq_seconds_ = time.perf_counter() - t1
+        if calibration_dataset is not None:
+            self.calibrate(calibration_dataset)
         return self
 
     def fit_uncertainty(self, nuq_dataset):
@@ -320,7 +326,7 @@ class StereoUncertaintyPipeline(BaseEstimator):
         network; the network is not changed. Returns self."""
         check_is_fitted(self, "model_")
         self.nuq_ = self.nuq_train_embeddings_ = self.nuq_train_targets_ = self.nuq_search_ = None
-        self.embedding_projection_ = None
+        self.embedding_projection_ = self.calibration_ = None
         if self.model_uncertainty == "nuq":
             X, self.nuq_train_targets_ = self.extract_embeddings(nuq_dataset)
             if self.nuq_components is not None:
@@ -372,6 +378,7 @@ class StereoUncertaintyPipeline(BaseEstimator):
         pipe.bin_edges_ = np.asarray(config.bin_edges(), dtype=np.float64)
         pipe.history_ = list(state["history"])
         pipe.nuq_ = pipe.nuq_train_embeddings_ = pipe.nuq_train_targets_ = pipe.nuq_search_ = None
+        pipe.embedding_projection_ = pipe.calibration_ = pipe.training_info_ = None
         return pipe
 
     def refit_nuq(self, nuq=None):
@@ -390,6 +397,7 @@ class StereoUncertaintyPipeline(BaseEstimator):
         t0 = time.perf_counter()
         self._fit_nuq()
         self.nuq_seconds_ = time.perf_counter() - t0
+        self.calibration_ = None  # its scales were fitted to the previous tau**2: calibrate again
         return self
 
     def _fit_nuq(self):
@@ -504,7 +512,7 @@ class StereoUncertaintyPipeline(BaseEstimator):
         return torch.cat(logits_parts, dim=2), torch.cat(emb_parts, dim=2)
 
     @torch.no_grad()
-    def predict(self, left, right, *, confidence_level=0.95, return_pmf=False) -> StereoPrediction:
+    def predict(self, left, right, *, confidence_level=0.95, return_pmf=False, calibrated=True) -> StereoPrediction:
         """Disparity and uncertainty maps for one pair or a batch.
 
         Parameters
@@ -516,6 +524,10 @@ class StereoUncertaintyPipeline(BaseEstimator):
         return_pmf : bool
             Also return the (K, H, W) probabilities over the bins ``bin_edges_`` (memory: 4*K
             bytes per pixel).
+        calibrated : bool
+            With a calibrated pipeline (:meth:`calibrate`), return the calibrated parts
+            ``a U_d`` and ``b tau**2`` and the conformal interval ``mean -/+ q sqrt(total)``;
+            False gives the raw PMF variance, tau**2 and the PMF's central interval.
         """
         check_is_fitted(self, "model_")
         if not 0 < confidence_level < 1:
@@ -551,6 +563,14 @@ class StereoUncertaintyPipeline(BaseEstimator):
             mean, lo, hi = (_resize_map(t, (h, w)) * factor for t in (mean, lo, hi))
             data = _resize_map(data, (h, w)) * (factor ** 2 if self.data_uncertainty == "variance" else 1.0)
             model = None if model is None else _resize_map(model, (h, w)) * factor ** 2
+        calibration = getattr(self, "calibration_", None)
+        if calibration is not None and calibrated:
+            data = data * calibration["data_scale"]
+            if model is not None:
+                model = model * calibration["model_scale"]
+            q = self._conformal_quantile(confidence_level)
+            half = q * torch.sqrt(data.double() + (0.0 if model is None else model.double())).float()
+            lo, hi = (mean - half).clamp_min(0), mean + half
 
         def out(t, dtype=np.float32):
             if t is None:
@@ -629,6 +649,69 @@ class StereoUncertaintyPipeline(BaseEstimator):
         mixture_log = torch.log((logit_sum / len(datas)).clamp_min(1e-30))
         return means.mean(0), torch.stack(datas).mean(0), means.var(0, unbiased=False), mixture_log
 
+    @torch.no_grad()
+    def calibrate(self, dataset, *, pixels_per_image=20_000, test_level=0.05):
+        """Calibrate the uncertainty on held-out scenes (never the evaluation scenes).
+
+        On the valid pixels of ``dataset`` (``pixels_per_image`` drawn per image, seeded) the
+        raw predictions give errors e, data variances U_d and tau**2. Risk scales a, b >= 0 with
+        total = a U_d + b tau**2 are fitted by Gaussian maximum likelihood
+        (:func:`bayesrisk.calibration.fit_risk_scales`; b = 0 means the model part carried no
+        information there), and the normalised scores |e| / sqrt(total) are kept for the
+        split-conformal interval of any level (docs/calibration.md). Needs
+        ``data_uncertainty="variance"``. Sets ``calibration_`` and returns self.
+        """
+        from ..calibration import fit_risk_scales
+
+        check_is_fitted(self, "model_")
+        if self.data_uncertainty != "variance":
+            raise ValueError("calibrate needs data_uncertainty='variance' (a variance in px**2 to scale), "
+                             f"got {self.data_uncertainty!r}")
+        if len(dataset) == 0:
+            raise ValueError("the calibration dataset is empty")
+        errors, parts, names = [], [], []
+        for i in range(len(dataset)):
+            sample = dataset[i]
+            if "disparity" not in sample:
+                raise ValueError(f"calibration sample {i} has no ground truth ('disparity', 'valid')")
+            pred = self.predict(sample["left"], sample["right"], calibrated=False)
+            valid = sample["valid"].numpy()
+            idx = np.flatnonzero(valid.ravel())
+            if len(idx) == 0:
+                continue
+            rng = np.random.default_rng([int(self.random_state), 7, i])
+            if len(idx) > pixels_per_image:
+                idx = np.sort(rng.choice(idx, int(pixels_per_image), replace=False))
+            errors.append(pred.disparity.ravel()[idx].astype(np.float64) - sample["disparity"].numpy().ravel()[idx])
+            cols = [pred.data_uncertainty.ravel()[idx]]
+            if pred.model_uncertainty is not None:
+                cols.append(pred.model_uncertainty.ravel()[idx])
+            parts.append(np.stack(cols, axis=1).astype(np.float64))
+            names.append(str(sample.get("name", i)))
+        if not errors:
+            raise ValueError("no valid ground-truth pixels in the calibration dataset")
+        e = np.concatenate(errors)
+        Z = np.concatenate(parts)
+        scales, info = fit_risk_scales(Z, e ** 2, test_level=test_level)
+        total = Z @ scales
+        scores = np.abs(e) / np.sqrt(np.maximum(total, 1e-12))
+        self.calibration_ = {
+            "data_scale": float(scales[0]),
+            "model_scale": float(scales[1]) if len(scales) > 1 else 0.0,
+            "scores": np.sort(scores).astype(np.float32),
+            "n_pixels": int(len(e)), "scenes": names, "nll": float(info["nll"]),
+            "coverage_before": float(np.mean(np.abs(e) <= 1.959964 * np.sqrt(Z.sum(axis=1)))),
+        }
+        return self
+
+    def _conformal_quantile(self, confidence_level: float) -> float:
+        """Split-conformal quantile of the stored calibration scores (inf if too few)."""
+        from ..calibration import conformal_rank
+
+        scores = self.calibration_["scores"]
+        k = conformal_rank(len(scores), confidence_level)
+        return float("inf") if k > len(scores) else float(scores[k - 1])
+
     def evaluate(self, dataset, *, keep_predictions=False) -> StereoEvaluation:
         """EPE, D1, AUSE (data/model/total), 95CI and mean uncertainties per image and overall."""
         check_is_fitted(self, "model_")
@@ -686,6 +769,12 @@ class StereoUncertaintyPipeline(BaseEstimator):
             })
             if projection is not None:
                 payload["embedding_projection"] = {k: torch.from_numpy(v) for k, v in projection.items()}
+        calibration = getattr(self, "calibration_", None)
+        if calibration is not None:
+            payload["calibration"] = json.dumps({k: v for k, v in calibration.items() if k != "scores"})
+            payload["calibration_scores"] = torch.from_numpy(calibration["scores"])
+        if getattr(self, "training_info_", None) is not None:
+            payload["training_info"] = json.dumps(self.training_info_)
         return save_checked(payload, path, kind=PIPELINE_KIND, overwrite=overwrite)
 
     @classmethod
@@ -732,5 +821,10 @@ class StereoUncertaintyPipeline(BaseEstimator):
             pipe.nuq_train_targets_ = payload["nuq_y"].numpy()
             pipe.nuq_ = clone(nuq).fit(pipe.nuq_train_embeddings_, pipe.nuq_train_targets_)
         pipe.history_ = json.loads(payload["history"])
+        pipe.calibration_ = None
+        if "calibration" in payload:
+            pipe.calibration_ = dict(json.loads(payload["calibration"]),
+                                     scores=payload["calibration_scores"].numpy().astype(np.float32))
+        pipe.training_info_ = json.loads(payload["training_info"]) if "training_info" in payload else None
         pipe.saved_with_version_ = payload.get("_library_version", __version__)
         return pipe
