@@ -15,6 +15,7 @@ _EXPORTS = {
     "OrdinalDistributionRegressor": "bayesrisk.ordinal",
     "NUQKernelRegressor": "bayesrisk.nuq",
     "BayesRiskRegressor": "bayesrisk.meta",
+    "CalibratedUncertaintyRegressor": "bayesrisk.calibration",
     "epe": "bayesrisk.metrics",
     "d1_error": "bayesrisk.metrics",
     "sparsification_curve": "bayesrisk.metrics",

@@ -1,0 +1,687 @@
+"""Calibrated data + model uncertainty: risk scales and conformal intervals (ALGORITHMS.md §3b).
+
+:class:`CalibratedUncertaintyRegressor` wraps any estimator that reports its uncertainty
+(``predict_uncertainty(X)`` returning an :class:`~bayesrisk.decomposition.UncertaintyDecomposition`,
+or ``predict(X, return_std=True)``) and learns, on data the base model was not fitted on:
+
+1. **risk scales** ``a, b >= 0`` such that ``total = a U_d + b tau^2`` is the variance of the
+   prediction error ``e = y - y_hat`` (Gaussian maximum likelihood, see
+   :func:`fit_risk_scales`);
+2. a **conformal quantile** of the normalised score ``s = |e| / sqrt(total)``, so that
+   ``y_hat -+ q sqrt(total)`` covers a new exchangeable sample with probability ``>= c``.
+
+With ``cv="split"`` (default) a calibration split is held out; with ``cv=K`` (or a
+scikit-learn splitter) the K fold models give out-of-fold scores and the intervals are
+CV+ (Barber et al., 2021), for small data sets. See ``docs/calibration.md``.
+"""
+from __future__ import annotations
+
+import inspect
+import numbers
+import warnings
+
+import numpy as np
+from scipy.optimize import minimize_scalar
+from scipy.stats import chi2
+from sklearn.base import BaseEstimator, MetaEstimatorMixin, RegressorMixin, clone
+from sklearn.model_selection import KFold, check_cv, train_test_split
+from sklearn.pipeline import Pipeline
+from sklearn.utils import check_random_state
+from sklearn.utils.validation import (
+    _check_sample_weight,
+    check_is_fitted,
+    validate_data,
+)
+
+from .decomposition import UncertaintyDecomposition
+from .meta import BayesRiskRegressor, _accepts_return_std
+from .scorers import _unwrap_pipeline
+
+__all__ = ["CalibratedUncertaintyRegressor", "fit_risk_scales", "conformal_rank",
+           "InfiniteIntervalWarning"]
+
+_PARTS = ("data", "model")
+_COMPONENTS = ("auto", "data", "model")
+#: relative floor on the variances (w.r.t. their calibration mean) so a zero variance never
+#: turns a finite error into an infinite score or likelihood
+_REL_FLOOR = 1e-12
+#: CV+ works on (n_calibration x n_queries) matrices; queries per block keep them this large
+_CVPLUS_BLOCK = 1 << 22
+
+
+class InfiniteIntervalWarning(UserWarning):
+    """Too few calibration samples for the requested level: the interval is ``(-inf, inf)``."""
+
+
+# --------------------------------------------------------------------------- helpers
+def conformal_rank(n, confidence_level):
+    """Rank ``k = ceil((n + 1) c)`` of the split-conformal quantile among ``n`` scores.
+
+    The ``k``-th smallest calibration score ``q`` gives ``P(s_new <= q) >= c`` for an
+    exchangeable new score (Vovk et al. 2005; Lei et al. 2018). ``k > n`` means that no
+    finite quantile has that guarantee (the interval is the whole line).
+
+    Parameters
+    ----------
+    n : int
+        Number of calibration scores.
+    confidence_level : float in (0, 1)
+
+    Returns
+    -------
+    int
+
+    Examples
+    --------
+    >>> conformal_rank(99, 0.9), conformal_rank(10, 0.95)
+    (90, 11)
+    """
+    # round first: (n + 1) * c = 90.00000000000001 must give 90, not 91
+    return int(np.ceil(np.round((n + 1) * float(confidence_level), 9)))
+
+
+def _check_levels(confidence_level):
+    """Levels as a 1-D float array and whether a single level (not a list) was given."""
+    single = np.ndim(confidence_level) == 0
+    if single:
+        value = confidence_level
+        values = [value.item() if isinstance(value, np.ndarray) else value]
+    elif isinstance(confidence_level, str) or not hasattr(confidence_level, "__iter__"):
+        raise TypeError(
+            f"confidence_level must be a float or a list of floats, got {confidence_level!r}")
+    else:
+        values = list(np.ravel(np.asarray(confidence_level, dtype=object)))
+    if not values:
+        raise ValueError("confidence_level is an empty list; give at least one level")
+    for v in values:
+        if isinstance(v, (bool, np.bool_)) or not isinstance(v, numbers.Real):
+            raise TypeError(f"confidence_level must be real numbers in (0, 1), got {v!r}")
+        if not 0.0 < float(v) < 1.0:
+            raise ValueError(f"confidence_level must lie in (0, 1), got {v!r}")
+    return np.array([float(v) for v in values]), single
+
+
+def _uncertainty_method(estimator):
+    """How ``estimator`` (fitted or not, possibly a Pipeline) reports uncertainty."""
+    final = estimator
+    while isinstance(final, Pipeline):
+        final = final[-1]
+    if hasattr(final, "predict_uncertainty"):
+        return "predict_uncertainty"
+    if _accepts_return_std(final):
+        return "return_std"
+    raise TypeError(
+        f"{type(final).__name__} reports no uncertainty: CalibratedUncertaintyRegressor needs "
+        "an estimator with predict_uncertainty(X) or predict(X, return_std=True)"
+    )
+
+
+def _fit_accepts_sample_weight(estimator):
+    """``fit`` names ``sample_weight`` or takes ``**fit_params`` (a meta-estimator passing
+    them on, like ``BayesRiskRegressor``)."""
+    try:
+        params = inspect.signature(estimator.fit).parameters
+    except (TypeError, ValueError):
+        return False
+    return "sample_weight" in params or any(p.kind == p.VAR_KEYWORD for p in params.values())
+
+
+def _base_parts(estimator, X, method):
+    """Mean ``(n,)`` and the base's variance parts ``{"data": (n,), "model": (n,)}``
+    (only those it provides; a ``return_std`` base gives ``std**2`` as "data")."""
+    final, Xf = _unwrap_pipeline(estimator, X)
+    n = len(X)
+    if method == "predict_uncertainty":
+        res = final.predict_uncertainty(Xf)
+        mean, parts = res.mean, {"data": res.data, "model": res.model}
+    else:
+        mean, std = final.predict(Xf, return_std=True)
+        parts = {"data": np.square(np.asarray(std, dtype=np.float64))}
+    out = {}
+    for name, value in parts.items():
+        if value is None:
+            continue
+        v = np.asarray(value, dtype=np.float64).reshape(n)
+        if not np.all(np.isfinite(v)) or np.any(v < 0):
+            bad = int(np.sum(~(np.isfinite(v) & (v >= 0))))
+            raise ValueError(
+                f"{type(final).__name__} returned a {name} variance with {bad} negative, NaN "
+                f"or infinite values of {n}; variances must be finite and >= 0"
+            )
+        out[name] = v
+    if not out:
+        raise ValueError(f"{type(final).__name__}.predict_uncertainty gave neither data nor model")
+    return np.asarray(mean, dtype=np.float64).reshape(n), out
+
+
+def _profile_nll(w, sq_err):
+    """Per-sample Gaussian NLL of ``e ~ N(0, s w)`` at the optimal ``s = mean(e^2 / w)``."""
+    w = np.maximum(w, _REL_FLOOR)
+    s = np.mean(sq_err / w)
+    if s <= 0:
+        return -np.inf, 0.0
+    return 0.5 * (np.log(2 * np.pi) + np.mean(np.log(s * w)) + 1.0), s
+
+
+def fit_risk_scales(parts, sq_err, test_level=0.05):
+    """Non-negative scales ``c_j`` such that ``sum_j c_j parts[:, j]`` fits ``E[e^2 | x]``.
+
+    The scales maximise the Gaussian likelihood of the errors, ``e_i ~ N(0, v_i)`` with
+    ``v_i = sum_j c_j u_ij``. For two parts the problem is solved exactly on a profile:
+    ``v = s ((1 - r) u_1 + r u_2)`` with the overall scale ``s`` in closed form
+    (``mean(e^2 / w)``) and the mixing ``r in [0, 1]`` found by a grid and Brent's method.
+    The parts are divided by their calibration means first, so their absolute scale
+    (``tau^2 = 1e-35`` or ``1e3``) does not matter.
+
+    A part is dropped (its scale set to exactly 0) when the likelihood-ratio test of
+    keeping it is not significant at ``test_level`` (statistic ``2 (NLL_without -
+    NLL_with)`` against the boundary null ``0.5 chi2_0 + 0.5 chi2_1``, critical value
+    ``chi2_1.ppf(1 - 2 test_level)``, 2.71 at 5 %).
+
+    Parameters
+    ----------
+    parts : ndarray of shape (n_samples, n_parts), n_parts in {1, 2}
+        Variances (target units squared), e.g. columns ``U_d`` and ``tau^2``.
+    sq_err : ndarray of shape (n_samples,)
+        Squared errors on data the model was not fitted on (units squared).
+    test_level : float in (0, 0.5) or None, default=0.05
+        Level of the test that keeps a part; ``None`` keeps the unconstrained optimum.
+
+    Returns
+    -------
+    scales : ndarray of shape (n_parts,), >= 0 (dimensionless)
+    info : dict
+        ``nll`` (per-sample NLL of the chosen fit), ``nll_all`` (all parts, unconstrained),
+        ``nll_without`` (list: NLL with part j dropped; NaN for a single part), ``kept``
+        (list of bool).
+
+    Examples
+    --------
+    >>> rng = np.random.default_rng(0)
+    >>> u = rng.uniform(0.5, 2.0, size=(2000, 2))
+    >>> e2 = (rng.normal(size=2000) ** 2) * (3.0 * u[:, 0])   # only the first part matters
+    >>> scales, info = fit_risk_scales(u, e2)
+    >>> bool(abs(scales[0] - 3.0) < 0.4), float(scales[1]), info["kept"]
+    (True, 0.0, [True, False])
+    """
+    parts = np.asarray(parts, dtype=np.float64)
+    sq_err = np.asarray(sq_err, dtype=np.float64)
+    n, m = parts.shape
+    means = parts.mean(axis=0)
+    scales = np.zeros(m)
+    info = {"nll": np.nan, "nll_all": np.nan, "nll_without": [np.nan] * m, "kept": [False] * m}
+    active = [j for j in range(m) if means[j] > 0]
+    if not active:
+        raise ValueError(
+            "the base estimator's variances are zero on every calibration sample: there is "
+            "no uncertainty to calibrate"
+        )
+    if not np.any(sq_err > 0):
+        # a perfect fit on the calibration data: nothing to scale (all scores are 0)
+        info.update(nll=-np.inf, nll_all=-np.inf, kept=[j in active for j in range(m)])
+        return scales, info
+    Z = parts[:, active] / means[active]
+    if len(active) == 1:
+        nll, s = _profile_nll(Z[:, 0], sq_err)
+        scales[active[0]] = s / means[active[0]]
+        info.update(nll=nll, nll_all=nll, kept=[j in active for j in range(m)])
+        return scales, info
+
+    def f(r):
+        return _profile_nll((1 - r) * Z[:, 0] + r * Z[:, 1], sq_err)[0]
+
+    grid = np.linspace(0.0, 1.0, 41)
+    values = np.array([f(r) for r in grid])
+    i = int(np.argmin(values))
+    lo, hi = grid[max(i - 1, 0)], grid[min(i + 1, grid.size - 1)]
+    best_r, best = grid[i], values[i]
+    if hi > lo:
+        opt = minimize_scalar(f, bounds=(lo, hi), method="bounded", options={"xatol": 1e-8})
+        if opt.fun < best:
+            best_r, best = float(opt.x), float(opt.fun)
+    without = [values[-1], values[0]]  # dropping part 0 -> r = 1; dropping part 1 -> r = 0
+    r = best_r
+    if test_level is not None:
+        crit = chi2.ppf(1 - 2 * float(test_level), df=1)
+        droppable = [2 * n * (without[j] - best) < crit for j in range(2)]
+        if droppable[0] and droppable[1]:
+            r = 1.0 if without[0] < without[1] else 0.0
+        elif droppable[1]:
+            r = 0.0
+        elif droppable[0]:
+            r = 1.0
+    nll, s = _profile_nll((1 - r) * Z[:, 0] + r * Z[:, 1], sq_err)
+    mix = np.array([1 - r, r])
+    for pos, j in enumerate(active):
+        scales[j] = s * mix[pos] / means[j]
+    for pos, j in enumerate(active):
+        info["nll_without"][j] = float(without[pos])
+    info.update(nll=float(nll), nll_all=float(best), kept=[bool(scales[j] > 0) for j in range(m)])
+    return scales, info
+
+
+def _warn_infinite(n, level):
+    warnings.warn(
+        f"{n} calibration samples are too few for confidence_level={level}: the conformal "
+        f"quantile needs ceil((n + 1) * level) <= n, i.e. n >= {int(np.ceil(level / (1 - level)))}"
+        "; the interval is (-inf, inf)",
+        InfiniteIntervalWarning,
+        stacklevel=3,
+    )
+
+
+def _kth_smallest(values, k, axis=0):
+    """``k``-th smallest (1-based) along ``axis``; ``+inf`` when ``k`` exceeds the size."""
+    size = values.shape[axis]
+    if k > size:
+        shape = list(values.shape)
+        del shape[axis]
+        return np.full(shape, np.inf)
+    return np.take(np.partition(values, k - 1, axis=axis), k - 1, axis=axis)
+
+
+# --------------------------------------------------------------------------- estimator
+class CalibratedUncertaintyRegressor(MetaEstimatorMixin, RegressorMixin, BaseEstimator):
+    """Calibrate a regressor's data and model uncertainty and give conformal intervals.
+
+    On samples the base estimator was not fitted on, the estimator learns non-negative
+    risk scales ``a`` (data) and ``b`` (model) with
+
+        total(x) = a U_d(x) + b tau^2(x)  ~=  E[(y - y_hat)^2 | x]
+
+    (Gaussian maximum likelihood of the errors, :func:`fit_risk_scales`), and the
+    split-conformal quantile ``q_c`` of the normalised score ``|y - y_hat| / sqrt(total)``.
+    ``predict_interval(X, c)`` is ``y_hat -+ q_c sqrt(total)``: on exchangeable data it
+    covers a new sample with probability at least ``c``. Under distribution shift there is
+    no such guarantee; there the model part ``b tau^2`` (large far from the training data)
+    is what widens the interval.
+
+    Parameters
+    ----------
+    estimator : estimator or None, default=None
+        A regressor with ``predict_uncertainty(X)`` (``OrdinalDistributionRegressor``,
+        ``NUQKernelRegressor``, ``BayesRiskRegressor``, the baselines) or with
+        ``predict(X, return_std=True)`` (``GaussianProcessRegressor``, ``BayesianRidge``),
+        possibly as the last step of a ``Pipeline``. A ``return_std`` base has one variance,
+        ``std**2``, calibrated as the data part (one scale). ``None`` means
+        ``BayesRiskRegressor()``. Cloned at fit unless ``cv="prefit"``.
+    cv : "split", "prefit", int >= 2, CV splitter or iterable of splits, default="split"
+        "split": fit a clone on a random ``1 - calibration_size`` part of the data and
+        calibrate on the rest. "prefit": ``estimator`` is already fitted and all of the
+        data passed to ``fit`` calibrates it. An int ``K`` or a splitter (``KFold``, ...):
+        cross-fitting; K clones are fitted, each sample is scored by the clone that did not
+        see it, and intervals are CV+ (coverage ``>= 1 - 2(1 - c)`` in theory, about ``c``
+        in practice; Barber et al., 2021). An int uses a shuffled ``KFold`` seeded by
+        ``random_state``; an iterable of ``(train, test)`` index arrays is used as given
+        (the test folds must be disjoint).
+    calibration_size : float in (0, 1) or int >= 2, default=0.25
+        Size of the calibration split for ``cv="split"`` (fraction or count).
+    components : {"auto", "data", "model"}, default="auto"
+        Parts of the base's uncertainty used: every part it gives ("auto"), or only the data
+        part (``b = 0``) or only the model part (``a = 0``), e.g. for ablations.
+    test_level : float in (0, 0.5) or None, default=0.05
+        A part is kept only if it improves the likelihood significantly at this level
+        (likelihood-ratio test, :func:`fit_risk_scales`); otherwise its scale is exactly 0
+        and ``calibration_report_`` says so. ``None`` keeps the likelihood optimum.
+    random_state : int, RandomState instance or None, default=None
+        Seeds the calibration split (``cv="split"``) or the fold shuffling (int ``cv``).
+        The base estimator's own randomness is controlled by its parameters.
+
+    Attributes
+    ----------
+    estimators_ : list of estimators
+        The fitted base models: one for "split"/"prefit", K for cross-fitting.
+    estimator_ : estimator
+        ``estimators_[0]`` for "split" and "prefit" (absent with cross-fitting).
+    uncertainty_method_ : {"predict_uncertainty", "return_std"}
+    components_ : tuple of str
+        The parts calibrated, a subset of ``("data", "model")``.
+    data_scale_, model_scale_ : float
+        The risk scales ``a`` and ``b`` (dimensionless, ``>= 0``; 0 for a part that is
+        absent or dropped).
+    model_part_informative_ : bool
+        Whether the model part was kept (``model_scale_ > 0``).
+    calibration_indices_ : ndarray of int
+        Rows of the training data used as calibration samples (all rows for "prefit" and
+        cross-fitting).
+    calibration_folds_ : ndarray of int of shape (n_calibration,)
+        Which of ``estimators_`` scored each calibration sample.
+    calibration_scores_ : ndarray of shape (n_calibration,)
+        Normalised scores ``|y - y_hat| / sqrt(total)`` (dimensionless).
+    variance_floor_ : float
+        ``1e-12`` times the mean calibrated total; variances below it are raised to it when
+        scoring and in the intervals (never in ``predict_uncertainty``).
+    calibration_report_ : dict
+        ``n_calibration``, ``components``, ``data_scale``, ``model_scale``,
+        ``model_part_informative``, ``nll`` (per-sample Gaussian NLL of the fit, nats),
+        ``nll_without`` (per part: NLL with that part dropped), ``cv`` and ``message``
+        (a sentence for the user).
+    n_features_in_ : int
+    feature_names_in_ : ndarray of str
+        Only when X has string column names.
+
+    Notes
+    -----
+    The scales and the quantile are learned on the same calibration samples. Only the
+    ratio ``b / a`` affects the intervals (the overall scale cancels between
+    ``sqrt(total)`` and ``q``), so the data "spend" one parameter on the shape of the
+    interval; the split-conformal argument holds exactly for a ratio fixed in advance
+    (``components="data"`` or ``"model"``, or a base with a single part) and
+    approximately otherwise. ``sample_weight`` is passed to the base's ``fit``; the
+    calibration itself is unweighted (conformal validity needs exchangeable,
+    equally weighted scores).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from sklearn.linear_model import BayesianRidge
+    >>> from bayesrisk.calibration import CalibratedUncertaintyRegressor
+    >>> rng = np.random.default_rng(0)
+    >>> X = rng.normal(size=(400, 3)); y = X @ [1.0, 2.0, 0.0] + rng.normal(size=400)
+    >>> cal = CalibratedUncertaintyRegressor(BayesianRidge(), random_state=0).fit(X, y)
+    >>> lo, hi = cal.predict_interval(X[:5], confidence_level=0.9)
+    >>> lo.shape, bool(np.all(lo < hi))
+    ((5,), True)
+    >>> cal.predict_interval(X[:5], confidence_level=[0.9, 0.95]).shape
+    (5, 2, 2)
+    >>> res = cal.predict_uncertainty(X[:5])
+    >>> bool(np.allclose(res.total, cal.data_scale_ * cal.estimator_.predict(X[:5], return_std=True)[1] ** 2))
+    True
+    """
+
+    def __init__(self, estimator=None, cv="split", calibration_size=0.25, components="auto",
+                 test_level=0.05, random_state=None):
+        self.estimator = estimator
+        self.cv = cv
+        self.calibration_size = calibration_size
+        self.components = components
+        self.test_level = test_level
+        self.random_state = random_state
+
+    def __sklearn_tags__(self):
+        tags = super().__sklearn_tags__()
+        tags.input_tags.allow_nan = False
+        tags.input_tags.sparse = False
+        tags.target_tags.single_output = True
+        tags.target_tags.multi_output = False
+        tags.non_deterministic = self.random_state is None
+        return tags
+
+    # ------------------------------------------------------------------ validation
+    def _check_params(self, n_samples):
+        if self.components not in _COMPONENTS:
+            raise ValueError(f"components={self.components!r}; expected one of {_COMPONENTS}")
+        tl = self.test_level
+        if tl is not None and (isinstance(tl, bool) or not isinstance(tl, numbers.Real)
+                               or not 0 < tl < 0.5):
+            raise ValueError(f"test_level must be None or a float in (0, 0.5), got {tl!r}")
+        cv = self.cv
+        if isinstance(cv, str):
+            if cv not in ("split", "prefit"):
+                raise ValueError(
+                    f"cv={cv!r}; expected 'split', 'prefit', an int >= 2 or a CV splitter")
+        elif isinstance(cv, numbers.Integral) and not isinstance(cv, bool):
+            if cv < 2:
+                raise ValueError(f"cv must be >= 2 folds for cross-fitting, got {cv}")
+            if cv > n_samples:
+                raise ValueError(f"cv={cv} folds but only {n_samples} samples")
+        elif not (hasattr(cv, "split") or hasattr(cv, "__iter__")):
+            raise ValueError(
+                f"cv={cv!r}; expected 'split', 'prefit', an int >= 2, a CV splitter or an "
+                "iterable of (train, test) index arrays")
+        if cv == "split":
+            cs = self.calibration_size
+            if isinstance(cs, bool) or not isinstance(cs, numbers.Real):
+                raise TypeError(f"calibration_size must be a float or an int, got {cs!r}")
+            if isinstance(cs, numbers.Integral):
+                n_cal = int(cs)
+                if not 2 <= n_cal <= n_samples - 1:
+                    raise ValueError(
+                        f"calibration_size={cs} samples: needs 2 <= calibration_size < "
+                        f"n_samples = {n_samples}")
+            else:
+                if not 0 < cs < 1:
+                    raise ValueError(f"calibration_size must be in (0, 1) as a fraction, got {cs!r}")
+                n_cal = int(np.ceil(cs * n_samples))
+                if n_cal < 2 or n_samples - n_cal < 1:
+                    raise ValueError(
+                        f"calibration_size={cs} of {n_samples} samples leaves {n_cal} "
+                        f"calibration and {n_samples - n_cal} training samples; needs >= 2 "
+                        "and >= 1")
+
+    # ------------------------------------------------------------------ fit
+    def _fit_clone(self, base, X, y, sample_weight, fit_params):
+        est = clone(base)
+        params = dict(fit_params)
+        if sample_weight is not None:
+            if isinstance(est, Pipeline):
+                params[f"{est.steps[-1][0]}__sample_weight"] = sample_weight
+            elif _fit_accepts_sample_weight(est):
+                params["sample_weight"] = sample_weight
+            else:
+                raise TypeError(f"{type(est).__name__}.fit does not accept sample_weight")
+        return est.fit(X, y, **params)
+
+    def _select(self, parts):
+        if self.components == "auto":
+            return parts
+        if self.components not in parts:
+            raise ValueError(
+                f"components={self.components!r} but the base estimator gives only "
+                f"{sorted(parts)} (a return_std base gives its std**2 as 'data')")
+        return {self.components: parts[self.components]}
+
+    def fit(self, X, y, sample_weight=None, **fit_params):
+        """Fit the base model(s), the risk scales and the conformal scores.
+
+        Parameters
+        ----------
+        X : array-like of shape (n_samples, n_features)
+        y : array-like of shape (n_samples,)
+            Targets (target units).
+        sample_weight : array-like of shape (n_samples,) or None
+            Passed to the base's ``fit`` (to the last step of a Pipeline); the
+            calibration is unweighted.
+        **fit_params : dict
+            Other arguments of the base's ``fit``.
+
+        Returns
+        -------
+        self : CalibratedUncertaintyRegressor
+        """
+        X, y = validate_data(self, X, y, y_numeric=True, reset=True)
+        n = len(X)
+        if n < 3:
+            raise ValueError(f"CalibratedUncertaintyRegressor needs at least 3 samples, got {n} sample(s)")
+        self._check_params(n)
+        if sample_weight is not None:
+            sample_weight = _check_sample_weight(sample_weight, X)
+        base = BayesRiskRegressor() if self.estimator is None else self.estimator
+        self.uncertainty_method_ = _uncertainty_method(base)
+        rs = check_random_state(self.random_state)
+        sw = (lambda idx: None) if sample_weight is None else (lambda idx: sample_weight[idx])
+
+        if isinstance(self.cv, str):
+            if self.cv == "prefit":
+                check_is_fitted(base)
+                fitted, cal = base, np.arange(n)
+            else:
+                train, cal = train_test_split(np.arange(n), test_size=self.calibration_size,
+                                              random_state=rs)
+                fitted = self._fit_clone(base, X[train], y[train], sw(train), fit_params)
+            self.estimators_ = [fitted]
+            self.estimator_ = fitted
+            folds = np.zeros(len(cal), dtype=np.int64)
+            mean, parts = _base_parts(fitted, X[cal], self.uncertainty_method_)
+        else:
+            splitter = KFold(self.cv, shuffle=True, random_state=rs) \
+                if isinstance(self.cv, numbers.Integral) else check_cv(self.cv)
+            self.estimators_, chunks = [], []
+            for k, (train, test) in enumerate(splitter.split(X, y)):
+                if len(test) == 0:
+                    continue
+                est = self._fit_clone(base, X[train], y[train], sw(train), fit_params)
+                self.estimators_.append(est)
+                m_k, p_k = _base_parts(est, X[test], self.uncertainty_method_)
+                chunks.append((test, np.full(len(test), len(self.estimators_) - 1), m_k, p_k))
+            if not chunks:
+                raise ValueError(f"the splitter {self.cv!r} produced no test folds")
+            cal = np.concatenate([c[0] for c in chunks])
+            if np.unique(cal).size != cal.size:
+                raise ValueError("the CV splitter's test folds overlap; CV+ needs disjoint folds")
+            folds = np.concatenate([c[1] for c in chunks])
+            mean = np.concatenate([c[2] for c in chunks])
+            names = [p for p in _PARTS if all(p in c[3] for c in chunks)]
+            parts = {p: np.concatenate([c[3][p] for c in chunks]) for p in names}
+        parts = self._select(parts)
+        self.components_ = tuple(p for p in _PARTS if p in parts)
+        err = y[cal] - mean
+        P = np.column_stack([parts[p] for p in self.components_])
+        scales, info = fit_risk_scales(P, err**2, test_level=self.test_level)
+        by_name = dict(zip(self.components_, scales))
+        self.data_scale_ = float(by_name.get("data", 0.0))
+        self.model_scale_ = float(by_name.get("model", 0.0))
+        self.model_part_informative_ = bool(self.model_scale_ > 0)
+        total = P @ scales
+        self.variance_floor_ = float(max(_REL_FLOOR * np.mean(total), np.finfo(float).tiny))
+        self.calibration_indices_ = cal
+        self.calibration_folds_ = folds
+        self.calibration_scores_ = np.abs(err) / np.sqrt(np.maximum(total, self.variance_floor_))
+        self._sorted_scores = np.sort(self.calibration_scores_)
+        self.calibration_report_ = self._report(info)
+        return self
+
+    def _report(self, info):
+        nll_without = dict(zip(self.components_, info["nll_without"]))
+        if "model" not in self.components_:
+            msg = ("the base gives no model part" if self.components == "auto"
+                   else "the model part was excluded (components='data')")
+        elif self.model_part_informative_:
+            msg = "the model part improved the fit of the squared errors and was kept"
+        else:
+            msg = ("b = 0: the model part carried no information on this calibration data "
+                   "(no significant likelihood gain)")
+        return {
+            "n_calibration": int(self.calibration_scores_.size),
+            "cv": self.cv if isinstance(self.cv, (str, numbers.Integral)) else type(self.cv).__name__,
+            "components": self.components_,
+            "data_scale": self.data_scale_,
+            "model_scale": self.model_scale_,
+            "model_part_informative": self.model_part_informative_,
+            "nll": info["nll"],
+            "nll_without": nll_without,
+            "message": msg,
+        }
+
+    # ------------------------------------------------------------------ predict
+    def _fold_outputs(self, X):
+        """Per fitted model: mean and calibrated data / model variances, each (K, n)."""
+        means, datas, models = [], [], []
+        for est in self.estimators_:
+            m, parts = _base_parts(est, X, self.uncertainty_method_)
+            means.append(m)
+            datas.append(self.data_scale_ * parts["data"] if "data" in self.components_ else None)
+            models.append(self.model_scale_ * parts["model"] if "model" in self.components_ else None)
+        stack = (lambda v: None if v[0] is None else np.stack(v))
+        return np.stack(means), stack(datas), stack(models)
+
+    def _validated(self, X):
+        check_is_fitted(self)
+        return validate_data(self, X, reset=False)
+
+    def predict_uncertainty(self, X):
+        """Prediction with the calibrated data and model variances.
+
+        Parameters
+        ----------
+        X : array-like of shape (n_samples, n_features)
+
+        Returns
+        -------
+        UncertaintyDecomposition
+            ``mean`` (n_samples,) target units; ``data = a U_d`` and ``model = b tau^2``,
+            (n_samples,) target units squared (``None`` for a part the base does not give
+            or ``components`` excludes); ``total`` their sum. With cross-fitting: the
+            averages over the K fold models.
+        """
+        X = self._validated(X)
+        means, datas, models = self._fold_outputs(X)
+        avg = (lambda v: None if v is None else v.mean(axis=0))
+        return UncertaintyDecomposition(mean=means.mean(axis=0), data=avg(datas), model=avg(models))
+
+    def predict(self, X, return_std=False):
+        """Point prediction (and the calibrated std ``sqrt(total)``).
+
+        Parameters
+        ----------
+        X : array-like of shape (n_samples, n_features)
+        return_std : bool, default=False
+
+        Returns
+        -------
+        y_pred : ndarray of shape (n_samples,), target units
+        y_std : ndarray of shape (n_samples,), only if ``return_std``; ``sqrt(a U_d + b tau^2)``
+        """
+        res = self.predict_uncertainty(X)
+        if return_std:
+            return res.mean, res.std
+        return res.mean
+
+    def predict_interval(self, X, confidence_level=0.95):
+        """Conformal prediction intervals.
+
+        Split / prefit: ``y_hat -+ q_c sqrt(total)`` with ``q_c`` the ``ceil((n + 1) c)``-th
+        smallest calibration score. Cross-fitting: CV+ bounds, the ``ceil((n + 1) c)``-th
+        largest of ``y_hat_{-k(i)}(x) - s_i sd_{-k(i)}(x)`` and smallest of
+        ``y_hat_{-k(i)}(x) + s_i sd_{-k(i)}(x)`` over the calibration samples ``i``
+        (``k(i)`` the fold of ``i``). When ``n`` is too small for the level
+        (``ceil((n + 1) c) > n``) the bounds are infinite and an
+        :class:`InfiniteIntervalWarning` is issued.
+
+        Parameters
+        ----------
+        X : array-like of shape (n_samples, n_features)
+        confidence_level : float or list of floats in (0, 1), default=0.95
+
+        Returns
+        -------
+        (lower, upper) : tuple of ndarrays of shape (n_samples,)
+            For a single level (float or numpy scalar), target units.
+        intervals : ndarray of shape (n_samples, 2, n_levels)
+            For a list of levels: ``[:, 0, j]`` lower and ``[:, 1, j]`` upper bounds of
+            level ``j`` (MAPIE's layout).
+        """
+        levels, single = _check_levels(confidence_level)
+        X = self._validated(X)
+        n_cal = self._sorted_scores.size
+        ranks = [conformal_rank(n_cal, c) for c in levels]
+        for c, k in zip(levels, ranks):
+            if k > n_cal:
+                _warn_infinite(n_cal, c)
+        means, datas, models = self._fold_outputs(X)
+        total = sum(v for v in (datas, models) if v is not None)
+        sd = np.sqrt(np.maximum(total, self.variance_floor_))
+        out = np.empty((len(X), 2, levels.size))
+        if len(self.estimators_) == 1:
+            for j, k in enumerate(ranks):
+                q = self._sorted_scores[k - 1] if k <= n_cal else np.inf
+                out[:, 0, j] = means[0] - q * sd[0]
+                out[:, 1, j] = means[0] + q * sd[0]
+        else:
+            self._cv_plus(means, sd, ranks, out)
+        if single:
+            return out[:, 0, 0], out[:, 1, 0]
+        return out
+
+    def _cv_plus(self, means, sd, ranks, out):
+        s = self.calibration_scores_[:, None]
+        f = self.calibration_folds_
+        block = max(1, _CVPLUS_BLOCK // max(1, s.size))
+        for lo in range(0, means.shape[1], block):
+            sl = slice(lo, lo + block)
+            mu, half = means[f, sl], s * sd[f, sl]  # (n_cal, block)
+            upper, neg_lower = mu + half, -(mu - half)
+            for j, k in enumerate(ranks):
+                out[sl, 1, j] = _kth_smallest(upper, k)
+                out[sl, 0, j] = -_kth_smallest(neg_lower, k)
+

@@ -1,0 +1,302 @@
+"""Tests for bayesrisk.calibration.CalibratedUncertaintyRegressor (ALGORITHMS.md §3b)."""
+import pickle
+import warnings
+
+import numpy as np
+import pytest
+from sklearn.base import BaseEstimator, RegressorMixin, clone
+from sklearn.exceptions import NotFittedError
+from sklearn.gaussian_process import GaussianProcessRegressor
+from sklearn.gaussian_process.kernels import RBF, WhiteKernel
+from sklearn.linear_model import BayesianRidge, LinearRegression, Ridge
+from sklearn.model_selection import KFold
+from sklearn.neighbors import KNeighborsRegressor
+from sklearn.pipeline import make_pipeline
+from sklearn.preprocessing import StandardScaler
+from sklearn.utils.estimator_checks import parametrize_with_checks
+
+from bayesrisk import CalibratedUncertaintyRegressor
+from bayesrisk.calibration import InfiniteIntervalWarning, conformal_rank, fit_risk_scales
+from bayesrisk.decomposition import UncertaintyDecomposition
+from bayesrisk.meta import BayesRiskRegressor
+from bayesrisk.metrics import coverage_score
+from bayesrisk.nuq import NUQKernelRegressor
+
+pytestmark = pytest.mark.filterwarnings("ignore::bayesrisk.nuq.TruncationWarning")
+
+
+class _ToyUncertainty(RegressorMixin, BaseEstimator):
+    """Least squares whose data part is ``scale * (0.1 + x0^2)`` (the true noise shape, off by
+    a constant) and whose model part is either pure noise (a deterministic hash of x1) or
+    ``tiny * x0^2``, with ``tiny`` any positive constant (to test scale invariance)."""
+
+    def __init__(self, data_scale=0.2, model="noise", tiny=1.0):
+        self.data_scale = data_scale
+        self.model = model
+        self.tiny = tiny
+
+    def fit(self, X, y, sample_weight=None):
+        X = np.asarray(X, dtype=float)
+        A = np.column_stack([X, np.ones(len(X))])
+        w = np.ones(len(X)) if sample_weight is None else np.asarray(sample_weight, float)
+        sw = np.sqrt(w)[:, None]
+        self.coef_ = np.linalg.lstsq(A * sw, y * sw[:, 0], rcond=None)[0]
+        self.n_features_in_ = X.shape[1]
+        return self
+
+    def predict(self, X):
+        X = np.asarray(X, dtype=float)
+        return np.column_stack([X, np.ones(len(X))]) @ self.coef_
+
+    def predict_uncertainty(self, X):
+        X = np.asarray(X, dtype=float)
+        data = self.data_scale * (0.1 + X[:, 0] ** 2)
+        if self.model == "noise":
+            model = 1.0 + np.abs(np.sin(1e4 * X[:, 1]))
+        else:
+            model = self.tiny * X[:, 0] ** 2
+        return UncertaintyDecomposition(mean=self.predict(X), data=data, model=model * self.tiny)
+
+
+def _hetero(n, seed, noise_factor=1.0):
+    rng = np.random.default_rng(seed)
+    X = rng.uniform(-2, 2, size=(n, 2))
+    sd = np.sqrt(noise_factor * (0.1 + X[:, 0] ** 2))
+    y = 1.0 + X @ [1.5, -0.5] + sd * rng.normal(size=n)
+    return X, y
+
+
+# ------------------------------------------------------------------ sklearn contract
+@parametrize_with_checks([
+    CalibratedUncertaintyRegressor(BayesianRidge(), random_state=0),
+    CalibratedUncertaintyRegressor(
+        BayesRiskRegressor(Ridge(), nuq=NUQKernelRegressor(n_neighbors=5)), cv=3, random_state=0),
+])
+def test_sklearn_compatible(estimator, check):
+    check(estimator)
+
+
+def test_clone_pickle_and_reproducible():
+    X, y = _hetero(300, 0)
+    est = CalibratedUncertaintyRegressor(_ToyUncertainty(), random_state=3)
+    a = clone(est).fit(X, y)
+    b = pickle.loads(pickle.dumps(a))
+    np.testing.assert_array_equal(a.predict_interval(X[:20])[0], b.predict_interval(X[:20])[0])
+    c = clone(est).fit(X, y)
+    np.testing.assert_array_equal(a.calibration_indices_, c.calibration_indices_)
+    assert a.data_scale_ == c.data_scale_
+    d = clone(est).set_params(random_state=4).fit(X, y)
+    assert not np.array_equal(np.sort(a.calibration_indices_), np.sort(d.calibration_indices_))
+
+
+def test_not_fitted():
+    with pytest.raises(NotFittedError):
+        CalibratedUncertaintyRegressor(_ToyUncertainty()).predict_interval(np.zeros((2, 2)))
+
+
+# ------------------------------------------------------------------ scales
+def test_fit_risk_scales_recovers_scales_whatever_the_absolute_scale():
+    rng = np.random.default_rng(1)
+    n = 4000
+    u = rng.uniform(0.2, 2.0, size=n)
+    t = rng.uniform(0.0, 3.0, size=n) ** 2
+    e2 = rng.normal(size=n) ** 2 * (2.0 * u + 0.5 * t)
+    for tiny in (1.0, 1e-35, 1e30):
+        scales, info = fit_risk_scales(np.column_stack([u, t * tiny]), e2)
+        assert scales[0] == pytest.approx(2.0, rel=0.15)
+        assert scales[1] * tiny == pytest.approx(0.5, rel=0.15)
+        assert info["kept"] == [True, True]
+
+
+def test_model_scale_zero_when_model_part_is_pure_noise():
+    X, y = _hetero(2000, 0, noise_factor=5.0)
+    est = CalibratedUncertaintyRegressor(_ToyUncertainty(model="noise"), random_state=0).fit(X, y)
+    assert est.model_scale_ == 0.0
+    assert not est.model_part_informative_
+    assert "no information" in est.calibration_report_["message"]
+    # the data part absorbs the constant: a * 0.2 ~ 5
+    assert est.data_scale_ * 0.2 == pytest.approx(5.0, rel=0.15)
+    res = est.predict_uncertainty(X[:10])
+    np.testing.assert_array_equal(res.model, 0.0)
+    # over several seeds the test keeps a pure-noise model part rarely
+    kept = [CalibratedUncertaintyRegressor(_ToyUncertainty(model="noise"), random_state=s)
+            .fit(*_hetero(600, s)).model_part_informative_ for s in range(10)]
+    assert sum(kept) <= 3
+
+
+def test_model_scale_positive_with_a_sparse_region():
+    """Few samples in [1, 4]: the nearest-neighbour fit errs there, NUQ's tau^2 grows there."""
+    rng = np.random.default_rng(0)
+    X = np.concatenate([rng.uniform(0, 1, 1500), rng.uniform(1, 4, 60)])[:, None]
+    y = np.sin(4 * X[:, 0]) * (1 + X[:, 0]) + 0.1 * rng.normal(size=len(X))
+    base = BayesRiskRegressor(KNeighborsRegressor(10), data_uncertainty="nuq",
+                              nuq=NUQKernelRegressor(bandwidth=0.03, n_neighbors=10))
+    est = CalibratedUncertaintyRegressor(base, calibration_size=0.3, random_state=0).fit(X, y)
+    assert est.model_scale_ > 0 and est.model_part_informative_
+    Xq = np.array([[0.5], [3.0]])
+    sd = est.predict(Xq, return_std=True)[1]
+    assert sd[1] > 3 * sd[0]
+
+
+def test_decomposition_is_scaled_parts():
+    X, y = _hetero(400, 2)
+    base = _ToyUncertainty(model="signal", tiny=1e-35)
+    est = CalibratedUncertaintyRegressor(base, random_state=0, test_level=None).fit(X, y)
+    ref = est.estimator_.predict_uncertainty(X[:7])
+    res = est.predict_uncertainty(X[:7])
+    np.testing.assert_allclose(res.data, est.data_scale_ * ref.data)
+    np.testing.assert_allclose(res.model, est.model_scale_ * ref.model)
+    np.testing.assert_allclose(res.total, res.data + res.model)
+    mean, std = est.predict(X[:7], return_std=True)
+    np.testing.assert_allclose(mean, ref.mean)
+    np.testing.assert_allclose(std, np.sqrt(res.total))
+    lo, hi = est.predict_interval(X[:7], confidence_level=0.9)
+    q = np.sort(est.calibration_scores_)[conformal_rank(len(est.calibration_scores_), 0.9) - 1]
+    np.testing.assert_allclose(hi - mean, q * std)
+    np.testing.assert_allclose(mean - lo, q * std)
+
+
+def test_components_data_only_and_return_std_base():
+    X, y = _hetero(300, 0)
+    est = CalibratedUncertaintyRegressor(_ToyUncertainty(model="signal"), components="data",
+                                         random_state=0).fit(X, y)
+    assert est.components_ == ("data",) and est.model_scale_ == 0.0
+    assert est.predict_uncertainty(X[:3]).model is None
+    gp = make_pipeline(StandardScaler(), GaussianProcessRegressor(RBF() + WhiteKernel()))
+    est = CalibratedUncertaintyRegressor(gp, random_state=0).fit(X[:150], y[:150])
+    assert est.uncertainty_method_ == "return_std" and est.components_ == ("data",)
+    assert est.data_scale_ > 0
+    with pytest.raises(ValueError, match="gives only"):
+        CalibratedUncertaintyRegressor(BayesianRidge(), components="model").fit(X, y)
+
+
+def test_prefit_uses_all_samples_for_calibration():
+    X, y = _hetero(400, 0)
+    base = _ToyUncertainty().fit(X[:200], y[:200])
+    est = CalibratedUncertaintyRegressor(base, cv="prefit").fit(X[200:], y[200:])
+    assert est.estimator_ is base and est.calibration_scores_.shape == (200,)
+    with pytest.raises(NotFittedError):
+        CalibratedUncertaintyRegressor(_ToyUncertainty(), cv="prefit").fit(X, y)
+
+
+def test_sample_weight_reaches_the_base():
+    X, y = _hetero(300, 0)
+    w = np.ones(300)
+    w[:100] = 0.0
+    a = CalibratedUncertaintyRegressor(_ToyUncertainty(), random_state=0).fit(X, y, sample_weight=w)
+    b = CalibratedUncertaintyRegressor(_ToyUncertainty(), random_state=0).fit(X, y)
+    assert not np.allclose(a.estimator_.coef_, b.estimator_.coef_)
+    with pytest.raises(TypeError, match="sample_weight"):
+        CalibratedUncertaintyRegressor(GaussianProcessRegressor()).fit(X, y, sample_weight=w)
+
+
+# ------------------------------------------------------------------ coverage
+@pytest.mark.parametrize("components", ["data", "auto"])
+def test_split_coverage_over_many_seeds(components):
+    levels = [0.8, 0.9, 0.95]
+    cov = []
+    for seed in range(150):
+        X, y = _hetero(1200, seed)
+        est = CalibratedUncertaintyRegressor(_ToyUncertainty(model="signal"), components=components,
+                                             calibration_size=200, random_state=seed)
+        est.fit(X[:400], y[:400])
+        out = est.predict_interval(X[400:], confidence_level=levels)
+        cov.append([coverage_score(y[400:], out[:, 0, j], out[:, 1, j]) for j in range(3)])
+    mean = np.mean(cov, axis=0)
+    se = np.std(cov, axis=0) / np.sqrt(len(cov))
+    assert np.all(mean >= np.array(levels) - 3 * se - 0.002), mean
+    # and not trivially wide: within 2 points of the upper bound (k / (n + 1))
+    assert np.all(mean <= np.array(levels) + 0.02), mean
+
+
+def test_cv_plus_coverage_over_seeds():
+    cov = []
+    for seed in range(40):
+        X, y = _hetero(700, seed)
+        est = CalibratedUncertaintyRegressor(_ToyUncertainty(model="signal"), cv=5, random_state=seed)
+        est.fit(X[:100], y[:100])
+        lo, hi = est.predict_interval(X[100:], confidence_level=0.9)
+        cov.append(coverage_score(y[100:], lo, hi))
+    assert len(est.estimators_) == 5 and est.calibration_scores_.shape == (100,)
+    assert np.mean(cov) >= 0.88, np.mean(cov)
+
+
+def test_cv_plus_bounds_match_definition():
+    X, y = _hetero(60, 1)
+    est = CalibratedUncertaintyRegressor(_ToyUncertainty(), cv=KFold(4), test_level=None).fit(X, y)
+    Xq = X[:3] + 0.1
+    lo, hi = est.predict_interval(Xq, confidence_level=0.8)
+    n = 60
+    k = conformal_rank(n, 0.8)
+    for j in range(3):
+        ups, lows = [], []
+        for i in range(n):
+            e = est.estimators_[est.calibration_folds_[i]]
+            r = e.predict_uncertainty(Xq[j:j + 1])
+            sd = np.sqrt(est.data_scale_ * r.data + est.model_scale_ * r.model)[0]
+            ups.append(r.mean[0] + est.calibration_scores_[i] * sd)
+            lows.append(r.mean[0] - est.calibration_scores_[i] * sd)
+        assert hi[j] == pytest.approx(np.sort(ups)[k - 1])
+        assert lo[j] == pytest.approx(np.sort(lows)[::-1][k - 1])
+
+
+# ------------------------------------------------------------------ levels and errors
+def test_level_types_and_shapes():
+    X, y = _hetero(300, 0)
+    est = CalibratedUncertaintyRegressor(_ToyUncertainty(), random_state=0).fit(X, y)
+    lo, hi = est.predict_interval(X[:4], confidence_level=np.float32(0.9))
+    assert lo.shape == (4,)
+    out = est.predict_interval(X[:4], confidence_level=[0.5, 0.9, 0.97])
+    assert out.shape == (4, 2, 3)
+    np.testing.assert_allclose(out[:, 0, 1], lo, rtol=1e-6)
+    assert np.all(np.diff(out[:, 1, :] - out[:, 0, :], axis=1) > 0)  # wider with the level
+    assert est.predict_interval(X[:4], confidence_level=np.array([0.9])).shape == (4, 2, 1)
+
+
+@pytest.mark.parametrize("level, exc", [(0.0, ValueError), (1.0, ValueError), (1.5, ValueError),
+                                         (np.nan, ValueError), ([0.9, 2.0], ValueError),
+                                         ([], ValueError), ("0.9", TypeError), (True, TypeError),
+                                         (None, TypeError)])
+def test_bad_levels(level, exc):
+    X, y = _hetero(100, 0)
+    est = CalibratedUncertaintyRegressor(_ToyUncertainty(), random_state=0).fit(X, y)
+    with pytest.raises(exc, match="confidence_level"):
+        est.predict_interval(X[:2], confidence_level=level)
+
+
+def test_too_few_calibration_samples_gives_infinite_interval():
+    X, y = _hetero(40, 0)
+    est = CalibratedUncertaintyRegressor(_ToyUncertainty(), calibration_size=10, random_state=0).fit(X, y)
+    with pytest.warns(InfiniteIntervalWarning, match="n >= 19"):
+        lo, hi = est.predict_interval(X[:3], confidence_level=0.95)
+    assert np.all(np.isinf(lo)) and np.all(np.isinf(hi))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        lo, hi = est.predict_interval(X[:3], confidence_level=0.9)  # k = 10 <= 10
+    assert np.all(np.isfinite(hi))
+
+
+@pytest.mark.parametrize("params, match", [
+    ({"cv": 1}, "cv must be >= 2"),
+    ({"cv": "loo"}, "cv="),
+    ({"calibration_size": 1.0}, "calibration_size"),
+    ({"calibration_size": 1}, "calibration_size"),
+    ({"components": "both"}, "components"),
+    ({"test_level": 0.7}, "test_level"),
+])
+def test_bad_params(params, match):
+    X, y = _hetero(50, 0)
+    with pytest.raises(ValueError, match=match):
+        CalibratedUncertaintyRegressor(_ToyUncertainty(), **params).fit(X, y)
+
+
+def test_base_without_uncertainty_is_refused():
+    X, y = _hetero(50, 0)
+    with pytest.raises(TypeError, match="predict_uncertainty"):
+        CalibratedUncertaintyRegressor(LinearRegression()).fit(X, y)
+
+
+def test_conformal_rank_rounding():
+    assert conformal_rank(99, 0.9) == 90
+    assert conformal_rank(19, 0.95) == 19
+    assert conformal_rank(18, 0.95) == 19
