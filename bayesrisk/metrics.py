@@ -1,4 +1,4 @@
-"""Accuracy and uncertainty-quality metrics: EPE, D1, sparsification, AUSE, coverage.
+"""Accuracy and uncertainty-quality metrics: EPE, D1, sparsification, AUSE, coverage, NLL, CRPS.
 
 All functions take numpy array-likes of any shape (a 1-D vector of samples, an
 ``(H, W)`` disparity map, a ``(N, H, W)`` stack of maps, ...) and an optional boolean
@@ -41,6 +41,8 @@ __all__ = [
     "ci95_score",
     "mean_interval_width",
     "mean_uncertainty",
+    "nll_score",
+    "crps_score",
 ]
 
 _ERRORS = ("abs", "squared")
@@ -123,7 +125,8 @@ def _prepare(arrays: dict, mask, allow_inf: tuple = ()):
 def _errors(y_true: np.ndarray, y_pred: np.ndarray, error: str) -> np.ndarray:
     if error not in _ERRORS:
         raise ValueError(f"error must be one of {_ERRORS}, got {error!r}")
-    diff = np.subtract(y_pred, y_true, dtype=np.float64)
+    with np.errstate(over="ignore"):  # an overflow is reported by the callers that need finite errors
+        diff = np.subtract(y_pred, y_true, dtype=np.float64)
     return np.abs(diff, out=diff) if error == "abs" else np.square(diff, out=diff)
 
 
@@ -141,6 +144,23 @@ def _fractions(fractions, n_steps) -> np.ndarray:
     if np.any(np.diff(f) <= 0):
         raise ValueError("fractions must be strictly increasing")
     return f
+
+
+def _weighted_mean(values: np.ndarray, sample_weight, mask, shape: tuple) -> float:
+    """Mean of the flat valid ``values``, weighted by ``sample_weight`` (same shape as the
+    reference, non-negative, finite, positive sum). The weights are divided by their
+    maximum first, so weights near 1e308 do not overflow the sum."""
+    values = np.asarray(values, dtype=np.float64)
+    if sample_weight is None:
+        return float(np.mean(values))
+    w = _as_numeric("sample_weight", sample_weight)
+    _check_shape("sample_weight", w, "y_true", shape)
+    w = _select(w, _valid_mask(mask, shape)).astype(np.float64)
+    _check_no_nan("sample_weight", w)
+    if np.any(w < 0) or not np.any(w > 0):
+        raise ValueError("sample_weight must be non-negative with a positive sum")
+    w = w / w.max()
+    return float(np.dot(values, w) / w.sum())
 
 
 # --------------------------------------------------------------------------- accuracy
@@ -197,8 +217,10 @@ def d1_error(y_true, y_pred, mask=None, abs_thresh=3.0, rel_thresh=0.05) -> floa
     >>> d1_error([10.0, 100.0, 50.0], [14.0, 104.0, 50.5])
     0.3333333333333333
     """
-    if abs_thresh < 0 or rel_thresh < 0:
-        raise ValueError("abs_thresh and rel_thresh must be non-negative")
+    if not (abs_thresh >= 0 and rel_thresh >= 0):  # also refuses NaN
+        raise ValueError(
+            f"abs_thresh and rel_thresh must be non-negative numbers (not NaN), got "
+            f"abs_thresh={abs_thresh!r}, rel_thresh={rel_thresh!r}")
     (yt, yp), _ = _prepare({"y_true": y_true, "y_pred": y_pred}, mask)
     err = _errors(yt, yp, "abs")
     bad = (err > abs_thresh) & (err > rel_thresh * np.abs(yt.astype(np.float64, copy=False)))
@@ -262,9 +284,26 @@ def _kept_sums(keys: np.ndarray, err: np.ndarray, n_kept: np.ndarray) -> np.ndar
     return below + (n_kept - a) / (b - a) * (upto - below)
 
 
-def _curves(err: np.ndarray, unc: np.ndarray, fractions: np.ndarray, normalize: bool):
-    """Sparsification and oracle curves for one image (flat, valid, checked arrays)."""
-    n = err.size
+#: error sums above this are computed on errors divided by their maximum (no overflow)
+_SAFE_SUM = 1e300
+
+
+def _curves(abs_err: np.ndarray, unc: np.ndarray, fractions: np.ndarray, normalize: bool,
+            squared: bool = False):
+    """Sparsification and oracle curves for one image (flat, valid, checked arrays).
+
+    ``abs_err`` are absolute errors; ``squared`` squares them. When their sum could overflow
+    float64 (errors near 1e308, or squares of errors above 1e150) the curves are computed on
+    errors divided by their maximum and scaled back at the end (normalised curves need no
+    scaling back: they do not depend on the error unit).
+    """
+    n = abs_err.size
+    peak = float(abs_err.max())
+    limit = np.sqrt(_SAFE_SUM / n) if squared else _SAFE_SUM / n
+    unit = peak if peak > limit else 1.0
+    err = abs_err / unit if unit != 1.0 else abs_err
+    if squared:
+        err = err * err
     n_kept = _n_kept(fractions, n)
     curve = _kept_sums(unc, err, n_kept)
     oracle = _kept_sums(err, err, n_kept)
@@ -283,6 +322,10 @@ def _curves(err: np.ndarray, unc: np.ndarray, fractions: np.ndarray, normalize: 
         else:  # perfect prediction: no error left to sparsify
             curve[:] = 0.0
             oracle[:] = 0.0
+    elif unit != 1.0:
+        factor = unit * unit if squared else unit
+        curve *= factor
+        oracle *= factor
     return curve, oracle
 
 
@@ -326,7 +369,14 @@ def _prepare_sparsification(y_true, y_pred, uncertainty, mask, error):
     )
     if unc.dtype == np.float16:
         unc = unc.astype(np.float32)
-    return _errors(yt, yp, error), unc, m
+    if error not in _ERRORS:
+        raise ValueError(f"error must be one of {_ERRORS}, got {error!r}")
+    err = _errors(yt, yp, "abs")
+    if not np.all(np.isfinite(err)):
+        raise ValueError(
+            "y_pred - y_true overflows float64 at "
+            f"{int(np.sum(~np.isfinite(err)))} valid positions; rescale the targets")
+    return err, unc, m
 
 
 def sparsification_curve(
@@ -386,7 +436,7 @@ def sparsification_curve(
     """
     f = _fractions(fractions, n_steps)
     err, unc, _ = _prepare_sparsification(y_true, y_pred, uncertainty, mask, error)
-    curve, oracle = _curves(err, unc, f, bool(normalize))
+    curve, oracle = _curves(err, unc, f, bool(normalize), squared=error == "squared")
     return SparsificationCurve(f, curve, oracle)
 
 
@@ -490,7 +540,7 @@ def ause_score(
     normalize = bool(normalize)
     values = np.empty(bounds.size - 1, dtype=np.float64)
     for i, (lo, hi) in enumerate(zip(bounds[:-1], bounds[1:])):
-        curve, oracle = _curves(err[lo:hi], unc[lo:hi], f, normalize)
+        curve, oracle = _curves(err[lo:hi], unc[lo:hi], f, normalize, squared=error == "squared")
         values[i] = _trapezoid(curve - oracle, f)
     if reduction == "none":
         return values
@@ -540,16 +590,8 @@ def coverage_score(y_true, lower, upper, mask=None, sample_weight=None) -> float
     """
     yt, lo, hi = _prepare_interval(y_true, lower, upper, mask)
     inside = (yt >= lo) & (yt <= hi)
-    if sample_weight is None:
-        return float(np.mean(inside))
-    w = _as_numeric("sample_weight", sample_weight)
-    _check_shape("sample_weight", w, "y_true", np.shape(y_true))
-    w = _select(w, _valid_mask(mask, np.shape(y_true))).astype(np.float64)
-    _check_no_nan("sample_weight", w)
-    if np.any(w < 0) or w.sum() <= 0:
-        raise ValueError("sample_weight must be non-negative with a positive sum")
     # rounding of the weighted sum can exceed 1 by an ulp: keep the documented [0, 1] range
-    return float(min(1.0, np.dot(inside, w) / w.sum()))
+    return min(1.0, _weighted_mean(inside, sample_weight, mask, np.shape(y_true)))
 
 
 def ci95_score(y_true, lower, upper, mask=None) -> float:
@@ -630,3 +672,152 @@ def mean_uncertainty(uncertainty, mask=None) -> float:
             f"uncertainty has {int(np.sum(u < 0))} negative values; it must be >= 0"
         )
     return float(np.mean(u, dtype=np.float64))
+
+
+# --------------------------------------------------------------------------- probabilistic
+def _prepare_predictive(y_true, y_pred, y_std, mask, name):
+    """Flat valid targets and either ``("pmf", pmf (n, K), edges (K + 1,))`` or
+    ``("gaussian", mean (n,), std (n,))`` for the proper scores."""
+    from .distribution import BinnedDistribution
+
+    if isinstance(y_pred, BinnedDistribution):
+        if y_std is not None:
+            raise ValueError(f"{name}: give y_std only with a Gaussian mean, not with a distribution")
+        (yt,), m = _prepare({"y_true": y_true}, mask)
+        if y_pred.shape != np.shape(y_true):
+            raise ValueError(
+                f"shape mismatch: the distribution has batch shape {y_pred.shape} but y_true "
+                f"has shape {np.shape(y_true)}")
+        pmf = y_pred.pmf.reshape(-1, y_pred.n_bins)
+        if m is not None:
+            pmf = pmf[m.reshape(-1)]
+        return yt.astype(np.float64), "pmf", pmf, y_pred.edges
+    if y_std is None:
+        raise ValueError(f"{name}: y_std is required for a Gaussian prediction (or pass a BinnedDistribution)")
+    (yt, mu, sd), m = _prepare({"y_true": y_true, "y_pred": y_pred, "y_std": y_std}, mask)
+    sd = sd.astype(np.float64)
+    if np.any(sd < 0):
+        raise ValueError(f"y_std has {int(np.sum(sd < 0))} negative values; it must be >= 0")
+    return yt.astype(np.float64), "gaussian", mu.astype(np.float64), sd
+
+
+def nll_score(y_true, y_pred, y_std=None, *, mask=None, sample_weight=None) -> float:
+    """Mean negative log-likelihood of the targets under the predictive distribution.
+
+    Gaussian: ``0.5 log(2 pi sigma^2) + (y - mu)^2 / (2 sigma^2)``. For a
+    :class:`~bayesrisk.distribution.BinnedDistribution` the PMF is read as a piecewise-uniform
+    density, ``-log(p_k / w_k)`` for the bin ``(t_{k-1}, t_k]`` that holds ``y`` (``y = t_0``
+    counts in the first bin); a target outside the bins has density 0 and gives ``inf``.
+    Lower is better; the value depends on the target unit (a density per target unit).
+
+    Parameters
+    ----------
+    y_true : array-like
+        Targets (target units).
+    y_pred : array-like of the same shape, or BinnedDistribution
+        Predictive mean, or a PMF over bins with batch shape ``y_true.shape``.
+    y_std : array-like of the same shape, optional
+        Predictive standard deviation ``> 0`` (target units); required for a mean, e.g.
+        ``sqrt(total)`` of an :class:`~bayesrisk.decomposition.UncertaintyDecomposition`.
+    mask : array-like of bool, optional
+        ``True`` marks valid entries.
+    sample_weight : array-like, optional
+        Non-negative weights of the entries (default equal).
+
+    Returns
+    -------
+    float
+        Mean NLL in nats (``inf`` if a valid target has zero density).
+
+    Examples
+    --------
+    >>> round(nll_score([0.0, 1.0], [0.0, 0.0], [1.0, 1.0]), 6)
+    1.168939
+    >>> from bayesrisk.distribution import BinnedDistribution
+    >>> d = BinnedDistribution([[0.5, 0.5]], edges=[0.0, 1.0, 3.0])
+    >>> round(nll_score([2.0], d), 6)   # density 0.5 / 2 in the second bin
+    1.386294
+    """
+    yt, kind, a, b = _prepare_predictive(y_true, y_pred, y_std, mask, "nll_score")
+    if kind == "gaussian":
+        if np.any(b <= 0):
+            raise ValueError(f"y_std has {int(np.sum(b <= 0))} zero values; the Gaussian NLL needs y_std > 0")
+        z = (yt - a) / b
+        values = 0.5 * np.log(2 * np.pi) + np.log(b) + 0.5 * z * z
+    else:
+        pmf, edges = a, b
+        k = np.clip(np.searchsorted(edges, yt, side="left") - 1, 0, pmf.shape[1] - 1)
+        dens = pmf[np.arange(len(yt)), k] / np.diff(edges)[k]
+        dens = np.where((yt < edges[0]) | (yt > edges[-1]), 0.0, dens)
+        with np.errstate(divide="ignore"):
+            values = -np.log(dens)
+    return _weighted_mean(values, sample_weight, mask, np.shape(y_true))
+
+
+def _segment_sq(width, a, b):
+    """``int_0^w (a + (b - a) t / w)^2 dt`` for a linear function from ``a`` to ``b``."""
+    return width * (a * a + a * b + b * b) / 3.0
+
+
+def crps_score(y_true, y_pred, y_std=None, *, mask=None, sample_weight=None) -> float:
+    """Mean continuous ranked probability score ``int (F(t) - 1[t >= y])^2 dt``.
+
+    Gaussian closed form (Gneiting and Raftery, 2007):
+    ``sigma [z (2 Phi(z) - 1) + 2 phi(z) - 1 / sqrt(pi)]``, ``z = (y - mu) / sigma``; with
+    ``sigma = 0`` it is ``|y - mu|``. For a
+    :class:`~bayesrisk.distribution.BinnedDistribution` the integral of the piecewise-linear
+    CDF (piecewise-uniform density) is exact, bin by bin, including the part of the line
+    outside the bins. Lower is better; 0 only for a point mass at the target.
+
+    Parameters
+    ----------
+    y_true : array-like
+        Targets (target units).
+    y_pred : array-like of the same shape, or BinnedDistribution
+        Predictive mean, or a PMF over bins with batch shape ``y_true.shape``.
+    y_std : array-like of the same shape, optional
+        Predictive standard deviation ``>= 0`` (target units); required for a mean.
+    mask : array-like of bool, optional
+        ``True`` marks valid entries.
+    sample_weight : array-like, optional
+        Non-negative weights of the entries (default equal).
+
+    Returns
+    -------
+    float
+        Mean CRPS, target units (it reduces to the mean absolute error for point forecasts).
+
+    Examples
+    --------
+    >>> round(crps_score([0.0], [0.0], [1.0]), 6)
+    0.233695
+    >>> crps_score([1.0, 3.0], [0.0, 0.0], [0.0, 0.0])
+    2.0
+    >>> from bayesrisk.distribution import BinnedDistribution
+    >>> crps_score([0.5], BinnedDistribution([[1.0]], edges=[0.0, 1.0]))  # uniform on [0, 1]
+    0.08333333333333333
+    """
+    from scipy.stats import norm
+
+    yt, kind, a, b = _prepare_predictive(y_true, y_pred, y_std, mask, "crps_score")
+    if kind == "gaussian":
+        err = yt - a
+        pos = b > 0
+        values = np.abs(err)
+        z = err[pos] / b[pos]
+        values[pos] = b[pos] * (z * (2 * norm.cdf(z) - 1) + 2 * norm.pdf(z) - 1 / np.sqrt(np.pi))
+    else:
+        pmf, edges = a, b
+        F = np.cumsum(pmf, axis=1)
+        F[:, -1] = 1.0
+        lo_F = np.concatenate([np.zeros((len(F), 1)), F[:, :-1]], axis=1)
+        left, right = edges[:-1][None, :], edges[1:][None, :]
+        y = yt[:, None]
+        split = np.clip(y, left, right)
+        w = right - left
+        at_split = lo_F + (F - lo_F) * (split - left) / w
+        below = _segment_sq(split - left, lo_F, at_split)              # t < y: (F - 0)^2
+        above = _segment_sq(right - split, 1 - at_split, 1 - F)        # t >= y: (1 - F)^2
+        values = (below + above).sum(axis=1)
+        values += np.maximum(edges[0] - yt, 0.0) + np.maximum(yt - edges[-1], 0.0)
+    return _weighted_mean(values, sample_weight, mask, np.shape(y_true))

@@ -31,18 +31,22 @@ import inspect
 import numpy as np
 from scipy.stats import norm
 
-from .metrics import ause_score, coverage_score, mean_interval_width
+from .metrics import ause_score, coverage_score, crps_score, mean_interval_width, nll_score
 
 __all__ = [
     "AUSEScorer",
     "CoverageScorer",
     "CalibrationScorer",
     "IntervalWidthScorer",
+    "ProperScorer",
     "make_ause_scorer",
     "make_coverage_scorer",
     "make_calibration_scorer",
     "make_interval_width_scorer",
+    "make_nll_scorer",
+    "make_crps_scorer",
     "predict_interval",
+    "predict_mean_std",
     "get_scorer_dict",
     "get_scorer",
     "ause_total_scorer",
@@ -51,6 +55,8 @@ __all__ = [
     "coverage95_scorer",
     "calibration95_scorer",
     "interval_width95_scorer",
+    "nll_scorer",
+    "crps_scorer",
 ]
 
 #: uncertainty components accepted by ``UncertaintyDecomposition.get``
@@ -121,11 +127,33 @@ def predict_interval(estimator, X, confidence_level=0.95):
         Interval bounds in target units.
     """
     level = _check_level(confidence_level)
-    estimator, X = _unwrap_pipeline(estimator, X)
-    if hasattr(estimator, "predict_interval"):
-        lo, hi = estimator.predict_interval(X, confidence_level=level)
+    final, Xf = _unwrap_pipeline(estimator, X)
+    if hasattr(final, "predict_interval"):
+        lo, hi = final.predict_interval(Xf, confidence_level=level)
         return np.asarray(lo), np.asarray(hi)
     z = norm.ppf(0.5 + level / 2.0)
+    mean, std = predict_mean_std(estimator, X)
+    return mean - z * std, mean + z * std
+
+
+def predict_mean_std(estimator, X):
+    """Predictive mean and standard deviation ``sqrt(total)`` of any estimator.
+
+    A fitted ``Pipeline`` is unwrapped as in :func:`predict_interval`. The std is
+    ``sqrt(predict_uncertainty(X).total)`` when the estimator has ``predict_uncertainty``,
+    else the ``std`` of ``predict(X, return_std=True)``.
+
+    Parameters
+    ----------
+    estimator : fitted estimator
+    X : array-like of shape (n_samples, n_features)
+
+    Returns
+    -------
+    mean, std : ndarray of shape (n_samples,)
+        Target units.
+    """
+    estimator, X = _unwrap_pipeline(estimator, X)
     if hasattr(estimator, "predict_uncertainty"):
         res = estimator.predict_uncertainty(X)
         total = np.asarray(res.get("total"), dtype=np.float64)
@@ -134,17 +162,15 @@ def predict_interval(estimator, X, confidence_level=0.95):
                 f"{type(estimator).__name__}.predict_uncertainty returned a total variance "
                 f"with {int(np.sum(~(total >= 0)))} negative or NaN values; it must be >= 0"
             )
-        mean, std = np.asarray(res.mean), np.sqrt(total)
-    else:
-        try:
-            mean, std = estimator.predict(X, return_std=True)
-        except TypeError as exc:
-            raise TypeError(
-                f"{type(estimator).__name__} offers no interval: it has neither "
-                "predict_interval, predict_uncertainty nor predict(X, return_std=True)"
-            ) from exc
-        mean, std = np.asarray(mean), np.asarray(std)
-    return mean - z * std, mean + z * std
+        return np.asarray(res.mean), np.sqrt(total)
+    try:
+        mean, std = estimator.predict(X, return_std=True)
+    except TypeError as exc:
+        raise TypeError(
+            f"{type(estimator).__name__} offers no interval or predictive distribution: it has neither "
+            "predict_interval, predict_uncertainty nor predict(X, return_std=True)"
+        ) from exc
+    return np.asarray(mean), np.asarray(std)
 
 
 class _UncertaintyScorer:
@@ -254,6 +280,63 @@ class IntervalWidthScorer(CoverageScorer):
         return -mean_interval_width(lo, hi)
 
 
+class ProperScorer(_UncertaintyScorer):
+    """Minus a proper score (Gaussian NLL or CRPS) of ``N(mean, total)``; see
+    :func:`make_nll_scorer` and :func:`make_crps_scorer`."""
+
+    _sign = -1
+    _metrics = {"nll": nll_score, "crps": crps_score}
+
+    def __init__(self, metric="nll"):
+        if metric not in self._metrics:
+            raise ValueError(f"metric must be one of {sorted(self._metrics)}, got {metric!r}")
+        self.metric = metric
+        self._factory = f"make_{metric}_scorer"
+
+    def _params(self) -> dict:
+        return {"metric": self.metric}
+
+    def _repr_params(self) -> dict:
+        return {}
+
+    def __call__(self, estimator, X, y, sample_weight=None) -> float:
+        mean, std = predict_mean_std(estimator, X)
+        return -self._metrics[self.metric](self._y(y), mean, std, sample_weight=sample_weight)
+
+
+def make_nll_scorer() -> ProperScorer:
+    """Scorer returning minus the mean Gaussian NLL of ``y`` under ``N(mean, total)``.
+
+    The mean and ``sqrt(total)`` come from :func:`predict_mean_std`
+    (``predict_uncertainty``, else ``predict(X, return_std=True)``). Greater is better.
+
+    Returns
+    -------
+    ProperScorer
+
+    Examples
+    --------
+    >>> make_nll_scorer()
+    make_nll_scorer()
+    """
+    return ProperScorer("nll")
+
+
+def make_crps_scorer() -> ProperScorer:
+    """Scorer returning minus the mean Gaussian CRPS of ``N(mean, total)`` (target units).
+
+    Returns
+    -------
+    ProperScorer
+
+    Examples
+    --------
+    >>> make_crps_scorer()
+    make_crps_scorer()
+    """
+    return ProperScorer("crps")
+
+
 def make_ause_scorer(kind="total", **ause_kwargs) -> AUSEScorer:
     """Scorer returning ``-AUSE`` of one uncertainty component (greater is better).
 
@@ -352,6 +435,8 @@ ause_model_scorer = make_ause_scorer("model")
 coverage95_scorer = make_coverage_scorer(0.95)
 calibration95_scorer = make_calibration_scorer(0.95)
 interval_width95_scorer = make_interval_width_scorer(0.95)
+nll_scorer = make_nll_scorer()
+crps_scorer = make_crps_scorer()
 
 
 def get_scorer_dict() -> dict:
@@ -361,7 +446,7 @@ def get_scorer_dict() -> dict:
     -------
     dict of str to scorer
         Keys ``"ause_total"``, ``"ause_data"``, ``"ause_model"``, ``"coverage95"``,
-        ``"calibration95"``, ``"interval_width95"``.
+        ``"calibration95"``, ``"interval_width95"``, ``"nll"``, ``"crps"``.
 
     Examples
     --------
@@ -375,6 +460,8 @@ def get_scorer_dict() -> dict:
         "coverage95": make_coverage_scorer(0.95),
         "calibration95": make_calibration_scorer(0.95),
         "interval_width95": make_interval_width_scorer(0.95),
+        "nll": make_nll_scorer(),
+        "crps": make_crps_scorer(),
     }
 
 
