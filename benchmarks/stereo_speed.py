@@ -13,6 +13,14 @@ Usage::
     python benchmarks/stereo_speed.py --device cuda --repeats 10
     python benchmarks/stereo_speed.py --with-uncertainty     # + data and model uncertainty overhead
 
+``--model pretrained|PATH`` times a fitted pipeline end to end instead (the shipped model by
+default): on a ``--height`` x ``--width`` pair (``--left``/``--right`` image files, or a synthetic
+scene), the network part (inference-scale pass + forward, what any disparity network pays) against
+the full ``predict`` (plus data uncertainty, NUQ model uncertainty and the calibrated interval), and
+prints the overhead of the uncertainty as a percentage of the network part::
+
+    python benchmarks/stereo_speed.py --model pretrained --height 375 --width 1242 --repeats 3
+
 ``--with-uncertainty`` times, after the final-head forward, ``pmf_moments`` + ``pmf_interval`` on the
 logits (data uncertainty) and ``NUQKernelRegressor.predict_uncertainty`` on the 1/4-grid embedding
 (model uncertainty, NUQ fitted on ``--nuq-train`` random embeddings), and prints their overhead as a
@@ -144,6 +152,61 @@ def child(args):
     print(json.dumps(res))
 
 
+def pipeline_speed(args):
+    """Network part vs full predict of a fitted pipeline; prints one line and returns a dict."""
+    import numpy as np
+    import torch
+
+    import bayesrisk.stereo.pipeline as pipe_mod
+    from bayesrisk.stereo import StereoUncertaintyPipeline
+    from bayesrisk.stereo.prediction import to_image_tensor
+
+    torch.set_num_threads(args.threads)
+    pipe = (StereoUncertaintyPipeline.pretrained() if args.model == "pretrained"
+            else StereoUncertaintyPipeline.load(args.model))
+    pipe.verbose = 0
+    if args.left:
+        from bayesrisk.stereo.io import read_image
+        left, right = read_image(args.left), read_image(args.right)
+    else:
+        from bayesrisk.stereo.synthetic import SyntheticStereo
+        s = SyntheticStereo(1, height=args.height, width=args.width, max_disp=pipe.max_disp, seed=0,
+                            ground_prob=1.0)[0]
+        left, right = s["left"].permute(1, 2, 0).numpy(), s["right"].permute(1, 2, 0).numpy()
+    lt, rt = to_image_tensor(left, "left"), to_image_tensor(right, "right")
+    edges = torch.as_tensor(pipe.bin_edges_, dtype=torch.float32)
+    centers = 0.5 * (edges[1:] + edges[:-1])
+
+    @torch.no_grad()
+    def network():
+        scale = pipe._resolve_scale(lt, rt, centers)
+        a, b = (lt, rt) if scale == 1.0 else (pipe_mod._resize(lt, scale), pipe_mod._resize(rt, scale))
+        return pipe._forward(a, b), scale
+
+    network()
+    pipe.predict(left, right)  # warm-up (allocations, NUQ search structures)
+    net_t, full_t = [], []
+    for _ in range(args.repeats):
+        t0 = time.perf_counter()
+        (_, emb), scale = network()
+        net_t.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        pred = pipe.predict(left, right)
+        full_t.append(time.perf_counter() - t0)
+    net, full = float(np.median(net_t)), float(np.median(full_t))
+    row = {"model": args.model, "input": list(lt.shape[-2:]), "threads": args.threads, "inference_scale": scale,
+           "network_s": net, "predict_s": full, "uncertainty_overhead": (full - net) / net,
+           "nuq_queries": int(np.prod(emb.shape[-2:]) // max(1, int(pipe.nuq_query_stride)) ** 2),
+           "nuq_points": int(len(pipe.nuq_train_targets_)) if pipe.nuq_ is not None else 0,
+           "nuq_dim": int(pipe.nuq_train_embeddings_.shape[1]) if pipe.nuq_ is not None else 0,
+           "calibrated": getattr(pipe, "calibration_", None) is not None, "mean_disparity": float(pred.disparity.mean())}
+    print(f"{args.model}: input {tuple(row['input'])} x{args.threads} threads, inference scale {scale:.3g}: "
+          f"network {net:.3f} s, predict with data + model uncertainty {full:.3f} s -> uncertainty adds "
+          f"{100 * row['uncertainty_overhead']:.1f} % (NUQ: ~{row['nuq_queries']} queries against "
+          f"{row['nuq_points']} points in {row['nuq_dim']} dims)")
+    return row
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--device", default="cpu")
@@ -160,8 +223,13 @@ def main(argv=None):
     p.add_argument("--nuq-train", type=int, default=50_000)
     p.add_argument("--nuq-algorithm", default="auto",
                    help="NUQ neighbour search: auto, torch, faiss-ivf, faiss-hnsw, ... (see bayesrisk.neighbors)")
+    p.add_argument("--model", default=None, help="'pretrained' or a model file: time that pipeline end to end")
+    p.add_argument("--left", default=None, help="with --model: left image file (default: a synthetic scene)")
+    p.add_argument("--right", default=None, help="with --model: right image file")
     p.add_argument("--child", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
+    if args.model:
+        return pipeline_speed(args)
     if args.child:
         return child(args)
     passthrough = [a for a in (argv if argv is not None else sys.argv[1:])]

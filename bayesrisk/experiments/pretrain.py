@@ -142,14 +142,15 @@ def train(data_root, work, recipe: PretrainRecipe | None = None, *, verbose=1, d
     return pipe
 
 
-#: evaluation groups of the shipped-model table: name -> (source, scenes)
+#: evaluation groups of the shipped-model table: name -> (source, scenes, StereoSGBM search range in
+#: px: the smallest multiple of 16 that covers the group's disparities, as one sets it per dataset)
 EVAL_GROUPS = {
-    "Middlebury 2005/06 (val-real)": ("real", VAL_SCENES[:3]),
-    "ETH3D (val-real)": ("real", ("ETH3D/playground_1l",)),
-    "KITTI 2012 (val-real)": ("real", ("KITTI2012/000070_10",)),
-    "bundled test": ("bundled", TEST_SCENES),
+    "Middlebury 2005/06 (val-real)": ("real", VAL_SCENES[:3], 128),
+    "ETH3D (val-real)": ("real", ("ETH3D/playground_1l",), 32),
+    "KITTI 2012 (val-real)": ("real", ("KITTI2012/000070_10",), 160),
+    "bundled test": ("bundled", TEST_SCENES, 64),
 }
-SGBM_RANGE = 192  # search range of every StereoSGBM row, px (covers all scenes above)
+TRAIN_SGBM_RANGE = 128  # StereoSGBM range while tuning on the training scenes (Middlebury HalfSize, ETH3D)
 SGBM_BLOCK_SIZES = (3, 5, 7, 9, 11)
 NUQ_SETTINGS = {"nuq_pixels_per_image": 1500, "nuq_max_pixels": 60_000, "nuq_components": 32, "nuq_query_stride": 2}
 
@@ -176,7 +177,7 @@ def calibration_set(data_root, recipe: PretrainRecipe):
     return ConcatDataset([real, synthetic])
 
 
-def _sgbm_rows(dataset, block_size):
+def _sgbm_rows(dataset, block_size, max_disp):
     from ..stereo.evaluation import StereoEvaluation, evaluate_maps
     from ..stereo.sgbm import sgbm_disparity
 
@@ -185,7 +186,7 @@ def _sgbm_rows(dataset, block_size):
         s = dataset[i]
         t0 = time.perf_counter()
         disp, _ = sgbm_disparity(s["left"].permute(1, 2, 0).numpy(), s["right"].permute(1, 2, 0).numpy(),
-                                 max_disp=SGBM_RANGE, block_size=block_size)
+                                 max_disp=max_disp, block_size=block_size)
         ev.add(evaluate_maps(s["disparity"].numpy(), s["valid"].numpy(), disp, name=s["name"],
                              seconds=time.perf_counter() - t0, curves=False))
     return ev
@@ -196,67 +197,158 @@ def tune_sgbm(data_root, recipe: PretrainRecipe) -> tuple[int, dict]:
     real, bundled = _real_sets(data_root, recipe)
     from torch.utils.data import ConcatDataset
 
-    scores = {b: _sgbm_rows(ConcatDataset([real, bundled]), b).summary()["epe"] for b in SGBM_BLOCK_SIZES}
+    data = ConcatDataset([real, bundled])
+    scores = {b: _sgbm_rows(data, b, TRAIN_SGBM_RANGE).summary()["epe"] for b in SGBM_BLOCK_SIZES}
     return min(scores, key=scores.get), scores
 
 
-def finalize(data_root, work, recipe: PretrainRecipe | None = None, *, ship=False, out_model=None, verbose=1):
-    """NUQ + calibration on the trained network, the evaluation table, and the model file."""
+def _evaluate_groups(pipe, data_root, sgbm_block=None):
+    """Rows (ours, SGBM library, SGBM tuned) per evaluation group, and per-group per-image tables."""
+    from ..stereo.pipeline import DEFAULT_PRETRAINED
+
+    rows, per_group = [], {}
+    for group, (source, scenes, sgbm_range) in EVAL_GROUPS.items():
+        ds = _group_dataset(data_root, source, scenes)
+        ours = pipe.evaluate(ds)
+        rows.append(dict(ours.summary(), name=f"{group}: ours ({DEFAULT_PRETRAINED})", group=group, method="ours"))
+        per_group[group] = ours.to_markdown(label="all (pixel-weighted)")
+        if sgbm_block is not None:
+            rows.append(dict(_sgbm_rows(ds, 5, sgbm_range).summary(), name=f"{group}: StereoSGBM (library settings)",
+                             group=group, method="sgbm"))
+            rows.append(dict(_sgbm_rows(ds, sgbm_block, sgbm_range).summary(),
+                             name=f"{group}: StereoSGBM (tuned: block {sgbm_block})", group=group, method="sgbm_tuned"))
+    return rows, per_group
+
+
+def _compression_ablation(pipe, data_root):
+    """AUSE(model) on the validation groups: exact search on the raw E-dim embeddings against the
+    shipped compact NUQ (PCA + float16 + query stride). Leaves ``pipe`` with the shipped NUQ."""
+    shipped = {k: getattr(pipe, k) for k in ("nuq_components", "nuq_query_stride")}
+    raw_X, y = pipe.nuq_train_embeddings_, pipe.nuq_train_targets_
+    out = {}
+    pipe.set_params(nuq_components=None, nuq_query_stride=1)
+    pipe.embedding_projection_, pipe.calibration_ = None, None
+    pipe.nuq_train_embeddings_ = raw_X
+    pipe._fit_nuq()
+    rows, _ = _evaluate_groups(pipe, data_root)
+    out["exact"] = {r["group"]: r["ause_model"] for r in rows}
+    pipe.set_params(**shipped)
+    pipe.nuq_train_embeddings_ = pipe._fit_projection(raw_X)  # private: same PCA the fit would learn
+    pipe.nuq_train_targets_ = y
+    pipe._fit_nuq()
+    rows, _ = _evaluate_groups(pipe, data_root)
+    out["shipped"] = {r["group"]: r["ause_model"] for r in rows}
+    out["shipped_settings"] = shipped
+    out["embedding_dim"] = int(raw_X.shape[1])
+    return out
+
+
+def _training_info(pipe, work, recipe, described):
     import subprocess
 
     import torch
 
-    from ..stereo.evaluation import format_markdown_table
-    from ..stereo.pipeline import DEFAULT_PRETRAINED, PRETRAINED_DIR, StereoUncertaintyPipeline
-
-    recipe = recipe or PretrainRecipe()
-    work = Path(work)
-    t0 = time.perf_counter()
-    params = make_pipeline(recipe, verbose=verbose).get_params()
-    params.update(model_uncertainty="nuq", inference_scale="auto", **NUQ_SETTINGS)
-    for key in ("max_disp", "head"):
-        params.pop(key)
-    pipe = StereoUncertaintyPipeline.from_checkpoint(work / "checkpoint.bayesrisk", **params)
-    _, nuq_set, described = training_set(data_root, recipe)
-    pipe.fit_uncertainty(nuq_set)
-    nuq_seconds = time.perf_counter() - t0
-    pipe.calibrate(calibration_set(data_root, recipe))
     try:
         commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
                                 cwd=Path(__file__).resolve().parent).stdout.strip() or None
     except OSError:
         commit = None
     trained_commit = (work / "commit.txt").read_text().strip() if (work / "commit.txt").exists() else None
-    pipe.training_info_ = {
-        "recipe": recipe.to_dict(), "data": described, "epochs_trained": len(pipe.history_),
-        "training_commit": trained_commit, "finalize_commit": commit,
-        "training_hours": sum(h["seconds"] for h in pipe.history_) / 3600, "torch": torch.__version__,
-    }
+    return {"recipe": recipe.to_dict(), "data": described, "epochs_trained": len(pipe.history_),
+            "training_commit": trained_commit, "finalize_commit": commit,
+            "training_hours": sum(h["seconds"] for h in pipe.history_) / 3600, "torch": torch.__version__}
+
+
+def finalize(data_root, work, recipe: PretrainRecipe | None = None, *, ship=False, out_model=None, verbose=1,
+             ablation=True):
+    """NUQ + calibration on the trained network, the evaluation table, and the model file.
+
+    Writes ``<work>/finalize.json`` (every number of docs/pretrained.md) and the model file
+    (``<work>/<name>.bayesrisk``; ``ship``: also into the package). Returns (pipeline, result).
+    """
+    from ..stereo.evaluation import format_markdown_table
+    from ..stereo.pipeline import DEFAULT_PRETRAINED, PRETRAINED_DIR, StereoUncertaintyPipeline
+
+    recipe = recipe or PretrainRecipe()
+    work = Path(work)
+    params = make_pipeline(recipe, verbose=verbose).get_params()
+    params.update(model_uncertainty="nuq", inference_scale="auto", **NUQ_SETTINGS)
+    for key in ("max_disp", "head"):
+        params.pop(key)
+    pipe = StereoUncertaintyPipeline.from_checkpoint(work / "checkpoint.bayesrisk", **params)
+    _, nuq_set, described = training_set(data_root, recipe)
+    t0 = time.perf_counter()
+    pipe.set_params(nuq_components=None)
+    pipe.fit_uncertainty(nuq_set)  # raw embeddings; the ablation then fits the shipped projection
+    nuq_seconds = time.perf_counter() - t0
+    compression = _compression_ablation(pipe, data_root) if ablation else None
+    if not ablation:
+        pipe.set_params(**{k: NUQ_SETTINGS[k] for k in ("nuq_components", "nuq_query_stride")})
+        pipe.nuq_train_embeddings_ = pipe._fit_projection(pipe.nuq_train_embeddings_)
+        pipe._fit_nuq()
+    pipe.calibrate(calibration_set(data_root, recipe))
+    pipe.training_info_ = _training_info(pipe, work, recipe, described)
     block, sgbm_scores = tune_sgbm(data_root, recipe)
-    rows, per_group = [], {}
-    for group, (source, scenes) in EVAL_GROUPS.items():
-        ds = _group_dataset(data_root, source, scenes)
-        ours = pipe.evaluate(ds)
-        rows.append(dict(ours.summary(), name=f"{group}: ours ({DEFAULT_PRETRAINED})"))
-        rows.append(dict(_sgbm_rows(ds, 5).summary(), name=f"{group}: StereoSGBM (library, block 5)"))
-        rows.append(dict(_sgbm_rows(ds, block).summary(), name=f"{group}: StereoSGBM (tuned, block {block})"))
-        per_group[group] = ours.to_markdown(label="all (pixel-weighted)")
-    table = format_markdown_table(rows)
+    rows, per_group = _evaluate_groups(pipe, data_root, sgbm_block=block)
     cal = pipe.calibration_
-    result = {"table": table, "per_group": per_group, "sgbm_block_epe": sgbm_scores, "sgbm_block": block,
+    result = {"table": format_markdown_table(rows), "rows": rows, "per_group": per_group,
+              "sgbm_block_epe": sgbm_scores, "sgbm_block": block, "compression": compression,
               "calibration": {k: v for k, v in cal.items() if k != "scores"},
-              "nuq_seconds": nuq_seconds, "training_info": pipe.training_info_,
-              "seconds_per_pair": {r["name"]: r.get("seconds") for r in rows}}
+              "nuq_seconds": nuq_seconds, "training_info": pipe.training_info_}
     (work / "finalize.json").write_text(json.dumps(result, indent=1, default=float))
     target = Path(out_model) if out_model else work / f"{DEFAULT_PRETRAINED}.bayesrisk"
     pipe.save(target, overwrite=True)
     if ship:
         PRETRAINED_DIR.mkdir(parents=True, exist_ok=True)
         pipe.save(PRETRAINED_DIR / f"{DEFAULT_PRETRAINED}.bayesrisk", overwrite=True)
-    print(table)
+    print(result["table"])
     print(f"calibration: a = {cal['data_scale']:.4g}, b = {cal['model_scale']:.4g} on {cal['n_pixels']} pixels; "
           f"model file {target} ({target.stat().st_size / 1e6:.1f} MB)")
     return pipe, result
+
+
+def report_markdown(result: dict) -> str:
+    """The generated part of docs/pretrained.md from a ``finalize.json`` result."""
+    info, cal = result["training_info"], result["calibration"]
+    lines = [
+        f"Model `{info['recipe']['name']}`: {info['epochs_trained']} epochs "
+        f"({info['training_hours']:.2f} h of training on this machine's CPU), trained at commit "
+        f"`{(info['training_commit'] or '?')[:10]}`, finalized at `{(info['finalize_commit'] or '?')[:10]}`, "
+        f"torch {info['torch']}.",
+        "",
+        "| group | method | EPE (px) | D1 (%) | AUSE data | AUSE model | AUSE total | 95CI (%) | mean U_d (px²) | mean U_m (px) | s / pair |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    labels = {"ours": "ours (shipped)", "sgbm": "StereoSGBM, library settings",
+              "sgbm_tuned": f"StereoSGBM, tuned (block {result['sgbm_block']})"}
+
+    def cell(v, fmt, pct=False):
+        if v is None or v != v:
+            return "–"
+        return fmt.format(100 * v if pct else v)
+
+    for r in result["rows"]:
+        unc = r["method"] == "ours"
+        lines.append(
+            f"| {r['group']} | {labels[r['method']]} | {cell(r['epe'], '{:.3f}')} | {cell(r['d1'], '{:.2f}', True)} | "
+            + " | ".join(cell(r[k], "{:.4f}") if unc else "–" for k in ("ause_data", "ause_model", "ause_total"))
+            + f" | {cell(r['ci95'], '{:.2f}', True) if unc else '–'} | {cell(r['mean_data'], '{:.4g}') if unc else '–'}"
+            f" | {cell(r['mean_model'], '{:.4g}') if unc else '–'} | {cell(r.get('seconds'), '{:.2f}')} |")
+    lines += [
+        "",
+        f"Calibration on {cal['n_pixels']} pixels of the calibration split: data scale a = {cal['data_scale']:.4g}, "
+        f"model scale b = {cal['model_scale']:.4g}; raw 95 % coverage there {100 * cal['coverage_before']:.1f} %.",
+        f"StereoSGBM block sizes tried on the training scenes (EPE px): "
+        + ", ".join(f"{b}: {e:.3f}" for b, e in result["sgbm_block_epe"].items()) + ".",
+    ]
+    comp = result.get("compression")
+    if comp:
+        lines += ["", f"NUQ compression (AUSE model on each group; exact = raw {comp['embedding_dim']}-dim embeddings, "
+                      f"every 1/4-grid cell; shipped = {comp['shipped_settings']}):", "",
+                  "| group | exact | shipped | difference |", "|---|---|---|---|"]
+        for g, v in comp["exact"].items():
+            lines.append(f"| {g} | {v:.4f} | {comp['shipped'][g]:.4f} | {comp['shipped'][g] - v:+.4f} |")
+    return "\n".join(lines) + "\n"
 
 
 def main(argv=None) -> int:

@@ -19,7 +19,9 @@ from ..persistence import atomic_write_bytes
 
 __all__ = ["DemoConfig", "run_demo"]
 
-TRAIN_SCENES = ("Cloth3", "Reindeer", "Wood2")
+TRAIN_SCENES = ("Cloth3", "Reindeer")
+#: held out from training: the uncertainty is calibrated on it (with held-out synthetic scenes)
+CALIBRATION_SCENES = ("Wood2",)
 EVAL_SCENES = ("cones", "teddy", "tsukuba", "venus")
 
 
@@ -37,6 +39,7 @@ class DemoConfig:
     lr: float = 2e-3
     nuq_pixels_per_image: int = 400
     nuq_bandwidths: tuple = (2.0, 4.0, 8.0)
+    n_calibration_synthetic: int = 16
     eval_scenes: tuple = EVAL_SCENES
     eval_downscale: float | None = None
     seed: int = 0
@@ -44,7 +47,8 @@ class DemoConfig:
     @classmethod
     def quick(cls) -> "DemoConfig":
         return cls(n_synthetic=8, synthetic_size=(64, 96), crop_size=(64, 96), real_repeats=1, epochs=2,
-                   batch_size=4, nuq_pixels_per_image=100, nuq_bandwidths=(4.0,), eval_scenes=("tsukuba",),
+                   batch_size=4, nuq_pixels_per_image=100, nuq_bandwidths=(4.0,), n_calibration_synthetic=2,
+                   eval_scenes=("tsukuba",),
                    eval_downscale=2.0)
 
 
@@ -64,6 +68,18 @@ def _training_set(cfg: DemoConfig):
     return ConcatDataset([synthetic] + [real] * cfg.real_repeats), synthetic, real
 
 
+def _calibration_set(cfg: DemoConfig):
+    """Held-out real scene(s) and synthetic scenes of another seed: never trained on, never evaluated."""
+    from torch.utils.data import ConcatDataset
+
+    from .datasets import BundledMiddlebury
+    from .synthetic import SyntheticStereo
+
+    synthetic = SyntheticStereo(cfg.n_calibration_synthetic, height=cfg.synthetic_size[0], width=cfg.synthetic_size[1],
+                                max_disp=cfg.max_disp, seed=cfg.seed + 1000, with_occluded=False)
+    return ConcatDataset([BundledMiddlebury(CALIBRATION_SCENES, max_disp=cfg.max_disp, downscale=2.0), synthetic])
+
+
 def _nuq_estimator(cfg: DemoConfig):
     """NUQ with its bandwidth chosen by 3-fold GridSearchCV and the AUSE(model) scorer."""
     from sklearn.model_selection import GridSearchCV
@@ -75,6 +91,19 @@ def _nuq_estimator(cfg: DemoConfig):
         return NUQKernelRegressor(bandwidth=cfg.nuq_bandwidths[0])
     return GridSearchCV(NUQKernelRegressor(), {"bandwidth": list(cfg.nuq_bandwidths)},
                         scoring=make_ause_scorer(kind="model"), cv=3)
+
+
+def _shipped_row(eval_set, say):
+    """Evaluation of the shipped pretrained model on the demo's scenes, or None if none ships."""
+    from .pipeline import StereoUncertaintyPipeline
+
+    try:
+        shipped = StereoUncertaintyPipeline.pretrained()
+    except FileNotFoundError as exc:
+        say(f"(no shipped model to compare with: {exc})")
+        return None
+    shipped.verbose = 0
+    return shipped.evaluate(eval_set)
 
 
 def _prepare_output(out: Path, overwrite: bool) -> Path:
@@ -116,11 +145,14 @@ def run_demo(out="bayesrisk-report", *, quick=False, config: DemoConfig | None =
         verbose=verbose,
     )
     # NUQ is fitted on the distinct training images, not on the repeats
-    pipe.fit(train_set, nuq_dataset=torch.utils.data.ConcatDataset([synthetic, real]))
+    pipe.fit(train_set, nuq_dataset=torch.utils.data.ConcatDataset([synthetic, real]),
+             calibration_dataset=_calibration_set(cfg))
     train_seconds = time.perf_counter() - t_start
 
     eval_set = BundledMiddlebury(list(cfg.eval_scenes), max_disp=cfg.max_disp, downscale=cfg.eval_downscale)
     ours = pipe.evaluate(eval_set, keep_predictions=True)
+    raw = pipe.evaluate(eval_set, calibrated=False)
+    shipped = _shipped_row(eval_set, say)
     sgbm = StereoEvaluation()
     for i in range(len(eval_set)):
         sample = eval_set[i]
@@ -141,8 +173,11 @@ def run_demo(out="bayesrisk-report", *, quick=False, config: DemoConfig | None =
         sparsification_figure(row["curves"], curve_path, title=f"{row['name']}: sparsification")
         figures.append((row["name"], fig_path.name, curve_path.name))
 
-    summary_rows = [dict(ours.summary(), name="GwcNet-small + OR + NUQ (ours)"),
+    summary_rows = [dict(ours.summary(), name="GwcNet-small + OR + NUQ, calibrated (this run)"),
+                    dict(raw.summary(), name="same, before calibration"),
                     dict(sgbm.summary(), name="OpenCV StereoSGBM")]
+    if shipped is not None:
+        summary_rows.append(dict(shipped.summary(), name="shipped pretrained model (StereoUncertaintyPipeline.pretrained())"))
     table = format_markdown_table(summary_rows)
     per_image = ours.to_markdown(label="all (pixel-weighted)")
     sgbm_per_image = sgbm.to_markdown(label="all (pixel-weighted)")
@@ -154,6 +189,7 @@ def run_demo(out="bayesrisk-report", *, quick=False, config: DemoConfig | None =
         "torch_threads": torch.get_num_threads(), "quick": quick, "config": asdict(cfg),
         "train_seconds": train_seconds, "total_seconds": total_seconds,
         "nuq_training_points": int(len(pipe.nuq_train_targets_)),
+        "calibration": {k: v for k, v in pipe.calibration_.items() if k != "scores"},
         "nuq_bandwidth": pipe.nuq_.bandwidth,
         "nuq_search": (None if pipe.nuq_search_ is None else
                        {"bandwidths": list(cfg.nuq_bandwidths),
@@ -176,13 +212,23 @@ def run_demo(out="bayesrisk-report", *, quick=False, config: DemoConfig | None =
         f"embeddings of valid training pixels (1/4 grid), RBF bandwidth {meta['nuq_bandwidth']}"
         + (f" chosen by 3-fold GridSearchCV with the AUSE(model) scorer among {list(cfg.nuq_bandwidths)}."
            if meta["nuq_search"] else "."),
-        f"Evaluation: the bundled scenes not used for training: {', '.join(cfg.eval_scenes)}.",
+        f"Calibration (held out from training, never evaluated): {', '.join(CALIBRATION_SCENES)} and "
+        f"{cfg.n_calibration_synthetic} synthetic scenes of another seed, "
+        f"{meta['calibration']['n_pixels']} pixels: data scale a = {meta['calibration']['data_scale']:.3g}, "
+        f"model scale b = {meta['calibration']['model_scale']:.3g}"
+        + (" (b = 0: the model part carried no information on these scenes)" if meta["calibration"]["model_scale"] == 0 else "")
+        + f"; 95 % coverage on the calibration pixels before calibration {100 * meta['calibration']['coverage_before']:.1f} %. "
+        f"On the evaluation scenes: 95CI {raw.summary()['ci95'] * 100:.1f} % before (PMF interval), "
+        f"{ours.summary()['ci95'] * 100:.1f} % after (conformal interval on the calibrated total).",
+        f"Evaluation: the bundled scenes not used for training or calibration: {', '.join(cfg.eval_scenes)}."
+        + ("" if shipped is None else " The shipped pretrained model is evaluated on the same scenes (its own "
+           "inference scale) for comparison; it was trained on other data (docs/pretrained.md)."),
         "",
         "## Summary",
         "",
         table,
         "",
-        "U_d is a variance (px²), U_m the paper's bound 2√(2/π)τ (px); total = U_d + τ² (px²). "
+        "U_d is a variance (px²), U_m the paper's bound 2√(2/π)τ (px); total = U_d + τ² (px²), calibrated: a·U_d + b·τ². "
         "AUSE is computed per image and pixel-weighted over images. StereoSGBM has no uncertainty.",
         "",
         "## Per image (ours)",

@@ -554,6 +554,9 @@ class StereoUncertaintyPipeline(BaseEstimator):
         mean, data = self._data_maps(logits, centers)
         model = None
         if self.model_uncertainty == "nuq":
+            if self.nuq_ is None:
+                raise ValueError("the model-uncertainty stage is not fitted: call fit_uncertainty(dataset) first "
+                                 "(or set model_uncertainty=None for disparity and data uncertainty only)")
             model = self._nuq_maps(emb, tuple(lt.shape[-2:]))
         elif self.model_uncertainty == "mc_dropout":
             mean, data, model, logits = self._mc_dropout_maps(lt, rt, centers)
@@ -712,8 +715,9 @@ class StereoUncertaintyPipeline(BaseEstimator):
         k = conformal_rank(len(scores), confidence_level)
         return float("inf") if k > len(scores) else float(scores[k - 1])
 
-    def evaluate(self, dataset, *, keep_predictions=False) -> StereoEvaluation:
-        """EPE, D1, AUSE (data/model/total), 95CI and mean uncertainties per image and overall."""
+    def evaluate(self, dataset, *, keep_predictions=False, calibrated=True) -> StereoEvaluation:
+        """EPE, D1, AUSE (data/model/total), 95CI and mean uncertainties per image and overall
+        (``calibrated``: see :meth:`predict`)."""
         check_is_fitted(self, "model_")
         from tqdm.auto import tqdm
 
@@ -723,7 +727,7 @@ class StereoUncertaintyPipeline(BaseEstimator):
             if "disparity" not in sample:
                 raise ValueError(f"sample {i} has no ground truth; evaluate needs 'disparity' and 'valid'")
             t0 = time.perf_counter()
-            pred = self.predict(sample["left"], sample["right"])
+            pred = self.predict(sample["left"], sample["right"], calibrated=calibrated)
             seconds = time.perf_counter() - t0
             evaluation.add(
                 evaluate_prediction(pred, sample["disparity"].numpy(), sample["valid"].numpy(),

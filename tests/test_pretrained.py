@@ -1,0 +1,235 @@
+"""The pieces behind the shipped model: real-scene loader, augmentation, inference scale,
+calibration, compact NUQ features, checkpoint -> pipeline, pretrained() and the recipe."""
+import copy
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from bayesrisk.stereo.augment import AugmentedCrops, StereoAugment
+from bayesrisk.stereo.pipeline import StereoUncertaintyPipeline
+
+SHARED_REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
+
+
+def _sample(h=64, w=128, d=10.0):
+    rng = np.random.default_rng(0)
+    left = torch.from_numpy(rng.random((3, h, w), dtype=np.float32))
+    disp = torch.full((h, w), d)
+    valid = torch.ones(h, w, dtype=torch.bool)
+    valid[:4] = False
+    return {"left": left, "right": left.clone(), "disparity": disp, "valid": valid, "name": "s"}
+
+
+# ----------------------------------------------------------------------------- augmentation
+def test_augment_scales_disparity_with_the_horizontal_factor():
+    aug = StereoAugment((32, 64), scale_range=(0.5, 0.5), stretch_prob=0.0, eraser_prob=0, vflip_prob=0)
+    out = aug(_sample(h=128, w=256), np.random.default_rng(1))
+    assert out["left"].shape == (3, 32, 64) and out["disparity"].shape == (32, 64)
+    d = out["disparity"][out["valid"]]
+    assert torch.allclose(d, torch.full_like(d, 5.0))  # 10 px at half width = 5 px
+
+
+def test_augment_is_a_pure_function_of_the_generator_and_changes_per_epoch():
+    ds = AugmentedCrops([_sample()], StereoAugment((32, 64)), seed=3)
+    a, b = ds[0], ds[0]
+    assert torch.equal(a["left"], b["left"]) and torch.equal(a["disparity"], b["disparity"])
+    ds.set_epoch(1)
+    assert not torch.equal(ds[0]["left"], a["left"])
+
+
+def test_augment_invalidates_disparities_beyond_max_disp_and_keeps_views_consistent():
+    aug = StereoAugment((32, 64), scale_range=(1.0, 1.0), stretch_prob=0, max_disp=8, asymmetric_prob=0,
+                        blur_prob=0, jpeg_prob=0, noise_std=(0, 0), eraser_prob=0, vflip_prob=0)
+    out = aug(_sample(d=10.0), np.random.default_rng(0))
+    assert not out["valid"].any()
+    # symmetric colour jitter on identical views keeps them identical
+    assert torch.allclose(out["left"], out["right"], atol=1e-6)
+
+
+def test_augment_eraser_only_touches_the_right_view():
+    aug = StereoAugment((64, 128), scale_range=(1.0, 1.0), stretch_prob=0, eraser_prob=1.0, asymmetric_prob=0,
+                        blur_prob=0, jpeg_prob=0, noise_std=(0, 0), vflip_prob=0, brightness=0, contrast=0,
+                        saturation=0, hue=0, gamma=(1, 1))
+    out = aug(_sample(h=128, w=256), np.random.default_rng(0))
+    # identical views and an identity colour jitter: they differ only inside the erased rectangles
+    differs = (out["left"] - out["right"]).abs().amax(dim=0) > 1e-4
+    assert 0.02 < differs.float().mean() < 0.9
+    fill = out["right"][:, differs]
+    assert torch.allclose(fill, fill[:, :1].expand_as(fill), atol=1e-5)  # one flat fill colour
+
+
+def test_augment_rejects_bad_settings():
+    with pytest.raises(ValueError, match="scale_range"):
+        StereoAugment((32, 64), scale_range=(0, 1))
+    with pytest.raises(ValueError, match="eraser_prob"):
+        StereoAugment((32, 64), eraser_prob=2)
+
+
+# ----------------------------------------------------------------------------- real scenes
+@pytest.mark.skipif(not SHARED_REAL.is_dir(), reason="the shared real scenes are not on this machine")
+def test_real_scenes_decode_each_layout():
+    from bayesrisk.stereo.datasets import RealScenes
+
+    ds = RealScenes(SHARED_REAL, scenes=["ETH3D/terrace_2s", "KITTI2012/000070_10", "Middlebury2006/Aloe_half"],
+                    offsets={"Middlebury2006/Aloe_half": 0.5}, max_disp=256)
+    for i, (lo, hi) in enumerate([(8.0, 17.5), (4.0, 148.0), (21.9, 106.1)]):
+        s = ds[i]
+        d = s["disparity"][s["valid"]]
+        assert lo <= float(d.min()) and float(d.max()) <= hi, (s["name"], float(d.min()), float(d.max()))
+    with pytest.raises(FileNotFoundError, match="not found"):
+        RealScenes(SHARED_REAL, scenes=["ETH3D/nope"])
+
+
+def test_real_scenes_refuse_an_unknown_layout(tmp_path):
+    from bayesrisk.stereo.datasets import RealScenes
+
+    (tmp_path / "Other" / "x").mkdir(parents=True)
+    with pytest.raises(FileNotFoundError, match="no scene folders recognised"):
+        RealScenes(tmp_path)
+
+
+# ----------------------------------------------------------------------------- inference scale
+def test_inference_scale_returns_maps_at_input_size_in_input_pixels(tiny_pipeline, tiny_stereo):
+    s = tiny_stereo[0]
+    pipe = copy.copy(tiny_pipeline)
+    full = pipe.predict(s["left"], s["right"])
+    pipe.inference_scale = 0.5
+    half = pipe.predict(s["left"], s["right"])
+    assert half.disparity.shape == full.disparity.shape and half.inference_scale == 0.5
+    # the same as predicting the resized pair at scale 1, upsampled and doubled back to input px
+    import bayesrisk.stereo.pipeline as pm
+
+    lt, rt = pm._resize(s["left"][None], 0.5), pm._resize(s["right"][None], 0.5)
+    pipe.inference_scale = 1.0
+    small = pipe.predict(lt, rt)
+    expected = pm._resize_map(torch.from_numpy(small.disparity), full.disparity.shape) * 2.0
+    np.testing.assert_allclose(half.disparity, expected[0].numpy(), rtol=1e-5, atol=1e-5)
+    exp_var = pm._resize_map(torch.from_numpy(small.data_uncertainty), full.disparity.shape) * 4.0
+    np.testing.assert_allclose(half.data_uncertainty, exp_var[0].numpy(), rtol=1e-4, atol=1e-5)
+
+
+def test_inference_scale_validation_and_pmf_refusal(tiny_pipeline, tiny_stereo):
+    s = tiny_stereo[0]
+    pipe = copy.copy(tiny_pipeline)
+    for bad in (0, 1.5, "big", True):
+        pipe.inference_scale = bad
+        with pytest.raises(ValueError, match="inference_scale"):
+            pipe.predict(s["left"], s["right"])
+    pipe.inference_scale = 0.5
+    with pytest.raises(ValueError, match="return_pmf"):
+        pipe.predict(s["left"], s["right"], return_pmf=True)
+
+
+def test_auto_scale_is_one_for_small_images(tiny_pipeline, tiny_stereo):
+    pipe = copy.copy(tiny_pipeline)
+    pipe.inference_scale = "auto"
+    assert pipe.predict(tiny_stereo[0]["left"], tiny_stereo[0]["right"]).inference_scale == 1.0
+
+
+# ----------------------------------------------------------------------------- calibration
+def test_calibrate_sets_scales_and_conformal_interval(tiny_pipeline, tiny_stereo):
+    pipe = copy.copy(tiny_pipeline)
+    pipe.calibrate(tiny_stereo)
+    cal = pipe.calibration_
+    assert cal["data_scale"] >= 0 and cal["model_scale"] >= 0 and cal["n_pixels"] > 0
+    s = tiny_stereo[1]
+    pred = pipe.predict(s["left"], s["right"], confidence_level=0.9)
+    raw = pipe.predict(s["left"], s["right"], calibrated=False)
+    np.testing.assert_allclose(pred.data_uncertainty, cal["data_scale"] * raw.data_uncertainty, rtol=1e-5, atol=1e-8)
+    half = (pred.upper - pred.lower) / 2
+    q = pipe._conformal_quantile(0.9)
+    mask = pred.lower > 0  # the lower bound is clipped at 0 px
+    np.testing.assert_allclose(half[mask], q * np.sqrt(pred.total_uncertainty[mask]), rtol=1e-4)
+    # in-sample, the conformal interval covers at least the nominal share of the calibration pixels
+    cover = []
+    for i in range(len(tiny_stereo)):
+        t = tiny_stereo[i]
+        p = pipe.predict(t["left"], t["right"], confidence_level=0.9)
+        v = t["valid"].numpy()
+        g = t["disparity"].numpy()
+        cover.append(((g >= p.lower) & (g <= p.upper))[v])
+    assert np.concatenate(cover).mean() >= 0.85
+
+
+def test_calibration_survives_save_load_and_refit_drops_it(tiny_pipeline, tiny_stereo, tmp_path):
+    pipe = copy.copy(tiny_pipeline)
+    pipe.calibrate(tiny_stereo)
+    pipe.training_info_ = {"datasets": ["synthetic"]}
+    path = pipe.save(tmp_path / "m.bayesrisk")
+    back = StereoUncertaintyPipeline.load(path)
+    assert back.calibration_["data_scale"] == pipe.calibration_["data_scale"]
+    np.testing.assert_array_equal(back.calibration_["scores"], pipe.calibration_["scores"])
+    assert back.training_info_ == {"datasets": ["synthetic"]}
+    s = tiny_stereo[0]
+    np.testing.assert_allclose(back.predict(s["left"], s["right"]).upper, pipe.predict(s["left"], s["right"]).upper,
+                               rtol=1e-6)
+    back.refit_nuq()
+    assert back.calibration_ is None
+
+
+def test_calibrate_refuses_non_variance_data_maps(tiny_pipeline, tiny_stereo):
+    pipe = copy.copy(tiny_pipeline)
+    pipe.data_uncertainty = "entropy"
+    with pytest.raises(ValueError, match="variance"):
+        pipe.calibrate(tiny_stereo)
+
+
+# ----------------------------------------------------------------------------- compact NUQ
+def test_pca_float16_features_are_stored_losslessly(tiny_stereo, tmp_path):
+    pipe = StereoUncertaintyPipeline(max_disp=16, epochs=1, batch_size=2, crop_size=None, nuq_pixels_per_image=40,
+                                     nuq_components=4, nuq_query_stride=2, random_state=0, verbose=0).fit(tiny_stereo)
+    assert pipe.nuq_train_embeddings_.shape[1] == 4
+    np.testing.assert_array_equal(pipe.nuq_train_embeddings_.astype(np.float16).astype(np.float32),
+                                  pipe.nuq_train_embeddings_)
+    back = StereoUncertaintyPipeline.load(pipe.save(tmp_path / "p.bayesrisk"))
+    s = tiny_stereo[0]
+    np.testing.assert_allclose(back.predict(s["left"], s["right"]).model_uncertainty,
+                               pipe.predict(s["left"], s["right"]).model_uncertainty, rtol=1e-6)
+    with pytest.raises(ValueError, match="nuq_components"):
+        StereoUncertaintyPipeline(max_disp=16, epochs=1, crop_size=None, nuq_components=10_000, verbose=0).fit(tiny_stereo)
+
+
+# ----------------------------------------------------------------------------- checkpoints, shipped model
+def test_from_checkpoint_rebuilds_the_trained_network(tiny_stereo, tmp_path):
+    ckpt = tmp_path / "ckpt.bayesrisk"
+    pipe = StereoUncertaintyPipeline(max_disp=16, epochs=1, batch_size=2, crop_size=None, model_uncertainty=None,
+                                     random_state=0, verbose=0).fit(tiny_stereo, checkpoint_path=ckpt)
+    back = StereoUncertaintyPipeline.from_checkpoint(ckpt, verbose=0, nuq_pixels_per_image=20)
+    s = tiny_stereo[0]
+    with pytest.raises(ValueError, match="fit_uncertainty"):
+        back.predict(s["left"], s["right"])
+    back.model_uncertainty = None
+    np.testing.assert_array_equal(back.predict(s["left"], s["right"]).disparity, pipe.predict(s["left"], s["right"]).disparity)
+    back.model_uncertainty = "nuq"
+    back.fit_uncertainty(tiny_stereo)
+    assert back.predict(s["left"], s["right"]).model_uncertainty is not None
+
+
+def test_pretrained_names_what_is_available(monkeypatch, tmp_path):
+    import bayesrisk.stereo.pipeline as pm
+
+    monkeypatch.setattr(pm, "PRETRAINED_DIR", tmp_path)
+    with pytest.raises(FileNotFoundError, match="no pretrained model 'nope'"):
+        StereoUncertaintyPipeline.pretrained("nope")
+
+
+@pytest.mark.skipif(not (Path(__file__).resolve().parents[1] / "bayesrisk" / "stereo" / "data" / "pretrained"
+                         / "real-v1.bayesrisk").is_file(), reason="no shipped model in this checkout")
+def test_shipped_model_loads_and_records_its_training():
+    pipe = StereoUncertaintyPipeline.pretrained()
+    info = pipe.training_info_
+    assert info["epochs_trained"] >= 1 and info["data"]["real_scenes"]
+    assert set(info["data"]["validation_scenes"]).isdisjoint(info["data"]["real_scenes"])
+    assert pipe.calibration_ is not None and pipe.inference_scale == "auto"
+
+
+def test_recipe_splits_are_disjoint():
+    from bayesrisk.experiments import pretrain as pt
+
+    groups = [set(pt.TRAIN_SCENES), set(pt.CALIBRATION_SCENES), set(pt.VAL_SCENES)]
+    for i in range(3):
+        for j in range(i + 1, 3):
+            assert groups[i].isdisjoint(groups[j])
+    assert set(pt.BUNDLED_TRAIN_SCENES).isdisjoint(pt.TEST_SCENES)
