@@ -15,41 +15,19 @@ from __future__ import annotations
 import hashlib
 import io
 import os
+import pickle
 from pathlib import Path
 
 import torch
 
 from . import __version__
+from ._files import atomic_write_bytes
 
 __all__ = ["FORMAT_VERSION", "save_checked", "load_checked", "atomic_write_bytes"]
 
 FORMAT_NAME = "bayesrisk"
 #: Bumped whenever the payload layout changes incompatibly.
 FORMAT_VERSION = 1
-
-
-def atomic_write_bytes(data: bytes, path, *, overwrite: bool = False) -> Path:
-    """Write ``data`` to ``path`` atomically (temporary file + fsync + rename).
-
-    Raises FileExistsError when ``path`` exists and ``overwrite`` is False.
-    """
-    path = Path(path)
-    if path.exists() and not overwrite:
-        raise FileExistsError(f"{path} already exists; pass overwrite=True to replace it")
-    if path.is_dir():
-        raise IsADirectoryError(f"{path} is a directory, expected a file path")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        with open(tmp, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    return path
 
 
 def save_checked(payload: dict, path, *, kind: str, overwrite: bool = False) -> Path:
@@ -91,12 +69,16 @@ def load_checked(path, *, kind: str, map_location="cpu") -> dict:
     supported format version.
     """
     path = Path(path)
+    if path.is_dir():
+        hint = f"; did you mean {path / 'model.bayesrisk'}?" if (path / "model.bayesrisk").is_file() else ""
+        raise IsADirectoryError(f"{path} is a directory, expected a bayesrisk file{hint}")
     if not path.is_file():
-        raise FileNotFoundError(f"no bayesrisk file at {path}")
+        raise FileNotFoundError(f"no bayesrisk file at {path}" if not path.exists()
+                                else f"{path} is not a regular file, expected a bayesrisk file")
     try:
         envelope = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises several types for damaged archives
-        raise ValueError(f"{path} is not a readable bayesrisk file (damaged or another format): {exc}") from exc
+        raise ValueError(f"{path} is not a readable bayesrisk file: {_why_unreadable(path, exc)}") from None
     if not isinstance(envelope, dict) or envelope.get("format") != FORMAT_NAME:
         raise ValueError(f"{path} is not a bayesrisk file (no 'format': 'bayesrisk' header)")
     if envelope.get("kind") != kind:
@@ -114,8 +96,33 @@ def load_checked(path, *, kind: str, map_location="cpu") -> dict:
     try:
         payload = torch.load(io.BytesIO(data), map_location=map_location, weights_only=True)
     except Exception as exc:
-        raise ValueError(f"{path}: payload cannot be loaded safely ({exc})") from exc
+        raise ValueError(f"{path}: payload cannot be loaded safely: {_why_unreadable(None, exc)}") from None
     if not isinstance(payload, dict):
         raise ValueError(f"{path}: payload is a {type(payload).__name__}, expected a dict")
     payload["_library_version"] = envelope.get("library_version")
     return payload
+
+
+def _why_unreadable(path, exc) -> str:
+    """A short reason for a failed ``torch.load``, without torch's advice to turn
+    ``weights_only`` off (bayesrisk never loads pickled code)."""
+    text = str(exc)
+    if "Weights only load failed" in text or isinstance(exc, pickle.UnpicklingError):
+        detail = next((line.strip().rstrip(".") for line in text.splitlines()
+                       if "unsupported" in line.lower() and "weights_only" not in line), "")
+        if path is not None and not _is_zip(path):
+            return "not a torch archive (damaged or another format, e.g. text or an image)"
+        return ("it holds pickled Python objects other than tensors and plain values, which bayesrisk "
+                "refuses to load since loading them could run code" + (f" ({detail})" if detail else "")
+                + "; it was not written by bayesrisk's save")
+    if path is not None and not _is_zip(path):
+        return "not a torch archive (damaged or another format, e.g. text or an image)"
+    return f"damaged or truncated archive ({type(exc).__name__})"
+
+
+def _is_zip(path) -> bool:
+    try:
+        with open(path, "rb") as fh:
+            return fh.read(4) == b"PK\x03\x04"
+    except OSError:
+        return False

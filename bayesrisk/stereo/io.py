@@ -20,11 +20,12 @@ from __future__ import annotations
 
 import os
 import re
-import tempfile
 from pathlib import Path
 
 import cv2
 import numpy as np
+
+from .._files import atomic_write_bytes
 
 __all__ = [
     "StereoFileError",
@@ -41,7 +42,18 @@ __all__ = [
     "read_vkitti2_depth_as_disparity",
     "VKITTI2_FOCAL_PX",
     "VKITTI2_BASELINE_M",
+    "MAX_IMAGE_PIXELS",
+    "max_image_pixels",
 ]
+
+#: Largest image (width * height) the readers decode: 100 Mpx, e.g. 10000x10000 (a uint8 RGB copy
+#: is 300 MB). A file whose header claims more is refused before decoding (a 389 KB PNG can
+#: claim 20000x20000 and decode to 1.2 GB). Override here or with ``$BAYESRISK_MAX_IMAGE_PIXELS``.
+MAX_IMAGE_PIXELS = 100_000_000
+MAX_IMAGE_PIXELS_ENV = "BAYESRISK_MAX_IMAGE_PIXELS"
+
+#: Largest disparity a KITTI uint16 PNG holds, px (65535 / 256).
+KITTI_MAX_DISPARITY = 65535 / 256.0
 
 #: Virtual KITTI 2 focal length of both cameras, px.
 VKITTI2_FOCAL_PX = 725.0087
@@ -72,7 +84,12 @@ def _imread_unchanged(path) -> np.ndarray:
     data = np.fromfile(str(path), dtype=np.uint8)
     if data.size == 0:
         raise StereoFileError(f"{path}: file is empty, expected an image (PNG/PGM/JPEG)")
-    img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+    _check_decoded_size(data, path)
+    try:
+        img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+    except cv2.error as exc:  # e.g. a header beyond OpenCV's own CV_IO_MAX_IMAGE_PIXELS
+        reason = str(exc).strip().splitlines()[-1] if str(exc).strip() else type(exc).__name__
+        raise StereoFileError(f"{path}: cannot decode image (OpenCV: {reason})") from None
     if img is None:
         raise StereoFileError(
             f"{path}: cannot decode image (corrupt, truncated or not a PNG/PGM/JPEG file)"
@@ -81,6 +98,47 @@ def _imread_unchanged(path) -> np.ndarray:
         # libpng may return a partially decoded image for a truncated file.
         raise StereoFileError(f"{path}: truncated PNG (no IEND chunk at the end of the file)")
     return img
+
+
+def _image_size(data: np.ndarray):
+    """(width, height) from an image header without decoding it, or None if unknown."""
+    head = data[:32].tobytes()
+    if head[:8] == b"\x89PNG\r\n\x1a\n" and head[12:16] == b"IHDR":
+        return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
+    try:
+        from PIL import Image  # a matplotlib dependency; reads only the header here
+    except ImportError:  # pragma: no cover
+        return None
+    import io as _bytesio
+
+    try:
+        with Image.open(_bytesio.BytesIO(data.tobytes())) as im:
+            return im.size
+    except Exception:  # not a format Pillow knows: let OpenCV decide
+        return None
+
+
+def _check_decoded_size(data: np.ndarray, path) -> None:
+    size = _image_size(data)
+    limit = max_image_pixels()
+    if size is not None and size[0] * size[1] > limit:
+        raise StereoFileError(
+            f"{path}: image header claims {size[0]}x{size[1]} px ({size[0] * size[1]:,} px), more than the "
+            f"decode limit of {limit:,} px (a guard against decompression bombs); raise "
+            f"bayesrisk.stereo.io.MAX_IMAGE_PIXELS or the {MAX_IMAGE_PIXELS_ENV} environment variable "
+            "if the file is genuine"
+        )
+
+
+def max_image_pixels() -> int:
+    """The decode-size cap in px: ``$BAYESRISK_MAX_IMAGE_PIXELS`` if set, else :data:`MAX_IMAGE_PIXELS`."""
+    env = os.environ.get(MAX_IMAGE_PIXELS_ENV)
+    if env:
+        try:
+            return int(float(env))
+        except ValueError:
+            raise ValueError(f"{MAX_IMAGE_PIXELS_ENV} must be a number of pixels, got {env!r}") from None
+    return int(MAX_IMAGE_PIXELS)
 
 
 def _check_dtype(img: np.ndarray, dtype, path, what: str) -> None:
@@ -100,23 +158,8 @@ def _check_single_channel(img: np.ndarray, path, what: str) -> None:
 
 
 def _atomic_write_bytes(path, payload: bytes, overwrite: bool) -> Path:
-    path = Path(path)
-    if path.exists() and not overwrite:
-        raise FileExistsError(f"{path}: file exists (pass overwrite=True to replace it)")
-    if not path.parent.is_dir():
-        raise FileNotFoundError(f"{path.parent}: destination folder does not exist")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(payload)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
+    # one writer for the package (symlinks written through, special files refused, 0644)
+    return atomic_write_bytes(payload, path, overwrite=overwrite, make_parents=False)
 
 
 # --------------------------------------------------------------------------- PFM
@@ -197,7 +240,8 @@ def write_pfm(path, array, *, little_endian: bool = True, overwrite: bool = Fals
     path : str or Path
         Destination file.
     array : array_like
-        Shape (H, W), (H, W, 1) or (H, W, 3); cast to float32.
+        Shape (H, W), (H, W, 1) or (H, W, 3); cast to float32. Finite values beyond the
+        float32 range raise ValueError (they would turn into inf); NaN and inf are stored.
     little_endian : bool, default True
         Byte order of the data (written as scale ``-1`` or ``1``).
     overwrite : bool, default False
@@ -208,7 +252,14 @@ def write_pfm(path, array, *, little_endian: bool = True, overwrite: bool = Fals
     Path
         The written path.
     """
-    arr = np.asarray(array, dtype=np.float32)
+    src = np.asarray(array)
+    if src.dtype != np.float32 and np.issubdtype(src.dtype, np.number):
+        big = np.isfinite(src) & (np.abs(src.astype(np.float64)) > np.finfo(np.float32).max)
+        if big.any():
+            raise ValueError(f"{path}: {int(big.sum())} finite values are beyond the float32 range "
+                             f"(±{np.finfo(np.float32).max:.4g}) that PFM stores, e.g. "
+                             f"{float(src[big].flat[0]):.4g}; they would be read back as inf")
+    arr = src.astype(np.float32)
     if arr.ndim == 3 and arr.shape[2] == 1:
         arr = arr[:, :, 0]
     if arr.ndim == 2:
@@ -312,7 +363,8 @@ def write_kitti_disparity(path, disparity, valid=None, *, overwrite: bool = Fals
     path : str or Path
         Destination ``.png``.
     disparity : array_like
-        (H, W), px. Values are clipped to [1/256, 255.996] where valid.
+        (H, W), px. Valid values above 65535/256 = 255.996 px raise ValueError (the format
+        cannot hold them); valid values below 1/256 px are stored as 1/256.
     valid : array_like of bool, optional
         (H, W). Default: ``isfinite(d) & (d > 0)``. Invalid pixels are stored as 0.
     overwrite : bool, default False
@@ -331,6 +383,13 @@ def write_kitti_disparity(path, disparity, valid=None, *, overwrite: bool = Fals
         if valid.shape != d.shape:
             raise ValueError(f"{path}: valid shape {valid.shape} != disparity shape {d.shape}")
         ok &= valid
+    too_big = ok & (d > KITTI_MAX_DISPARITY)
+    if too_big.any():
+        raise ValueError(
+            f"{path}: {int(too_big.sum())} valid disparities exceed {KITTI_MAX_DISPARITY:.3f} px (max "
+            f"{float(d[too_big].max()):.6g}), the largest value a KITTI uint16 PNG (d * 256) holds; "
+            "mark them invalid or store the map as PFM/npy"
+        )
     out = np.zeros(d.shape, dtype=np.uint16)
     out[ok] = np.clip(np.round(d[ok] * 256.0), 1, 65535).astype(np.uint16)
     success, buf = cv2.imencode(".png", out)
@@ -358,8 +417,8 @@ def read_middlebury_scaled(path, scale: float):
     valid : ndarray
         bool (H, W).
     """
-    if not scale > 0:
-        raise ValueError(f"{path}: scale must be > 0, got {scale}")
+    if not (isinstance(scale, (int, float, np.number)) and np.isfinite(scale) and scale > 0):
+        raise ValueError(f"{path}: scale must be a finite number > 0, got {scale!r}")
     img = _imread_unchanged(path)
     _check_dtype(img, np.uint8, path, f"Middlebury disparity (value = disparity * {scale})")
     if img.ndim == 3 and img.shape[2] in (3, 4):
