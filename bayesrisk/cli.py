@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import traceback
 from pathlib import Path
@@ -9,6 +10,13 @@ from pathlib import Path
 __all__ = ["main", "build_parser"]
 
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".ppm", ".pgm", ".bmp", ".tif", ".tiff"}
+DATASETS = ["kitti2012", "kitti2015", "sceneflow", "vkitti2", "drivingstereo", "middlebury", "bundled"]
+#: datasets whose items can be chosen by scene name (``--scenes``)
+SCENE_DATASETS = ("bundled", "middlebury", "vkitti2")
+FORMATS = ("npy", "pfm", "png", "kitti")
+#: maps drawn as PNG: (colour map, colour by log1p?, unit on the colour bar)
+PNG_MAPS = {"disparity": ("turbo", False, "px"), "data_uncertainty": ("magma", True, "px^2"),
+            "model_uncertainty": ("magma", True, "px^2"), "total_uncertainty": ("magma", True, "px^2")}
 
 
 def _cmd_demo(args) -> int:
@@ -26,7 +34,34 @@ def _dataset_kwargs(args, *, train: bool) -> dict:
         kw["downscale"] = args.downscale
     if getattr(args, "seed", None) is not None:
         kw["seed"] = args.seed
+    if getattr(args, "scenes", None):
+        if args.dataset not in SCENE_DATASETS:
+            raise ValueError(f"--scenes applies to --dataset {', '.join(SCENE_DATASETS)}, not {args.dataset}")
+        kw["scenes"] = [x.strip() for x in args.scenes.split(",") if x.strip()]
+        if not kw["scenes"]:
+            raise ValueError("--scenes is empty; give a comma list of scene names")
     return kw
+
+
+def _check_out_folder(out: Path) -> None:
+    """``--out`` must be a folder (or not exist yet); checked before anything is read or written."""
+    if out.exists() and not out.is_dir():
+        raise NotADirectoryError(f"--out {out} is a file, expected a folder (it is created if missing)")
+    for parent in out.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise NotADirectoryError(f"--out {out}: {parent} is a file, not a folder")
+            break
+
+
+def _check_root(args) -> None:
+    """``--root`` is required for every dataset but the bundled one, which takes none."""
+    if args.dataset == "bundled":
+        if args.root is not None:
+            raise ValueError("--root does not apply to --dataset bundled (the data ships with the package)")
+    elif args.root is None:
+        raise ValueError(f"--dataset {args.dataset} needs --root: the folder of the dataset in its official "
+                         "layout (see docs/datasets.md)")
 
 
 def _cmd_train(args) -> int:
@@ -36,6 +71,8 @@ def _cmd_train(args) -> int:
     out = Path(args.out)
     model_path = out / "model.bayesrisk"
     checkpoint = out / "checkpoint.bayesrisk"
+    _check_out_folder(out)
+    _check_root(args)
     if model_path.exists() and not args.overwrite:
         print(f"error: {model_path} exists; pass --overwrite to replace it or choose another --out", file=sys.stderr)
         return 2
@@ -43,7 +80,6 @@ def _cmd_train(args) -> int:
         print(f"error: {checkpoint} exists from an earlier run; pass --resume to continue it or --overwrite "
               "to start again", file=sys.stderr)
         return 2
-    out.mkdir(parents=True, exist_ok=True)
     dataset = make_dataset(args.dataset, args.root, **_dataset_kwargs(args, train=True))
     pipe = StereoUncertaintyPipeline(
         preset=args.preset, max_disp=args.max_disp, epochs=args.epochs, batch_size=args.batch_size,
@@ -51,7 +87,22 @@ def _cmd_train(args) -> int:
         nuq_pixels_per_image=args.nuq_pixels, device=args.device, random_state=args.seed,
         verbose=0 if args.quiet else 1,
     )
-    pipe.fit(dataset, checkpoint_path=checkpoint, resume=args.resume)
+    pipe._model_config(), pipe._train_config()  # parameter errors before the folder is created
+    created = not out.exists()
+    out.mkdir(parents=True, exist_ok=True)
+    try:
+        pipe.fit(dataset, checkpoint_path=checkpoint, resume=args.resume)
+    except Exception:
+        if created and not any(out.iterdir()):
+            out.rmdir()  # leave no empty folder behind a run that failed before its first epoch
+        raise
+    except KeyboardInterrupt:
+        if checkpoint.exists():
+            print(f"\ninterrupted: the checkpoint of the last finished epoch is {checkpoint}; continue with the "
+                  "same command and --resume", file=sys.stderr)
+        else:
+            print("\ninterrupted before the first epoch finished: no checkpoint was written", file=sys.stderr)
+        return 130
     pipe.save(model_path, overwrite=args.overwrite)
     print(f"saved {model_path} (checkpoint kept at {checkpoint})")
     return 0
@@ -70,42 +121,114 @@ def _pairs(left: Path, right: Path):
     return pairs
 
 
-def _cmd_predict(args) -> int:
-    from .stereo.io import read_image, write_pfm
-    from .stereo.pipeline import StereoUncertaintyPipeline
-    from .persistence import atomic_write_bytes
-    from .stereo.viz import save_colorized
+def _pair_outputs(pred, stem: str, out: Path, args) -> dict:
+    """``{path: write(path, overwrite)}`` for every file of one pair, before any is written.
+
+    Maps are written as float32 (the in-memory model map is float64; see docs/reliability.md).
+    """
     import io as _io
 
     import numpy as np
 
-    pipe = StereoUncertaintyPipeline.load(args.model, device=args.device)
+    from .persistence import atomic_write_bytes
+    from .stereo.io import write_kitti_disparity, write_pfm
+    from .stereo.viz import save_colorized
+
+    writers = {}
+    for name, arr in pred.maps().items():
+        arr = np.asarray(arr, dtype=np.float32)
+        base = out / f"{stem}_{name}"
+        if "npy" in args.formats:
+            def npy(path, overwrite, arr=arr):
+                buf = _io.BytesIO()
+                np.save(buf, arr)
+                atomic_write_bytes(buf.getvalue(), path, overwrite=overwrite)
+            writers[base.with_suffix(".npy")] = npy
+        if "pfm" in args.formats:
+            writers[base.with_suffix(".pfm")] = lambda path, overwrite, arr=arr: write_pfm(path, arr, overwrite=overwrite)
+        if "png" in args.formats and name in PNG_MAPS:
+            cmap, log, unit = PNG_MAPS[name]
+            fixed = args.disp_range if name == "disparity" else args.unc_range
+            vmin, vmax = (None, None) if fixed is None else ((np.log1p(fixed[0]), np.log1p(fixed[1])) if log else fixed)
+
+            def png(path, overwrite, arr=arr, cmap=cmap, log=log, unit=unit, vmin=vmin, vmax=vmax):
+                save_colorized(np.log1p(arr) if log else arr, path, cmap=cmap, vmin=vmin, vmax=vmax,
+                               overwrite=overwrite, colorbar=not args.no_colorbar, unit=unit,
+                               label=np.expm1 if log else None)
+            writers[base.with_suffix(".png")] = png
+        if "kitti" in args.formats and name == "disparity":
+            writers[out / f"{stem}_disparity_kitti.png"] = (
+                lambda path, overwrite, arr=arr: write_kitti_disparity(path, arr, overwrite=overwrite))
+    return writers
+
+
+def _interrupted_outputs(out: Path, stem: str) -> tuple[set, list]:
+    """Files of ``stem`` listed by the journals of runs that were killed while writing them.
+
+    A journal ``.<stem>.pair-incomplete-<pid>`` names the files a run was about to write; if
+    that process no longer runs, those files are its own half-finished work and may be
+    replaced without ``--overwrite``.
+    """
+    import json
+
+    from ._files import pid_alive
+
+    files, journals = set(), []
+    for journal in out.glob(f".{stem}.pair-incomplete-*"):
+        pid = journal.name.rsplit("-", 1)[-1]
+        if pid.isdigit() and not pid_alive(int(pid)):
+            try:
+                files |= {out / n for n in json.loads(journal.read_text())}
+            except (OSError, ValueError):
+                continue
+            journals.append(journal)
+    return files, journals
+
+
+def _write_pair(writers: dict, out: Path, stem: str, overwrite: bool) -> None:
+    """Check every output of the pair, then write them all (atomically, one by one) under a journal."""
+    import json
+    import os
+
+    from .persistence import atomic_write_bytes
+
+    leftover, old_journals = _interrupted_outputs(out, stem)
+    existing = [p for p in writers if (p.exists() or p.is_symlink()) and p not in leftover]
+    if existing and not overwrite:
+        more = f" (and {len(existing) - 1} more of the pair's {len(writers)} outputs)" if len(existing) > 1 else ""
+        raise FileExistsError(f"{existing[0]} already exists{more}; nothing of this pair was written; "
+                              "pass --overwrite to replace them")
+    journal = out / f".{stem}.pair-incomplete-{os.getpid()}"
+    atomic_write_bytes(json.dumps(sorted(p.name for p in writers)).encode(), journal, overwrite=True)
+    for path, write in writers.items():
+        write(path, overwrite or path in leftover)
+    journal.unlink()
+    for j in old_journals:
+        j.unlink(missing_ok=True)
+
+
+def _cmd_predict(args) -> int:
+    from .stereo.io import read_image
+    from .stereo.pipeline import StereoUncertaintyPipeline
+
     out = Path(args.out)
+    _check_out_folder(out)
+    pairs = _pairs(Path(args.left), Path(args.right))
+    pipe = StereoUncertaintyPipeline.load(args.model, device=args.device)
     out.mkdir(parents=True, exist_ok=True)
     failures = 0
-    pairs = _pairs(Path(args.left), Path(args.right))
     for lp, rp in pairs:
         try:
             pred = pipe.predict(read_image(lp), read_image(rp))
-            stem = lp.stem
-            for name, arr in pred.maps().items():
-                base = out / f"{stem}_{name}"
-                if "npy" in args.formats:
-                    buf = _io.BytesIO()
-                    np.save(buf, arr)
-                    atomic_write_bytes(buf.getvalue(), base.with_suffix(".npy"), overwrite=args.overwrite)
-                if "pfm" in args.formats:
-                    write_pfm(base.with_suffix(".pfm"), arr, overwrite=args.overwrite)
-                if "png" in args.formats and name in ("disparity", "data_uncertainty", "model_uncertainty",
-                                                      "total_uncertainty"):
-                    cmap = "turbo" if name == "disparity" else "magma"
-                    values = arr if name == "disparity" else np.log1p(arr)
-                    save_colorized(values, base.with_suffix(".png"), cmap=cmap, overwrite=args.overwrite)
+            _write_pair(_pair_outputs(pred, lp.stem, out, args), out, lp.stem, args.overwrite)
             print(f"ok   {lp.name}: mean disparity {pred.disparity.mean():.2f} px, "
-                  f"mean U_d {pred.data_uncertainty.mean():.3f} px², mean τ² {pred.model_uncertainty.mean():.3f} px²")
+                  f"mean U_d {pred.data_uncertainty.mean():.3f} px², mean τ² {pred.model_uncertainty.mean():.3f} px²"
+                  if pred.model_uncertainty is not None else
+                  f"ok   {lp.name}: mean disparity {pred.disparity.mean():.2f} px, "
+                  f"mean U_d {pred.data_uncertainty.mean():.3f} px²")
         except Exception as exc:  # report per-file failures and go on with the rest
             failures += 1
-            print(f"FAIL {lp.name}: {type(exc).__name__}: {exc}", file=sys.stderr)
+            print(f"FAIL {lp.name}: {type(exc).__name__}: {_message(exc)}", file=sys.stderr)
             if args.debug:
                 traceback.print_exc()
     print(f"{len(pairs) - failures} of {len(pairs)} pairs written to {out}")
@@ -113,81 +236,142 @@ def _cmd_predict(args) -> int:
 
 
 def _cmd_evaluate(args) -> int:
+    from .persistence import atomic_write_bytes
+    from ._files import check_writable_target
     from .stereo.datasets import make_dataset
     from .stereo.pipeline import StereoUncertaintyPipeline
 
+    _check_root(args)  # the cheap checks first: the model may take a while to load
+    if args.json:
+        check_writable_target(args.json, overwrite=args.overwrite)
+        if not Path(args.json).resolve().parent.is_dir():
+            raise FileNotFoundError(f"--json {args.json}: folder {Path(args.json).resolve().parent} does not exist")
     pipe = StereoUncertaintyPipeline.load(args.model, device=args.device)
     if args.max_disp is None:
         args.max_disp = pipe.max_disp
-    root = None if args.dataset == "bundled" else args.root
-    dataset = make_dataset(args.dataset, root, **_dataset_kwargs(args, train=False))
+    dataset = make_dataset(args.dataset, args.root, **_dataset_kwargs(args, train=False))
+    overlap = _training_overlap(pipe, dataset)
+    if overlap and not args.allow_train_overlap:
+        shown = ", ".join(overlap[:8]) + (f" and {len(overlap) - 8} more" if len(overlap) > 8 else "")
+        raise ValueError(f"{len(overlap)} of the {len(dataset)} evaluation pairs were used to train this model "
+                         f"({shown}); choose disjoint pairs (--scenes, another --subset/--seed or split), or pass "
+                         "--allow-train-overlap to evaluate on training data knowingly")
     pipe.verbose = 0 if args.quiet else 1
     evaluation = pipe.evaluate(dataset)
+    if overlap:
+        print(f"note: {len(overlap)} of the {len(dataset)} pairs are training pairs (--allow-train-overlap)")
     print(evaluation.to_markdown())
     if args.json:
-        from .persistence import atomic_write_bytes
-
         atomic_write_bytes(evaluation.to_json().encode(), args.json, overwrite=args.overwrite)
         print(f"wrote {args.json}")
     return 0
 
 
+def _training_overlap(pipe, dataset) -> list:
+    """Names of ``dataset`` items the pipeline was trained on (same dataset class), sorted."""
+    trained = getattr(pipe, "train_data_", None) or {}
+    if trained.get("dataset") != type(dataset).__name__ or not hasattr(dataset, "names"):
+        return []
+    return sorted(set(trained.get("names") or ()) & set(dataset.names))
+
+
+def _message(exc) -> str:
+    """One-line message of an exception, with the library's ``overwrite=True`` advice said the CLI's way."""
+    text = str(exc)
+    if isinstance(exc, FileExistsError):
+        text = text.replace("pass overwrite=True", "pass --overwrite")
+        if "--overwrite" not in text:
+            text += "; pass --overwrite to replace it"
+    return text
+
+
+def _formats(text: str) -> set:
+    formats = {f.strip() for f in text.split(",") if f.strip()}
+    if not formats:
+        raise argparse.ArgumentTypeError(f"no format in {text!r}; give a comma list of {', '.join(FORMATS)}")
+    bad = formats - set(FORMATS)
+    if bad:
+        raise argparse.ArgumentTypeError(f"unknown {sorted(bad)}; use {', '.join(FORMATS)}")
+    return formats
+
+
 def build_parser() -> argparse.ArgumentParser:
+    from . import __version__
+
     parser = argparse.ArgumentParser(prog="bayesrisk", description="Disparity with data and model uncertainty.")
-    parser.add_argument("--debug", action="store_true", help="print tracebacks")
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    parser.add_argument("--debug", action="store_true", help="print tracebacks instead of one-line errors")
     sub = parser.add_subparsers(dest="command", required=True)
 
     demo = sub.add_parser("demo", help="train and evaluate on the bundled data (no download)")
     demo.add_argument("--quick", action="store_true", help="smoke run of under a minute")
     demo.add_argument("--out", default="bayesrisk-report", help="report folder (default: %(default)s)")
     demo.add_argument("--overwrite", action="store_true", help="replace an existing report folder's files")
-    demo.add_argument("--quiet", action="store_true")
+    demo.add_argument("--quiet", action="store_true", help="no progress bars or per-epoch lines")
     demo.set_defaults(func=_cmd_demo)
 
+    scenes_help = (f"comma list of scene names to use ({', '.join(SCENE_DATASETS)} only), e.g. "
+                   "tsukuba,venus for bundled; makes the train/evaluation split explicit")
     train = sub.add_parser("train", help="train on a stereo dataset and save the pipeline")
-    train.add_argument("--dataset", required=True,
-                       choices=["kitti2012", "kitti2015", "sceneflow", "vkitti2", "drivingstereo", "middlebury", "bundled"])
-    train.add_argument("--root", help="dataset root in the official layout")
+    train.add_argument("--dataset", required=True, choices=DATASETS, help="dataset to train on")
+    train.add_argument("--root", help="dataset root in the official layout (all datasets but bundled)")
+    train.add_argument("--scenes", help=scenes_help)
     train.add_argument("--out", required=True, help="output folder: checkpoint.bayesrisk and model.bayesrisk")
-    train.add_argument("--preset", default="small", choices=["small", "paper"])
-    train.add_argument("--max-disp", type=int, default=64)
-    train.add_argument("--epochs", type=int, default=10)
-    train.add_argument("--batch-size", type=int, default=2)
-    train.add_argument("--lr", type=float, default=1e-3)
-    train.add_argument("--crop", type=int, nargs=2, metavar=("H", "W"), default=[128, 160])
+    train.add_argument("--preset", default="small", choices=["small", "paper"],
+                       help="network size: small (CPU, minutes) or paper (GwcNet-gc, GPU) (default: %(default)s)")
+    train.add_argument("--max-disp", type=int, default=64,
+                       help="largest disparity in px, a multiple of 16 (default: %(default)s)")
+    train.add_argument("--epochs", type=int, default=10,
+                       help="training epochs; may be raised on --resume to continue a run (default: %(default)s)")
+    train.add_argument("--batch-size", type=int, default=2, help="pairs per batch (default: %(default)s)")
+    train.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate (default: %(default)s)")
+    train.add_argument("--crop", type=int, nargs=2, metavar=("H", "W"), default=[128, 160],
+                       help="random training crop in px, multiples of 16 (default: 128 160)")
     train.add_argument("--subset", type=int, help="seeded random subset of pairs (the paper uses 2000)")
-    train.add_argument("--downscale", type=float)
+    train.add_argument("--downscale", type=float, help="shrink images (and disparities) by this factor >= 1")
     train.add_argument("--nuq-pixels", type=int, default=2000, help="NUQ pixels sampled per training image")
-    train.add_argument("--no-tsud", action="store_true")
-    train.add_argument("--seed", type=int, default=0)
-    train.add_argument("--device", default="cpu")
-    train.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.bayesrisk")
-    train.add_argument("--overwrite", action="store_true")
-    train.add_argument("--quiet", action="store_true")
+    train.add_argument("--no-tsud", action="store_true", help="train on all valid pixels (no TSUD)")
+    train.add_argument("--seed", type=int, default=0, help="seed of init, order, crops and --subset (default: 0)")
+    train.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda (default: %(default)s)")
+    train.add_argument("--resume", action="store_true",
+                       help="continue from OUT/checkpoint.bayesrisk (refused if the settings differ)")
+    train.add_argument("--overwrite", action="store_true", help="replace an existing model and checkpoint in OUT")
+    train.add_argument("--quiet", action="store_true", help="no progress bars or per-epoch lines")
     train.set_defaults(func=_cmd_train)
 
     predict = sub.add_parser("predict", help="disparity and uncertainty maps for a pair or two folders of pairs")
-    predict.add_argument("model")
+    predict.add_argument("model", help="a model.bayesrisk written by train or demo")
     predict.add_argument("left", help="left image, or a folder of left images")
     predict.add_argument("right", help="right image, or a folder with right images of the same names")
-    predict.add_argument("--out", default="predictions")
-    predict.add_argument("--formats", default="npy,png", help="comma list of npy, pfm, png (default: %(default)s)")
-    predict.add_argument("--device", default=None)
-    predict.add_argument("--overwrite", action="store_true")
+    predict.add_argument("--out", default="predictions", help="output folder (default: %(default)s)")
+    predict.add_argument("--formats", default="npy,png", type=_formats,
+                         help="comma list of npy, pfm (float32 maps), png (colour maps with a colour bar), "
+                              "kitti (disparity as a KITTI uint16 PNG) (default: %(default)s)")
+    predict.add_argument("--disp-range", type=float, nargs=2, metavar=("LO", "HI"),
+                         help="fixed colour scale of the disparity PNG in px (default: per image, 1st-99th percentile)")
+    predict.add_argument("--unc-range", type=float, nargs=2, metavar=("LO", "HI"),
+                         help="fixed colour scale of the uncertainty PNGs in px^2 (default: per image)")
+    predict.add_argument("--no-colorbar", action="store_true", help="PNG maps without the colour bar")
+    predict.add_argument("--device", default=None, help="torch device (default: the one saved with the model)")
+    predict.add_argument("--overwrite", action="store_true", help="replace existing output files")
     predict.set_defaults(func=_cmd_predict)
 
     evaluate = sub.add_parser("evaluate", help="metrics table of a saved pipeline on a dataset")
-    evaluate.add_argument("model")
-    evaluate.add_argument("--dataset", required=True,
-                          choices=["kitti2012", "kitti2015", "sceneflow", "vkitti2", "drivingstereo", "middlebury", "bundled"])
-    evaluate.add_argument("--root")
-    evaluate.add_argument("--max-disp", type=int, default=None)
-    evaluate.add_argument("--subset", type=int)
-    evaluate.add_argument("--downscale", type=float)
+    evaluate.add_argument("model", help="a model.bayesrisk written by train or demo")
+    evaluate.add_argument("--dataset", required=True, choices=DATASETS, help="dataset to evaluate on")
+    evaluate.add_argument("--root", help="dataset root in the official layout (all datasets but bundled)")
+    evaluate.add_argument("--scenes", help=scenes_help)
+    evaluate.add_argument("--max-disp", type=int, default=None,
+                          help="ground truth at or above this is invalid (default: the model's max_disp)")
+    evaluate.add_argument("--subset", type=int, help="seeded random subset of pairs")
+    evaluate.add_argument("--seed", type=int, default=0, help="seed of --subset (default: %(default)s)")
+    evaluate.add_argument("--downscale", type=float, help="shrink images (and disparities) by this factor >= 1")
+    evaluate.add_argument("--allow-train-overlap", action="store_true",
+                          help="evaluate even on pairs the model was trained on (refused by default)")
     evaluate.add_argument("--json", help="also write the per-image and summary metrics as JSON")
-    evaluate.add_argument("--device", default=None)
-    evaluate.add_argument("--overwrite", action="store_true")
-    evaluate.add_argument("--quiet", action="store_true")
+    evaluate.add_argument("--device", default=None, help="torch device (default: the one saved with the model)")
+    evaluate.add_argument("--overwrite", action="store_true", help="replace an existing --json file")
+    evaluate.add_argument("--quiet", action="store_true", help="no progress bar")
     evaluate.set_defaults(func=_cmd_evaluate)
     return parser
 
@@ -195,18 +379,16 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    if hasattr(args, "formats"):
-        args.formats = {f.strip() for f in args.formats.split(",") if f.strip()}
-        bad = args.formats - {"npy", "pfm", "png"}
-        if bad:
-            parser.error(f"unknown --formats {sorted(bad)}; use npy, pfm, png")
+    for name in ("disp_range", "unc_range"):
+        rng = getattr(args, name, None)
+        if rng is not None and not (all(map(math.isfinite, rng)) and 0 <= rng[0] < rng[1]):
+            parser.error(f"--{name.replace('_', '-')} needs two finite numbers 0 <= LO < HI, got {rng}")
     try:
         return int(args.func(args) or 0)
-    except (FileNotFoundError, FileExistsError, ValueError, KeyError, TypeError, FloatingPointError,
-            RuntimeError) as exc:
+    except (OSError, ValueError, KeyError, TypeError, FloatingPointError, RuntimeError) as exc:
         if args.debug:
             raise
-        print(f"error: {exc}", file=sys.stderr)
+        print(f"error: {_message(exc)}", file=sys.stderr)
         return 2
 
 

@@ -217,7 +217,7 @@ def train_distributed(
     edges = torch.as_tensor(edges, dtype=torch.float32, device=device)
     centers = 0.5 * (edges[1:] + edges[:-1])
     optimizer = _make_optimizer(module, cfg)
-    history, start_epoch = resume_state(checkpoint_path, resume, cfg, module, optimizer, device)
+    history, start_epoch = resume_state(checkpoint_path, resume, cfg, module, optimizer, device, extra_state)
     if len(dataset) == 0:
         raise ValueError("the training dataset is empty")
     head_weights = getattr(module, "heads_weights", None)

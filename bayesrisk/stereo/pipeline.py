@@ -25,7 +25,8 @@ from ..persistence import load_checked, save_checked
 from .evaluation import StereoEvaluation, evaluate_prediction
 from .prediction import StereoPrediction, is_grayscale, to_image_tensor
 from .models.gwcnet import GwcNet, GwcNetConfig
-from .training import EpochSeededCrops, TrainConfig, check_ground_truth, train_stereo_model
+from .training import (EpochSeededCrops, TrainConfig, check_training_samples, dataset_fingerprint,
+                       train_stereo_model)
 
 __all__ = ["StereoUncertaintyPipeline", "StereoPrediction", "PIPELINE_KIND"]
 
@@ -237,8 +238,6 @@ class StereoUncertaintyPipeline(BaseEstimator):
         for key in ("left", "right", "disparity", "valid"):
             if key not in first:
                 raise ValueError(f"training samples need a {key!r} entry (stereo sample contract); got {sorted(first)}")
-        check_ground_truth(first["disparity"], first["valid"], float(self.max_disp),
-                           name=f"sample {first.get('name', 0)!r}")
         for name in ("nuq_pixels_per_image", "nuq_max_pixels"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
@@ -250,6 +249,7 @@ class StereoUncertaintyPipeline(BaseEstimator):
         config = self._model_config()
         self._check_strategies(config)
         train_cfg = self._train_config()
+        check_training_samples(dataset, nuq_dataset, float(self.max_disp))
         torch.manual_seed(int(self.random_state))
         model = GwcNet(config)
         if initial_state_dict is not None:
@@ -266,9 +266,13 @@ class StereoUncertaintyPipeline(BaseEstimator):
             checkpoint_path=checkpoint_path,
             resume=resume,
             verbose=self.verbose,
-            extra_state={"model_config": config.to_dict()},
+            extra_state={"model_config": config.to_dict(), "dataset": dataset_fingerprint(dataset),
+                         "crop_size": None if self.crop_size is None else [int(c) for c in self.crop_size]},
         )
         self.train_seconds_ = time.perf_counter() - t0
+        names = getattr(dataset, "names", None)
+        self.train_data_ = {"dataset": type(dataset).__name__,
+                            "names": [str(n) for n in names] if isinstance(names, (list, tuple)) else None}
         self.model_ = model.to("cpu").eval()
         self.model_config_ = config
         self.bin_edges_ = np.asarray(edges, dtype=np.float64)
@@ -335,7 +339,7 @@ class StereoUncertaintyPipeline(BaseEstimator):
             valid = sample["valid"].float()
             h, w = disp.shape
             ph, pw = (-h) % 4, (-w) % 4
-            disp = F.pad(disp * valid, (0, pw, 0, ph))[None, None]
+            disp = F.pad(torch.where(valid > 0, disp, 0.0), (0, pw, 0, ph))[None, None]  # NaN * 0 is NaN
             valid = F.pad(valid, (0, pw, 0, ph))[None, None]
             frac = F.avg_pool2d(valid, 4)[0, 0]
             mean = (F.avg_pool2d(disp, 4)[0, 0] / frac.clamp_min(1e-6))
@@ -544,6 +548,7 @@ class StereoUncertaintyPipeline(BaseEstimator):
             "state_dict": {k: v.detach().cpu() for k, v in self.model_.state_dict().items()},
             "bin_edges": torch.from_numpy(self.bin_edges_),
             "history": json.dumps(self.history_),
+            "train_data": json.dumps(getattr(self, "train_data_", None)),
         }
         if self.nuq_ is not None:
             payload.update({
@@ -558,6 +563,7 @@ class StereoUncertaintyPipeline(BaseEstimator):
     def load(cls, path, *, device=None) -> "StereoUncertaintyPipeline":
         """Load a pipeline written by :meth:`save` (``torch.load(weights_only=True)`` only)."""
         payload = load_checked(path, kind=PIPELINE_KIND)
+        _check_payload(payload, path, cls)
         if payload.get("nuq_class", "NUQKernelRegressor") != "NUQKernelRegressor":
             raise ValueError(f"{path}: unsupported model-uncertainty estimator {payload['nuq_class']!r}")
         params = json.loads(payload["pipeline_params"])
@@ -570,7 +576,11 @@ class StereoUncertaintyPipeline(BaseEstimator):
         pipe = cls(**params, nuq=nuq)
         config = GwcNetConfig.from_dict(json.loads(payload["model_config"]))
         model = GwcNet(config)
-        model.load_state_dict(payload["state_dict"])
+        try:
+            model.load_state_dict(payload["state_dict"])
+        except RuntimeError as exc:  # missing/unexpected keys, size mismatch
+            raise ValueError(f"{path}: the stored weights do not fit the stored model configuration: "
+                             f"{str(exc).splitlines()[0]} ...") from None
         pipe.model_ = model.eval()
         pipe.model_config_ = config
         pipe.bin_edges_ = payload["bin_edges"].numpy().astype(np.float64)
@@ -585,5 +595,63 @@ class StereoUncertaintyPipeline(BaseEstimator):
             pipe.nuq_train_targets_ = payload["nuq_y"].numpy()
             pipe.nuq_ = clone(nuq).fit(pipe.nuq_train_embeddings_, pipe.nuq_train_targets_)
         pipe.history_ = json.loads(payload["history"])
+        pipe.train_data_ = json.loads(payload.get("train_data", "null"))  # None in files before 0.1.1
         pipe.saved_with_version_ = payload.get("_library_version", __version__)
         return pipe
+
+
+def _check_payload(payload: dict, path, cls) -> None:
+    """Validate the schema of a stereo-pipeline payload, naming the file and the bad entry.
+
+    A file with a valid checksum can still hold a payload another program wrote: every entry
+    :meth:`StereoUncertaintyPipeline.load` reads is checked for presence and type, and the
+    JSON ones are decoded and checked (parameters known to the class, model configuration
+    accepted by :class:`GwcNetConfig`) before anything is built.
+    """
+    def bad(key, what):
+        return ValueError(f"{path}: malformed stereo-pipeline file: {key!r} {what}")
+
+    def json_entry(key, kind, required=True):
+        if key not in payload:
+            if required:
+                raise bad(key, "is missing")
+            return None
+        if not isinstance(payload[key], str):
+            raise bad(key, f"must be a JSON string, got {type(payload[key]).__name__}")
+        try:
+            value = json.loads(payload[key])
+        except json.JSONDecodeError as exc:
+            raise bad(key, f"is not valid JSON ({exc})") from None
+        if not isinstance(value, kind):
+            expected = {dict: "object", list: "list"}.get(kind, "object or null")
+            raise bad(key, f"must hold a JSON {expected}, got {type(value).__name__}")
+        return value
+
+    params = json_entry("pipeline_params", dict)
+    unknown = sorted(set(params) - set(cls().get_params(deep=False)))
+    if unknown:
+        raise bad("pipeline_params", f"has parameters this bayesrisk does not know: {unknown}")
+    try:
+        GwcNetConfig.from_dict(json_entry("model_config", dict))
+    except (TypeError, ValueError) as exc:
+        raise bad("model_config", f"is not a valid model configuration ({exc})") from None
+    json_entry("history", list)
+    if not isinstance(payload.get("state_dict"), dict) or not all(
+            isinstance(k, str) and torch.is_tensor(v) for k, v in payload["state_dict"].items()):
+        raise bad("state_dict", "must be a dict of named tensors")
+    if not torch.is_tensor(payload.get("bin_edges")) or payload["bin_edges"].ndim != 1:
+        raise bad("bin_edges", "must be a 1-D tensor")
+    if "nuq_params" in payload:
+        nuq_params = json_entry("nuq_params", dict)
+        unknown = sorted(set(nuq_params) - set(NUQKernelRegressor().get_params(deep=False)))
+        if unknown:
+            raise bad("nuq_params", f"has parameters this bayesrisk does not know: {unknown}")
+        for key in ("nuq_X", "nuq_y"):
+            if not torch.is_tensor(payload.get(key)):
+                raise bad(key, "must be a tensor")
+        if payload["nuq_X"].ndim != 2 or payload["nuq_y"].ndim != 1 or len(payload["nuq_X"]) != len(payload["nuq_y"]):
+            raise bad("nuq_X", f"must be (n, E) with nuq_y (n,), got {tuple(payload['nuq_X'].shape)} and "
+                               f"{tuple(payload['nuq_y'].shape)}")
+    train_data = json_entry("train_data", (dict, type(None)), required=False)
+    if train_data is not None and not isinstance(train_data.get("names", []) or [], list):
+        raise bad("train_data", "names must be a list")

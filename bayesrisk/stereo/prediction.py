@@ -95,6 +95,8 @@ def to_image_tensor(image, name: str) -> torch.Tensor:
         arr = arr[..., :3]
         scale = 255.0 if arr.dtype == np.uint8 else (65535.0 if arr.dtype == np.uint16 else 1.0)
         t = torch.from_numpy(np.ascontiguousarray(arr, dtype=np.float32) / scale).permute(2, 0, 1).unsqueeze(0)
+    if t.shape[0] == 0:
+        raise ValueError(f"{name} holds no images (a batch of 0, shape {tuple(image.shape)}); pass at least one pair")
     if t.shape[-2] == 0 or t.shape[-1] == 0:
         raise ValueError(f"{name} is empty (shape {tuple(t.shape)})")
     if not torch.isfinite(t).all():

@@ -22,7 +22,8 @@ from ..losses import ordinal_regression_loss, smooth_l1_loss, tsud_mask
 from ..persistence import load_checked, save_checked
 
 __all__ = ["TrainConfig", "EpochSeededCrops", "CachedDataset", "train_stereo_model", "stereo_loss",
-           "check_ground_truth", "resume_state", "begin_epoch", "epoch_record", "save_checkpoint",
+           "check_ground_truth", "check_training_samples", "resume_state",
+           "dataset_fingerprint", "begin_epoch", "epoch_record", "save_checkpoint",
            "CHECKPOINT_KIND"]
 
 CHECKPOINT_KIND = "stereo-checkpoint"
@@ -58,6 +59,9 @@ class TrainConfig:
             raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
         if not self.lr > 0:
             raise ValueError(f"lr must be > 0, got {self.lr}")
+        if not (isinstance(self.weight_decay, (int, float)) and math.isfinite(self.weight_decay)
+                and self.weight_decay >= 0):
+            raise ValueError(f"weight_decay must be a finite number >= 0, got {self.weight_decay!r}")
         if self.optimizer not in ("adam", "adamw", "sgd"):
             raise ValueError(f"optimizer must be 'adam', 'adamw' or 'sgd', got {self.optimizer!r}")
         if self.tsud_quantile is not None and not 0 < self.tsud_quantile <= 1:
@@ -161,6 +165,43 @@ def check_ground_truth(disparity, valid, max_disp, name="sample") -> None:
                          "valid; raise max_disp or mark them invalid")
 
 
+def check_training_samples(dataset, nuq_dataset, max_disp) -> None:
+    """Check every full sample that training or the NUQ step will read, before training starts.
+
+    Training sees random crops and NUQ the full images of ``nuq_dataset`` (default
+    ``dataset``): bad ground truth anywhere in an image must fail now, not after the training
+    run. Each sample needs the stereo contract's keys and valid ground truth in (0, max_disp)
+    (:func:`check_ground_truth`). Costs one read of every sample.
+    """
+    for name, data in (("dataset", dataset), ("nuq_dataset", nuq_dataset)):
+        if data is None or (name == "nuq_dataset" and data is dataset):
+            continue
+        for i in range(len(data)):
+            sample = data[i]
+            missing = [k for k in ("left", "right", "disparity", "valid") if k not in sample]
+            if missing:
+                raise ValueError(f"{name} sample {sample.get('name', i)!r}: training samples need "
+                                 f"{missing} entries (stereo sample contract); got {sorted(sample)}")
+            check_ground_truth(sample["disparity"], sample["valid"], max_disp,
+                               name=f"{name} sample {sample.get('name', i)!r}")
+
+
+def dataset_fingerprint(dataset) -> dict:
+    """What identifies a training set for resume checks: class, length, item names (hashed),
+    and the ``downscale``/``max_disp``/``seed`` it was built with, where it has them."""
+    import hashlib
+
+    names = getattr(dataset, "names", None)
+    out = {"class": type(dataset).__name__, "n": int(len(dataset))}
+    if isinstance(names, (list, tuple)):
+        out["names_sha256"] = hashlib.sha256("\n".join(map(str, names)).encode()).hexdigest()[:16]
+    for key in ("downscale", "max_disp", "seed"):
+        value = getattr(dataset, key, None)
+        if isinstance(value, (int, float, str)) and not isinstance(value, bool):
+            out[key] = value
+    return out
+
+
 def _resumable(cfg_dict: dict) -> dict:
     """The settings that must match for a resumed run to equal an uninterrupted one."""
     return {k: v for k, v in cfg_dict.items() if k not in ("device", "num_workers")}
@@ -211,23 +252,55 @@ def stereo_loss(outputs, disparity, valid, edges, head_weights, *, head="ordinal
     return total, int(mask.sum()), int(valid.sum())
 
 
-def resume_state(checkpoint_path, resume, cfg: TrainConfig, model, optimizer, device):
+def _differences(saved, current, prefix="") -> list[str]:
+    """``"field: checkpoint X, now Y"`` for every entry that differs (nested dicts by dotted name).
+
+    A key the checkpoint lacks (a file written before it was recorded) is not compared.
+    """
+    if isinstance(saved, dict) and isinstance(current, dict):
+        out = []
+        for key in sorted(set(saved) & set(current), key=str):
+            out += _differences(saved[key], current[key], f"{prefix}{key}.")
+        return out
+    norm = (lambda v: list(v) if isinstance(v, tuple) else v)
+    if norm(saved) != norm(current):
+        return [f"{prefix.rstrip('.')}: checkpoint {saved!r}, now {current!r}"]
+    return []
+
+
+def resume_state(checkpoint_path, resume, cfg: TrainConfig, model, optimizer, device, extra_state=None):
     """Load model and optimiser state from ``checkpoint_path`` when resuming.
 
-    Returns ``(history, start_epoch)``: ``([], 0)`` for a fresh run. Raises ValueError when
-    the checkpoint was written with settings that would make the resumed run differ.
+    Returns ``(history, start_epoch)``: ``([], 0)`` for a fresh run. Raises ValueError, naming
+    every differing field, when the checkpoint was written with another training
+    configuration or another ``extra_state`` (model configuration, bins, crop, dataset ...):
+    the resumed run would then silently mix two runs. ``epochs`` alone may change (a longer or
+    shorter continuation of the same run) as long as the epochs already trained stay in the
+    new schedule and were trained as it says (the TSUD start depends on ``epochs``).
     """
     if checkpoint_path is None or not resume or not Path(checkpoint_path).exists():
         return [], 0
     state = load_checked(checkpoint_path, kind=CHECKPOINT_KIND, map_location=device)
-    if _resumable(state["train_config"]) != _resumable(cfg.to_dict()):
+    saved_cfg = dict(state["train_config"])
+    diffs = _differences({k: v for k, v in _resumable(saved_cfg).items() if k != "epochs"},
+                         {k: v for k, v in _resumable(cfg.to_dict()).items() if k != "epochs"})
+    diffs += _differences(state.get("extra") or {}, extra_state or {})
+    done = int(state["epoch"]) + 1
+    history = list(state["history"])
+    if done > cfg.epochs:
+        diffs.append(f"epochs: the checkpoint has {done} epochs trained, more than the {cfg.epochs} asked for")
+    elif any(bool(h.get("tsud")) != (cfg.tsud_first_epoch is not None and h["epoch"] >= cfg.tsud_first_epoch)
+             for h in history):
+        diffs.append(f"epochs: with epochs={cfg.epochs} TSUD would start at epoch {cfg.tsud_first_epoch}, but the "
+                     f"{done} trained epochs followed epochs={saved_cfg.get('epochs')}")
+    if diffs:
         raise ValueError(
-            f"{checkpoint_path} was written with a different training configuration "
-            f"({state['train_config']}); resume with the same settings or start a new run"
+            f"{checkpoint_path} was written with a different training configuration; resume with the same "
+            "settings or start a new run (--overwrite, or another --out). Differences: " + "; ".join(diffs)
         )
     model.load_state_dict(state["model"])
     optimizer.load_state_dict(state["optimizer"])
-    return list(state["history"]), int(state["epoch"]) + 1
+    return history, done
 
 
 def begin_epoch(dataset, optimizer, cfg: TrainConfig, epoch: int) -> bool:
@@ -312,7 +385,7 @@ def train_stereo_model(
     model.to(device)
     edges = torch.as_tensor(edges, dtype=torch.float32, device=device)
     optimizer = _make_optimizer(model, cfg)
-    history, start_epoch = resume_state(checkpoint_path, resume, cfg, model, optimizer, device)
+    history, start_epoch = resume_state(checkpoint_path, resume, cfg, model, optimizer, device, extra_state)
     if len(dataset) == 0:
         raise ValueError("the training dataset is empty")
     head_weights = getattr(model, "heads_weights", None)

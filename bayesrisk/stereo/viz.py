@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["colorize", "save_colorized", "uncertainty_figure", "sparsification_figure"]
+__all__ = ["colorize", "color_range", "add_colorbar", "save_colorized", "uncertainty_figure", "sparsification_figure"]
 
 
 def _pyplot():
@@ -32,11 +32,9 @@ def colorize(values, *, cmap="magma", vmin=None, vmax=None, mask=None, robust=Tr
     if values.ndim != 2:
         raise ValueError(f"colorize expects a 2-D map, got shape {values.shape}")
     ok = np.isfinite(values) if mask is None else (np.asarray(mask, bool) & np.isfinite(values))
-    finite = values[ok]
-    if finite.size == 0:
+    if not ok.any():
         return np.zeros(values.shape + (3,), np.uint8)
-    lo = vmin if vmin is not None else (np.percentile(finite, 1) if robust else finite.min())
-    hi = vmax if vmax is not None else (np.percentile(finite, 99) if robust else finite.max())
+    lo, hi = color_range(values, vmin=vmin, vmax=vmax, mask=ok, robust=robust)
     span = max(hi - lo, 1e-12 * max(abs(hi), abs(lo)), np.finfo(np.float64).tiny)
     scaled = np.clip((values - lo) / span, 0, 1)
     rgb = (matplotlib.colormaps[cmap](scaled)[..., :3] * 255).astype(np.uint8)
@@ -44,13 +42,58 @@ def colorize(values, *, cmap="magma", vmin=None, vmax=None, mask=None, robust=Tr
     return rgb
 
 
-def save_colorized(values, path, *, overwrite=False, **kwargs) -> Path:
-    """Write :func:`colorize` of ``values`` as a PNG (atomic; no silent overwrite)."""
+def color_range(values, *, vmin=None, vmax=None, mask=None, robust=True) -> tuple[float, float]:
+    """The (low, high) of the colour scale :func:`colorize` uses (see there); (0, 1) when no
+    finite value is masked in."""
+    values = np.asarray(values, dtype=np.float64)
+    ok = np.isfinite(values) if mask is None else (np.asarray(mask, bool) & np.isfinite(values))
+    finite = values[ok]
+    if finite.size == 0:
+        return (0.0 if vmin is None else float(vmin), 1.0 if vmax is None else float(vmax))
+    lo = vmin if vmin is not None else (np.percentile(finite, 1) if robust else finite.min())
+    hi = vmax if vmax is not None else (np.percentile(finite, 99) if robust else finite.max())
+    return float(lo), float(hi)
+
+
+def add_colorbar(rgb, lo, hi, *, cmap="magma", unit="", label=None) -> np.ndarray:
+    """Append a colour bar under an (H, W, 3) map: a gradient from ``lo`` to ``hi`` and a text row
+    with the values at its ends and middle. ``label(v)`` turns a colour-scale value into the
+    number printed (e.g. ``np.expm1`` for a map coloured by ``log1p``); ``unit`` follows it."""
+    import cv2
+    import matplotlib
+
+    rgb = np.asarray(rgb, np.uint8)
+    h, w = rgb.shape[:2]
+    scale = max(0.3, min(1.0, w / 640))
+    text_h = int(round(22 * scale)) + 4
+    bar = (matplotlib.colormaps[cmap](np.linspace(0, 1, w))[:, :3] * 255).astype(np.uint8)
+    bar = np.repeat(bar[None], max(6, h // 30), axis=0)
+    text = np.zeros((text_h, w, 3), np.uint8)
+    label = label or (lambda v: v)
+    for frac, align in ((0.0, "left"), (0.5, "center"), (1.0, "right")):
+        s = f"{float(label(lo + frac * (hi - lo))):.3g}" + (f" {unit}" if unit and frac == 1.0 else "")
+        (tw, th), _ = cv2.getTextSize(s, cv2.FONT_HERSHEY_SIMPLEX, 0.5 * scale, 1)
+        x = {"left": 2, "center": (w - tw) // 2, "right": w - tw - 2}[align]
+        cv2.putText(text, s, (max(0, x), text_h - 4), cv2.FONT_HERSHEY_SIMPLEX, 0.5 * scale, (255, 255, 255), 1,
+                    cv2.LINE_AA)
+    return np.concatenate([rgb, bar, text], axis=0)
+
+
+def save_colorized(values, path, *, overwrite=False, colorbar=False, unit="", label=None, **kwargs) -> Path:
+    """Write :func:`colorize` of ``values`` as a PNG (atomic; no silent overwrite).
+
+    ``colorbar`` appends :func:`add_colorbar` (the scale in use; ``unit`` and ``label`` as
+    there), so the PNG is taller than the map by the bar.
+    """
     import cv2
 
     from ..persistence import atomic_write_bytes
 
     rgb = colorize(values, **kwargs)
+    if colorbar:
+        lo, hi = color_range(values, vmin=kwargs.get("vmin"), vmax=kwargs.get("vmax"), mask=kwargs.get("mask"),
+                             robust=kwargs.get("robust", True))
+        rgb = add_colorbar(rgb, lo, hi, cmap=kwargs.get("cmap", "magma"), unit=unit, label=label)
     ok, buf = cv2.imencode(".png", rgb[..., ::-1])
     if not ok:
         raise RuntimeError(f"could not encode {path} as PNG")
