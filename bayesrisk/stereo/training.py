@@ -176,14 +176,22 @@ def check_training_samples(dataset, nuq_dataset, max_disp) -> None:
     for name, data in (("dataset", dataset), ("nuq_dataset", nuq_dataset)):
         if data is None or (name == "nuq_dataset" and data is dataset):
             continue
+        n_valid = 0
         for i in range(len(data)):
             sample = data[i]
+            label = f"{name} sample {sample.get('name', i)!r}"
             missing = [k for k in ("left", "right", "disparity", "valid") if k not in sample]
             if missing:
-                raise ValueError(f"{name} sample {sample.get('name', i)!r}: training samples need "
-                                 f"{missing} entries (stereo sample contract); got {sorted(sample)}")
-            check_ground_truth(sample["disparity"], sample["valid"], max_disp,
-                               name=f"{name} sample {sample.get('name', i)!r}")
+                raise ValueError(f"{label}: training samples need {missing} entries (stereo sample contract); "
+                                 f"got {sorted(sample)}")
+            for key in ("left", "right"):
+                if not bool(torch.isfinite(torch.as_tensor(sample[key])).all()):
+                    raise ValueError(f"{label}: the {key} image contains NaN or inf values")
+            check_ground_truth(sample["disparity"], sample["valid"], max_disp, name=label)
+            n_valid += int(torch.as_tensor(sample["valid"]).sum())
+        if n_valid == 0:
+            raise ValueError(f"no valid ground-truth pixels in the {name} ({len(data)} samples): nothing to train "
+                             "the network or the model-uncertainty estimator on")
 
 
 def dataset_fingerprint(dataset) -> dict:
