@@ -243,6 +243,17 @@ def _compression_ablation(pipe, data_root):
     return out
 
 
+def _scale_ablation(pipe, data_root):
+    """EPE and D1 per group at inference_scale 1 (the input size) against "auto"."""
+    out = {}
+    for scale in (1.0, "auto"):
+        pipe.set_params(inference_scale=scale)
+        rows, _ = _evaluate_groups(pipe, data_root)
+        out[str(scale)] = {r["group"]: {"epe": r["epe"], "d1": r["d1"], "seconds": r.get("seconds")} for r in rows}
+    pipe.set_params(inference_scale="auto")
+    return out
+
+
 def _training_info(pipe, work, recipe, described):
     import subprocess
 
@@ -287,12 +298,13 @@ def finalize(data_root, work, recipe: PretrainRecipe | None = None, *, ship=Fals
         pipe.nuq_train_embeddings_ = pipe._fit_projection(pipe.nuq_train_embeddings_)
         pipe._fit_nuq()
     pipe.calibrate(calibration_set(data_root, recipe))
+    scales = _scale_ablation(pipe, data_root) if ablation else None
     pipe.training_info_ = _training_info(pipe, work, recipe, described)
     block, sgbm_scores = tune_sgbm(data_root, recipe)
     rows, per_group = _evaluate_groups(pipe, data_root, sgbm_block=block)
     cal = pipe.calibration_
     result = {"table": format_markdown_table(rows), "rows": rows, "per_group": per_group,
-              "sgbm_block_epe": sgbm_scores, "sgbm_block": block, "compression": compression,
+              "sgbm_block_epe": sgbm_scores, "sgbm_block": block, "compression": compression, "scale_ablation": scales,
               "calibration": {k: v for k, v in cal.items() if k != "scores"},
               "nuq_seconds": nuq_seconds, "training_info": pipe.training_info_}
     (work / "finalize.json").write_text(json.dumps(result, indent=1, default=float))
@@ -348,6 +360,14 @@ def report_markdown(result: dict) -> str:
                   "| group | exact | shipped | difference |", "|---|---|---|---|"]
         for g, v in comp["exact"].items():
             lines.append(f"| {g} | {v:.4f} | {comp['shipped'][g]:.4f} | {comp['shipped'][g] - v:+.4f} |")
+    scales = result.get("scale_ablation")
+    if scales:
+        lines += ["", "Inference scale (EPE px / D1 % / s per pair; the network is the same):", "",
+                  "| group | input size (scale 1) | auto |", "|---|---|---|"]
+        for g, v in scales["1.0"].items():
+            a = scales["auto"][g]
+            lines.append(f"| {g} | {v['epe']:.3f} / {100 * v['d1']:.2f} / {v['seconds']:.2f} | "
+                         f"{a['epe']:.3f} / {100 * a['d1']:.2f} / {a['seconds']:.2f} |")
     return "\n".join(lines) + "\n"
 
 
