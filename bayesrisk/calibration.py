@@ -21,7 +21,7 @@ import numbers
 import warnings
 
 import numpy as np
-from scipy.optimize import minimize_scalar
+from scipy.optimize import minimize
 from scipy.stats import chi2
 from sklearn.base import BaseEstimator, MetaEstimatorMixin, RegressorMixin, clone
 from sklearn.model_selection import KFold, check_cv, train_test_split
@@ -154,46 +154,74 @@ def _base_parts(estimator, X, method):
     return np.asarray(mean, dtype=np.float64).reshape(n), out
 
 
-def _profile_nll(w, sq_err):
-    """Per-sample Gaussian NLL of ``e ~ N(0, s w)`` at the optimal ``s = mean(e^2 / w)``."""
-    w = np.maximum(w, _REL_FLOOR)
-    s = np.mean(sq_err / w)
-    if s <= 0:
-        return -np.inf, 0.0
-    return 0.5 * (np.log(2 * np.pi) + np.mean(np.log(s * w)) + 1.0), s
+def _gaussian_nll(c, Z, e2):
+    """Per-sample Gaussian NLL of ``e ~ N(0, Z c)`` and its gradient in ``c``."""
+    v = np.maximum(Z @ c, _REL_FLOOR)
+    r = e2 / v
+    value = 0.5 * (np.log(2 * np.pi) + np.mean(np.log(v) + r))
+    grad = 0.5 * np.mean(Z * ((1.0 - r) / v)[:, None], axis=0)
+    return value, grad
+
+
+def _fit_subset(Z, e2, cols):
+    """Maximum-likelihood ``c >= 0`` on the columns ``cols`` of ``Z``: L-BFGS-B from every
+    single-column solution (closed form, ``mean(e2 / z_j)``) and from their average."""
+    Zs = Z[:, cols]
+    singles = [np.mean(e2 / np.maximum(Zs[:, j], _REL_FLOOR)) for j in range(len(cols))]
+    starts = [np.eye(len(cols))[j] * singles[j] for j in range(len(cols))]
+    if len(cols) > 1:
+        starts.append(np.full(len(cols), np.mean(singles) / len(cols)))
+    best = None
+    for x0 in starts:
+        if len(cols) == 1:
+            c = x0
+        else:
+            opt = minimize(_gaussian_nll, x0, args=(Zs, e2), jac=True, method="L-BFGS-B",
+                           bounds=[(0.0, None)] * len(cols))
+            c = np.maximum(opt.x, 0.0)
+        value = _gaussian_nll(c, Zs, e2)[0]
+        if best is None or value < best[0]:
+            best = (value, c)
+    return best
 
 
 def fit_risk_scales(parts, sq_err, test_level=0.05):
     """Non-negative scales ``c_j`` such that ``sum_j c_j parts[:, j]`` fits ``E[e^2 | x]``.
 
     The scales maximise the Gaussian likelihood of the errors, ``e_i ~ N(0, v_i)`` with
-    ``v_i = sum_j c_j u_ij``. For two parts the problem is solved exactly on a profile:
-    ``v = s ((1 - r) u_1 + r u_2)`` with the overall scale ``s`` in closed form
-    (``mean(e^2 / w)``) and the mixing ``r in [0, 1]`` found by a grid and Brent's method.
-    The parts are divided by their calibration means first, so their absolute scale
-    (``tau^2 = 1e-35`` or ``1e3``) does not matter.
+    ``v_i = sum_j c_j u_ij`` (bound-constrained L-BFGS-B from several starts; with one
+    part the optimum ``mean(e^2 / u)`` is closed form). The parts are divided by their
+    calibration means and the squared errors by theirs first, so the absolute scale of a
+    part (``tau^2 = 1e-35`` or ``1e3``) does not matter.
 
-    A part is dropped (its scale set to exactly 0) when the likelihood-ratio test of
-    keeping it is not significant at ``test_level`` (statistic ``2 (NLL_without -
-    NLL_with)`` against the boundary null ``0.5 chi2_0 + 0.5 chi2_1``, critical value
-    ``chi2_1.ppf(1 - 2 test_level)``, 2.71 at 5 %).
+    Why the likelihood and not least squares on ``e^2``: ``e^2`` is a one-sample estimate of
+    a variance with a standard deviation of ``sqrt(2)`` times its mean, so least squares is
+    dominated by the largest errors; the Gaussian likelihood weighs each error relative to
+    its predicted variance (it is the proper scoring rule of the predicted variance).
+
+    A part is dropped (its scale set to exactly 0) when the likelihood-ratio test of keeping
+    it is not significant at ``test_level``: backward elimination, each round removing the
+    part whose removal costs least, while ``2 n (NLL_without - NLL_with)`` stays below the
+    boundary critical value ``chi2_1.ppf(1 - 2 test_level)`` (2.71 at 5 %; the null of a
+    scale on its bound 0 is ``0.5 chi2_0 + 0.5 chi2_1``). At least one part stays.
 
     Parameters
     ----------
-    parts : ndarray of shape (n_samples, n_parts), n_parts in {1, 2}
-        Variances (target units squared), e.g. columns ``U_d`` and ``tau^2``.
+    parts : ndarray of shape (n_samples, n_parts)
+        Variances (target units squared), e.g. columns ``U_d``, ``tau^2`` and ones.
     sq_err : ndarray of shape (n_samples,)
         Squared errors on data the model was not fitted on (units squared).
     test_level : float in (0, 0.5) or None, default=0.05
-        Level of the test that keeps a part; ``None`` keeps the unconstrained optimum.
+        Level of the test that keeps a part; ``None`` keeps the likelihood optimum.
 
     Returns
     -------
-    scales : ndarray of shape (n_parts,), >= 0 (dimensionless)
+    scales : ndarray of shape (n_parts,), >= 0
+        ``parts @ scales`` is the calibrated variance (units squared).
     info : dict
-        ``nll`` (per-sample NLL of the chosen fit), ``nll_all`` (all parts, unconstrained),
-        ``nll_without`` (list: NLL with part j dropped; NaN for a single part), ``kept``
-        (list of bool).
+        ``nll`` (per-sample NLL of the chosen fit, nats), ``nll_all`` (all parts),
+        ``nll_without`` (per part: the NLL of the full fit refitted without it; NaN for a
+        single part), ``kept`` (list of bool).
 
     Examples
     --------
@@ -216,47 +244,36 @@ def fit_risk_scales(parts, sq_err, test_level=0.05):
             "the base estimator's variances are zero on every calibration sample: there is "
             "no uncertainty to calibrate"
         )
-    if not np.any(sq_err > 0):
+    e_unit = float(np.mean(sq_err))
+    if not e_unit > 0:
         # a perfect fit on the calibration data: nothing to scale (all scores are 0)
         info.update(nll=-np.inf, nll_all=-np.inf, kept=[j in active for j in range(m)])
         return scales, info
     Z = parts[:, active] / means[active]
-    if len(active) == 1:
-        nll, s = _profile_nll(Z[:, 0], sq_err)
-        scales[active[0]] = s / means[active[0]]
-        info.update(nll=nll, nll_all=nll, kept=[j in active for j in range(m)])
-        return scales, info
-
-    def f(r):
-        return _profile_nll((1 - r) * Z[:, 0] + r * Z[:, 1], sq_err)[0]
-
-    grid = np.linspace(0.0, 1.0, 41)
-    values = np.array([f(r) for r in grid])
-    i = int(np.argmin(values))
-    lo, hi = grid[max(i - 1, 0)], grid[min(i + 1, grid.size - 1)]
-    best_r, best = grid[i], values[i]
-    if hi > lo:
-        opt = minimize_scalar(f, bounds=(lo, hi), method="bounded", options={"xatol": 1e-8})
-        if opt.fun < best:
-            best_r, best = float(opt.x), float(opt.fun)
-    without = [values[-1], values[0]]  # dropping part 0 -> r = 1; dropping part 1 -> r = 0
-    r = best_r
+    e2 = sq_err / e_unit
+    kept = list(range(len(active)))
+    nll, c = _fit_subset(Z, e2, kept)
+    info["nll_all"] = nll
+    if len(kept) > 1:
+        for pos in kept:
+            info["nll_without"][active[pos]] = _fit_subset(Z, e2, [k for k in kept if k != pos])[0]
     if test_level is not None:
         crit = chi2.ppf(1 - 2 * float(test_level), df=1)
-        droppable = [2 * n * (without[j] - best) < crit for j in range(2)]
-        if droppable[0] and droppable[1]:
-            r = 1.0 if without[0] < without[1] else 0.0
-        elif droppable[1]:
-            r = 0.0
-        elif droppable[0]:
-            r = 1.0
-    nll, s = _profile_nll((1 - r) * Z[:, 0] + r * Z[:, 1], sq_err)
-    mix = np.array([1 - r, r])
-    for pos, j in enumerate(active):
-        scales[j] = s * mix[pos] / means[j]
-    for pos, j in enumerate(active):
-        info["nll_without"][j] = float(without[pos])
-    info.update(nll=float(nll), nll_all=float(best), kept=[bool(scales[j] > 0) for j in range(m)])
+        while len(kept) > 1:
+            trials = [(_fit_subset(Z, e2, [k for k in kept if k != pos]), pos) for pos in kept]
+            (nll_drop, c_drop), pos = min(trials, key=lambda t: t[0][0])
+            if 2 * n * (nll_drop - nll) >= crit:
+                break
+            kept.remove(pos)
+            nll, c = nll_drop, c_drop
+    for value, pos in zip(c, kept):
+        scales[active[pos]] = value * e_unit / means[active[pos]]
+    # the NLL in the units of the errors (the fit used e^2 / e_unit)
+    shift = 0.5 * np.log(e_unit)
+    info["nll"] = float(nll + shift)
+    info["nll_all"] = float(info["nll_all"] + shift)
+    info["nll_without"] = [v + shift for v in info["nll_without"]]
+    info["kept"] = [bool(scales[j] > 0) for j in range(m)]
     return scales, info
 
 
@@ -285,9 +302,9 @@ class CalibratedUncertaintyRegressor(MetaEstimatorMixin, RegressorMixin, BaseEst
     """Calibrate a regressor's data and model uncertainty and give conformal intervals.
 
     On samples the base estimator was not fitted on, the estimator learns non-negative
-    risk scales ``a`` (data) and ``b`` (model) with
+    risk scales ``a`` (data) and ``b`` (model) and an optional constant ``c`` with
 
-        total(x) = a U_d(x) + b tau^2(x)  ~=  E[(y - y_hat)^2 | x]
+        total(x) = c + a U_d(x) + b tau^2(x)  ~=  E[(y - y_hat)^2 | x]
 
     (Gaussian maximum likelihood of the errors, :func:`fit_risk_scales`), and the
     split-conformal quantile ``q_c`` of the normalised score ``|y - y_hat| / sqrt(total)``.
@@ -319,6 +336,11 @@ class CalibratedUncertaintyRegressor(MetaEstimatorMixin, RegressorMixin, BaseEst
     components : {"auto", "data", "model"}, default="auto"
         Parts of the base's uncertainty used: every part it gives ("auto"), or only the data
         part (``b = 0``) or only the model part (``a = 0``), e.g. for ablations.
+    fit_offset : bool, default=True
+        Also fit a constant variance ``c >= 0``: ``total = c + a U_d + b tau^2``, with ``c``
+        counted in the data part (a homoscedastic noise the base did not report). With
+        ``a = b = 0`` the intervals are MAPIE's constant-width split-conformal ones, so
+        adaptive widths are used only when the base's variances explain the errors.
     test_level : float in (0, 0.5) or None, default=0.05
         A part is kept only if it improves the likelihood significantly at this level
         (likelihood-ratio test, :func:`fit_risk_scales`); otherwise its scale is exactly 0
@@ -339,6 +361,8 @@ class CalibratedUncertaintyRegressor(MetaEstimatorMixin, RegressorMixin, BaseEst
     data_scale_, model_scale_ : float
         The risk scales ``a`` and ``b`` (dimensionless, ``>= 0``; 0 for a part that is
         absent or dropped).
+    variance_offset_ : float
+        The constant ``c`` (target units squared; 0 when ``fit_offset=False`` or dropped).
     model_part_informative_ : bool
         Whether the model part was kept (``model_scale_ > 0``).
     calibration_indices_ : ndarray of int
@@ -353,9 +377,9 @@ class CalibratedUncertaintyRegressor(MetaEstimatorMixin, RegressorMixin, BaseEst
         scoring and in the intervals (never in ``predict_uncertainty``).
     calibration_report_ : dict
         ``n_calibration``, ``components``, ``data_scale``, ``model_scale``,
-        ``model_part_informative``, ``nll`` (per-sample Gaussian NLL of the fit, nats),
-        ``nll_without`` (per part: NLL with that part dropped), ``cv`` and ``message``
-        (a sentence for the user).
+        ``variance_offset``, ``model_part_informative``, ``nll`` (per-sample Gaussian NLL
+        of the fit, nats), ``nll_without`` (per part, "offset" included: the NLL refitted
+        without it), ``cv`` and ``message`` (a sentence for the user).
     n_features_in_ : int
     feature_names_in_ : ndarray of str
         Only when X has string column names.
@@ -363,11 +387,12 @@ class CalibratedUncertaintyRegressor(MetaEstimatorMixin, RegressorMixin, BaseEst
     Notes
     -----
     The scales and the quantile are learned on the same calibration samples. Only the
-    ratio ``b / a`` affects the intervals (the overall scale cancels between
-    ``sqrt(total)`` and ``q``), so the data "spend" one parameter on the shape of the
-    interval; the split-conformal argument holds exactly for a ratio fixed in advance
-    (``components="data"`` or ``"model"``, or a base with a single part) and
-    approximately otherwise. ``sample_weight`` is passed to the base's ``fit``; the
+    ratios ``a : b : c`` affect the intervals (the overall scale cancels between
+    ``sqrt(total)`` and ``q``), so the calibration data "spend" one or two parameters on
+    the shape of the interval. The split-conformal argument holds exactly when the shape is
+    fixed in advance (a single part: ``fit_offset=False`` with ``components="data"`` or
+    ``"model"``, or a one-part base) and approximately otherwise; the tests and
+    ``benchmarks/calibration.py`` measure it. ``sample_weight`` is passed to the base's ``fit``; the
     calibration itself is unweighted (conformal validity needs exchangeable,
     equally weighted scores).
 
@@ -385,16 +410,18 @@ class CalibratedUncertaintyRegressor(MetaEstimatorMixin, RegressorMixin, BaseEst
     >>> cal.predict_interval(X[:5], confidence_level=[0.9, 0.95]).shape
     (5, 2, 2)
     >>> res = cal.predict_uncertainty(X[:5])
-    >>> bool(np.allclose(res.total, cal.data_scale_ * cal.estimator_.predict(X[:5], return_std=True)[1] ** 2))
+    >>> std0 = cal.estimator_.predict(X[:5], return_std=True)[1]
+    >>> bool(np.allclose(res.total, cal.variance_offset_ + cal.data_scale_ * std0 ** 2))
     True
     """
 
     def __init__(self, estimator=None, cv="split", calibration_size=0.25, components="auto",
-                 test_level=0.05, random_state=None):
+                 fit_offset=True, test_level=0.05, random_state=None):
         self.estimator = estimator
         self.cv = cv
         self.calibration_size = calibration_size
         self.components = components
+        self.fit_offset = fit_offset
         self.test_level = test_level
         self.random_state = random_state
 
@@ -411,6 +438,8 @@ class CalibratedUncertaintyRegressor(MetaEstimatorMixin, RegressorMixin, BaseEst
     def _check_params(self, n_samples):
         if self.components not in _COMPONENTS:
             raise ValueError(f"components={self.components!r}; expected one of {_COMPONENTS}")
+        if not isinstance(self.fit_offset, (bool, np.bool_)):
+            raise ValueError(f"fit_offset must be True or False, got {self.fit_offset!r}")
         tl = self.test_level
         if tl is not None and (isinstance(tl, bool) or not isinstance(tl, numbers.Real)
                                or not 0 < tl < 0.5):
@@ -536,11 +565,14 @@ class CalibratedUncertaintyRegressor(MetaEstimatorMixin, RegressorMixin, BaseEst
         parts = self._select(parts)
         self.components_ = tuple(p for p in _PARTS if p in parts)
         err = y[cal] - mean
-        P = np.column_stack([parts[p] for p in self.components_])
+        names = self.components_ + (("offset",) if self.fit_offset else ())
+        P = np.column_stack([parts[p] for p in self.components_] + [np.ones(len(err))] * self.fit_offset)
         scales, info = fit_risk_scales(P, err**2, test_level=self.test_level)
-        by_name = dict(zip(self.components_, scales))
+        by_name = dict(zip(names, scales))
         self.data_scale_ = float(by_name.get("data", 0.0))
         self.model_scale_ = float(by_name.get("model", 0.0))
+        self.variance_offset_ = float(by_name.get("offset", 0.0))
+        info["nll_without"] = dict(zip(names, info["nll_without"]))
         self.model_part_informative_ = bool(self.model_scale_ > 0)
         total = P @ scales
         self.variance_floor_ = float(max(_REL_FLOOR * np.mean(total), np.finfo(float).tiny))
@@ -552,7 +584,6 @@ class CalibratedUncertaintyRegressor(MetaEstimatorMixin, RegressorMixin, BaseEst
         return self
 
     def _report(self, info):
-        nll_without = dict(zip(self.components_, info["nll_without"]))
         if "model" not in self.components_:
             msg = ("the base gives no model part" if self.components == "auto"
                    else "the model part was excluded (components='data')")
@@ -567,9 +598,10 @@ class CalibratedUncertaintyRegressor(MetaEstimatorMixin, RegressorMixin, BaseEst
             "components": self.components_,
             "data_scale": self.data_scale_,
             "model_scale": self.model_scale_,
+            "variance_offset": self.variance_offset_,
             "model_part_informative": self.model_part_informative_,
             "nll": info["nll"],
-            "nll_without": nll_without,
+            "nll_without": info["nll_without"],
             "message": msg,
         }
 
@@ -577,10 +609,12 @@ class CalibratedUncertaintyRegressor(MetaEstimatorMixin, RegressorMixin, BaseEst
     def _fold_outputs(self, X):
         """Per fitted model: mean and calibrated data / model variances, each (K, n)."""
         means, datas, models = [], [], []
+        has_data = "data" in self.components_ or self.variance_offset_ > 0
         for est in self.estimators_:
             m, parts = _base_parts(est, X, self.uncertainty_method_)
             means.append(m)
-            datas.append(self.data_scale_ * parts["data"] if "data" in self.components_ else None)
+            data = self.data_scale_ * parts["data"] if "data" in self.components_ else 0.0
+            datas.append(data + self.variance_offset_ + np.zeros(len(m)) if has_data else None)
             models.append(self.model_scale_ * parts["model"] if "model" in self.components_ else None)
         stack = (lambda v: None if v[0] is None else np.stack(v))
         return np.stack(means), stack(datas), stack(models)
@@ -599,9 +633,10 @@ class CalibratedUncertaintyRegressor(MetaEstimatorMixin, RegressorMixin, BaseEst
         Returns
         -------
         UncertaintyDecomposition
-            ``mean`` (n_samples,) target units; ``data = a U_d`` and ``model = b tau^2``,
-            (n_samples,) target units squared (``None`` for a part the base does not give
-            or ``components`` excludes); ``total`` their sum. With cross-fitting: the
+            ``mean`` (n_samples,) target units; ``data = c + a U_d`` and
+            ``model = b tau^2``, (n_samples,) target units squared (``None`` for a part the
+            base does not give or ``components`` excludes, unless ``c > 0``); ``total``
+            their sum. With cross-fitting: the
             averages over the K fold models.
         """
         X = self._validated(X)

@@ -144,7 +144,7 @@ def test_decomposition_is_scaled_parts():
     est = CalibratedUncertaintyRegressor(base, random_state=0, test_level=None).fit(X, y)
     ref = est.estimator_.predict_uncertainty(X[:7])
     res = est.predict_uncertainty(X[:7])
-    np.testing.assert_allclose(res.data, est.data_scale_ * ref.data)
+    np.testing.assert_allclose(res.data, est.variance_offset_ + est.data_scale_ * ref.data)
     np.testing.assert_allclose(res.model, est.model_scale_ * ref.model)
     np.testing.assert_allclose(res.total, res.data + res.model)
     mean, std = est.predict(X[:7], return_std=True)
@@ -170,6 +170,27 @@ def test_components_data_only_and_return_std_base():
         CalibratedUncertaintyRegressor(BayesianRidge(), components="model").fit(X, y)
 
 
+def test_offset_gives_constant_width_when_parts_are_noise():
+    """Homoscedastic errors, noise-only parts: c is kept, a = b = 0, MAPIE-like widths."""
+    rng = np.random.default_rng(0)
+    X = rng.uniform(-2, 2, size=(1500, 2))
+    y = X @ [1.0, 1.0] + rng.normal(size=1500)
+
+    class Noisy(_ToyUncertainty):
+        def predict_uncertainty(self, X):
+            X = np.asarray(X, dtype=float)
+            noise = 0.01 + 5 * np.abs(np.sin(1e4 * X[:, 0])) ** 4  # spread out, unrelated to y
+            return UncertaintyDecomposition(mean=self.predict(X), data=noise, model=noise[::-1])
+
+    est = CalibratedUncertaintyRegressor(Noisy(), random_state=0).fit(X, y)
+    assert est.variance_offset_ == pytest.approx(1.0, rel=0.2)
+    assert est.data_scale_ == 0.0 and est.model_scale_ == 0.0
+    lo, hi = est.predict_interval(X[:50], confidence_level=0.9)
+    np.testing.assert_allclose(hi - lo, (hi - lo)[0])
+    off = CalibratedUncertaintyRegressor(Noisy(), fit_offset=False, random_state=0).fit(X, y)
+    assert off.variance_offset_ == 0.0 and off.data_scale_ + off.model_scale_ > 0
+
+
 def test_prefit_uses_all_samples_for_calibration():
     X, y = _hetero(400, 0)
     base = _ToyUncertainty().fit(X[:200], y[:200])
@@ -193,11 +214,13 @@ def test_sample_weight_reaches_the_base():
 # ------------------------------------------------------------------ coverage
 @pytest.mark.parametrize("components", ["data", "auto"])
 def test_split_coverage_over_many_seeds(components):
+    """"data" without offset: one part, the exact split-conformal case; "auto": 3 parts."""
     levels = [0.8, 0.9, 0.95]
     cov = []
     for seed in range(150):
         X, y = _hetero(1200, seed)
         est = CalibratedUncertaintyRegressor(_ToyUncertainty(model="signal"), components=components,
+                                             fit_offset=components == "auto",
                                              calibration_size=200, random_state=seed)
         est.fit(X[:400], y[:400])
         out = est.predict_interval(X[400:], confidence_level=levels)
@@ -283,6 +306,7 @@ def test_too_few_calibration_samples_gives_infinite_interval():
     ({"calibration_size": 1}, "calibration_size"),
     ({"components": "both"}, "components"),
     ({"test_level": 0.7}, "test_level"),
+    ({"fit_offset": "yes"}, "fit_offset"),
 ])
 def test_bad_params(params, match):
     X, y = _hetero(50, 0)

@@ -1,0 +1,309 @@
+"""Calibration benchmark: coverage, width, NLL and CRPS of CalibratedUncertaintyRegressor vs MAPIE.
+
+Six regression problems x seeds, at 90 % and 95 %:
+
+- diabetes (sklearn), california (a 2000-row subsample of California housing when it is in the
+  scikit-learn data cache; otherwise the offline substitute named in the table), friedman1,
+  hetero (a heteroscedastic synthetic), stereo (real Middlebury embeddings of a small stereo
+  network, ``benchmarks/data/stereo_embeddings.npz``, see ``make_stereo_embeddings.py``):
+  random train / test splits (exchangeable);
+- extrapolation: Friedman1 trained on ``x0 < 0.7``, tested on ``x0 >= 0.7`` (and, for
+  reference, on held-out points of the training range).
+
+Methods, all on the same random forest (same seed, same training rows for the split methods):
+``ours split`` = ``CalibratedUncertaintyRegressor(cv="split")`` around
+``BayesRiskRegressor(RandomForestRegressor, NUQ)``, ``ours CV+`` (``cv=5``), MAPIE 1.x
+``SplitConformalRegressor`` (absolute residual score) and ``CrossConformalRegressor(method="plus")``,
+the uncalibrated base (Gaussian ``mean -+ z sqrt(U_d + tau^2)``) and ``ours, data only``
+(``components="data"``, the model part switched off).
+
+Run::
+
+    OMP_NUM_THREADS=1 nice -n 19 python3 benchmarks/calibration.py --out docs/calibration_tables.md
+    OMP_NUM_THREADS=1 nice -n 19 python3 benchmarks/calibration.py --quick     # < 2 min
+"""
+from __future__ import annotations
+
+import argparse
+import platform
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from scipy.stats import norm  # noqa: E402
+from sklearn.datasets import fetch_california_housing, load_diabetes, load_wine, make_friedman1  # noqa: E402
+from sklearn.ensemble import RandomForestRegressor  # noqa: E402
+from sklearn.model_selection import train_test_split  # noqa: E402
+from sklearn.pipeline import make_pipeline  # noqa: E402
+from sklearn.preprocessing import StandardScaler  # noqa: E402
+
+from bayesrisk.calibration import CalibratedUncertaintyRegressor  # noqa: E402
+from bayesrisk.meta import BayesRiskRegressor  # noqa: E402
+from bayesrisk.metrics import coverage_score, crps_score, mean_interval_width, nll_score  # noqa: E402
+from bayesrisk.nuq import NUQKernelRegressor  # noqa: E402
+
+LEVELS = (0.9, 0.95)
+STEREO_TABLE = ROOT / "benchmarks" / "data" / "stereo_embeddings.npz"
+
+
+# --------------------------------------------------------------------------- problems
+def _california(rng, n):
+    try:
+        data = fetch_california_housing(download_if_missing=False)
+    except (OSError, IOError):
+        # not in the scikit-learn cache and no download here: a real offline substitute
+        # (wine: alcohol content regressed on the 12 other chemical measurements)
+        X = load_wine().data
+        return X[:, 1:], X[:, 0], "wine-alcohol (California housing not cached)"
+    idx = rng.choice(len(data.target), size=min(n, len(data.target)), replace=False)
+    return data.data[idx], data.target[idx], f"california ({len(idx)}-row subsample)"
+
+
+def _hetero(rng, n):
+    X = rng.uniform(-3, 3, size=(n, 2))
+    sd = 0.2 + 0.8 * np.abs(X[:, 0])
+    return X, np.sin(X[:, 0]) + 0.5 * X[:, 1] + sd * rng.normal(size=n), "hetero (synthetic)"
+
+
+def _stereo(rng, n):
+    if not STEREO_TABLE.exists():
+        raise FileNotFoundError(
+            f"{STEREO_TABLE} is missing; build it with benchmarks/make_stereo_embeddings.py")
+    t = np.load(STEREO_TABLE)
+    idx = rng.choice(len(t["y"]), size=min(n, len(t["y"])), replace=False)
+    return t["X"][idx].astype(np.float64), t["y"][idx].astype(np.float64), \
+        f"stereo embeddings ({t['X'].shape[1]}-d, Middlebury)"
+
+
+def load_problem(name, seed, quick):
+    """``(X, y, label, split)``; split = (train_idx, test_idx) or None for a random split."""
+    rng = np.random.default_rng(seed)
+    n = 600 if quick else 1500
+    if name == "diabetes":
+        d = load_diabetes()
+        return d.data, d.target, "diabetes", None
+    if name == "california":
+        X, y, label = _california(rng, 2000 if not quick else 800)
+        return X, y, label, None
+    if name == "friedman1":
+        X, y = make_friedman1(n_samples=n, noise=1.0, random_state=seed)
+        return X, y, "friedman1", None
+    if name == "hetero":
+        X, y, label = _hetero(rng, n)
+        return X, y, label, None
+    if name == "stereo":
+        X, y, label = _stereo(rng, n)
+        return X, y, label, None
+    if name == "extrapolation":
+        X, y = make_friedman1(n_samples=2 * n, noise=1.0, random_state=seed)
+        inside = np.flatnonzero(X[:, 0] < 0.7)
+        outside = np.flatnonzero(X[:, 0] >= 0.7)
+        train, test_in = train_test_split(inside, test_size=0.2, random_state=seed)
+        return X, y, "extrapolation (friedman1, train x0<0.7)", (train, test_in, outside)
+    raise ValueError(f"unknown problem {name!r}")
+
+
+# --------------------------------------------------------------------------- methods
+def make_forest(seed, quick):
+    return RandomForestRegressor(n_estimators=30 if quick else 100, min_samples_leaf=3,
+                                 random_state=seed, n_jobs=1)
+
+
+def make_base(seed, quick, bandwidth):
+    nuq = NUQKernelRegressor() if bandwidth == "default" else NUQKernelRegressor(
+        bandwidth=float(bandwidth) if bandwidth not in ("scott", "silverman") else bandwidth)
+    return make_pipeline(StandardScaler(), BayesRiskRegressor(make_forest(seed, quick), nuq=nuq))
+
+
+def _gaussian_interval(mean, sd, level):
+    z = norm.ppf(0.5 + level / 2)
+    return mean - z * sd, mean + z * sd
+
+
+def _record(rows, problem, seed, method, y, intervals, mean=None, sd=None, domain="test"):
+    """intervals: dict level -> (lo, hi)."""
+    for level, (lo, hi) in intervals.items():
+        rows.append(dict(problem=problem, seed=seed, method=method, level=level, domain=domain,
+                         coverage=coverage_score(y, lo, hi), width=mean_interval_width(lo, hi),
+                         nll=np.nan if sd is None else nll_score(y, mean, np.maximum(sd, 1e-12)),
+                         crps=np.nan if sd is None else crps_score(y, mean, sd)))
+
+
+def _ours(est, X):
+    out = est.predict_interval(X, confidence_level=list(LEVELS))
+    mean, sd = est.predict(X, return_std=True)
+    return {c: (out[:, 0, j], out[:, 1, j]) for j, c in enumerate(LEVELS)}, mean, sd
+
+
+def _mapie(est, X):
+    _, pis = est.predict_interval(X)
+    return {c: (pis[:, 0, j], pis[:, 1, j]) for j, c in enumerate(LEVELS)}
+
+
+def run_one(problem, seed, quick, bandwidth, rows, scales):
+    from mapie.regression import CrossConformalRegressor, SplitConformalRegressor
+
+    X, y, label, split = load_problem(problem, seed, quick)
+    if split is None:
+        train, test = train_test_split(np.arange(len(y)), test_size=0.25, random_state=seed)
+        tests = {"test": test}
+    else:
+        train, test_in, outside = split
+        tests = {"in range": test_in, "outside": outside}
+    Xtr, ytr = X[train], y[train]
+
+    ours = CalibratedUncertaintyRegressor(make_base(seed, quick, bandwidth), cv="split",
+                                          calibration_size=0.25, random_state=seed).fit(Xtr, ytr)
+    cal = ours.calibration_indices_
+    fit_rows = np.setdiff1d(np.arange(len(ytr)), cal)
+    data_only = CalibratedUncertaintyRegressor(ours.estimator_, cv="prefit", components="data")
+    data_only.fit(Xtr[cal], ytr[cal])
+    cvplus = CalibratedUncertaintyRegressor(make_base(seed, quick, bandwidth), cv=5,
+                                            random_state=seed).fit(Xtr, ytr)
+    scales.append(dict(problem=label, seed=seed, a=ours.data_scale_, b=ours.model_scale_,
+                       kept=ours.model_part_informative_))
+
+    m_split = SplitConformalRegressor(make_pipeline(StandardScaler(), make_forest(seed, quick)),
+                                      confidence_level=list(LEVELS), prefit=False)
+    m_split.fit(Xtr[fit_rows], ytr[fit_rows]).conformalize(Xtr[cal], ytr[cal])
+    m_cv = CrossConformalRegressor(make_pipeline(StandardScaler(), make_forest(seed, quick)),
+                                   confidence_level=list(LEVELS), method="plus", cv=5,
+                                   random_state=seed).fit_conformalize(Xtr, ytr)
+
+    for domain, idx in tests.items():
+        Xt, yt = X[idx], y[idx]
+        for name, est in (("ours split", ours), ("ours CV+", cvplus), ("ours, data only", data_only)):
+            iv, mean, sd = _ours(est, Xt)
+            _record(rows, label, seed, name, yt, iv, mean, sd, domain)
+        res = ours.estimator_[-1].predict_uncertainty(ours.estimator_[:-1].transform(Xt))
+        sd0 = np.sqrt(res.total)
+        _record(rows, label, seed, "base, uncalibrated", yt,
+                {c: _gaussian_interval(res.mean, sd0, c) for c in LEVELS}, res.mean, sd0, domain)
+        _record(rows, label, seed, "MAPIE split", yt, _mapie(m_split, Xt), domain=domain)
+        _record(rows, label, seed, "MAPIE CV+", yt, _mapie(m_cv, Xt), domain=domain)
+
+
+# --------------------------------------------------------------------------- tables
+def _table(header, body):
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(r) + " |" for r in body]
+    return "\n".join(lines)
+
+
+def _group(rows, **match):
+    return [r for r in rows if all(r[k] == v for k, v in match.items())]
+
+
+INTERVAL_METHODS = ("ours split", "ours CV+", "MAPIE split", "MAPIE CV+", "base, uncalibrated")
+
+
+def coverage_tables(rows, problems):
+    out = []
+    for level in LEVELS:
+        body = []
+        for p in problems:
+            cells = [p]
+            ref = _group(rows, problem=p, method="MAPIE split", level=level, domain="test")
+            ref_w = np.mean([r["width"] for r in ref])
+            for m in INTERVAL_METHODS:
+                g = _group(rows, problem=p, method=m, level=level, domain="test")
+                cov = np.array([r["coverage"] for r in g]) * 100
+                w = np.mean([r["width"] for r in g])
+                cells.append(f"{cov.mean():.1f} ({cov.min():.1f}) / {w:.3g} ({w / ref_w:.2f})")
+            body.append(cells)
+        out.append(f"**{level:.0%} intervals** — coverage % mean over seeds (min) / mean width "
+                   f"(width relative to MAPIE split)\n\n" + _table(["problem", *INTERVAL_METHODS], body))
+    return out
+
+
+def proper_table(rows, problems):
+    methods = ("base, uncalibrated", "ours split", "ours CV+")
+    body = []
+    for p in problems:
+        cells = [p]
+        for score in ("nll", "crps"):
+            for m in methods:
+                g = _group(rows, problem=p, method=m, level=LEVELS[0], domain="test")
+                cells.append(f"{np.mean([r[score] for r in g]):.3f}")
+        body.append(cells)
+    header = ["problem"] + [f"{s} {m}" for s in ("NLL", "CRPS") for m in methods]
+    return "**Gaussian NLL (nats) and CRPS (target units)** of N(mean, total), mean over seeds " \
+           "(lower is better)\n\n" + _table(header, body)
+
+
+def scale_table(scales, problems):
+    body = []
+    for p in problems:
+        g = [s for s in scales if s["problem"] == p]
+        body.append([p, f"{np.median([s['a'] for s in g]):.3g}", f"{np.median([s['b'] for s in g]):.3g}",
+                     f"{sum(s['kept'] for s in g)}/{len(g)}"])
+    return "**Risk scales** of `ours split` (median over seeds; b kept = model part significant)\n\n" + \
+        _table(["problem", "a (data)", "b (model)", "b kept"], body)
+
+
+def extrapolation_table(rows, label):
+    body = []
+    for domain in ("in range", "outside"):
+        for m in ("ours split", "ours, data only", "base, uncalibrated", "MAPIE split", "MAPIE CV+"):
+            cells = [domain, m]
+            for level in LEVELS:
+                g = _group(rows, problem=label, method=m, level=level, domain=domain)
+                cov = np.array([r["coverage"] for r in g]) * 100
+                cells.append(f"{cov.mean():.1f} ({cov.min():.1f}) / {np.mean([r['width'] for r in g]):.3g}")
+            body.append(cells)
+    return f"**{label}**: coverage % mean (min) / mean width, with and without the model part\n\n" + \
+        _table(["test points", "method", "90 %", "95 %"], body)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--quick", action="store_true", help="2 seeds, smaller data and forests (< 2 min)")
+    p.add_argument("--seeds", type=int, default=None, help="number of seeds (default 5; quick 2)")
+    p.add_argument("--problems", default="diabetes,california,friedman1,hetero,stereo,extrapolation")
+    p.add_argument("--nuq-bandwidth", default="scott",
+                   help="NUQ bandwidth on standardised features: 'scott', 'silverman', a number, "
+                        "or 'default' for NUQKernelRegressor's own default")
+    p.add_argument("--out", default=None, help="also write the markdown tables to this file")
+    args = p.parse_args(argv)
+    seeds = args.seeds or (2 if args.quick else 5)
+    names = [s for s in args.problems.split(",") if s]
+    warnings.filterwarnings("ignore", category=UserWarning)
+    t0 = time.time()
+    rows, scales, labels = [], [], {}
+    for name in names:
+        t1 = time.time()
+        for seed in range(seeds):
+            try:
+                run_one(name, seed, args.quick, args.nuq_bandwidth, rows, scales)
+            except FileNotFoundError as exc:
+                print(f"skipping {name}: {exc}", file=sys.stderr)
+                break
+        if rows and rows[-1]["problem"] not in labels.values():
+            labels[name] = rows[-1]["problem"]
+        print(f"{name}: {time.time() - t1:.0f} s", file=sys.stderr)
+    exch = [labels[n] for n in names if n in labels and n != "extrapolation"]
+    parts = [
+        f"Command: `python3 benchmarks/calibration.py {' '.join(argv if argv is not None else sys.argv[1:])}`; "
+        f"{seeds} seeds; machine: {platform.machine()} {platform.processor() or ''} "
+        f"({platform.python_implementation()} {platform.python_version()}); "
+        f"NUQ bandwidth {args.nuq_bandwidth!r}; wall time {time.time() - t0:.0f} s.",
+        *coverage_tables(rows, exch),
+        proper_table(rows, exch),
+        scale_table(scales, [*exch, *([labels["extrapolation"]] if "extrapolation" in labels else [])]),
+    ]
+    if "extrapolation" in labels:
+        parts.append(extrapolation_table(rows, labels["extrapolation"]))
+    text = "\n\n".join(parts) + "\n"
+    print(text)
+    if args.out:
+        Path(args.out).write_text(text)
+
+
+if __name__ == "__main__":
+    main()
