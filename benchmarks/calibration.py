@@ -14,17 +14,22 @@ Methods, all on the same random forest (same seed, same training rows for the sp
 ``ours split`` = ``CalibratedUncertaintyRegressor(cv="split")`` around
 ``BayesRiskRegressor(RandomForestRegressor, NUQ)``, ``ours CV+`` (``cv=5``), MAPIE 1.x
 ``SplitConformalRegressor`` (absolute residual score) and ``CrossConformalRegressor(method="plus")``,
-the uncalibrated base (Gaussian ``mean -+ z sqrt(U_d + tau^2)``) and ``ours, data only``
-(``components="data"``, the model part switched off).
+the uncalibrated base (Gaussian ``mean -+ z sqrt(U_d + tau^2)``), ``ours, data only``
+(``components="data"``, the model part switched off) and ``ours, no LR test``
+(``test_level=None``: every part kept at its likelihood optimum).
 
 Run::
 
     OMP_NUM_THREADS=1 nice -n 19 python3 benchmarks/calibration.py --out docs/calibration_tables.md
     OMP_NUM_THREADS=1 nice -n 19 python3 benchmarks/calibration.py --quick     # < 2 min
+
+On a busy machine, one process per problem (``--problems NAME --save-rows rows_NAME.json``)
+and then ``--from-rows rows_a.json,rows_b.json,... --out FILE`` gives the same tables.
 """
 from __future__ import annotations
 
 import argparse
+import json
 import platform
 import sys
 import time
@@ -164,6 +169,8 @@ def run_one(problem, seed, quick, bandwidth, rows, scales):
     fit_rows = np.setdiff1d(np.arange(len(ytr)), cal)
     data_only = CalibratedUncertaintyRegressor(ours.estimator_, cv="prefit", components="data")
     data_only.fit(Xtr[cal], ytr[cal])
+    no_test = CalibratedUncertaintyRegressor(ours.estimator_, cv="prefit", test_level=None)
+    no_test.fit(Xtr[cal], ytr[cal])
     cvplus = CalibratedUncertaintyRegressor(make_base(seed, quick, bandwidth), cv=5,
                                             random_state=seed).fit(Xtr, ytr)
     scales.append(dict(problem=label, seed=seed, a=ours.data_scale_, b=ours.model_scale_,
@@ -178,7 +185,8 @@ def run_one(problem, seed, quick, bandwidth, rows, scales):
 
     for domain, idx in tests.items():
         Xt, yt = X[idx], y[idx]
-        for name, est in (("ours split", ours), ("ours CV+", cvplus), ("ours, data only", data_only)):
+        for name, est in (("ours split", ours), ("ours CV+", cvplus), ("ours, data only", data_only),
+                          ("ours, no LR test", no_test)):
             iv, mean, sd = _ours(est, Xt)
             _record(rows, label, seed, name, yt, iv, mean, sd, domain)
         res = ours.estimator_[-1].predict_uncertainty(ours.estimator_[:-1].transform(Xt))
@@ -250,7 +258,8 @@ def scale_table(scales, problems):
 def extrapolation_table(rows, label):
     body = []
     for domain in ("in range", "outside"):
-        for m in ("ours split", "ours, data only", "base, uncalibrated", "MAPIE split", "MAPIE CV+"):
+        for m in ("ours split", "ours, no LR test", "ours, data only", "base, uncalibrated",
+                  "MAPIE split", "MAPIE CV+"):
             cells = [domain, m]
             for level in LEVELS:
                 g = _group(rows, problem=label, method=m, level=level, domain=domain)
@@ -270,13 +279,26 @@ def main(argv=None):
                    help="NUQ bandwidth on standardised features: 'scott', 'silverman', a number, "
                         "or 'default' for NUQKernelRegressor's own default")
     p.add_argument("--out", default=None, help="also write the markdown tables to this file")
+    p.add_argument("--save-rows", default=None,
+                   help="write the raw measurements (JSON) to this file, e.g. one file per problem "
+                        "run as separate processes")
+    p.add_argument("--from-rows", default=None,
+                   help="comma-separated JSON files of --save-rows: print their tables, run nothing")
     args = p.parse_args(argv)
     seeds = args.seeds or (2 if args.quick else 5)
     names = [s for s in args.problems.split(",") if s]
     warnings.filterwarnings("ignore", category=UserWarning)
     t0 = time.time()
     rows, scales, labels = [], [], {}
-    for name in names:
+    if args.from_rows:
+        for path in args.from_rows.split(","):
+            saved = json.loads(Path(path).read_text())
+            rows += saved["rows"]
+            scales += saved["scales"]
+            labels.update(saved["labels"])
+        names = [n for n in names if n in labels]
+        seeds = len({r["seed"] for r in rows})
+    for name in names if not args.from_rows else ():
         t1 = time.time()
         for seed in range(seeds):
             try:
@@ -287,6 +309,11 @@ def main(argv=None):
         if rows and rows[-1]["problem"] not in labels.values():
             labels[name] = rows[-1]["problem"]
         print(f"{name}: {time.time() - t1:.0f} s", file=sys.stderr)
+    if args.save_rows:
+        clean = [{k: (float(v) if isinstance(v, (np.floating, float)) else v) for k, v in r.items()}
+                 for r in rows]
+        sc = [{k: (v.item() if hasattr(v, "item") else v) for k, v in r.items()} for r in scales]
+        Path(args.save_rows).write_text(json.dumps({"rows": clean, "scales": sc, "labels": labels}))
     exch = [labels[n] for n in names if n in labels and n != "extrapolation"]
     parts = [
         f"Command: `python3 benchmarks/calibration.py {' '.join(argv if argv is not None else sys.argv[1:])}`; "

@@ -19,6 +19,7 @@ MODULES = [
     ("bayesrisk.neighbors", "Neighbour search"),
     ("bayesrisk.nuq", "NUQ kernel regression"),
     ("bayesrisk.meta", "Any regressor + model uncertainty"),
+    ("bayesrisk.calibration", "Calibration and conformal intervals"),
     ("bayesrisk.metrics", "Metrics"),
     ("bayesrisk.scorers", "Scorers"),
     ("bayesrisk.baselines", "Baselines (general)"),
