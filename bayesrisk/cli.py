@@ -112,6 +112,9 @@ def _pairs(left: Path, right: Path):
     if left.is_dir() != right.is_dir():
         raise ValueError("LEFT and RIGHT must both be files or both be folders")
     if not left.is_dir():
+        for role, path in (("LEFT", left), ("RIGHT", right)):
+            if not path.is_file():
+                raise FileNotFoundError(f"{role} image {path} " + ("is not a regular file" if path.exists() else "not found"))
         return [(left, right)]
     pairs = []
     for lp in sorted(p for p in left.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES):
@@ -192,12 +195,13 @@ def _write_pair(writers: dict, out: Path, stem: str, overwrite: bool) -> None:
 
     from .persistence import atomic_write_bytes
 
-    leftover, old_journals = _interrupted_outputs(out, stem)
+    leftover, old_journals = _interrupted_outputs(out, stem) if out.is_dir() else (set(), [])
     existing = [p for p in writers if (p.exists() or p.is_symlink()) and p not in leftover]
     if existing and not overwrite:
         more = f" (and {len(existing) - 1} more of the pair's {len(writers)} outputs)" if len(existing) > 1 else ""
         raise FileExistsError(f"{existing[0]} already exists{more}; nothing of this pair was written; "
                               "pass --overwrite to replace them")
+    out.mkdir(parents=True, exist_ok=True)  # only once a pair is ready: failed inputs leave no folder
     journal = out / f".{stem}.pair-incomplete-{os.getpid()}"
     atomic_write_bytes(json.dumps(sorted(p.name for p in writers)).encode(), journal, overwrite=True)
     for path, write in writers.items():
@@ -215,7 +219,6 @@ def _cmd_predict(args) -> int:
     _check_out_folder(out)
     pairs = _pairs(Path(args.left), Path(args.right))
     pipe = StereoUncertaintyPipeline.load(args.model, device=args.device)
-    out.mkdir(parents=True, exist_ok=True)
     failures = 0
     for lp, rp in pairs:
         try:

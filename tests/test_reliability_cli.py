@@ -1,0 +1,273 @@
+"""Issue 13, command line: inputs checked before anything is written, every output of a pair
+checked before any is written, rerun after a kill, explicit train/evaluation split, resume
+refusing changed settings, messages in the CLI's terms, help, formats and modes."""
+import json
+import os
+import shutil
+import stat
+
+import cv2
+import numpy as np
+import pytest
+
+from bayesrisk.cli import build_parser, main
+
+pytestmark = pytest.mark.filterwarnings("ignore:the .*-th neighbour still has")
+
+
+@pytest.fixture(scope="module")
+def saved_model(tiny_pipeline, tmp_path_factory):
+    return tiny_pipeline.save(tmp_path_factory.mktemp("model") / "model.bayesrisk")
+
+
+@pytest.fixture
+def pair(tmp_path):
+    rng = np.random.default_rng(0)
+    left, right = tmp_path / "a_left.png", tmp_path / "a_right.png"
+    img = rng.integers(0, 256, (32, 48, 3), dtype=np.uint8)
+    cv2.imwrite(str(left), img)
+    cv2.imwrite(str(right), np.roll(img, -3, axis=1))
+    return left, right
+
+
+def _predict(model, pair, out, *extra):
+    return main(["predict", str(model), str(pair[0]), str(pair[1]), "--out", str(out), *extra])
+
+
+# --------------------------------------------------------------------------- item 3 and --formats
+@pytest.mark.parametrize("formats", [",", " , ", ""])
+def test_empty_formats_are_refused(saved_model, pair, tmp_path, formats, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        _predict(saved_model, pair, tmp_path / "out", "--formats", formats)
+    assert exit_.value.code == 2 and "no format" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
+# --------------------------------------------------------------------------- item 10
+def test_one_existing_output_blocks_the_whole_pair(saved_model, pair, tmp_path, capsys):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "a_left_total_uncertainty.npy").write_bytes(b"the user's file")
+    assert _predict(saved_model, pair, out, "--formats", "npy,png") == 1
+    err = capsys.readouterr().err
+    assert "FAIL a_left.png" in err and "a_left_total_uncertainty.npy already exists" in err
+    assert "--overwrite" in err and "overwrite=True" not in err
+    assert sorted(p.name for p in out.iterdir()) == ["a_left_total_uncertainty.npy"]
+    assert (out / "a_left_total_uncertainty.npy").read_bytes() == b"the user's file"
+
+
+# --------------------------------------------------------------------------- SIGKILL during predict
+def _dead_pid():
+    import subprocess
+
+    proc = subprocess.Popen(["true"])
+    proc.wait()
+    return proc.pid
+
+
+def test_rerun_after_a_kill_completes_the_half_written_pair(saved_model, pair, tmp_path, capsys):
+    out = tmp_path / "out"
+    assert _predict(saved_model, pair, out, "--formats", "npy") == 0
+    names = sorted(p.name for p in out.iterdir())
+    # what a SIGKILL in the middle of the pair leaves: the journal, some outputs, a temporary
+    pid = _dead_pid()
+    (out / f".a_left.pair-incomplete-{pid}").write_text(json.dumps(names))
+    for name in names[3:]:
+        (out / name).unlink()
+    (out / f".{names[3]}.tmp-{pid}").write_bytes(b"half")
+    assert _predict(saved_model, pair, out, "--formats", "npy") == 0, capsys.readouterr().err
+    assert sorted(p.name for p in out.iterdir()) == names  # journal and temporary gone, pair complete
+    # without a journal of a dead run, existing outputs are still protected
+    assert _predict(saved_model, pair, out, "--formats", "npy") == 1
+
+
+# --------------------------------------------------------------------------- formats, dtypes, modes, colour bars
+def test_maps_are_float32_files_are_0644_and_kitti_png_is_written(saved_model, pair, tmp_path):
+    from bayesrisk.stereo.io import read_kitti_disparity, read_pfm
+
+    out = tmp_path / "out"
+    old = os.umask(0o022)
+    try:
+        assert _predict(saved_model, pair, out, "--formats", "npy,pfm,png,kitti") == 0
+    finally:
+        os.umask(old)
+    for p in out.iterdir():
+        assert stat.S_IMODE(p.stat().st_mode) == 0o644, p.name
+    for name in ("disparity", "model_uncertainty", "total_uncertainty", "model_uncertainty_bound"):
+        assert np.load(out / f"a_left_{name}.npy").dtype == np.float32, name
+    disp = np.load(out / "a_left_disparity.npy")
+    kitti, valid = read_kitti_disparity(out / "a_left_disparity_kitti.png")
+    assert valid.all() and np.abs(kitti - disp).max() <= 1 / 512 + 1e-6
+    assert np.array_equal(read_pfm(out / "a_left_disparity.pfm"), disp)
+
+
+def test_png_maps_have_a_colour_bar_and_a_fixed_scale_option(saved_model, pair, tmp_path):
+    from bayesrisk.stereo.viz import colorize
+
+    assert _predict(saved_model, pair, tmp_path / "bar", "--formats", "npy,png", "--disp-range", "0", "16") == 0
+    assert _predict(saved_model, pair, tmp_path / "plain", "--formats", "png", "--no-colorbar") == 0
+    with_bar = cv2.imread(str(tmp_path / "bar" / "a_left_disparity.png"))[..., ::-1]
+    plain = cv2.imread(str(tmp_path / "plain" / "a_left_disparity.png"))
+    assert plain.shape == (32, 48, 3) and with_bar.shape[0] > 32 and with_bar.shape[1] == 48
+    disp = np.load(tmp_path / "bar" / "a_left_disparity.npy")
+    assert np.array_equal(with_bar[:32], colorize(disp, cmap="turbo", vmin=0, vmax=16))  # the fixed scale
+    with pytest.raises(SystemExit):
+        _predict(saved_model, pair, tmp_path / "x", "--disp-range", "5", "1")
+
+
+# --------------------------------------------------------------------------- inputs before outputs
+def test_predict_checks_inputs_before_creating_the_folder(saved_model, pair, tmp_path, capsys):
+    out = tmp_path / "new"
+    assert main(["predict", str(saved_model), str(tmp_path / "nope.png"), str(pair[1]), "--out", str(out)]) == 2
+    assert "LEFT image" in capsys.readouterr().err and not out.exists()
+    broken = tmp_path / "broken.png"
+    broken.write_bytes(b"\x89PNG\r\n\x1a\n junk")
+    assert main(["predict", str(saved_model), str(broken), str(pair[1]), "--out", str(out)]) == 1
+    assert not out.exists()  # no pair written: no folder
+    assert main(["predict", str(tmp_path / "missing.bayesrisk"), str(pair[0]), str(pair[1]), "--out", str(out)]) == 2
+    assert not out.exists()
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    assert _predict(saved_model, pair, afile) == 2
+    err = capsys.readouterr().err
+    assert "--out" in err and "is a file, expected a folder" in err and "Errno" not in err
+
+
+def test_model_path_that_is_a_directory(saved_model, pair, capsys):
+    assert main(["predict", str(saved_model.parent), str(pair[0]), str(pair[1])]) == 2
+    err = capsys.readouterr().err
+    assert "is a directory, expected a bayesrisk file; did you mean" in err and "model.bayesrisk" in err
+
+
+def test_predict_on_a_text_file_as_model(pair, tmp_path, capsys):
+    report = tmp_path / "report.md"
+    report.write_text("# not a model\n")
+    assert main(["predict", str(report), str(pair[0]), str(pair[1]), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "report.md is not a readable bayesrisk file: not a torch archive" in err and "weights_only" not in err
+
+
+def test_train_needs_root_and_creates_nothing_on_bad_input(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["train", "--dataset", "kitti2015", "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "--dataset kitti2015 needs --root" in err and "None" not in err
+    assert main(["train", "--dataset", "bundled", "--out", str(out), "--max-disp", "20", "--quiet"]) == 2
+    assert "max_disp must be a positive multiple of 16" in capsys.readouterr().err
+    assert main(["train", "--dataset", "bundled", "--root", str(tmp_path), "--out", str(out), "--quiet"]) == 2
+    assert "--root does not apply to --dataset bundled" in capsys.readouterr().err
+    assert main(["train", "--dataset", "bundled", "--out", str(out), "--crop", "0", "0", "--quiet"]) == 2
+    assert not out.exists()
+
+
+def test_evaluate_checks_root_and_json_before_loading_the_model(tmp_path, capsys):
+    never = tmp_path / "never-read.bayesrisk"  # does not exist: the cheap checks must speak first
+    assert main(["evaluate", str(never), "--dataset", "kitti2015"]) == 2
+    assert "needs --root" in capsys.readouterr().err
+    js = tmp_path / "m.json"
+    js.write_text("{}")
+    assert main(["evaluate", str(never), "--dataset", "bundled", "--json", str(js)]) == 2
+    err = capsys.readouterr().err
+    assert "m.json already exists; pass --overwrite" in err and "overwrite=True" not in err
+    assert main(["evaluate", str(never), "--dataset", "bundled", "--json", str(tmp_path / "no" / "m.json")]) == 2
+    assert "does not exist" in capsys.readouterr().err and js.read_text() == "{}"
+
+
+# --------------------------------------------------------------------------- SIGINT in train
+def test_sigint_during_train_prints_where_the_checkpoint_is(tmp_path, monkeypatch, capsys):
+    from bayesrisk.stereo.pipeline import StereoUncertaintyPipeline
+
+    def interrupted(self, dataset, checkpoint_path=None, **kw):
+        checkpoint_path.write_bytes(b"epoch 1")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(StereoUncertaintyPipeline, "fit", interrupted)
+    out = tmp_path / "run"
+    assert main(["train", "--dataset", "bundled", "--scenes", "tsukuba", "--out", str(out), "--quiet"]) == 130
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1
+    assert str(out / "checkpoint.bayesrisk") in err and "--resume" in err
+
+
+# --------------------------------------------------------------------------- help and version
+def test_every_option_has_help_and_version_is_printed(capsys):
+    import argparse
+
+    from bayesrisk import __version__
+
+    parser = build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    missing = [f"{name} {a.dest}" for name, p in [("bayesrisk", parser), *sub.choices.items()]
+               for a in p._actions if not isinstance(a, (argparse._HelpAction, argparse._SubParsersAction))
+               and not a.help]
+    assert missing == []
+    with pytest.raises(SystemExit) as exit_:
+        main(["--version"])
+    assert exit_.value.code == 0 and __version__ in capsys.readouterr().out
+
+
+# --------------------------------------------------------------------------- explicit split
+def test_evaluation_on_training_scenes_is_refused(tiny_pipeline, tmp_path, capsys):
+    from bayesrisk.stereo import StereoUncertaintyPipeline
+
+    from bayesrisk.stereo.datasets import make_dataset
+
+    pipe = StereoUncertaintyPipeline.load(tiny_pipeline.save(tmp_path / "m.bayesrisk"))
+    # the issue's case: train --subset 2 and evaluate --subset 2 (same seed) pick the same scenes
+    pipe.train_data_ = {"dataset": "BundledMiddlebury", "names": make_dataset("bundled", subset=2).names}
+    model = pipe.save(tmp_path / "subset.bayesrisk")
+    args = ["evaluate", str(model), "--dataset", "bundled", "--downscale", "4", "--max-disp", "16", "--quiet"]
+    assert main([*args, "--subset", "2"]) == 2
+    assert "2 of the 2 evaluation pairs were used to train this model" in capsys.readouterr().err
+    pipe.train_data_ = {"dataset": "BundledMiddlebury", "names": ["tsukuba", "venus"]}
+    model = pipe.save(tmp_path / "bundled.bayesrisk")
+    args[1] = str(model)
+    assert main([*args, "--scenes", "tsukuba,cones"]) == 2
+    err = capsys.readouterr().err
+    assert "1 of the 2 evaluation pairs were used to train this model (tsukuba)" in err
+    assert "--allow-train-overlap" in err
+    assert main([*args, "--scenes", "cones"]) == 0
+    assert main([*args, "--scenes", "tsukuba", "--allow-train-overlap"]) == 0
+    assert "training pairs (--allow-train-overlap)" in capsys.readouterr().out
+    assert main([*args, "--scenes", "tsukuba,nope"]) == 2
+    assert "unknown bundled scene" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------- item 1 through the CLI
+TRAIN = ["train", "--dataset", "bundled", "--scenes", "tsukuba,venus", "--downscale", "4", "--crop", "32", "64",
+         "--max-disp", "32", "--epochs", "1", "--batch-size", "2", "--nuq-pixels", "10", "--quiet"]
+
+
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("run")
+    assert main([*TRAIN, "--out", str(out)]) == 0
+    return out
+
+
+@pytest.mark.parametrize("change, field", [
+    (["--max-disp", "48"], "model_config.max_disp: checkpoint 32, now 48"),
+    (["--crop", "32", "32"], "crop_size: checkpoint [32, 64], now [32, 32]"),
+    (["--seed", "3"], "seed: checkpoint 0, now 3"),
+    (["--scenes", "tsukuba,cones"], "dataset.names_sha256"),
+    (["--preset", "paper"], "model_config."),
+])
+def test_cli_resume_refuses_changed_settings(finished_run, tmp_path, change, field, capsys):
+    run = tmp_path / "run"
+    shutil.copytree(finished_run, run)
+    before = (run / "checkpoint.bayesrisk").read_bytes()
+    assert main([*TRAIN, "--out", str(run), "--resume", "--overwrite", *change]) == 2
+    err = capsys.readouterr().err
+    assert "different training configuration" in err and field in err
+    assert (run / "checkpoint.bayesrisk").read_bytes() == before
+
+
+def test_cli_resume_may_add_epochs(finished_run, tmp_path):
+    from bayesrisk.stereo import StereoUncertaintyPipeline
+
+    run = tmp_path / "run"
+    shutil.copytree(finished_run, run)
+    assert main([*TRAIN, "--out", str(run), "--resume", "--overwrite", "--epochs", "2"]) == 0
+    assert [h["epoch"] for h in StereoUncertaintyPipeline.load(run / "model.bayesrisk").history_] == [0, 1]
+    trained = StereoUncertaintyPipeline.load(run / "model.bayesrisk").train_data_
+    assert trained == {"dataset": "BundledMiddlebury", "names": ["tsukuba", "venus"]}
