@@ -95,6 +95,26 @@ def _epoch_seed(seed, epoch):
     return int(np.random.SeedSequence([seed, epoch]).generate_state(1)[0])
 
 
+#: Largest |y| (and target_range bound) the float32 network and loss handle: squared spreads
+#: (variances) must stay below float32's max of 3.4e38.
+MAX_ABS_TARGET = 1e18
+
+
+def _check_float32_targets(y, target_range):
+    """Refuse targets that float32 cannot train on (they would overflow silently)."""
+    values = np.abs(np.asarray(y, dtype=np.float64))
+    if target_range is not None:
+        values = np.concatenate([values, np.abs(np.asarray(target_range, dtype=np.float64))])
+    top = float(values.max()) if values.size else 0.0
+    if top > MAX_ABS_TARGET:
+        raise ValueError(
+            f"y (or target_range) reaches magnitude {top:.3g}; OrdinalDistributionRegressor trains in float32 and "
+            f"needs |y| <= {MAX_ABS_TARGET:.0e} so that variances stay finite. Divide y by a constant "
+            "(e.g. a power of 10) and multiply the predicted means, intervals and bin edges back "
+            "(variances by its square)"
+        )
+
+
 class OrdinalDistributionRegressor(RegressorMixin, TransformerMixin, BaseEstimator):
     """Ordinal distribution regressor: a PMF over target bins, its mean and variance.
 
@@ -326,8 +346,8 @@ class OrdinalDistributionRegressor(RegressorMixin, TransformerMixin, BaseEstimat
             bad("optimizer", f"one of {tuple(_OPTIMIZERS)} or a torch.optim.Optimizer class")
         if not _is_real(self.lr) or not self.lr > 0 or not np.isfinite(self.lr):
             bad("lr", "a positive finite number")
-        if not _is_real(self.weight_decay) or not self.weight_decay >= 0:
-            bad("weight_decay", "a number >= 0")
+        if not _is_real(self.weight_decay) or not self.weight_decay >= 0 or not np.isfinite(self.weight_decay):
+            bad("weight_decay", "a finite number >= 0")
         if not _is_int(self.batch_size) or self.batch_size < 1:
             bad("batch_size", "an integer >= 1")
         if not _is_int(self.max_epochs) or self.max_epochs < 1:
@@ -418,6 +438,7 @@ class OrdinalDistributionRegressor(RegressorMixin, TransformerMixin, BaseEstimat
         return torch.random.fork_rng(devices=devices)
 
     def _initialize(self, X, y, learned_range_check="raise"):
+        _check_float32_targets(y, self.target_range)
         self._device = torch.device(self.device)
         self._seed = _seed_from(self.random_state)
         self.x_mean_ = X.mean(axis=0)
@@ -461,7 +482,14 @@ class OrdinalDistributionRegressor(RegressorMixin, TransformerMixin, BaseEstimat
         self.tsud_dropped_ = []
 
     def _to_tensor(self, X, device=None):
-        Xs = ((X - self.x_mean_) / self.x_scale_).astype(np.float32)
+        with np.errstate(over="ignore", invalid="ignore"):
+            Xs = ((X - self.x_mean_) / self.x_scale_).astype(np.float32)
+        if not np.isfinite(Xs).all():
+            raise ValueError(
+                f"X has values too far from the training data for the float32 network: after standardisation "
+                f"{int((~np.isfinite(Xs)).any(axis=1).sum())} row(s) exceed the float32 range "
+                f"(X magnitude up to {float(np.max(np.abs(X))):.3g}); check the features' units"
+            )
         return torch.from_numpy(np.ascontiguousarray(Xs)).to(self._device if device is None else device)
 
     def _move(self, device):

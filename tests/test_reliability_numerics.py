@@ -242,3 +242,36 @@ def test_autocast_inference_matches_float32(trained_model, dtype):
     assert diff.mean() < tol["mean"], float(diff.mean())
     assert diff.quantile(0.99) < tol["p99"], float(diff.quantile(0.99))
     assert ((v - v32).abs() / (v32 + 1e-3)).mean() < tol["var_rel"]
+
+
+# --------------------------------------------------------------------------- issue 13: float32 limits of ODR
+def test_odr_refuses_targets_float32_cannot_hold():
+    from bayesrisk.ordinal import OrdinalDistributionRegressor
+
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(30, 2))
+    y = X[:, 0] + 3
+    with pytest.raises(ValueError, match=r"y \(or target_range\) reaches magnitude .*e\+39.*float32"):
+        OrdinalDistributionRegressor(n_bins=8, max_epochs=1).fit(X, y * 1e39)
+    with pytest.raises(ValueError, match=r"reaches magnitude 1e\+20"):
+        OrdinalDistributionRegressor(n_bins=8, max_epochs=1, target_range=(0, 1e20)).fit(X, y)
+    odr = OrdinalDistributionRegressor(n_bins=8, max_epochs=1).fit(X, y * 1e15)  # within the limit: finite
+    assert np.isfinite(odr.predict(X)).all()
+
+
+def test_odr_predict_far_outside_float32_names_the_input():
+    from bayesrisk.ordinal import OrdinalDistributionRegressor
+
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(30, 2))
+    odr = OrdinalDistributionRegressor(n_bins=8, max_epochs=1).fit(X, X[:, 0])
+    with pytest.raises(ValueError, match=r"X has values too far from the training data .* 1 row\(s\) .*1e\+300"):
+        odr.predict(np.array([[1e300, 0.0], [0.0, 0.0]]))
+
+
+@pytest.mark.parametrize("wd", [float("inf"), float("nan")])
+def test_odr_weight_decay_must_be_finite(wd):
+    from bayesrisk.ordinal import OrdinalDistributionRegressor
+
+    with pytest.raises(ValueError, match="weight_decay must be a finite number >= 0"):
+        OrdinalDistributionRegressor(weight_decay=wd).fit(np.ones((4, 1)), np.arange(4.0))
