@@ -75,13 +75,18 @@ def test_local_cluster_joblib_and_blockwise():
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
                                   dashboard_address=None) as cluster, \
             distributed.Client(cluster) as client:
-        with joblib.parallel_config(backend="dask"):
+        workers = set(client.scheduler_info()["workers"])
+        assert len(workers) == 2
+        with distributed.get_task_stream(client) as stream, joblib.parallel_config(backend="dask"):
             assert _use_joblib_over_chunks(nuq, 7)  # the torch search too goes to the workers
             res = nuq.predict_uncertainty(Q)
         for name in ("mean", "data", "model"):
             np.testing.assert_array_equal(getattr(res, name), getattr(ref, name))
-        # both workers took part
-        assert len(client.scheduler_info()["workers"]) == 2
+        # where the chunks ran: the scheduler's task stream names the worker of every task; the
+        # joblib batches that hold NUQ's chunk function ran there (not in this process)
+        chunk_tasks = [t for t in stream.data if "_predict_chunk" in str(t["key"])]
+        assert chunk_tasks, f"no NUQ chunk ran on the cluster; tasks: {[t['key'] for t in stream.data][:5]}"
+        assert {t["worker"] for t in chunk_tasks} <= workers
         lazy = predict_uncertainty_blockwise(nuq, da.from_array(Q, chunks=(150, 6)))
         mean, _, model = client.compute([lazy.mean, lazy.data, lazy.model], sync=True)
         np.testing.assert_array_equal(mean, ref.mean)
