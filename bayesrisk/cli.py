@@ -80,6 +80,12 @@ def _cmd_predict(args) -> int:
     import numpy as np
 
     pipe = StereoUncertaintyPipeline.load(args.model, device=args.device)
+    if args.accept_density is not None and not 0.0 <= args.accept_density <= 1.0:
+        print(f"error: --accept-density must lie in [0, 1], got {args.accept_density}", file=sys.stderr)
+        return 2
+    from .stereo import tools
+
+    reference = tools.shift_reference_from_embeddings(pipe) if args.shift_report else None
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     failures = 0
@@ -101,6 +107,11 @@ def _cmd_predict(args) -> int:
                     cmap = "turbo" if name == "disparity" else "magma"
                     values = arr if name == "disparity" else np.log1p(arr)
                     save_colorized(values, base.with_suffix(".png"), cmap=cmap, overwrite=args.overwrite)
+            if args.accept_density is not None:  # least uncertain (total) share of the pixels
+                tools.write_mask_png(out / f"{stem}_accepted.png", tools.accepted_pixels(pred, args.accept_density),
+                                     overwrite=args.overwrite)
+            if reference is not None:
+                print(reference.score([pred.model_uncertainty], names=[lp.name]).summary_line())
             print(f"ok   {lp.name}: mean disparity {pred.disparity.mean():.2f} px, "
                   f"mean U_d {pred.data_uncertainty.mean():.3f} px², mean τ² {pred.model_uncertainty.mean():.3f} px²")
         except Exception as exc:  # report per-file failures and go on with the rest
@@ -124,6 +135,10 @@ def _cmd_evaluate(args) -> int:
     pipe.verbose = 0 if args.quiet else 1
     evaluation = pipe.evaluate(dataset)
     print(evaluation.to_markdown())
+    if args.shift_report:
+        from .stereo import tools
+
+        print(tools.shift_report(pipe, tools.shift_reference_from_embeddings(pipe), dataset).to_markdown())
     if args.json:
         from .persistence import atomic_write_bytes
 
@@ -173,6 +188,10 @@ def build_parser() -> argparse.ArgumentParser:
     predict.add_argument("--out", default="predictions")
     predict.add_argument("--formats", default="npy,png", help="comma list of npy, pfm, png (default: %(default)s)")
     predict.add_argument("--device", default=None)
+    predict.add_argument("--accept-density", type=float, metavar="D",
+                         help="also write <stem>_accepted.png: the share D of pixels with the lowest total uncertainty")
+    predict.add_argument("--shift-report", action="store_true",
+                         help="print how unlike the training data each pair is (tau^2 vs the training images)")
     predict.add_argument("--overwrite", action="store_true")
     predict.set_defaults(func=_cmd_predict)
 
@@ -186,6 +205,8 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--downscale", type=float)
     evaluate.add_argument("--json", help="also write the per-image and summary metrics as JSON")
     evaluate.add_argument("--device", default=None)
+    evaluate.add_argument("--shift-report", action="store_true",
+                          help="also print the domain-shift table (tau^2 vs the training images)")
     evaluate.add_argument("--overwrite", action="store_true")
     evaluate.add_argument("--quiet", action="store_true")
     evaluate.set_defaults(func=_cmd_evaluate)

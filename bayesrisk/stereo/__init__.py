@@ -23,6 +23,11 @@ _EXPORTS = {
     "sgbm_disparity": "bayesrisk.stereo.sgbm",
     "TrainConfig": "bayesrisk.stereo.training",
     "run_demo": "bayesrisk.stereo.demo",
+    "rank_noisy_pixels": "bayesrisk.stereo.tools",
+    "rank_pairs_for_labeling": "bayesrisk.stereo.tools",
+    "shift_reference_from_dataset": "bayesrisk.stereo.tools",
+    "shift_reference_from_embeddings": "bayesrisk.stereo.tools",
+    "shift_report": "bayesrisk.stereo.tools",
 }
 
 __all__ = list(_EXPORTS)

@@ -1,0 +1,311 @@
+"""Domain-shift report: is this image (batch) unlike the data the model was trained on?
+
+For every image (or batch of samples) we summarise its model-uncertainty map ``tau^2`` by a
+few statistics (mean and upper percentiles) and compare each with the distribution of the
+same statistic over *reference* images from the training domain (held-out images of the
+training distribution are best; training images themselves score a little low because
+NUQ has seen their pixels). The comparison is scale-free: a percentile rank among the
+reference images, a z-score of the *logarithm* of the statistic (a constant factor in
+``tau^2`` cancels), and the share of the image's values above the reference's pooled
+upper quantile. A pair whose statistics lie above (nearly) all reference images is flagged
+as out of the training domain.
+
+``ShiftReference`` is torch-free; :mod:`bayesrisk.stereo.tools` builds one from a
+fitted :class:`~bayesrisk.stereo.StereoUncertaintyPipeline`.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from sklearn.base import BaseEstimator
+from sklearn.utils import check_random_state
+from sklearn.utils.validation import check_is_fitted
+
+__all__ = ["batch_statistics", "ShiftReference", "ShiftReport", "roc_auc"]
+
+_TINY = 1e-300
+#: floor of the reference's log-statistic spread (1 %): keeps z finite for identical references
+_MIN_LOG_STD = 0.01
+
+
+def _as_batches(values, groups=None, masks=None) -> list:
+    """A list of flat finite float64 arrays, one per image/batch."""
+    if groups is not None:
+        arr = np.asarray(values, dtype=np.float64).ravel()
+        g = np.asarray(groups).ravel()
+        if g.shape != arr.shape:
+            raise ValueError(f"groups has {g.size} entries, values has {arr.size}")
+        if masks is not None:
+            raise ValueError("pass masks only with a list (or batch array) of maps, not with groups")
+        labels = np.unique(g)
+        batches = [arr[g == lab] for lab in labels]
+    else:
+        if isinstance(values, np.ndarray) or np.isscalar(values):
+            arr = np.asarray(values, dtype=np.float64)
+            if arr.ndim < 2:
+                raise ValueError(
+                    "values must be a list of per-image arrays, a (B, ...) batch of maps, or a "
+                    f"1-D array with groups; got an array of shape {arr.shape} without groups"
+                )
+            values = list(arr)
+        values = list(values)
+        if masks is not None:
+            masks = list(masks)
+            if len(masks) != len(values):
+                raise ValueError(f"{len(masks)} masks for {len(values)} images")
+        batches = []
+        for i, v in enumerate(values):
+            a = np.asarray(v, dtype=np.float64)
+            if masks is not None and masks[i] is not None:
+                m = np.asarray(masks[i], dtype=bool)
+                if m.shape != a.shape:
+                    raise ValueError(f"mask {i} has shape {m.shape}, image {i} has shape {a.shape}")
+                a = a[m]
+            batches.append(a.ravel())
+    if not batches:
+        raise ValueError("no images/batches given")
+    for i, b in enumerate(batches):
+        if b.size == 0:
+            raise ValueError(f"image/batch {i} has no values")
+        if np.any(np.isnan(b)) or np.any(b < 0):
+            raise ValueError(f"image/batch {i} has NaN or negative uncertainty values")
+    return batches
+
+
+def batch_statistics(values, *, groups=None, masks=None, percentiles=(90, 99)):
+    """Mean and upper percentiles of the uncertainty of each image/batch.
+
+    Parameters
+    ----------
+    values : list of array-like, array of shape (B, ...), or 1-D array with ``groups``
+        Non-negative uncertainty (e.g. ``tau^2`` maps, px**2), one entry per image.
+    groups : array-like of shape (n,), optional
+        Batch label of every value of a 1-D ``values``.
+    masks : list of bool arrays, optional
+        Valid pixels of each image.
+    percentiles : sequence of float in (0, 100), default=(90, 99)
+
+    Returns
+    -------
+    stats : ndarray of shape (n_batches, 1 + len(percentiles))
+        Columns: mean, then the percentiles, units of ``values``.
+    names : list of str
+        ``["mean", "p90", "p99"]`` by default.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from bayesrisk.shift import batch_statistics
+    >>> stats, names = batch_statistics([np.arange(101.0)], percentiles=(90,))
+    >>> names, stats.tolist()
+    (['mean', 'p90'], [[50.0, 90.0]])
+    """
+    pcts = tuple(float(p) for p in percentiles)
+    if any(not 0 < p < 100 for p in pcts):
+        raise ValueError(f"percentiles must lie in (0, 100), got {percentiles!r}")
+    batches = _as_batches(values, groups, masks)
+    stats = np.array([[b.mean(), *np.percentile(b, pcts)] if pcts else [b.mean()] for b in batches])
+    return stats, ["mean", *(f"p{p:g}" for p in pcts)]
+
+
+def roc_auc(scores_negative, scores_positive) -> float:
+    """AUROC of separating positives (e.g. out-of-domain) from negatives by a score.
+
+    The probability that a random positive scores higher than a random negative (ties
+    count one half).
+
+    Examples
+    --------
+    >>> from bayesrisk.shift import roc_auc
+    >>> roc_auc([0.1, 0.2], [0.3, 0.15])
+    0.75
+    """
+    neg = np.asarray(scores_negative, dtype=np.float64).ravel()
+    pos = np.asarray(scores_positive, dtype=np.float64).ravel()
+    if neg.size == 0 or pos.size == 0:
+        raise ValueError("roc_auc needs at least one negative and one positive score")
+    greater = (pos[:, None] > neg[None, :]).sum()
+    ties = (pos[:, None] == neg[None, :]).sum()
+    return float((greater + 0.5 * ties) / (pos.size * neg.size))
+
+
+@dataclass(frozen=True)
+class ShiftReport:
+    """Shift statistics of a set of images/batches against a :class:`ShiftReference`.
+
+    Attributes
+    ----------
+    names : list of str
+        Image names (or indices as strings).
+    statistic_names : list of str
+        E.g. ``["mean", "p90", "p99"]``.
+    statistics : ndarray of shape (n, n_stats)
+        The images' statistics, units of the uncertainty.
+    percentile : ndarray of shape (n, n_stats)
+        Share (%) of the reference images with a smaller statistic (ties half): 50 is
+        typical, 100 means above every reference image.
+    zscore : ndarray of shape (n, n_stats)
+        ``(log stat - mean log ref) / std log ref``.
+    exceed_fraction : ndarray of shape (n,)
+        Share of the image's values above the reference's pooled ``pixel_quantile``
+        (about ``1 - pixel_quantile`` in domain).
+    score : ndarray of shape (n,)
+        The shift score: mean z-score over the statistics (larger = more unlike the
+        training data); use it to rank or threshold images.
+    flagged : ndarray of bool, shape (n,)
+        Some statistic lies at or above the reference's ``flag_percentile``.
+    """
+
+    names: list
+    statistic_names: list
+    statistics: np.ndarray
+    percentile: np.ndarray
+    zscore: np.ndarray
+    exceed_fraction: np.ndarray
+    score: np.ndarray
+    flagged: np.ndarray
+    pixel_quantile: float
+    n_reference: int
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+    def summary_line(self, i=0) -> str:
+        """One human-readable line about image ``i``."""
+        j = int(np.argmax(self.percentile[i]))
+        verdict = ("UNLIKE the training data" if self.flagged[i] else "within the training range")
+        return (f"shift {self.names[i]}: {self.statistic_names[j]} tau^2 above "
+                f"{self.percentile[i, j]:.0f}% of {self.n_reference} reference images "
+                f"(score {self.score[i]:+.2f}), {100 * self.exceed_fraction[i]:.1f}% of pixels above "
+                f"the reference {100 * self.pixel_quantile:g}th percentile: {verdict}")
+
+    def to_markdown(self) -> str:
+        """Markdown table: one row per image."""
+        head = ["image", *(f"{s} %ile" for s in self.statistic_names), "> ref q (%)", "score", "shifted"]
+        rows = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        for i, name in enumerate(self.names):
+            cells = [str(name), *(f"{p:.0f}" for p in self.percentile[i]),
+                     f"{100 * self.exceed_fraction[i]:.1f}", f"{self.score[i]:+.2f}",
+                     "yes" if self.flagged[i] else "no"]
+            rows.append("| " + " | ".join(cells) + " |")
+        return "\n".join(rows)
+
+
+class ShiftReference(BaseEstimator):
+    """Distribution of per-image uncertainty statistics over in-domain reference images.
+
+    Parameters
+    ----------
+    percentiles : sequence of float, default=(90, 99)
+        Upper percentiles of each image's uncertainty used besides its mean.
+    pixel_quantile : float in (0, 1), default=0.99
+        Quantile of the pooled reference values for ``exceed_fraction``.
+    flag_percentile : float in (0, 100], default=99
+        An image is flagged when a statistic's percentile rank reaches it.
+    max_pooled : int, default=200_000
+        Reference values kept (uniform subsample) for the pooled quantile.
+    random_state : int, RandomState or None, default=0
+        Subsampling of the pooled values.
+
+    Attributes
+    ----------
+    statistics_ : ndarray of shape (n_reference, n_stats)
+    statistic_names_ : list of str
+    log_mean_, log_std_ : ndarray of shape (n_stats,)
+        Mean and std of the log statistics (std floored at 0.01, i.e. 1 %).
+    pixel_threshold_ : float
+        ``pixel_quantile`` of the pooled reference values.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from bayesrisk.shift import ShiftReference
+    >>> rng = np.random.default_rng(0)
+    >>> reference = [rng.gamma(2.0, 1.0, 500) for _ in range(20)]       # in-domain tau^2 maps
+    >>> ref = ShiftReference().fit(reference)
+    >>> report = ref.score([rng.gamma(2.0, 1.0, 500), rng.gamma(2.0, 5.0, 500)], names=["a", "b"])
+    >>> report.flagged.tolist()
+    [False, True]
+    """
+
+    def __init__(self, percentiles=(90, 99), pixel_quantile=0.99, flag_percentile=99.0,
+                 max_pooled=200_000, random_state=0):
+        self.percentiles = percentiles
+        self.pixel_quantile = pixel_quantile
+        self.flag_percentile = flag_percentile
+        self.max_pooled = max_pooled
+        self.random_state = random_state
+
+    def _check_params(self):
+        if not 0 < float(self.pixel_quantile) < 1:
+            raise ValueError(f"pixel_quantile must lie in (0, 1), got {self.pixel_quantile!r}")
+        if not 0 < float(self.flag_percentile) <= 100:
+            raise ValueError(f"flag_percentile must lie in (0, 100], got {self.flag_percentile!r}")
+        if int(self.max_pooled) < 1:
+            raise ValueError(f"max_pooled must be >= 1, got {self.max_pooled!r}")
+
+    def fit(self, values, *, groups=None, masks=None):
+        """Store the statistics of the reference images.
+
+        Parameters
+        ----------
+        values : list of array-like, array of shape (B, ...), or 1-D array with ``groups``
+            Uncertainty (``tau^2``) of in-domain images not used for training, ideally;
+            at least 2 images (20+ for meaningful percentiles).
+        groups, masks : see :func:`batch_statistics`.
+
+        Returns
+        -------
+        self
+        """
+        self._check_params()
+        stats, names = batch_statistics(values, groups=groups, masks=masks, percentiles=self.percentiles)
+        if len(stats) < 2:
+            raise ValueError(f"a shift reference needs at least 2 reference images, got {len(stats)}")
+        pooled = np.concatenate(_as_batches(values, groups, masks))
+        if len(pooled) > int(self.max_pooled):
+            rng = check_random_state(self.random_state)
+            pooled = pooled[rng.choice(len(pooled), int(self.max_pooled), replace=False)]
+        logs = np.log(np.maximum(stats, _TINY))
+        self.statistics_ = stats
+        self.statistic_names_ = names
+        self.log_mean_ = logs.mean(axis=0)
+        self.log_std_ = np.maximum(logs.std(axis=0, ddof=1), _MIN_LOG_STD)
+        self.pixel_threshold_ = float(np.quantile(pooled, float(self.pixel_quantile)))
+        self.n_reference_ = len(stats)
+        return self
+
+    def score(self, values, *, groups=None, masks=None, names=None) -> ShiftReport:
+        """Shift report of new images against the reference.
+
+        Parameters
+        ----------
+        values, groups, masks : see :meth:`fit`.
+        names : sequence of str, optional
+            Image names for the report (default: their indices).
+
+        Returns
+        -------
+        ShiftReport
+        """
+        check_is_fitted(self, "statistics_")
+        batches = _as_batches(values, groups, masks)
+        stats, _ = batch_statistics(batches, percentiles=self.percentiles)
+        ref = self.statistics_
+        below = (ref[None, :, :] < stats[:, None, :]).sum(axis=1)
+        ties = (ref[None, :, :] == stats[:, None, :]).sum(axis=1)
+        percentile = 100.0 * (below + 0.5 * ties) / len(ref)
+        z = (np.log(np.maximum(stats, _TINY)) - self.log_mean_) / self.log_std_
+        exceed = np.array([float(np.mean(b > self.pixel_threshold_)) for b in batches])
+        if names is None:
+            names = [str(i) for i in range(len(batches))]
+        names = [str(n) for n in names]
+        if len(names) != len(batches):
+            raise ValueError(f"{len(names)} names for {len(batches)} images")
+        return ShiftReport(
+            names=names, statistic_names=list(self.statistic_names_), statistics=stats,
+            percentile=percentile, zscore=z, exceed_fraction=exceed, score=z.mean(axis=1),
+            flagged=(percentile >= float(self.flag_percentile)).any(axis=1),
+            pixel_quantile=float(self.pixel_quantile), n_reference=int(self.n_reference_),
+        )

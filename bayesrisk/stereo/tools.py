@@ -1,0 +1,297 @@
+"""The uncertainty tools for stereo: accepted pixels, noisy ground truth, pairs to label,
+domain shift (see docs/uncertainty_tools.md).
+
+These wrap the general tools of :mod:`bayesrisk.selection`, :mod:`bayesrisk.curation`,
+:mod:`bayesrisk.acquisition` and :mod:`bayesrisk.shift` around a fitted
+:class:`~bayesrisk.stereo.StereoUncertaintyPipeline` and a dataset of stereo samples
+(dicts with ``left``, ``right`` and, for curation, ``disparity``/``valid``).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from sklearn.base import clone
+from sklearn.utils.validation import check_is_fitted
+
+from ..curation import noise_scores
+from ..selection import accepted_pixels
+from ..shift import ShiftReference
+
+__all__ = [
+    "accepted_pixels",
+    "write_mask_png",
+    "predict_dataset",
+    "StereoNoiseReport",
+    "rank_noisy_pixels",
+    "rank_pairs_for_labeling",
+    "shift_reference_from_dataset",
+    "shift_reference_from_embeddings",
+    "shift_report",
+]
+
+_PAIR_STATISTICS = ("mean", "p90", "p95", "p99")
+
+
+def _name(sample, i):
+    return str(sample.get("name", i)) if isinstance(sample, dict) else str(i)
+
+
+def write_mask_png(path, mask, *, overwrite=False):
+    """Write a boolean (H, W) mask as an 8-bit PNG (255 = True), atomically.
+
+    Parameters
+    ----------
+    path : path of the ``.png`` to write
+    mask : bool array-like of shape (H, W)
+    overwrite : bool, default=False
+        Replace an existing file (otherwise ``FileExistsError``).
+    """
+    import cv2
+
+    from ..persistence import atomic_write_bytes
+
+    m = np.asarray(mask)
+    if m.dtype != bool or m.ndim != 2:
+        raise ValueError(f"mask must be a boolean (H, W) array, got {m.dtype} of shape {m.shape}")
+    ok, buf = cv2.imencode(".png", m.astype(np.uint8) * 255)
+    if not ok:
+        raise RuntimeError(f"could not encode {path} as PNG")
+    return atomic_write_bytes(buf.tobytes(), path, overwrite=overwrite)
+
+
+def predict_dataset(pipe, dataset):
+    """Yield ``(index, name, sample, prediction)`` for every sample of ``dataset``.
+
+    Parameters
+    ----------
+    pipe : fitted StereoUncertaintyPipeline
+    dataset : sequence of stereo samples (``left``, ``right`` tensors (3, H, W))
+    """
+    check_is_fitted(pipe, "model_")
+    if len(dataset) == 0:
+        raise ValueError("dataset is empty")
+    for i in range(len(dataset)):
+        sample = dataset[i]
+        yield i, _name(sample, i), sample, pipe.predict(sample["left"], sample["right"])
+
+
+def _model_map(pred, name):
+    if pred.model_uncertainty is None:
+        raise ValueError(f"pair {name}: the pipeline gives no model uncertainty "
+                         "(fit it with model_uncertainty='nuq')")
+    return pred.model_uncertainty
+
+
+# --------------------------------------------------------------------------- curation
+@dataclass(frozen=True)
+class StereoNoiseReport:
+    """Per-pixel noise scores ``|d - d_gt| / sqrt(U_d)`` of the ground truth of a dataset.
+
+    Attributes
+    ----------
+    names : list of str
+    scores : list of ndarray (H, W) float32
+        Noise score per pixel, NaN where the ground truth is invalid.
+    image_score : ndarray of shape (n_images,)
+        Share of an image's valid pixels whose score exceeds ``threshold``.
+    threshold : float
+        Score above which a pixel counts as suspicious (in data stds).
+    """
+
+    names: list
+    scores: list
+    image_score: np.ndarray
+    threshold: float
+
+    def pixel_ranking_mask(self, fraction) -> list:
+        """Masks of the globally top-``fraction`` most suspicious valid pixels, per image."""
+        if not 0.0 <= float(fraction) <= 1.0:
+            raise ValueError(f"fraction must lie in [0, 1], got {fraction!r}")
+        flat = np.concatenate([s[np.isfinite(s)] for s in self.scores])
+        k = int(round(float(fraction) * flat.size))
+        if k == 0:
+            return [np.zeros(s.shape, bool) for s in self.scores]
+        cut = np.partition(flat, flat.size - k)[flat.size - k]
+        return [np.isfinite(s) & (s >= cut) for s in self.scores]
+
+    def to_markdown(self) -> str:
+        """Images ranked by their share of suspicious pixels."""
+        rows = [f"| rank | image | pixels above {self.threshold:g} data std (%) |", "|---:|---|---:|"]
+        for rank, i in enumerate(np.argsort(-self.image_score, kind="stable"), start=1):
+            rows.append(f"| {rank} | {self.names[i]} | {100 * self.image_score[i]:.2f} |")
+        return "\n".join(rows)
+
+
+def rank_noisy_pixels(pipe, dataset, *, normalize="data", threshold=3.0) -> StereoNoiseReport:
+    """Score every valid ground-truth pixel by its residual in units of the data std.
+
+    The scores are in-sample when ``dataset`` is the training set (the network has seen the
+    labels); a network trained a few epochs, or with TSUD, fits wrong labels slowly, so
+    they still stand out. For out-of-fold scores, fit pipelines on folds of the scenes
+    and call this on each held-out fold.
+
+    Parameters
+    ----------
+    pipe : fitted StereoUncertaintyPipeline
+    dataset : samples with ``left``, ``right``, ``disparity`` and ``valid``
+    normalize : {"data", "total", "none"}, default="data"
+        See :func:`bayesrisk.curation.noise_scores` ("none": plain |residual|, px).
+    threshold : float, default=3.0
+        Score above which a pixel counts as suspicious for ``image_score``.
+
+    Returns
+    -------
+    StereoNoiseReport
+    """
+    names, scores, shares = [], [], []
+    for i, name, sample, pred in predict_dataset(pipe, dataset):
+        if "disparity" not in sample or "valid" not in sample:
+            raise ValueError(f"sample {name} has no ground truth ('disparity' and 'valid')")
+        gt = np.asarray(sample["disparity"], dtype=np.float64)
+        valid = np.asarray(sample["valid"], dtype=bool)
+        z = noise_scores(np.where(valid, gt, pred.disparity), pred.decomposition, normalize=normalize)
+        z = np.where(valid, z, np.nan).astype(np.float32)
+        names.append(name)
+        scores.append(z)
+        shares.append(float(np.mean(z[valid] > threshold)) if valid.any() else 0.0)
+    return StereoNoiseReport(names=names, scores=scores, image_score=np.array(shares),
+                             threshold=float(threshold))
+
+
+# --------------------------------------------------------------------------- acquisition
+def _pair_statistic(values, statistic):
+    if statistic == "mean":
+        return float(np.mean(values))
+    return float(np.percentile(values, float(statistic[1:])))
+
+
+def rank_pairs_for_labeling(pipe, dataset, *, by="model", statistic="mean", n=None):
+    """Rank stereo pairs for annotation by their mean or upper-percentile uncertainty.
+
+    Parameters
+    ----------
+    pipe : fitted StereoUncertaintyPipeline
+    dataset : samples with ``left`` and ``right`` (ground truth not needed)
+    by : {"model", "total", "data"}, default="model"
+        Map that scores the pixels (``tau^2`` by default).
+    statistic : {"mean", "p90", "p95", "p99"}, default="mean"
+        How a pair's map is summarised ("p90": its 90th percentile, which favours pairs
+        with an unfamiliar region over uniformly harder ones).
+    n : int or None
+        Return the top ``n`` only.
+
+    Returns
+    -------
+    order : ndarray of int
+        Dataset indices, most informative first.
+    scores : ndarray of shape (len(dataset),)
+        Each pair's statistic (dataset order), px**2.
+    """
+    if by not in ("model", "total", "data"):
+        raise ValueError(f"by must be 'model', 'total' or 'data', got {by!r}")
+    if statistic not in _PAIR_STATISTICS:
+        raise ValueError(f"statistic must be one of {_PAIR_STATISTICS}, got {statistic!r}")
+    scores = []
+    for _, name, _, pred in predict_dataset(pipe, dataset):
+        if by == "model":
+            _model_map(pred, name)
+        scores.append(_pair_statistic(pred.decomposition.get(by), statistic))
+    scores = np.array(scores)
+    order = np.argsort(-scores, kind="stable")
+    return (order if n is None else order[: int(n)]), scores
+
+
+# --------------------------------------------------------------------------- domain shift
+def shift_reference_from_dataset(pipe, dataset, **reference_params) -> ShiftReference:
+    """A :class:`~bayesrisk.shift.ShiftReference` from the ``tau^2`` maps of in-domain images.
+
+    Parameters
+    ----------
+    pipe : fitted StereoUncertaintyPipeline (with NUQ)
+    dataset : in-domain samples, ideally not the training images (a validation split)
+    **reference_params : passed to ``ShiftReference``.
+    """
+    maps = [_model_map(pred, name) for _, name, _, pred in predict_dataset(pipe, dataset)]
+    return ShiftReference(**reference_params).fit(maps)
+
+
+def shift_reference_from_embeddings(pipe, *, block_size=None, max_images=32, pixels_per_image=256,
+                                    n_folds=8, random_state=0, **reference_params) -> ShiftReference:
+    """A shift reference from the pipeline's stored NUQ training embeddings (no images needed).
+
+    The embeddings are stored image by image (``nuq_pixels_per_image`` cells each when the
+    images have that many valid cells), so contiguous blocks of ``block_size`` rows stand
+    for training images. Up to ``max_images`` blocks are split into ``n_folds`` folds; each
+    fold's cells get ``tau^2`` from a NUQ (same bandwidth) refitted without that fold's
+    blocks, so a block is scored like a new in-domain image. The refit has ``1/n_folds``
+    fewer samples, which can raise ``tau^2`` by up to ``n_folds / (n_folds - 1)`` (where the
+    kernel mass dominates the prior); the reference is then slightly conservative (fewer
+    images flagged), so keep ``n_folds`` large.
+
+    Parameters
+    ----------
+    pipe : fitted StereoUncertaintyPipeline with ``model_uncertainty="nuq"``
+    block_size : int or None
+        Rows per pseudo-image (default ``pipe.nuq_pixels_per_image``).
+    max_images : int, default=32
+    pixels_per_image : int, default=256
+        Cells scored per block.
+    n_folds : int, default=8
+        Folds over the blocks (at most one block per fold when there are fewer blocks).
+    random_state : int, default=0
+    **reference_params : passed to ``ShiftReference``.
+
+    Returns
+    -------
+    ShiftReference
+
+    Notes
+    -----
+    When training images had fewer valid cells than ``nuq_pixels_per_image`` or the total
+    was capped at ``nuq_max_pixels``, blocks straddle images; a reference from held-out
+    images (:func:`shift_reference_from_dataset`) is then more faithful.
+    """
+    check_is_fitted(pipe, "model_")
+    X = getattr(pipe, "nuq_train_embeddings_", None)
+    y = getattr(pipe, "nuq_train_targets_", None)
+    if X is None or pipe.nuq_ is None:
+        raise ValueError("the pipeline has no stored NUQ embeddings (fit it with model_uncertainty='nuq')")
+    size = int(pipe.nuq_pixels_per_image if block_size is None else block_size)
+    if size < 1 or int(n_folds) < 2:
+        raise ValueError(f"block_size must be >= 1 and n_folds >= 2, got {size} and {n_folds}")
+    n_blocks = len(X) // size
+    if n_blocks < 2:
+        raise ValueError(f"{len(X)} stored embeddings make only {n_blocks} blocks of {size}; "
+                         "need at least 2 (lower block_size or use shift_reference_from_dataset)")
+    n_folds = min(int(n_folds), n_blocks)
+    rng = np.random.default_rng(random_state)
+    blocks = np.sort(rng.choice(n_blocks, min(int(max_images), n_blocks), replace=False))
+    folds = np.array_split(rng.permutation(blocks), int(n_folds))
+    nuq = clone(pipe.nuq_).set_params(bandwidth=np.asarray(pipe.nuq_.bandwidth_, dtype=np.float64))
+    maps = []
+    for fold in folds:
+        out = np.zeros(len(X), bool)
+        for b in fold:
+            out[b * size:(b + 1) * size] = True
+        fitted = clone(nuq).fit(X[~out], y[~out])
+        for b in fold:
+            rows = b * size + np.sort(rng.choice(size, min(int(pixels_per_image), size), replace=False))
+            maps.append(np.asarray(fitted.predict_uncertainty(X[rows]).model, dtype=np.float64))
+    return ShiftReference(**reference_params).fit(maps)
+
+
+def shift_report(pipe, reference, dataset):
+    """Shift report of the pairs of ``dataset`` against ``reference``.
+
+    Returns
+    -------
+    ShiftReport
+        One row per pair; ``report.summary_line(i)`` is a printable line.
+    """
+    names, maps = [], []
+    for _, name, _, pred in predict_dataset(pipe, dataset):
+        names.append(name)
+        maps.append(_model_map(pred, name))
+    return reference.score(maps, names=names)
+

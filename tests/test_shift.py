@@ -1,0 +1,97 @@
+"""Domain-shift report: statistics, percentile ranks, scale-freeness, AUROC, stereo, CLI."""
+import numpy as np
+import pytest
+
+from bayesrisk.shift import ShiftReference, batch_statistics, roc_auc
+
+
+@pytest.fixture
+def reference_maps(rng):
+    return [rng.gamma(2.0, 1.0, size=(16, 16)) * rng.uniform(0.8, 1.25) for _ in range(30)]
+
+
+def test_batch_statistics_by_hand():
+    stats, names = batch_statistics([np.arange(101.0), np.ones(5)], percentiles=(50, 90))
+    assert names == ["mean", "p50", "p90"]
+    np.testing.assert_allclose(stats, [[50, 50, 90], [1, 1, 1]])
+    grouped, _ = batch_statistics(np.array([1.0, 2.0, 3.0, 5.0]), groups=[0, 0, 1, 1], percentiles=())
+    np.testing.assert_allclose(grouped, [[1.5], [4.0]])
+    masked, _ = batch_statistics([np.array([1.0, 100.0])], masks=[np.array([True, False])], percentiles=())
+    assert masked[0, 0] == 1.0
+
+
+def test_in_domain_typical_shifted_flagged(reference_maps, rng):
+    ref = ShiftReference().fit(reference_maps)
+    in_domain = [rng.gamma(2.0, 1.0, size=(16, 16)) for _ in range(10)]
+    shifted = [rng.gamma(2.0, 1.0, size=(16, 16)) * 4.0 for _ in range(10)]
+    rep_in, rep_out = ref.score(in_domain), ref.score(shifted)
+    assert 20 < np.median(rep_in.percentile[:, 0]) < 80
+    assert rep_out.flagged.all() and rep_in.flagged.mean() < 0.3
+    assert np.all(rep_out.percentile == 100)
+    assert roc_auc(rep_in.score, rep_out.score) == 1.0
+    assert 0.0 <= rep_in.exceed_fraction.mean() < 0.05 < rep_out.exceed_fraction.mean()
+    line = rep_out.summary_line(0)
+    assert "UNLIKE" in line and "30 reference images" in line
+    assert rep_in.to_markdown().count("\n") == 11
+
+
+def test_scale_free(reference_maps, rng):
+    new = [rng.gamma(2.0, 1.0, size=(16, 16)) * s for s in (0.5, 1.0, 3.0)]
+    a = ShiftReference().fit(reference_maps).score(new)
+    b = ShiftReference().fit([1e-9 * m for m in reference_maps]).score([1e-9 * m for m in new])
+    np.testing.assert_allclose(a.percentile, b.percentile)
+    np.testing.assert_allclose(a.score, b.score, atol=1e-9)
+    np.testing.assert_array_equal(a.exceed_fraction, b.exceed_fraction)
+
+
+def test_roc_auc_by_hand():
+    assert roc_auc([0.1, 0.2], [0.3, 0.15]) == 0.75
+    assert roc_auc([1, 1], [1]) == 0.5
+
+
+@pytest.mark.parametrize("call, match", [
+    (lambda: ShiftReference().fit([np.ones(3)]), "at least 2"),
+    (lambda: ShiftReference().fit(np.ones(10)), "groups"),
+    (lambda: ShiftReference().fit([np.ones(3), np.array([1.0, np.nan])]), "NaN"),
+    (lambda: ShiftReference().fit([np.ones(3), np.array([])]), "no values"),
+    (lambda: ShiftReference(pixel_quantile=1.0).fit([np.ones(3)] * 2), "pixel_quantile"),
+    (lambda: batch_statistics([np.ones(3)], percentiles=(100,)), "percentiles"),
+    (lambda: ShiftReference().fit([np.ones(3)] * 2).score([np.ones(3)], names=["a", "b"]), "names"),
+    (lambda: roc_auc([], [1.0]), "at least one"),
+])
+def test_bad_inputs(call, match):
+    with pytest.raises(ValueError, match=match):
+        call()
+
+
+def test_unfitted_reference_raises():
+    from sklearn.exceptions import NotFittedError
+
+    with pytest.raises(NotFittedError):
+        ShiftReference().score([np.ones(3)])
+
+
+def test_stereo_references_and_cli(tiny_pipeline, tiny_stereo, tmp_path, capsys):
+    from bayesrisk.cli import main
+    from bayesrisk.stereo.datasets import BUNDLED_MIDDLEBURY_DIR
+    from bayesrisk.stereo.synthetic import SyntheticStereo
+    from bayesrisk.stereo.tools import (shift_reference_from_dataset, shift_reference_from_embeddings,
+                                        shift_report)
+
+    held_out = SyntheticStereo(6, height=32, width=64, max_disp=16, seed=7, with_occluded=False)
+    ref = shift_reference_from_dataset(tiny_pipeline, held_out)
+    assert ref.n_reference_ == 6
+    rep = shift_report(tiny_pipeline, ref, tiny_stereo)
+    assert len(rep) == 4 and rep.names[0] == tiny_stereo[0]["name"]
+    emb_ref = shift_reference_from_embeddings(tiny_pipeline)
+    assert emb_ref.n_reference_ == 4  # 160 stored cells in blocks of 40: one per training image
+    with pytest.raises(ValueError, match="blocks"):
+        shift_reference_from_embeddings(tiny_pipeline, block_size=100)
+
+    model = tiny_pipeline.save(tmp_path / "tiny.bayesrisk")
+    left = BUNDLED_MIDDLEBURY_DIR / "tsukuba" / "im3.png"
+    right = BUNDLED_MIDDLEBURY_DIR / "tsukuba" / "im4.png"
+    assert main(["predict", str(model), str(left), str(right), "--out", str(tmp_path / "o"),
+                 "--formats", "npy", "--shift-report"]) == 0
+    out = capsys.readouterr().out
+    assert "shift im3.png:" in out and "reference images" in out
