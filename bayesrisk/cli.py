@@ -224,11 +224,21 @@ def _cmd_predict(args) -> int:
         pipe = StereoUncertaintyPipeline.load(args.model, device=args.device)
     if args.scale is not None:
         pipe.set_params(inference_scale=args.scale)
+    from .stereo import tools
+
+    reference = tools.shift_reference_from_embeddings(pipe) if args.shift_report else None
     failures = 0
     for lp, rp in pairs:
         try:
             pred = pipe.predict(read_image(lp), read_image(rp))
-            _write_pair(_pair_outputs(pred, lp.stem, out, args), out, lp.stem, args.overwrite)
+            writers = _pair_outputs(pred, lp.stem, out, args)
+            if args.accept_density is not None:  # the least uncertain (total) share of the pixels
+                mask = tools.accepted_pixels(pred, args.accept_density)
+                writers[out / f"{lp.stem}_accepted.png"] = (
+                    lambda path, overwrite, mask=mask: tools.write_mask_png(path, mask, overwrite=overwrite))
+            _write_pair(writers, out, lp.stem, args.overwrite)
+            if reference is not None:
+                print(reference.score([pred.model_uncertainty], names=[lp.name]).summary_line())
             print(f"ok   {lp.name}: mean disparity {pred.disparity.mean():.2f} px, "
                   f"mean U_d {pred.data_uncertainty.mean():.3f} px², mean τ² {pred.model_uncertainty.mean():.3f} px²"
                   if pred.model_uncertainty is not None else
@@ -269,6 +279,10 @@ def _cmd_evaluate(args) -> int:
     if overlap:
         print(f"note: {len(overlap)} of the {len(dataset)} pairs are training pairs (--allow-train-overlap)")
     print(evaluation.to_markdown())
+    if args.shift_report:
+        from .stereo import tools
+
+        print(tools.shift_report(pipe, tools.shift_reference_from_embeddings(pipe), dataset).to_markdown())
     if args.json:
         atomic_write_bytes(evaluation.to_json().encode(), args.json, overwrite=args.overwrite)
         print(f"wrote {args.json}")
@@ -301,6 +315,17 @@ def _formats(text: str) -> set:
     if bad:
         raise argparse.ArgumentTypeError(f"unknown {sorted(bad)}; use {', '.join(FORMATS)}")
     return formats
+
+
+def _fraction(text: str) -> float:
+    """argparse type: a number in [0, 1]."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {text!r}") from None
+    if not 0 <= value <= 1:
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {text!r}")
+    return value
 
 
 def _inference_scale(text: str):
@@ -378,6 +403,11 @@ def build_parser() -> argparse.ArgumentParser:
     predict.add_argument("--scale", default=None, type=_inference_scale,
                          help="inference scale in (0, 1] or 'auto' (default: the model's setting); the maps are "
                               "always in px (px^2) of the input images")
+    predict.add_argument("--accept-density", type=_fraction, metavar="D",
+                         help="also write <stem>_accepted.png: the share D in [0, 1] of pixels with the lowest "
+                              "total uncertainty")
+    predict.add_argument("--shift-report", action="store_true",
+                         help="print how unlike the training data each pair is (tau^2 against the training images)")
     predict.add_argument("--overwrite", action="store_true", help="replace existing output files")
     predict.set_defaults(func=_cmd_predict)
 
@@ -395,6 +425,8 @@ def build_parser() -> argparse.ArgumentParser:
                           help="evaluate even on pairs the model was trained on (refused by default)")
     evaluate.add_argument("--json", help="also write the per-image and summary metrics as JSON")
     evaluate.add_argument("--device", default=None, help="torch device (default: the one saved with the model)")
+    evaluate.add_argument("--shift-report", action="store_true",
+                          help="also print the domain-shift table (tau^2 against the training images)")
     evaluate.add_argument("--overwrite", action="store_true", help="replace an existing --json file")
     evaluate.add_argument("--quiet", action="store_true", help="no progress bar")
     evaluate.set_defaults(func=_cmd_evaluate)
