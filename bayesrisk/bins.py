@@ -1,7 +1,7 @@
 """Bin edges, centres and widths for ordinal distribution regression.
 
 A target range ``[low, high]`` is split into ``K`` bins with edges
-``t_0 < t_1 < ... < t_K`` (ALGORITHMS.md section 2). Bin ``k`` (1-based) is the
+``t_0 < t_1 < ... < t_K`` (docs/algorithms.md section 2). Bin ``k`` (1-based) is the
 half-open interval ``(t_{k-1}, t_k]``; its support value is the **centre**
 ``c_k = (t_{k-1} + t_k) / 2`` (never the left edge: the authors' released code mixes
 the two, which shifts predictions by half a bin).

@@ -13,7 +13,7 @@ import numpy as np
 
 __all__ = ["UncertaintyDecomposition", "HALF_GAUSSIAN_FACTOR"]
 
-#: U_m = HALF_GAUSSIAN_FACTOR * tau, tau = sqrt(model variance)  (ALGORITHMS.md section 3)
+#: U_m = HALF_GAUSSIAN_FACTOR * tau, tau = sqrt(model variance)  (docs/algorithms.md section 3)
 HALF_GAUSSIAN_FACTOR = 2.0 * np.sqrt(2.0 / np.pi)
 
 
@@ -71,6 +71,31 @@ class UncertaintyDecomposition:
         """Standard deviation of the total: ``sqrt(total)`` (target units)."""
         total = self.total
         return None if total is None else np.sqrt(total)
+
+    def interval(self, confidence_level=0.95):
+        """Gaussian central interval ``mean -+ z_c sqrt(total)``, ``z_c = Phi^{-1}((1+c)/2)``.
+
+        Parameters
+        ----------
+        confidence_level : float or array-like of floats in (0, 1), default=0.95
+
+        Returns
+        -------
+        lo, hi : ndarrays shaped like ``mean`` for one level; with a trailing axis of
+            length ``n_levels`` for a list of levels (see :mod:`bayesrisk._validation`).
+        """
+        from scipy.stats import norm
+
+        from ._validation import check_confidence_level
+
+        levels = check_confidence_level(confidence_level)
+        std = self.get("std")
+        z = norm.ppf(0.5 + np.asarray(levels) / 2.0)
+        mean = np.asarray(self.mean)
+        if np.ndim(z) == 0:
+            return mean - z * std, mean + z * std
+        half = std[..., None] * z
+        return mean[..., None] - half, mean[..., None] + half
 
     def get(self, kind: str) -> np.ndarray:
         """Return one component by name: 'data', 'model', 'model_bound', 'total',

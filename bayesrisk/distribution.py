@@ -2,7 +2,7 @@
 
 A model with ``K`` outputs per sample (per pixel) defines the PMF ``p = softmax(eta)``
 over bins ``B_k = (t_{k-1}, t_k]`` (see :mod:`bayesrisk.bins`). Conventions follow
-ALGORITHMS.md section 2, which corrects the paper's printed equations:
+docs/algorithms.md section 2, which corrects the paper's printed equations:
 
 - prediction ``y_hat = sum_k p_k c_k`` with bin **centres** ``c_k``;
 - data uncertainty ``U_d = sum_k p_k (c_k - y_hat)**2`` (a variance, target units
@@ -25,11 +25,10 @@ cost volumes, ``dim=1``), are vectorised and stable for logits of magnitude ``1e
 """
 from __future__ import annotations
 
-import numbers
-
 import numpy as np
 from scipy.special import entr, softmax
 
+from ._validation import check_confidence_level
 from .bins import check_bin_edges
 
 __all__ = [
@@ -42,11 +41,11 @@ __all__ = [
 
 
 def _check_confidence_level(confidence_level):
-    if isinstance(confidence_level, bool) or not isinstance(confidence_level, numbers.Real):
-        raise TypeError(f"confidence_level must be a real number, got {confidence_level!r}")
-    if not 0.0 < float(confidence_level) < 1.0:
-        raise ValueError(f"confidence_level must be in (0, 1), got {confidence_level!r}")
-    return float(confidence_level)
+    """One level (float); lists are handled by the callers that accept them."""
+    level = check_confidence_level(confidence_level)
+    if np.ndim(level) != 0:
+        raise TypeError(f"confidence_level must be a real number here, got {confidence_level!r}")
+    return level
 
 
 class BinnedDistribution:
@@ -285,8 +284,8 @@ class BinnedDistribution:
 
         Parameters
         ----------
-        confidence_level : float in (0, 1), default=0.95
-            Nominal coverage ``c``.
+        confidence_level : float or array-like of floats in (0, 1), default=0.95
+            Nominal coverage ``c``, or several (MAPIE-style).
         interpolate : bool, default=False
             ``False``: the paper's edge interval ``[t_{k_lo-1}, t_{k_hi}]`` with
             ``k_lo = min{k : F_k >= (1-c)/2}``, ``k_hi = min{k : F_k >= (1+c)/2}``
@@ -295,10 +294,15 @@ class BinnedDistribution:
 
         Returns
         -------
-        lo, hi : ndarray of shape (...)
+        lo, hi : ndarray of shape (...), or (..., n_levels) for a list of levels
             Interval bounds, target units, ``lo <= hi``.
         """
-        c = _check_confidence_level(confidence_level)
+        levels = check_confidence_level(confidence_level)
+        if np.ndim(levels) == 1:
+            parts = [self.interval(float(c), interpolate=interpolate) for c in levels]
+            return (np.stack([p[0] for p in parts], axis=-1),
+                    np.stack([p[1] for p in parts], axis=-1))
+        c = levels
         a, b = (1.0 - c) / 2.0, (1.0 + c) / 2.0
         if interpolate:
             return self.ppf(a), self.ppf(b)
@@ -306,6 +310,90 @@ class BinnedDistribution:
         lo_idx = np.sum(F < a, axis=-1)
         hi_idx = np.sum(F < b, axis=-1) + 1
         return self._edges[lo_idx], self._edges[hi_idx]
+
+
+    def widened_interval(self, noise_var, confidence_level=0.95, interpolate=False):
+        """Central interval of ``Y + E``: ``Y`` from this distribution, ``E ~ N(0, noise_var)``.
+
+        The model uncertainty ``tau^2`` of NUQ widens the data distribution this way in
+        :meth:`bayesrisk.meta.BayesRiskRegressor.predict_interval`: the piecewise-uniform
+        density (uniform inside each bin) is convolved with a Gaussian of variance
+        ``noise_var``, whose CDF is exact in closed form,
+
+        ``G(x) = sum_k p_k tau / w_k [psi((x - t_{k-1}) / tau) - psi((x - t_k) / tau)]``,
+        ``psi(z) = z Phi(z) + phi(z)``,
+
+        and its ``(1-c)/2`` and ``(1+c)/2`` quantiles are found by bisection (to ~1e-12 of
+        the range). The variance of ``Y + E`` is ``var(within_bin=True) + noise_var``.
+        With ``interpolate=False`` a bound that falls inside the bin range is rounded
+        outwards to a bin edge, as in :meth:`interval` (a bound beyond the range, where
+        only the Gaussian tail reaches, is kept as it is); rows with ``noise_var == 0``
+        get exactly :meth:`interval`, rows with ``noise_var = inf`` get ``(-inf, inf)``.
+
+        Parameters
+        ----------
+        noise_var : array-like broadcastable to the batch shape, >= 0
+            Variance of the added Gaussian, target units squared.
+        confidence_level : float or array-like of floats in (0, 1), default=0.95
+        interpolate : bool, default=False
+
+        Returns
+        -------
+        lo, hi : ndarray of shape (...), or (..., n_levels) for a list of levels
+        """
+        from scipy.special import ndtr
+
+        levels = check_confidence_level(confidence_level)
+        if np.ndim(levels) == 1:
+            parts = [self.widened_interval(noise_var, float(c), interpolate) for c in levels]
+            return (np.stack([p[0] for p in parts], axis=-1),
+                    np.stack([p[1] for p in parts], axis=-1))
+        var = np.broadcast_to(np.asarray(noise_var, dtype=np.float64), self.shape)
+        if np.any(np.isnan(var)) or np.any(var < 0):
+            raise ValueError("noise_var must be >= 0 (NaN given or negative)")
+        base_lo, base_hi = self.interval(levels, interpolate=interpolate)
+        lo, hi = np.array(base_lo, dtype=np.float64), np.array(base_hi, dtype=np.float64)
+        rows = np.flatnonzero((var > 0).ravel())
+        if rows.size == 0:
+            return lo, hi
+        edges, widths = self._edges, self.widths
+        pmf = self._pmf.reshape(-1, self.n_bins)
+        tau = np.sqrt(var.ravel())
+        probs = np.array([(1.0 - levels) / 2.0, (1.0 + levels) / 2.0])
+        out = np.empty((rows.size, 2))
+        for s in range(0, rows.size, 2048):
+            r = rows[s:s + 2048]
+            t = tau[r][:, None, None]  # (b, 1, 1)
+            finite = np.isfinite(t[:, 0, 0])
+            t = np.where(np.isfinite(t), t, 1.0)
+            p = pmf[r][:, None, :]  # (b, 1, K)
+
+            def cdf(x):  # x: (b, 2)
+                z1 = (x[:, :, None] - edges[:-1]) / t
+                z2 = (x[:, :, None] - edges[1:]) / t
+                psi = (z1 * ndtr(z1) + np.exp(-0.5 * z1 * z1) / np.sqrt(2 * np.pi)
+                       - z2 * ndtr(z2) - np.exp(-0.5 * z2 * z2) / np.sqrt(2 * np.pi))
+                return np.einsum("bjk,bjk->bj", np.broadcast_to(p, psi.shape), psi * t / widths)
+
+            a = np.broadcast_to(edges[0] - 40.0 * t[:, :, 0], (len(r), 2)).copy()
+            b = np.broadcast_to(edges[-1] + 40.0 * t[:, :, 0], (len(r), 2)).copy()
+            for _ in range(64):
+                mid = 0.5 * (a + b)
+                below = cdf(mid) < probs
+                a = np.where(below, mid, a)
+                b = np.where(below, b, mid)
+            q = 0.5 * (a + b)
+            if not interpolate:
+                inside = (q > edges[0]) & (q < edges[-1])
+                k_lo = np.clip(np.searchsorted(edges, q[:, 0], side="right") - 1, 0, self.n_bins)
+                k_hi = np.clip(np.searchsorted(edges, q[:, 1], side="left"), 0, self.n_bins)
+                q[:, 0] = np.where(inside[:, 0], edges[k_lo], q[:, 0])
+                q[:, 1] = np.where(inside[:, 1], edges[k_hi], q[:, 1])
+            q[~finite] = (-np.inf, np.inf)
+            out[s:s + len(r)] = q
+        lo.reshape(-1)[rows] = out[:, 0]
+        hi.reshape(-1)[rows] = out[:, 1]
+        return lo, hi
 
 
 # ====================================================================== torch functions
@@ -386,7 +474,7 @@ def pmf_moments(logits, centers, dim=-1, widths=None):
 
 
 def pmf_interval(logits, edges, confidence_level=0.95, dim=-1):
-    """Central edge interval of ``softmax(logits)`` (ALGORITHMS.md section 2).
+    """Central edge interval of ``softmax(logits)`` (docs/algorithms.md section 2).
 
     ``k_lo = min{k : F_k >= (1-c)/2}``, ``k_hi = min{k : F_k >= (1+c)/2}``; the
     interval is ``[t_{k_lo-1}, t_{k_hi}]``. Not differentiable (computed without

@@ -4,7 +4,9 @@ Every kernel is a small object that turns what the neighbour search gives
 (squared distances of bandwidth-scaled features, or inner products for the
 polynomial kernel) into **log kernel weights**, and knows the constant that
 turns local variance over kernel mass into the asymptotic variance of the
-Nadaraya--Watson estimate (ALGORITHMS.md section 3).
+Nadaraya--Watson estimate (docs/algorithms.md section 3). NUQ uses that constant
+only with ``variance_scale="asymptotic"``; its default (``"effective_count"``) is
+``tau^2 = sigma^2 / (S + p_N)`` for every kernel, with no constant.
 
 The kernels are *unnormalised* (``K(0) = 1`` for RBF and Epanechnikov), which is
 what the estimator sums. For such a kernel with integral ``Z = int K(u) du``
@@ -15,9 +17,9 @@ density estimate is ``p(x) = S(x) / (N h^d Z)``, so
     tau^2(x) = C sigma^2(x) / (N h^d p(x)) = (C Z) sigma^2(x) / S(x)
              = (int K^2 / int K) * sigma^2(x) / S(x).
 
-``log_variance_constant(d)`` returns ``log(int K^2 / int K)``. ALGORITHMS.md writes
-the same number as ``C/Z`` with ``Z`` read as the normalising *factor* ``1/int K``;
-for the RBF kernel it is ``2**(-d/2)``. Per-dimension bandwidths do not enter it:
+``log_variance_constant(d)`` returns ``log(int K^2 / int K)``. docs/algorithms.md
+writes the same number as ``C/Z`` with ``Z`` read as the normalising *factor*
+``1/int K``; for the RBF kernel it is ``2**(-d/2)``. Per-dimension bandwidths do not enter it:
 ``h^d`` cancels between ``N h^d p`` and ``S``.
 
 Examples
@@ -164,9 +166,11 @@ class PolynomialKernel(Kernel):
     smoother needs non-negative weights for the local variance to be a variance.
 
     The kernel is not integrable, so ``C`` is undefined; the variance constant
-    is **defined as 1** (``tau^2 = sigma^2 / S``) and ``log_normalizer`` is
-    ``nan``. Model uncertainty from this kernel is therefore only meaningful as
-    a ranking (AUSE is scale invariant), as in the paper's ablation.
+    is **defined as 1** (so ``tau^2 = sigma^2 / (S + p_N)`` under both of NUQ's
+    ``variance_scale`` conventions) and ``log_normalizer`` is ``nan``. Its weights
+    are not bounded by 1, so ``S`` is not a count of neighbours: model uncertainty
+    from this kernel is only meaningful as a ranking (AUSE is scale invariant), as
+    in the paper's ablation.
 
     Parameters
     ----------
@@ -189,6 +193,14 @@ class PolynomialKernel(Kernel):
         self.degree = degree
         self.gamma = gamma
         self.coef0 = coef0
+
+    def validate(self):
+        """Raise a ValueError naming a non-finite or non-positive parameter; return self."""
+        _check_finite_real("degree", self.degree, positive=True)
+        if self.gamma is not None:
+            _check_finite_real("gamma", self.gamma, positive=True, none="None or ")
+        _check_finite_real("coef0", self.coef0)
+        return self
 
     def log_weight(self, values):
         gamma = 1.0 if self.gamma is None else self.gamma
@@ -244,9 +256,15 @@ class CallableKernel(Kernel):
                 f"kernel callable returned shape {out.shape}, expected {np.shape(values)}"
             )
         if self.log:
+            if np.any(np.isnan(out)) or np.any(out == np.inf):
+                raise ValueError(
+                    "kernel callable returned NaN or +inf log-weights; log-weights must be "
+                    "finite or -inf (weight 0)"
+                )
             return out
-        if np.any(out < 0) or np.any(np.isnan(out)):
-            raise ValueError("kernel callable returned negative or NaN weights")
+        if np.any(out < 0) or np.any(~np.isfinite(out)):
+            raise ValueError("kernel callable returned negative, NaN or infinite weights; "
+                             "weights must be finite and >= 0")
         with np.errstate(divide="ignore"):
             return np.log(out)
 
@@ -258,6 +276,13 @@ class CallableKernel(Kernel):
 
     def __repr__(self):
         return f"CallableKernel({self.func!r}, log={self.log})"
+
+
+def _check_finite_real(name, value, positive=False, none=""):
+    ok = isinstance(value, Real) and not isinstance(value, bool) and math.isfinite(value)
+    if not ok or (positive and not value > 0):
+        kind = "a positive finite number" if positive else "a finite number"
+        raise ValueError(f"{name} must be {none}{kind}, got {value!r}")
 
 
 KERNELS = {
@@ -289,7 +314,7 @@ def get_kernel(kernel, *, degree=3, gamma=None, coef0=1.0):
     PolynomialKernel(degree=2, gamma=0.5, coef0=1.0)
     """
     if isinstance(kernel, Kernel):
-        return kernel
+        return kernel.validate() if isinstance(kernel, PolynomialKernel) else kernel
     if isinstance(kernel, str):
         key = kernel.lower()
         if key not in KERNELS:
@@ -299,13 +324,7 @@ def get_kernel(kernel, *, degree=3, gamma=None, coef0=1.0):
             )
         cls = KERNELS[key]
         if cls is PolynomialKernel:
-            if not isinstance(degree, Real) or degree <= 0:
-                raise ValueError(f"degree must be a positive number, got {degree!r}")
-            if gamma is not None and (not isinstance(gamma, Real) or not gamma > 0):
-                raise ValueError(f"gamma must be None or a positive float, got {gamma!r}")
-            if not isinstance(coef0, Real) or not np.isfinite(coef0):
-                raise ValueError(f"coef0 must be a finite float, got {coef0!r}")
-            return cls(degree=degree, gamma=gamma, coef0=coef0)
+            return cls(degree=degree, gamma=gamma, coef0=coef0).validate()
         return cls()
     if callable(kernel):
         return CallableKernel(kernel)

@@ -60,7 +60,7 @@ def ordinal_regression_loss(logits, target, edges, dim=-1, mask=None, reduction=
 
     ``-(1 / (K - 1)) sum_{k=1}^{K-1} [z_k log F_k + (1 - z_k) log(1 - F_k)]``
 
-    (ALGORITHMS.md section 2; the last threshold, where ``F_K = 1``, is dropped).
+    (docs/algorithms.md section 2; the last threshold, where ``F_K = 1``, is dropped).
     ``log F_k`` and ``log(1 - F_k)`` come from cumulative sums of the softmax where they
     cannot underflow and from ``logcumsumexp`` of the logits (forward and backward) where they
     could, never from clamped probabilities, so the loss and its gradient are finite for
@@ -265,7 +265,7 @@ def tsud_mask(data_uncertainty, valid, quantile):
     Keeps the valid targets whose detached data uncertainty is ``<=`` the ``quantile``
     of the data uncertainty over all valid targets of the batch (linear interpolation
     between order statistics, as ``numpy.quantile``'s default). This is the paper's
-    description (ALGORITHMS.md section 2), not the released code, which thresholds at
+    description (docs/algorithms.md section 2), not the released code, which thresholds at
     the batch mean and never activates. When to switch TSUD on (after half the epochs
     in the paper) is the caller's business.
 

@@ -3,20 +3,28 @@
 The wrapped regressor gives the prediction (and, when it can, the data
 uncertainty); a :class:`~bayesrisk.nuq.NUQKernelRegressor` fitted on the
 regressor's embedding (``transform``) or on the input features gives the model
-uncertainty ``tau^2`` (ALGORITHMS.md section 3, the paper's OR + KR recipe for
+uncertainty ``tau^2`` (docs/algorithms.md section 3, the paper's OR + KR recipe for
 any regressor).
 """
 from __future__ import annotations
 
 import inspect
+import warnings
 
 import numpy as np
-from scipy.stats import norm
 from sklearn.base import BaseEstimator, MetaEstimatorMixin, RegressorMixin, clone
 from sklearn.linear_model import LinearRegression
-from sklearn.utils.validation import check_is_fitted, validate_data
+from sklearn.pipeline import Pipeline
+from sklearn.utils.validation import (
+    _check_sample_weight,
+    check_is_fitted,
+    has_fit_parameter,
+    validate_data,
+)
 
+from ._validation import check_confidence_level
 from .decomposition import UncertaintyDecomposition
+from .distribution import BinnedDistribution
 from .nuq import NUQKernelRegressor
 
 __all__ = ["BayesRiskRegressor"]
@@ -26,10 +34,19 @@ _DATA_SOURCES = ("auto", "regressor", "nuq")
 
 
 def _accepts_return_std(estimator):
+    """Whether ``estimator.predict(X, return_std=True)`` works; a Pipeline forwards
+    predict parameters to its last step, so the last step decides."""
+    if isinstance(estimator, Pipeline):
+        return _accepts_return_std(estimator.steps[-1][1])
     try:
         return "return_std" in inspect.signature(estimator.predict).parameters
     except (TypeError, ValueError):
         return False
+
+
+#: sub-estimator parameters whose ``None`` default stands for an estimator: their
+#: ``name__param`` parameters are exposed and settable (GridSearchCV) as if given
+_DEFAULT_ESTIMATORS = {"regressor": LinearRegression, "nuq": NUQKernelRegressor}
 
 
 class BayesRiskRegressor(MetaEstimatorMixin, RegressorMixin, BaseEstimator):
@@ -42,8 +59,11 @@ class BayesRiskRegressor(MetaEstimatorMixin, RegressorMixin, BaseEstimator):
         means ``LinearRegression()``.
     nuq : NUQKernelRegressor or None, default=None
         The kernel regressor for the model uncertainty (cloned at fit). ``None``
-        means ``NUQKernelRegressor()``. Its bandwidth is in embedding units, so
-        tune it (``GridSearchCV`` with ``nuq__bandwidth``) or use "scott".
+        means ``NUQKernelRegressor()``, whose default bandwidth rule ("knn") adapts
+        to the embedding. ``nuq__<param>`` (and ``regressor__<param>``) parameters
+        work with the ``None`` defaults too, e.g.
+        ``GridSearchCV(BayesRiskRegressor(ODR), {"nuq__bandwidth": [...]})``: setting
+        one replaces ``None`` by the default estimator with that parameter set.
     embedding : {"auto", "transform", "input"}, default="auto"
         Features NUQ is fitted on: ``regressor.transform(X)`` ("transform"; "auto"
         when the fitted regressor has ``transform``, e.g.
@@ -71,6 +91,11 @@ class BayesRiskRegressor(MetaEstimatorMixin, RegressorMixin, BaseEstimator):
         How the data variance is obtained.
     n_features_in_ : int
 
+    Notes
+    -----
+    ``predict(X, return_std=True)`` returns ``sqrt(total) = sqrt(data + model)``, the
+    meaning ``return_std`` has on every estimator of the library.
+
     Examples
     --------
     >>> import numpy as np
@@ -79,7 +104,7 @@ class BayesRiskRegressor(MetaEstimatorMixin, RegressorMixin, BaseEstimator):
     >>> from bayesrisk.nuq import NUQKernelRegressor
     >>> rng = np.random.default_rng(0)
     >>> X = rng.normal(size=(300, 2)); y = X @ [1.0, -2.0] + 0.1 * rng.normal(size=300)
-    >>> est = BayesRiskRegressor(Ridge(), nuq=NUQKernelRegressor(bandwidth=0.3)).fit(X, y)
+    >>> est = BayesRiskRegressor(Ridge()).fit(X, y)
     >>> res = est.predict_uncertainty(X[:3])
     >>> res.mean.shape, res.data.shape, res.model.shape
     ((3,), (3,), (3,))
@@ -104,13 +129,37 @@ class BayesRiskRegressor(MetaEstimatorMixin, RegressorMixin, BaseEstimator):
         tags.target_tags.multi_output = False
         return tags
 
-    def fit(self, X, y, **fit_params):
+    def get_params(self, deep=True):
+        """Parameters; with ``deep=True`` also ``regressor__*`` and ``nuq__*`` of the
+        default estimators when those are ``None``."""
+        params = super().get_params(deep=deep)
+        if deep:
+            for name, factory in _DEFAULT_ESTIMATORS.items():
+                if getattr(self, name) is None:
+                    for key, value in factory().get_params(deep=True).items():
+                        params[f"{name}__{key}"] = value
+        return params
+
+    def set_params(self, **params):
+        """Set parameters; ``nuq__x`` with ``nuq=None`` first sets ``nuq`` to the default
+        ``NUQKernelRegressor()`` (likewise ``regressor__x``). Returns self."""
+        for name, factory in _DEFAULT_ESTIMATORS.items():
+            nested = any(key.startswith(name + "__") for key in params)
+            if nested and params.get(name, getattr(self, name)) is None:
+                params = {**params, name: factory()}
+        return super().set_params(**params)
+
+    def fit(self, X, y, sample_weight=None, **fit_params):
         """Fit the regressor (unless ``prefit``) and NUQ on ``(embedding(X), y)``.
 
         Parameters
         ----------
         X : array-like of shape (n_samples, n_features)
         y : array-like of shape (n_samples,)
+        sample_weight : array-like of shape (n_samples,) or None, default=None
+            Passed to ``regressor.fit`` when it accepts ``sample_weight`` (a
+            ``UserWarning`` says so when it does not; not with ``prefit``) and always
+            to ``NUQKernelRegressor.fit`` (weighted kernel sums).
         **fit_params : dict
             Passed to ``regressor.fit``.
 
@@ -129,11 +178,24 @@ class BayesRiskRegressor(MetaEstimatorMixin, RegressorMixin, BaseEstimator):
                 f"nuq must be a NUQKernelRegressor or None, got {type(self.nuq).__name__}"
             )
         X, y = validate_data(self, X, y, y_numeric=True, reset=True)
+        if sample_weight is not None:
+            sample_weight = _check_sample_weight(sample_weight, X, dtype=np.float64,
+                                                 ensure_non_negative=True)
         regressor = LinearRegression() if self.regressor is None else self.regressor
         if self.prefit:
             check_is_fitted(regressor)
             self.regressor_ = regressor
         else:
+            if sample_weight is not None:
+                if has_fit_parameter(regressor, "sample_weight"):
+                    fit_params = {**fit_params, "sample_weight": sample_weight}
+                else:
+                    warnings.warn(
+                        f"{type(regressor).__name__}.fit does not accept sample_weight: the "
+                        "weights reach only NUQ (the model uncertainty), not the regressor",
+                        UserWarning,
+                        stacklevel=2,
+                    )
             self.regressor_ = clone(regressor).fit(X, y, **fit_params)
 
         has_transform = hasattr(self.regressor_, "transform")
@@ -161,7 +223,7 @@ class BayesRiskRegressor(MetaEstimatorMixin, RegressorMixin, BaseEstimator):
             "nuq" if self.data_uncertainty == "nuq" or source is None else source
         )
         nuq = NUQKernelRegressor() if self.nuq is None else clone(self.nuq)
-        self.nuq_ = nuq.fit(self._embed(X), y)
+        self.nuq_ = nuq.fit(self._embed(X), y, sample_weight=sample_weight)
         return self
 
     def _embed(self, X):
@@ -170,17 +232,23 @@ class BayesRiskRegressor(MetaEstimatorMixin, RegressorMixin, BaseEstimator):
             return np.asarray(Z, dtype=np.float64).reshape(len(X), -1)
         return X
 
-    def predict(self, X):
-        """Prediction of the wrapped regressor.
+    def predict(self, X, return_std=False):
+        """Prediction of the wrapped regressor (and the total standard deviation).
 
         Parameters
         ----------
         X : array-like of shape (n_samples, n_features)
+        return_std : bool, default=False
+            Also return ``sqrt(data + model)`` (target units), see :meth:`predict_uncertainty`.
 
         Returns
         -------
         y_pred : ndarray of shape (n_samples,)
+        y_std : ndarray of shape (n_samples,), only if ``return_std``
         """
+        if return_std:
+            res = self.predict_uncertainty(X)
+            return res.mean, res.std
         check_is_fitted(self)
         X = validate_data(self, X, reset=False)
         return np.asarray(self.regressor_.predict(X)).reshape(len(X))
@@ -219,29 +287,37 @@ class BayesRiskRegressor(MetaEstimatorMixin, RegressorMixin, BaseEstimator):
             model=nuq_res.model,
         )
 
-    def predict_interval(self, X, confidence_level=0.95):
-        """Central prediction interval.
+    def predict_interval(self, X, confidence_level=0.95, interpolate=False):
+        """Central prediction interval of the total (data + model) uncertainty.
 
-        The regressor's own ``predict_interval`` when it has one; otherwise the
-        Gaussian interval ``mean -+ z sqrt(data + model)``.
+        - A regressor with a PMF over bins (``predict_distribution`` returning a
+          :class:`~bayesrisk.distribution.BinnedDistribution`, e.g.
+          ``OrdinalDistributionRegressor``): the interval of the PMF widened by the
+          model variance, i.e. of ``Y + E`` with ``Y`` the piecewise-uniform PMF and
+          ``E ~ N(0, tau^2)`` (:meth:`BinnedDistribution.widened_interval`; bounds inside
+          the bin range rounded outwards to bin edges unless ``interpolate``). With
+          ``tau^2 = 0`` it is the regressor's own interval.
+        - Any other regressor: the Gaussian interval ``mean -+ z sqrt(data + model)``.
 
         Parameters
         ----------
         X : array-like of shape (n_samples, n_features)
-        confidence_level : float in (0, 1), default=0.95
+        confidence_level : float or array-like of floats in (0, 1), default=0.95
+            One level, or several (MAPIE-style).
+        interpolate : bool, default=False
+            PMF regressors only: exact quantiles instead of bin-edge bounds.
 
         Returns
         -------
-        lo, hi : ndarrays of shape (n_samples,), target units
+        lo, hi : ndarrays of shape (n_samples,) for one level, (n_samples, n_levels)
+            for a list or array of levels; target units.
         """
-        if not (isinstance(confidence_level, (float, int)) and 0 < confidence_level < 1):
-            raise ValueError(f"confidence_level must be in (0, 1), got {confidence_level!r}")
+        levels = check_confidence_level(confidence_level)
         check_is_fitted(self)
-        if hasattr(self.regressor_, "predict_interval"):
+        if hasattr(self.regressor_, "predict_distribution"):
             X = validate_data(self, X, reset=False)
-            lo, hi = self.regressor_.predict_interval(X, confidence_level=confidence_level)
-            return np.asarray(lo), np.asarray(hi)
-        res = self.predict_uncertainty(X)
-        z = norm.ppf(0.5 + confidence_level / 2.0)
-        half = z * np.sqrt(res.total)
-        return res.mean - half, res.mean + half
+            dist = self.regressor_.predict_distribution(X)
+            if isinstance(dist, BinnedDistribution):
+                tau2 = self.nuq_.predict_uncertainty(self._embed(X)).model
+                return dist.widened_interval(tau2, levels, interpolate=interpolate)
+        return self.predict_uncertainty(X).interval(levels)

@@ -81,6 +81,10 @@ def _check_k(k, n_samples):
         )
 
 
+#: largest ranking key searched in float32 (float32 overflows at 3.4e38; margin for the GEMM)
+_FLOAT32_SAFE_KEY = 1e36
+
+
 class TorchBruteForce:
     """Exact blocked brute-force k-NN on torch.
 
@@ -93,8 +97,10 @@ class TorchBruteForce:
     with ``topk``. ``k' = k + margin`` candidates are then re-ranked by float64
     distances computed directly (``sum((q - x)**2)``, always >= 0), so float32
     rounding cannot change the returned set except for near-ties below float32
-    resolution of the ranking key. Memory per worker is ``query_block *
-    index_block`` float32 values (16 MiB by default).
+    resolution of the ranking key. Query blocks whose key could exceed ``1e36``
+    (float32 overflows at ``3.4e38``: features or queries of norm ``~1e18`` after
+    bandwidth scaling) are ranked with a float64 key in numpy instead. Memory per worker
+    is ``query_block * index_block`` float32 values (16 MiB by default).
 
     Parameters
     ----------
@@ -142,12 +148,47 @@ class TorchBruteForce:
         self._center = X.mean(axis=0)
         dev = torch.device(self.device)
         Xc = X - self._center
-        # augmented rows [x, ||x||^2] so that one GEMM with [-2q, 1] gives the ranking key
+        sq_norm = np.einsum("ij,ij->i", Xc, Xc)
+        self._max_norm = float(np.sqrt(sq_norm.max())) if len(X) else 0.0
+        if not np.isfinite(self._max_norm):
+            raise ValueError(
+                "the (bandwidth-scaled) features are too large for a squared distance in "
+                "float64; rescale them or use a larger bandwidth"
+            )
+        # augmented rows [x, ||x||^2] so that one GEMM with [-2q, 1] gives the ranking key;
+        # features whose key would overflow float32 are searched in float64 instead
+        self._float32_ok = self._key_bound(0.0) < _FLOAT32_SAFE_KEY
         aug = np.empty((len(X), X.shape[1] + 1), dtype=np.float32)
-        aug[:, :-1] = Xc
-        aug[:, -1] = np.einsum("ij,ij->i", Xc, Xc)
+        if self._float32_ok:
+            aug[:, :-1] = Xc
+            aug[:, -1] = sq_norm
+        else:
+            aug[:] = 0.0  # unused: every query takes the float64 path
         self._Xaug = torch.as_tensor(aug, device=dev)
         return self
+
+    def _key_bound(self, q_norm):
+        """Upper bound of ``|ranking key|`` for queries of (centred) norm ``q_norm``."""
+        m = self._max_norm
+        return m * m + 2.0 * np.asarray(q_norm) * m
+
+    def _search_float64(self, Qc, k2):
+        """Candidate indices from a float64 ranking key (for queries whose float32 key
+        would overflow), blocked over the index."""
+        Xc = self._X - self._center
+        best_d = np.full((len(Qc), 0), np.inf)
+        best_i = np.zeros((len(Qc), 0), dtype=np.int64)
+        for s in range(0, self.n_samples_, self.index_block):
+            B = Xc[s:s + self.index_block]
+            D = np.einsum("ij,ij->i", B, B)[None, :] - 2.0 * (Qc @ B.T)
+            cols = np.broadcast_to(np.arange(s, s + len(B)), D.shape)
+            D = np.concatenate([best_d, D], axis=1)
+            I = np.concatenate([best_i, cols], axis=1)
+            kk = min(k2, D.shape[1])
+            part = np.argpartition(D, kk - 1, axis=1)[:, :kk]
+            best_d = np.take_along_axis(D, part, axis=1)
+            best_i = np.take_along_axis(I, part, axis=1)
+        return best_i
 
     def _n_workers(self):
         import torch
@@ -232,6 +273,10 @@ class TorchBruteForce:
         def work(starts):
             for s in starts:
                 Qc = Q[s:s + self.query_block] - self._center
+                if not bool(np.all(self._key_bound(np.sqrt(np.einsum("ij,ij->i", Qc, Qc)))
+                                   < _FLOAT32_SAFE_KEY)):
+                    out_i[s:s + len(Qc)] = self._search_float64(Qc, k2)
+                    continue
                 qa = np.empty((len(Qc), Qc.shape[1] + 1), dtype=np.float32)
                 qa[:, :-1] = -2.0 * Qc
                 qa[:, -1] = 1.0
@@ -251,7 +296,9 @@ class TorchBruteForce:
                 if n_workers <= 1:
                     work(starts)
                 else:
-                    Parallel(n_jobs=n_workers, prefer="threads")(
+                    # require="sharedmem": the workers write into out_i, so they must be
+                    # threads even inside parallel_config(backend="loky" | ...)
+                    Parallel(n_jobs=n_workers, require="sharedmem")(
                         delayed(work)(starts[w::n_workers]) for w in range(n_workers))
             finally:
                 torch.set_num_threads(old)
@@ -572,28 +619,45 @@ _FAISS = {"faiss": "flat", "faiss-flat": "flat", "faiss-ivf": "ivf", "faiss-hnsw
 
 
 
-def make_neighbors(algorithm="auto", device="cpu", n_jobs=None):
+#: "auto" uses a KD-tree (on the CPU) up to this many features, the torch brute force above
+AUTO_TREE_MAX_FEATURES = 6
+
+
+def make_neighbors(algorithm="auto", device="cpu", n_jobs=None, n_features=None):
     """Build an (unfitted) backend from NUQ's ``algorithm`` parameter.
 
     Parameters
     ----------
     algorithm : {"auto", "torch", "brute", "kd_tree", "ball_tree"} or object
-        ``"auto"`` and ``"torch"``: :class:`TorchBruteForce` (exact, blocked, fastest
-        for the 16--512-dimensional embeddings NUQ is meant for; trees are only
-        competitive below ~15 dimensions). ``"brute"``, ``"kd_tree"``,
-        ``"ball_tree"``: :class:`SklearnNeighbors`. ``"faiss-flat"`` (alias
-        ``"faiss"``), ``"faiss-ivf"``, ``"faiss-hnsw"``: :class:`FaissNeighbors` with
-        its default parameters (pass ``FaissNeighbors("ivf", nlist=..., nprobe=...)``
-        or ``FaissNeighbors("hnsw", M=..., ef_search=...)`` to set them). A backend of
+        ``"auto"``: a scikit-learn KD-tree (:class:`SklearnNeighbors`) on the CPU when
+        ``n_features <= AUTO_TREE_MAX_FEATURES`` (6), else :class:`TorchBruteForce`.
+        Measured with ``benchmarks/nuq_auto_crossover.py`` (2 shared CPU cores, k = 20,
+        N = 500 to 100 000): the tree is 1.5--6x faster at d <= 4, about 2x at
+        d = 5--6 (even at N = 100 000), and 1.5--3x slower from d = 8 on (10--25x at
+        d = 16--64), where the blocked GEMM of the brute force wins; scikit-learn's own
+        "auto" keeps trees up to d = 15, which is too far for this brute force. On a
+        GPU device it is always the brute force. ``"torch"``: always the brute force.
+        ``"brute"``, ``"kd_tree"``, ``"ball_tree"``: :class:`SklearnNeighbors`.
+        ``"faiss-flat"`` (alias ``"faiss"``), ``"faiss-ivf"``, ``"faiss-hnsw"``:
+        :class:`FaissNeighbors` with its default parameters (pass
+        ``FaissNeighbors("ivf", nlist=..., nprobe=...)`` or
+        ``FaissNeighbors("hnsw", M=..., ef_search=...)`` to set them). A backend of
         this module: a copy of it. Any other object with ``kneighbors``:
         :class:`CustomNeighbors`.
     device : str, default="cpu"
         Torch device of :class:`TorchBruteForce` (and of faiss flat/IVF indexes).
     n_jobs : int or None
         Threads of the torch or faiss search, or passed to scikit-learn's search.
+    n_features : int or None
+        Dimension of the data to be indexed, read by ``"auto"`` (``None``: brute force).
     """
     if isinstance(algorithm, str):
-        if algorithm in ("auto", "torch"):
+        if algorithm == "auto":
+            small_d = n_features is not None and n_features <= AUTO_TREE_MAX_FEATURES
+            if str(device) == "cpu" and small_d:
+                return SklearnNeighbors(algorithm="kd_tree", n_jobs=n_jobs)
+            return TorchBruteForce(device=device, n_jobs=n_jobs)
+        if algorithm == "torch":
             return TorchBruteForce(device=device, n_jobs=n_jobs)
         if algorithm in ("brute", "kd_tree", "ball_tree"):
             return SklearnNeighbors(algorithm=algorithm, n_jobs=n_jobs)

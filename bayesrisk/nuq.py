@@ -1,22 +1,26 @@
 """NUQ: Nadaraya--Watson kernel regression with its Bayes-risk uncertainty.
 
-Implements ALGORITHMS.md section 3. For a query ``x`` with its ``k`` nearest
-training points (bandwidth-scaled Euclidean metric) and log kernel weights
-``l_j = log K((x - s_j)/h)``, and a prior pseudo-count ``p_N`` placed at the
-global target mean ``ybar`` with the global target variance ``v``:
+Implements docs/algorithms.md section 3. For a query ``x`` with its ``k`` nearest
+training points (bandwidth-scaled Euclidean metric), sample weights ``v_j``
+(1 by default) and log kernel weights ``l_j = log v_j + log K((x - s_j)/h)``, and a
+prior pseudo-count ``p_N`` placed at the (weighted) global target mean ``ybar`` with
+the global target variance ``v``:
 
 - kernel mass ``S = sum_j exp(l_j)``
 - mean ``g(x) = (sum_j w_j y_j + p_N ybar) / (S + p_N)``
 - local variance ``sigma^2(x) = (sum_j w_j (y_j - g)^2 + p_N (v + (ybar - g)^2)) / (S + p_N)``
-- model variance ``tau^2(x) = c_K sigma^2(x) / (S + p_N)``, ``c_K = int K^2 / int K``
-  (:mod:`bayesrisk.kernels`; ``2^{-d/2}`` for the RBF kernel)
+- model variance ``tau^2(x) = c sigma^2(x) / (S + p_N)`` with ``c = 1`` by default
+  (``variance_scale="effective_count"``: the variance of a mean over ``S`` effective
+  neighbours, the NUQ reference code's convention) or the kernel's asymptotic constant
+  ``c = int K^2 / int K`` (``variance_scale="asymptotic"``; ``2^{-d/2}`` for the RBF
+  kernel, see :mod:`bayesrisk.kernels`).
 
 All sums are taken after shifting by ``max(max_j l_j, log p_N)`` (the
-logsumexp trick), and ``tau^2`` is assembled as ``exp(log c_K + log sigma^2 -
+logsumexp trick), and ``tau^2`` is assembled as ``exp(log c + log sigma^2 -
 log(S + p_N))``, so 512-dimensional features and bandwidths from 1e-3 to 1e3
 give finite outputs. Far from the data ``S -> 0``: the prediction tends to
 ``ybar``, ``sigma^2`` to ``v`` and ``tau^2`` to its bounded maximum
-``c_K v / p_N``.
+``c v / p_N``.
 """
 from __future__ import annotations
 
@@ -27,13 +31,15 @@ from numbers import Integral, Real
 import numpy as np
 from joblib import Parallel, delayed
 from sklearn.base import BaseEstimator, RegressorMixin
-from sklearn.utils.validation import check_is_fitted, validate_data
+from sklearn.utils.validation import _check_sample_weight, check_is_fitted, validate_data
 
+from ._validation import check_confidence_level, check_device
 from .decomposition import UncertaintyDecomposition
 from .kernels import get_kernel
 from .neighbors import FaissNeighbors, TorchBruteForce, make_neighbors
 
-__all__ = ["TRUNCATION_WARN_THRESHOLD", "NUQKernelRegressor", "TruncationWarning"]
+__all__ = ["KNN_RULE_RATIO", "TRUNCATION_WARN_THRESHOLD", "NUQKernelRegressor",
+           "TruncationWarning"]
 
 #: fit warns when the median ``K(k-th neighbour) / K(nearest)`` exceeds this
 TRUNCATION_WARN_THRESHOLD = 0.05
@@ -109,17 +115,22 @@ def _use_joblib_over_chunks(est, n_chunks):
     return est.n_jobs is not None and est.n_jobs != 1
 
 
+_VARIANCE_SCALES = ("effective_count", "asymptotic")
+_BANDWIDTH_RULES = ("knn", "scott", "silverman")
+#: the "knn" rule sets the median relative weight of the k-th neighbour to this value
+KNN_RULE_RATIO = 0.03
+
+
 class NUQKernelRegressor(RegressorMixin, BaseEstimator):
     """Kernel (Nadaraya--Watson) regression on the k nearest neighbours, with
-    data and model uncertainty (NUQ, ALGORITHMS.md section 3).
+    data and model uncertainty (NUQ, docs/algorithms.md section 3).
 
     The prediction is the kernel-weighted mean of the neighbours' targets; the
     data uncertainty is the kernel-weighted local variance ``sigma^2``; the model
-    uncertainty is the asymptotic variance of the estimate,
-    ``tau^2 = c_K sigma^2 / S`` with ``S`` the kernel mass and
-    ``c_K = int K^2 / int K`` (see :mod:`bayesrisk.kernels`). Both are variances in
-    target units squared; the paper's ``U_m = 2 sqrt(2/pi) tau`` is
-    ``predict_uncertainty(X).model_bound``.
+    uncertainty is the variance of that kernel mean, ``tau^2 = sigma^2 / (S + p_N)``
+    with ``S`` the kernel mass (the number of effective neighbours) and ``p_N`` the
+    prior pseudo-count. Both are variances in target units squared; the paper's
+    ``U_m = 2 sqrt(2/pi) tau`` is ``predict_uncertainty(X).model_bound``.
 
     Parameters
     ----------
@@ -127,40 +138,71 @@ class NUQKernelRegressor(RegressorMixin, BaseEstimator):
         Kernel of the bandwidth-scaled difference ``u = (x - s)/h``: RBF
         ``exp(-||u||^2/2)``, Epanechnikov ``max(0, 1 - ||u||^2)``; "poly" is
         scikit-learn's ``(gamma <x, s> + coef0)^degree`` on unscaled features,
-        evaluated on the neighbours only (constant ``c_K`` defined as 1). A
-        callable maps squared scaled distances to weights.
-    bandwidth : float, array-like of shape (n_features,), "scott" or "silverman", default=1.0
-        Kernel bandwidth ``h`` in feature units, one for all or one per feature.
-        "scott": ``h_j = std_j N^{-1/(d+4)}``; "silverman":
-        ``h_j = std_j (N (d+2)/4)^{-1/(d+4)}`` (constant features get ``h_j = 1``).
-        Also defines the metric of the neighbour search.
-    degree : int, default=3
-        Polynomial kernel degree.
+        evaluated on the neighbours only (its asymptotic constant is defined as 1).
+        A callable maps squared scaled distances to non-negative finite weights.
+    bandwidth : {"knn", "scott", "silverman"}, float or array-like of shape \
+            (n_features,), default="knn"
+        Kernel bandwidth ``h`` in feature units, one for all or one per feature. The
+        rules give ``h_j = std_j * c`` (constant features: ``std_j = 1``):
+
+        - "knn" (default): ``c`` is the factor at which the ``n_neighbors``-th
+          neighbour's median kernel weight, relative to the nearest one, is
+          ``KNN_RULE_RATIO`` (3 %), measured on (up to 256) training points in
+          standardised features: the widest bandwidth that the truncation to
+          ``n_neighbors`` tolerates (the truncation warning fires above 5 %). It adapts
+          to ``N``, ``d`` and the spacing of the data. Chosen by
+          ``benchmarks/nuq_bandwidth_rule.py`` (five problems, three splits each):
+          among the rules that leave the truncation harmless it has the best held-out
+          NLL and RMSE, an AUSE within 0.02 of the best, and ``tau^2`` 7--9 times
+          larger outside the training range than inside; wider bandwidths (a fixed
+          1.0, the k-th neighbour distance) improve the NLL but trip the truncation
+          warning and leave ``tau^2`` flat off the data; Scott and Silverman are
+          narrower in high dimension (worse NLL) and too wide in low dimension (they
+          trip the warning at d = 2). Numbers in docs/algorithms.md. For the
+          polynomial kernel, whose weights do not depend on ``h``, ``c = 1``.
+        - "scott": ``c = N^{-1/(d+4)}``; "silverman": ``c = (N (d+2)/4)^{-1/(d+4)}``.
+
+        The bandwidth also defines the metric of the neighbour search.
+    degree : float, default=3
+        Polynomial kernel degree (positive, finite).
     gamma : float or None, default=None
-        Polynomial kernel scale; ``None`` means ``1 / n_features``.
+        Polynomial kernel scale (positive, finite); ``None`` means ``1 / n_features``.
     coef0 : float, default=1.0
         Polynomial kernel offset.
     n_neighbors : int, default=20
         Number of neighbours entering the sums (the truncated kernel). Clipped,
         with a warning, to ``n_samples`` when larger. With ``K <= 1`` the mass is
-        at most ``n_neighbors``, so ``tau^2 >= c_K sigma^2 / n_neighbors``: choose it
+        at most ``n_neighbors``, so ``tau^2 >= sigma^2 / n_neighbors``: choose it
         so that the k-th neighbour's weight is negligible (see
-        ``truncation_ratio_``).
+        ``truncation_ratio_``; the "knn" bandwidth does this for you).
     prior_count : float, default=1e-3
         Pseudo-count ``p_N >= 0`` of a prior observation at the global mean with the
         global variance, added to the kernel mass. Keeps every output finite and
-        makes the model uncertainty large but bounded (``c_K v / p_N``) far from the
+        makes the model uncertainty large but bounded (``c v / p_N``) far from the
         data; negligible wherever ``S >> p_N``. With ``prior_count=0`` the estimate is
         the plain truncated Nadaraya--Watson one; a query with zero kernel mass
         (compact kernels only) then gets the global mean, the global variance and
         an infinite model variance.
+    variance_scale : {"effective_count", "asymptotic"}, default="effective_count"
+        Scale ``c`` of the model variance ``tau^2 = c sigma^2 / (S + p_N)``.
+        "effective_count": ``c = 1``, the variance of a mean over ``S`` effective
+        neighbours (the NUQ reference code's convention): dimension-free and of the
+        order of ``sigma^2 / n_neighbors`` near the data. "asymptotic": the literal
+        constant of the Nadaraya--Watson asymptotics for the normalised kernel,
+        ``c = int K^2 / int K`` (``2^{-d/2}`` for the RBF kernel, ``4/(d+4)`` for the
+        Epanechnikov one, 1 for polynomial and callable kernels unless a callable
+        :class:`~bayesrisk.kernels.CallableKernel` sets its ``variance_constant``);
+        in high dimension it makes ``tau^2`` vanishingly small (``1e-35`` at
+        ``d = 256``), see docs/algorithms.md section 3.
     algorithm : {"auto", "torch", "brute", "kd_tree", "ball_tree", "faiss-flat", \
             "faiss-ivf", "faiss-hnsw"} or object, default="auto"
-        Neighbour search (:mod:`bayesrisk.neighbors`). "auto"/"torch": exact
-        blocked brute force on torch; "brute", "kd_tree", "ball_tree":
-        scikit-learn ``NearestNeighbors``; "faiss-*": faiss flat (exact), IVF or
-        HNSW (approximate neighbour sets, exact distances to them; needs the
-        ``scale`` extra), tuned by passing a
+        Neighbour search (:mod:`bayesrisk.neighbors`). "auto": a scikit-learn
+        KD-tree when ``n_features <= 6`` on the CPU, else the exact blocked torch brute
+        force ("torch"), the faster of the two for those shapes (measured crossover in
+        :func:`bayesrisk.neighbors.make_neighbors`); "brute",
+        "kd_tree", "ball_tree": scikit-learn ``NearestNeighbors``; "faiss-*": faiss
+        flat (exact), IVF or HNSW (approximate neighbour sets, exact distances to
+        them; needs the ``scale`` extra), tuned by passing a
         ``bayesrisk.neighbors.FaissNeighbors("ivf", nlist=..., nprobe=...)`` object.
         An object with ``kneighbors(X, n_neighbors)`` is copied, fitted on the
         scaled features and used as is.
@@ -190,9 +232,9 @@ class NUQKernelRegressor(RegressorMixin, BaseEstimator):
     n_neighbors_ : int
         Neighbours actually used (``min(n_neighbors, n_samples)``).
     log_variance_constant_ : float
-        ``log c_K`` for ``n_features_in_`` dimensions.
+        ``log c`` (0 with ``variance_scale="effective_count"``).
     y_mean_, y_var_ : float
-        Global target mean and (population) variance used by the prior.
+        Global (weighted) target mean and (population) variance used by the prior.
     truncation_ratio_ : float
         Median over (up to 256) training points of ``K(k-th neighbour) /
         K(nearest)``, leaving the point itself out; a warning is issued when it
@@ -202,11 +244,17 @@ class NUQKernelRegressor(RegressorMixin, BaseEstimator):
         The fitted neighbour backend.
     n_features_in_ : int
     n_samples_fit_ : int
+        Training points indexed (those with a positive sample weight).
 
     See Also
     --------
     sklearn.neighbors.KNeighborsRegressor : the same neighbours without uncertainty.
     bayesrisk.meta.BayesRiskRegressor : NUQ model uncertainty for any regressor.
+
+    Notes
+    -----
+    ``predict(X, return_std=True)`` returns ``sqrt(data + model)``, the standard
+    deviation of the total predictive variance, as every estimator of the library.
 
     Examples
     --------
@@ -215,7 +263,7 @@ class NUQKernelRegressor(RegressorMixin, BaseEstimator):
     >>> rng = np.random.default_rng(0)
     >>> X = rng.uniform(-1, 1, size=(500, 2))
     >>> y = X[:, 0] + 0.1 * rng.normal(size=500)
-    >>> nuq = NUQKernelRegressor(bandwidth=0.1, n_neighbors=50).fit(X, y)
+    >>> nuq = NUQKernelRegressor().fit(X, y)
     >>> res = nuq.predict_uncertainty(np.array([[0.0, 0.0], [5.0, 5.0]]))
     >>> bool(res.model[1] > 100 * res.model[0])   # far from the data
     True
@@ -224,12 +272,13 @@ class NUQKernelRegressor(RegressorMixin, BaseEstimator):
     def __init__(
         self,
         kernel="rbf",
-        bandwidth=1.0,
+        bandwidth="knn",
         degree=3,
         gamma=None,
         coef0=1.0,
         n_neighbors=20,
         prior_count=1e-3,
+        variance_scale="effective_count",
         algorithm="auto",
         batch_size=10000,
         n_jobs=None,
@@ -242,6 +291,7 @@ class NUQKernelRegressor(RegressorMixin, BaseEstimator):
         self.coef0 = coef0
         self.n_neighbors = n_neighbors
         self.prior_count = prior_count
+        self.variance_scale = variance_scale
         self.algorithm = algorithm
         self.batch_size = batch_size
         self.n_jobs = n_jobs
@@ -256,22 +306,31 @@ class NUQKernelRegressor(RegressorMixin, BaseEstimator):
         return tags
 
     # ------------------------------------------------------------------ fit
-    def _resolve_bandwidth(self, X):
+    def _resolve_bandwidth(self, X, sw=None):
+        """Fixed bandwidths, or the rule's bandwidth (for "knn": the per-feature scale
+        ``std_j``, multiplied by the rule's factor once the index exists)."""
         n, d = X.shape
         bw = self.bandwidth
         if isinstance(bw, str):
-            if bw not in ("scott", "silverman"):
+            if bw not in _BANDWIDTH_RULES:
                 raise ValueError(
                     f"bandwidth={bw!r} is not supported; use a positive float, an array of "
-                    "n_features positive floats, 'scott' or 'silverman'"
+                    f"n_features positive floats or one of the rules {_BANDWIDTH_RULES}"
                 )
-            std = X.std(axis=0, ddof=1) if n > 1 else np.zeros(d)
+            if sw is None:
+                std = X.std(axis=0, ddof=1) if n > 1 else np.zeros(d)
+            else:  # frequency weights: as if each point were repeated sw times
+                n_eff = float(sw.sum())
+                mean = np.average(X, axis=0, weights=sw)
+                ss = np.einsum("i,ij->j", sw, (X - mean) ** 2)
+                std = np.sqrt(ss / (n_eff - 1)) if n_eff > 1 else np.zeros(d)
+                n = n_eff
             std = np.where(np.isfinite(std) & (std > 0), std, 1.0)
             if bw == "scott":
-                factor = n ** (-1.0 / (d + 4))
-            else:
-                factor = (n * (d + 2) / 4.0) ** (-1.0 / (d + 4))
-            return std * factor
+                return std * n ** (-1.0 / (d + 4))
+            if bw == "silverman":
+                return std * (n * (d + 2) / 4.0) ** (-1.0 / (d + 4))
+            return std  # "knn": scaled by _knn_factor once the index exists
         if isinstance(bw, Real) and not isinstance(bw, bool):
             if not (np.isfinite(bw) and bw > 0):
                 raise ValueError(f"bandwidth must be a positive finite float, got {bw!r}")
@@ -280,8 +339,8 @@ class NUQKernelRegressor(RegressorMixin, BaseEstimator):
             arr = np.asarray(bw, dtype=np.float64)
         except (TypeError, ValueError):
             raise ValueError(
-                f"bandwidth must be a positive float, an array-like of positive floats, "
-                f"'scott' or 'silverman', got {bw!r}"
+                f"bandwidth must be a positive float, an array-like of positive floats "
+                f"or one of {_BANDWIDTH_RULES}, got {bw!r}"
             ) from None
         if arr.ndim != 1 or arr.shape[0] != d:
             raise ValueError(
@@ -297,13 +356,24 @@ class NUQKernelRegressor(RegressorMixin, BaseEstimator):
         if not isinstance(k, Integral) or isinstance(k, bool) or k < 1:
             raise ValueError(f"n_neighbors must be a positive integer, got {k!r}")
         p = self.prior_count
-        if not isinstance(p, Real) or not (np.isfinite(p) and p >= 0):
+        if not isinstance(p, Real) or isinstance(p, bool) or not (np.isfinite(p) and p >= 0):
             raise ValueError(f"prior_count must be a finite float >= 0, got {p!r}")
         b = self.batch_size
         if not isinstance(b, Integral) or isinstance(b, bool) or b < 1:
             raise ValueError(f"batch_size must be a positive integer, got {b!r}")
+        if self.variance_scale not in _VARIANCE_SCALES:
+            raise ValueError(
+                f"variance_scale={self.variance_scale!r} is not supported; expected one of "
+                f"{_VARIANCE_SCALES}"
+            )
+        j = self.n_jobs
+        if j is not None and (not isinstance(j, Integral) or isinstance(j, bool) or j == 0):
+            raise ValueError(
+                f"n_jobs must be None or a non-zero integer (-1 for all cores), got {j!r}"
+            )
+        check_device(self.device)
 
-    def fit(self, X, y):
+    def fit(self, X, y, sample_weight=None):
         """Store the training data and build the neighbour index.
 
         Parameters
@@ -312,6 +382,17 @@ class NUQKernelRegressor(RegressorMixin, BaseEstimator):
             Training features (e.g. embeddings), finite.
         y : array-like of shape (n_samples,)
             Targets, finite.
+        sample_weight : array-like of shape (n_samples,) or None, default=None
+            Non-negative weights: each training point's kernel weight is multiplied
+            by its sample weight in the kernel mass ``S``, the mean and the local
+            variance (a weight of 2 counts the point twice in the sums; it still takes
+            one of the ``n_neighbors`` slots). The global mean and variance of the
+            prior, and the feature standard deviations of the bandwidth rules, are
+            weighted too (as frequency weights: an integer weight acts like repeating
+            the point, except that a repeated point would take several neighbour slots
+            and change the "knn" rule's neighbour distances). The prior pseudo-count
+            keeps its meaning of ``prior_count`` unit-weight points. Points with weight
+            0 are left out of the index. ``None``: all ones.
 
         Returns
         -------
@@ -320,13 +401,28 @@ class NUQKernelRegressor(RegressorMixin, BaseEstimator):
         self._check_params()
         X_in = X
         X, y = validate_data(self, X, y, dtype=np.float64, y_numeric=True, reset=True)
+        self._log_sw = None
+        if sample_weight is not None:
+            sw = _check_sample_weight(sample_weight, X, dtype=np.float64,
+                                      ensure_non_negative=True)
+            if not np.all(np.isfinite(sw)) or not sw.sum() > 0:
+                raise ValueError("sample_weight must be finite with a positive sum")
+            keep = sw > 0
+            if not keep.all():
+                X, y, sw = X[keep], y[keep], sw[keep]
+                X_in = None  # X is now a copy
+            if not np.all(sw == 1.0):
+                self._log_sw = np.log(sw)
         n, d = X.shape
-        self.bandwidth_ = self._resolve_bandwidth(X)
+        scale = self._resolve_bandwidth(X, None if self._log_sw is None else sw)
         kernel = get_kernel(self.kernel, degree=self.degree, gamma=self.gamma, coef0=self.coef0)
         if getattr(kernel, "gamma", "n/a") is None:
             kernel = type(kernel)(degree=kernel.degree, gamma=1.0 / d, coef0=kernel.coef0)
         self.kernel_ = kernel
-        self.log_variance_constant_ = float(kernel.log_variance_constant(d))
+        self.log_variance_constant_ = (
+            0.0 if self.variance_scale == "effective_count"
+            else float(kernel.log_variance_constant(d))
+        )
         if self.n_neighbors > n:
             warnings.warn(
                 f"n_neighbors={self.n_neighbors} is larger than n_samples={n}; "
@@ -335,29 +431,82 @@ class NUQKernelRegressor(RegressorMixin, BaseEstimator):
                 stacklevel=2,
             )
         self.n_neighbors_ = int(min(self.n_neighbors, n))
-        if np.may_share_memory(X, X_in) or not X.flags.c_contiguous:
-            self._X_scaled = np.ascontiguousarray(X / self.bandwidth_)
-        else:  # X is validate_data's own float64 copy: scale it in place (saves N*d*8 bytes)
-            X /= self.bandwidth_
-            self._X_scaled = X
         self._y = np.asarray(y, dtype=np.float64)
-        self.y_mean_ = float(self._y.mean())
-        self.y_var_ = float(self._y.var())
+        w = None if self._log_sw is None else np.exp(self._log_sw)
+        self.y_mean_ = float(np.average(self._y, weights=w))
+        self.y_var_ = float(np.average((self._y - self.y_mean_) ** 2, weights=w))
         self.n_samples_fit_ = n
-        self.neighbors_ = make_neighbors(self.algorithm, device=self.device,
-                                         n_jobs=self.n_jobs).fit(self._X_scaled)
+        if X_in is not None and (np.may_share_memory(X, X_in) or not X.flags.c_contiguous):
+            Xs = np.ascontiguousarray(X / scale)
+        else:  # X is our own float64 copy: scale it in place (saves N*d*8 bytes)
+            X /= scale
+            Xs = X
+        self._fit_index(Xs)
+        if isinstance(self.bandwidth, str) and self.bandwidth == "knn":
+            factor = self._knn_factor()
+            scale = scale * factor
+            Xs /= factor
+            self._fit_index(Xs)
+        self.bandwidth_ = scale
         self.truncation_ratio_ = self._truncation_diagnostic()
         if self.truncation_ratio_ > TRUNCATION_WARN_THRESHOLD:
             warnings.warn(
                 f"the {self.n_neighbors_}-th neighbour still has a median kernel weight of "
                 f"{self.truncation_ratio_:.3g} relative to the nearest one: the truncated "
                 "kernel sums miss mass beyond it and the model uncertainty cannot fall "
-                "below c*sigma^2/n_neighbors. Increase n_neighbors or decrease bandwidth "
-                "(see ALGORITHMS.md section 3 on truncation).",
+                "below sigma^2/n_neighbors. Increase n_neighbors, decrease bandwidth or "
+                "use bandwidth='knn' (see docs/algorithms.md section 3 on truncation).",
                 TruncationWarning,
                 stacklevel=2,
             )
         return self
+
+    def _fit_index(self, Xs):
+        self._X_scaled = Xs
+        self.neighbors_ = make_neighbors(self.algorithm, device=self.device, n_jobs=self.n_jobs,
+                                         n_features=Xs.shape[1])
+        self.neighbors_.fit(Xs)
+
+    def _diagnostic_neighbors(self):
+        """Squared distances and indices of the k+1 neighbours of up to 256 training
+        points (itself left out), and those points' scaled features."""
+        n, k = self.n_samples_fit_, self.n_neighbors_
+        if n <= k:
+            Q = self._X_scaled
+            sq, idx = self._search(Q, k)
+            return Q, sq, idx
+        rows = np.random.RandomState(0).permutation(n)[:_N_DIAGNOSTIC]
+        Q = self._X_scaled[rows]
+        sq, idx = self._search(Q, k + 1)
+        return Q, sq[:, 1:], idx[:, 1:]
+
+    def _knn_factor(self):
+        """Factor ``c`` of the "knn" rule: median relative weight of the k-th neighbour
+        equal to ``KNN_RULE_RATIO`` (bisection on ``log c``)."""
+        if self.kernel_.input != "sq_dist" or self.n_samples_fit_ <= 1:
+            return 1.0
+        _, sq, _ = self._diagnostic_neighbors()
+        target = math.log(KNN_RULE_RATIO)
+
+        def log_ratio(log_c):
+            lw = self.kernel_.log_weight(sq * math.exp(-2.0 * log_c))
+            top = lw.max(axis=1)
+            with np.errstate(invalid="ignore"):
+                r = np.where(np.isfinite(top), lw[:, -1] - top, -np.inf)
+            return float(np.median(r))
+
+        spread = sq[:, -1] - sq[:, 0]
+        ref = float(np.median(np.sqrt(sq[:, -1])))
+        if not (ref > 0 and np.median(spread) > 0):
+            return 1.0  # duplicated points: no scale to read off the data
+        lo, hi = math.log(ref) - 20.0, math.log(ref) + 20.0  # ratio rises with c
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            if log_ratio(mid) > target:
+                hi = mid
+            else:
+                lo = mid
+        return math.exp(lo)
 
     def _log_weights(self, Xq_scaled, sq, idx):
         if self.kernel_.input == "inner":
@@ -367,20 +516,19 @@ class NUQKernelRegressor(RegressorMixin, BaseEstimator):
             for s in range(0, len(idx), 256):
                 nb = self._X_scaled[idx[s:s + 256]]
                 inner[s:s + 256] = np.einsum("ikd,id->ik", nb, Xq_scaled[s:s + 256] * h2)
-            return self.kernel_.log_weight(inner)
-        return self.kernel_.log_weight(sq)
+            log_w = self.kernel_.log_weight(inner)
+        else:
+            log_w = self.kernel_.log_weight(sq)
+        _check_log_weights(log_w, self.kernel_)
+        log_sw = getattr(self, "_log_sw", None)  # None: unweighted
+        if log_sw is not None:
+            log_w = log_w + log_sw[idx]
+        return log_w
 
     def _truncation_diagnostic(self):
-        n, k = self.n_samples_fit_, self.n_neighbors_
-        if n <= k:
-            return 0.0 if n <= 1 else self._ratio(self._X_scaled, k, drop_self=False)
-        rows = np.random.RandomState(0).permutation(n)[:_N_DIAGNOSTIC]
-        return self._ratio(self._X_scaled[rows], k + 1, drop_self=True)
-
-    def _ratio(self, Q, k, drop_self):
-        sq, idx = self._search(Q, k)
-        if drop_self:
-            sq, idx = sq[:, 1:], idx[:, 1:]
+        if self.n_samples_fit_ <= 1:
+            return 0.0
+        Q, sq, idx = self._diagnostic_neighbors()
         log_w = self._log_weights(Q, sq, idx)
         top = log_w.max(axis=1)
         with np.errstate(invalid="ignore"):
@@ -450,8 +598,8 @@ class NUQKernelRegressor(RegressorMixin, BaseEstimator):
         ----------
         X : array-like of shape (n_queries, n_features)
         return_std : bool, default=False
-            Also return ``sqrt(data + model)``, the predictive standard deviation
-            (target units).
+            Also return ``sqrt(total) = sqrt(data + model)``, the predictive standard
+            deviation (target units), as every estimator of the library.
 
         Returns
         -------
@@ -474,11 +622,28 @@ class NUQKernelRegressor(RegressorMixin, BaseEstimator):
         -------
         UncertaintyDecomposition
             ``mean`` (n_queries,) target units; ``data`` local variance and
-            ``model`` = ``c_K sigma^2 / (S + p_N)``, both (n_queries,) in units
+            ``model`` = ``c sigma^2 / (S + p_N)``, both (n_queries,) in units
             squared; ``model_bound`` the paper's ``2 sqrt(2/pi) tau``.
         """
         mean, var, tau2, _ = self._compute(X)
         return UncertaintyDecomposition(mean=mean, data=var, model=tau2)
+
+    def predict_interval(self, X, confidence_level=0.95):
+        """Gaussian central interval ``mean -+ z sqrt(data + model)``.
+
+        Parameters
+        ----------
+        X : array-like of shape (n_queries, n_features)
+        confidence_level : float or array-like of floats in (0, 1), default=0.95
+            One level, or several (MAPIE-style).
+
+        Returns
+        -------
+        lo, hi : ndarrays of shape (n_queries,) for one level, (n_queries, n_levels)
+            for a list or array of levels; target units.
+        """
+        levels = check_confidence_level(confidence_level)
+        return self.predict_uncertainty(X).interval(levels)
 
     def kernel_mass(self, X, log=True):
         """Kernel mass ``S(x)`` over the neighbours (without the prior pseudo-count).
@@ -508,3 +673,14 @@ class NUQKernelRegressor(RegressorMixin, BaseEstimator):
             with np.errstate(divide="ignore"):
                 out[s:s + len(Q)] = safe + np.log(np.exp(log_w - safe[:, None]).sum(axis=1))
         return out if log else np.exp(out)
+
+
+def _check_log_weights(log_w, kernel):
+    """Refuse kernel weights that are NaN or infinite (log weight NaN or +inf)."""
+    bad = np.isnan(log_w) | (log_w == np.inf)
+    if bad.any():
+        raise ValueError(
+            f"the kernel {kernel!r} gave {int(bad.sum())} NaN or infinite weight(s); kernel "
+            "weights must be finite and non-negative (check degree, gamma and coef0, or the "
+            "kernel callable)"
+        )

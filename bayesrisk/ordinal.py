@@ -4,7 +4,7 @@
 the target range with the ordinal-regression (cumulative BCE) loss
 (:func:`bayesrisk.losses.ordinal_regression_loss`). The prediction is the PMF's mean over
 bin centres and its variance is the data (aleatoric) uncertainty ``U_d``
-(ALGORITHMS.md section 2). Optional TSUD (training on small-uncertainty data) drops, in
+(docs/algorithms.md section 2). Optional TSUD (training on small-uncertainty data) drops, in
 the later epochs, the targets of each batch whose predicted ``U_d`` is above a quantile.
 """
 from __future__ import annotations
@@ -17,9 +17,10 @@ import numpy as np
 import torch
 from sklearn.base import BaseEstimator, RegressorMixin, TransformerMixin
 from sklearn.utils import check_random_state
-from sklearn.utils.validation import check_is_fitted, validate_data
+from sklearn.utils.validation import _check_sample_weight, check_is_fitted, validate_data
 from torch import nn
 
+from ._validation import check_confidence_level
 from .bins import SPACINGS, bin_centers, bin_widths, make_bin_edges
 from .decomposition import UncertaintyDecomposition
 from .distribution import BinnedDistribution, pmf_moments
@@ -103,7 +104,7 @@ class OrdinalDistributionRegressor(RegressorMixin, TransformerMixin, BaseEstimat
     range. It is trained with the ordinal regression loss (cumulative BCE over the
     thresholds). The prediction is ``sum_k p_k c_k`` over bin centres and the data
     uncertainty is the PMF variance ``sum_k p_k (c_k - y_hat)**2`` (target units
-    squared), see ALGORITHMS.md section 2.
+    squared), see docs/algorithms.md section 2.
 
     Parameters
     ----------
@@ -460,8 +461,8 @@ class OrdinalDistributionRegressor(RegressorMixin, TransformerMixin, BaseEstimat
         self.best_loss_ = np.inf
         self.tsud_dropped_ = []
 
-    def _to_tensor(self, X, device=None):
-        Xs = ((X - self.x_mean_) / self.x_scale_).astype(np.float32)
+    def _to_tensor(self, X, device=None, dtype=np.float32):
+        Xs = ((X - self.x_mean_) / self.x_scale_).astype(dtype)
         return torch.from_numpy(np.ascontiguousarray(Xs)).to(self._device if device is None else device)
 
     def _move(self, device):
@@ -482,8 +483,9 @@ class OrdinalDistributionRegressor(RegressorMixin, TransformerMixin, BaseEstimat
         )
         return edges, centers, widths
 
-    def _run_epoch(self, Xt, yt):
-        """One pass over (Xt, yt) tensors; appends to loss_curve_ and tsud_dropped_."""
+    def _run_epoch(self, Xt, yt, wt=None):
+        """One pass over (Xt, yt) tensors, optionally weighted by ``wt`` (mean 1); appends
+        to loss_curve_ and tsud_dropped_."""
         epoch = self.n_iter_
         seed = _epoch_seed(self._seed, epoch)
         n = Xt.shape[0]
@@ -505,7 +507,8 @@ class OrdinalDistributionRegressor(RegressorMixin, TransformerMixin, BaseEstimat
                         _, var = pmf_moments(logits.detach(), centers, widths=widths)
                     mask = tsud_mask(var, None, float(self.tsud_quantile))
                     dropped += int((~mask).sum())
-                loss = ordinal_regression_loss(logits, yt[idx], edges, mask=mask)
+                loss = self._batch_loss(logits, yt[idx], edges, mask,
+                                        None if wt is None else wt[idx])
                 self.optimizer_.zero_grad(set_to_none=True)
                 loss.backward()
                 self.optimizer_.step()
@@ -523,7 +526,18 @@ class OrdinalDistributionRegressor(RegressorMixin, TransformerMixin, BaseEstimat
         self.n_iter_ += 1
         return epoch_loss
 
-    def _eval_loss(self, Xv, yv):
+    @staticmethod
+    def _batch_loss(logits, y, edges, mask, w):
+        """OR loss of a batch: the mean over its kept targets, of ``w_i * loss_i`` when
+        sample weights are given (weights of mean 1 leave the loss's scale unchanged)."""
+        if w is None:
+            return ordinal_regression_loss(logits, y, edges, mask=mask)
+        per = ordinal_regression_loss(logits, y, edges, mask=mask, reduction="none")
+        kept = per.numel() if mask is None else int(mask.sum())
+        return (per * w).sum() / max(kept, 1)
+
+    def _eval_loss(self, Xv, yv, wv=None):
+        """Validation OR loss (weighted mean with ``wv``)."""
         edges, _, _ = self._tensors_for_loss()
         self.module_.eval()
         with torch.no_grad():
@@ -531,13 +545,25 @@ class OrdinalDistributionRegressor(RegressorMixin, TransformerMixin, BaseEstimat
             for start in range(0, Xv.shape[0], _PREDICT_CHUNK):
                 sl = slice(start, start + _PREDICT_CHUNK)
                 logits = self.module_(Xv[sl])
-                total += float(ordinal_regression_loss(logits, yv[sl], edges, reduction="sum"))
-        return total / Xv.shape[0]
+                per = ordinal_regression_loss(logits, yv[sl], edges, reduction="none")
+                total += float(per.sum() if wv is None else (per * wv[sl]).sum())
+        return total / (Xv.shape[0] if wv is None else float(wv.sum()))
+
+    def _weights_tensor(self, sample_weight, X):
+        """Sample weights rescaled to mean 1, as a float32 tensor (None stays None)."""
+        if sample_weight is None:
+            return None
+        sw = _check_sample_weight(sample_weight, X, dtype=np.float64, ensure_non_negative=True)
+        if not (np.all(np.isfinite(sw)) and sw.sum() > 0):
+            raise ValueError("sample_weight must be finite with a positive sum")
+        if np.all(sw == sw[0]):
+            return None  # equal weights: exactly the unweighted loss
+        return torch.from_numpy((sw / sw.mean()).astype(np.float32)).to(self._device)
 
     def _validate_fit_data(self, X, y, reset):
         return validate_data(self, X, y, reset=reset, y_numeric=True, dtype=np.float64)
 
-    def fit(self, X, y):
+    def fit(self, X, y, sample_weight=None):
         """Train from scratch for ``max_epochs`` epochs (or until early stopping).
 
         Parameters
@@ -546,6 +572,12 @@ class OrdinalDistributionRegressor(RegressorMixin, TransformerMixin, BaseEstimat
             Features (standardised internally). Must be finite.
         y : array-like of shape (n_samples,)
             Targets, target units. Must be finite (and inside ``target_range`` if set).
+        sample_weight : array-like of shape (n_samples,) or None, default=None
+            Non-negative weights of the OR loss: each batch minimises the mean of
+            ``w_i * loss_i`` over its targets, with the weights rescaled to mean 1 over
+            the training set (so all-equal weights change nothing); the early-stopping
+            validation loss is the weighted mean. The bins learned from ``y`` still span
+            every target. ``None``: unweighted.
 
         Returns
         -------
@@ -564,11 +596,15 @@ class OrdinalDistributionRegressor(RegressorMixin, TransformerMixin, BaseEstimat
         self._initialize(X, y)
         try:
             Xt, yt = self._to_tensor(X), torch.from_numpy(y.astype(np.float32)).to(self._device)
+            wt = self._weights_tensor(sample_weight, X)
+            wv = None
             if self.early_stopping:
                 perm = np.random.RandomState(self._seed).permutation(n)
-                val, tr = perm[:n_val], perm[n_val:]
-                Xv, yv = Xt[torch.as_tensor(val)], yt[torch.as_tensor(val)]
-                Xt, yt = Xt[torch.as_tensor(tr)], yt[torch.as_tensor(tr)]
+                val, tr = torch.as_tensor(perm[:n_val]), torch.as_tensor(perm[n_val:])
+                Xv, yv = Xt[val], yt[val]
+                Xt, yt = Xt[tr], yt[tr]
+                if wt is not None:
+                    wv, wt = wt[val], wt[tr]
                 self.validation_loss_curve_ = []
             best_state, no_improvement = None, 0
             epochs = range(int(self.max_epochs))
@@ -577,10 +613,10 @@ class OrdinalDistributionRegressor(RegressorMixin, TransformerMixin, BaseEstimat
 
                 epochs = tqdm(epochs, desc=type(self).__name__, unit="epoch")
             for _ in epochs:
-                train_loss = self._run_epoch(Xt, yt)
+                train_loss = self._run_epoch(Xt, yt, wt)
                 monitored = train_loss
                 if self.early_stopping:
-                    monitored = self._eval_loss(Xv, yv)
+                    monitored = self._eval_loss(Xv, yv, wv)
                     self.validation_loss_curve_.append(monitored)
                 # patience counts epochs without an improvement of at least tol;
                 # the restored weights are those of the lowest validation loss
@@ -599,7 +635,7 @@ class OrdinalDistributionRegressor(RegressorMixin, TransformerMixin, BaseEstimat
             self._move(torch.device("cpu"))
         return self
 
-    def partial_fit(self, X, y):
+    def partial_fit(self, X, y, sample_weight=None):
         """Run one epoch over ``(X, y)``, initialising the model at the first call.
 
         The bins are fixed at the first call. Early stopping does not apply.
@@ -608,6 +644,8 @@ class OrdinalDistributionRegressor(RegressorMixin, TransformerMixin, BaseEstimat
         ----------
         X : array-like of shape (n_samples, n_features)
         y : array-like of shape (n_samples,)
+        sample_weight : array-like of shape (n_samples,) or None, default=None
+            As in :meth:`fit` (rescaled to mean 1 within this call).
 
         Returns
         -------
@@ -626,7 +664,7 @@ class OrdinalDistributionRegressor(RegressorMixin, TransformerMixin, BaseEstimat
             self._move(self._device)
             Xt = self._to_tensor(X)
             yt = torch.from_numpy(y.astype(np.float32)).to(self._device)
-            loss = self._run_epoch(Xt, yt)
+            loss = self._run_epoch(Xt, yt, self._weights_tensor(sample_weight, X))
             self.best_loss_ = min(self.best_loss_, loss)
         finally:
             self._move(torch.device("cpu"))
@@ -634,25 +672,24 @@ class OrdinalDistributionRegressor(RegressorMixin, TransformerMixin, BaseEstimat
 
     # ------------------------------------------------------------------ inference
     def _outputs(self, X, what="logits"):
+        """Logits or embeddings, float64, computed by a float64 copy of the network.
+
+        Evaluating in float64 makes every row's output independent of the batch it is
+        computed in (float32 matrix products round differently for different batch
+        shapes, ~1e-7): ``predict(X)[i] == predict(X[i:i+1])`` up to float64 rounding.
+        """
         check_is_fitted(self, "module_")
         X = validate_data(self, X, reset=False, dtype=np.float64)
         device = torch.device(self.device)
-        module = self.module_
+        module = copy.deepcopy(self.module_).to(device=device, dtype=torch.float64)
+        module.eval()
+        Xt = self._to_tensor(X, device, dtype=np.float64)
         chunks = []
-        try:
-            module.to(device)
-            module.eval()
-            Xt = self._to_tensor(X, device)
-            with torch.no_grad():
-                for start in range(0, max(Xt.shape[0], 1), _PREDICT_CHUNK):
-                    xb = Xt[start:start + _PREDICT_CHUNK]
-                    if what == "logits":
-                        out = module(xb)
-                    else:
-                        out = _penultimate(module, xb)
-                    chunks.append(out.float().cpu().numpy())
-        finally:
-            module.to("cpu")
+        with torch.no_grad():
+            for start in range(0, max(Xt.shape[0], 1), _PREDICT_CHUNK):
+                xb = Xt[start:start + _PREDICT_CHUNK]
+                out = module(xb) if what == "logits" else _penultimate(module, xb)
+                chunks.append(out.cpu().numpy())
         return np.concatenate(chunks, axis=0)
 
     def predict_distribution(self, X):
@@ -676,7 +713,10 @@ class OrdinalDistributionRegressor(RegressorMixin, TransformerMixin, BaseEstimat
         ----------
         X : array-like of shape (n_samples, n_features)
         return_std : bool, default=False
-            Also return ``sqrt(U_d)``, target units.
+            Also return the standard deviation of the total predictive variance, as
+            every estimator of the library; this estimator has no model part, so it is
+            ``sqrt(U_d)`` (target units). For data + model use
+            :class:`~bayesrisk.meta.BayesRiskRegressor`.
 
         Returns
         -------
@@ -695,7 +735,8 @@ class OrdinalDistributionRegressor(RegressorMixin, TransformerMixin, BaseEstimat
         Parameters
         ----------
         X : array-like of shape (n_samples, n_features)
-        confidence_level : float in (0, 1), default=0.95
+        confidence_level : float or array-like of floats in (0, 1), default=0.95
+            One level, or several (MAPIE-style).
         interpolate : bool, default=False
             ``False``: bin-edge interval (the paper's 95CI, conservative); ``True``:
             quantiles of the piecewise-uniform density (see
@@ -703,9 +744,11 @@ class OrdinalDistributionRegressor(RegressorMixin, TransformerMixin, BaseEstimat
 
         Returns
         -------
-        lo, hi : ndarray of shape (n_samples,), target units
+        lo, hi : ndarray of shape (n_samples,) for one level, (n_samples, n_levels) for a
+            list or array of levels; target units.
         """
-        return self.predict_distribution(X).interval(confidence_level, interpolate=interpolate)
+        levels = check_confidence_level(confidence_level)
+        return self.predict_distribution(X).interval(levels, interpolate=interpolate)
 
     def predict_uncertainty(self, X):
         """Prediction with its data uncertainty; no model uncertainty (use NUQ/meta).
@@ -732,7 +775,7 @@ class OrdinalDistributionRegressor(RegressorMixin, TransformerMixin, BaseEstimat
         """
         if self.embedding not in _EMBEDDINGS:
             raise ValueError(f"embedding must be one of {_EMBEDDINGS}, got {self.embedding!r}")
-        return self._outputs(X, what=self.embedding)
+        return self._outputs(X, what=self.embedding).astype(np.float32)
 
     def get_feature_names_out(self, input_features=None):
         """Names of the ``transform`` outputs: ``ordinaldistributionregressor0``, ...

@@ -1,4 +1,5 @@
 import pickle
+import warnings
 from importlib.util import find_spec
 
 import numpy as np
@@ -21,13 +22,30 @@ from bayesrisk.nuq import NUQKernelRegressor
 pytestmark = pytest.mark.filterwarnings("ignore::bayesrisk.nuq.TruncationWarning")
 
 
-# No expected failures. (GaussianProcessRegressor is left out here only for speed;
-# it is exercised below.)
+def _small_odr(**kw):
+    from bayesrisk.ordinal import OrdinalDistributionRegressor
+
+    params = dict(n_bins=16, max_epochs=20, lr=1e-2, batch_size=32, hidden_layer_sizes=(32,),
+                  random_state=0)
+    params.update(kw)
+    return OrdinalDistributionRegressor(**params)
+
+
+# One expected failure: NUQ's truncated kernel sums (and ODR's mini-batches) make a
+# weight of 2 differ from a repeated sample (see tests/test_nuq.py).
+# (GaussianProcessRegressor is left out here only for speed; it is exercised below.)
+SAMPLE_WEIGHT_XFAIL = {
+    "check_sample_weight_equivalence_on_dense_data":
+        "a repeated sample fills several of NUQ's k neighbour slots, a weighted one fills one",
+}
+
+
 @parametrize_with_checks([
     BayesRiskRegressor(),
     BayesRiskRegressor(Ridge(), data_uncertainty="nuq"),
     BayesRiskRegressor(KNeighborsRegressor(), nuq=NUQKernelRegressor(bandwidth="scott")),
-])
+    BayesRiskRegressor(_small_odr()),
+], expected_failed_checks=lambda est: SAMPLE_WEIGHT_XFAIL)
 def test_sklearn_compatible(estimator, check):
     check(estimator)
 
@@ -108,7 +126,8 @@ def test_regressor_with_transform_and_uncertainty():
     res = est.predict_uncertainty(X[:5])
     np.testing.assert_allclose(res.data, 0.25)
     lo, hi = est.predict_interval(X[:5])
-    np.testing.assert_allclose(hi - lo, 2.0)  # delegated to the regressor
+    # not the regressor's own interval (which has no model part): Gaussian of the total
+    np.testing.assert_allclose((hi - lo) / 2, 1.959963984540054 * np.sqrt(res.total))
     est = BayesRiskRegressor(_WithUncertainty(), embedding="input",
                              data_uncertainty="nuq").fit(X, y)
     assert est.nuq_.n_features_in_ == 3 and est.data_uncertainty_ == "nuq"
@@ -172,3 +191,97 @@ def test_with_ordinal_distribution_regressor():
     assert all(np.all(np.isfinite(p)) for p in (res.mean, res.data, res.model))
     lo, hi = est.predict_interval(X[:20])
     assert np.all(lo <= hi)
+
+
+# ---------------------------------------------------------------- issue 10, section 2
+def test_predict_return_std_is_sqrt_total():
+    X, y = _data()
+    est = BayesRiskRegressor(Ridge()).fit(X, y)
+    mean, std = est.predict(X[:8], return_std=True)
+    res = est.predict_uncertainty(X[:8])
+    np.testing.assert_array_equal(mean, res.mean)
+    np.testing.assert_allclose(std, np.sqrt(res.data + res.model))
+    np.testing.assert_array_equal(est.predict(X[:8]), mean)
+
+
+def test_pipeline_with_gaussian_process_is_seen_as_return_std():
+    X, y = _data(60)
+    pipe = make_pipeline(StandardScaler(),
+                         GaussianProcessRegressor(RBF() + WhiteKernel(), random_state=0))
+    est = BayesRiskRegressor(pipe).fit(X, y)
+    assert est.data_uncertainty_ == "return_std"
+    _, std = est.regressor_.predict(X[:5], return_std=True)
+    np.testing.assert_allclose(est.predict_uncertainty(X[:5]).data, std ** 2)
+    # a pipeline ending in a regressor without return_std is not
+    assert BayesRiskRegressor(make_pipeline(StandardScaler(), Ridge())).fit(
+        X, y).data_uncertainty_ == "nuq"
+
+
+def test_default_nuq_parameters_are_routed():
+    est = BayesRiskRegressor(Ridge())
+    params = est.get_params()
+    assert params["nuq"] is None and params["nuq__bandwidth"] == "knn"
+    assert "regressor__alpha" in params
+    est.set_params(nuq__bandwidth=0.3)
+    assert isinstance(est.nuq, NUQKernelRegressor) and est.nuq.bandwidth == 0.3
+    assert BayesRiskRegressor().set_params(regressor__fit_intercept=False).regressor.fit_intercept \
+        is False
+    assert BayesRiskRegressor().get_params()["nuq"] is None  # defaults untouched
+    X, y = _data(150)
+    gs = GridSearchCV(BayesRiskRegressor(_small_odr(max_epochs=3)),
+                      {"nuq__bandwidth": [0.5, "knn"]}, cv=2).fit(X, y)
+    assert gs.best_params_["nuq__bandwidth"] in (0.5, "knn")
+    assert gs.best_estimator_.nuq_.bandwidth == gs.best_params_["nuq__bandwidth"]
+
+
+def test_sample_weight_reaches_regressor_and_nuq():
+    X, y = _data(120)
+    sw = np.random.default_rng(0).uniform(0.1, 3.0, size=120)
+    est = BayesRiskRegressor(Ridge()).fit(X, y, sample_weight=sw)
+    np.testing.assert_allclose(est.regressor_.coef_, Ridge().fit(X, y, sample_weight=sw).coef_)
+    nuq = NUQKernelRegressor().fit(X, y, sample_weight=sw)
+    np.testing.assert_allclose(est.predict_uncertainty(X[:5]).model,
+                               nuq.predict_uncertainty(X[:5]).model)
+    with pytest.warns(UserWarning, match="does not accept sample_weight"):
+        BayesRiskRegressor(KNeighborsRegressor()).fit(X, y, sample_weight=sw)
+
+
+def test_pmf_interval_widened_by_the_model_variance():
+    X, y = _data(300)
+    est = BayesRiskRegressor(_small_odr()).fit(X, y)
+    Q = np.vstack([X[:20], X[:5] + 8.0])  # the last five far from the data
+    own_lo, own_hi = est.regressor_.predict_interval(Q)
+    lo, hi = est.predict_interval(Q)
+    assert not np.allclose(lo, own_lo) or not np.allclose(hi, own_hi)
+    assert np.all(lo <= own_lo) and np.all(hi >= own_hi)
+    assert np.all((hi - lo)[20:] > 2 * (own_hi - own_lo)[20:])  # tau^2 large off the data
+    # exact quantiles of PMF (+) N(0, tau^2), checked by Monte Carlo for one row
+    tau2 = est.nuq_.predict_uncertainty(est._embed(Q)).model
+    dist = est.regressor_.predict_distribution(Q)
+    ilo, ihi = est.predict_interval(Q, confidence_level=0.8, interpolate=True)
+    rng = np.random.default_rng(0)
+    i = 21
+    k = rng.choice(dist.n_bins, size=400000, p=dist.pmf[i] / dist.pmf[i].sum())
+    draws = (dist.edges[k] + rng.uniform(size=k.size) * dist.widths[k]
+             + np.sqrt(tau2[i]) * rng.normal(size=k.size))
+    np.testing.assert_allclose([ilo[i], ihi[i]], np.quantile(draws, [0.1, 0.9]),
+                               atol=0.02 * (ihi[i] - ilo[i]))
+    # several levels: (n_samples, n_levels)
+    mlo, mhi = est.predict_interval(Q, confidence_level=[0.8, 0.95])
+    assert mlo.shape == mhi.shape == (25, 2)
+    np.testing.assert_array_equal(mlo[:, 1], lo)
+
+
+def test_default_wrapper_runs_without_warning_and_tau2_grows_off_the_data():
+    from sklearn.datasets import make_friedman1
+    from sklearn.ensemble import RandomForestRegressor
+
+    X, y = make_friedman1(1500, noise=1.0, random_state=0)
+    inside = X[:, 0] < 0.7
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        est = BayesRiskRegressor(RandomForestRegressor(n_estimators=20, random_state=0))
+        est.fit(X[inside][:700], y[inside][:700])
+        tau_in = np.median(est.predict_uncertainty(X[inside][700:]).model)
+        tau_out = np.median(est.predict_uncertainty(X[~inside]).model)
+    assert tau_out > 5 * tau_in, (tau_in, tau_out)

@@ -13,17 +13,26 @@ from sklearn.utils.estimator_checks import parametrize_with_checks
 
 from bayesrisk.decomposition import UncertaintyDecomposition
 from bayesrisk.neighbors import SklearnNeighbors, TorchBruteForce
-from bayesrisk.nuq import NUQKernelRegressor, TruncationWarning
+from bayesrisk.nuq import KNN_RULE_RATIO, NUQKernelRegressor, TruncationWarning
 
 pytestmark = pytest.mark.filterwarnings("ignore::bayesrisk.nuq.TruncationWarning")
 
 
-# No expected failures: every check passes for these configurations.
+# One expected failure, by design: with a truncated kernel (k neighbours) a repeated
+# sample takes several neighbour slots while a weight of 2 takes one, and the "knn"
+# bandwidth rule reads neighbour distances that repeats change. (The compact
+# Epanechnikov configuration happens to pass: its far neighbours weigh exactly 0.)
+SAMPLE_WEIGHT_XFAIL = {
+    "check_sample_weight_equivalence_on_dense_data":
+        "a repeated sample fills several of the k neighbour slots, a weighted one fills one",
+}
+
+
 @parametrize_with_checks([
     NUQKernelRegressor(),
     NUQKernelRegressor(kernel="epanechnikov", bandwidth="scott", n_neighbors=5),
     NUQKernelRegressor(kernel="poly", degree=2, algorithm="kd_tree"),
-])
+], expected_failed_checks=lambda est: {} if est.kernel == "epanechnikov" else SAMPLE_WEIGHT_XFAIL)
 def test_sklearn_compatible(estimator, check):
     check(estimator)
 
@@ -35,10 +44,13 @@ def _data(n=200, d=3, seed=0):
     return X, y
 
 
-def _naive(X, y, Q, kernel, h, k, prior, degree=3, gamma=None, coef0=1.0):
-    """Direct float64 implementation of ALGORITHMS.md section 3 (small problems)."""
+def _naive(X, y, Q, kernel, h, k, prior, degree=3, gamma=None, coef0=1.0,
+           scale="effective_count", sw=None):
+    """Direct float64 implementation of docs/algorithms.md section 3 (small problems)."""
     d = X.shape[1]
-    ybar, v = y.mean(), y.var()
+    sw = np.ones(len(y)) if sw is None else np.asarray(sw, dtype=float)
+    ybar = np.average(y, weights=sw)
+    v = np.average((y - ybar) ** 2, weights=sw)
     out = []
     for q in Q:
         sq = (((X - q) / h) ** 2).sum(1)
@@ -50,6 +62,9 @@ def _naive(X, y, Q, kernel, h, k, prior, degree=3, gamma=None, coef0=1.0):
         else:
             g = 1.0 / d if gamma is None else gamma
             w, c = np.maximum(g * X[nb] @ q + coef0, 0) ** degree, 1.0
+        if scale == "effective_count":
+            c = 1.0
+        w = w * sw[nb]
         S = w.sum() + prior
         mean = (w @ y[nb] + prior * ybar) / S
         var = (w @ (y[nb] - mean) ** 2 + prior * (v + (ybar - mean) ** 2)) / S
@@ -57,19 +72,20 @@ def _naive(X, y, Q, kernel, h, k, prior, degree=3, gamma=None, coef0=1.0):
     return np.array(out).T
 
 
+@pytest.mark.parametrize("scale", ["effective_count", "asymptotic"])
 @pytest.mark.parametrize("kernel,h,k,prior", [
     ("rbf", 0.7, 15, 0.0), ("rbf", 0.3, 40, 1e-3), ("rbf", 2.0, 60, 0.5),
     ("epanechnikov", 1.5, 25, 1e-3), ("epanechnikov", 3.0, 60, 0.0),
     ("poly", 1.0, 10, 1e-3),
 ])
-def test_matches_naive_float64(kernel, h, k, prior):
+def test_matches_naive_float64(kernel, h, k, prior, scale):
     X, y = _data(60)
     Q = np.random.default_rng(1).normal(size=(25, 3))
     est = NUQKernelRegressor(kernel=kernel, bandwidth=h, n_neighbors=k, prior_count=prior,
-                             degree=2).fit(X, y)
+                             degree=2, variance_scale=scale).fit(X, y)
     res = est.predict_uncertainty(Q)
     assert isinstance(res, UncertaintyDecomposition)
-    mean, var, tau2 = _naive(X, y, Q, kernel, h, k, prior, degree=2)
+    mean, var, tau2 = _naive(X, y, Q, kernel, h, k, prior, degree=2, scale=scale)
     np.testing.assert_allclose(res.mean, mean, rtol=1e-10, atol=1e-12)
     np.testing.assert_allclose(res.data, var, rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(res.model, tau2, rtol=1e-9, atol=1e-14)
@@ -81,15 +97,20 @@ def test_matches_naive_float64(kernel, h, k, prior):
 
 def test_hand_checked_two_points():
     # two points at 0 and 1, query at 0, h = 1, RBF, d = 1, no prior:
-    # w = (1, e^-1/2), S = 1 + e^-1/2, g = e^-1/2 / S, sigma^2 = g (1 - g), tau^2 = 2^-1/2 sigma^2 / S
-    est = NUQKernelRegressor(n_neighbors=2, prior_count=0.0).fit([[0.0], [1.0]], [0.0, 1.0])
+    # w = (1, e^-1/2), S = 1 + e^-1/2, g = e^-1/2 / S, sigma^2 = g (1 - g),
+    # tau^2 = sigma^2 / S (default), 2^-1/2 sigma^2 / S (asymptotic constant, d = 1)
+    est = NUQKernelRegressor(bandwidth=1.0, n_neighbors=2, prior_count=0.0).fit(
+        [[0.0], [1.0]], [0.0, 1.0])
     res = est.predict_uncertainty([[0.0]])
     S = 1 + math.exp(-0.5)
     g = math.exp(-0.5) / S
     assert res.mean[0] == pytest.approx(g)
     assert res.data[0] == pytest.approx(g * (1 - g))
-    assert res.model[0] == pytest.approx(2 ** -0.5 * g * (1 - g) / S)
+    assert res.model[0] == pytest.approx(g * (1 - g) / S)
     assert est.kernel_mass([[0.0]])[0] == pytest.approx(math.log(S))
+    asym = est.set_params(variance_scale="asymptotic").fit([[0.0], [1.0]], [0.0, 1.0])
+    assert asym.predict_uncertainty([[0.0]]).model[0] == pytest.approx(
+        2 ** -0.5 * g * (1 - g) / S)
 
 
 def test_per_dimension_bandwidth_and_rules():
@@ -204,7 +225,7 @@ def test_backends_chunks_and_jobs_agree():
     X, y = _data(3000, d=5)
     Q = np.random.default_rng(3).normal(size=(257, 5))
     ref = NUQKernelRegressor(n_neighbors=9, algorithm="brute").fit(X, y).predict_uncertainty(Q)
-    for params in [dict(algorithm="torch", batch_size=50, n_jobs=2),
+    for params in [dict(algorithm="torch", batch_size=50, n_jobs=2), dict(algorithm="auto"),
                    dict(algorithm="kd_tree"), dict(algorithm="ball_tree"),
                    dict(algorithm=NearestNeighbors(algorithm="kd_tree")),
                    dict(algorithm=TorchBruteForce(index_block=512, query_block=64))]:
@@ -231,6 +252,11 @@ def test_torch_backend_exact_selection():
     (dict(n_neighbors=0), "n_neighbors"), (dict(n_neighbors=2.5), "n_neighbors"),
     (dict(prior_count=-1.0), "prior_count"), (dict(batch_size=0), "batch_size"),
     (dict(kernel="cosine"), "kernel"), (dict(algorithm="lsh"), "algorithm"),
+    (dict(variance_scale="paper"), "variance_scale"), (dict(n_jobs="x"), "n_jobs"),
+    (dict(n_jobs=0), "n_jobs"), (dict(n_jobs=1.5), "n_jobs"), (dict(device="bogus"), "device"),
+    (dict(kernel="poly", degree=np.nan), "degree"), (dict(kernel="poly", degree=np.inf), "degree"),
+    (dict(kernel="poly", gamma=np.nan), "gamma"), (dict(kernel="poly", gamma=np.inf), "gamma"),
+    (dict(kernel="poly", coef0=np.inf), "coef0"),
 ])
 def test_bad_parameters(params, match):
     X, y = _data(30)
@@ -280,3 +306,156 @@ def test_grid_search_with_ause_scorers():
     gs1 = GridSearchCV(NUQKernelRegressor(), {"bandwidth": [0.2, 1.0]}, cv=3,
                        scoring=make_ause_scorer(kind="model")).fit(X, y)
     assert gs1.best_params_["bandwidth"] in (0.2, 1.0)
+
+
+# ---------------------------------------------------------------- tau^2 scale, bandwidth rule
+def test_asymptotic_scale_is_the_kernel_constant_times_the_default():
+    X, y = _data(200, d=4)
+    Q = X[:30] + 0.1
+    base = NUQKernelRegressor(bandwidth=0.8).fit(X, y).predict_uncertainty(Q)
+    asym = NUQKernelRegressor(bandwidth=0.8, variance_scale="asymptotic").fit(X, y)
+    np.testing.assert_allclose(asym.predict_uncertainty(Q).model, 2.0 ** -2 * base.model,
+                               rtol=1e-12)
+    np.testing.assert_allclose(asym.predict_uncertainty(Q).model_bound,
+                               2 * np.sqrt(2 / np.pi * 2.0 ** -2 * base.model), rtol=1e-12)
+    # effective count: sigma^2 / n_neighbors <= tau^2 near the data
+    assert np.all(base.model >= base.data / 20 * (1 - 1e-12))
+
+
+def test_knn_rule_sets_the_truncation_ratio_and_never_warns():
+    rng = np.random.default_rng(0)
+    for d, n in [(1, 3000), (3, 500), (10, 1000), (64, 800)]:
+        X = rng.normal(size=(n, d)) * rng.uniform(0.1, 10, size=d)
+        y = X[:, 0] + rng.normal(size=n)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            est = NUQKernelRegressor().fit(X, y)
+        assert est.truncation_ratio_ == pytest.approx(KNN_RULE_RATIO, rel=1e-3), d
+        # per-feature: proportional to each feature's spread
+        ratio = est.bandwidth_ / X.std(0, ddof=1)
+        np.testing.assert_allclose(ratio, ratio[0], rtol=1e-10)
+    # the former default (bandwidth 1.0) warns on the same kind of data
+    X = rng.normal(size=(3000, 1)) * 5
+    with pytest.warns(TruncationWarning):
+        NUQKernelRegressor(bandwidth=1.0).fit(X, X[:, 0])
+
+
+def test_default_tau2_grows_off_the_data_friedman1():
+    from sklearn.datasets import make_friedman1
+
+    X, y = make_friedman1(2000, noise=1.0, random_state=0)
+    inside = X[:, 0] < 0.7
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        est = NUQKernelRegressor().fit(X[inside][:1000], y[inside][:1000])
+    tau_in = np.median(est.predict_uncertainty(X[inside][1000:]).model)
+    tau_out = np.median(est.predict_uncertainty(X[~inside]).model)
+    assert tau_out > 3 * tau_in, (tau_in, tau_out)  # measured 5.0x
+
+
+# ---------------------------------------------------------------- sample_weight
+def test_sample_weight_matches_naive_and_repeats():
+    X, y = _data(40)
+    Q = np.random.default_rng(2).normal(size=(15, 3))
+    sw = np.random.default_rng(3).integers(1, 4, size=40).astype(float)
+    est = NUQKernelRegressor(bandwidth=0.7, n_neighbors=12, prior_count=1e-3).fit(
+        X, y, sample_weight=sw)
+    mean, var, tau2 = _naive(X, y, Q, "rbf", 0.7, 12, 1e-3, sw=sw)
+    res = est.predict_uncertainty(Q)
+    np.testing.assert_allclose(res.mean, mean, rtol=1e-10)
+    np.testing.assert_allclose(res.data, var, rtol=1e-9)
+    np.testing.assert_allclose(res.model, tau2, rtol=1e-9)
+    # integer weights == repeated samples when every point is a neighbour
+    reps = sw.astype(int)
+    rep = NUQKernelRegressor(bandwidth=0.7, n_neighbors=int(reps.sum())).fit(
+        np.repeat(X, reps, 0), np.repeat(y, reps))
+    wtd = NUQKernelRegressor(bandwidth=0.7, n_neighbors=40).fit(X, y, sample_weight=sw)
+    for a, b in zip(rep._compute(Q)[:3], wtd._compute(Q)[:3]):
+        np.testing.assert_allclose(a, b, rtol=1e-9)
+    # zero weight == removal, also for the bandwidth rule
+    sw0 = np.ones(40)
+    sw0[::3] = 0
+    keep = sw0 > 0
+    a = NUQKernelRegressor(n_neighbors=10).fit(X, y, sample_weight=sw0)
+    b = NUQKernelRegressor(n_neighbors=10).fit(X[keep], y[keep])
+    np.testing.assert_allclose(a.bandwidth_, b.bandwidth_)
+    np.testing.assert_allclose(a.predict(Q), b.predict(Q))
+    with pytest.raises(ValueError, match="sample_weight"):
+        NUQKernelRegressor().fit(X, y, sample_weight=-sw)
+    with pytest.raises(ValueError, match="(?i)sample.weight"):
+        NUQKernelRegressor().fit(X, y, sample_weight=np.zeros(40))
+
+
+# ---------------------------------------------------------------- intervals
+def test_predict_interval_one_and_several_levels():
+    X, y = _data(200)
+    est = NUQKernelRegressor().fit(X, y)
+    res = est.predict_uncertainty(X[:9])
+    lo, hi = est.predict_interval(X[:9], confidence_level=np.float32(0.9))
+    np.testing.assert_allclose((hi - lo) / 2, 1.6448536 * np.sqrt(res.total), rtol=1e-6)
+    lo2, hi2 = est.predict_interval(X[:9], confidence_level=[0.5, 0.9, 0.99])
+    assert lo2.shape == hi2.shape == (9, 3)
+    np.testing.assert_allclose(lo2[:, 1], lo, rtol=1e-6)
+    assert np.all(np.diff(hi2 - lo2, axis=1) > 0)
+    for bad in (1.0, 0.0, [0.5, 1.2], [], np.nan, [[0.9]]):
+        with pytest.raises(ValueError, match="confidence_level"):
+            est.predict_interval(X[:2], confidence_level=bad)
+    for bad in ("0.9", True, None):
+        with pytest.raises(TypeError, match="confidence_level"):
+            est.predict_interval(X[:2], confidence_level=bad)
+
+
+# ---------------------------------------------------------------- bad kernels, overflow
+def test_kernels_with_infinite_weights_are_refused():
+    X, y = _data(50)
+    with pytest.raises(ValueError, match="infinite"):
+        NUQKernelRegressor(kernel=lambda s: np.full_like(s, np.inf)).fit(X, y)
+    from bayesrisk.kernels import CallableKernel, PolynomialKernel
+
+    with pytest.raises(ValueError, match=r"\+inf"):
+        NUQKernelRegressor(kernel=CallableKernel(lambda s: np.inf + s, log=True)).fit(X, y)
+    with pytest.raises(ValueError, match="degree"):
+        NUQKernelRegressor(kernel=PolynomialKernel(degree=np.nan)).fit(X, y)
+    # a huge but finite degree overflows the weights: refused rather than tau^2 = inf
+    with pytest.raises(ValueError, match="infinite weight"):
+        NUQKernelRegressor(kernel="poly", degree=1e308, gamma=10.0).fit(X, y)
+
+
+@pytest.mark.parametrize("algorithm", ["auto", "torch"])
+def test_float32_overflowing_scaled_features(algorithm):
+    # |x/h| ~ 1e20: the float32 ranking key would overflow (issue 13, item 7)
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(300, 3))
+    y = X[:, 0] + 0.1 * rng.normal(size=300)
+    Q = X[:40] + 0.01 * rng.normal(size=(40, 3))
+    kw = dict(bandwidth=1e-20, prior_count=0.0, n_neighbors=5)
+    ref = NUQKernelRegressor(algorithm="brute", **kw).fit(X, y).predict_uncertainty(Q)
+    est = NUQKernelRegressor(algorithm=algorithm, **kw).fit(X, y)
+    res = est.predict_uncertainty(Q)
+    np.testing.assert_array_equal(res.mean, ref.mean)
+    np.testing.assert_array_equal(res.model, ref.model)
+    # the nearest neighbour carries all the weight: the mean is its target
+    _, idx = SklearnNeighbors("brute").fit(X).kneighbors(Q, 1)
+    np.testing.assert_array_equal(res.mean, y[idx[:, 0]])
+    # the torch search alone on features ~1e19: every block ranked in float64
+    big = 1e19 * X
+    sq, ii = TorchBruteForce().fit(big).kneighbors(1e19 * Q, 4)
+    sq2, ii2 = SklearnNeighbors("brute").fit(big).kneighbors(1e19 * Q, 4)
+    np.testing.assert_array_equal(ii, ii2)
+    np.testing.assert_allclose(sq, sq2, rtol=1e-12)
+
+
+# ---------------------------------------------------------------- joblib process backends
+@pytest.mark.parametrize("backend", ["loky", "multiprocessing"])
+def test_torch_search_inside_process_backends(backend):
+    from joblib import parallel_config
+
+    X, y = _data(3000, d=24)
+    Q = np.random.default_rng(4).normal(size=(700, 24))
+    ref = NUQKernelRegressor(algorithm="brute", bandwidth=2.0).fit(X, y).predict_uncertainty(Q)
+    with parallel_config(backend=backend, n_jobs=2):
+        est = NUQKernelRegressor(algorithm="torch", bandwidth=2.0, n_jobs=2,
+                                 batch_size=300).fit(X, y)
+        res = est.predict_uncertainty(Q)
+    np.testing.assert_allclose(res.mean, ref.mean, rtol=1e-12)
+    np.testing.assert_allclose(res.model, ref.model, rtol=1e-10)

@@ -21,9 +21,17 @@ def _small(**kwargs):
     return OrdinalDistributionRegressor(**params)
 
 
-# No expected failures: the whole sklearn estimator suite passes (poor_score is not
-# needed: 20 epochs at lr=1e-2 reach R^2 > 0.5 on check_regressors_train's data).
-@parametrize_with_checks([_small()])
+# One expected failure (poor_score is not needed: 20 epochs at lr=1e-2 reach R^2 > 0.5
+# on check_regressors_train's data): mini-batch training sees repeated samples in other
+# batches than weighted ones, so weights are not exactly repeats.
+# check_methods_subset_invariance passes: inference runs in float64 (issue 13).
+SAMPLE_WEIGHT_XFAIL = {
+    "check_sample_weight_equivalence_on_dense_data":
+        "stochastic mini-batches: a repeated sample lands in other batches than a weighted one",
+}
+
+
+@parametrize_with_checks([_small()], expected_failed_checks=lambda est: SAMPLE_WEIGHT_XFAIL)
 def test_sklearn_estimator_checks(estimator, check):
     check(estimator)
 
@@ -282,3 +290,52 @@ def test_partial_fit_keeps_bins_and_warns_outside_learned_range():
     fixed = _small(random_state=0, target_range=(-5.0, 5.0)).partial_fit(X, y)
     with pytest.raises(ValueError, match="outside the target range"):
         fixed.partial_fit(X, y * 10)
+
+
+# --------------------------------------------------------------- issue 10: weights, levels
+def test_sample_weight_weights_the_loss():
+    rng = np.random.RandomState(0)
+    X = rng.uniform(-1, 1, size=(400, 1))
+    y = np.where(rng.rand(400) < 0.5, 0.0, 2.0) + 0.05 * rng.randn(400)  # two modes
+    high = y > 1.0
+    sw = np.where(high, 10.0, 1.0)
+    kw = dict(n_bins=16, max_epochs=15, lr=1e-2, random_state=0, target_range=(-0.5, 2.5))
+    plain = OrdinalDistributionRegressor(**kw).fit(X, y)
+    weighted = OrdinalDistributionRegressor(**kw).fit(X, y, sample_weight=sw)
+    # the weighted fit puts more mass on the up-weighted mode
+    assert weighted.predict(X).mean() > plain.predict(X).mean() + 0.3
+    # equal weights are exactly no weights; a constant factor changes nothing either
+    ones = OrdinalDistributionRegressor(**kw).fit(X, y, sample_weight=np.full(400, 3.0))
+    np.testing.assert_array_equal(ones.predict(X), plain.predict(X))
+    twice = OrdinalDistributionRegressor(**kw).fit(X, y, sample_weight=2 * sw)
+    np.testing.assert_allclose(twice.predict(X), weighted.predict(X), rtol=1e-5, atol=1e-5)
+    es = OrdinalDistributionRegressor(early_stopping=True, **kw).fit(X, y, sample_weight=sw)
+    assert np.all(np.isfinite(es.validation_loss_curve_))
+    OrdinalDistributionRegressor(**kw).partial_fit(X, y, sample_weight=sw)
+    with pytest.raises(ValueError, match="(?i)sample.weight"):
+        OrdinalDistributionRegressor(**kw).fit(X, y, sample_weight=-sw)
+
+
+def test_rows_do_not_depend_on_the_batch():
+    X, y = _toy(300)
+    reg = _small(random_state=0).fit(X, y)
+    Q = np.random.RandomState(1).randn(700, 3)
+    full_t, full_m = reg.transform(Q), reg.predict(Q)
+    one_t = np.vstack([reg.transform(Q[i:i + 1]) for i in range(0, 700, 7)])
+    one_m = np.concatenate([reg.predict(Q[i:i + 1]) for i in range(0, 700, 7)])
+    np.testing.assert_array_equal(one_t, full_t[::7])
+    np.testing.assert_allclose(one_m, full_m[::7], rtol=1e-14)
+
+
+def test_confidence_level_lists_and_return_std():
+    X, y = _toy()
+    reg = _small(random_state=0, max_epochs=3).fit(X, y)
+    lo, hi = reg.predict_interval(X[:5], confidence_level=[0.5, 0.95])
+    assert lo.shape == hi.shape == (5, 2)
+    lo95, hi95 = reg.predict_interval(X[:5], confidence_level=np.float64(0.95))
+    np.testing.assert_array_equal(lo[:, 1], lo95)
+    np.testing.assert_array_equal(hi[:, 1], hi95)
+    _, std = reg.predict(X[:5], return_std=True)  # sqrt(total): no model part here
+    np.testing.assert_allclose(std ** 2, reg.predict_uncertainty(X[:5]).total)
+    with pytest.raises(ValueError, match="confidence_level"):
+        reg.predict_interval(X[:5], confidence_level=[0.5, 1.0])

@@ -369,3 +369,19 @@ def test_refit_nuq_needs_stored_embeddings(tiny_stereo):
     pipe = StereoUncertaintyPipeline(max_disp=16, epochs=1, crop_size=None, model_uncertainty=None, verbose=0)
     with pytest.raises(ValueError, match="model_uncertainty='nuq'"):
         pipe.fit(tiny_stereo).refit_nuq()
+
+
+def test_load_does_not_repeat_the_truncation_warning(tiny_pipeline, tmp_path):
+    import copy
+    import warnings
+
+    from bayesrisk.nuq import NUQKernelRegressor, TruncationWarning
+
+    view = copy.copy(tiny_pipeline)  # shares the network; the session fixture stays untouched
+    with pytest.warns(TruncationWarning):  # a bandwidth far too wide for 20 neighbours
+        view.refit_nuq(NUQKernelRegressor(bandwidth=1e3))
+    path = view.save(tmp_path / "wide.bayesrisk")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", TruncationWarning)
+        loaded = StereoUncertaintyPipeline.load(path)
+    assert loaded.nuq_.truncation_ratio_ > 0.05  # the same diagnostic, kept on the estimator

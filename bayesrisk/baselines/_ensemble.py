@@ -8,7 +8,7 @@ forward passes). With member means ``mu_m(x)`` and member data variances ``v_m(x
 - model = (1/M) sum_m (mu_m - mean)**2         (population variance, units squared)
 
 so that ``data + model`` is the variance of the equally weighted mixture of the members
-(law of total variance), i.e. ``UncertaintyDecomposition.total`` (ALGORITHMS.md section 5).
+(law of total variance), i.e. ``UncertaintyDecomposition.total`` (docs/algorithms.md section 5).
 """
 from __future__ import annotations
 

@@ -1,7 +1,7 @@
 """Seeded per-image pixel budgets for NUQ training sets.
 
 A KITTI-sized training set has ~93 million labelled pixels (200 images x ~465 000); NUQ
-needs far fewer, and ALGORITHMS.md section 3 asks for a fixed budget of valid cells per
+needs far fewer, and docs/algorithms.md section 9 asks for a fixed budget of valid cells per
 image on the network's native 1/4 grid (upsampled embeddings create near-duplicate
 neighbours that inflate the kernel mass). :func:`sample_pixels` draws that budget:
 

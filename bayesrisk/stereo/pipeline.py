@@ -20,7 +20,7 @@ from sklearn.utils.validation import check_is_fitted
 from .. import __version__
 from ..bins import SPACINGS
 from ..distribution import pmf_confidence, pmf_entropy, pmf_interval, pmf_moments
-from ..nuq import NUQKernelRegressor
+from ..nuq import NUQKernelRegressor, TruncationWarning
 from ..persistence import load_checked, save_checked
 from .evaluation import StereoEvaluation, evaluate_prediction
 from .prediction import StereoPrediction, is_grayscale, to_image_tensor
@@ -583,7 +583,11 @@ class StereoUncertaintyPipeline(BaseEstimator):
         if nuq is not None:
             pipe.nuq_train_embeddings_ = payload["nuq_X"].numpy()
             pipe.nuq_train_targets_ = payload["nuq_y"].numpy()
-            pipe.nuq_ = clone(nuq).fit(pipe.nuq_train_embeddings_, pipe.nuq_train_targets_)
+            with warnings.catch_warnings():
+                # the truncation diagnostic was reported when the pipeline was fitted; a
+                # load only rebuilds the same index, so it does not repeat the warning
+                warnings.simplefilter("ignore", TruncationWarning)
+                pipe.nuq_ = clone(nuq).fit(pipe.nuq_train_embeddings_, pipe.nuq_train_targets_)
         pipe.history_ = json.loads(payload["history"])
         pipe.saved_with_version_ = payload.get("_library_version", __version__)
         return pipe
