@@ -93,8 +93,8 @@ class StereoUncertaintyPipeline(BaseEstimator):
     tsud_start : float
         Fraction of the epochs trained on all pixels before TSUD starts.
     nuq : NUQKernelRegressor, a search over one, or None
-        Model-uncertainty estimator (cloned in fit). None: ``NUQKernelRegressor()`` with
-        ``bandwidth="scott"``. A ``GridSearchCV(NUQKernelRegressor(), {"bandwidth": [...]},
+        Model-uncertainty estimator (cloned in fit). None: ``NUQKernelRegressor()`` (its adaptive
+        default bandwidth, docs/algorithms.md). A ``GridSearchCV(NUQKernelRegressor(), {"bandwidth": [...]},
         scoring=make_ause_scorer(kind="model"))`` selects the bandwidth on the training
         embeddings; its ``best_estimator_`` becomes ``nuq_``.
     nuq_pixels_per_image : int
@@ -234,7 +234,7 @@ class StereoUncertaintyPipeline(BaseEstimator):
 
     def _make_nuq(self):
         if self.nuq is None:
-            return NUQKernelRegressor(bandwidth="scott")
+            return NUQKernelRegressor()
         inner = getattr(self.nuq, "estimator", self.nuq)  # a GridSearchCV over a NUQ estimator
         if not hasattr(inner, "predict_uncertainty"):
             raise TypeError("nuq must be an estimator with fit and predict_uncertainty (e.g. NUQKernelRegressor), "
