@@ -33,6 +33,8 @@ __all__ = ["StereoUncertaintyPipeline", "StereoPrediction", "PIPELINE_KIND"]
 PIPELINE_KIND = "stereo-pipeline"
 #: Folder of the shipped pretrained models (``<name>.bayesrisk``; docs/pretrained.md).
 PRETRAINED_DIR = Path(__file__).resolve().parent / "data" / "pretrained"
+#: Calibration scores kept (as evenly spaced order statistics) by :meth:`StereoUncertaintyPipeline.calibrate`.
+_MAX_STORED_SCORES = 100_000
 #: The model :meth:`StereoUncertaintyPipeline.pretrained` loads by default.
 DEFAULT_PRETRAINED = "real-v1"
 
@@ -701,11 +703,13 @@ class StereoUncertaintyPipeline(BaseEstimator):
         Z = np.concatenate(parts)
         scales, info = fit_risk_scales(Z, e ** 2, test_level=test_level)
         total = Z @ scales
-        scores = np.abs(e) / np.sqrt(np.maximum(total, 1e-12))
+        scores = np.sort(np.abs(e) / np.sqrt(np.maximum(total, 1e-12)))
+        if len(scores) > _MAX_STORED_SCORES:  # evenly spaced order statistics: the same quantiles, a small file
+            scores = scores[np.linspace(0, len(scores) - 1, _MAX_STORED_SCORES).round().astype(np.int64)]
         self.calibration_ = {
             "data_scale": float(scales[0]),
             "model_scale": float(scales[1]) if len(scales) > 1 else 0.0,
-            "scores": np.sort(scores).astype(np.float32),
+            "scores": scores.astype(np.float32),
             "n_pixels": int(len(e)), "scenes": names, "nll": float(info["nll"]),
             "coverage_before": float(np.mean(np.abs(e) <= 1.959964 * np.sqrt(Z.sum(axis=1)))),
         }
