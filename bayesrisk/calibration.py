@@ -458,7 +458,7 @@ class CalibratedUncertaintyRegressor(MetaEstimatorMixin, RegressorMixin, BaseEst
             raise ValueError(
                 f"cv={cv!r}; expected 'split', 'prefit', an int >= 2, a CV splitter or an "
                 "iterable of (train, test) index arrays")
-        if cv == "split":
+        if isinstance(cv, str) and cv == "split":
             cs = self.calibration_size
             if isinstance(cs, bool) or not isinstance(cs, numbers.Real):
                 raise TypeError(f"calibration_size must be a float or an int, got {cs!r}")
@@ -533,6 +533,10 @@ class CalibratedUncertaintyRegressor(MetaEstimatorMixin, RegressorMixin, BaseEst
         if isinstance(self.cv, str):
             if self.cv == "prefit":
                 check_is_fitted(base)
+                if sample_weight is not None or fit_params:
+                    raise ValueError(
+                        "cv='prefit' fits nothing: sample_weight and fit parameters cannot be "
+                        "used (the calibration is unweighted)")
                 fitted, cal = base, np.arange(n)
             else:
                 train, cal = train_test_split(np.arange(n), test_size=self.calibration_size,

@@ -198,6 +198,20 @@ def test_prefit_uses_all_samples_for_calibration():
     assert est.estimator_ is base and est.calibration_scores_.shape == (200,)
     with pytest.raises(NotFittedError):
         CalibratedUncertaintyRegressor(_ToyUncertainty(), cv="prefit").fit(X, y)
+    with pytest.raises(ValueError, match="prefit"):
+        CalibratedUncertaintyRegressor(base, cv="prefit").fit(X, y, sample_weight=np.ones(400))
+
+
+def test_explicit_splits_as_cv():
+    X, y = _hetero(90, 0)
+    splits = [(np.arange(30, 90), np.arange(30)), (np.arange(60), np.arange(60, 90)),
+              (np.r_[0:30, 60:90], np.arange(30, 60))]
+    est = CalibratedUncertaintyRegressor(_ToyUncertainty(), cv=splits).fit(X, y)
+    assert len(est.estimators_) == 3
+    np.testing.assert_array_equal(np.sort(est.calibration_indices_), np.arange(90))
+    overlapping = [(np.arange(45, 90), np.arange(50)), (np.arange(45), np.arange(40, 90))]
+    with pytest.raises(ValueError, match="overlap"):
+        CalibratedUncertaintyRegressor(_ToyUncertainty(), cv=overlapping).fit(X, y)
 
 
 def test_sample_weight_reaches_the_base():
