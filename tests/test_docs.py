@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-DOCS = ["README.md", "docs/user_guide.md", "docs/stereo.md", "docs/baselines.md"]
+DOCS = ["README.md", "docs/user_guide.md", "docs/stereo.md", "docs/baselines.md", "docs/uncertainty_tools.md"]
 
 
 def _blocks(doc):
