@@ -21,6 +21,10 @@ MODULES = [
     ("bayesrisk.meta", "Any regressor + model uncertainty"),
     ("bayesrisk.metrics", "Metrics"),
     ("bayesrisk.scorers", "Scorers"),
+    ("bayesrisk.selection", "Selective prediction"),
+    ("bayesrisk.curation", "Label-noise curation"),
+    ("bayesrisk.acquisition", "Active learning"),
+    ("bayesrisk.shift", "Domain shift"),
     ("bayesrisk.baselines", "Baselines (general)"),
     ("bayesrisk.persistence", "Files"),
     ("bayesrisk.stereo.io", "Stereo: file formats"),
@@ -35,6 +39,7 @@ MODULES = [
     ("bayesrisk.stereo.sgbm", "Stereo: StereoSGBM"),
     ("bayesrisk.stereo.viz", "Stereo: figures"),
     ("bayesrisk.stereo.demo", "Stereo: the demo"),
+    ("bayesrisk.stereo.tools", "Stereo: uncertainty tools"),
 ]
 
 
