@@ -22,6 +22,10 @@ MODULES = [
     ("bayesrisk.calibration", "Calibration and conformal intervals"),
     ("bayesrisk.metrics", "Metrics"),
     ("bayesrisk.scorers", "Scorers"),
+    ("bayesrisk.selection", "Selective prediction"),
+    ("bayesrisk.curation", "Label-noise curation"),
+    ("bayesrisk.acquisition", "Active learning"),
+    ("bayesrisk.shift", "Domain shift"),
     ("bayesrisk.baselines", "Baselines (general)"),
     ("bayesrisk.persistence", "Files"),
     ("bayesrisk.stereo.io", "Stereo: file formats"),
@@ -36,6 +40,7 @@ MODULES = [
     ("bayesrisk.stereo.sgbm", "Stereo: StereoSGBM"),
     ("bayesrisk.stereo.viz", "Stereo: figures"),
     ("bayesrisk.stereo.demo", "Stereo: the demo"),
+    ("bayesrisk.stereo.tools", "Stereo: uncertainty tools"),
 ]
 
 

@@ -10,7 +10,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = ["README.md", "docs/user_guide.md", "docs/stereo.md", "docs/baselines.md", "docs/calibration.md",
-        "docs/metrics.md"]
+        "docs/metrics.md", "docs/uncertainty_tools.md"]
 
 
 def _blocks(doc):
