@@ -263,3 +263,9 @@ def test_cli_errors_exit_2(tmp_path, saved_model, capsys):
     assert "does not exist" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["predict", str(saved_model), "a", "b", "--formats", "tiff"])
+
+
+def test_dataset_without_root_shows_no_none_path():
+    with pytest.raises(sd.DatasetLayoutError) as err:
+        sd.make_dataset("kitti2015", None)
+    assert "None/" not in str(err.value) and "<root>/" in str(err.value) and "no root given" in str(err.value)

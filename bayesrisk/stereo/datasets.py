@@ -77,8 +77,9 @@ def _layout_error(dataset: str, root, expected: str, example: str, found: str = 
 
 
 def _check_root(dataset: str, root, expected: str, example: str) -> Path:
-    if root is None:
-        raise _layout_error(dataset, root, expected, example, "root is None")
+    if root is None:  # the example was formatted with root=None: show a placeholder instead
+        raise _layout_error(dataset, root, expected, example.replace("None/", "<root>/", 1),
+                            "no root given: pass the folder of the dataset")
     root = Path(root).expanduser()
     if not root.is_dir():
         raise _layout_error(dataset, root, expected, example, "the root folder does not exist")
