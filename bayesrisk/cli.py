@@ -217,6 +217,8 @@ def _cmd_predict(args) -> int:
 
     out = Path(args.out)
     _check_out_folder(out)
+    if not Path(args.model).is_file():  # a missing model (or a folder) is named first; loading waits
+        StereoUncertaintyPipeline.load(args.model)
     pairs = _pairs(Path(args.left), Path(args.right))
     pipe = StereoUncertaintyPipeline.load(args.model, device=args.device)
     failures = 0
