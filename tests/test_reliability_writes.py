@@ -92,13 +92,12 @@ def test_new_files_get_umask_mode_and_replaced_files_keep_theirs(tmp_path):
 
 
 def test_stale_temporaries_of_dead_processes_are_removed(tmp_path):
-    proc = __import__("subprocess").run(["true"])  # a pid that has exited
-    dead = tmp_path / ".m.bayesrisk.tmp-999999999"
+    dead = tmp_path / ".m.bayesrisk.tmp-999999999"  # above Linux's pid_max: no such process
     dead.write_bytes(b"half")
     alive = tmp_path / f".m.bayesrisk.tmp-{os.getppid()}"
     alive.write_bytes(b"another writer")
     save_checked({"v": 1}, tmp_path / "m.bayesrisk", kind="t")
-    assert not dead.exists() and alive.exists() and proc.returncode == 0
+    assert not dead.exists() and alive.exists()
 
 
 # --------------------------------------------------------------------------- item 12: decode errors and size cap
