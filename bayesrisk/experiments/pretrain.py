@@ -223,7 +223,7 @@ def _evaluate_groups(pipe, data_root, sgbm_block=None):
 def _compression_ablation(pipe, data_root):
     """AUSE(model) on the validation groups: exact search on the raw E-dim embeddings against the
     shipped compact NUQ (PCA + float16 + query stride). Leaves ``pipe`` with the shipped NUQ."""
-    shipped = {k: getattr(pipe, k) for k in ("nuq_components", "nuq_query_stride")}
+    shipped = {k: NUQ_SETTINGS[k] for k in ("nuq_components", "nuq_query_stride")}
     raw_X, y = pipe.nuq_train_embeddings_, pipe.nuq_train_targets_
     out = {}
     pipe.set_params(nuq_components=None, nuq_query_stride=1)
