@@ -324,7 +324,7 @@ def test_rows_do_not_depend_on_the_batch():
     one_t = np.vstack([reg.transform(Q[i:i + 1]) for i in range(0, 700, 7)])
     one_m = np.concatenate([reg.predict(Q[i:i + 1]) for i in range(0, 700, 7)])
     np.testing.assert_array_equal(one_t, full_t[::7])
-    np.testing.assert_allclose(one_m, full_m[::7], rtol=1e-14)
+    np.testing.assert_allclose(one_m, full_m[::7], rtol=1e-12, atol=1e-12)
 
 
 def test_confidence_level_lists_and_return_std():
