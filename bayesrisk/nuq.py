@@ -44,6 +44,8 @@ __all__ = ["KNN_RULE_RATIO", "TRUNCATION_WARN_THRESHOLD", "NUQKernelRegressor",
 #: fit warns when the median ``K(k-th neighbour) / K(nearest)`` exceeds this
 TRUNCATION_WARN_THRESHOLD = 0.05
 _N_DIAGNOSTIC = 256
+#: largest |x/h| accepted at fit: squared distances of d <= 1e6 features stay below 1e306
+_MAX_SCALED = 1e150
 
 
 class TruncationWarning(UserWarning):
@@ -441,6 +443,12 @@ class NUQKernelRegressor(RegressorMixin, BaseEstimator):
         else:  # X is our own float64 copy: scale it in place (saves N*d*8 bytes)
             X /= scale
             Xs = X
+        top = float(np.abs(Xs).max()) if Xs.size else 0.0
+        if not top <= _MAX_SCALED:
+            raise ValueError(
+                f"the bandwidth-scaled features reach |x/h| = {top:.3g}: squared distances "
+                "would overflow float64; use a larger bandwidth or rescale the features"
+            )
         self._fit_index(Xs)
         if isinstance(self.bandwidth, str) and self.bandwidth == "knn":
             factor = self._knn_factor()

@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 from sklearn.base import clone
 from sklearn.linear_model import LinearRegression, Ridge
+from sklearn.neighbors import KNeighborsRegressor
 
 from bayesrisk.baselines import BootstrapRegressor, DeepEnsembleRegressor, MCDropoutRegressor, combine_members
 from bayesrisk.ordinal import OrdinalDistributionRegressor
@@ -56,13 +57,20 @@ def test_bootstrap_reproducible_and_clonable(data):
     np.testing.assert_array_equal(c.predict(X[:4]), a.predict(X[:4]))
 
 
-def test_multiplier_falls_back_to_resampling_for_odr(data):
+def test_multiplier_weights_the_odr_loss_and_falls_back_to_resampling(data):
     X, y = data
+    # OrdinalDistributionRegressor.fit takes sample_weight (weighted OR loss): the
+    # multiplier bootstrap weights each member's loss, as the method prescribes
     bs = BootstrapRegressor(_odr(), n_estimators=2, kind="multiplier", random_state=0).fit(X, y)
-    assert bs.multiplier_method_ == "resample"
+    assert bs.multiplier_method_ == "sample_weight"
     assert bs.base_estimator_ is None  # members give their own data variance
     res = bs.predict_uncertainty(X[:3])
     assert np.all(res.data > 0) and np.all(np.isfinite(res.model))
+    # a regressor without sample_weight: the weights become resampling probabilities
+    knn = BootstrapRegressor(KNeighborsRegressor(), n_estimators=2, kind="multiplier",
+                             random_state=0).fit(X, y)
+    assert knn.multiplier_method_ == "resample"
+    assert np.all(np.isfinite(knn.predict_uncertainty(X[:3]).model))
 
 
 def test_deep_ensemble(data):

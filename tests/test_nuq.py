@@ -437,6 +437,8 @@ def test_float32_overflowing_scaled_features(algorithm):
     # the nearest neighbour carries all the weight: the mean is its target
     _, idx = SklearnNeighbors("brute").fit(X).kneighbors(Q, 1)
     np.testing.assert_array_equal(res.mean, y[idx[:, 0]])
+    with pytest.raises(ValueError, match="overflow float64"):
+        NUQKernelRegressor(bandwidth=1e-300).fit(X, y)
     # the torch search alone on features ~1e19: every block ranked in float64
     big = 1e19 * X
     sq, ii = TorchBruteForce().fit(big).kneighbors(1e19 * Q, 4)
