@@ -31,13 +31,19 @@ def _small_odr(**kw):
     return OrdinalDistributionRegressor(**params)
 
 
-# One expected failure: NUQ's truncated kernel sums (and ODR's mini-batches) make a
-# weight of 2 differ from a repeated sample (see tests/test_nuq.py).
+# One expected failure, for the wrappers whose prediction does not treat a weight of 2 as a
+# repeated sample: KNeighborsRegressor takes no sample_weight, ODR trains on mini-batches.
+# (The check compares predictions only, so the linear regressors pass.)
 # (GaussianProcessRegressor is left out here only for speed; it is exercised below.)
 SAMPLE_WEIGHT_XFAIL = {
     "check_sample_weight_equivalence_on_dense_data":
-        "a repeated sample fills several of NUQ's k neighbour slots, a weighted one fills one",
+        "the regressor's own prediction is not weight-equals-repeat (no sample_weight, or SGD)",
 }
+
+
+def _xfails(est):
+    linear = est.regressor is None or isinstance(est.regressor, Ridge)
+    return {} if linear else SAMPLE_WEIGHT_XFAIL
 
 
 @parametrize_with_checks([
@@ -45,7 +51,7 @@ SAMPLE_WEIGHT_XFAIL = {
     BayesRiskRegressor(Ridge(), data_uncertainty="nuq"),
     BayesRiskRegressor(KNeighborsRegressor(), nuq=NUQKernelRegressor(bandwidth="scott")),
     BayesRiskRegressor(_small_odr()),
-], expected_failed_checks=lambda est: SAMPLE_WEIGHT_XFAIL)
+], expected_failed_checks=_xfails)
 def test_sklearn_compatible(estimator, check):
     check(estimator)
 
