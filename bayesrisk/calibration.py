@@ -1,4 +1,4 @@
-"""Calibrated data + model uncertainty: risk scales and conformal intervals (ALGORITHMS.md §3b).
+"""Calibrated data + model uncertainty: risk scales and conformal intervals (docs/algorithms.md §3b).
 
 :class:`CalibratedUncertaintyRegressor` wraps any estimator that reports its uncertainty
 (``predict_uncertainty(X)`` returning an :class:`~bayesrisk.decomposition.UncertaintyDecomposition`,

@@ -6,7 +6,7 @@ All functions take numpy array-likes of any shape (a 1-D vector of samples, an
 are ignored, NaN included; a NaN *inside* the mask is an error. Sums are accumulated in
 float64.
 
-Conventions follow ``ALGORITHMS.md`` section 4 (which wins over the paper's text):
+Conventions follow ``docs/algorithms.md`` section 4 (which wins over the paper's text):
 
 * EPE = mean ``|y_pred - y_true|`` over valid pixels (target units, px for disparity).
 * D1 = fraction of valid pixels with ``|e| > abs_thresh`` **and** ``|e| > rel_thresh * |y|``.
@@ -481,7 +481,7 @@ def ause_score(
 
     Per group (image): AUSE = trapezoid integral over the removal fraction of
     ``curve - oracle`` (see :func:`sparsification_curve`). The groups are then combined
-    by ``reduction``. The defaults are the paper's protocol (ALGORITHMS.md section 4):
+    by ``reduction``. The defaults are the paper's protocol (docs/algorithms.md section 4):
     100 steps ``0, 0.01, ..., 0.99``, absolute error, curves normalised by each image's
     EPE, per-image AUSE averaged with weights equal to the valid-pixel counts.
 
@@ -599,7 +599,7 @@ def ci95_score(y_true, lower, upper, mask=None) -> float:
 
     An alias of :func:`coverage_score` under the paper's name; it does not build the
     intervals. Pass the bounds of 95 % central intervals, e.g. the bin-edge interval
-    of the predicted distribution (ALGORITHMS.md section 2), and compare the result with
+    of the predicted distribution (docs/algorithms.md section 2), and compare the result with
     0.95: higher is not automatically better, since infinitely wide intervals reach 1.
 
     Parameters

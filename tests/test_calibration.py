@@ -1,4 +1,4 @@
-"""Tests for bayesrisk.calibration.CalibratedUncertaintyRegressor (ALGORITHMS.md §3b)."""
+"""Tests for bayesrisk.calibration.CalibratedUncertaintyRegressor (docs/algorithms.md §3b)."""
 import pickle
 import warnings
 

@@ -11,7 +11,7 @@ torch.set_num_threads(1)
 
 
 def _naive_or_loss(logits, target, edges):
-    """Literal ALGORITHMS.md formula with probabilities (fine for moderate logits)."""
+    """Literal docs/algorithms.md formula with probabilities (fine for moderate logits)."""
     p = torch.softmax(logits, -1)
     F = p.cumsum(-1)[..., :-1]
     z = (target[..., None] <= edges[1:-1]).to(logits.dtype)

@@ -41,7 +41,7 @@ __all__ = [
     "StereoBootstrapEnsemble", "TSUDWeights", "SEDNetHead", "sgbm_left_right", "evaluate_predictor",
 ]
 
-#: Named :class:`StereoUncertaintyPipeline` parameter sets (ALGORITHMS.md section 5).
+#: Named :class:`StereoUncertaintyPipeline` parameter sets (docs/algorithms.md section 5).
 RECIPES = {
     "gwcnet_var": dict(head="regression", data_uncertainty="variance", model_uncertainty=None, tsud_quantile=None),
     "gwcnet_entropy": dict(head="regression", data_uncertainty="entropy", model_uncertainty=None, tsud_quantile=None),

@@ -4,7 +4,7 @@ Every reader names the offending file in its error and says what it expected. Ev
 refuses to replace an existing file unless ``overwrite=True`` and writes atomically (a
 temporary file in the destination folder, then :func:`os.replace`).
 
-Formats (see ``ALGORITHMS.md`` section 6 and ``docs/datasets.md``):
+Formats (see ``docs/algorithms.md`` section 6 and ``docs/datasets.md``):
 
 * PFM: float32, header ``PF`` (3 channels) or ``Pf`` (1 channel), ``W H``, scale (negative =
   little endian), rows stored bottom-up.

@@ -2,7 +2,7 @@
 
 For every pixel it returns a disparity (px), its data uncertainty (PMF variance, px**2), its
 model uncertainty (NUQ's tau**2, px**2, and the paper's bound U_m = 2 sqrt(2/pi) tau, px) and
-their total as a variance, data + tau**2 (px**2). See ALGORITHMS.md sections 2-4.
+their total as a variance, data + tau**2 (px**2). See docs/algorithms.md sections 2-4.
 """
 from __future__ import annotations
 

@@ -1,7 +1,7 @@
 """OpenCV StereoSGBM, the classical reference row of the tables.
 
 OpenCV returns 16x fixed-point disparities; invalid pixels are ``(minDisparity - 1) * 16``
-(ALGORITHMS.md section 5). They are returned here as NaN-free float32 px with a validity mask;
+(docs/algorithms.md section 5). They are returned here as NaN-free float32 px with a validity mask;
 invalid pixels are filled from the left neighbour so that EPE is defined everywhere.
 
 OpenCV does not expose SGBM's cost volume, so :func:`sgbm_cost_uncertainty` recomputes a

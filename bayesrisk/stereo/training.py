@@ -35,7 +35,7 @@ class TrainConfig:
 
     ``tsud_quantile`` None disables TSUD; otherwise from epoch ``ceil(tsud_start * epochs)``
     on, each batch drops the valid pixels whose detached data variance is above the
-    ``tsud_quantile`` of the batch (ALGORITHMS.md section 2).
+    ``tsud_quantile`` of the batch (docs/algorithms.md section 2).
     """
 
     epochs: int = 10

@@ -14,7 +14,7 @@ Hourglass (channels for ``C``)::
 MC dropout: with ``dropout > 0`` an :class:`MCDropout` layer follows each hourglass (element-wise
 dropout on its output).  It is active in training and, when ``mc_dropout=True``, also in eval mode,
 so that repeated forward passes of the eval network sample from the dropout posterior (baselines of
-ALGORITHMS.md section 5).  Eval passes are deterministic otherwise.
+docs/algorithms.md section 5).  Eval passes are deterministic otherwise.
 """
 from __future__ import annotations
 
