@@ -5,6 +5,13 @@ weights ``exp(-d^2 / 2h^2)``, NUQ with ``prior_count=0``) on the same data in th
 same run; NUQ also computes the local and model variances. Prints fit / predict
 times, the speed ratio and the max abs difference of the predictions.
 
+Two references are measured in the same run: the float32 GEMM of the same distance
+products alone (the ``n_queries x (d + 1)`` by ``(d + 1) x N`` products of the torch
+search's augmented rows, in the same 256 x 16384 blocks into one reused buffer, torch's
+default threads) -- the floor of any exact GEMM-based search -- and, if faiss is
+installed, a raw faiss ``IndexFlatL2`` search plus the kernel sums. Printed ratios:
+KNN / NUQ (target >= 2) and NUQ / GEMM (target <= 1.5).
+
 Usage::
 
     python benchmarks/nuq_speed.py --sizes small            # N=100k, d=64, 20k queries
@@ -46,6 +53,43 @@ def rbf_weights(h):
     return weights
 
 
+def gemm_baseline(X, Q, query_block=256, index_block=16384):
+    """Time of the float32 GEMM of the distance products alone (blocked, no selection)."""
+    import torch
+
+    A = torch.from_numpy(np.ascontiguousarray(Q, dtype=np.float32))
+    A = torch.cat([A, torch.ones(len(A), 1)], 1)
+    B = torch.from_numpy(np.ascontiguousarray(X, dtype=np.float32))
+    B = torch.cat([B, torch.ones(len(B), 1)], 1)
+    C = torch.empty(query_block, index_block)
+
+    def run():
+        for s in range(0, len(A), query_block):
+            a = A[s:s + query_block]
+            for j in range(0, len(B), index_block):
+                b = B[j:j + index_block]
+                torch.mm(a, b.T, out=C[:len(a), :len(b)])
+
+    return timed(run)[0]
+
+
+def faiss_baseline(X, y, Q, k, h):
+    """Time of a raw faiss flat (exact L2) search plus the RBF kernel sums, or None."""
+    try:
+        import faiss
+    except ImportError:
+        return None
+
+    def run():
+        index = faiss.IndexFlatL2(X.shape[1])
+        index.add(np.ascontiguousarray(X, dtype=np.float32))
+        sq, idx = index.search(np.ascontiguousarray(Q, dtype=np.float32), k)
+        w = np.exp(-0.5 * np.maximum(sq, 0.0) / h ** 2)
+        return (w * y[idx]).sum(1) / w.sum(1)
+
+    return timed(run)[0]
+
+
 def timed(fn):
     t0 = time.perf_counter()
     out = fn()
@@ -75,6 +119,13 @@ def run(name, n, d, n_queries, k, repeat):
         print(f"  run {r + 1}: NUQ fit {t_fit_nuq:.2f}s predict {t_pred_nuq:.2f}s | "
               f"KNN fit {t_fit_knn:.2f}s predict {t_pred_knn:.2f}s | max|diff| {diff:.2e}")
         assert np.all(np.isfinite(res.model)), "non-finite model uncertainty"
+        t_gemm = gemm_baseline(X, Q)
+        best["gemm"] = min(best.get("gemm", np.inf), t_gemm)
+        t_faiss = faiss_baseline(X, y, Q, k, h)
+        if t_faiss is not None:
+            best["faiss"] = min(best.get("faiss", np.inf), t_faiss)
+        print(f"  run {r + 1}: float32 GEMM of the distance products {t_gemm:.2f}s"
+              + ("" if t_faiss is None else f" | faiss flat + kernel sums {t_faiss:.2f}s"))
     nuq_total = best["nuq_fit"] + best["nuq_predict"]
     knn_total = best["knn_fit"] + best["knn_predict"]
     print(f"  best: NUQ {nuq_total:.2f}s (fit {best['nuq_fit']:.2f} + predict "
@@ -82,7 +133,12 @@ def run(name, n, d, n_queries, k, repeat):
           f"(fit {best['knn_fit']:.2f} + predict {best['knn_predict']:.2f}); "
           f"speed-up x{knn_total / nuq_total:.2f}; NUQ truncation_ratio_ "
           f"{nuq.truncation_ratio_:.3g}; max|diff| {diff:.2e}")
-    return dict(name=name, nuq=nuq_total, knn=knn_total, ratio=knn_total / nuq_total, diff=diff)
+    faiss_txt = "not installed" if "faiss" not in best else f"{best['faiss']:.2f}s"
+    print(f"  best: float32 GEMM {best['gemm']:.2f}s, faiss flat + kernel sums {faiss_txt}; "
+          f"KNN/NUQ x{knn_total / nuq_total:.2f} (target >= 2), "
+          f"NUQ/GEMM x{nuq_total / best['gemm']:.2f} (target <= 1.5)")
+    return dict(name=name, nuq=nuq_total, knn=knn_total, ratio=knn_total / nuq_total, diff=diff,
+                gemm=best["gemm"], faiss=best.get("faiss"))
 
 
 def main(argv=None):
@@ -102,9 +158,11 @@ def main(argv=None):
         cfg["n"] = max(cfg["k"], int(cfg["n"] * args.scale))
         cfg["n_queries"] = max(1, int(cfg["n_queries"] * args.scale))
         results.append(run(name, repeat=args.repeat, **cfg))
-    print("\nsize   NUQ[s]  KNN[s]  speed-up  max|diff|")
+    print("\nsize   NUQ[s]  KNN[s]  GEMM[s] faiss[s]  KNN/NUQ  NUQ/GEMM  max|diff|")
     for r in results:
-        print(f"{r['name']:<6} {r['nuq']:7.2f} {r['knn']:7.2f}  x{r['ratio']:6.2f}  {r['diff']:.1e}")
+        fa = "    -   " if r["faiss"] is None else f"{r['faiss']:8.2f}"
+        print(f"{r['name']:<6} {r['nuq']:7.2f} {r['knn']:7.2f} {r['gemm']:7.2f} {fa}  "
+              f"x{r['ratio']:6.2f}  x{r['nuq'] / r['gemm']:6.2f}   {r['diff']:.1e}")
 
 
 if __name__ == "__main__":
