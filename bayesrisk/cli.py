@@ -217,7 +217,7 @@ def _cmd_predict(args) -> int:
 
     out = Path(args.out)
     _check_out_folder(out)
-    if not Path(args.model).is_file():  # a missing model (or a folder) is named first; loading waits
+    if args.model is not None and not Path(args.model).is_file():  # a missing model (or a folder) is named first
         StereoUncertaintyPipeline.load(args.model)
     pairs = _pairs(Path(args.left), Path(args.right))
     if args.model is None:

@@ -164,17 +164,15 @@ def _group_dataset(data_root, source, scenes):
 
 
 def calibration_set(data_root, recipe: PretrainRecipe):
-    """The held-out calibration scenes plus 24 synthetic scenes of another seed (never trained on)."""
-    from torch.utils.data import ConcatDataset
+    """The held-out real calibration scenes (never trained on, never evaluated on).
 
+    Real scenes only: a first version added 24 held-out synthetic scenes, whose 480 000 pixels
+    outweighed the 40 000 real ones and made the intervals too wide on real scenes (98.8 % for a
+    nominal 95 % on the test scenes).
+    """
     from ..stereo.datasets import RealScenes
-    from ..stereo.synthetic import SyntheticStereo
 
-    real = RealScenes(Path(data_root) / "real", scenes=CALIBRATION_SCENES, max_disp=recipe.max_disp)
-    synthetic = SyntheticStereo(24, height=recipe.synthetic_size[0], width=recipe.synthetic_size[1],
-                                max_disp=recipe.max_disp, seed=recipe.seed + 1000, with_occluded=False,
-                                ground_prob=recipe.ground_prob, thin_prob=recipe.thin_prob)
-    return ConcatDataset([real, synthetic])
+    return RealScenes(Path(data_root) / "real", scenes=CALIBRATION_SCENES, max_disp=recipe.max_disp)
 
 
 def _sgbm_rows(dataset, block_size, max_disp):
@@ -202,6 +200,12 @@ def tune_sgbm(data_root, recipe: PretrainRecipe) -> tuple[int, dict]:
     return min(scores, key=scores.get), scores
 
 
+def _summary_row(evaluation, **extra) -> dict:
+    """Pixel-weighted summary plus the mean wall time per pair (s)."""
+    seconds = [r["seconds"] for r in evaluation.rows]
+    return dict(evaluation.summary(), seconds=float(sum(seconds) / len(seconds)), **extra)
+
+
 def _evaluate_groups(pipe, data_root, sgbm_block=None):
     """Rows (ours, SGBM library, SGBM tuned) per evaluation group, and per-group per-image tables."""
     from ..stereo.pipeline import DEFAULT_PRETRAINED
@@ -210,13 +214,14 @@ def _evaluate_groups(pipe, data_root, sgbm_block=None):
     for group, (source, scenes, sgbm_range) in EVAL_GROUPS.items():
         ds = _group_dataset(data_root, source, scenes)
         ours = pipe.evaluate(ds)
-        rows.append(dict(ours.summary(), name=f"{group}: ours ({DEFAULT_PRETRAINED})", group=group, method="ours"))
+        rows.append(_summary_row(ours, name=f"{group}: ours ({DEFAULT_PRETRAINED})", group=group, method="ours"))
         per_group[group] = ours.to_markdown(label="all (pixel-weighted)")
         if sgbm_block is not None:
-            rows.append(dict(_sgbm_rows(ds, 5, sgbm_range).summary(), name=f"{group}: StereoSGBM (library settings)",
-                             group=group, method="sgbm"))
-            rows.append(dict(_sgbm_rows(ds, sgbm_block, sgbm_range).summary(),
-                             name=f"{group}: StereoSGBM (tuned: block {sgbm_block})", group=group, method="sgbm_tuned"))
+            rows.append(_summary_row(_sgbm_rows(ds, 5, sgbm_range), name=f"{group}: StereoSGBM (library settings)",
+                                     group=group, method="sgbm"))
+            rows.append(_summary_row(_sgbm_rows(ds, sgbm_block, sgbm_range),
+                                     name=f"{group}: StereoSGBM (tuned: block {sgbm_block})", group=group,
+                                     method="sgbm_tuned"))
     return rows, per_group
 
 
@@ -249,7 +254,7 @@ def _scale_ablation(pipe, data_root):
     for scale in (1.0, "auto"):
         pipe.set_params(inference_scale=scale)
         rows, _ = _evaluate_groups(pipe, data_root)
-        out[str(scale)] = {r["group"]: {"epe": r["epe"], "d1": r["d1"], "seconds": r.get("seconds")} for r in rows}
+        out[str(scale)] = {r["group"]: {"epe": r["epe"], "d1": r["d1"], "seconds": r["seconds"]} for r in rows}
     pipe.set_params(inference_scale="auto")
     return out
 
@@ -366,9 +371,34 @@ def report_markdown(result: dict) -> str:
                   "| group | input size (scale 1) | auto |", "|---|---|---|"]
         for g, v in scales["1.0"].items():
             a = scales["auto"][g]
-            lines.append(f"| {g} | {v['epe']:.3f} / {100 * v['d1']:.2f} / {v['seconds']:.2f} | "
-                         f"{a['epe']:.3f} / {100 * a['d1']:.2f} / {a['seconds']:.2f} |")
+            lines.append(f"| {g} | {v['epe']:.3f} / {100 * v['d1']:.2f} / {cell(v.get('seconds'), '{:.2f}')} | "
+                         f"{a['epe']:.3f} / {100 * a['d1']:.2f} / {cell(a.get('seconds'), '{:.2f}')} |")
     return "\n".join(lines) + "\n"
+
+
+def reevaluate(data_root, work, recipe: PretrainRecipe | None = None, *, recalibrate=True, ship=False):
+    """Recalibrate (optionally) the finalized model of ``work`` and redo the evaluation table,
+    keeping the ablations of the previous ``finalize.json``. Returns (pipeline, result)."""
+    from ..stereo.evaluation import format_markdown_table
+    from ..stereo.pipeline import DEFAULT_PRETRAINED, PRETRAINED_DIR, StereoUncertaintyPipeline
+
+    recipe = recipe or PretrainRecipe()
+    work = Path(work)
+    result = json.loads((work / "finalize.json").read_text())
+    pipe = StereoUncertaintyPipeline.load(work / f"{DEFAULT_PRETRAINED}.bayesrisk")
+    if recalibrate:
+        pipe.calibrate(calibration_set(data_root, recipe))
+    pipe.training_info_ = dict(pipe.training_info_, finalize_commit=_training_info(pipe, work, recipe, {})["finalize_commit"])
+    rows, per_group = _evaluate_groups(pipe, data_root, sgbm_block=result["sgbm_block"])
+    cal = pipe.calibration_
+    result.update(table=format_markdown_table(rows), rows=rows, per_group=per_group,
+                  calibration={k: v for k, v in cal.items() if k != "scores"}, training_info=pipe.training_info_)
+    (work / "finalize.json").write_text(json.dumps(result, indent=1, default=float))
+    pipe.save(work / f"{DEFAULT_PRETRAINED}.bayesrisk", overwrite=True)
+    if ship:
+        pipe.save(PRETRAINED_DIR / f"{DEFAULT_PRETRAINED}.bayesrisk", overwrite=True)
+    print(result["table"])
+    return pipe, result
 
 
 def main(argv=None) -> int:
@@ -378,7 +408,8 @@ def main(argv=None) -> int:
 
     parser = argparse.ArgumentParser(prog="python -m bayesrisk.experiments pretrain", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("stage", nargs="?", default="all", choices=("all", "train", "finalize"))
+    parser.add_argument("stage", nargs="?", default="all", choices=("all", "train", "finalize", "reevaluate"),
+                        help="all = train + finalize; reevaluate = recalibrate the finalized model and redo its table")
     parser.add_argument("--data-root", required=True, help="folder holding real/ (the real stereo scenes)")
     parser.add_argument("--work", default="pretrain-work", help="checkpoint and log folder (resumable)")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
@@ -393,4 +424,6 @@ def main(argv=None) -> int:
         train(args.data_root, args.work, recipe, device=args.device)
     if args.stage in ("all", "finalize"):
         finalize(args.data_root, args.work, recipe, ship=args.ship)
+    if args.stage == "reevaluate":
+        reevaluate(args.data_root, args.work, recipe, ship=args.ship)
     return 0

@@ -566,14 +566,15 @@ class StereoUncertaintyPipeline(BaseEstimator):
             model = self._nuq_maps(emb, tuple(lt.shape[-2:]))
         elif self.model_uncertainty == "mc_dropout":
             mean, data, model, logits = self._mc_dropout_maps(lt, rt, centers)
-        lo, hi = pmf_interval(logits, edges, confidence_level, dim=1)
+        calibration = getattr(self, "calibration_", None) if calibrated else None
+        # a calibrated pipeline returns the conformal interval below: the PMF's is not needed
+        lo, hi = (mean, mean) if calibration is not None else pmf_interval(logits, edges, confidence_level, dim=1)
         if scale != 1.0:
             factor = w / lt.shape[-1]  # px of the input per px of the resized pair, horizontally
             mean, lo, hi = (_resize_map(t, (h, w)) * factor for t in (mean, lo, hi))
             data = _resize_map(data, (h, w)) * (factor ** 2 if self.data_uncertainty == "variance" else 1.0)
             model = None if model is None else _resize_map(model, (h, w)) * factor ** 2
-        calibration = getattr(self, "calibration_", None)
-        if calibration is not None and calibrated:
+        if calibration is not None:
             data = data * calibration["data_scale"]
             if model is not None:
                 model = model * calibration["model_scale"]
