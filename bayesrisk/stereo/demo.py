@@ -39,7 +39,6 @@ class DemoConfig:
     lr: float = 2e-3
     nuq_pixels_per_image: int = 400
     nuq_bandwidths: tuple = (2.0, 4.0, 8.0)
-    n_calibration_synthetic: int = 16
     eval_scenes: tuple = EVAL_SCENES
     eval_downscale: float | None = None
     seed: int = 0
@@ -47,7 +46,7 @@ class DemoConfig:
     @classmethod
     def quick(cls) -> "DemoConfig":
         return cls(n_synthetic=8, synthetic_size=(64, 96), crop_size=(64, 96), real_repeats=1, epochs=2,
-                   batch_size=4, nuq_pixels_per_image=100, nuq_bandwidths=(4.0,), n_calibration_synthetic=2,
+                   batch_size=4, nuq_pixels_per_image=100, nuq_bandwidths=(4.0,),
                    eval_scenes=("tsukuba",),
                    eval_downscale=2.0)
 
@@ -69,15 +68,11 @@ def _training_set(cfg: DemoConfig):
 
 
 def _calibration_set(cfg: DemoConfig):
-    """Held-out real scene(s) and synthetic scenes of another seed: never trained on, never evaluated."""
-    from torch.utils.data import ConcatDataset
-
+    """The held-out real scene(s), never trained on, never evaluated (real only: synthetic pixels
+    would outnumber them and calibrate the intervals for the wrong domain)."""
     from .datasets import BundledMiddlebury
-    from .synthetic import SyntheticStereo
 
-    synthetic = SyntheticStereo(cfg.n_calibration_synthetic, height=cfg.synthetic_size[0], width=cfg.synthetic_size[1],
-                                max_disp=cfg.max_disp, seed=cfg.seed + 1000, with_occluded=False)
-    return ConcatDataset([BundledMiddlebury(CALIBRATION_SCENES, max_disp=cfg.max_disp, downscale=2.0), synthetic])
+    return BundledMiddlebury(CALIBRATION_SCENES, max_disp=cfg.max_disp, downscale=2.0)
 
 
 def _nuq_estimator(cfg: DemoConfig):
@@ -212,8 +207,7 @@ def run_demo(out="bayesrisk-report", *, quick=False, config: DemoConfig | None =
         f"embeddings of valid training pixels (1/4 grid), RBF bandwidth {meta['nuq_bandwidth']}"
         + (f" chosen by 3-fold GridSearchCV with the AUSE(model) scorer among {list(cfg.nuq_bandwidths)}."
            if meta["nuq_search"] else "."),
-        f"Calibration (held out from training, never evaluated): {', '.join(CALIBRATION_SCENES)} and "
-        f"{cfg.n_calibration_synthetic} synthetic scenes of another seed, "
+        f"Calibration (held out from training, never evaluated): {', '.join(CALIBRATION_SCENES)} (half size), "
         f"{meta['calibration']['n_pixels']} pixels: data scale a = {meta['calibration']['data_scale']:.3g}, "
         f"model scale b = {meta['calibration']['model_scale']:.3g}"
         + (" (b = 0: the model part carried no information on these scenes)" if meta["calibration"]["model_scale"] == 0 else "")
