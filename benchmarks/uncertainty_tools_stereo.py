@@ -20,6 +20,10 @@ round of retraining costs as much as this whole script.
 
     python benchmarks/uncertainty_tools_stereo.py --quick   # ~1-2 min on one core
     python benchmarks/uncertainty_tools_stereo.py           # more scenes and epochs
+    python benchmarks/uncertainty_tools_stereo.py --quick --bandwidth scott --no-plots
+
+NUQ is the library's default (``bandwidth="knn"``, ``tau^2 = sigma^2/(S + p_N)``,
+docs/algorithms.md) unless ``--bandwidth`` names another rule.
 """
 from __future__ import annotations
 
@@ -70,13 +74,17 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--no-plots", action="store_true")
+    parser.add_argument("--bandwidth", default=None,
+                        help="NUQ bandwidth rule (default: the library's default, 'knn'); e.g. scott")
     args = parser.parse_args(argv)
+    print(f"NUQ bandwidth: {args.bandwidth or 'library default (knn)'}")
     warnings.filterwarnings("ignore")
     import torch
 
     torch.set_num_threads(1)
     from bayesrisk.selection import risk_coverage_curve
     from bayesrisk.shift import roc_auc
+    from bayesrisk.nuq import NUQKernelRegressor
     from bayesrisk.stereo.datasets import BundledMiddlebury
     from bayesrisk.stereo.pipeline import StereoUncertaintyPipeline
     from bayesrisk.stereo.synthetic import SyntheticStereo
@@ -90,7 +98,8 @@ def main(argv=None):
                             with_occluded=False)
     train = Corrupted(clean)
     pipe = StereoUncertaintyPipeline(max_disp=max_disp, epochs=epochs, batch_size=4, crop_size=None,
-                                     nuq_pixels_per_image=100, random_state=0, verbose=0)
+                                     nuq_pixels_per_image=100, random_state=0, verbose=0,
+                                     nuq=None if args.bandwidth is None else NUQKernelRegressor(bandwidth=args.bandwidth))
     pipe.fit(train)
     print(f"trained {n_train} synthetic {size[0]}x{size[1]} scenes, {epochs} epochs: "
           f"{time.perf_counter() - t0:.0f} s")

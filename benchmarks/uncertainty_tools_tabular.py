@@ -9,11 +9,14 @@
    uncertainty, or at random; test MAE against the labelled-set size over seeds.
 
 Base model: ``BayesRiskRegressor(RandomForestRegressor(50, min_samples_leaf=3),
-nuq=NUQKernelRegressor(bandwidth="scott", n_neighbors=50))`` (data and model uncertainty
-from NUQ on the input features).
+nuq=NUQKernelRegressor(n_neighbors=50))`` (data and model uncertainty from NUQ on the input
+features), with the library's default NUQ: adaptive ``bandwidth="knn"`` and
+``tau^2 = sigma^2/(S + p_N)`` (docs/algorithms.md). ``--bandwidth scott`` reruns with Scott's rule
+for comparison (what the benchmark used before the NUQ change).
 
     python benchmarks/uncertainty_tools_tabular.py --quick      # ~2 min on one core
     python benchmarks/uncertainty_tools_tabular.py              # full: 5 seeds, writes the plots
+    python benchmarks/uncertainty_tools_tabular.py --bandwidth scott --no-plots   # Scott's rule
 
 Plots go to ``docs/figures/`` (``--no-plots`` to skip).
 """
@@ -28,6 +31,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 PROBLEMS = ("diabetes", "friedman1", "heteroscedastic", "extrapolation")
+BANDWIDTH = None  # None: the library's default ("knn"); set by --bandwidth
 
 
 def make_data(name, seed):
@@ -60,7 +64,7 @@ def split(name, X, y, region, seed):
 
 
 def estimator():
-    # no scaler needed: the random forest is scale-free and Scott's bandwidth is per feature
+    # no scaler needed: the random forest is scale-free and every bandwidth rule is per feature
     from sklearn.ensemble import RandomForestRegressor
 
     from bayesrisk.meta import BayesRiskRegressor
@@ -68,7 +72,7 @@ def estimator():
 
     return BayesRiskRegressor(
         RandomForestRegressor(n_estimators=50, min_samples_leaf=3, random_state=0, n_jobs=1),
-        nuq=NUQKernelRegressor(bandwidth="scott", n_neighbors=50))
+        nuq=NUQKernelRegressor(n_neighbors=50, **({} if BANDWIDTH is None else {"bandwidth": BANDWIDTH})))
 
 
 def table(header, rows):
@@ -232,21 +236,28 @@ def main(argv=None):
     parser.add_argument("--quick", action="store_true", help="1-2 seeds, fewer rounds (~2 min)")
     parser.add_argument("--only", choices=["selection", "curation", "acquisition"], action="append")
     parser.add_argument("--no-plots", action="store_true")
+    parser.add_argument("--bandwidth", default=None,
+                        help="NUQ bandwidth rule (default: the library's default, 'knn'); e.g. scott")
+    parser.add_argument("--seeds", type=int, default=None, help="number of seeds (default 5; --quick 1-2)")
     args = parser.parse_args(argv)
+    global BANDWIDTH
+    BANDWIDTH = args.bandwidth
+    print(f"NUQ bandwidth: {args.bandwidth or 'library default (knn)'}")
     warnings.filterwarnings("ignore", message=".*neighbour still has.*")
     warnings.filterwarnings("ignore", message=".*is larger than n_samples.*")
     plots = not args.no_plots
     parts = args.only or ["selection", "curation", "acquisition"]
     t0 = time.perf_counter()
+    full = list(range(args.seeds or 5))
     if "selection" in parts:
-        bench_selection([0] if args.quick else list(range(5)), plots)
+        bench_selection([0] if args.quick else full, plots)
     if "curation" in parts:
-        bench_curation([0] if args.quick else list(range(5)), plots)
+        bench_curation([0] if args.quick else full, plots)
     if "acquisition" in parts:
         if args.quick:
             bench_acquisition([0, 1], plots, n_rounds=4)
         else:
-            bench_acquisition(list(range(5)), plots)
+            bench_acquisition(full, plots)
     print(f"\ntotal {time.perf_counter() - t0:.0f} s wall, {time.process_time():.0f} s CPU ({'quick' if args.quick else 'full'})")
 
 
