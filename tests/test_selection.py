@@ -185,6 +185,9 @@ def test_cli_predict_writes_accepted_mask(tiny_pipeline, tmp_path, capsys):
     assert mask.shape == total.shape
     assert (mask > 0).mean() == pytest.approx(0.4, abs=1.0 / mask.size)
     assert total[mask > 0].max() <= total[mask == 0].min()
-    assert main(["predict", str(model), str(tmp_path / "left.png"), str(tmp_path / "right.png"),
-                 "--out", str(out), "--accept-density", "1.5"]) == 2
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exc:  # an argparse error, like every other malformed option
+        main(["predict", str(model), str(tmp_path / "left.png"), str(tmp_path / "right.png"),
+              "--out", str(out), "--accept-density", "1.5"])
+    assert exc.value.code == 2
     assert "accept-density" in capsys.readouterr().err
