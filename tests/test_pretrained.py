@@ -233,3 +233,17 @@ def test_recipe_splits_are_disjoint():
         for j in range(i + 1, 3):
             assert groups[i].isdisjoint(groups[j])
     assert set(pt.BUNDLED_TRAIN_SCENES).isdisjoint(pt.TEST_SCENES)
+
+
+def test_pretrained_doc_table_is_the_generated_report():
+    """docs/pretrained.md shows exactly what report_markdown makes of the committed finalize.json."""
+    import json
+    import re
+
+    from bayesrisk.experiments.pretrain import report_markdown
+
+    root = Path(__file__).resolve().parents[1]
+    result = json.loads((root / "pretrain" / "real-v1" / "finalize.json").read_text())
+    text = (root / "docs" / "pretrained.md").read_text()
+    block = re.search(r"<!-- generated:pretrained -->\n(.*?)<!-- /generated:pretrained -->", text, flags=re.S)
+    assert block is not None and block.group(1) == report_markdown(result)
