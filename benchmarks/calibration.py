@@ -12,7 +12,9 @@ Six regression problems x seeds, at 90 % and 95 %:
 
 Methods, all on the same random forest (same seed, same training rows for the split methods):
 ``ours split`` = ``CalibratedUncertaintyRegressor(cv="split")`` around
-``BayesRiskRegressor(RandomForestRegressor, NUQ)``, ``ours CV+`` (``cv=5``), MAPIE 1.x
+``BayesRiskRegressor(RandomForestRegressor, NUQKernelRegressor())`` (the library's default NUQ:
+adaptive ``bandwidth="knn"``, tau^2 = sigma^2/(S + p_N); ``--nuq-bandwidth scott`` compares
+Scott's rule), ``ours CV+`` (``cv=5``), MAPIE 1.x
 ``SplitConformalRegressor`` (absolute residual score) and ``CrossConformalRegressor(method="plus")``,
 the uncalibrated base (Gaussian ``mean -+ z sqrt(U_d + tau^2)``), ``ours, data only``
 (``components="data"``, the model part switched off) and ``ours, no LR test``
@@ -24,7 +26,8 @@ Run::
     OMP_NUM_THREADS=1 nice -n 19 python3 benchmarks/calibration.py --quick     # < 2 min
 
 On a busy machine, one process per problem (``--problems NAME --save-rows rows_NAME.json``)
-and then ``--from-rows rows_a.json,rows_b.json,... --out FILE`` gives the same tables.
+and then ``--from-rows rows_a.json,rows_b.json,... --out FILE`` gives the same tables; one
+problem's seeds can be split as well (``--seeds 1 --first-seed K``).
 """
 from __future__ import annotations
 
@@ -174,7 +177,8 @@ def run_one(problem, seed, quick, bandwidth, rows, scales):
     cvplus = CalibratedUncertaintyRegressor(make_base(seed, quick, bandwidth), cv=5,
                                             random_state=seed).fit(Xtr, ytr)
     scales.append(dict(problem=label, seed=seed, a=ours.data_scale_, b=ours.model_scale_,
-                       kept=ours.model_part_informative_))
+                       kept=ours.model_part_informative_,
+                       b_free=no_test.model_scale_))
 
     m_split = SplitConformalRegressor(make_pipeline(StandardScaler(), make_forest(seed, quick)),
                                       confidence_level=list(LEVELS), prefit=False)
@@ -230,6 +234,29 @@ def coverage_tables(rows, problems):
     return out
 
 
+def target_table(rows, problems, extrapolation=None):
+    """Issue 10 coverage target on the exchangeable test sets: mean within +-1 point of nominal,
+    no seed below nominal - 2. Cells: mean - nominal / min - nominal (points), and the verdict."""
+    sets = [(p, "test") for p in problems]
+    if extrapolation is not None:
+        sets.append((extrapolation, "in range"))
+    methods = ("ours split", "ours CV+", "MAPIE split", "MAPIE CV+")
+    body = []
+    for p, domain in sets:
+        for level in LEVELS:
+            cells = [p if domain == "test" else f"{p}, in range", f"{level:.0%}"]
+            for m in methods:
+                cov = np.array([r["coverage"] for r in _group(rows, problem=p, method=m, level=level,
+                                                                domain=domain)]) * 100
+                dm, dlo = cov.mean() - 100 * level, cov.min() - 100 * level
+                ok = abs(dm) <= 1 and dlo >= -2
+                cells.append(f"{dm:+.1f} / {dlo:+.1f} {'met' if ok else '**missed**'}")
+            body.append(cells)
+    return ("**Coverage target** (exchangeable test sets): mean − nominal / min over seeds − nominal, "
+            "in points; met = mean within ±1 and no seed below −2\n\n"
+            + _table(["problem", "level", *methods], body))
+
+
 def proper_table(rows, problems):
     methods = ("base, uncalibrated", "ours split", "ours CV+")
     body = []
@@ -249,10 +276,13 @@ def scale_table(scales, problems):
     body = []
     for p in problems:
         g = [s for s in scales if s["problem"] == p]
+        free = [s for s in g if "b_free" in s]
         body.append([p, f"{np.median([s['a'] for s in g]):.3g}", f"{np.median([s['b'] for s in g]):.3g}",
-                     f"{sum(s['kept'] for s in g)}/{len(g)}"])
-    return "**Risk scales** of `ours split` (median over seeds; b kept = model part significant)\n\n" + \
-        _table(["problem", "a (data)", "b (model)", "b kept"], body)
+                     f"{sum(s['kept'] for s in g)}/{len(g)}",
+                     f"{sum(s['b_free'] > 0 for s in free)}/{len(free)}" if free else "n/a"])
+    return "**Risk scales** of `ours split` (median over seeds; b kept = model part significant at " \
+           "the LR test, b > 0; last column: b > 0 at the likelihood optimum, `test_level=None`)\n\n" + \
+        _table(["problem", "a (data)", "b (model)", "b kept", "b > 0, no LR test"], body)
 
 
 def extrapolation_table(rows, label):
@@ -270,14 +300,26 @@ def extrapolation_table(rows, label):
         _table(["test points", "method", "90 %", "95 %"], body)
 
 
+def _bandwidth_label(bandwidth):
+    if bandwidth == "default":
+        nuq = NUQKernelRegressor()
+        return (f"'default' (NUQKernelRegressor(): bandwidth={nuq.bandwidth!r}, "
+                f"variance_scale={nuq.variance_scale!r})")
+    return repr(bandwidth)
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="2 seeds, smaller data and forests (< 2 min)")
     p.add_argument("--seeds", type=int, default=None, help="number of seeds (default 5; quick 2)")
+    p.add_argument("--first-seed", type=int, default=0,
+                   help="run seeds first-seed .. first-seed + seeds - 1 (to split one problem's "
+                        "seeds over processes with --save-rows)")
     p.add_argument("--problems", default="diabetes,california,friedman1,hetero,stereo,extrapolation")
-    p.add_argument("--nuq-bandwidth", default="scott",
-                   help="NUQ bandwidth on standardised features: 'scott', 'silverman', a number, "
-                        "or 'default' for NUQKernelRegressor's own default")
+    p.add_argument("--nuq-bandwidth", default="default",
+                   help="NUQ bandwidth on standardised features: 'default' (NUQKernelRegressor's "
+                        "own default, the library default of BayesRiskRegressor), 'scott', "
+                        "'silverman' or a number (e.g. 'scott' to compare with the rule-of-thumb)")
     p.add_argument("--out", default=None, help="also write the markdown tables to this file")
     p.add_argument("--save-rows", default=None,
                    help="write the raw measurements (JSON) to this file, e.g. one file per problem "
@@ -298,9 +340,14 @@ def main(argv=None):
             labels.update(saved["labels"])
         names = [n for n in names if n in labels]
         seeds = len({r["seed"] for r in rows})
+        per_problem = {lab: len({r["seed"] for r in rows if r["problem"] == lab})
+                       for lab in labels.values()}
+        if len(set(per_problem.values())) > 1:
+            seeds = "seeds per problem " + ", ".join(f"{k}: {v}" for k, v in per_problem.items())
+            print(seeds, file=sys.stderr)
     for name in names if not args.from_rows else ():
         t1 = time.time()
-        for seed in range(seeds):
+        for seed in range(args.first_seed, args.first_seed + seeds):
             try:
                 run_one(name, seed, args.quick, args.nuq_bandwidth, rows, scales)
             except FileNotFoundError as exc:
@@ -317,10 +364,11 @@ def main(argv=None):
     exch = [labels[n] for n in names if n in labels and n != "extrapolation"]
     parts = [
         f"Command: `python3 benchmarks/calibration.py {' '.join(argv if argv is not None else sys.argv[1:])}`; "
-        f"{seeds} seeds; machine: {platform.machine()} {platform.processor() or ''} "
+        f"{seeds if isinstance(seeds, str) else f'{seeds} seeds'}; machine: {platform.machine()} {platform.processor() or ''} "
         f"({platform.python_implementation()} {platform.python_version()}); "
-        f"NUQ bandwidth {args.nuq_bandwidth!r}; wall time {time.time() - t0:.0f} s.",
+        f"NUQ bandwidth {_bandwidth_label(args.nuq_bandwidth)}; wall time {time.time() - t0:.0f} s.",
         *coverage_tables(rows, exch),
+        target_table(rows, exch, labels.get("extrapolation")),
         proper_table(rows, exch),
         scale_table(scales, [*exch, *([labels["extrapolation"]] if "extrapolation" in labels else [])]),
     ]
