@@ -484,13 +484,16 @@ class OrdinalDistributionRegressor(RegressorMixin, TransformerMixin, BaseEstimat
 
     def _to_tensor(self, X, device=None, dtype=np.float32):
         with np.errstate(over="ignore", invalid="ignore"):
-            Xs = ((X - self.x_mean_) / self.x_scale_).astype(dtype)
-        if not np.isfinite(Xs).all():
+            Xs = (X - self.x_mean_) / self.x_scale_
+        # the network was trained in float32: inputs beyond its range are refused whatever dtype runs it
+        bad = ~(np.abs(Xs) <= np.finfo(np.float32).max)
+        if bad.any():
             raise ValueError(
-                f"X has values too far from the training data for the {np.dtype(dtype).name} network: after "
-                f"standardisation {int((~np.isfinite(Xs)).any(axis=1).sum())} row(s) exceed its range "
+                f"X has values too far from the training data for the float32-trained network: after "
+                f"standardisation {int(bad.any(axis=1).sum())} row(s) exceed the float32 range "
                 f"(X magnitude up to {float(np.max(np.abs(X))):.3g}); check the features' units"
             )
+        Xs = Xs.astype(dtype)
         return torch.from_numpy(np.ascontiguousarray(Xs)).to(self._device if device is None else device)
 
     def _move(self, device):

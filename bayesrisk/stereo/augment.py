@@ -27,7 +27,8 @@ import math
 import cv2
 import numpy as np
 import torch
-from torch.utils.data import Dataset
+
+from .training import EpochSeeded
 
 __all__ = ["StereoAugment", "AugmentedCrops"]
 
@@ -215,7 +216,7 @@ class StereoAugment:
         return out
 
 
-class AugmentedCrops(Dataset):
+class AugmentedCrops(EpochSeeded):
     """Items of ``dataset`` passed through ``augment`` with a generator seeded by (seed, epoch, index).
 
     Call :meth:`set_epoch` before each epoch (the training loop does). Items keep only the stereo
@@ -223,17 +224,8 @@ class AugmentedCrops(Dataset):
     """
 
     def __init__(self, dataset, augment: StereoAugment, seed: int = 0):
-        self.dataset = dataset
+        super().__init__(dataset, seed)
         self.augment = augment
-        self.seed = int(seed)
-        self.epoch = 0
-
-    def set_epoch(self, epoch: int) -> None:
-        self.epoch = int(epoch)
-
-    def __len__(self):
-        return len(self.dataset)
 
     def __getitem__(self, index):
-        rng = np.random.default_rng([self.seed, self.epoch, int(index)])
-        return self.augment(self.dataset[int(index)], rng)
+        return self.augment(self.dataset[int(index)], self.rng(index))

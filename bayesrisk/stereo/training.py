@@ -21,7 +21,7 @@ from ..distribution import pmf_moments
 from ..losses import ordinal_regression_loss, smooth_l1_loss, tsud_mask
 from ..persistence import load_checked, save_checked
 
-__all__ = ["TrainConfig", "EpochSeededCrops", "CachedDataset", "train_stereo_model", "stereo_loss",
+__all__ = ["TrainConfig", "EpochSeeded", "EpochSeededCrops", "CachedDataset", "train_stereo_model", "stereo_loss",
            "check_ground_truth", "check_training_samples", "resume_state",
            "dataset_fingerprint", "begin_epoch", "epoch_record", "save_checkpoint",
            "CHECKPOINT_KIND"]
@@ -104,7 +104,27 @@ class CachedDataset(Dataset):
         return self._items[index]
 
 
-class EpochSeededCrops(Dataset):
+class EpochSeeded(Dataset):
+    """Base of the training views of a dataset whose randomness is a pure function of
+    (seed, epoch, index): :meth:`rng` gives that generator; call :meth:`set_epoch` before each
+    epoch (the training loop does)."""
+
+    def __init__(self, dataset, seed=0):
+        self.dataset = dataset
+        self.seed = int(seed)
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    def __len__(self):
+        return len(self.dataset)
+
+    def rng(self, index) -> np.random.Generator:
+        return np.random.default_rng([self.seed, self.epoch, int(index)])
+
+
+class EpochSeededCrops(EpochSeeded):
     """Random crops of a stereo dataset whose offsets depend only on (seed, epoch, index).
 
     Items keep only the stereo-contract keys (left, right, disparity, valid, name) and an
@@ -114,16 +134,8 @@ class EpochSeededCrops(Dataset):
     """
 
     def __init__(self, dataset, crop_size, seed=0):
-        self.dataset = dataset
+        super().__init__(dataset, seed)
         self.crop_size = (int(crop_size[0]), int(crop_size[1]))
-        self.seed = int(seed)
-        self.epoch = 0
-
-    def set_epoch(self, epoch: int) -> None:
-        self.epoch = int(epoch)
-
-    def __len__(self):
-        return len(self.dataset)
 
     def __getitem__(self, index):
         sample = self.dataset[index]
@@ -134,7 +146,7 @@ class EpochSeededCrops(Dataset):
                 f"sample {sample.get('name', index)!r} is {h}x{w} (HxW), smaller than the "
                 f"crop size {ch}x{cw}; lower crop_size or upscale the data"
             )
-        rng = np.random.default_rng([self.seed, self.epoch, int(index)])
+        rng = self.rng(index)
         top = int(rng.integers(0, h - ch + 1))
         left = int(rng.integers(0, w - cw + 1))
         # only the contract's keys, so that datasets with extra entries can be mixed in a batch
