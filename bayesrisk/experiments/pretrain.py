@@ -260,18 +260,13 @@ def _scale_ablation(pipe, data_root):
 
 
 def _training_info(pipe, work, recipe, described):
-    import subprocess
-
     import torch
 
-    try:
-        commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
-                                cwd=Path(__file__).resolve().parent).stdout.strip() or None
-    except OSError:
-        commit = None
+    from .report import _source_commit
+
     trained_commit = (work / "commit.txt").read_text().strip() if (work / "commit.txt").exists() else None
     return {"recipe": recipe.to_dict(), "data": described, "epochs_trained": len(pipe.history_),
-            "training_commit": trained_commit, "finalize_commit": commit,
+            "training_commit": trained_commit, "finalize_commit": _source_commit(),
             "training_hours": sum(h["seconds"] for h in pipe.history_) / 3600, "torch": torch.__version__}
 
 
@@ -388,7 +383,9 @@ def reevaluate(data_root, work, recipe: PretrainRecipe | None = None, *, recalib
     pipe = StereoUncertaintyPipeline.load(work / f"{DEFAULT_PRETRAINED}.bayesrisk")
     if recalibrate:
         pipe.calibrate(calibration_set(data_root, recipe))
-    pipe.training_info_ = dict(pipe.training_info_, finalize_commit=_training_info(pipe, work, recipe, {})["finalize_commit"])
+    from .report import _source_commit
+
+    pipe.training_info_ = dict(pipe.training_info_, finalize_commit=_source_commit())
     rows, per_group = _evaluate_groups(pipe, data_root, sgbm_block=result["sgbm_block"])
     cal = pipe.calibration_
     result.update(table=format_markdown_table(rows), rows=rows, per_group=per_group,

@@ -568,10 +568,10 @@ class StereoUncertaintyPipeline(BaseEstimator):
             mean, data, model, logits = self._mc_dropout_maps(lt, rt, centers)
         calibration = getattr(self, "calibration_", None) if calibrated else None
         # a calibrated pipeline returns the conformal interval below: the PMF's is not needed
-        lo, hi = (mean, mean) if calibration is not None else pmf_interval(logits, edges, confidence_level, dim=1)
+        bounds = [] if calibration is not None else list(pmf_interval(logits, edges, confidence_level, dim=1))
         if scale != 1.0:
             factor = w / lt.shape[-1]  # px of the input per px of the resized pair, horizontally
-            mean, lo, hi = (_resize_map(t, (h, w)) * factor for t in (mean, lo, hi))
+            mean, *bounds = (_resize_map(t, (h, w)) * factor for t in (mean, *bounds))
             data = _resize_map(data, (h, w)) * (factor ** 2 if self.data_uncertainty == "variance" else 1.0)
             model = None if model is None else _resize_map(model, (h, w)) * factor ** 2
         if calibration is not None:
@@ -580,7 +580,8 @@ class StereoUncertaintyPipeline(BaseEstimator):
                 model = model * calibration["model_scale"]
             q = self._conformal_quantile(confidence_level)
             half = q * torch.sqrt(data.double() + (0.0 if model is None else model.double())).float()
-            lo, hi = (mean - half).clamp_min(0), mean + half
+            bounds = [(mean - half).clamp_min(0), mean + half]
+        lo, hi = bounds
 
         def out(t, dtype=np.float32):
             if t is None:
