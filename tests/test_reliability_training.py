@@ -138,6 +138,24 @@ def test_resume_may_extend_epochs_but_not_move_tsud_or_shrink(tmp_path):
                      [{"epoch": 0, "tsud": False}, {"epoch": 1, "tsud": False}])
 
 
+def test_resume_may_reschedule_future_epochs_only(tmp_path):
+    """A continuation may add decay milestones and keep the TSUD start by a new tsud_start, as
+    long as every trained epoch keeps its learning rate and TSUD use."""
+    extra = {"model_config": {"max_disp": 32}}
+    done = [{"epoch": e, "tsud": e >= 1} for e in range(3)]
+    saved = TrainConfig(epochs=3, lr_decay_epochs=(2,), tsud_start=0.2)
+    longer = TrainConfig(epochs=10, lr_decay_epochs=(2, 7), tsud_start=0.1)  # TSUD still from epoch 1
+    history, start = _resume_with(tmp_path, saved, longer, extra, extra, done)
+    assert start == 3 and len(history) == 3
+    with pytest.raises(ValueError, match=r"lr_decay_epochs: checkpoint \[2\], now \[1, 7\] changes the learning "
+                                         r"rate of trained epoch\(s\) \[2\]"):
+        _resume_with(tmp_path, saved, TrainConfig(epochs=10, lr_decay_epochs=(1, 7), tsud_start=0.1),
+                     extra, extra, done)
+    with pytest.raises(ValueError, match=r"TSUD would start at epoch 5"):
+        _resume_with(tmp_path, saved, TrainConfig(epochs=10, lr_decay_epochs=(2,), tsud_start=0.5),
+                     extra, extra, done)
+
+
 def test_pipeline_resume_refuses_other_bins_crop_or_dataset(tmp_path):
     ckpt = tmp_path / "checkpoint.bayesrisk"
     data = SyntheticStereo(2, height=32, width=64, max_disp=16, seed=0, with_occluded=False)

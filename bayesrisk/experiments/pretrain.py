@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -69,9 +70,36 @@ class PretrainRecipe:
     real_repeats: int = 8
     tsud_quantile: float = 0.95
     seed: int = 0
+    #: learning-rate decay milestones (epochs, 0-based); None = one halving at 75 % of ``epochs``
+    lr_decay_epochs: tuple | None = None
+    #: TSUD from epoch ``ceil(tsud_start * epochs)``
+    tsud_start: float = 0.5
 
     def to_dict(self) -> dict:
-        return json.loads(json.dumps(dataclasses.asdict(self)))
+        out = json.loads(json.dumps(dataclasses.asdict(self)))
+        # the two schedule fields came later: left out at their defaults, so that the stored
+        # recipe of a run made before them still compares equal
+        if self.lr_decay_epochs is None:
+            del out["lr_decay_epochs"]
+        if self.tsud_start == 0.5:
+            del out["tsud_start"]
+        return out
+
+    @property
+    def decay_epochs(self) -> tuple:
+        if self.lr_decay_epochs is None:
+            return (max(1, int(self.epochs * 0.75)),)
+        return tuple(int(e) for e in self.lr_decay_epochs)
+
+
+#: The named recipes. ``real-v2`` continues ``real-v1``'s 20 trained epochs (start it from
+#: ``pretrain/real-v1/checkpoint.bayesrisk`` with ``--init-checkpoint``) to 44: the same data and
+#: augmentation, the same learning rate on the trained epochs (halved at 15), halved again at 33,
+#: TSUD from epoch 10 as before (10 / 44 of the run).
+RECIPES = {
+    "real-v1": PretrainRecipe(),
+    "real-v2": PretrainRecipe(name="real-v2", epochs=44, lr_decay_epochs=(15, 33), tsud_start=10 / 44),
+}
 
 
 def _real_sets(data_root, recipe: PretrainRecipe):
@@ -115,15 +143,26 @@ def make_pipeline(recipe: PretrainRecipe, *, verbose=1, device="cpu"):
     return StereoUncertaintyPipeline(
         preset="small", max_disp=recipe.max_disp, model_params=dict(recipe.model_params),
         epochs=recipe.epochs, batch_size=recipe.batch_size, crop_size=None, lr=recipe.lr,
-        lr_decay_epochs=(max(1, int(recipe.epochs * 0.75)),), tsud_quantile=recipe.tsud_quantile,
+        lr_decay_epochs=recipe.decay_epochs, tsud_start=recipe.tsud_start, tsud_quantile=recipe.tsud_quantile,
         model_uncertainty=None, random_state=recipe.seed, verbose=verbose, device=device)
 
 
-def train(data_root, work, recipe: PretrainRecipe | None = None, *, verbose=1, device="cpu"):
-    """Train (or resume) the network; the checkpoint is ``<work>/checkpoint.bayesrisk``."""
+def train(data_root, work, recipe: PretrainRecipe | None = None, *, verbose=1, device="cpu",
+          init_checkpoint=None):
+    """Train (or resume) the network; the checkpoint is ``<work>/checkpoint.bayesrisk``.
+
+    ``init_checkpoint``: the training checkpoint of an earlier run to continue (copied into an
+    empty ``work`` folder; the resume check then refuses it unless its data, model and trained
+    epochs' schedule match ``recipe``).
+    """
     recipe = recipe or PretrainRecipe()
     work = Path(work)
     work.mkdir(parents=True, exist_ok=True)
+    if init_checkpoint is not None:
+        target = work / "checkpoint.bayesrisk"
+        if target.exists():
+            raise FileExistsError(f"{target} exists: --init-checkpoint only starts an empty --work folder")
+        shutil.copyfile(init_checkpoint, target)
     recipe_file = work / "recipe.json"
     if recipe_file.exists():
         stored = json.loads(recipe_file.read_text())
@@ -411,14 +450,17 @@ def main(argv=None) -> int:
     parser.add_argument("--work", default="pretrain-work", help="checkpoint and log folder (resumable)")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     parser.add_argument("--device", default="cpu")
+    parser.add_argument("--recipe", default="real-v1", choices=sorted(RECIPES), help="the named recipe to run")
+    parser.add_argument("--init-checkpoint", default=None,
+                        help="train: continue this earlier run's checkpoint (e.g. pretrain/real-v1/checkpoint.bayesrisk)")
     parser.add_argument("--ship", action="store_true",
                         help="finalize: also install the model as the package's pretrained model")
     args = parser.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
-    recipe = PretrainRecipe()
+    recipe = RECIPES[args.recipe]
     if args.stage in ("all", "train"):
-        train(args.data_root, args.work, recipe, device=args.device)
+        train(args.data_root, args.work, recipe, device=args.device, init_checkpoint=args.init_checkpoint)
     if args.stage in ("all", "finalize"):
         finalize(args.data_root, args.work, recipe, ship=args.ship)
     if args.stage == "reevaluate":

@@ -294,19 +294,26 @@ def resume_state(checkpoint_path, resume, cfg: TrainConfig, model, optimizer, de
     Returns ``(history, start_epoch)``: ``([], 0)`` for a fresh run. Raises ValueError, naming
     every differing field, when the checkpoint was written with another training
     configuration or another ``extra_state`` (model configuration, bins, crop, dataset ...):
-    the resumed run would then silently mix two runs. ``epochs`` alone may change (a longer or
-    shorter continuation of the same run) as long as the epochs already trained stay in the
-    new schedule and were trained as it says (the TSUD start depends on ``epochs``).
+    the resumed run would then silently mix two runs. The schedule (``epochs``,
+    ``lr_decay_epochs``, ``tsud_start``) may change for a longer or shorter continuation of the
+    same run as long as the epochs already trained stay in the new schedule and were trained as
+    it says: same learning rate and same TSUD use on every trained epoch.
     """
     if checkpoint_path is None or not resume or not Path(checkpoint_path).exists():
         return [], 0
     state = load_checked(checkpoint_path, kind=CHECKPOINT_KIND, map_location=device)
     saved_cfg = dict(state["train_config"])
-    diffs = _differences({k: v for k, v in _resumable(saved_cfg).items() if k != "epochs"},
-                         {k: v for k, v in _resumable(cfg.to_dict()).items() if k != "epochs"})
+    schedule = ("epochs", "lr_decay_epochs", "tsud_start")
+    diffs = _differences({k: v for k, v in _resumable(saved_cfg).items() if k not in schedule},
+                         {k: v for k, v in _resumable(cfg.to_dict()).items() if k not in schedule})
     diffs += _differences(state.get("extra") or {}, extra_state or {})
     done = int(state["epoch"]) + 1
     history = list(state["history"])
+    saved_decays = tuple(int(e) for e in saved_cfg.get("lr_decay_epochs", ()))
+    moved = [e for e in range(done) if sum(e >= m for m in saved_decays) != sum(e >= m for m in cfg.lr_decay_epochs)]
+    if moved:
+        diffs.append(f"lr_decay_epochs: checkpoint {list(saved_decays)}, now {list(cfg.lr_decay_epochs)} changes the "
+                     f"learning rate of trained epoch(s) {[e + 1 for e in moved]}")
     if done > cfg.epochs:
         diffs.append(f"epochs: the checkpoint has {done} epochs trained, more than the {cfg.epochs} asked for")
     elif any(bool(h.get("tsud")) != (cfg.tsud_first_epoch is not None and h["epoch"] >= cfg.tsud_first_epoch)
