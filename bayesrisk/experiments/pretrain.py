@@ -247,13 +247,12 @@ def _summary_row(evaluation, **extra) -> dict:
 
 def _evaluate_groups(pipe, data_root, sgbm_block=None):
     """Rows (ours, SGBM library, SGBM tuned) per evaluation group, and per-group per-image tables."""
-    from ..stereo.pipeline import DEFAULT_PRETRAINED
-
+    label = (getattr(pipe, "training_info_", None) or {}).get("recipe", {}).get("name", "ours")
     rows, per_group = [], {}
     for group, (source, scenes, sgbm_range) in EVAL_GROUPS.items():
         ds = _group_dataset(data_root, source, scenes)
         ours = pipe.evaluate(ds)
-        rows.append(_summary_row(ours, name=f"{group}: ours ({DEFAULT_PRETRAINED})", group=group, method="ours"))
+        rows.append(_summary_row(ours, name=f"{group}: ours ({label})", group=group, method="ours"))
         per_group[group] = ours.to_markdown(label="all (pixel-weighted)")
         if sgbm_block is not None:
             rows.append(_summary_row(_sgbm_rows(ds, 5, sgbm_range), name=f"{group}: StereoSGBM (library settings)",
@@ -317,7 +316,7 @@ def finalize(data_root, work, recipe: PretrainRecipe | None = None, *, ship=Fals
     (``<work>/<name>.bayesrisk``; ``ship``: also into the package). Returns (pipeline, result).
     """
     from ..stereo.evaluation import format_markdown_table
-    from ..stereo.pipeline import DEFAULT_PRETRAINED, PRETRAINED_DIR, StereoUncertaintyPipeline
+    from ..stereo.pipeline import PRETRAINED_DIR, StereoUncertaintyPipeline
 
     recipe = recipe or PretrainRecipe()
     work = Path(work)
@@ -347,11 +346,11 @@ def finalize(data_root, work, recipe: PretrainRecipe | None = None, *, ship=Fals
               "calibration": {k: v for k, v in cal.items() if k != "scores"},
               "nuq_seconds": nuq_seconds, "training_info": pipe.training_info_}
     (work / "finalize.json").write_text(json.dumps(result, indent=1, default=float))
-    target = Path(out_model) if out_model else work / f"{DEFAULT_PRETRAINED}.bayesrisk"
+    target = Path(out_model) if out_model else work / f"{recipe.name}.bayesrisk"
     pipe.save(target, overwrite=True)
     if ship:
         PRETRAINED_DIR.mkdir(parents=True, exist_ok=True)
-        pipe.save(PRETRAINED_DIR / f"{DEFAULT_PRETRAINED}.bayesrisk", overwrite=True)
+        pipe.save(PRETRAINED_DIR / f"{recipe.name}.bayesrisk", overwrite=True)
     print(result["table"])
     print(f"calibration: a = {cal['data_scale']:.4g}, b = {cal['model_scale']:.4g} on {cal['n_pixels']} pixels; "
           f"model file {target} ({target.stat().st_size / 1e6:.1f} MB)")
@@ -414,12 +413,12 @@ def reevaluate(data_root, work, recipe: PretrainRecipe | None = None, *, recalib
     """Recalibrate (optionally) the finalized model of ``work`` and redo the evaluation table,
     keeping the ablations of the previous ``finalize.json``. Returns (pipeline, result)."""
     from ..stereo.evaluation import format_markdown_table
-    from ..stereo.pipeline import DEFAULT_PRETRAINED, PRETRAINED_DIR, StereoUncertaintyPipeline
+    from ..stereo.pipeline import PRETRAINED_DIR, StereoUncertaintyPipeline
 
     recipe = recipe or PretrainRecipe()
     work = Path(work)
     result = json.loads((work / "finalize.json").read_text())
-    pipe = StereoUncertaintyPipeline.load(work / f"{DEFAULT_PRETRAINED}.bayesrisk")
+    pipe = StereoUncertaintyPipeline.load(work / f"{recipe.name}.bayesrisk")
     if recalibrate:
         pipe.calibrate(calibration_set(data_root, recipe))
     from .report import _source_commit
@@ -430,9 +429,9 @@ def reevaluate(data_root, work, recipe: PretrainRecipe | None = None, *, recalib
     result.update(table=format_markdown_table(rows), rows=rows, per_group=per_group,
                   calibration={k: v for k, v in cal.items() if k != "scores"}, training_info=pipe.training_info_)
     (work / "finalize.json").write_text(json.dumps(result, indent=1, default=float))
-    pipe.save(work / f"{DEFAULT_PRETRAINED}.bayesrisk", overwrite=True)
+    pipe.save(work / f"{recipe.name}.bayesrisk", overwrite=True)
     if ship:
-        pipe.save(PRETRAINED_DIR / f"{DEFAULT_PRETRAINED}.bayesrisk", overwrite=True)
+        pipe.save(PRETRAINED_DIR / f"{recipe.name}.bayesrisk", overwrite=True)
     print(result["table"])
     return pipe, result
 
@@ -455,6 +454,8 @@ def main(argv=None) -> int:
                         help="train: continue this earlier run's checkpoint (e.g. pretrain/real-v1/checkpoint.bayesrisk)")
     parser.add_argument("--ship", action="store_true",
                         help="finalize: also install the model as the package's pretrained model")
+    parser.add_argument("--no-ablation", action="store_true",
+                        help="finalize: skip the NUQ-compression and inference-scale ablations (faster)")
     args = parser.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -462,7 +463,7 @@ def main(argv=None) -> int:
     if args.stage in ("all", "train"):
         train(args.data_root, args.work, recipe, device=args.device, init_checkpoint=args.init_checkpoint)
     if args.stage in ("all", "finalize"):
-        finalize(args.data_root, args.work, recipe, ship=args.ship)
+        finalize(args.data_root, args.work, recipe, ship=args.ship, ablation=not args.no_ablation)
     if args.stage == "reevaluate":
         reevaluate(args.data_root, args.work, recipe, ship=args.ship)
     return 0
