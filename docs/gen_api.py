@@ -34,6 +34,7 @@ MODULES = [
     ("bayesrisk.stereo.synthetic", "Stereo: synthetic scenes"),
     ("bayesrisk.stereo.models.gwcnet", "Stereo: GwcNet"),
     ("bayesrisk.stereo.training", "Stereo: training"),
+    ("bayesrisk.stereo.inference", "Stereo: running the network"),
     ("bayesrisk.stereo.pipeline", "Stereo: pipeline"),
     ("bayesrisk.stereo.evaluation", "Stereo: evaluation"),
     ("bayesrisk.stereo.baselines", "Stereo: baselines"),

@@ -238,10 +238,11 @@ def test_transforms_contract():
     full = sd.BundledMiddlebury(scenes=["venus"])[0]
     padded, pad = pad_sample(full, 32)
     assert padded["left"].shape[1] % 32 == 0 and padded["left"].shape[2] % 32 == 0
-    assert not padded["valid"][: pad[0]].any() and (padded["disparity"][: pad[0]] == 0).all()
+    h = full["left"].shape[1]
+    assert pad[0] > 0 and not padded["valid"][h:].any() and (padded["disparity"][h:] == 0).all()  # bottom
     assert torch.equal(unpad(padded["left"], pad), full["left"])
     z, _ = pad_to_multiple(full["left"], 32, mode="zero")
-    assert z[:, : pad[0]].abs().sum() == 0
+    assert z[:, h:].abs().sum() == 0 and torch.equal(z[:, :h, : full["left"].shape[2]], full["left"])
     small = downscale_sample(full, 2)
     v = small["valid"]
     assert small["left"].shape == (3, 192, 217) or small["left"].shape == (3, 192, 218)
@@ -249,4 +250,4 @@ def test_transforms_contract():
     aug = PhotometricAugment()(full, np.random.default_rng(0))
     assert not torch.equal(aug["left"], full["left"]) and torch.equal(aug["disparity"], full["disparity"])
     c = random_crop(full, (400, 500), np.random.default_rng(0))  # larger than the image: padded
-    assert c["left"].shape == (3, 400, 500) and not c["valid"][:17].any()
+    assert c["left"].shape == (3, 400, 500) and not c["valid"][-17:].any()

@@ -11,6 +11,7 @@ import csv
 import io
 import json
 import math
+import time
 import warnings
 from dataclasses import dataclass, field
 
@@ -19,7 +20,7 @@ import numpy as np
 from ..decomposition import HALF_GAUSSIAN_FACTOR
 from ..metrics import ause_score, coverage_score, d1_error, epe, sparsification_curve
 
-__all__ = ["evaluate_maps", "evaluate_prediction", "StereoEvaluation", "COLUMNS"]
+__all__ = ["evaluate_maps", "evaluate_prediction", "evaluate_predictor", "StereoEvaluation", "COLUMNS"]
 
 #: (key, header, format) of the table columns, in the paper's order.
 COLUMNS = (
@@ -146,6 +147,24 @@ class StereoEvaluation:
 
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), indent=2, default=float)
+
+
+def evaluate_predictor(predict, dataset, name_prefix="") -> StereoEvaluation:
+    """Evaluate any ``predict(left, right) -> StereoPrediction``-like callable on ``dataset``.
+
+    Each item's maps go through :func:`evaluate_maps` (its name: ``name_prefix`` + the item's
+    ``"name"`` or index; ``seconds``: wall time of the ``predict`` call).
+    """
+    evaluation = StereoEvaluation()
+    for i in range(len(dataset)):
+        s = dataset[i]
+        t0 = time.perf_counter()
+        p = predict(s["left"], s["right"])
+        sec = time.perf_counter() - t0
+        evaluation.add(evaluate_maps(s["disparity"].numpy(), s["valid"].numpy(), p.disparity,
+                                     data=p.data_uncertainty, model=p.model_uncertainty, lower=p.lower,
+                                     upper=p.upper, name=name_prefix + str(s.get("name", i)), seconds=sec))
+    return evaluation
 
 
 def format_markdown_table(rows, *, first="method") -> str:

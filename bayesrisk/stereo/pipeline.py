@@ -23,6 +23,7 @@ from ..distribution import pmf_confidence, pmf_entropy, pmf_interval, pmf_moment
 from ..nuq import NUQKernelRegressor, TruncationWarning
 from ..persistence import load_checked, save_checked
 from .evaluation import StereoEvaluation, evaluate_prediction
+from .inference import run_network
 from .prediction import StereoPrediction, is_grayscale, to_image_tensor
 from .models.gwcnet import GwcNet, GwcNetConfig
 from .training import (EpochSeededCrops, TrainConfig, check_training_samples, dataset_fingerprint,
@@ -468,54 +469,14 @@ class StereoUncertaintyPipeline(BaseEstimator):
     # ------------------------------------------------------------------ inference
     def _forward(self, left: torch.Tensor, right: torch.Tensor):
         """Final-head logits (B, K, H, W), K = len(bin_edges_) - 1, and embeddings
-        (B, E, ceil(H/4), ceil(W/4)) on CPU.
+        (B, E, ceil(H/4), ceil(W/4)) on CPU, for a (B, 3, H, W) pair of any size.
 
-        The pair is padded at the bottom and on the right (replicated edge) to the network's
-        size multiple, so image pixel (y, x) lies in embedding cell (y // 4, x // 4).
+        :func:`~bayesrisk.stereo.inference.run_network`: padded at the bottom and on the right
+        (replicated edge), so image pixel (y, x) lies in embedding cell (y // 4, x // 4), and
+        run in horizontal strips beyond ``max_forward_pixels``.
         """
-        model = self.model_
-        model.to(torch.device(self.device)).eval()
-        mult = int(model.size_multiple)
-        h, w = left.shape[-2:]
-        pad = (0, (-w) % mult, 0, (-h) % mult)
-        lp = F.pad(left, pad, mode="replicate")
-        rp = F.pad(right, pad, mode="replicate")
-        hp, wp = lp.shape[-2:]
-        limit = self.max_forward_pixels
-        if limit is None or hp * wp <= int(limit):
-            logits, emb = self._run_model(lp, rp)
-        else:
-            logits, emb = self._forward_strips(lp, rp, int(limit))
-        return logits[:, :, :h, :w], emb[:, :, : (h + 3) // 4, : (w + 3) // 4]
-
-    def _run_model(self, left, right):
-        device = torch.device(self.device)
-        out = self.model_(left.to(device), right.to(device))
-        return out["logits"][-1].cpu(), out["embedding"].cpu()
-
-    def _forward_strips(self, lp, rp, limit):
-        """Run the network on overlapping horizontal strips of a padded pair (bounded memory)."""
-        mult = int(self.model_.size_multiple)
-        hp, wp = lp.shape[-2:]
-        overlap = 2 * mult
-        rows = (limit // wp) // mult * mult
-        if rows < 4 * mult:
-            raise ValueError(
-                f"max_forward_pixels={limit} is too small for images {wp} px wide: "
-                f"need at least {4 * mult * wp}"
-            )
-        if rows >= hp:
-            return self._run_model(lp, rp)
-        logits_parts, emb_parts = [], []
-        covered, top = 0, 0
-        while covered < hp:
-            top = min(top, hp - rows)
-            logits, emb = self._run_model(lp[..., top : top + rows, :], rp[..., top : top + rows, :])
-            end = hp if top + rows >= hp else top + rows - overlap
-            logits_parts.append(logits[:, :, covered - top : end - top])
-            emb_parts.append(emb[:, :, (covered - top) // 4 : (end - top) // 4])
-            covered, top = end, end - overlap
-        return torch.cat(logits_parts, dim=2), torch.cat(emb_parts, dim=2)
+        out = run_network(self.model_, left, right, device=self.device, max_forward_pixels=self.max_forward_pixels)
+        return out.logits[-1], out.embedding
 
     @torch.no_grad()
     def predict(self, left, right, *, confidence_level=0.95, return_pmf=False, calibrated=True) -> StereoPrediction:

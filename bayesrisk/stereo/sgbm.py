@@ -3,6 +3,8 @@
 OpenCV returns 16x fixed-point disparities; invalid pixels are ``(minDisparity - 1) * 16``
 (docs/algorithms.md section 5). They are returned here as NaN-free float32 px with a validity mask;
 invalid pixels are filled from the left neighbour so that EPE is defined everywhere.
+:func:`sgbm_left_right` adds a left-right consistency map ``|d_L(x) - d_R(x - d_L(x))|`` from a
+second SGBM run on the mirrored, swapped pair.
 
 OpenCV does not expose SGBM's cost volume, so :func:`sgbm_cost_uncertainty` recomputes a
 simple windowed matching cost (census or ZNCC, :func:`matching_cost_volume`) and scores a
@@ -12,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["matching_cost_volume", "sgbm_cost_uncertainty", "sgbm_disparity"]
+__all__ = ["matching_cost_volume", "sgbm_cost_uncertainty", "sgbm_disparity", "sgbm_left_right"]
 
 
 def _to_gray_uint8(image, name):
@@ -76,6 +78,36 @@ def sgbm_disparity(left, right, max_disp=64, *, block_size=5, fill_invalid=True)
     else:
         disp[~matched] = 0.0
     return disp.astype(np.float32), matched
+
+
+def sgbm_left_right(left, right, max_disp=64, **kwargs):
+    """StereoSGBM disparity with a left-right consistency uncertainty.
+
+    The right view's disparity comes from SGBM on the horizontally mirrored, swapped pair.
+
+    Parameters
+    ----------
+    left, right : as in :func:`sgbm_disparity`
+    max_disp : int
+    **kwargs : passed to :func:`sgbm_disparity`
+
+    Returns
+    -------
+    disparity : (H, W) float32 px; lr_error : (H, W) float32 px, ``|d_L(x) - d_R(x - d_L(x))|``
+    (a cost-free heuristic, not a variance; large where matching is inconsistent; ``max_disp``
+    where ``x - d_L(x)`` leaves the image); matched : (H, W) bool.
+    """
+    gl, gr = _to_gray_uint8(left, "left"), _to_gray_uint8(right, "right")
+    d_l, matched = sgbm_disparity(gl, gr, max_disp, **kwargs)
+    d_r_flip, _ = sgbm_disparity(np.ascontiguousarray(gr[:, ::-1]), np.ascontiguousarray(gl[:, ::-1]),
+                                 max_disp, **kwargs)
+    d_r = d_r_flip[:, ::-1]
+    h, w = d_l.shape
+    xs = np.arange(w)[None, :] - np.round(d_l).astype(int)
+    inside = xs >= 0
+    rows = np.repeat(np.arange(h)[:, None], w, axis=1)
+    lr = np.where(inside, np.abs(d_l - d_r[rows, np.clip(xs, 0, w - 1)]), float(max_disp))
+    return d_l, lr.astype(np.float32), matched
 
 
 _MEASURES = ("pkrn", "cost")

@@ -1,5 +1,8 @@
 """Sample transforms: random crop, pad to a multiple, photometric augmentation, downscale.
 
+:func:`pad_to_multiple` and :func:`unpad` are :mod:`bayesrisk.stereo.inference`'s, the one
+padding convention of the library (bottom and right, the network's ``size_multiple``).
+
 All functions work on samples that follow the stereo sample contract
 (``docs/architecture.md``): ``left``/``right`` float32 tensors (3, H, W) in [0, 1],
 ``disparity`` float32 (H, W) in px (0 where unknown), ``valid`` bool (H, W); any other
@@ -15,6 +18,8 @@ import math
 import numpy as np
 import torch
 import torch.nn.functional as F
+
+from .inference import pad_to_multiple, unpad
 
 __all__ = [
     "random_crop",
@@ -51,7 +56,7 @@ def random_crop(sample: dict, crop_size, rng: np.random.Generator) -> dict:
     sample : dict
         Stereo sample (contract above).
     crop_size : tuple of int
-        (h, w), px. A sample smaller than the crop is first padded (top/right, see
+        (h, w), px. A sample smaller than the crop is first padded (bottom/right, see
         :func:`pad_sample`; padded pixels are invalid).
     rng : numpy.random.Generator
         Source of the crop offset.
@@ -82,62 +87,8 @@ def center_crop(sample: dict, crop_size) -> dict:
     return _crop(sample, (h - ch) // 2, (w - cw) // 2, ch, cw)
 
 
-def pad_to_multiple(x: torch.Tensor, multiple: int, mode: str = "replicate",
-                    target_size=None):
-    """Pad a (…, H, W) tensor on the top and right, as GwcNet does.
-
-    Parameters
-    ----------
-    x : Tensor
-        (…, H, W).
-    multiple : int
-        H and W are padded up to the next multiple of this (e.g. ``model.size_multiple``).
-    mode : {"replicate", "zero"}, default "replicate"
-        Replicate the border pixels or pad with zeros (bool tensors are always padded
-        with False).
-    target_size : tuple of int, optional
-        (H', W') to pad to instead (each >= the current size).
-
-    Returns
-    -------
-    padded : Tensor
-        (…, H + top, W + right).
-    pad : tuple of int
-        (top, right), px; give it to :func:`unpad` to crop predictions back.
-    """
-    h, w = int(x.shape[-2]), int(x.shape[-1])
-    if target_size is None:
-        if multiple < 1:
-            raise ValueError(f"multiple must be >= 1, got {multiple}")
-        th, tw = math.ceil(h / multiple) * multiple, math.ceil(w / multiple) * multiple
-    else:
-        th, tw = (int(v) for v in target_size)
-        if th < h or tw < w:
-            raise ValueError(f"target_size {target_size} is smaller than the input {h}x{w}")
-    top, right = th - h, tw - w
-    if top == 0 and right == 0:
-        return x, (0, 0)
-    if mode not in ("replicate", "zero"):
-        raise ValueError(f"mode must be 'replicate' or 'zero', got {mode!r}")
-    if x.dtype == torch.bool or mode == "zero" or not x.is_floating_point():
-        out = x.new_zeros((*x.shape[:-2], th, tw))
-        out[..., top:, :w] = x
-        return out, (top, right)
-    lead = x.shape[:-2]
-    flat = x.reshape(1, -1, h, w)
-    out = F.pad(flat, (0, right, top, 0), mode="replicate")
-    return out.reshape(*lead, th, tw), (top, right)
-
-
-def unpad(x: torch.Tensor, pad) -> torch.Tensor:
-    """Undo :func:`pad_to_multiple`: crop ``pad = (top, right)`` off a (…, H, W) tensor."""
-    top, right = (int(v) for v in pad)
-    w = x.shape[-1]
-    return x[..., top:, : w - right]
-
-
 def pad_sample(sample: dict, multiple: int = 1, mode: str = "replicate", target_size=None):
-    """Pad a whole sample on the top and right.
+    """Pad a whole sample at the bottom and on the right (:func:`pad_to_multiple`).
 
     Images are padded with ``mode``; ``disparity`` with 0; ``valid`` and other bool maps
     with False (so padded pixels never count in losses or metrics).
@@ -146,7 +97,7 @@ def pad_sample(sample: dict, multiple: int = 1, mode: str = "replicate", target_
     -------
     padded : dict
     pad : tuple of int
-        (top, right), px.
+        (bottom, right), px; :func:`unpad` crops predictions back.
     """
     h, w = _hw(sample)
     if target_size is None:

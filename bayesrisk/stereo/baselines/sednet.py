@@ -1,19 +1,11 @@
-"""Stereo baselines of the paper's tables, built around :class:`StereoUncertaintyPipeline`.
+"""SEDNet's uncertainty head on a frozen stereo backbone, with an optional TSUD fine-tune.
 
-- :data:`RECIPES` / :func:`make_recipe`: named pipeline configurations, e.g. GwcNet trained
-  with smooth-L1 whose softmax gives the data uncertainty as variance ("gwcnet_var"), entropy
-  ("gwcnet_entropy") or 1 - max probability ("gwcnet_conf"), and the paper's method ("ours",
-  "ours_tsud");
-- :class:`StereoBootstrapEnsemble`: wild / multiplier bootstrap members fine-tuned from a base
-  network, or an ensemble of independent trainings; data = mean of the members' data maps,
-  model = variance of their means;
-- :class:`SEDNetHead`: SEDNet's per-pixel uncertainty MLP on the pairwise differences of the
-  network's intermediate disparity estimates, trained on top of a *frozen* backbone with the
-  KG (Laplace NLL on inliers) or UC (KG + histogram KL) loss; data = 2 sigma**2 (Laplace
-  variance, px**2). With TSUD, a copy of the backbone is fine-tuned with the high-sigma
-  pixels removed from its disparity loss (:class:`TSUDWeights`) and the head is refitted;
-- :func:`sgbm_left_right`: OpenCV StereoSGBM with a left-right consistency map
-  ``|d_L(x) - d_R(x - d_L(x))|`` from a second SGBM run on the mirrored, swapped pair.
+:class:`SEDNetHead` is SEDNet's per-pixel uncertainty MLP on the pairwise differences of the
+network's intermediate disparity estimates (every head's PMF mean, from the all-heads forward
+of :func:`~bayesrisk.stereo.inference.run_network`), trained on top of a *frozen* backbone with
+the KG (Laplace NLL on inliers) or UC (KG + histogram KL) loss; data = 2 sigma**2 (Laplace
+variance, px**2). With TSUD, a copy of the backbone is fine-tuned with the high-sigma pixels
+removed from its disparity loss (:class:`TSUDWeights`) and the head is refitted.
 """
 from __future__ import annotations
 
@@ -23,238 +15,27 @@ import time
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from sklearn.base import clone
 from torch import nn
 from torch.utils.data import Dataset
 
-from ..baselines._ensemble import member_seeds
-from ..distribution import pmf_interval, pmf_moments
-from ..losses import laplace_nll_loss
-from .evaluation import StereoEvaluation, evaluate_maps
-from .pipeline import StereoUncertaintyPipeline
-from .prediction import StereoPrediction, to_image_tensor
-from .sgbm import sgbm_disparity
+from ...distribution import pmf_interval
+from ...losses import laplace_nll_loss
+from ..evaluation import StereoEvaluation, evaluate_predictor
+from ..inference import head_means, run_network
+from ..prediction import StereoPrediction, to_image_tensor
 
-__all__ = [
-    "RECIPES", "make_recipe", "WildBootstrapTargets", "MultiplierWeights",
-    "StereoBootstrapEnsemble", "TSUDWeights", "SEDNetHead", "sgbm_left_right", "evaluate_predictor",
-]
-
-#: Named :class:`StereoUncertaintyPipeline` parameter sets (docs/algorithms.md section 5).
-RECIPES = {
-    "gwcnet_var": dict(head="regression", data_uncertainty="variance", model_uncertainty=None, tsud_quantile=None),
-    "gwcnet_entropy": dict(head="regression", data_uncertainty="entropy", model_uncertainty=None, tsud_quantile=None),
-    "gwcnet_conf": dict(head="regression", data_uncertainty="confidence", model_uncertainty=None, tsud_quantile=None),
-    "gwcnet_mc_dropout": dict(head="regression", data_uncertainty="variance", model_uncertainty="mc_dropout",
-                              tsud_quantile=None, model_params={"dropout": 0.2}),
-    "ours": dict(head="ordinal", data_uncertainty="variance", model_uncertainty="nuq", tsud_quantile=None),
-    "ours_tsud": dict(head="ordinal", data_uncertainty="variance", model_uncertainty="nuq", tsud_quantile=0.95),
-}
+__all__ = ["TSUDWeights", "SEDNetHead"]
 
 
-def make_recipe(name, **params) -> StereoUncertaintyPipeline:
-    """A pipeline configured as the named baseline; ``params`` override/extend the recipe.
-
-    ``model_params`` are merged (recipe first, then yours).
-    """
-    if name not in RECIPES:
-        raise ValueError(f"unknown recipe {name!r}; choose from {sorted(RECIPES)}")
-    cfg = dict(RECIPES[name])
-    if "model_params" in params and "model_params" in cfg:
-        params = dict(params, model_params={**cfg["model_params"], **(params["model_params"] or {})})
-    cfg.update(params)
-    return StereoUncertaintyPipeline(**cfg)
+def _all_head_means(backbone, left, right):
+    """Every head's PMF mean (B, n_heads, H, W) px and the final head's logits (B, K, H, W) of a
+    fitted pipeline on (B, 3, H, W) images of any size (its device and ``max_forward_pixels``)."""
+    out = run_network(backbone.model_, left, right, device=backbone.device, all_heads=True,
+                      max_forward_pixels=backbone.max_forward_pixels)
+    return head_means(out.logits, backbone.bin_edges_), out.logits[-1]
 
 
-@torch.no_grad()
-def _all_head_means(pipe, left, right):
-    """Every head's PMF mean (soft-argmin for the regression head), (B, n_heads, H, W) px,
-    and the final head's logits (B, K, H, W), for (B, 3, H, W) images of any size."""
-    model = pipe.model_.eval()
-    mult = int(model.size_multiple)
-    h, w = left.shape[-2:]
-    pad = (0, (-w) % mult, 0, (-h) % mult)
-    device = torch.device(pipe.device)
-    lp = F.pad(left, pad, mode="replicate").to(device)
-    rp = F.pad(right, pad, mode="replicate").to(device)
-    out = model.to(device)(lp, rp, all_heads=True)
-    edges = torch.as_tensor(np.asarray(pipe.bin_edges_), dtype=torch.float32, device=device)
-    centers = 0.5 * (edges[1:] + edges[:-1])  # bin midpoints, px (k + 0.5 for one-pixel bins)
-    means = torch.stack([pmf_moments(lg, centers, dim=1)[0] for lg in out["logits"]], dim=1)
-    return means[..., :h, :w].cpu(), out["logits"][-1][..., :h, :w].cpu()
-
-
-# ---------------------------------------------------------------------------------- datasets
-class WildBootstrapTargets(Dataset):
-    """Replace the ground truth by wild-bootstrap pseudo-targets ``y_hat + v * r``.
-
-    ``y_hat`` is the base pipeline's disparity (computed once per item, cached), ``r = y -
-    y_hat`` on valid pixels and ``v`` i.i.d. per pixel, Rademacher or N(0, 1), seeded by
-    ``(seed, index)``. The ``valid`` mask is kept; pseudo-targets are clipped to
-    ``[0.01, max_disp - 0.01]`` px so that they stay inside the bins.
-    """
-
-    def __init__(self, dataset, base, seed=0, distribution="rademacher"):
-        if distribution not in ("rademacher", "normal"):
-            raise ValueError(f"distribution must be 'rademacher' or 'normal', got {distribution!r}")
-        self.dataset, self.base, self.seed, self.distribution = dataset, base, int(seed), distribution
-        self._cache = {}
-
-    def __len__(self):
-        return len(self.dataset)
-
-    def __getitem__(self, index):
-        sample = dict(self.dataset[index])
-        if index not in self._cache:
-            pred = self.base.predict(sample["left"], sample["right"])
-            self._cache[index] = torch.from_numpy(np.asarray(pred.disparity, dtype=np.float32))
-        y_hat = self._cache[index]
-        y, valid = sample["disparity"].float(), sample["valid"]
-        rng = np.random.default_rng([self.seed, int(index)])
-        shape = tuple(y.shape)
-        v = rng.choice(np.array([-1.0, 1.0], np.float32), size=shape) if self.distribution == "rademacher" \
-            else rng.standard_normal(shape).astype(np.float32)
-        pseudo = y_hat + torch.from_numpy(v) * (y - y_hat)
-        hi = float(self.base.max_disp) - 0.01
-        sample["disparity"] = torch.where(valid, pseudo.clamp(0.01, hi), y)
-        return sample
-
-
-class MultiplierWeights(Dataset):
-    """Add a multiplier-bootstrap loss ``weight`` map, i.i.d. Exp(1) (mean 1, variance 1).
-
-    ``per="pixel"`` draws one weight per pixel, ``per="image"`` one per item, seeded by
-    ``(seed, index)`` so that a member sees the same weights in every epoch.
-    """
-
-    def __init__(self, dataset, seed=0, per="pixel"):
-        if per not in ("pixel", "image"):
-            raise ValueError(f"per must be 'pixel' or 'image', got {per!r}")
-        self.dataset, self.seed, self.per = dataset, int(seed), per
-
-    def __len__(self):
-        return len(self.dataset)
-
-    def __getitem__(self, index):
-        sample = dict(self.dataset[index])
-        rng = np.random.default_rng([self.seed, int(index)])
-        shape = tuple(sample["left"].shape[-2:])
-        if self.per == "pixel":
-            weight = rng.exponential(1.0, size=shape).astype(np.float32)
-        else:
-            weight = np.full(shape, rng.exponential(1.0), dtype=np.float32)
-        sample["weight"] = torch.from_numpy(weight)
-        return sample
-
-
-# ---------------------------------------------------------------------------------- ensembles
-class StereoBootstrapEnsemble:
-    """Bootstrap (or independent) ensemble of stereo pipelines.
-
-    Parameters
-    ----------
-    base : StereoUncertaintyPipeline
-        Configuration of the base network and the members (cloned). Its
-        ``data_uncertainty`` chooses the members' data maps; members never fit NUQ.
-    n_members : int, default=4
-    kind : {"wild", "multiplier", "ensemble"}, default="wild"
-        "wild"/"multiplier": train the base, then fine-tune ``n_members`` copies from its
-        weights for ``finetune_epochs`` on wild pseudo-targets or with Exp(1) loss weights.
-        "ensemble": ``n_members`` independent trainings with different seeds (no base).
-    finetune_epochs : int, default=1
-    finetune_lr : float or None, default=None
-        Learning rate of the fine-tuning (None: the base's ``lr``).
-    weight_per : {"pixel", "image"}, default="pixel"
-        Multiplier weights per pixel or per image.
-    wild_distribution : {"rademacher", "normal"}, default="rademacher"
-    random_state : int, default=0
-
-    Attributes
-    ----------
-    base_ : fitted base pipeline (the first member for "ensemble")
-    members_ : list of fitted pipelines
-    fit_seconds_ : float, wall time of :meth:`fit` (base included)
-    """
-
-    def __init__(self, base, n_members=4, kind="wild", finetune_epochs=1, finetune_lr=None, weight_per="pixel",
-                 wild_distribution="rademacher", random_state=0):
-        self.base, self.n_members, self.kind = base, n_members, kind
-        self.finetune_lr = finetune_lr
-        self.finetune_epochs, self.weight_per = finetune_epochs, weight_per
-        self.wild_distribution, self.random_state = wild_distribution, random_state
-
-    def fit(self, dataset, *, base=None):
-        """Train the base (unless a fitted ``base`` pipeline is given) and the members."""
-        if self.kind not in ("wild", "multiplier", "ensemble"):
-            raise ValueError(f"kind must be 'wild', 'multiplier' or 'ensemble', got {self.kind!r}")
-        if int(self.n_members) < 2:
-            raise ValueError(f"n_members must be >= 2, got {self.n_members}")
-        t0 = time.perf_counter()
-        seeds = member_seeds(self.random_state, int(self.n_members) + 1)
-        template = clone(self.base).set_params(model_uncertainty=None)
-        self.members_ = []
-        if self.kind == "ensemble":
-            for s in seeds[: int(self.n_members)]:
-                self.members_.append(clone(template).set_params(random_state=s).fit(dataset))
-            self.base_ = self.members_[0]
-        else:
-            self.base_ = base if base is not None else clone(template).set_params(random_state=seeds[-1]).fit(dataset)
-            state = {k: v.detach().clone() for k, v in self.base_.model_.state_dict().items()}
-            for s in seeds[: int(self.n_members)]:
-                wrapped = (WildBootstrapTargets(dataset, self.base_, s, self.wild_distribution) if self.kind == "wild"
-                           else MultiplierWeights(dataset, s, self.weight_per))
-                member = clone(template).set_params(random_state=s, epochs=int(self.finetune_epochs),
-                                                    lr_decay_epochs=())
-                if self.finetune_lr is not None:
-                    member.set_params(lr=float(self.finetune_lr))
-                self.members_.append(member.fit(wrapped, initial_state_dict=state))
-        self.fit_seconds_ = time.perf_counter() - t0
-        return self
-
-    def set_data_uncertainty(self, kind):
-        """Switch the members' data map ("variance", "entropy", "confidence") without refitting."""
-        for m in self.members_:
-            m.set_params(data_uncertainty=kind)
-        return self
-
-    @torch.no_grad()
-    def predict(self, left, right, *, confidence_level=0.95) -> StereoPrediction:
-        """Mean of the members' means (px), mean of their data maps, variance of their means
-        (px**2); the interval is the central interval of the members' mixture PMF."""
-        preds = [m.predict(left, right, return_pmf=True) for m in self.members_]
-        means = np.stack([p.disparity for p in preds]).astype(np.float64)
-        mean = means.mean(0)
-        model = ((means - mean) ** 2).mean(0)
-        data = np.mean([p.data_uncertainty for p in preds], axis=0)
-        mix = np.mean([p.pmf for p in preds], axis=0)
-        k_axis = 0 if mix.ndim == 3 else 1
-        edges = torch.as_tensor(self.members_[0].bin_edges_, dtype=torch.float32)
-        lo, hi = pmf_interval(torch.log(torch.from_numpy(mix).clamp_min(1e-30)), edges, confidence_level, dim=k_axis)
-        f32 = lambda a: np.asarray(a, dtype=np.float32)  # noqa: E731
-        return StereoPrediction(disparity=f32(mean), data_uncertainty=f32(data), model_uncertainty=f32(model),
-                                lower=f32(lo.numpy()), upper=f32(hi.numpy()), confidence_level=float(confidence_level))
-
-    def evaluate(self, dataset) -> StereoEvaluation:
-        """Per-image metrics (:func:`~bayesrisk.stereo.evaluation.evaluate_maps`)."""
-        return evaluate_predictor(self.predict, dataset)
-
-
-def evaluate_predictor(predict, dataset, name_prefix="") -> StereoEvaluation:
-    """Evaluate any ``predict(left, right) -> StereoPrediction``-like callable on ``dataset``."""
-    evaluation = StereoEvaluation()
-    for i in range(len(dataset)):
-        s = dataset[i]
-        t0 = time.perf_counter()
-        p = predict(s["left"], s["right"])
-        sec = time.perf_counter() - t0
-        evaluation.add(evaluate_maps(s["disparity"].numpy(), s["valid"].numpy(), p.disparity,
-                                     data=p.data_uncertainty, model=p.model_uncertainty, lower=p.lower,
-                                     upper=p.upper, name=name_prefix + str(s.get("name", i)), seconds=sec))
-    return evaluation
-
-
-# ---------------------------------------------------------------------------------- SEDNet
 def _soft_histogram(x, centers, bandwidth):
     """Normalised Gaussian soft histogram of the values ``x`` (n,) over ``centers`` (J,)."""
     w = torch.exp(-0.5 * ((x[:, None] - centers[None, :]) / bandwidth) ** 2)
@@ -535,30 +316,5 @@ class SEDNetHead:
                                 confidence_level=float(confidence_level))
 
     def evaluate(self, dataset) -> StereoEvaluation:
+        """Per-image metrics (:func:`~bayesrisk.stereo.evaluation.evaluate_maps`)."""
         return evaluate_predictor(self.predict, dataset)
-
-
-# ---------------------------------------------------------------------------------- SGBM
-def sgbm_left_right(left, right, max_disp=64, **kwargs):
-    """StereoSGBM disparity with a left-right consistency uncertainty.
-
-    The right view's disparity comes from SGBM on the horizontally mirrored, swapped pair.
-
-    Returns
-    -------
-    disparity : (H, W) float32 px; lr_error : (H, W) float32 px, ``|d_L(x) - d_R(x - d_L(x))|``
-    (a cost-free heuristic, not a variance; large where matching is inconsistent);
-    matched : (H, W) bool.
-    """
-    as_hwc = lambda a: np.moveaxis(np.asarray(a), 0, -1) if np.asarray(a).ndim == 3 and np.asarray(a).shape[0] == 3 else np.asarray(a)  # noqa: E731
-    left, right = as_hwc(left), as_hwc(right)
-    d_l, matched = sgbm_disparity(left, right, max_disp, **kwargs)
-    d_r_flip, _ = sgbm_disparity(np.ascontiguousarray(right[:, ::-1]), np.ascontiguousarray(left[:, ::-1]),
-                                 max_disp, **kwargs)
-    d_r = d_r_flip[:, ::-1]
-    h, w = d_l.shape
-    xs = np.arange(w)[None, :] - np.round(d_l).astype(int)
-    inside = xs >= 0
-    rows = np.repeat(np.arange(h)[:, None], w, axis=1)
-    lr = np.where(inside, np.abs(d_l - d_r[rows, np.clip(xs, 0, w - 1)]), float(max_disp))
-    return d_l, lr.astype(np.float32), matched
