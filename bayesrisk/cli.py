@@ -20,7 +20,7 @@ PNG_MAPS = {"disparity": ("turbo", False, "px"), "data_uncertainty": ("magma", T
 
 
 def _cmd_demo(args) -> int:
-    from .stereo.demo import run_demo
+    from .experiments.demo import run_demo
 
     run_demo(args.out, quick=args.quick, overwrite=args.overwrite, verbose=0 if args.quiet else 1)
     return 0

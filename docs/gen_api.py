@@ -39,7 +39,7 @@ MODULES = [
     ("bayesrisk.stereo.baselines", "Stereo: baselines"),
     ("bayesrisk.stereo.sgbm", "Stereo: StereoSGBM"),
     ("bayesrisk.stereo.viz", "Stereo: figures"),
-    ("bayesrisk.stereo.demo", "Stereo: the demo"),
+    ("bayesrisk.experiments.demo", "Experiments: the demo (`bayesrisk demo`)"),
     ("bayesrisk.stereo.tools", "Stereo: uncertainty tools"),
 ]
 

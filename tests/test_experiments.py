@@ -5,7 +5,8 @@ import pytest
 
 from bayesrisk.experiments import TABLES, get_profile, run_tables
 from bayesrisk.experiments.__main__ import main as cli_main
-from bayesrisk.experiments.report import format_table, run_metadata, write_table
+from bayesrisk.experiments.report import run_metadata, write_table
+from bayesrisk.stereo.evaluation import format_markdown_table
 
 
 def test_profiles():
@@ -23,7 +24,7 @@ def test_profiles():
 def test_write_table(tmp_path):
     rows = [{"name": "a", "epe": 1.0, "ci95": 0.5}, {"name": "b", "epe": float("nan")}]
     cols = (("epe", "EPE", "{:.2f}"), ("ci95", "95CI (%)", "{:.1f}"))
-    assert "| a | 1.00 | 50.0 |" in format_table(rows, cols)
+    assert "| a | 1.00 | 50.0 |" in format_markdown_table(rows, cols)
     paths = write_table(tmp_path, "t", rows, cols, run_metadata(get_profile("laptop", quick=True), 1.0))
     assert all(p.exists() for p in paths.values())
     meta = json.loads(paths["json"].read_text())["meta"]

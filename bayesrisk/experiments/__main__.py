@@ -9,6 +9,7 @@ import argparse
 import ast
 import sys
 
+from .profiles import PROFILES
 from .runner import TABLES, run_tables
 
 
@@ -20,7 +21,7 @@ def main(argv=None) -> int:
         return pretrain_main(argv[1:])
     parser = argparse.ArgumentParser(prog="python -m bayesrisk.experiments", description=__doc__)
     parser.add_argument("tables", nargs="+", choices=list(TABLES) + ["all"], help="tables to generate")
-    parser.add_argument("--profile", default="laptop", choices=("laptop", "paper"))
+    parser.add_argument("--profile", default="laptop", choices=tuple(PROFILES))
     parser.add_argument("--quick", action="store_true", help="tiny settings (code check, numbers meaningless)")
     parser.add_argument("--out", default="bayesrisk-experiments", help="output folder")
     parser.add_argument("--dataset", default=None, help="dataset name (e.g. kitti2015); default: profile's")

@@ -4,16 +4,20 @@
 natural textures + the bundled Middlebury scenes Cloth3/Reindeer/Wood2 at half size, repeated,
 for training; cones/teddy/tsukuba/venus for evaluation; NUQ bandwidth chosen by GridSearchCV
 with the AUSE(model) scorer), 12 epochs instead of the demo's 14. ``paper``: GwcNet-gc ("paper" preset), max_disp 64
-(K = 64 one-pixel bins), a real dataset (``dataset``/``root``), CUDA. ``quick``: the same code
-on tiny settings (32x64 synthetic scenes, max_disp 16, 1 epoch) to check that every table is
-produced.
+(K = 64 one-pixel bins), a real dataset (``dataset``/``root``), CUDA. ``demo``: what
+``bayesrisk demo`` trains and reports (:mod:`bayesrisk.experiments.demo`; its scenes and
+settings are the ``DEMO_*`` constants below). ``quick``: the same code on tiny settings (32x64
+synthetic scenes, max_disp 16, 1 epoch) to check that every table is produced; the demo has
+its own quick settings (``DEMO_QUICK``).
 """
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, replace
 
-__all__ = ["Profile", "get_profile", "build_stereo_data", "pipeline_params", "nuq_estimator"]
+__all__ = ["Profile", "get_profile", "build_stereo_data", "build_calibration_data", "pipeline_params",
+           "nuq_estimator", "PROFILES"]
 
+#: Bundled Middlebury scenes the tables train on (their left images also texture the synthetic scenes).
 TRAIN_SCENES = ("Cloth3", "Reindeer", "Wood2")
 EVAL_SCENES = ("cones", "teddy", "tsukuba", "venus")
 
@@ -32,6 +36,8 @@ class Profile:
     n_synthetic: int = 120
     synthetic_size: tuple = (128, 224)
     real_repeats: int = 12
+    train_scenes: tuple = TRAIN_SCENES
+    calibration_scenes: tuple = ()
     eval_scenes: tuple = EVAL_SCENES
     eval_downscale: float | None = None
     n_eval_synthetic: int = 0
@@ -60,24 +66,52 @@ class Profile:
         return asdict(self)
 
 
+# ----------------------------------------------------------------- the demo (``bayesrisk demo``)
+#: Bundled scenes the demo trains on (and textures its synthetic scenes with).
+DEMO_TRAIN_SCENES = ("Cloth3", "Reindeer")
+#: Held out from training: the demo calibrates its uncertainty on these (real only: synthetic
+#: pixels would outnumber them and calibrate the intervals for the wrong domain).
+DEMO_CALIBRATION_SCENES = ("Wood2",)
+#: The bundled scenes the demo evaluates on (never trained or calibrated on).
+DEMO_EVAL_SCENES = EVAL_SCENES
+#: The demo's run: the laptop recipe with its own scenes and 14 epochs.
+DEMO = Profile(name="demo", preset="small", max_disp=64, epochs=14, batch_size=4, lr=2e-3, crop_size=(96, 192),
+               n_synthetic=120, synthetic_size=(128, 224), real_repeats=12, train_scenes=DEMO_TRAIN_SCENES,
+               calibration_scenes=DEMO_CALIBRATION_SCENES, eval_scenes=DEMO_EVAL_SCENES, eval_downscale=None,
+               nuq_pixels_per_image=400, nuq_bandwidths=(2.0, 4.0, 8.0), seed=0)
+#: ``bayesrisk demo --quick``: the under-a-minute smoke run.
+DEMO_QUICK = dict(n_synthetic=8, synthetic_size=(64, 96), crop_size=(64, 96), real_repeats=1, epochs=2, batch_size=4,
+                  nuq_pixels_per_image=100, nuq_bandwidths=(4.0,), eval_scenes=("tsukuba",), eval_downscale=2.0,
+                  quick=True)
+# -----------------------------------------------------------------
+
+#: The named profiles (before ``quick`` and overrides).
+PROFILES = {
+    "laptop": Profile(),
+    "paper": Profile(name="paper", preset="paper", max_disp=64, epochs=20, batch_size=4, lr=1e-3,
+                     crop_size=(256, 512), nuq_pixels_per_image=2000, dataset="kitti2015", device="cuda",
+                     n_members=4, finetune_epochs=2, sednet_epochs=50, tabular_samples=2000, tabular_epochs=200),
+    "demo": DEMO,
+}
+
+
+def _quick(prof: Profile) -> Profile:
+    """Tiny settings: every table in seconds (the demo: its own smoke run)."""
+    if prof.name == "demo":
+        return replace(prof, **DEMO_QUICK)
+    return replace(prof, preset="small", max_disp=16, epochs=2, batch_size=3, crop_size=None, n_synthetic=3,
+                   synthetic_size=(32, 64), real_repeats=0, eval_scenes=(), n_eval_synthetic=2,
+                   nuq_pixels_per_image=100, nuq_bandwidths=(), n_members=2, finetune_epochs=1, mc_samples=2,
+                   sednet_epochs=2, dataset=None, device="cpu" if prof.device == "cuda" else prof.device,
+                   tsud_quantiles=(0.5, 1.0), fractions=(0.5, 1.0), bandwidths=(1.0,), tabular_samples=120,
+                   tabular_epochs=2, quick=True)
+
+
 def get_profile(name="laptop", quick=False, **overrides) -> Profile:
-    """The named profile; ``quick`` shrinks it to seconds per table; overrides replace fields."""
-    if name == "laptop":
-        prof = Profile()
-    elif name == "paper":
-        prof = Profile(name="paper", preset="paper", max_disp=64, epochs=20, batch_size=4, lr=1e-3,
-                       crop_size=(256, 512), nuq_pixels_per_image=2000, dataset="kitti2015", device="cuda",
-                       n_members=4, finetune_epochs=2, sednet_epochs=50, tabular_samples=2000,
-                       tabular_epochs=200)
-    else:
-        raise ValueError(f"unknown profile {name!r}; choose 'laptop' or 'paper'")
-    if quick:
-        prof = replace(prof, preset="small", max_disp=16, epochs=2, batch_size=3, crop_size=None, n_synthetic=3,
-                       synthetic_size=(32, 64), real_repeats=0, eval_scenes=(), n_eval_synthetic=2,
-                       nuq_pixels_per_image=100, nuq_bandwidths=(), n_members=2, finetune_epochs=1, mc_samples=2, sednet_epochs=2,
-                       dataset=None, device="cpu" if prof.device == "cuda" else prof.device,
-                       tsud_quantiles=(0.5, 1.0), fractions=(0.5, 1.0), bandwidths=(1.0,), tabular_samples=120,
-                       tabular_epochs=2, quick=True)
+    """The named profile (:data:`PROFILES`); ``quick`` shrinks it to seconds; overrides replace fields."""
+    if name not in PROFILES:
+        raise ValueError(f"unknown profile {name!r}; choose from {sorted(PROFILES)}")
+    prof = _quick(PROFILES[name]) if quick else PROFILES[name]
     unknown = set(overrides) - set(Profile.__dataclass_fields__)
     if unknown:
         raise ValueError(f"unknown profile field(s) {sorted(unknown)}; fields: {sorted(Profile.__dataclass_fields__)}")
@@ -137,7 +171,7 @@ def build_stereo_data(prof: Profile, fraction: float = 1.0):
         train = subset(Subset(full, np.setdiff1d(idx, eval_idx).tolist()), 1)
         return train, train, Subset(full, eval_idx.tolist())
     h, w = prof.synthetic_size
-    textures = bundled_left_images(TRAIN_SCENES)
+    textures = bundled_left_images(prof.train_scenes)
     # training scenes: rendered / decoded once (CachedDataset); occluded pixels are not
     # supervised (as in the demo), the evaluation scenes keep every pixel with ground truth
     synthetic = subset(CachedDataset(SyntheticStereo(prof.n_synthetic, height=h, width=w, max_disp=prof.max_disp,
@@ -146,7 +180,7 @@ def build_stereo_data(prof: Profile, fraction: float = 1.0):
     parts = [synthetic]
     distinct = [synthetic]
     if prof.real_repeats > 0:
-        real = subset(CachedDataset(BundledMiddlebury(TRAIN_SCENES, max_disp=prof.max_disp, downscale=2.0)), 3)
+        real = subset(CachedDataset(BundledMiddlebury(prof.train_scenes, max_disp=prof.max_disp, downscale=2.0)), 3)
         parts += [real] * int(prof.real_repeats)
         distinct.append(real)
     if prof.eval_scenes:
@@ -157,3 +191,12 @@ def build_stereo_data(prof: Profile, fraction: float = 1.0):
     train = parts[0] if len(parts) == 1 else ConcatDataset(parts)
     nuq = distinct[0] if len(distinct) == 1 else ConcatDataset(distinct)
     return train, nuq, eval_set
+
+
+def build_calibration_data(prof: Profile):
+    """The held-out calibration scenes (half size, never trained on), or None without any."""
+    from ..stereo.datasets import BundledMiddlebury
+
+    if not prof.calibration_scenes:
+        return None
+    return BundledMiddlebury(prof.calibration_scenes, max_disp=prof.max_disp, downscale=2.0)

@@ -4,7 +4,6 @@ from __future__ import annotations
 import csv
 import io
 import json
-import math
 import os
 import platform
 import sys
@@ -13,9 +12,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ..stereo.evaluation import COLUMNS as EVALUATION_COLUMNS
+from .._files import atomic_write_bytes
+from ..stereo.evaluation import COLUMNS as EVALUATION_COLUMNS, format_markdown_table
 
-__all__ = ["run_metadata", "format_table", "write_table", "plot_sparsification", "STEREO_COLUMNS"]
+__all__ = ["run_metadata", "write_table", "plot_sparsification", "STEREO_COLUMNS"]
 
 #: (key, header, format) of the stereo tables: the evaluation columns plus timings. The data
 #: column is headed "mean data" because its unit depends on the row (px² for variances, nats
@@ -25,7 +25,6 @@ STEREO_COLUMNS = tuple((key, "mean data" if key == "mean_data" else header, fmt)
     ("fit_seconds", "fit (s)", "{:.1f}"),
     ("seconds_per_image", "predict (s/img)", "{:.3f}"),
 )
-_PERCENT = {"d1", "ci95", "coverage", "kept"}
 
 
 def _version(name):
@@ -79,23 +78,6 @@ def run_metadata(profile, seconds, extra=None) -> dict:
     return meta
 
 
-def _cell(value, fmt, key):
-    if value is None or (isinstance(value, float) and math.isnan(value)):
-        return "–"
-    if isinstance(value, str):
-        return value
-    return fmt.format(100 * value if key in _PERCENT else value)
-
-
-def format_table(rows, columns, first=("name", "method")) -> str:
-    """Markdown table of ``rows`` (dicts) with ``columns`` = (key, header, format)."""
-    key0, head0 = first
-    lines = [f"| {head0} | " + " | ".join(h for _, h, _ in columns) + " |", "|" + "---|" * (len(columns) + 1)]
-    for row in rows:
-        lines.append(f"| {row.get(key0, '')} | " + " | ".join(_cell(row.get(k), f, k) for k, _, f in columns) + " |")
-    return "\n".join(lines)
-
-
 def _plain(obj):
     if isinstance(obj, dict):
         return {k: _plain(v) for k, v in obj.items() if k != "curves"}
@@ -106,11 +88,19 @@ def _plain(obj):
     return obj
 
 
+def write_text(path, text: str) -> None:
+    """Write ``text`` (UTF-8) to ``path`` atomically, replacing it (``bayesrisk._files.atomic_write_bytes``)."""
+    atomic_write_bytes(text.encode(), path, overwrite=True)
+
+
 def write_table(out, name, rows, columns, meta, *, title="", notes=(), first=("name", "method")) -> dict:
-    """Write ``<out>/<name>.md``, ``.csv`` and ``.json``; returns the paths."""
+    """Write ``<out>/<name>.md``, ``.csv`` and ``.json``; returns the paths.
+
+    ``first`` = (key, header) of the first column; the table is :func:`format_markdown_table`'s.
+    """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    table = format_table(rows, columns, first)
+    table = format_markdown_table(rows, columns, first=first[1], key=first[0])
     v = meta["versions"]
     md = [f"# {title or name}", "", table, ""]
     md += [f"- {n}" for n in notes]
@@ -122,16 +112,16 @@ def write_table(out, name, rows, columns, meta, *, title="", notes=(), first=("n
            + (f"; source {meta['source_commit'][:12]}{'+dirty' if meta['source_commit'].endswith('+dirty') else ''}"
               if meta.get("source_commit") else "") + ".", ""]
     paths = {"md": out / f"{name}.md", "csv": out / f"{name}.csv", "json": out / f"{name}.json"}
-    paths["md"].write_text("\n".join(md))
+    write_text(paths["md"], "\n".join(md))
     buf = io.StringIO()
     keys = [first[0]] + [k for k, _, _ in columns]
     writer = csv.DictWriter(buf, fieldnames=keys, extrasaction="ignore")
     writer.writeheader()
     for row in rows:
         writer.writerow({k: row.get(k) for k in keys})
-    paths["csv"].write_text(buf.getvalue())
-    paths["json"].write_text(json.dumps({"table": name, "rows": _plain(rows), "meta": meta, "notes": list(notes)},
-                                        indent=2, default=float))
+    write_text(paths["csv"], buf.getvalue())
+    write_text(paths["json"], json.dumps({"table": name, "rows": _plain(rows), "meta": meta, "notes": list(notes)},
+                                          indent=2, default=float))
     return paths
 
 

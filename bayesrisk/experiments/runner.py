@@ -68,7 +68,6 @@ def run_tables(tables=("main",), profile="laptop", quick=False, out="bayesrisk-e
         else:
             from . import stereo_tables as st
 
-            st._VERBOSE = bool(verbose)
             if ctx is None:
                 ctx = st.Context(prof, say=say, cache_dir=out / "models" if cache else None)
             n_loaded = len(ctx.loaded)

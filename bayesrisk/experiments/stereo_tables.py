@@ -22,7 +22,6 @@ from ..stereo.sgbm import sgbm_cost_uncertainty
 from .profiles import build_stereo_data, pipeline_params
 from .report import STEREO_COLUMNS, plot_sparsification
 
-_VERBOSE = False
 
 __all__ = ["Context", "bins_table", "cost_table", "fraction_table", "kernels_table", "main_table", "tsud_table"]
 
@@ -99,6 +98,13 @@ class Context:
             self._cache[key] = cached
         return self._cache[key]
 
+    def row(self, name, evaluation, fit_seconds=float("nan"), **extra):
+        """A table row: the evaluation's summary, ``fit_seconds`` and ``extra``; reported through ``say``."""
+        row = dict(evaluation.summary(), name=name, fit_seconds=fit_seconds)
+        self.say(f"  {name}: EPE {row['epe']:.3f} px, AUSE total {row['ause_total']:.4f}", flush=True)
+        row.update(extra)
+        return row
+
     def regression(self):
         """GwcNet trained with smooth-L1 on the soft-argmin (no model uncertainty)."""
         return self.get("regression", lambda: make_recipe("gwcnet_var", **self.params).fit(self.train))
@@ -131,14 +137,6 @@ class Context:
                         lambda: head.fit(reg, self.distinct, train_dataset=self.train))
 
 
-def _row(name, evaluation, fit_seconds=float("nan"), **extra):
-    row = dict(evaluation.summary(), name=name, fit_seconds=fit_seconds)
-    if _VERBOSE:
-        print(f"  {name}: EPE {row['epe']:.3f} px, AUSE total {row['ause_total']:.4f}", flush=True)
-    row.update(extra)
-    return row
-
-
 def _sgbm_evaluations(ctx):
     """StereoSGBM scored by its left-right check² and by the cost-based PKRN ratio."""
     lr_check, pkrn = StereoEvaluation(), StereoEvaluation()
@@ -165,7 +163,7 @@ def main_table(ctx):
 
     def add(name, ev, fit_s, unit="px²"):
         evals.append((name, ev))
-        rows.append(_row(name, ev, fit_s, data_unit=unit))
+        rows.append(ctx.row(name, ev, fit_s, data_unit=unit))
 
     units = {"variance": "px²", "entropy": "nats", "confidence": "1 − max p"}
 
@@ -191,8 +189,8 @@ def main_table(ctx):
     ours_t, s = ctx.ours(0.95)
     add("ours + TSUD", ours_t.evaluate(ctx.eval), s)
     lr_check, pkrn = _sgbm_evaluations(ctx)
-    rows.append(_row("OpenCV StereoSGBM (score = LR-check²)", lr_check, 0.0, data_unit="px² (score)"))
-    rows.append(_row("OpenCV StereoSGBM (score = census PKRN)", pkrn, 0.0, data_unit="ratio (score)"))
+    rows.append(ctx.row("OpenCV StereoSGBM (score = LR-check²)", lr_check, 0.0, data_unit="px² (score)"))
+    rows.append(ctx.row("OpenCV StereoSGBM (score = census PKRN)", pkrn, 0.0, data_unit="ratio (score)"))
     notes = [
         "BS rows: members fine-tuned from the smooth-L1 GwcNet; data = mean of the members' data maps, model = "
         "variance of their means (px²); U_m = 2√(2/π)·√model.",
@@ -217,8 +215,8 @@ def tsud_table(ctx):
         pipe, s = ctx.ours(q)
         hist = pipe.history_
         kept = [h["pixels_used"] / max(h["pixels_valid"], 1) for h in hist if h["tsud"]]
-        rows.append(_row(f"q = {100 * q:g} %", pipe.evaluate(ctx.eval), s,
-                         kept=float(np.mean(kept)) if kept else float("nan")))
+        rows.append(ctx.row(f"q = {100 * q:g} %", pipe.evaluate(ctx.eval), s,
+                            kept=float(np.mean(kept)) if kept else float("nan")))
     notes = ["TSUD from epoch ceil(tsud_start · epochs) on (tsud_start 0.5); q = 100 % trains on all pixels "
              "(TSUD on but keeping every pixel); 'kept' = fraction of valid pixels trained on in the TSUD epochs."]
     return rows, notes, None
@@ -233,8 +231,8 @@ def fraction_table(ctx):
             train, distinct, _ = build_stereo_data(ctx.profile, fraction=f)
             pipe_s = ctx.ours(None, key=f"ours_fraction{f}", train=train, distinct=distinct)
         pipe, s = pipe_s
-        rows.append(_row(f"{100 * f:g} % of training data", pipe.evaluate(ctx.eval), s,
-                         n_train=len(train), n_nuq=int(len(pipe.nuq_train_targets_))))
+        rows.append(ctx.row(f"{100 * f:g} % of training data", pipe.evaluate(ctx.eval), s,
+                            n_train=len(train), n_nuq=int(len(pipe.nuq_train_targets_))))
     notes = ["Same recipe (ours, no TSUD) on a seeded subset of the distinct training images; the model uncertainty "
              "(mean U_m) should fall as the data grows."]
     return rows, notes, None
@@ -259,16 +257,17 @@ def kernels_table(ctx):
     for degree, coef0 in ((2, 1.0), (3, 1.0)):
         configs.append((f"poly, degree {degree}, coef0 {coef0:g}", {"kernel": "poly", "degree": degree, "coef0": coef0}))
     bw = np.atleast_1d(ours.nuq_.bandwidth_)
-    rows.append(_row(f"as trained ({ours.nuq_.kernel}, h = {float(np.median(bw)):.3g}; the main table's NUQ)",
-                     ours.evaluate(ctx.eval), ours.nuq_seconds_))
+    rows.append(ctx.row(f"as trained ({ours.nuq_.kernel}, h = {float(np.median(bw)):.3g}; the main table's NUQ)",
+                        ours.evaluate(ctx.eval), ours.nuq_seconds_))
     for name, params in configs:
         view.refit_nuq(NUQKernelRegressor(**params))
-        rows.append(_row(name, view.evaluate(ctx.eval), view.nuq_seconds_))
+        rows.append(ctx.row(name, view.evaluate(ctx.eval), view.nuq_seconds_))
     grid = {"kernel": ["rbf", "epanechnikov"], "bandwidth": [m * h0 for m in ctx.profile.bandwidths]}
     view.refit_nuq(GridSearchCV(NUQKernelRegressor(), grid, scoring=make_ause_scorer(kind="model"), cv=3))
     best = view.nuq_search_.best_params_
-    rows.append(_row(f"GridSearchCV(-AUSE model, cv=3) → {best['kernel']}, h = {best['bandwidth']:.3g}",
-                     view.evaluate(ctx.eval), view.nuq_seconds_, cv_ause_model=float(-view.nuq_search_.best_score_)))
+    rows.append(ctx.row(f"GridSearchCV(-AUSE model, cv=3) → {best['kernel']}, h = {best['bandwidth']:.3g}",
+                        view.evaluate(ctx.eval), view.nuq_seconds_,
+                        cv_ause_model=float(-view.nuq_search_.best_score_)))
     notes = [f"One trained OR network; only NUQ is refitted on its {len(y)} training embeddings "
              f"(dimension {X.shape[1]}). Scott bandwidth median {h0:.3g}. 'fit (s)' is the NUQ fit (or the grid "
              "search). The polynomial kernel is not integrable; its constant is 1 (see bayesrisk.kernels).",
@@ -284,19 +283,19 @@ def cost_table(ctx):
     ours, s = ctx.ours(None)
     base_train = ours.train_seconds_
     ev = ours.evaluate(ctx.eval)
-    rows.append(_row("NUQ", ev, s, extra_fit_seconds=ours.nuq_seconds_))
+    rows.append(ctx.row("NUQ", ev, s, extra_fit_seconds=ours.nuq_seconds_))
     base_ord = clone(ours).set_params(model_uncertainty=None)
     base_ord.model_, base_ord.model_config_, base_ord.bin_edges_ = ours.model_, ours.model_config_, ours.bin_edges_
     base_ord.history_ = ours.history_
     for kind in ("wild", "multiplier"):
         ens, es = ctx.bootstrap(kind, base_recipe="ours", base=base_ord)
-        rows.append(_row(f"{kind} bootstrap (M={p.n_members}, {p.finetune_epochs} ep.)", ens.evaluate(ctx.eval),
-                         base_train + es, extra_fit_seconds=es))
+        rows.append(ctx.row(f"{kind} bootstrap (M={p.n_members}, {p.finetune_epochs} ep.)", ens.evaluate(ctx.eval),
+                            base_train + es, extra_fit_seconds=es))
     params = dict(ctx.params, model_params={"dropout": p.mc_dropout}, mc_samples=p.mc_samples)
     mc, ms = ctx.get("mc_dropout", lambda: make_recipe("ours", **params).set_params(model_uncertainty="mc_dropout")
                      .fit(ctx.train))
-    rows.append(_row(f"MC dropout (p={p.mc_dropout:g}, T={p.mc_samples})", mc.evaluate(ctx.eval), ms,
-                     extra_fit_seconds=0.0))
+    rows.append(ctx.row(f"MC dropout (p={p.mc_dropout:g}, T={p.mc_samples})", mc.evaluate(ctx.eval), ms,
+                        extra_fit_seconds=0.0))
     notes = ["All on the ordinal (OR) network; bootstrap members fine-tuned from the same OR weights as NUQ; MC dropout "
              "needs its own training with dropout after each hourglass. 'extra fit' = time beyond training the base "
              "network; 'predict' includes the model-uncertainty passes."]
@@ -314,8 +313,8 @@ def bins_table(ctx):
             else:
                 pipe, s = ctx.ours(None, key=f"ours_bins{k}_{spacing}", n_bins=k, bin_spacing=spacing)
             widths = np.diff(pipe.bin_edges_)
-            rows.append(_row(f"K = {k}, {spacing}", pipe.evaluate(ctx.eval), s, n_bins=k, spacing=spacing,
-                             min_width=float(widths.min()), max_width=float(widths.max())))
+            rows.append(ctx.row(f"K = {k}, {spacing}", pipe.evaluate(ctx.eval), s, n_bins=k, spacing=spacing,
+                                min_width=float(widths.min()), max_width=float(widths.max())))
     notes = [f"Recipe 'ours' (OR + NUQ, no TSUD); bins cover [0, {max_disp}] px; log bins are uniform in "
              "log(d + 1). K = max_disp uniform is the default one-pixel head (the same network as the main table's "
              "'ours'); other heads read the aggregated cost volume's interpolant at the bin centres plus log(bin "

@@ -1,10 +1,12 @@
 """DistributedDataParallel training of the stereo model (torchrun; gloo on CPU, NCCL on GPU).
 
-The single-process loop (:func:`bayesrisk.stereo.training.train_stereo_model`) visits epoch
-``e`` in the order ``torch.randperm(n, generator=seed * 7919 + e)`` in batches of
-``batch_size``. :class:`DistributedEpochBatches` splits *each of those global batches*
-into ``world_size`` contiguous pieces, so that the union of what the ranks see in step
-``t`` is exactly the single-process batch ``t``, and :func:`train_distributed` weights
+Both paths run the one loop :func:`bayesrisk.stereo.training.fit_loop`; the DDP steps are
+the hooks of :class:`DistributedHooks`. The single-process run
+(:func:`~bayesrisk.stereo.training.train_stereo_model`) visits epoch ``e`` in the order
+:func:`~bayesrisk.stereo.training.epoch_order` in batches of ``batch_size``.
+:class:`DistributedEpochBatches` splits *each of those global batches* into ``world_size``
+contiguous pieces, so that the union of what the ranks see in step ``t`` is exactly the
+single-process batch ``t``, and :class:`DistributedHooks` weights
 each rank's loss so that the averaged DDP gradient is the gradient of the single-process
 batch loss (a mean over the batch's used pixels):
 
@@ -45,7 +47,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import time
 import warnings
 from pathlib import Path
 
@@ -59,23 +60,21 @@ from ..losses import tsud_mask
 from ..stereo.training import (
     EpochSeededCrops,
     TrainConfig,
-    _make_optimizer,
-    begin_epoch,
+    TrainHooks,
     check_ground_truth,
-    epoch_record,
-    resume_state,
-    save_checkpoint,
+    epoch_order,
+    fit_loop,
     stereo_loss,
 )
 
-__all__ = ["DistributedEpochBatches", "init_distributed", "main", "train_distributed"]
+__all__ = ["DistributedEpochBatches", "DistributedHooks", "init_distributed", "main", "train_distributed"]
 
 
 class DistributedEpochBatches:
     """Per-rank pieces of the single-process seeded batches (a DistributedSampler analogue).
 
-    Epoch ``e``'s order is ``torch.randperm(n, generator=manual_seed(seed * 7919 + e))``,
-    as in ``train_stereo_model``; global batch ``t`` is ``order[t*B:(t+1)*B]`` and rank
+    Epoch ``e``'s order is :func:`~bayesrisk.stereo.training.epoch_order`, as in
+    ``train_stereo_model``; global batch ``t`` is ``order[t*B:(t+1)*B]`` and rank
     ``r`` gets its ``r``-th piece of ``numpy.array_split(batch, world_size)`` (contiguous;
     equal sizes ``B / W`` when ``W`` divides ``B``). A rank whose piece of the last,
     short batch is empty gets an empty list. Iterating yields one list of dataset indices
@@ -108,8 +107,7 @@ class DistributedEpochBatches:
         self.epoch = int(epoch)
 
     def order(self):
-        g = torch.Generator().manual_seed(self.seed * 7919 + self.epoch)
-        return torch.randperm(self.n_samples, generator=g).tolist()
+        return epoch_order(self.n_samples, self.seed, self.epoch)
 
     def global_batches(self):
         order = self.order()
@@ -162,27 +160,127 @@ def _has_batchnorm(model):
     return any(isinstance(m, torch.nn.modules.batchnorm._BatchNorm) for m in model.modules())
 
 
-def train_distributed(
-    model,
-    dataset,
-    edges,
-    config: TrainConfig,
-    *,
-    head: str = "ordinal",
-    checkpoint_path=None,
-    resume: bool = False,
-    verbose: int = 1,
-    extra_state: dict | None = None,
-    sync_batchnorm="auto",
-) -> list[dict]:
+def _sync_batchnorm(model, sync, device, rank, world):
+    """``model`` with SyncBatchNorm where asked and possible (see :func:`train_distributed`)."""
+    if sync is True and device.type == "cpu":
+        raise ValueError("SyncBatchNorm needs CUDA in PyTorch; use sync_batchnorm=False on the CPU")
+    if not (_has_batchnorm(model) and world > 1):
+        return model
+    if sync is True or (sync == "auto" and device.type == "cuda"):
+        return torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)
+    if rank == 0:
+        warnings.warn(
+            "the model has BatchNorm layers and they are not synchronised (SyncBatchNorm "
+            "needs CUDA): each rank normalises with the statistics of its own "
+            f"batch_size/{world} samples, so results differ from a single-process run",
+            UserWarning, stacklevel=5)  # the caller of train_distributed
+    return model
+
+
+class DistributedHooks(TrainHooks):
+    """The DDP steps of :func:`~bayesrisk.stereo.training.fit_loop` (see the module doc).
+
+    ``setup`` wraps the model in DistributedDataParallel (whose backward all-reduces the
+    gradients); ``batches`` gives this rank its pieces of the single-process batches;
+    ``check_batch`` all-reduces the ground-truth verdict and the valid-pixel count;
+    ``batch_loss`` uses the global TSUD threshold and weights the rank's loss so that the
+    averaged gradient is the single-process one; rank 0 alone reports and writes checkpoints.
+    """
+
+    def __init__(self, sync_batchnorm="auto"):
+        super().__init__()
+        self.sync_batchnorm = sync_batchnorm
+        self.rank, self.world = 0, 1
+        self._n_valid_all = 0.0
+
+    def setup(self, model, config):
+        from torch.nn.parallel import DistributedDataParallel as DDP
+
+        self.rank, self.world, device = init_distributed(config.device)
+        model.to(device)
+        model = _sync_batchnorm(model, self.sync_batchnorm, device, self.rank, self.world)
+        ddp = DDP(model, device_ids=[device.index] if device.type == "cuda" else None)
+        return ddp.module, ddp, device
+
+    def batches(self, state, dataset):
+        """This rank's pieces; an empty piece (last, short batch) is a stand-in sample with no
+        valid pixel, so that the rank still takes part in DDP's gradient all-reduce."""
+        cfg = state.config
+        split = DistributedEpochBatches(len(dataset), cfg.batch_size, self.rank, self.world, cfg.seed)
+        split.set_epoch(state.epoch)
+        pieces = list(split)
+        firsts = [g[0] for g in split.global_batches()]
+        sampler = [p if p else [f] for p, f in zip(pieces, firsts)]
+        for batch, piece in zip(DataLoader(dataset, batch_sampler=sampler, num_workers=cfg.num_workers), pieces):
+            yield batch if piece else dict(batch, valid=torch.zeros_like(batch["valid"]))
+
+    def _allsum(self, state, *values):
+        t = torch.tensor([float(v) for v in values], dtype=torch.float64, device=state.device)
+        dist.all_reduce(t)
+        return t.tolist()
+
+    def check_batch(self, state, batch):
+        """The single-process check on this rank's piece; the verdict rides on the valid-pixel
+        all-reduce, so a bad piece on one rank stops every rank (none waits in a collective)."""
+        try:
+            check_ground_truth(batch["disparity"], batch["valid"], float(state.edges[-1]),
+                               name=f"batch {list(batch['name'])} (rank {self.rank})")
+            bad = None
+        except ValueError as exc:
+            bad = exc
+        self._n_valid_all, n_bad = self._allsum(state, batch["valid"].sum(), bad is not None)
+        if n_bad:
+            if bad is not None:
+                raise bad
+            raise ValueError(
+                f"invalid ground truth in epoch {state.epoch + 1} on {int(n_bad)} other rank(s) "
+                f"of {self.world} (this is rank {self.rank}); their error names the samples")
+        return self._n_valid_all != 0  # the single-process loop skips a batch without valid pixels
+
+    def batch_loss(self, state, outputs, batch):
+        """``loss_r = mean_r * n_r * world_size / sum n``; its value is the global batch mean."""
+        valid, mask = batch["valid"], batch["valid"]
+        if state.use_tsud:
+            with torch.no_grad():
+                centers = 0.5 * (state.edges[1:] + state.edges[:-1])
+                _, var = pmf_moments(outputs["logits"][-1].detach(), centers, dim=1)
+                thr = _global_threshold(var, valid, state.config.tsud_quantile)
+            mask = valid & torch.isfinite(var) & (var <= thr)
+        n_used = int(mask.sum())
+        if n_used:
+            mean_r, _, _ = stereo_loss(outputs, batch["disparity"], mask, state.edges, state.head_weights,
+                                       head=state.head, tsud_q=None, pixel_weight=batch.get("weight"))
+        else:  # keep the graph (DDP needs every parameter's gradient), value 0
+            mean_r = sum(lg.sum() for lg in outputs["logits"]) * 0.0
+        n_used_all, loss_sum = self._allsum(state, n_used, float(mean_r.detach()) * n_used)
+        loss = mean_r * (n_used * self.world / max(n_used_all, 1.0))
+        return loss, loss_sum / max(n_used_all, 1.0), int(n_used_all), int(self._n_valid_all)
+
+    def on_epoch_end(self, state, record):
+        record["world_size"] = self.world
+        if self.rank == 0:
+            super().on_epoch_end(state, record)
+
+    def save_checkpoint(self, state):
+        if state.checkpoint_path is None:
+            return
+        if self.rank == 0:
+            super().save_checkpoint(state)
+        dist.barrier()
+
+
+def train_distributed(model, dataset, edges, config: TrainConfig, *, head: str = "ordinal", checkpoint_path=None,
+                      resume: bool = False, verbose: int = 1, extra_state: dict | None = None,
+                      sync_batchnorm="auto") -> list[dict]:
     """``train_stereo_model`` with DistributedDataParallel; call on every rank.
 
     Same arguments, history and checkpoint format as
-    :func:`bayesrisk.stereo.training.train_stereo_model`; ``config.batch_size`` is the
-    **global** batch (each rank processes ``batch_size / world_size`` samples per step).
-    The process group is initialised from the torchrun environment when it is not yet
-    (gloo for ``config.device="cpu"``, NCCL for "cuda"; each rank uses
-    ``cuda:LOCAL_RANK``).
+    :func:`bayesrisk.stereo.training.train_stereo_model` (the same
+    :func:`~bayesrisk.stereo.training.fit_loop`, with :class:`DistributedHooks`);
+    ``config.batch_size`` is the **global** batch (each rank processes
+    ``batch_size / world_size`` samples per step). The process group is initialised from the
+    torchrun environment when it is not yet (gloo for ``config.device="cpu"``, NCCL for
+    "cuda"; each rank uses ``cuda:LOCAL_RANK``).
 
     Parameters
     ----------
@@ -196,114 +294,8 @@ def train_distributed(
     -------
     history : list of dict (identical on every rank; losses are global batch means).
     """
-    from torch.nn.parallel import DistributedDataParallel as DDP
-
-    cfg = config
-    rank, world, device = init_distributed(cfg.device)
-    model.to(device)
-    if sync_batchnorm is True and device.type == "cpu":
-        raise ValueError("SyncBatchNorm needs CUDA in PyTorch; use sync_batchnorm=False on the CPU")
-    if _has_batchnorm(model) and world > 1:
-        if sync_batchnorm is True or (sync_batchnorm == "auto" and device.type == "cuda"):
-            model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)
-        elif rank == 0:
-            warnings.warn(
-                "the model has BatchNorm layers and they are not synchronised (SyncBatchNorm "
-                "needs CUDA): each rank normalises with the statistics of its own "
-                f"batch_size/{world} samples, so results differ from a single-process run",
-                UserWarning, stacklevel=2)
-    ddp = DDP(model, device_ids=[device.index] if device.type == "cuda" else None)
-    module = ddp.module
-    edges = torch.as_tensor(edges, dtype=torch.float32, device=device)
-    centers = 0.5 * (edges[1:] + edges[:-1])
-    optimizer = _make_optimizer(module, cfg)
-    history, start_epoch = resume_state(checkpoint_path, resume, cfg, module, optimizer, device, extra_state)
-    if len(dataset) == 0:
-        raise ValueError("the training dataset is empty")
-    head_weights = getattr(module, "heads_weights", None)
-    batches = DistributedEpochBatches(len(dataset), cfg.batch_size, rank, world, cfg.seed)
-
-    def allsum(*values):
-        t = torch.tensor([float(v) for v in values], dtype=torch.float64, device=device)
-        dist.all_reduce(t)
-        return t.tolist()
-
-    for epoch in range(start_epoch, cfg.epochs):
-        t0 = time.perf_counter()
-        use_tsud = begin_epoch(dataset, optimizer, cfg, epoch)
-        batches.set_epoch(epoch)
-        pieces = list(batches)
-        firsts = [g[0] for g in batches.global_batches()]
-        # a rank with an empty piece still runs forward/backward (on a stand-in sample,
-        # weight 0) so that DDP's gradient all-reduce sees every rank
-        dummy = [len(p) == 0 for p in pieces]
-        sampler = [p if p else [f] for p, f in zip(pieces, firsts)]
-        loader = DataLoader(dataset, batch_sampler=sampler, num_workers=cfg.num_workers)
-        ddp.train()
-        losses, used, valid_total = [], 0, 0
-        for batch, is_dummy in zip(loader, dummy):
-            left = batch["left"].to(device)
-            right = batch["right"].to(device)
-            disparity = batch["disparity"].to(device)
-            valid = batch["valid"].to(device)
-            if is_dummy:
-                valid = torch.zeros_like(valid)
-            # the single-process loop's ground-truth check, on each rank's piece; the
-            # verdict rides on the valid-pixel all-reduce, so a bad piece on one rank
-            # stops every rank (no rank is left waiting in a collective)
-            try:
-                check_ground_truth(disparity, valid, float(edges[-1]),
-                                   name=f"batch {list(batch.get('name', []))} (rank {rank})")
-                bad = None
-            except ValueError as exc:
-                bad = exc
-            n_valid_all, n_bad = allsum(valid.sum(), bad is not None)
-            if n_bad:
-                if bad is not None:
-                    raise bad
-                raise ValueError(
-                    f"invalid ground truth in epoch {epoch + 1} on {int(n_bad)} other rank(s) "
-                    f"of {world} (this is rank {rank}); their error names the samples")
-            if n_valid_all == 0:  # the single-process loop skips such a batch
-                continue
-            outputs = ddp(left, right)
-            mask = valid
-            if use_tsud:
-                with torch.no_grad():
-                    _, var = pmf_moments(outputs["logits"][-1].detach(), centers, dim=1)
-                    thr = _global_threshold(var, valid, cfg.tsud_quantile)
-                mask = valid & torch.isfinite(var) & (var <= thr)
-            weight = batch["weight"].to(device) if "weight" in batch else None
-            n_used = int(mask.sum())
-            if n_used:
-                mean_r, _, _ = stereo_loss(outputs, disparity, mask, edges, head_weights,
-                                           head=head, tsud_q=None, pixel_weight=weight)
-            else:  # keep the graph (DDP needs every parameter's gradient), value 0
-                mean_r = sum(lg.sum() for lg in outputs["logits"]) * 0.0
-            n_used_all, loss_sum = allsum(n_used, float(mean_r.detach()) * n_used)
-            loss_global = loss_sum / max(n_used_all, 1.0)
-            if not np.isfinite(loss_global):
-                raise FloatingPointError(
-                    f"non-finite training loss at epoch {epoch + 1}; lower lr (now {cfg.lr}) or check the data")
-            loss = mean_r * (n_used * world / max(n_used_all, 1.0))
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            if cfg.grad_clip is not None:
-                torch.nn.utils.clip_grad_norm_(module.parameters(), cfg.grad_clip)
-            optimizer.step()
-            losses.append(loss_global)
-            used += int(n_used_all)
-            valid_total += int(n_valid_all)
-        record = dict(epoch_record(epoch, losses, use_tsud, used, valid_total, cfg, t0), world_size=world)
-        history.append(record)
-        if verbose and rank == 0:
-            print(f"epoch {epoch + 1}/{cfg.epochs}: loss {record['loss']:.4f} "
-                  f"({record['seconds']:.1f} s, {world} processes)", flush=True)
-        if checkpoint_path is not None:
-            if rank == 0:
-                save_checkpoint(checkpoint_path, module, optimizer, epoch, history, cfg, extra_state)
-            dist.barrier()
-    return history
+    return fit_loop(model, dataset, edges, config, hooks=DistributedHooks(sync_batchnorm), head=head,
+                    checkpoint_path=checkpoint_path, resume=resume, verbose=verbose, extra_state=extra_state)
 
 
 def main(argv=None):

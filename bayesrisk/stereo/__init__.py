@@ -22,7 +22,7 @@ _EXPORTS = {
     "make_dataset": "bayesrisk.stereo.datasets",
     "sgbm_disparity": "bayesrisk.stereo.sgbm",
     "TrainConfig": "bayesrisk.stereo.training",
-    "run_demo": "bayesrisk.stereo.demo",
+    "run_demo": "bayesrisk.experiments.demo",
     "rank_noisy_pixels": "bayesrisk.stereo.tools",
     "rank_pairs_for_labeling": "bayesrisk.stereo.tools",
     "shift_reference_from_dataset": "bayesrisk.stereo.tools",

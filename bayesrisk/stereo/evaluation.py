@@ -19,7 +19,8 @@ import numpy as np
 from ..decomposition import HALF_GAUSSIAN_FACTOR
 from ..metrics import ause_score, coverage_score, d1_error, epe, sparsification_curve
 
-__all__ = ["evaluate_maps", "evaluate_prediction", "StereoEvaluation", "COLUMNS"]
+__all__ = ["evaluate_maps", "evaluate_prediction", "StereoEvaluation", "COLUMNS", "PERCENT_KEYS",
+           "format_markdown_table"]
 
 #: (key, header, format) of the table columns, in the paper's order.
 COLUMNS = (
@@ -32,7 +33,8 @@ COLUMNS = (
     ("mean_data", "mean U_d (px²)", "{:.4g}"),
     ("mean_model", "mean U_m (px)", "{:.4g}"),
 )
-_PERCENT = {"d1", "ci95"}
+#: Keys whose fractions the tables show in percent.
+PERCENT_KEYS = frozenset({"d1", "ci95", "coverage", "kept"})
 
 
 def evaluate_maps(gt, valid, disparity, *, data=None, model=None, lower=None, upper=None,
@@ -148,17 +150,22 @@ class StereoEvaluation:
         return json.dumps(self.to_dict(), indent=2, default=float)
 
 
-def format_markdown_table(rows, *, first="method") -> str:
-    """Markdown table of metric rows (dicts with 'name' and the :data:`COLUMNS` keys)."""
-    header = f"| {first} | " + " | ".join(h for _, h, _ in COLUMNS) + " |"
-    lines = [header, "|" + "---|" * (len(COLUMNS) + 1)]
+def format_markdown_table(rows, columns=COLUMNS, *, first="method", key="name") -> str:
+    """The markdown table of ``rows`` (dicts), the package's one table writer.
+
+    The first column, headed ``first``, holds ``row[key]``; then one per ``columns`` entry
+    ``(key, header, format)`` (default: the paper's :data:`COLUMNS`). Fractions under
+    :data:`PERCENT_KEYS` are shown in percent, missing or NaN values as "–", strings as they are.
+    """
+    lines = [f"| {first} | " + " | ".join(h for _, h, _ in columns) + " |", "|" + "---|" * (len(columns) + 1)]
     for row in rows:
-        cells = []
-        for key, _, fmt in COLUMNS:
-            v = row.get(key, float("nan"))
-            if v is None or (isinstance(v, float) and math.isnan(v)):
-                cells.append("–")
-            else:
-                cells.append(fmt.format(100 * v if key in _PERCENT else v))
-        lines.append(f"| {row.get('name', '')} | " + " | ".join(cells) + " |")
+        lines.append(f"| {row.get(key, '')} | " + " | ".join(_cell(row.get(k), f, k) for k, _, f in columns) + " |")
     return "\n".join(lines)
+
+
+def _cell(value, fmt, key) -> str:
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return "–"
+    if isinstance(value, str):
+        return value
+    return fmt.format(100 * value if key in PERCENT_KEYS else value)

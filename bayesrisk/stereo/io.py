@@ -157,11 +157,6 @@ def _check_single_channel(img: np.ndarray, path, what: str) -> None:
         )
 
 
-def _atomic_write_bytes(path, payload: bytes, overwrite: bool) -> Path:
-    # one writer for the package (symlinks written through, special files refused, 0644)
-    return atomic_write_bytes(payload, path, overwrite=overwrite, make_parents=False)
-
-
 # --------------------------------------------------------------------------- PFM
 def read_pfm(path) -> np.ndarray:
     """Read a PFM file.
@@ -272,7 +267,7 @@ def write_pfm(path, array, *, little_endian: bool = True, overwrite: bool = Fals
     dtype = "<f4" if little_endian else ">f4"
     header = magic + b"\n" + f"{width} {height}\n".encode() + (b"-1\n" if little_endian else b"1\n")
     payload = header + np.flipud(arr).astype(dtype).tobytes()
-    return _atomic_write_bytes(path, payload, overwrite)
+    return atomic_write_bytes(payload, path, overwrite=overwrite, make_parents=False)
 
 
 # --------------------------------------------------------------------------- images
@@ -395,7 +390,7 @@ def write_kitti_disparity(path, disparity, valid=None, *, overwrite: bool = Fals
     success, buf = cv2.imencode(".png", out)
     if not success:
         raise StereoFileError(f"{path}: PNG encoding failed")
-    return _atomic_write_bytes(path, buf.tobytes(), overwrite)
+    return atomic_write_bytes(buf.tobytes(), path, overwrite=overwrite, make_parents=False)
 
 
 # --------------------------------------------------------------------------- Middlebury

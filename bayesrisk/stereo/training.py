@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -21,10 +21,10 @@ from ..distribution import pmf_moments
 from ..losses import ordinal_regression_loss, smooth_l1_loss, tsud_mask
 from ..persistence import load_checked, save_checked
 
-__all__ = ["TrainConfig", "EpochSeeded", "EpochSeededCrops", "CachedDataset", "train_stereo_model", "stereo_loss",
-           "check_ground_truth", "check_training_samples", "resume_state",
-           "dataset_fingerprint", "begin_epoch", "epoch_record", "save_checkpoint",
-           "CHECKPOINT_KIND"]
+__all__ = ["TrainConfig", "EpochSeeded", "EpochSeededCrops", "CachedDataset", "train_stereo_model", "fit_loop",
+           "TrainHooks", "FitState", "stereo_loss", "check_ground_truth", "check_training_samples", "resume_state",
+           "dataset_fingerprint", "make_optimizer", "epoch_order", "begin_epoch", "epoch_record", "epoch_message",
+           "save_checkpoint", "CHECKPOINT_KIND"]
 
 CHECKPOINT_KIND = "stereo-checkpoint"
 
@@ -227,13 +227,23 @@ def _resumable(cfg_dict: dict) -> dict:
     return {k: v for k, v in cfg_dict.items() if k not in ("device", "num_workers")}
 
 
-def _make_optimizer(model, cfg: TrainConfig):
+def make_optimizer(model, cfg: TrainConfig):
+    """The optimiser ``cfg.optimizer`` over the trainable parameters of ``model``."""
     params = [p for p in model.parameters() if p.requires_grad]
     if cfg.optimizer == "adam":
         return torch.optim.Adam(params, lr=cfg.lr, betas=(0.9, 0.999), weight_decay=cfg.weight_decay)
     if cfg.optimizer == "adamw":
         return torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
     return torch.optim.SGD(params, lr=cfg.lr, momentum=0.9, weight_decay=cfg.weight_decay)
+
+
+def epoch_order(n_samples: int, seed: int, epoch: int) -> list[int]:
+    """The sample order of epoch ``epoch``: ``randperm(n, generator=seed * 7919 + epoch)``.
+
+    The one seed rule of both loops (the DDP batches split these global batches).
+    """
+    g = torch.Generator().manual_seed(int(seed) * 7919 + int(epoch))
+    return torch.randperm(int(n_samples), generator=g).tolist()
 
 
 def _lr_for_epoch(cfg: TrainConfig, epoch: int) -> float:
@@ -370,6 +380,174 @@ def save_checkpoint(path, model, optimizer, epoch, history, cfg: TrainConfig, ex
     )
 
 
+def epoch_message(record: dict, epochs: int) -> str:
+    """The one-line report of a history entry (TSUD share, seconds, processes under DDP)."""
+    kept = record["pixels_used"] / max(record["pixels_valid"], 1)
+    procs = f", {record['world_size']} processes" if "world_size" in record else ""
+    return (f"epoch {record['epoch'] + 1}/{epochs}: loss {record['loss']:.4f}"
+            + (f", TSUD kept {kept:.1%} of valid pixels" if record["tsud"] else "")
+            + f" ({record['seconds']:.1f} s{procs})")
+
+
+@dataclass
+class FitState:
+    """What :func:`fit_loop` shares with its hooks (the role of skorch's ``net`` in callbacks)."""
+
+    module: torch.nn.Module  # the network: optimiser, head weights, checkpoint
+    forward: object  # what runs a batch: ``module`` or its DistributedDataParallel wrapper
+    optimizer: torch.optim.Optimizer
+    config: TrainConfig
+    edges: torch.Tensor
+    device: torch.device
+    head: str = "ordinal"
+    verbose: int = 1
+    checkpoint_path: object = None
+    extra_state: dict | None = None
+    history: list = field(default_factory=list)
+    epoch: int = 0
+    use_tsud: bool = False
+    losses: list = field(default_factory=list)
+    used: int = 0
+    valid_total: int = 0
+
+    @property
+    def head_weights(self):
+        return getattr(self.module, "heads_weights", None)
+
+    @property
+    def tsud_q(self):
+        """The TSUD quantile of this epoch (None before ``tsud_first_epoch`` or when off)."""
+        return self.config.tsud_quantile if self.use_tsud else None
+
+
+class TrainHooks:
+    """The steps of :func:`fit_loop` that differ between runs; this class is the single-process run.
+
+    The loop calls ``setup`` once, then per epoch ``on_epoch_begin`` and ``batches``, per batch
+    ``check_batch``, ``batch_loss`` and ``on_batch_end``, and at the end of the epoch
+    ``on_epoch_end`` and ``save_checkpoint``. Subclass to change a step;
+    :class:`bayesrisk.scale.distributed.DistributedHooks` is the DDP run.
+    """
+
+    def __init__(self):
+        self._bar = None
+
+    def setup(self, model, config: TrainConfig):
+        """Place ``model`` on its device; returns ``(module, forward, device)``."""
+        device = torch.device(config.device)
+        model.to(device)
+        return model, model, device
+
+    def on_epoch_begin(self, state: FitState, dataset) -> None:
+        """Called once the epoch is reseeded and its learning rate set (:func:`begin_epoch`)."""
+
+    def batches(self, state: FitState, dataset):
+        """The epoch's batches: :func:`epoch_order` cut into ``batch_size`` batches (progress bar)."""
+        from tqdm.auto import tqdm
+
+        cfg = state.config
+        order = epoch_order(len(dataset), cfg.seed, state.epoch)
+        loader = DataLoader(dataset, batch_size=cfg.batch_size, sampler=order, num_workers=cfg.num_workers,
+                            drop_last=False)
+        self._bar = tqdm(loader, desc=f"epoch {state.epoch + 1}/{cfg.epochs}", disable=not state.verbose,
+                         leave=False, unit="batch")
+        return self._bar
+
+    def check_batch(self, state: FitState, batch: dict) -> bool:
+        """Whether to train on ``batch``: False without valid pixels; bad ground truth raises."""
+        if not bool(batch["valid"].any()):
+            return False
+        check_ground_truth(batch["disparity"], batch["valid"], float(state.edges[-1]),
+                           name=f"batch {list(batch['name'])}")
+        return True
+
+    def batch_loss(self, state: FitState, outputs, batch: dict):
+        """``(loss to backpropagate, its value, pixels used, valid pixels)`` of one batch."""
+        loss, n_used, n_valid = stereo_loss(outputs, batch["disparity"], batch["valid"], state.edges,
+                                            state.head_weights, head=state.head, tsud_q=state.tsud_q,
+                                            pixel_weight=batch.get("weight"))
+        return loss, float(loss.detach()), n_used, n_valid
+
+    def on_batch_end(self, state: FitState, loss: float) -> None:
+        if self._bar is not None:
+            self._bar.set_postfix(loss=f"{loss:.4f}")
+
+    def on_epoch_end(self, state: FitState, record: dict) -> None:
+        """Called with the epoch's history entry (already in ``state.history``)."""
+        if state.verbose:
+            from tqdm.auto import tqdm
+
+            tqdm.write(epoch_message(record, state.config.epochs))
+
+    def save_checkpoint(self, state: FitState) -> None:
+        if state.checkpoint_path is not None:
+            save_checkpoint(state.checkpoint_path, state.module, state.optimizer, state.epoch, state.history,
+                            state.config, state.extra_state)
+
+
+def _on_device(batch: dict, device) -> dict:
+    """The batch's tensors on ``device`` (``weight`` where the dataset gives one) and its names."""
+    out = {k: batch[k].to(device) for k in ("left", "right", "disparity", "valid", "weight") if k in batch}
+    out["name"] = batch.get("name", [])
+    return out
+
+
+def _train_step(state: FitState, hooks: TrainHooks, batch: dict) -> None:
+    """One optimiser step on ``batch``, unless ``hooks.check_batch`` skips it."""
+    if not hooks.check_batch(state, batch):
+        return
+    outputs = state.forward(batch["left"], batch["right"])
+    loss, value, n_used, n_valid = hooks.batch_loss(state, outputs, batch)
+    if not math.isfinite(value):
+        raise FloatingPointError(f"non-finite training loss at epoch {state.epoch + 1}; lower lr "
+                                 f"(now {state.config.lr}) or check the data")
+    state.optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    if state.config.grad_clip is not None:
+        torch.nn.utils.clip_grad_norm_(state.module.parameters(), state.config.grad_clip)
+    state.optimizer.step()
+    state.losses.append(value)
+    state.used += n_used
+    state.valid_total += n_valid
+    hooks.on_batch_end(state, value)
+
+
+def fit_loop(model, dataset, edges, config: TrainConfig, *, hooks: TrainHooks | None = None, head="ordinal",
+             checkpoint_path=None, resume=False, verbose=1, extra_state=None) -> list[dict]:
+    """The training loop of :func:`train_stereo_model` and of the DDP path (skorch's ``fit_loop``).
+
+    Owns what both runs share: resume, the per-epoch reseeding, learning rate and TSUD switch
+    (:func:`begin_epoch`), the optimiser step, the non-finite-loss check and the history;
+    ``hooks`` (:class:`TrainHooks`, the single-process run by default) supply the batches, the
+    ground-truth check, the loss and the checkpoint writing. Arguments as in
+    :func:`train_stereo_model`; returns the history.
+    """
+    hooks = TrainHooks() if hooks is None else hooks
+    cfg = config
+    module, forward, device = hooks.setup(model, cfg)
+    edges = torch.as_tensor(edges, dtype=torch.float32, device=device)
+    optimizer = make_optimizer(module, cfg)
+    history, start_epoch = resume_state(checkpoint_path, resume, cfg, module, optimizer, device, extra_state)
+    if len(dataset) == 0:
+        raise ValueError("the training dataset is empty")
+    state = FitState(module, forward, optimizer, cfg, edges, device, head=head, verbose=verbose,
+                     checkpoint_path=checkpoint_path, extra_state=extra_state, history=history)
+    for epoch in range(start_epoch, cfg.epochs):
+        t0 = time.perf_counter()
+        state.epoch, state.losses, state.used, state.valid_total = epoch, [], 0, 0
+        state.use_tsud = begin_epoch(dataset, optimizer, cfg, epoch)
+        hooks.on_epoch_begin(state, dataset)
+        batches = hooks.batches(state, dataset)
+        forward.train()
+        for batch in batches:
+            _train_step(state, hooks, _on_device(batch, device))
+        record = epoch_record(epoch, state.losses, state.use_tsud, state.used, state.valid_total, cfg, t0)
+        history.append(record)
+        hooks.on_epoch_end(state, record)
+        hooks.save_checkpoint(state)
+    return history
+
+
 def train_stereo_model(
     model,
     dataset,
@@ -382,7 +560,7 @@ def train_stereo_model(
     verbose: int = 1,
     extra_state: dict | None = None,
 ) -> list[dict]:
-    """Train ``model`` on ``dataset`` (items follow the stereo sample contract).
+    """Train ``model`` on ``dataset`` (items follow the stereo sample contract) in this process.
 
     Parameters
     ----------
@@ -405,63 +583,5 @@ def train_stereo_model(
     -------
     history : list of dict, one per epoch (loss, tsud, pixels used, seconds).
     """
-    from tqdm.auto import tqdm
-
-    cfg = config
-    device = torch.device(cfg.device)
-    model.to(device)
-    edges = torch.as_tensor(edges, dtype=torch.float32, device=device)
-    optimizer = _make_optimizer(model, cfg)
-    history, start_epoch = resume_state(checkpoint_path, resume, cfg, model, optimizer, device, extra_state)
-    if len(dataset) == 0:
-        raise ValueError("the training dataset is empty")
-    head_weights = getattr(model, "heads_weights", None)
-
-    for epoch in range(start_epoch, cfg.epochs):
-        t0 = time.perf_counter()
-        use_tsud = begin_epoch(dataset, optimizer, cfg, epoch)
-        order = torch.randperm(len(dataset), generator=torch.Generator().manual_seed(cfg.seed * 7919 + epoch))
-        loader = DataLoader(
-            dataset, batch_size=cfg.batch_size, sampler=order.tolist(), num_workers=cfg.num_workers, drop_last=False
-        )
-        model.train()
-        losses, used, valid_total = [], 0, 0
-        bar = tqdm(loader, desc=f"epoch {epoch + 1}/{cfg.epochs}", disable=not verbose, leave=False, unit="batch")
-        for batch in bar:
-            left = batch["left"].to(device)
-            right = batch["right"].to(device)
-            disparity = batch["disparity"].to(device)
-            valid = batch["valid"].to(device)
-            if not bool(valid.any()):
-                continue
-            check_ground_truth(disparity, valid, float(edges[-1]), name=f"batch {list(batch.get('name', []))}")
-            outputs = model(left, right)
-            weight = batch["weight"].to(device) if "weight" in batch else None
-            loss, n_used, n_valid = stereo_loss(
-                outputs, disparity, valid, edges, head_weights, head=head,
-                tsud_q=cfg.tsud_quantile if use_tsud else None, pixel_weight=weight,
-            )
-            if not torch.isfinite(loss):
-                raise FloatingPointError(
-                    f"non-finite training loss at epoch {epoch + 1}; lower lr (now {cfg.lr}) or check the data"
-                )
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            if cfg.grad_clip is not None:
-                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-            optimizer.step()
-            losses.append(float(loss.detach()))
-            used += n_used
-            valid_total += n_valid
-            bar.set_postfix(loss=f"{losses[-1]:.4f}")
-        record = epoch_record(epoch, losses, use_tsud, used, valid_total, cfg, t0)
-        history.append(record)
-        if verbose:
-            tqdm.write(
-                f"epoch {epoch + 1}/{cfg.epochs}: loss {record['loss']:.4f}"
-                + (f", TSUD kept {used / max(valid_total, 1):.1%} of valid pixels" if use_tsud else "")
-                + f" ({record['seconds']:.1f} s)"
-            )
-        if checkpoint_path is not None:
-            save_checkpoint(checkpoint_path, model, optimizer, epoch, history, cfg, extra_state)
-    return history
+    return fit_loop(model, dataset, edges, config, head=head, checkpoint_path=checkpoint_path, resume=resume,
+                    verbose=verbose, extra_state=extra_state)
