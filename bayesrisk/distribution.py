@@ -431,6 +431,12 @@ def _norm_dim(logits, dim):
 def pmf_moments(logits, centers, dim=-1, widths=None):
     """Mean and variance of ``softmax(logits)`` over bin centres (differentiable).
 
+    Without autograd (``torch.no_grad()`` or logits that do not require grad) on the CPU,
+    float32/float64 logits take a tiled path (:func:`_moments_tiled`: one ``exp`` and one
+    small float64 GEMM per cache-sized tile, no softmax tensor; ~4x faster on a 128-bin
+    KITTI cost volume, docs/performance.md) that returns the same values up to float
+    rounding (more accurately: its sums are float64).
+
     Parameters
     ----------
     logits : torch.Tensor of shape (..., K, ...)
@@ -462,15 +468,80 @@ def pmf_moments(logits, centers, dim=-1, widths=None):
     c = _along(centers, logits, dim, "centers")
     if c.shape[dim] != logits.shape[dim]:
         raise ValueError(f"centers has {c.shape[dim]} entries but logits has {logits.shape[dim]} bins")
-    p = torch.softmax(logits, dim=dim)
-    mean = (p * c).sum(dim)
-    var = (p * (c - mean.unsqueeze(dim)).square()).sum(dim)
+    w = None
     if widths is not None:
         w = _along(widths, logits, dim, "widths")
         if w.shape[dim] != logits.shape[dim]:
             raise ValueError(f"widths has {w.shape[dim]} entries but logits has {logits.shape[dim]} bins")
+    if (logits.device.type == "cpu" and logits.dtype in (torch.float32, torch.float64)
+            and not (torch.is_grad_enabled() and logits.requires_grad) and logits.numel() > 0):
+        return _moments_tiled(logits, c.reshape(-1), dim, None if w is None else w.reshape(-1))
+    p = torch.softmax(logits, dim=dim)
+    mean = (p * c).sum(dim)
+    var = (p * (c - mean.unsqueeze(dim)).square()).sum(dim)
+    if w is not None:
         var = var + (p * (w.square() / 12.0)).sum(dim)
     return mean, var
+
+
+#: elements (bins x pixels) per tile of :func:`_moments_tiled`: 2 MiB of float32
+_MOMENT_TILE = 1 << 19
+
+
+def _moments_tiled(logits, c, dim, w=None):
+    """:func:`pmf_moments` without autograd, tile by tile (CPU).
+
+    Per cache-sized tile of ``_MOMENT_TILE`` values: shift by the maximum, one ``exp``,
+    then the mass and the first two moments (and the within-bin term) in one small
+    float64 GEMM with ``[1, c, c**2 (, w**2/12)]``; no softmax tensor of the logits' size
+    is written. The float64 sums make ``E[c**2] - mean**2`` exact to ~1e-12 relative, so
+    the result is at least as accurate as the float32 two-pass formulas. Tiles are spread
+    over ``torch.get_num_threads()`` threads, each running torch with one intra-op thread
+    (``torch.set_num_threads(1)`` meanwhile, restored afterwards).
+    """
+    torch = _torch()
+    x = logits.movedim(dim, 0)
+    K, rest = x.shape[0], x.shape[1:]
+    inner = rest[-1] if rest else 1
+    x = x.reshape(K, -1, inner)  # a view for the usual layouts (a copy otherwise)
+    outer = x.shape[1]
+    cols = max(1, _MOMENT_TILE // K)
+    rows, chunk = (max(1, cols // inner), inner) if inner <= cols else (1, cols)
+    mean = torch.empty((outer, inner), dtype=logits.dtype)
+    var = torch.empty((outer, inner), dtype=logits.dtype)
+    c64 = c.double()
+    W = torch.stack([torch.ones_like(c64), c64, c64 * c64]
+                    + ([w.double().square() / 12.0] if w is not None else []))
+    tiles = [(o, i) for o in range(0, outer, rows) for i in range(0, inner, chunk)]
+
+    def work(part):
+        for o, i in part:
+            t = x[:, o:o + rows, i:i + chunk]
+            e = (t - t.amax(0, keepdim=True)).exp_()
+            S = W @ e.reshape(K, -1).double()
+            mu = S[1] / S[0]
+            v = (S[2] / S[0] - mu * mu).clamp_min_(0.0)
+            if w is not None:
+                v += S[3] / S[0]
+            mean[o:o + rows, i:i + chunk] = mu.view(e.shape[1:])
+            var[o:o + rows, i:i + chunk] = v.view(e.shape[1:])
+
+    n_workers = min(torch.get_num_threads(), len(tiles))
+    if n_workers <= 1:
+        work(tiles)
+    else:
+        # threads over tiles, one torch thread each: no intra-op fork/join per small op
+        # (which stalls on a loaded machine), as the NUQ search (bayesrisk.neighbors)
+        from joblib import Parallel, delayed
+
+        old = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            Parallel(n_jobs=n_workers, require="sharedmem")(
+                delayed(work)(tiles[j::n_workers]) for j in range(n_workers))
+        finally:
+            torch.set_num_threads(old)
+    return mean.view(rest), var.view(rest)
 
 
 def pmf_interval(logits, edges, confidence_level=0.95, dim=-1):

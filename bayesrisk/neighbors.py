@@ -10,6 +10,9 @@ from the selected indices (``sum((q - x)**2)``, no cancellation), and rows are
 sorted by them. Backends:
 
 - :class:`TorchBruteForce`: blocked exact brute force on torch (CPU or CUDA).
+- :class:`TorchIVF`: approximate search on torch, no extra dependency: k-means
+  inverted lists (``nlist`` cells, ``nprobe`` probed), brute force inside the
+  probed cells. The neighbour *set* is approximate, the distances exact.
 - :class:`SklearnNeighbors`: scikit-learn ``NearestNeighbors`` (kd_tree,
   ball_tree, brute).
 - :class:`FaissNeighbors`: faiss indexes -- exact ``"flat"``, approximate
@@ -39,6 +42,7 @@ __all__ = [
     "FaissNeighbors",
     "SklearnNeighbors",
     "TorchBruteForce",
+    "TorchIVF",
     "exact_sq_dist",
     "import_faiss",
     "make_neighbors",
@@ -83,6 +87,36 @@ def _check_k(k, n_samples):
 
 #: largest ranking key searched in float32 (float32 overflows at 3.4e38; margin for the GEMM)
 _FLOAT32_SAFE_KEY = 1e36
+
+
+def _smallest(D, m, kk, g, offs=None):
+    """The ``kk`` smallest entries per row of ``D`` (b, w * g), whose columns from ``m`` on
+    are +inf padding: ``(values, columns)``, unsorted; padded picks get (inf, 0).
+
+    Exact two-stage selection when ``w >= 2 kk``: every one of the ``kk`` smallest
+    entries lies in one of the ``kk`` groups (columns ``j, j + w, ...``) with the smallest
+    minima, so a ``topk`` over the ``w`` group minima and one over their ``kk * g``
+    members replace a ``topk`` over the whole row.
+    """
+    import torch
+
+    b, width = D.shape
+    w = width // g
+    if w >= 2 * kk:
+        if offs is None:
+            offs = torch.arange(g, device=D.device) * w
+        G = D.view(b, g, w).amin(1)
+        gi = torch.topk(G, kk, dim=1, largest=False, sorted=False).indices
+        cols = (gi[:, :, None] + offs[None, None, :]).reshape(b, -1)
+        v, j = torch.topk(D.gather(1, cols), kk, dim=1, largest=False, sorted=False)
+        i = cols.gather(1, j)
+    else:
+        v, i = torch.topk(D[:, :m], kk, dim=1, largest=False, sorted=False)
+    keep = i < m  # padded columns can only be picked when m < kk groups
+    if not bool(keep.all()):
+        v = torch.where(keep, v, torch.full_like(v, float("inf")))
+        i = torch.where(keep, i, torch.zeros_like(i))
+    return v, i
 
 
 class TorchBruteForce:
@@ -227,20 +261,7 @@ class TorchBruteForce:
                 D = torch.full((b, w * g), float("inf"), dtype=torch.float32, device=q.device)
                 offs = torch.arange(g, device=q.device) * w
             torch.mm(q, Xaug[s:e].T, out=D[:, :m])
-            if w >= 2 * kk:
-                # exact two-stage top-kk: every one of the kk smallest entries lies in
-                # one of the kk groups (columns j, j + w, ...) with the smallest minima
-                G = D.view(b, g, w).amin(1)
-                gi = torch.topk(G, kk, dim=1, largest=False, sorted=False).indices
-                cols = (gi[:, :, None] + offs[None, None, :]).reshape(b, -1)
-                v, j = torch.topk(D.gather(1, cols), kk, dim=1, largest=False, sorted=False)
-                i = cols.gather(1, j)
-            else:
-                v, i = torch.topk(D[:, :m], kk, dim=1, largest=False, sorted=False)
-            keep = i < m  # padded columns can only be picked when m < kk groups
-            if not bool(keep.all()):
-                v = torch.where(keep, v, torch.full_like(v, float("inf")))
-                i = torch.where(keep, i, torch.zeros_like(i))
+            v, i = _smallest(D, m, kk, g, offs)
             best_d.append(v)
             best_i.append(i + s)
         d = torch.cat(best_d, 1)
@@ -304,6 +325,272 @@ class TorchBruteForce:
                 torch.set_num_threads(old)
         sq = exact_sq_dist(Q, self._X, out_i)
         return _sort_rows(sq, out_i, k)
+
+
+def _float32_aug(Xc):
+    """Rows ``[x, ||x||^2]`` (float32) of centred points: one GEMM with ``[-2q, 1]`` gives
+    the ranking key ``||x||^2 - 2 <q, x>``."""
+    aug = np.empty((len(Xc), Xc.shape[1] + 1), dtype=np.float32)
+    aug[:, :-1] = Xc
+    aug[:, -1] = np.einsum("ij,ij->i", Xc, Xc)
+    return aug
+
+
+def _query_aug(Qc):
+    qa = np.empty((len(Qc), Qc.shape[1] + 1), dtype=np.float32)
+    qa[:, :-1] = -2.0 * Qc
+    qa[:, -1] = 1.0
+    return qa
+
+
+class TorchIVF:
+    """Approximate k-NN on torch with inverted lists (IVF), exact float64 re-rank.
+
+    ``fit`` partitions the points into ``nlist`` cells by k-means (Lloyd, float32
+    GEMMs, on at most ``max_train_per_list * nlist`` seeded points), cuts cells larger
+    than ``1.5 n_samples / nlist`` along their principal axis (so that every cell fits
+    one padded slot) and stores the points cell by cell. A search ranks the cells by
+    centroid distance and brute-forces the points of the ``nprobe`` nearest: one GEMM
+    per cell for all the queries that probe it, written into a per-query row of
+    ``nprobe`` slots, then the exact two-stage selection of :class:`TorchBruteForce`
+    over that row. The ``k + margin`` best candidates are re-ranked by exact float64
+    distances. The neighbour set is approximate (a true neighbour in an unprobed cell
+    is missed: measure recall on your data), the returned distances are exact. Rows
+    whose probed cells hold fewer than ``k`` points, and queries too large for a
+    float32 key, are searched exactly.
+
+    Parameters
+    ----------
+    nlist : int or None, default=None
+        Number of k-means cells (before cutting); ``None``: ``round(2 sqrt(n_samples))``,
+        at most ``n_samples // 39`` (490 cells for 60 000 points).
+    nprobe : int, default=12
+        Cells visited per query (recall and time grow with it). The defaults were chosen
+        on the shipped stereo model's 32-dim NUQ embeddings (60 000 points, KITTI
+        queries): recall@20 0.978, ~5x less CPU time than the exact search
+        (docs/performance.md).
+    n_iter : int, default=12
+        k-means iterations.
+    max_train_per_list : int, default=64
+        k-means runs on at most this many points per cell (a seeded subsample).
+    margin : int, default=2
+        Spare candidates re-ranked in float64 (float32 near-ties at the k-th place).
+    seed : int, default=0
+    device : str or torch.device, default="cpu"
+    n_jobs : int or None, default=None
+        CPU: threads over query blocks, each with one torch thread (as
+        :class:`TorchBruteForce`); ``None``: ``torch.get_num_threads()``.
+    query_block : int, default=1024
+        Queries per block (memory per worker ``query_block * nprobe * slot`` float32
+        values, 9 MiB at the defaults on 60 000 points).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> X = np.random.default_rng(0).normal(size=(2000, 4))
+    >>> sq, idx = TorchIVF(nprobe=60).fit(X).kneighbors(X[:2], 1)   # every cell: exact
+    >>> idx.ravel().tolist(), sq.ravel().tolist()
+    ([0, 1], [0.0, 0.0])
+    """
+
+    _GROUP = 16
+
+    def __init__(self, nlist=None, nprobe=12, n_iter=12, max_train_per_list=64, margin=2, seed=0,
+                 device="cpu", n_jobs=None, query_block=1024):
+        self.nlist = nlist
+        self.nprobe = nprobe
+        self.n_iter = n_iter
+        self.max_train_per_list = max_train_per_list
+        self.margin = margin
+        self.seed = seed
+        self.device = device
+        self.n_jobs = n_jobs
+        self.query_block = query_block
+
+    def _resolved_nlist(self, n):
+        if self.nlist is not None:
+            nlist = self.nlist
+            if isinstance(nlist, bool) or not isinstance(nlist, (int, np.integer)) or nlist < 1:
+                raise ValueError(f"nlist must be a positive integer, got {self.nlist!r}")
+            return int(min(nlist, n))
+        return int(max(1, min(round(2 * np.sqrt(n)), n // 39)))
+
+    def _check_params(self):
+        for name in ("nprobe", "n_iter", "max_train_per_list", "query_block", "margin"):
+            v = getattr(self, name)
+            lowest = 0 if name in ("n_iter", "margin") else 1
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lowest:
+                raise ValueError(f"{name} must be an integer >= {lowest}, got {v!r}")
+
+    def fit(self, X):
+        import torch
+
+        self._check_params()
+        X = np.ascontiguousarray(X, dtype=np.float64)
+        self.n_samples_, self.n_features_ = n, d = X.shape
+        self._X = X
+        self._exact = None
+        self._center = X.mean(axis=0)
+        Xc = X - self._center
+        self._max_norm = float(np.sqrt(np.einsum("ij,ij->i", Xc, Xc).max())) if n else 0.0
+        if not np.isfinite(self._max_norm):
+            raise ValueError(
+                "the (bandwidth-scaled) features are too large for a squared distance in "
+                "float64; rescale them or use a larger bandwidth"
+            )
+        if self._max_norm ** 2 >= _FLOAT32_SAFE_KEY:  # a float32 key would overflow: exact search
+            self._exact = TorchBruteForce(device=self.device, n_jobs=self.n_jobs).fit(X)
+            return self
+        dev = torch.device(self.device)
+        nlist = self._resolved_nlist(n)
+        Xt = torch.as_tensor(Xc.astype(np.float32), device=dev)
+        labels = self._assign(Xt, self._kmeans(Xt, nlist)).cpu().numpy()
+        g = self._GROUP
+        cap = max(g, -(-int(np.ceil(1.5 * n / nlist)) // g) * g)
+        cells = []  # point indices of each cell, big cells cut along their principal axis
+        order = np.argsort(labels, kind="stable")
+        for rows in np.split(order, np.cumsum(np.bincount(labels, minlength=nlist))[:-1]):
+            if len(rows) > cap:
+                A = Xc[rows] - Xc[rows].mean(axis=0)
+                axis = np.linalg.svd(A, full_matrices=False)[2][0]
+                rows = rows[np.argsort(A @ axis, kind="stable")]
+                cells.extend(np.array_split(rows, -(-len(rows) // cap)))
+            elif len(rows):
+                cells.append(rows)
+        self.nlist_ = len(cells)
+        self.slot_ = cap
+        pad = np.full((self.nlist_, cap), -1, dtype=np.int64)  # slot position -> point (-1: none)
+        for c, rows in enumerate(cells):
+            pad[c, :len(rows)] = rows
+        self._slots = pad.reshape(-1)
+        aug = np.zeros((self.nlist_ * cap, d + 1), dtype=np.float32)
+        aug[:, -1] = np.inf  # empty positions: key +inf for any query (its last entry is 1)
+        filled = self._slots >= 0
+        aug[filled] = _float32_aug(Xc[self._slots[filled]].astype(np.float32))
+        self._Xaug = torch.as_tensor(aug, device=dev).view(self.nlist_, cap, d + 1)
+        centroids = np.stack([Xc[rows].mean(axis=0) for rows in cells]).astype(np.float32)
+        caug = np.zeros((-(-self.nlist_ // g) * g, d + 1), dtype=np.float32)  # padded: key +inf
+        caug[:, -1] = np.inf
+        caug[:self.nlist_] = _float32_aug(centroids)
+        self._Caug = torch.as_tensor(caug, device=dev)
+        return self
+
+    def _assign(self, T, C, block=16384):
+        """Nearest centroid of each row of T (float32 GEMM key)."""
+        import torch
+
+        Caug = torch.cat([C, (C * C).sum(1, keepdim=True)], 1)
+        out = torch.empty(len(T), dtype=torch.int64, device=T.device)
+        for s in range(0, len(T), block):
+            t = T[s:s + block]
+            qa = torch.cat([-2.0 * t, torch.ones(len(t), 1, dtype=t.dtype, device=t.device)], 1)
+            out[s:s + len(t)] = (qa @ Caug.T).argmin(1)
+        return out
+
+    def _kmeans(self, Xt, nlist):
+        import torch
+
+        g = torch.Generator().manual_seed(int(self.seed))
+        n = len(Xt)
+        m = min(n, int(self.max_train_per_list) * nlist)
+        T = Xt[torch.randperm(n, generator=g)[:m].to(Xt.device)] if m < n else Xt
+        C = T[torch.randperm(len(T), generator=g)[:nlist].to(Xt.device)].clone()
+        for _ in range(int(self.n_iter)):
+            lab = self._assign(T, C)
+            counts = torch.bincount(lab, minlength=nlist)
+            sums = torch.zeros_like(C).index_add_(0, lab, T)
+            full = counts > 0
+            C[full] = sums[full] / counts[full, None].to(C.dtype)
+            empty = torch.nonzero(~full).ravel()
+            if len(empty):  # re-seed empty cells on random training points
+                C[empty] = T[torch.randint(len(T), (len(empty),), generator=g).to(Xt.device)]
+        return C
+
+    def __getstate__(self):
+        state = self.__dict__.copy()
+        for key in ("_Xaug", "_Caug"):
+            if key in state:
+                state[key] = state[key].cpu()
+        return state
+
+    def _exact_search(self, Q, k):
+        if self._exact is None:
+            self._exact = TorchBruteForce(device=self.device, n_jobs=self.n_jobs).fit(self._X)
+        return self._exact.kneighbors(Q, k)
+
+    def _candidates(self, qa, k2):
+        """Candidate slot positions (b, k2) of the augmented queries ``qa`` (b, d+1)."""
+        import torch
+
+        b = len(qa)
+        p = int(min(self.nprobe, self.nlist_))
+        cap = self.slot_
+        probe = _smallest(qa @ self._Caug.T, self.nlist_, p, self._GROUP)[1]
+        cells = probe.reshape(-1).cpu().numpy()
+        order = np.argsort(cells, kind="stable")
+        bounds = np.searchsorted(cells[order], np.arange(self.nlist_ + 1))
+        items = [c for c in range(self.nlist_) if bounds[c + 1] > bounds[c]]
+        queries = torch.as_tensor(order // p, device=qa.device)
+        # keys in cell order (each cell's GEMM writes one contiguous block), then per query
+        keys = torch.empty((b * p, cap), dtype=torch.float32, device=qa.device)
+
+        for c in items:
+            s, e = int(bounds[c]), int(bounds[c + 1])
+            torch.mm(qa[queries[s:e]], self._Xaug[c].T, out=keys[s:e])
+        inverse = torch.empty(b * p, dtype=torch.int64, device=qa.device)
+        inverse[torch.as_tensor(order, device=qa.device)] = torch.arange(b * p, device=qa.device)
+        rows = keys.index_select(0, inverse)
+        rows = rows.view(b, p * cap)
+        kk = min(k2, p * cap)
+        v, j = _smallest(rows, p * cap, kk, self._GROUP)
+        slot = probe.gather(1, j // cap) * cap + j % cap
+        return torch.where(torch.isfinite(v), slot, torch.full_like(slot, -1))
+
+    def kneighbors(self, Q, k):
+        """See :meth:`TorchBruteForce.kneighbors` (approximate neighbour sets)."""
+        import torch
+
+        _check_k(k, self.n_samples_)
+        Q = np.ascontiguousarray(Q, dtype=np.float64)
+        if self._exact is not None and not hasattr(self, "_Xaug"):
+            return self._exact.kneighbors(Q, k)
+        k2 = int(min(self.n_samples_, k + self.margin))
+        idx = np.empty((len(Q), k2), dtype=np.int64)
+        Qc = Q - self._center
+        q_norm = np.sqrt(np.einsum("ij,ij->i", Qc, Qc))
+        big = self._max_norm ** 2 + 2.0 * q_norm * self._max_norm >= _FLOAT32_SAFE_KEY
+        def work(starts):
+            with torch.no_grad():
+                for s in starts:
+                    qa = torch.as_tensor(_query_aug(Qc[s:s + int(self.query_block)]), device=self._Xaug.device)
+                    pos = self._candidates(qa, k2).cpu().numpy()
+                    idx[s:s + len(qa)] = np.where(pos >= 0, self._slots[np.maximum(pos, 0)], -1)
+
+        starts = list(range(0, len(Q), int(self.query_block)))
+        if self._Xaug.device.type != "cpu":
+            work(starts)
+        else:  # as TorchBruteForce: threads over query blocks, one torch thread each
+            n_workers = min(torch.get_num_threads() if self.n_jobs is None else effective_n_jobs(self.n_jobs),
+                            len(starts))
+            old = torch.get_num_threads()
+            torch.set_num_threads(1)
+            try:
+                if n_workers <= 1:
+                    work(starts)
+                else:  # the workers write disjoint rows of idx
+                    Parallel(n_jobs=n_workers, require="sharedmem")(
+                        delayed(work)(starts[w::n_workers]) for w in range(n_workers))
+            finally:
+                torch.set_num_threads(old)
+        found = idx >= 0
+        short = big | (found.sum(axis=1) < k)
+        idx = np.where(found, idx, 0)
+        sq = exact_sq_dist(Q, self._X, idx)
+        sq[~found] = np.inf
+        sq, idx = _sort_rows(sq, idx, k)
+        if short.any():
+            sq[short], idx[short] = self._exact_search(Q[short], k)
+        return sq, idx
 
 
 class SklearnNeighbors:
@@ -613,8 +900,8 @@ class FaissNeighbors:
         return SklearnNeighbors("brute").fit(self._X).kneighbors(Q, kk)[1]
 
 
-_ALGORITHMS = ("auto", "torch", "brute", "kd_tree", "ball_tree", "faiss-flat", "faiss-ivf",
-               "faiss-hnsw")
+_ALGORITHMS = ("auto", "torch", "torch-ivf", "brute", "kd_tree", "ball_tree", "faiss-flat",
+               "faiss-ivf", "faiss-hnsw")
 _FAISS = {"faiss": "flat", "faiss-flat": "flat", "faiss-ivf": "ivf", "faiss-hnsw": "hnsw"}
 
 
@@ -637,6 +924,8 @@ def make_neighbors(algorithm="auto", device="cpu", n_jobs=None, n_features=None)
         d = 16--64), where the blocked GEMM of the brute force wins; scikit-learn's own
         "auto" keeps trees up to d = 15, which is too far for this brute force. On a
         GPU device it is always the brute force. ``"torch"``: always the brute force.
+        ``"torch-ivf"``: :class:`TorchIVF` (approximate, no extra dependency) with its
+        default parameters (pass ``TorchIVF(nlist=..., nprobe=...)`` to set them).
         ``"brute"``, ``"kd_tree"``, ``"ball_tree"``: :class:`SklearnNeighbors`.
         ``"faiss-flat"`` (alias ``"faiss"``), ``"faiss-ivf"``, ``"faiss-hnsw"``:
         :class:`FaissNeighbors` with its default parameters (pass
@@ -659,6 +948,8 @@ def make_neighbors(algorithm="auto", device="cpu", n_jobs=None, n_features=None)
             return TorchBruteForce(device=device, n_jobs=n_jobs)
         if algorithm == "torch":
             return TorchBruteForce(device=device, n_jobs=n_jobs)
+        if algorithm == "torch-ivf":
+            return TorchIVF(device=device, n_jobs=n_jobs)
         if algorithm in ("brute", "kd_tree", "ball_tree"):
             return SklearnNeighbors(algorithm=algorithm, n_jobs=n_jobs)
         if algorithm in _FAISS:
@@ -668,7 +959,7 @@ def make_neighbors(algorithm="auto", device="cpu", n_jobs=None, n_features=None)
             f"algorithm={algorithm!r} is not supported; expected one of {_ALGORITHMS} "
             "or an object with a kneighbors method"
         )
-    if isinstance(algorithm, (TorchBruteForce, SklearnNeighbors, FaissNeighbors)):
+    if isinstance(algorithm, (TorchBruteForce, TorchIVF, SklearnNeighbors, FaissNeighbors)):
         return copy.deepcopy(algorithm)
     if hasattr(algorithm, "kneighbors"):
         return CustomNeighbors(algorithm)

@@ -36,7 +36,7 @@ from sklearn.utils.validation import _check_sample_weight, check_is_fitted, vali
 from ._validation import check_confidence_level, check_device
 from .decomposition import UncertaintyDecomposition
 from .kernels import get_kernel
-from .neighbors import FaissNeighbors, TorchBruteForce, make_neighbors
+from .neighbors import FaissNeighbors, TorchBruteForce, TorchIVF, make_neighbors
 
 __all__ = ["KNN_RULE_RATIO", "TRUNCATION_WARN_THRESHOLD", "NUQKernelRegressor",
            "TruncationWarning"]
@@ -84,6 +84,11 @@ def _kernel_moments(log_w, y_nb, log_prior, y_mean, y_var, log_c):
     return mean, var, tau2, log_mass
 
 
+def _is_approximate(backend):
+    """Whether a neighbour backend returns approximate neighbour sets (IVF, HNSW)."""
+    return isinstance(backend, TorchIVF) or (isinstance(backend, FaissNeighbors) and backend.index != "flat")
+
+
 def _predict_chunk(est, Xc):
     """Module-level task (picklable for process and cluster joblib backends)."""
     return est._chunk(Xc)
@@ -112,7 +117,7 @@ def _use_joblib_over_chunks(est, n_chunks):
     custom = type(backend) not in (LokyBackend, ThreadingBackend, SequentialBackend)
     if custom:
         return True
-    if isinstance(est.neighbors_, (TorchBruteForce, FaissNeighbors)):
+    if isinstance(est.neighbors_, (TorchBruteForce, TorchIVF, FaissNeighbors)):
         return False  # these parallelise inside each chunk
     return est.n_jobs is not None and est.n_jobs != 1
 
@@ -196,12 +201,15 @@ class NUQKernelRegressor(RegressorMixin, BaseEstimator):
         :class:`~bayesrisk.kernels.CallableKernel` sets its ``variance_constant``);
         in high dimension it makes ``tau^2`` vanishingly small (``1e-35`` at
         ``d = 256``), see docs/algorithms.md section 3.
-    algorithm : {"auto", "torch", "brute", "kd_tree", "ball_tree", "faiss-flat", \
-            "faiss-ivf", "faiss-hnsw"} or object, default="auto"
+    algorithm : {"auto", "torch", "torch-ivf", "brute", "kd_tree", "ball_tree", \
+            "faiss-flat", "faiss-ivf", "faiss-hnsw"} or object, default="auto"
         Neighbour search (:mod:`bayesrisk.neighbors`). "auto": a scikit-learn
         KD-tree when ``n_features <= 6`` on the CPU, else the exact blocked torch brute
         force ("torch"), the faster of the two for those shapes (measured crossover in
-        :func:`bayesrisk.neighbors.make_neighbors`); "brute",
+        :func:`bayesrisk.neighbors.make_neighbors`); "torch-ivf": approximate inverted
+        lists on torch (:class:`~bayesrisk.neighbors.TorchIVF`, no extra dependency;
+        exact distances to the neighbours it finds; docs/performance.md measures its
+        recall on stereo embeddings); "brute",
         "kd_tree", "ball_tree": scikit-learn ``NearestNeighbors``; "faiss-*": faiss
         flat (exact), IVF or HNSW (approximate neighbour sets, exact distances to
         them; needs the ``scale`` extra), tuned by passing a
@@ -449,8 +457,9 @@ class NUQKernelRegressor(RegressorMixin, BaseEstimator):
                 f"the bandwidth-scaled features reach |x/h| = {top:.3g}: squared distances "
                 "would overflow float64; use a larger bandwidth or rescale the features"
             )
-        self._fit_index(Xs)
-        if isinstance(self.bandwidth, str) and self.bandwidth == "knn":
+        knn_rule = isinstance(self.bandwidth, str) and self.bandwidth == "knn"
+        self._fit_index(Xs, exact=knn_rule)
+        if knn_rule:
             factor = self._knn_factor()
             scale = scale * factor
             Xs /= factor
@@ -469,10 +478,15 @@ class NUQKernelRegressor(RegressorMixin, BaseEstimator):
             )
         return self
 
-    def _fit_index(self, Xs):
+    def _fit_index(self, Xs, exact=False):
+        """Build ``neighbors_`` on the scaled features; ``exact``: an exact brute force
+        instead of an approximate backend (the "knn" rule's first pass: its 256 diagnostic
+        searches need the true neighbours, and the index is rebuilt after rescaling)."""
         self._X_scaled = Xs
         self.neighbors_ = make_neighbors(self.algorithm, device=self.device, n_jobs=self.n_jobs,
                                          n_features=Xs.shape[1])
+        if exact and _is_approximate(self.neighbors_):
+            self.neighbors_ = TorchBruteForce(device=self.device, n_jobs=self.n_jobs)
         self.neighbors_.fit(Xs)
 
     def _diagnostic_neighbors(self):

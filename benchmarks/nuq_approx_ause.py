@@ -28,11 +28,20 @@ Usage::
     python benchmarks/nuq_approx_ause.py --model pipe.pt --nprobe 32 --ef-search 128 --json out.json
     python benchmarks/nuq_approx_ause.py --model pipe.pt --scenes tsukuba,venus --downscale 2
     python benchmarks/nuq_approx_ause.py --model pipe.pt --quick     # 2 scenes at 1/4 size
+    # the shipped model on the real validation groups (AUSE model per group), stride 2 and 4:
+    python benchmarks/nuq_approx_ause.py --model pretrained --data-root ../shared/data \
+        --backends torch,torch-ivf,faiss-ivf --query-strides 2,4
 
 Backends (``--backends``): any NUQ ``algorithm`` string; default ``torch`` (exact, the
-reference, always run), ``faiss-flat`` (exact), ``faiss-ivf`` and ``faiss-hnsw``
+reference, always run), ``torch-ivf`` (approximate, no extra dependency; tuned by
+``--ivf-nlist``/``--ivf-nprobe``), ``faiss-flat`` (exact), ``faiss-ivf`` and ``faiss-hnsw``
 (approximate; tuned by ``--nlist``/``--nprobe`` and ``--hnsw-m``/``--ef-search``). The
-faiss rows are skipped with a note when faiss is not installed.
+faiss rows are skipped with a note when faiss is not installed. ``--query-strides`` adds
+rows that query NUQ on every ``s``-th cell of the 1/4 grid (the pipeline's
+``nuq_query_stride``; the first stride is the reference's). ``--data-root`` evaluates the
+real validation groups of the shipped model's recipe (``bayesrisk.experiments.pretrain``)
+instead of bundled scenes and reports AUSE(model) per group; ``--model pretrained`` loads
+the shipped model. The network runs at the pipeline's inference scale, as ``predict`` does.
 """
 from __future__ import annotations
 
@@ -47,7 +56,7 @@ import numpy as np
 
 EVAL_SCENES = ("cones", "teddy", "tsukuba", "venus")
 QUICK_SCENES = ("tsukuba", "venus")
-BACKENDS = ("torch", "faiss-flat", "faiss-ivf", "faiss-hnsw")
+BACKENDS = ("torch", "torch-ivf", "faiss-flat", "faiss-ivf", "faiss-hnsw")
 REFERENCE = "torch"
 
 
@@ -61,8 +70,13 @@ def _has_faiss():
 
 def _algorithm(name, args):
     """The NUQ ``algorithm`` value for a backend name and the tuning flags."""
-    from bayesrisk.neighbors import FaissNeighbors
+    from bayesrisk.neighbors import FaissNeighbors, TorchIVF
 
+    if name == "torch-ivf" and (args.ivf_nlist is not None or args.ivf_nprobe is not None):
+        kw = {"nlist": args.ivf_nlist}
+        if args.ivf_nprobe is not None:
+            kw["nprobe"] = args.ivf_nprobe
+        return TorchIVF(**kw)
     if name == "faiss-ivf" and (args.nlist is not None or args.nprobe is not None):
         kw = {"nlist": args.nlist}
         if args.nprobe is not None:
@@ -76,14 +90,17 @@ def _algorithm(name, args):
     return name
 
 
-def evaluation_inputs(pipe, dataset, verbose=True):
+def evaluation_inputs(pipe, dataset, verbose=True, group=None):
     """Run the network once per image: what the NUQ maps and the metrics need.
 
-    Returns a list of dicts (name, gt, valid, disparity, data, emb, size), as
-    ``pipe.predict`` + ``evaluate_prediction`` would compute them.
+    Returns a list of dicts (name, gt, valid, disparity, data, emb, size, factor, group),
+    as ``pipe.predict`` + ``evaluate_prediction`` would compute them (at the pipeline's
+    inference scale: ``size`` is the resized pair's, ``factor`` the px of the input per px
+    of it; the model map is brought back by :func:`model_map`).
     """
     import torch
 
+    from bayesrisk.stereo.pipeline import _resize
     from bayesrisk.stereo.prediction import to_image_tensor
 
     edges = torch.as_tensor(pipe.bin_edges_, dtype=torch.float32)
@@ -94,8 +111,18 @@ def evaluation_inputs(pipe, dataset, verbose=True):
             sample = dataset[i]
             lt = to_image_tensor(sample["left"], "left")
             rt = to_image_tensor(sample["right"], "right")
+            h, w = lt.shape[-2:]
+            scale = pipe._resolve_scale(lt, rt, centers)
+            if scale != 1.0:
+                lt, rt = _resize(lt, scale), _resize(rt, scale)
             logits, emb = pipe._forward(lt, rt)
             mean, data = pipe._data_maps(logits, centers)
+            factor = w / lt.shape[-1]
+            if scale != 1.0:
+                from bayesrisk.stereo.pipeline import _resize_map
+
+                mean = _resize_map(mean, (h, w)) * factor
+                data = _resize_map(data, (h, w)) * (factor ** 2 if pipe.data_uncertainty == "variance" else 1.0)
             images.append({
                 "name": sample.get("name", str(i)),
                 "gt": sample["disparity"].numpy(),
@@ -104,12 +131,25 @@ def evaluation_inputs(pipe, dataset, verbose=True):
                 "data": data.numpy().astype(np.float32, copy=False)[0],
                 "emb": emb,
                 "size": tuple(lt.shape[-2:]),
+                "full_size": (h, w),
+                "factor": factor,
+                "group": group,
             })
             if verbose:
-                print(f"  {images[-1]['name']}: {lt.shape[-2]}x{lt.shape[-1]} px, "
+                print(f"  {images[-1]['name']}: {lt.shape[-2]}x{lt.shape[-1]} px (scale {scale:.3g}), "
                       f"{emb.shape[-2] * emb.shape[-1]} cells, {int(images[-1]['valid'].sum())} valid px",
                       flush=True)
     return images
+
+
+def model_map(view, im):
+    """The pipeline's NUQ map of one evaluation image at its input size (px**2)."""
+    model = view._nuq_maps(im["emb"], im["size"])
+    if tuple(im["size"]) != tuple(im.get("full_size", im["size"])):
+        from bayesrisk.stereo.pipeline import _resize_map
+
+        model = _resize_map(model, im["full_size"]) * im["factor"] ** 2
+    return model.numpy().astype(np.float64, copy=False)[0]
 
 
 def _flat_cells(images):
@@ -117,30 +157,41 @@ def _flat_cells(images):
                            for im in images])
 
 
-def run_backend(pipe, images, name, algorithm, recall_queries, reference=None):
-    """Refit NUQ with ``algorithm``, predict the maps, score them. Returns (row, extras)."""
+def run_backend(pipe, images, name, algorithm, recall_queries, reference=None, stride=None):
+    """Refit NUQ with ``algorithm`` (and ``nuq_query_stride=stride`` if given), predict the
+    maps, score them. Returns (row, extras)."""
     from bayesrisk.nuq import NUQKernelRegressor
     from bayesrisk.stereo.evaluation import StereoEvaluation, evaluate_maps
 
     params = pipe.nuq_.get_params(deep=False)
     params["algorithm"] = algorithm
-    view = copy.copy(pipe).refit_nuq(NUQKernelRegressor(**params))  # shares the network; only NUQ differs
+    view = copy.copy(pipe)  # shares the network; only NUQ differs
+    if stride is not None:
+        view.nuq_query_stride = stride
+    view.refit_nuq(NUQKernelRegressor(**params))
     est, fit_s = view.nuq_, view.nuq_seconds_
     evaluation, models, predict_s = StereoEvaluation(), [], 0.0
+    groups = {}
     for im in images:
         t0 = time.perf_counter()
-        model = view._nuq_maps(im["emb"], im["size"]).numpy().astype(np.float64, copy=False)[0]
+        model = model_map(view, im)
         seconds = time.perf_counter() - t0
         predict_s += seconds
         models.append(model)
-        evaluation.add(evaluate_maps(im["gt"], im["valid"], im["disparity"], data=im["data"], model=model,
-                                     name=im["name"], seconds=seconds, curves=False))
+        row_im = evaluate_maps(im["gt"], im["valid"], im["disparity"], data=im["data"], model=model,
+                               name=im["name"], seconds=seconds, curves=False)
+        evaluation.add(row_im)
+        if im.get("group") is not None:
+            groups.setdefault(im["group"], StereoEvaluation()).add(row_im)
     summary = evaluation.summary()
     k = est.n_neighbors_
     _, idx = est.neighbors_.kneighbors(recall_queries / est.bandwidth_, k)
     idx = np.asarray(idx, dtype=np.int64)
+    label = name if isinstance(algorithm, str) else f"{name} ({_describe(algorithm)})"
+    if stride is not None:
+        label += f", stride {stride}"
     row = {
-        "backend": name if isinstance(algorithm, str) else f"{name} ({_describe(algorithm)})",
+        "backend": label,
         "fit_s": fit_s,
         "predict_s": predict_s,
         "recall_at_k": 1.0,
@@ -150,12 +201,14 @@ def run_backend(pipe, images, name, algorithm, recall_queries, reference=None):
         "rel_ause_model": 0.0,
         "rel_ause_total": 0.0,
         "median_model_ratio": 1.0,
+        "groups": {g: ev.summary()["ause_model"] for g, ev in groups.items()},
     }
     if reference is not None:
         ref_idx, ref_models, ref_row = reference
         row["recall_at_k"] = float(np.mean([len(np.intersect1d(a, b)) / k for a, b in zip(idx, ref_idx)]))
         for key in ("ause_model", "ause_total"):
             row[f"rel_{key}"] = (row[key] - ref_row[key]) / ref_row[key] if ref_row[key] else float("nan")
+        ref_models = ref_models if len(ref_models) == len(models) else models
         ratios = np.concatenate([
             (m[im["valid"].astype(bool)] / np.maximum(r[im["valid"].astype(bool)], np.finfo(float).tiny))
             for m, r, im in zip(models, ref_models, images)])
@@ -164,25 +217,37 @@ def run_backend(pipe, images, name, algorithm, recall_queries, reference=None):
 
 
 def _describe(algorithm):
-    keys = ("nlist", "nprobe") if algorithm.index == "ivf" else ("M", "ef_search")
+    keys = ("nlist", "nprobe") if getattr(algorithm, "index", "ivf") == "ivf" else ("M", "ef_search")
     return ", ".join(f"{k}={getattr(algorithm, k)}" for k in keys)
 
 
 def format_table(rows):
+    groups = list(rows[0].get("groups", {})) if rows else []
     head = ("backend", "fit (s)", "predict (s)", "recall@k", "AUSE model", "Δ model", "AUSE total",
-            "Δ total", "median τ² / exact")
+            "Δ total", "median τ² / exact", *(f"AUSE model: {g}" for g in groups))
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         lines.append(
             f"| {r['backend']} | {r['fit_s']:.2f} | {r['predict_s']:.2f} | {r['recall_at_k']:.3f} | "
             f"{r['ause_model']:.4f} | {100 * r['rel_ause_model']:+.1f} % | {r['ause_total']:.4f} | "
-            f"{100 * r['rel_ause_total']:+.1f} % | {r['median_model_ratio']:.3f} |")
+            f"{100 * r['rel_ause_total']:+.1f} % | {r['median_model_ratio']:.3f} |"
+            + "".join(f" {r['groups'].get(g, float('nan')):.4f} |" for g in groups))
     return "\n".join(lines)
 
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--model", required=True, help="a file written by StereoUncertaintyPipeline.save")
+    p.add_argument("--model", required=True,
+                   help="a file written by StereoUncertaintyPipeline.save, or 'pretrained' (the shipped model)")
+    p.add_argument("--data-root", default=None,
+                   help="evaluate the real validation groups of the shipped model's recipe under this root "
+                        "(<root>/real; with --with-test also the bundled test scenes) instead of --scenes")
+    p.add_argument("--with-test", action="store_true", help="with --data-root: add the bundled test group")
+    p.add_argument("--ivf-nlist", type=int, default=None, help="torch-ivf cells (default round(sqrt(N)))")
+    p.add_argument("--ivf-nprobe", type=int, default=None, help="torch-ivf cells probed (default: TorchIVF's)")
+    p.add_argument("--query-strides", default=None,
+                   help="comma-separated nuq_query_stride values (default: the pipeline's); the reference "
+                        "uses the first")
     p.add_argument("--scenes", default=None,
                    help=f"comma-separated bundled Middlebury scenes (default {','.join(EVAL_SCENES)})")
     p.add_argument("--downscale", type=float, default=None, help="downscale the scenes by this factor")
@@ -208,18 +273,31 @@ def main(argv=None):
     scenes = args.scenes.split(",") if args.scenes else list(QUICK_SCENES if args.quick else EVAL_SCENES)
     downscale = args.downscale if args.downscale is not None else (4.0 if args.quick else None)
     n_recall = min(args.recall_queries, 500) if args.quick else args.recall_queries
-    pipe = StereoUncertaintyPipeline.load(args.model, device=args.device)
+    pipe = (StereoUncertaintyPipeline.pretrained(device=args.device) if args.model == "pretrained"
+            else StereoUncertaintyPipeline.load(args.model, device=args.device))
+    pipe.verbose = 0
     if pipe.nuq_ is None:
         raise SystemExit(f"{args.model}: the pipeline has no NUQ (model_uncertainty={pipe.model_uncertainty!r})")
     X = np.asarray(pipe.nuq_train_embeddings_)
     print(f"pipeline {args.model}: max_disp {pipe.max_disp}, NUQ {pipe.nuq_!r} fitted on {len(X)} cells, "
           f"E = {X.shape[1]}; torch threads {torch.get_num_threads()}")
-    dataset = BundledMiddlebury(scenes, max_disp=pipe.max_disp, downscale=downscale)
-    print(f"network on {len(dataset)} scene(s) {scenes} (downscale {downscale}), once:")
     t0 = time.perf_counter()
-    images = evaluation_inputs(pipe, dataset)
+    if args.data_root:
+        from bayesrisk.experiments.pretrain import EVAL_GROUPS, _group_dataset
+
+        images, scenes = [], []
+        for group, (source, group_scenes, _) in EVAL_GROUPS.items():
+            if source == "bundled" and not args.with_test:
+                continue
+            print(f"network on {group} {list(group_scenes)}, once:")
+            images += evaluation_inputs(pipe, _group_dataset(args.data_root, source, group_scenes), group=group)
+            scenes += list(group_scenes)
+    else:
+        dataset = BundledMiddlebury(scenes, max_disp=pipe.max_disp, downscale=downscale)
+        print(f"network on {len(dataset)} scene(s) {scenes} (downscale {downscale}), once:")
+        images = evaluation_inputs(pipe, dataset)
     network_s = time.perf_counter() - t0
-    cells = _flat_cells(images)
+    cells = pipe._project(_flat_cells(images))  # NUQ's features (PCA-reduced when the pipeline has one)
     pick = np.sort(np.random.default_rng(0).choice(len(cells), size=min(n_recall, len(cells)), replace=False))
     recall_q = np.asarray(cells[pick], dtype=np.float64)
 
@@ -231,17 +309,20 @@ def main(argv=None):
         names = [b for b in names if not b.startswith("faiss")]
         if skipped:
             print(f"faiss is not installed: skipping {', '.join(skipped)} (pip install 'bayesrisk[scale]')")
+    strides = [int(v) for v in args.query_strides.split(",")] if args.query_strides else [None]
     rows, reference = [], None
-    for name in names:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", category=UserWarning)  # truncation, as in the pipeline's fit
-            row, (idx, models) = run_backend(pipe, images, name, _algorithm(name, args), recall_q, reference)
-        if reference is None:
-            reference = (idx, models, row)
-        rows.append(row)
-        print(f"  {row['backend']}: fit {row['fit_s']:.2f} s, predict {row['predict_s']:.2f} s, "
-              f"recall@{pipe.nuq_.n_neighbors_} {row['recall_at_k']:.3f}, AUSE model {row['ause_model']:.4f}",
-              flush=True)
+    for stride in strides:
+        for name in names:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", category=UserWarning)  # truncation, as in the pipeline's fit
+                row, (idx, models) = run_backend(pipe, images, name, _algorithm(name, args), recall_q, reference,
+                                                 stride=stride)
+            if reference is None:
+                reference = (idx, models, row)
+            rows.append(row)
+            print(f"  {row['backend']}: fit {row['fit_s']:.2f} s, predict {row['predict_s']:.2f} s, "
+                  f"recall@{pipe.nuq_.n_neighbors_} {row['recall_at_k']:.3f}, AUSE model {row['ause_model']:.4f}"
+                  + "".join(f", {g} {v:.4f}" for g, v in row["groups"].items()), flush=True)
     result = {
         "model": str(args.model), "scenes": scenes, "downscale": downscale,
         "n_train": len(X), "embedding_dim": int(X.shape[1]), "k": int(pipe.nuq_.n_neighbors_),

@@ -15,11 +15,19 @@ Usage::
 
 ``--model pretrained|PATH`` times a fitted pipeline end to end instead (the shipped model by
 default): on a ``--height`` x ``--width`` pair (``--left``/``--right`` image files, or a synthetic
-scene), the network part (inference-scale pass + forward, what any disparity network pays) against
-the full ``predict`` (plus data uncertainty, NUQ model uncertainty and the calibrated interval), and
-prints the overhead of the uncertainty as a percentage of the network part::
+scene), the network part (inference-scale pass + forward, what any disparity network pays), the data
+uncertainty alone (``_data_maps``: PMF mean and variance; with the softmax-based formula of before
+as a reference), the model uncertainty alone (``_nuq_maps``: NUQ tau**2 on the query grid,
+upsampled) and the full ``predict`` (everything, calibrated interval included), and prints the
+overhead of the uncertainty (predict - network) as a percentage of the network part. With
+``--nuq-algorithm a,b,...`` the NUQ is refitted with each search and every variant is timed in the
+same run, interleaved (medians of ``--repeats``); a calibrated pipeline keeps its calibration for
+the refitted NUQ (``refit_nuq`` drops it; its cost does not depend on the fitted scales)::
 
     python benchmarks/stereo_speed.py --model pretrained --height 375 --width 1242 --repeats 3
+    python benchmarks/stereo_speed.py --model pretrained --left L.png --right R.png --nuq-algorithm torch,torch-ivf
+    python benchmarks/stereo_speed.py --model pretrained --left L.png --right R.png --nuq-algorithm torch-ivf \
+        --with-before          # + the variant of before (exact search, softmax moments), same run
 
 ``--with-uncertainty`` times, after the final-head forward, ``pmf_moments`` + ``pmf_interval`` on the
 logits (data uncertainty) and ``NUQKernelRegressor.predict_uncertainty`` on the 1/4-grid embedding
@@ -92,7 +100,7 @@ def _uncertainty(args, model, out, device):
              + scale * rng.standard_normal((args.nuq_train, queries.shape[1]))).astype(np.float32)
     target = rng.uniform(0, model.max_disp, args.nuq_train)
     import inspect
-    kwargs = {"algorithm": args.nuq_algorithm}
+    kwargs = {"algorithm": args.nuq_algorithm or "auto"}
     if "device" in inspect.signature(NUQKernelRegressor).parameters:
         kwargs["device"] = args.device                            # NUQ's own torch backend
     nuq = NUQKernelRegressor(**kwargs).fit(train, target)
@@ -152,12 +160,33 @@ def child(args):
     print(json.dumps(res))
 
 
+def _softmax_moments(logits, centers, dim=1, widths=None):
+    """``pmf_moments`` as computed before its tiled path (softmax, then two passes): the reference."""
+    import torch
+
+    p = torch.softmax(logits, dim=dim)
+    shape = [1] * logits.ndim
+    shape[dim] = -1
+    c = torch.as_tensor(centers, dtype=logits.dtype).reshape(shape)
+    mean = (p * c).sum(dim)
+    var = (p * (c - mean.unsqueeze(dim)).square()).sum(dim)
+    if widths is not None:
+        var = var + (p * torch.as_tensor(widths, dtype=logits.dtype).reshape(shape).square() / 12.0).sum(dim)
+    return mean, var
+
+
+BEFORE = "before: torch, softmax moments"
+
+
 def pipeline_speed(args):
-    """Network part vs full predict of a fitted pipeline; prints one line and returns a dict."""
+    """Network part vs data uncertainty, model uncertainty and the full predict of a fitted
+    pipeline, for each ``--nuq-algorithm`` (NUQ refitted with it; default: as loaded), all in
+    one run and interleaved; prints one line per algorithm and returns the rows."""
     import numpy as np
     import torch
 
     import bayesrisk.stereo.pipeline as pipe_mod
+    from bayesrisk.nuq import NUQKernelRegressor
     from bayesrisk.stereo import StereoUncertaintyPipeline
     from bayesrisk.stereo.prediction import to_image_tensor
 
@@ -181,30 +210,81 @@ def pipeline_speed(args):
     def network():
         scale = pipe._resolve_scale(lt, rt, centers)
         a, b = (lt, rt) if scale == 1.0 else (pipe_mod._resize(lt, scale), pipe_mod._resize(rt, scale))
-        return pipe._forward(a, b), scale
+        return pipe._forward(a, b), scale, a
 
-    network()
-    pipe.predict(left, right)  # warm-up (allocations, NUQ search structures)
-    net_t, full_t = [], []
-    for _ in range(args.repeats):
+    # one NUQ per algorithm, refitted on the stored embeddings (None: the pipeline's own)
+    names = args.nuq_algorithm.split(",") if args.nuq_algorithm else [None]
+    if args.with_before:
+        names = [BEFORE] + names
+    variants = {}
+    calibration = getattr(pipe, "calibration_", None)  # refit_nuq drops it; kept for timing (same work)
+    for name in names:
+        if name is None or pipe.nuq_ is None:
+            variants[name or "as loaded"] = (pipe.nuq_, float("nan"))
+            continue
         t0 = time.perf_counter()
-        (_, emb), scale = network()
-        net_t.append(time.perf_counter() - t0)
-        t0 = time.perf_counter()
-        pred = pipe.predict(left, right)
-        full_t.append(time.perf_counter() - t0)
-    net, full = float(np.median(net_t)), float(np.median(full_t))
-    row = {"model": args.model, "input": list(lt.shape[-2:]), "threads": args.threads, "inference_scale": scale,
-           "network_s": net, "predict_s": full, "uncertainty_overhead": (full - net) / net,
-           "nuq_queries": int(np.prod(emb.shape[-2:]) // max(1, int(pipe.nuq_query_stride)) ** 2),
-           "nuq_points": int(len(pipe.nuq_train_targets_)) if pipe.nuq_ is not None else 0,
-           "nuq_dim": int(pipe.nuq_train_embeddings_.shape[1]) if pipe.nuq_ is not None else 0,
-           "calibrated": getattr(pipe, "calibration_", None) is not None, "mean_disparity": float(pred.disparity.mean())}
-    print(f"{args.model}: input {tuple(row['input'])} x{args.threads} threads, inference scale {scale:.3g}: "
-          f"network {net:.3f} s, predict with data + model uncertainty {full:.3f} s -> uncertainty adds "
-          f"{100 * row['uncertainty_overhead']:.1f} % (NUQ: ~{row['nuq_queries']} queries against "
-          f"{row['nuq_points']} points in {row['nuq_dim']} dims)")
-    return row
+        algorithm = "torch" if name == BEFORE else name
+        pipe.refit_nuq(NUQKernelRegressor(**dict(pipe.nuq_.get_params(deep=False), algorithm=algorithm)))
+        variants[name] = (pipe.nuq_, time.perf_counter() - t0)
+        pipe.calibration_ = calibration
+    tiled_moments = pipe_mod.pmf_moments
+
+    def use(key, nuq):
+        """Select a variant: its NUQ, and for BEFORE the softmax moments in the pipeline module."""
+        pipe.nuq_ = nuq
+        pipe_mod.pmf_moments = _softmax_moments if key == BEFORE else tiled_moments
+
+    (_, emb), scale, a = network()
+    for key, (nuq, _) in variants.items():  # warm-up (allocations, search structures)
+        use(key, nuq)
+        pipe.predict(left, right)
+    times = {key: {"network": [], "data": [], "data_softmax": [], "model": [], "predict": []} for key in variants}
+    with torch.no_grad():
+        for _ in range(args.repeats):
+            for key, (nuq, _) in variants.items():
+                use(key, nuq)
+                t = times[key]
+                t0 = time.perf_counter()
+                (logits, emb), scale, a = network()
+                t["network"].append(time.perf_counter() - t0)
+                t0 = time.perf_counter()
+                pipe._data_maps(logits, centers)
+                t["data"].append(time.perf_counter() - t0)
+                t0 = time.perf_counter()
+                _softmax_moments(logits, centers)
+                t["data_softmax"].append(time.perf_counter() - t0)
+                if nuq is not None:
+                    t0 = time.perf_counter()
+                    pipe._nuq_maps(emb, tuple(a.shape[-2:]))
+                    t["model"].append(time.perf_counter() - t0)
+                t0 = time.perf_counter()
+                pred = pipe.predict(left, right)
+                t["predict"].append(time.perf_counter() - t0)
+    use(None, pipe.nuq_)
+    rows = []
+    for key, (nuq, fit_s) in variants.items():
+        med = {k: (float(np.median(v)) if v else 0.0) for k, v in times[key].items()}
+        net, full = med["network"], med["predict"]
+        row = {"model": args.model, "nuq_algorithm": key, "input": list(lt.shape[-2:]), "threads": args.threads,
+               "inference_scale": scale, "repeats": args.repeats, "network_s": net, "data_s": med["data"],
+               "data_softmax_s": med["data_softmax"], "model_s": med["model"], "predict_s": full,
+               "uncertainty_overhead": (full - net) / net, "nuq_fit_s": fit_s,
+               "nuq_queries": int(np.prod(emb.shape[-2:]) // max(1, int(pipe.nuq_query_stride)) ** 2),
+               "nuq_points": int(len(pipe.nuq_train_targets_)) if nuq is not None else 0,
+               "nuq_dim": int(pipe.nuq_train_embeddings_.shape[1]) if nuq is not None else 0,
+               "calibrated": getattr(pipe, "calibration_", None) is not None,
+               "mean_disparity": float(pred.disparity.mean())}
+        rows.append(row)
+        print(f"{args.model} [NUQ {key}]: input {tuple(row['input'])} x{args.threads} threads, inference scale "
+              f"{scale:.3g}, median of {args.repeats}: network {net:.3f} s | data uncertainty {med['data']:.3f} s "
+              f"({100 * med['data'] / net:.1f} %; softmax reference {med['data_softmax']:.3f} s) | model "
+              f"uncertainty {med['model']:.3f} s ({100 * med['model'] / net:.1f} %; ~{row['nuq_queries']} queries "
+              f"against {row['nuq_points']} points in {row['nuq_dim']} dims) | predict {full:.3f} s -> "
+              f"uncertainty adds {100 * row['uncertainty_overhead']:.1f} %", flush=True)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(rows, f, indent=1)
+    return rows if len(rows) > 1 else rows[0]
 
 
 def main(argv=None):
@@ -221,8 +301,14 @@ def main(argv=None):
                    help="time forward + backward + Adam step in train mode (all heads)")
     p.add_argument("--with-uncertainty", action="store_true")
     p.add_argument("--nuq-train", type=int, default=50_000)
-    p.add_argument("--nuq-algorithm", default="auto",
-                   help="NUQ neighbour search: auto, torch, faiss-ivf, faiss-hnsw, ... (see bayesrisk.neighbors)")
+    p.add_argument("--nuq-algorithm", default=None,
+                   help="NUQ neighbour search: auto, torch, torch-ivf, faiss-ivf, faiss-hnsw, ... (see "
+                        "bayesrisk.neighbors; default auto). With --model: comma-separated, NUQ refitted with "
+                        "each and timed in the same run (default: the pipeline's own)")
+    p.add_argument("--json", default=None, help="with --model: write the rows as JSON here")
+    p.add_argument("--with-before", action="store_true",
+                   help="with --model: add the variant of before the speed work (exact torch search and the "
+                        "softmax-based PMF moments), timed in the same run")
     p.add_argument("--model", default=None, help="'pretrained' or a model file: time that pipeline end to end")
     p.add_argument("--left", default=None, help="with --model: left image file (default: a synthetic scene)")
     p.add_argument("--right", default=None, help="with --model: right image file")

@@ -213,3 +213,56 @@ def test_torch_argument_errors():
         pmf_entropy(logits, dim=2)
     with pytest.raises(TypeError, match="floating-point"):
         pmf_confidence(torch.zeros(2, 4, dtype=torch.long))
+
+
+def _softmax_moments64(logits, centers, dim, widths=None):
+    p = torch.softmax(logits.double(), dim=dim)
+    shape = [1] * logits.ndim
+    shape[dim] = -1
+    c = torch.as_tensor(centers, dtype=torch.float64).reshape(shape)
+    mean = (p * c).sum(dim)
+    var = (p * (c - mean.unsqueeze(dim)) ** 2).sum(dim)
+    if widths is not None:
+        var = var + (p * torch.as_tensor(widths, dtype=torch.float64).reshape(shape) ** 2 / 12).sum(dim)
+    return mean, var
+
+
+@pytest.mark.parametrize("case", ["bkhw_sliced", "rows_last", "bins_first_tiled", "vector", "float64"])
+def test_pmf_moments_tiled_path_matches_softmax(case, monkeypatch):
+    """Without autograd pmf_moments runs tile by tile; it must equal the softmax formulas."""
+    import bayesrisk.distribution as dist
+
+    g = torch.Generator().manual_seed(0)
+    K = 24
+    centers = torch.linspace(0.5, 40.0, K)
+    widths = None
+    if case == "bkhw_sliced":  # non-contiguous view, as the stereo pipeline's cropped logits
+        logits, dim = (6 * torch.randn(2, K, 13, 37, generator=g))[:, :, :11, :30], 1
+        widths = torch.rand(K, generator=g) + 0.5
+    elif case == "rows_last":
+        logits, dim = 8 * torch.randn(300, K, generator=g), -1
+    elif case == "bins_first_tiled":  # tiles smaller than a row: chunks along the last axis
+        monkeypatch.setattr(dist, "_MOMENT_TILE", 5 * K)
+        logits, dim = 3 * torch.randn(K, 4, 23, generator=g), 0
+        logits[:, 0, 0] = -float("inf")
+        logits[0, 0, 0] = 1.0  # a one-bin PMF among -inf logits: variance 0
+    elif case == "vector":
+        logits, dim = 1e4 * torch.randn(K, generator=g), 0  # large logits: stable
+    else:
+        logits, dim = 5 * torch.randn(3, K, 7, dtype=torch.float64, generator=g), 1
+    with torch.no_grad():
+        mean, var = pmf_moments(logits, centers, dim=dim, widths=widths)
+    ref_mean, ref_var = _softmax_moments64(logits, centers, dim % logits.ndim, widths)
+    assert mean.shape == ref_mean.shape and mean.dtype == logits.dtype
+    tol = 1e-12 if logits.dtype == torch.float64 else 1e-5
+    torch.testing.assert_close(mean.double(), ref_mean, rtol=tol, atol=tol * 40)
+    torch.testing.assert_close(var.double(), ref_var, rtol=10 * tol, atol=tol * 40)
+    if case == "bins_first_tiled":
+        assert float(var[0, 0]) == 0.0 and float(mean[0, 0]) == pytest.approx(0.5)
+
+
+def test_pmf_moments_keeps_the_autograd_path():
+    logits = torch.randn(4, 6, requires_grad=True)
+    mean, var = pmf_moments(logits, torch.arange(6.0))
+    (mean.sum() + var.sum()).backward()
+    assert logits.grad is not None and torch.isfinite(logits.grad).all()

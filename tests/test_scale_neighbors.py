@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from sklearn.base import clone
 
-from bayesrisk.neighbors import FaissNeighbors, TorchBruteForce, make_neighbors
+from bayesrisk.neighbors import FaissNeighbors, TorchBruteForce, TorchIVF, make_neighbors
 from bayesrisk.nuq import NUQKernelRegressor
 
 try:
@@ -149,7 +149,7 @@ def test_approx_ause_benchmark_smoke(tiny_saved_pipeline, tmp_path, capsys):
     assert json.loads(out.read_text())["rows"] == json.loads(json.dumps(res["rows"]))
     assert "| backend |" in capsys.readouterr().out
     rows = {r["backend"]: r for r in res["rows"]}
-    expected = ["torch"] + (["faiss-flat", "faiss-ivf", "faiss-hnsw"] if faiss is not None else [])
+    expected = ["torch", "torch-ivf"] + (["faiss-flat", "faiss-ivf", "faiss-hnsw"] if faiss is not None else [])
     assert list(rows) == expected
     assert res["skipped"] == ([] if faiss is not None else ["faiss-flat", "faiss-ivf", "faiss-hnsw"])
     assert res["n_train"] == 160 and res["recall_queries"] > 0
@@ -172,3 +172,78 @@ def test_approx_ause_benchmark_without_faiss(tiny_saved_pipeline, monkeypatch):
     res = _load_benchmark().main(["--model", str(tiny_saved_pipeline), "--quick",
                                   "--scenes", "tsukuba", "--backends", "faiss-ivf"])
     assert [r["backend"] for r in res["rows"]] == ["torch"] and res["skipped"] == ["faiss-ivf"]
+
+
+# --------------------------------------------------------------------------- TorchIVF
+def _clustered(n=4000, d=12, n_queries=300, seed=1):
+    rng = np.random.default_rng(seed)
+    centres = 4.0 * rng.normal(size=(40, d))
+    X = centres[rng.integers(0, 40, n)] + rng.normal(size=(n, d)) + 25.0
+    Q = X[rng.integers(0, n, n_queries)] + 0.5 * rng.normal(size=(n_queries, d))
+    return X, Q
+
+
+def test_torch_ivf_probing_every_cell_is_exact():
+    X, Q = _clustered()
+    sq0, i0 = TorchBruteForce().fit(X).kneighbors(Q, 15)
+    ivf = TorchIVF(nlist=30, nprobe=1000, query_block=128).fit(X)  # every cell, several query blocks
+    sq, idx = ivf.kneighbors(Q, 15)
+    assert ivf.nlist_ >= 30 and ivf.slot_ % 16 == 0
+    np.testing.assert_array_equal(idx, i0)
+    np.testing.assert_allclose(sq, sq0, rtol=1e-12, atol=1e-12)
+
+
+def test_torch_ivf_is_approximate_with_exact_distances():
+    X, Q = _clustered()
+    _, i0 = TorchBruteForce().fit(X).kneighbors(Q, 20)
+    recalls = {}
+    for nprobe in (1, 4, 12):
+        sq, idx = TorchIVF(nlist=64, nprobe=nprobe).fit(X).kneighbors(Q, 20)
+        recalls[nprobe] = _recall(idx, i0)
+        np.testing.assert_allclose(sq, ((X[idx] - Q[:, None]) ** 2).sum(-1), rtol=1e-12)  # exact for its set
+        assert np.all(np.diff(sq, axis=1) >= 0) and all(len(set(r)) == 20 for r in idx)
+    assert recalls[1] < recalls[4] <= recalls[12] and recalls[12] > 0.97, recalls
+
+
+def test_torch_ivf_cuts_big_cells_and_falls_back_to_exact_for_short_rows():
+    rng = np.random.default_rng(0)
+    X = np.concatenate([rng.normal(size=(900, 3)), 50 + rng.normal(size=(20, 3))])  # one dense blob
+    ivf = TorchIVF(nlist=2, nprobe=1, n_iter=5).fit(X)
+    sizes = (ivf._slots.reshape(ivf.nlist_, ivf.slot_) >= 0).sum(1)
+    assert sizes.max() <= ivf.slot_ and sizes.sum() == len(X) and ivf.nlist_ > 2  # the blob was cut
+    Q = np.array([[50.0, 50.0, 50.0]])  # its cell holds 20 points < k: answered exactly
+    sq, idx = ivf.kneighbors(Q, 25)
+    sq0, i0 = TorchBruteForce().fit(X).kneighbors(Q, 25)
+    np.testing.assert_array_equal(idx, i0)
+    np.testing.assert_allclose(sq, sq0)
+
+
+def test_torch_ivf_pickles_builds_from_strings_and_checks_params():
+    X, Q = _clustered(n=1500)
+    ivf = TorchIVF(nprobe=3).fit(X)
+    sq, idx = ivf.kneighbors(Q, 5)
+    sq2, idx2 = pickle.loads(pickle.dumps(ivf)).kneighbors(Q, 5)
+    np.testing.assert_array_equal(idx, idx2)
+    assert isinstance(make_neighbors("torch-ivf"), TorchIVF)
+    with pytest.raises(ValueError, match="nprobe"):
+        TorchIVF(nprobe=0).fit(X)
+    with pytest.raises(ValueError, match="nlist"):
+        TorchIVF(nlist=-1).fit(X)
+    huge = np.random.default_rng(0).normal(size=(200, 4)) * 1e19  # float32 keys would overflow
+    sq, idx = TorchIVF().fit(huge).kneighbors(huge[:3], 2)
+    assert idx[:, 0].tolist() == [0, 1, 2] and np.all(sq[:, 0] == 0)
+
+
+def test_nuq_torch_ivf_knn_rule_uses_exact_neighbours():
+    """The "knn" bandwidth is read off exact neighbours whatever the backend, so an
+    approximate index changes the neighbour sets only, not the bandwidth."""
+    X, Q = _clustered(n=3000)
+    y = X[:, 0] + 0.1 * np.random.default_rng(0).normal(size=len(X))
+    exact = NUQKernelRegressor(algorithm="torch").fit(X, y)
+    approx = NUQKernelRegressor(algorithm=TorchIVF(nlist=64, nprobe=1)).fit(X, y)
+    np.testing.assert_array_equal(approx.bandwidth_, exact.bandwidth_)
+    assert isinstance(approx.neighbors_, TorchIVF)
+    close = NUQKernelRegressor(algorithm=TorchIVF(nlist=64, nprobe=16)).fit(X, y)
+    a, e = close.predict_uncertainty(Q), exact.predict_uncertainty(Q)
+    assert np.median(np.abs(a.model / e.model - 1)) < 1e-3
+    np.testing.assert_allclose(a.mean, e.mean, atol=0.05 * y.std())
