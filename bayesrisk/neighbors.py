@@ -1,4 +1,4 @@
-"""k-nearest-neighbour search backends used by NUQ (exact, and approximate via faiss).
+"""k-nearest-neighbour search backends used by NUQ (exact, and approximate: torch IVF or faiss).
 
 All backends share one small interface::
 
@@ -380,9 +380,9 @@ class TorchIVF:
     n_jobs : int or None, default=None
         CPU: threads over query blocks, each with one torch thread (as
         :class:`TorchBruteForce`); ``None``: ``torch.get_num_threads()``.
-    query_block : int, default=1024
-        Queries per block (memory per worker ``query_block * nprobe * slot`` float32
-        values, 9 MiB at the defaults on 60 000 points).
+    query_block : int, default=2048
+        Queries per block (memory per worker ``2 * query_block * nprobe * slot`` float32
+        values, 38 MiB at the defaults on 60 000 points).
 
     Examples
     --------
@@ -393,10 +393,11 @@ class TorchIVF:
     ([0, 1], [0.0, 0.0])
     """
 
-    _GROUP = 16
+    _GROUP = 16  # slot width multiple; groups of the centroid selection
+    _SELECT_GROUP = 8  # groups of the candidate selection (measured: 8 beats 16 on 12 x 192 slots)
 
     def __init__(self, nlist=None, nprobe=12, n_iter=12, max_train_per_list=64, margin=2, seed=0,
-                 device="cpu", n_jobs=None, query_block=1024):
+                 device="cpu", n_jobs=None, query_block=2048):
         self.nlist = nlist
         self.nprobe = nprobe
         self.n_iter = n_iter
@@ -542,7 +543,7 @@ class TorchIVF:
         rows = keys.index_select(0, inverse)
         rows = rows.view(b, p * cap)
         kk = min(k2, p * cap)
-        v, j = _smallest(rows, p * cap, kk, self._GROUP)
+        v, j = _smallest(rows, p * cap, kk, self._SELECT_GROUP)
         slot = probe.gather(1, j // cap) * cap + j % cap
         return torch.where(torch.isfinite(v), slot, torch.full_like(slot, -1))
 

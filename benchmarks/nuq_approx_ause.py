@@ -34,7 +34,8 @@ Usage::
 
 Backends (``--backends``): any NUQ ``algorithm`` string; default ``torch`` (exact, the
 reference, always run), ``torch-ivf`` (approximate, no extra dependency; tuned by
-``--ivf-nlist``/``--ivf-nprobe``), ``faiss-flat`` (exact), ``faiss-ivf`` and ``faiss-hnsw``
+``--ivf-nlist``/``--ivf-nprobe``, or ``torch-ivf:NPROBE`` for one row per value),
+``coreset:N`` (exact search on N k-means centres weighted by their cluster sizes), ``faiss-flat`` (exact), ``faiss-ivf`` and ``faiss-hnsw``
 (approximate; tuned by ``--nlist``/``--nprobe`` and ``--hnsw-m``/``--ef-search``). The
 faiss rows are skipped with a note when faiss is not installed. ``--query-strides`` adds
 rows that query NUQ on every ``s``-th cell of the 1/4 grid (the pipeline's
@@ -72,6 +73,8 @@ def _algorithm(name, args):
     """The NUQ ``algorithm`` value for a backend name and the tuning flags."""
     from bayesrisk.neighbors import FaissNeighbors, TorchIVF
 
+    if name.startswith("torch-ivf:"):  # torch-ivf:NPROBE
+        return TorchIVF(nlist=args.ivf_nlist, nprobe=int(name.split(":")[1]))
     if name == "torch-ivf" and (args.ivf_nlist is not None or args.ivf_nprobe is not None):
         kw = {"nlist": args.ivf_nlist}
         if args.ivf_nprobe is not None:
@@ -168,8 +171,12 @@ def run_backend(pipe, images, name, algorithm, recall_queries, reference=None, s
     view = copy.copy(pipe)  # shares the network; only NUQ differs
     if stride is not None:
         view.nuq_query_stride = stride
-    view.refit_nuq(NUQKernelRegressor(**params))
-    est, fit_s = view.nuq_, view.nuq_seconds_
+    if name.startswith("coreset:"):  # exact search on k-means centres weighted by their cluster sizes
+        est, fit_s = _coreset_nuq(pipe, params, int(name.split(":")[1]))
+        view.nuq_ = est
+    else:
+        view.refit_nuq(NUQKernelRegressor(**params))
+        est, fit_s = view.nuq_, view.nuq_seconds_
     evaluation, models, predict_s = StereoEvaluation(), [], 0.0
     groups = {}
     for im in images:
@@ -205,7 +212,8 @@ def run_backend(pipe, images, name, algorithm, recall_queries, reference=None, s
     }
     if reference is not None:
         ref_idx, ref_models, ref_row = reference
-        row["recall_at_k"] = float(np.mean([len(np.intersect1d(a, b)) / k for a, b in zip(idx, ref_idx)]))
+        row["recall_at_k"] = (float("nan") if name.startswith("coreset:")  # other points: no recall
+                              else float(np.mean([len(np.intersect1d(a, b)) / k for a, b in zip(idx, ref_idx)])))
         for key in ("ause_model", "ause_total"):
             row[f"rel_{key}"] = (row[key] - ref_row[key]) / ref_row[key] if ref_row[key] else float("nan")
         ref_models = ref_models if len(ref_models) == len(models) else models
@@ -214,6 +222,24 @@ def run_backend(pipe, images, name, algorithm, recall_queries, reference=None, s
             for m, r, im in zip(models, ref_models, images)])
         row["median_model_ratio"] = float(np.median(ratios)) if ratios.size else float("nan")
     return row, (idx, models)
+
+
+def _coreset_nuq(pipe, params, n_centres):
+    """NUQ on a k-means coreset of the pipeline's NUQ training set: the centres, weighted by
+    their cluster sizes (``sample_weight``), with the clusters' mean targets; exact search."""
+    from sklearn.cluster import MiniBatchKMeans
+
+    from bayesrisk.nuq import NUQKernelRegressor
+
+    X, y = np.asarray(pipe.nuq_train_embeddings_, dtype=np.float64), np.asarray(pipe.nuq_train_targets_)
+    t0 = time.perf_counter()
+    km = MiniBatchKMeans(n_clusters=n_centres, random_state=0, n_init=1, batch_size=8192).fit(X)
+    counts = np.bincount(km.labels_, minlength=n_centres).astype(np.float64)
+    keep = counts > 0
+    target = np.bincount(km.labels_, weights=y, minlength=n_centres)[keep] / counts[keep]
+    params = dict(params, algorithm="torch")
+    est = NUQKernelRegressor(**params).fit(km.cluster_centers_[keep], target, sample_weight=counts[keep])
+    return est, time.perf_counter() - t0
 
 
 def _describe(algorithm):
