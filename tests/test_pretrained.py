@@ -247,3 +247,19 @@ def test_pretrained_doc_table_is_the_generated_report():
     text = (root / "docs" / "pretrained.md").read_text()
     block = re.search(r"<!-- generated:pretrained -->\n(.*?)<!-- /generated:pretrained -->", text, flags=re.S)
     assert block is not None and block.group(1) == report_markdown(result)
+
+
+def test_pretrained_versions_table_is_generated():
+    """The real-v1 / real-v2 comparison in docs/pretrained.md is versions_markdown of the
+    committed finalize.json files."""
+    import json
+    import re
+
+    from bayesrisk.experiments.pretrain import versions_markdown
+
+    root = Path(__file__).resolve().parents[1]
+    results = {n: json.loads((root / "pretrain" / n / "finalize.json").read_text()) for n in ("real-v1", "real-v2")}
+    text = (root / "docs" / "pretrained.md").read_text()
+    block = re.search(r"<!-- generated:pretrained-versions -->\n(.*?)<!-- /generated:pretrained-versions -->",
+                      text, flags=re.S)
+    assert block is not None and block.group(1) == versions_markdown(results)

@@ -409,6 +409,24 @@ def report_markdown(result: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def versions_markdown(results: dict) -> str:
+    """Per evaluation group, the rows of several finalized models side by side (``results``:
+    model name -> its ``finalize.json``), with the tuned StereoSGBM of the first for reference."""
+    lines = ["| group | model | epochs | EPE (px) | D1 (%) | AUSE data | AUSE model | 95CI (%) |",
+             "|---|---|---|---|---|---|---|---|"]
+    first = next(iter(results.values()))
+    for group in EVAL_GROUPS:
+        for name, result in results.items():
+            row = next(r for r in result["rows"] if r["group"] == group and r["method"] == "ours")
+            lines.append(f"| {group} | {name} | {result['training_info']['epochs_trained']} | {row['epe']:.3f} | "
+                         f"{100 * row['d1']:.2f} | {row['ause_data']:.4f} | {row['ause_model']:.4f} | "
+                         f"{100 * row['ci95']:.2f} |")
+        sgbm = next(r for r in first["rows"] if r["group"] == group and r["method"] == "sgbm_tuned")
+        lines.append(f"| {group} | StereoSGBM, tuned (block {first['sgbm_block']}) | – | {sgbm['epe']:.3f} | "
+                     f"{100 * sgbm['d1']:.2f} | – | – | – |")
+    return "\n".join(lines) + "\n"
+
+
 def reevaluate(data_root, work, recipe: PretrainRecipe | None = None, *, recalibrate=True, ship=False):
     """Recalibrate (optionally) the finalized model of ``work`` and redo the evaluation table,
     keeping the ablations of the previous ``finalize.json``. Returns (pipeline, result)."""
