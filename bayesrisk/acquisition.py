@@ -18,7 +18,7 @@ from sklearn.base import clone
 from sklearn.utils import check_random_state
 from sklearn.utils.validation import check_consistent_length, column_or_1d
 
-from .scorers import _predict_uncertainty
+from .scorers import predict_uncertainty
 
 __all__ = [
     "ACQUISITION_KINDS",
@@ -61,7 +61,7 @@ def acquisition_scores(estimator, X_pool, by="model", random_state=None) -> np.n
         raise ValueError("X_pool is empty")
     if by == "random":
         return check_random_state(random_state).uniform(size=n)
-    res = _predict_uncertainty(estimator, X_pool)
+    res = predict_uncertainty(estimator, X_pool)
     score = np.asarray(res.get(by), dtype=np.float64).reshape(n)
     if np.any(np.isnan(score)):
         raise ValueError(f"the {by!r} uncertainty of the pool has {int(np.isnan(score).sum())} NaN values")

@@ -33,15 +33,18 @@ from sklearn.utils.validation import (
     validate_data,
 )
 
+from ._validation import Constraint, Interval, StrOptions, check_confidence_level, validate_params
 from .decomposition import UncertaintyDecomposition
 from .meta import BayesRiskRegressor, _accepts_return_std
-from .scorers import _unwrap_pipeline
+from .scorers import unwrap_pipeline
 
 __all__ = ["CalibratedUncertaintyRegressor", "fit_risk_scales", "conformal_rank",
            "InfiniteIntervalWarning"]
 
 _PARTS = ("data", "model")
 _COMPONENTS = ("auto", "data", "model")
+_CV_SPLITS = Constraint(lambda cv: hasattr(cv, "split") or (hasattr(cv, "__iter__") and not isinstance(cv, str)),
+                        "a CV splitter (or an iterable of (train, test) index arrays)")
 #: relative floor on the variances (w.r.t. their calibration mean) so a zero variance never
 #: turns a finite error into an infinite score or likelihood
 _REL_FLOOR = 1e-12
@@ -80,27 +83,6 @@ def conformal_rank(n, confidence_level):
     return int(np.ceil(np.round((n + 1) * float(confidence_level), 9)))
 
 
-def _check_levels(confidence_level):
-    """Levels as a 1-D float array and whether a single level (not a list) was given."""
-    single = np.ndim(confidence_level) == 0
-    if single:
-        value = confidence_level
-        values = [value.item() if isinstance(value, np.ndarray) else value]
-    elif isinstance(confidence_level, str) or not hasattr(confidence_level, "__iter__"):
-        raise TypeError(
-            f"confidence_level must be a float or a list of floats, got {confidence_level!r}")
-    else:
-        values = list(np.ravel(np.asarray(confidence_level, dtype=object)))
-    if not values:
-        raise ValueError("confidence_level is an empty list; give at least one level")
-    for v in values:
-        if isinstance(v, (bool, np.bool_)) or not isinstance(v, numbers.Real):
-            raise TypeError(f"confidence_level must be real numbers in (0, 1), got {v!r}")
-        if not 0.0 < float(v) < 1.0:
-            raise ValueError(f"confidence_level must lie in (0, 1), got {v!r}")
-    return np.array([float(v) for v in values]), single
-
-
 def _uncertainty_method(estimator):
     """How ``estimator`` (fitted or not, possibly a Pipeline) reports uncertainty."""
     final = estimator
@@ -129,7 +111,7 @@ def _fit_accepts_sample_weight(estimator):
 def _base_parts(estimator, X, method):
     """Mean ``(n,)`` and the base's variance parts ``{"data": (n,), "model": (n,)}``
     (only those it provides; a ``return_std`` base gives ``std**2`` as "data")."""
-    final, Xf = _unwrap_pipeline(estimator, X)
+    final, Xf = unwrap_pipeline(estimator, X)
     n = len(X)
     if method == "predict_uncertainty":
         res = final.predict_uncertainty(Xf)
@@ -435,48 +417,36 @@ class CalibratedUncertaintyRegressor(MetaEstimatorMixin, RegressorMixin, BaseEst
         return tags
 
     # ------------------------------------------------------------------ validation
-    def _check_params(self, n_samples):
-        if self.components not in _COMPONENTS:
-            raise ValueError(f"components={self.components!r}; expected one of {_COMPONENTS}")
-        if not isinstance(self.fit_offset, (bool, np.bool_)):
-            raise ValueError(f"fit_offset must be True or False, got {self.fit_offset!r}")
-        tl = self.test_level
-        if tl is not None and (isinstance(tl, bool) or not isinstance(tl, numbers.Real)
-                               or not 0 < tl < 0.5):
-            raise ValueError(f"test_level must be None or a float in (0, 0.5), got {tl!r}")
-        cv = self.cv
-        if isinstance(cv, str):
-            if cv not in ("split", "prefit"):
-                raise ValueError(
-                    f"cv={cv!r}; expected 'split', 'prefit', an int >= 2 or a CV splitter")
-        elif isinstance(cv, numbers.Integral) and not isinstance(cv, bool):
+    _param_constraints = {
+        "components": [StrOptions(_COMPONENTS)],
+        "fit_offset": ["boolean"],
+        "test_level": [None, Interval("real", 0, 0.5, closed="neither")],
+        "cv": [StrOptions(("split", "prefit")), Interval("int"), _CV_SPLITS],
+        "calibration_size": [Interval("real", 0, 1, closed="neither"), Interval("int")],
+    }
+
+    def _check_sizes(self, n_samples):
+        """The checks of ``cv`` and ``calibration_size`` against the number of samples."""
+        cv, cs = self.cv, self.calibration_size
+        if isinstance(cv, numbers.Integral):
             if cv < 2:
                 raise ValueError(f"cv must be >= 2 folds for cross-fitting, got {cv}")
             if cv > n_samples:
                 raise ValueError(f"cv={cv} folds but only {n_samples} samples")
-        elif not (hasattr(cv, "split") or hasattr(cv, "__iter__")):
+        if not (isinstance(cv, str) and cv == "split"):
+            return
+        if isinstance(cs, numbers.Integral):
+            if not 2 <= cs <= n_samples - 1:
+                raise ValueError(
+                    f"calibration_size={cs} samples: needs 2 <= calibration_size < "
+                    f"n_samples = {n_samples}")
+            return
+        n_cal = int(np.ceil(cs * n_samples))
+        if n_cal < 2 or n_samples - n_cal < 1:
             raise ValueError(
-                f"cv={cv!r}; expected 'split', 'prefit', an int >= 2, a CV splitter or an "
-                "iterable of (train, test) index arrays")
-        if isinstance(cv, str) and cv == "split":
-            cs = self.calibration_size
-            if isinstance(cs, bool) or not isinstance(cs, numbers.Real):
-                raise TypeError(f"calibration_size must be a float or an int, got {cs!r}")
-            if isinstance(cs, numbers.Integral):
-                n_cal = int(cs)
-                if not 2 <= n_cal <= n_samples - 1:
-                    raise ValueError(
-                        f"calibration_size={cs} samples: needs 2 <= calibration_size < "
-                        f"n_samples = {n_samples}")
-            else:
-                if not 0 < cs < 1:
-                    raise ValueError(f"calibration_size must be in (0, 1) as a fraction, got {cs!r}")
-                n_cal = int(np.ceil(cs * n_samples))
-                if n_cal < 2 or n_samples - n_cal < 1:
-                    raise ValueError(
-                        f"calibration_size={cs} of {n_samples} samples leaves {n_cal} "
-                        f"calibration and {n_samples - n_cal} training samples; needs >= 2 "
-                        "and >= 1")
+                f"calibration_size={cs} of {n_samples} samples leaves {n_cal} "
+                f"calibration and {n_samples - n_cal} training samples; needs >= 2 "
+                "and >= 1")
 
     # ------------------------------------------------------------------ fit
     def _fit_clone(self, base, X, y, sample_weight, fit_params):
@@ -522,7 +492,8 @@ class CalibratedUncertaintyRegressor(MetaEstimatorMixin, RegressorMixin, BaseEst
         n = len(X)
         if n < 3:
             raise ValueError(f"CalibratedUncertaintyRegressor needs at least 3 samples, got {n} sample(s)")
-        self._check_params(n)
+        validate_params(self)
+        self._check_sizes(n)
         if sample_weight is not None:
             sample_weight = _check_sample_weight(sample_weight, X)
         base = BayesRiskRegressor() if self.estimator is None else self.estimator
@@ -690,7 +661,9 @@ class CalibratedUncertaintyRegressor(MetaEstimatorMixin, RegressorMixin, BaseEst
             For a list of levels: ``[:, 0, j]`` lower and ``[:, 1, j]`` upper bounds of
             level ``j`` (MAPIE's layout).
         """
-        levels, single = _check_levels(confidence_level)
+        levels = check_confidence_level(confidence_level)
+        single = np.ndim(levels) == 0
+        levels = np.atleast_1d(levels)
         X = self._validated(X)
         n_cal = self._sorted_scores.size
         ranks = [conformal_rank(n_cal, c) for c in levels]

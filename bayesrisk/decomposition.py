@@ -11,10 +11,46 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-__all__ = ["UncertaintyDecomposition", "HALF_GAUSSIAN_FACTOR"]
+__all__ = ["UncertaintyDecomposition", "HALF_GAUSSIAN_FACTOR", "gaussian_interval"]
 
 #: U_m = HALF_GAUSSIAN_FACTOR * tau, tau = sqrt(model variance)  (docs/algorithms.md section 3)
 HALF_GAUSSIAN_FACTOR = 2.0 * np.sqrt(2.0 / np.pi)
+
+
+def gaussian_interval(mean, std, confidence_level=0.95):
+    """Gaussian central interval ``mean -+ z_c std``, ``z_c = Phi^{-1}((1 + c) / 2)``.
+
+    The one Gaussian interval of the library (estimators, scorers, stereo calibration).
+
+    Parameters
+    ----------
+    mean, std : array-like of the same shape (or broadcastable), or floats
+        Centre (target units) and standard deviation (target units, ``>= 0``).
+    confidence_level : float or array-like of floats in (0, 1), default=0.95
+        One level, or several (see :func:`bayesrisk._validation.check_confidence_level`).
+
+    Returns
+    -------
+    lo, hi : ndarrays shaped like ``mean`` for one level; with a trailing axis of length
+        ``n_levels`` for a list of levels.
+
+    Examples
+    --------
+    >>> lo, hi = gaussian_interval(0.0, 1.0, 0.95)
+    >>> round(float(hi), 4)
+    1.96
+    """
+    from scipy.stats import norm
+
+    from ._validation import check_confidence_level
+
+    levels = check_confidence_level(confidence_level)
+    z = norm.ppf(0.5 + np.asarray(levels) / 2.0)
+    mean, std = np.asarray(mean), np.asarray(std)
+    if np.ndim(z) == 0:
+        return mean - z * std, mean + z * std
+    half = std[..., None] * z
+    return mean[..., None] - half, mean[..., None] + half
 
 
 @dataclass(frozen=True)
@@ -84,18 +120,7 @@ class UncertaintyDecomposition:
         lo, hi : ndarrays shaped like ``mean`` for one level; with a trailing axis of
             length ``n_levels`` for a list of levels (see :mod:`bayesrisk._validation`).
         """
-        from scipy.stats import norm
-
-        from ._validation import check_confidence_level
-
-        levels = check_confidence_level(confidence_level)
-        std = self.get("std")
-        z = norm.ppf(0.5 + np.asarray(levels) / 2.0)
-        mean = np.asarray(self.mean)
-        if np.ndim(z) == 0:
-            return mean - z * std, mean + z * std
-        half = std[..., None] * z
-        return mean[..., None] - half, mean[..., None] + half
+        return gaussian_interval(self.mean, self.get("std"), confidence_level)
 
     def get(self, kind: str) -> np.ndarray:
         """Return one component by name: 'data', 'model', 'model_bound', 'total',

@@ -40,14 +40,6 @@ __all__ = [
 ]
 
 
-def _check_confidence_level(confidence_level):
-    """One level (float); lists are handled by the callers that accept them."""
-    level = check_confidence_level(confidence_level)
-    if np.ndim(level) != 0:
-        raise TypeError(f"confidence_level must be a real number here, got {confidence_level!r}")
-    return level
-
-
 class BinnedDistribution:
     """A discrete distribution over bins, one per sample (or pixel).
 
@@ -503,7 +495,7 @@ def pmf_interval(logits, edges, confidence_level=0.95, dim=-1):
     """
     torch = _torch()
     dim = _norm_dim(logits, dim)
-    c = _check_confidence_level(confidence_level)
+    c = check_confidence_level(confidence_level, scalar=True)
     a, b = (1.0 - c) / 2.0, (1.0 + c) / 2.0
     n_bins = logits.shape[dim]
     e = torch.as_tensor(np.asarray(edges) if not torch.is_tensor(edges) else edges)

@@ -7,11 +7,11 @@ none) or ``"sum"``. Masked-out targets may hold any value, NaN included.
 """
 from __future__ import annotations
 
-import numbers
-
 import numpy as np
 import torch
 import torch.nn.functional as F
+
+from ._validation import check_tsud_quantile
 
 __all__ = ["ordinal_regression_loss", "smooth_l1_loss", "laplace_nll_loss", "tsud_mask"]
 
@@ -291,10 +291,7 @@ def tsud_mask(data_uncertainty, valid, quantile):
     >>> int(tsud_mask(u, torch.ones(10, dtype=torch.bool), 0.5).sum())
     5
     """
-    if isinstance(quantile, bool) or not isinstance(quantile, numbers.Real):
-        raise TypeError(f"quantile must be a real number, got {quantile!r}")
-    if not 0.0 < float(quantile) <= 1.0:
-        raise ValueError(f"quantile must be in (0, 1], got {quantile!r}")
+    check_tsud_quantile(quantile, "quantile", allow_none=False)
     if not torch.is_tensor(data_uncertainty):
         data_uncertainty = torch.as_tensor(np.asarray(data_uncertainty))
     u = data_uncertainty.detach()

@@ -22,7 +22,7 @@ from sklearn.utils.validation import (
     validate_data,
 )
 
-from ._validation import check_confidence_level
+from ._validation import StrOptions, check_confidence_level, validate_params
 from .decomposition import UncertaintyDecomposition
 from .distribution import BinnedDistribution
 from .nuq import NUQKernelRegressor
@@ -121,6 +121,12 @@ class BayesRiskRegressor(MetaEstimatorMixin, RegressorMixin, BaseEstimator):
         self.data_uncertainty = data_uncertainty
         self.prefit = prefit
 
+    _param_constraints = {
+        "embedding": [StrOptions(_EMBEDDINGS)],
+        "data_uncertainty": [StrOptions(_DATA_SOURCES)],
+        "nuq": [None, NUQKernelRegressor],
+    }
+
     def __sklearn_tags__(self):
         tags = super().__sklearn_tags__()
         tags.input_tags.allow_nan = False
@@ -167,16 +173,7 @@ class BayesRiskRegressor(MetaEstimatorMixin, RegressorMixin, BaseEstimator):
         -------
         self : BayesRiskRegressor
         """
-        if self.embedding not in _EMBEDDINGS:
-            raise ValueError(f"embedding={self.embedding!r}; expected one of {_EMBEDDINGS}")
-        if self.data_uncertainty not in _DATA_SOURCES:
-            raise ValueError(
-                f"data_uncertainty={self.data_uncertainty!r}; expected one of {_DATA_SOURCES}"
-            )
-        if self.nuq is not None and not isinstance(self.nuq, NUQKernelRegressor):
-            raise TypeError(
-                f"nuq must be a NUQKernelRegressor or None, got {type(self.nuq).__name__}"
-            )
+        validate_params(self)
         X, y = validate_data(self, X, y, y_numeric=True, reset=True)
         if sample_weight is not None:
             sample_weight = _check_sample_weight(sample_weight, X, dtype=np.float64,

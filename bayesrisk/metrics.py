@@ -31,6 +31,15 @@ from typing import NamedTuple
 
 import numpy as np
 
+from ._validation import (
+    as_numeric_array,
+    check_mask,
+    check_no_nan,
+    check_same_shape,
+    prepare_arrays,
+    select_valid,
+)
+
 __all__ = [
     "epe",
     "d1_error",
@@ -43,88 +52,31 @@ __all__ = [
     "mean_uncertainty",
     "nll_score",
     "crps_score",
+    "ERRORS",
+    "pointwise_errors",
 ]
 
-_ERRORS = ("abs", "squared")
+#: the per-entry errors of :func:`pointwise_errors` (``error=`` of AUSE and the risk curves)
+ERRORS = ("abs", "squared")
 _REDUCTIONS = ("pixel_weighted", "mean", "none")
 
 
-# --------------------------------------------------------------------------- validation
-def _as_numeric(name: str, x) -> np.ndarray:
-    """``np.asarray(x)`` checked to be a real numeric (or bool) array."""
-    arr = np.asarray(x)
-    if arr.dtype == object or not (
-        np.issubdtype(arr.dtype, np.number) or arr.dtype == bool
-    ):
-        raise TypeError(f"{name} must be a numeric array, got dtype {arr.dtype}")
-    if np.issubdtype(arr.dtype, np.complexfloating):
-        raise TypeError(f"{name} must be real-valued, got dtype {arr.dtype}")
-    return arr
+def pointwise_errors(y_true, y_pred, error: str = "abs") -> np.ndarray:
+    """Per-entry error ``|y_pred - y_true|`` (``error="abs"``) or its square ("squared").
 
+    Parameters
+    ----------
+    y_true, y_pred : ndarray of the same shape
+        Already validated (see :func:`bayesrisk._validation.prepare_arrays`).
+    error : {"abs", "squared"}, default="abs"
 
-def _check_shape(name: str, arr: np.ndarray, ref_name: str, shape: tuple) -> None:
-    if arr.shape != shape:
-        raise ValueError(
-            f"shape mismatch: {name} has shape {arr.shape} but {ref_name} has shape {shape}"
-        )
-
-
-def _valid_mask(mask, shape: tuple, ref_name: str = "y_true") -> np.ndarray | None:
-    """Validate ``mask`` (bool or 0/1 integers) against ``shape``; ``None`` = all valid."""
-    if mask is None:
-        return None
-    m = np.asarray(mask)
-    if m.dtype != bool:
-        if not np.issubdtype(m.dtype, np.integer):
-            raise TypeError(f"mask must be a boolean array, got dtype {m.dtype}")
-        if m.size and (m.min() < 0 or m.max() > 1):
-            raise ValueError("mask must be boolean (or integers 0/1)")
-        m = m.astype(bool)
-    _check_shape("mask", m, ref_name, shape)
-    return m
-
-
-def _select(arr: np.ndarray, mask: np.ndarray | None) -> np.ndarray:
-    """Flattened valid entries of ``arr``."""
-    return arr.reshape(-1) if mask is None else arr[mask]
-
-
-def _check_no_nan(name: str, values: np.ndarray, allow_inf: bool = False) -> None:
-    if not np.issubdtype(values.dtype, np.floating):
-        return
-    bad = np.isnan(values) if allow_inf else ~np.isfinite(values)
-    if bad.any():
-        what = "NaN" if allow_inf else "NaN or infinite values"
-        raise ValueError(
-            f"{name} contains {what} at {int(bad.sum())} of {values.size} valid positions; "
-            "exclude them with `mask`"
-        )
-
-
-def _prepare(arrays: dict, mask, allow_inf: tuple = ()):
-    """Check that all ``arrays`` (name -> array-like, first = reference) share one shape,
-    apply the mask, reject NaN/inf and empty selections. Returns flat valid arrays."""
-    names = list(arrays)
-    ref_name = names[0]
-    arrs = [_as_numeric(n, arrays[n]) for n in names]
-    shape = arrs[0].shape
-    for n, a in zip(names[1:], arrs[1:]):
-        _check_shape(n, a, ref_name, shape)
-    m = _valid_mask(mask, shape, ref_name)
-    flat = [_select(a, m) for a in arrs]
-    if flat[0].size == 0:
-        raise ValueError(
-            f"no valid entries: {ref_name} is empty" if m is None or m.size == 0
-            else "no valid entries: mask selects nothing"
-        )
-    for n, a in zip(names, flat):
-        _check_no_nan(n, a, allow_inf=n in allow_inf)
-    return flat, m
-
-
-def _errors(y_true: np.ndarray, y_pred: np.ndarray, error: str) -> np.ndarray:
-    if error not in _ERRORS:
-        raise ValueError(f"error must be one of {_ERRORS}, got {error!r}")
+    Returns
+    -------
+    ndarray of float64, same shape (an overflow gives inf, reported by the callers that
+    need finite errors).
+    """
+    if error not in ERRORS:
+        raise ValueError(f"error must be one of {ERRORS}, got {error!r}")
     with np.errstate(over="ignore"):  # an overflow is reported by the callers that need finite errors
         diff = np.subtract(y_pred, y_true, dtype=np.float64)
     return np.abs(diff, out=diff) if error == "abs" else np.square(diff, out=diff)
@@ -153,10 +105,10 @@ def _weighted_mean(values: np.ndarray, sample_weight, mask, shape: tuple) -> flo
     values = np.asarray(values, dtype=np.float64)
     if sample_weight is None:
         return float(np.mean(values))
-    w = _as_numeric("sample_weight", sample_weight)
-    _check_shape("sample_weight", w, "y_true", shape)
-    w = _select(w, _valid_mask(mask, shape)).astype(np.float64)
-    _check_no_nan("sample_weight", w)
+    w = as_numeric_array("sample_weight", sample_weight)
+    check_same_shape("sample_weight", w, "y_true", shape)
+    w = select_valid(w, check_mask(mask, shape)).astype(np.float64)
+    check_no_nan("sample_weight", w)
     if np.any(w < 0) or not np.any(w > 0):
         raise ValueError("sample_weight must be non-negative with a positive sum")
     w = w / w.max()
@@ -186,8 +138,8 @@ def epe(y_true, y_pred, mask=None) -> float:
     >>> epe([1.0, 2.0, 3.0], [1.5, 2.0, 1.0], mask=[True, True, False])
     0.25
     """
-    (yt, yp), _ = _prepare({"y_true": y_true, "y_pred": y_pred}, mask)
-    return float(np.mean(_errors(yt, yp, "abs")))
+    (yt, yp), _ = prepare_arrays({"y_true": y_true, "y_pred": y_pred}, mask)
+    return float(np.mean(pointwise_errors(yt, yp, "abs")))
 
 
 def d1_error(y_true, y_pred, mask=None, abs_thresh=3.0, rel_thresh=0.05) -> float:
@@ -221,8 +173,8 @@ def d1_error(y_true, y_pred, mask=None, abs_thresh=3.0, rel_thresh=0.05) -> floa
         raise ValueError(
             f"abs_thresh and rel_thresh must be non-negative numbers (not NaN), got "
             f"abs_thresh={abs_thresh!r}, rel_thresh={rel_thresh!r}")
-    (yt, yp), _ = _prepare({"y_true": y_true, "y_pred": y_pred}, mask)
-    err = _errors(yt, yp, "abs")
+    (yt, yp), _ = prepare_arrays({"y_true": y_true, "y_pred": y_pred}, mask)
+    err = pointwise_errors(yt, yp, "abs")
     bad = (err > abs_thresh) & (err > rel_thresh * np.abs(yt.astype(np.float64, copy=False)))
     return float(np.mean(bad))
 
@@ -362,16 +314,16 @@ class SparsificationCurve(NamedTuple):
 
 
 def _prepare_sparsification(y_true, y_pred, uncertainty, mask, error):
-    (yt, yp, unc), m = _prepare(
+    (yt, yp, unc), m = prepare_arrays(
         {"y_true": y_true, "y_pred": y_pred, "uncertainty": uncertainty},
         mask,
         allow_inf=("uncertainty",),
     )
     if unc.dtype == np.float16:
         unc = unc.astype(np.float32)
-    if error not in _ERRORS:
-        raise ValueError(f"error must be one of {_ERRORS}, got {error!r}")
-    err = _errors(yt, yp, "abs")
+    if error not in ERRORS:
+        raise ValueError(f"error must be one of {ERRORS}, got {error!r}")
+    err = pointwise_errors(yt, yp, "abs")
     if not np.all(np.isfinite(err)):
         raise ValueError(
             "y_pred - y_true overflows float64 at "
@@ -533,7 +485,7 @@ def ause_score(
         bounds = np.array([0, err.size])
     else:
         g = _broadcast_groups(groups, np.shape(y_true))
-        labels = _select(g, m)
+        labels = select_valid(g, m)
         order, bounds = _group_slices(labels)
         if order is not None:
             err, unc = err[order], unc[order]
@@ -554,7 +506,7 @@ def ause_score(
 def _prepare_interval(y_true, lower, upper, mask):
     arrays = {"lower": lower, "upper": upper} if y_true is None else {
         "y_true": y_true, "lower": lower, "upper": upper}
-    flat, _ = _prepare(arrays, mask, allow_inf=("lower", "upper"))
+    flat, _ = prepare_arrays(arrays, mask, allow_inf=("lower", "upper"))
     lo, hi = flat[-2], flat[-1]
     if np.any(lo > hi):
         raise ValueError(
@@ -666,7 +618,7 @@ def mean_uncertainty(uncertainty, mask=None) -> float:
     >>> mean_uncertainty([[1.0, 3.0], [0.0, 9.0]], mask=[[True, True], [True, False]])
     1.3333333333333333
     """
-    (u,), _ = _prepare({"uncertainty": uncertainty}, mask)
+    (u,), _ = prepare_arrays({"uncertainty": uncertainty}, mask)
     if np.any(u < 0):
         raise ValueError(
             f"uncertainty has {int(np.sum(u < 0))} negative values; it must be >= 0"
@@ -683,7 +635,7 @@ def _prepare_predictive(y_true, y_pred, y_std, mask, name):
     if isinstance(y_pred, BinnedDistribution):
         if y_std is not None:
             raise ValueError(f"{name}: give y_std only with a Gaussian mean, not with a distribution")
-        (yt,), m = _prepare({"y_true": y_true}, mask)
+        (yt,), m = prepare_arrays({"y_true": y_true}, mask)
         if y_pred.shape != np.shape(y_true):
             raise ValueError(
                 f"shape mismatch: the distribution has batch shape {y_pred.shape} but y_true "
@@ -694,7 +646,7 @@ def _prepare_predictive(y_true, y_pred, y_std, mask, name):
         return yt.astype(np.float64), "pmf", pmf, y_pred.edges
     if y_std is None:
         raise ValueError(f"{name}: y_std is required for a Gaussian prediction (or pass a BinnedDistribution)")
-    (yt, mu, sd), m = _prepare({"y_true": y_true, "y_pred": y_pred, "y_std": y_std}, mask)
+    (yt, mu, sd), m = prepare_arrays({"y_true": y_true, "y_pred": y_pred, "y_std": y_std}, mask)
     sd = sd.astype(np.float64)
     if np.any(sd < 0):
         raise ValueError(f"y_std has {int(np.sum(sd < 0))} negative values; it must be >= 0")

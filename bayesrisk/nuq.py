@@ -29,14 +29,22 @@ import warnings
 from numbers import Integral, Real
 
 import numpy as np
-from joblib import Parallel, delayed
 from sklearn.base import BaseEstimator, RegressorMixin
 from sklearn.utils.validation import _check_sample_weight, check_is_fitted, validate_data
 
-from ._validation import check_confidence_level, check_device
+from ._validation import (
+    Checked,
+    Constraint,
+    Interval,
+    StrOptions,
+    check_confidence_level,
+    check_device,
+    validate_params,
+)
 from .decomposition import UncertaintyDecomposition
 from .kernels import get_kernel
 from .neighbors import FaissNeighbors, TorchBruteForce, make_neighbors
+from .scale.backends import ArraySizeMixin, custom_backend_active, map_chunks
 
 __all__ = ["KNN_RULE_RATIO", "TRUNCATION_WARN_THRESHOLD", "NUQKernelRegressor",
            "TruncationWarning"]
@@ -93,24 +101,13 @@ def _use_joblib_over_chunks(est, n_chunks):
     """Whether :meth:`NUQKernelRegressor._compute` dispatches its chunks through joblib.
 
     The torch and faiss searches thread inside each chunk, so their chunks go through joblib only
-    when a process or cluster backend (dask, ray, multiprocessing, ...) has been chosen
-    with ``joblib.parallel_config(backend=...)``; the other searches use joblib (threads
-    by default) whenever ``n_jobs`` asks for more than one worker.
+    when a process or cluster backend has been chosen with ``joblib.parallel_config(backend=...)``
+    (:func:`bayesrisk.scale.backends.custom_backend_active`); the other searches use joblib
+    (threads by default) whenever ``n_jobs`` asks for more than one worker.
     """
     if n_chunks <= 1:
         return False
-    from joblib.parallel import (
-        LokyBackend,
-        SequentialBackend,
-        ThreadingBackend,
-        get_active_backend,
-    )
-
-    backend = get_active_backend()[0]
-    # exact types: subclasses (Ray's backend derives from joblib's multiprocessing one,
-    # user backends from any of them) count as chosen on purpose
-    custom = type(backend) not in (LokyBackend, ThreadingBackend, SequentialBackend)
-    if custom:
+    if custom_backend_active():
         return True
     if isinstance(est.neighbors_, (TorchBruteForce, FaissNeighbors)):
         return False  # these parallelise inside each chunk
@@ -123,7 +120,7 @@ _BANDWIDTH_RULES = ("knn", "scott", "silverman")
 KNN_RULE_RATIO = 0.03
 
 
-class NUQKernelRegressor(RegressorMixin, BaseEstimator):
+class NUQKernelRegressor(ArraySizeMixin, RegressorMixin, BaseEstimator):
     """Kernel (Nadaraya--Watson) regression on the k nearest neighbours, with
     data and model uncertainty (NUQ, docs/algorithms.md section 3).
 
@@ -217,11 +214,11 @@ class NUQKernelRegressor(RegressorMixin, BaseEstimator):
         ``torch.get_num_threads()``); with faiss: its OpenMP threads (``None``: faiss's
         default); with the other searches: chunks processed in
         parallel joblib threads (``None`` means one). Inside
-        ``joblib.parallel_config(backend="dask" | "ray" | "multiprocessing")`` (a process
-        or cluster backend), chunks are sent to that backend's workers whatever the
-        search; give that backend its worker count (``parallel_config(backend="ray",
-        n_jobs=-1)``), otherwise joblib may run every chunk in the calling process
-        (see docs/scaling.md).
+        ``joblib.parallel_config(backend=...)`` with a process or cluster backend,
+        chunks are sent to that backend's workers whatever the search; give that
+        backend its worker count (``parallel_config(backend=..., n_jobs=-1)``),
+        otherwise joblib may run every chunk in the calling process (see
+        :mod:`bayesrisk.scale.backends` and docs/scaling.md).
     device : str, default="cpu"
         Torch device of the "torch" search ("cuda" if available).
 
@@ -299,6 +296,21 @@ class NUQKernelRegressor(RegressorMixin, BaseEstimator):
         self.n_jobs = n_jobs
         self.device = device
 
+    _param_constraints = {
+        "bandwidth": [StrOptions(_BANDWIDTH_RULES), Interval("real", 0, None, closed="neither", finite=True),
+                      Constraint(lambda bw: not isinstance(bw, (str, Real)),
+                                 "an array-like of n_features positive finite floats")],
+        "n_neighbors": [Interval("int", 1, None)],
+        "prior_count": [Interval("real", 0, None, closed="left", finite=True)],
+        "batch_size": [Interval("int", 1, None)],
+        "variance_scale": [StrOptions(_VARIANCE_SCALES)],
+        "n_jobs": [None, Constraint(lambda j: isinstance(j, Integral) and not isinstance(j, bool) and j != 0,
+                                    "a non-zero integer (-1 for all cores)")],
+        "device": [Checked(check_device)],
+    }
+    #: the fitted arrays that ``__sizeof__`` counts (bayesrisk.scale.backends.ArraySizeMixin)
+    _sized_arrays = ("_X_scaled", "_y")
+
     def __sklearn_tags__(self):
         tags = super().__sklearn_tags__()
         tags.input_tags.allow_nan = False
@@ -313,12 +325,7 @@ class NUQKernelRegressor(RegressorMixin, BaseEstimator):
         ``std_j``, multiplied by the rule's factor once the index exists)."""
         n, d = X.shape
         bw = self.bandwidth
-        if isinstance(bw, str):
-            if bw not in _BANDWIDTH_RULES:
-                raise ValueError(
-                    f"bandwidth={bw!r} is not supported; use a positive float, an array of "
-                    f"n_features positive floats or one of the rules {_BANDWIDTH_RULES}"
-                )
+        if isinstance(bw, str):  # a rule (validate_params checked the name and the numbers)
             if sw is None:
                 std = X.std(axis=0, ddof=1) if n > 1 else np.zeros(d)
             else:  # frequency weights: as if each point were repeated sw times
@@ -334,8 +341,6 @@ class NUQKernelRegressor(RegressorMixin, BaseEstimator):
                 return std * (n * (d + 2) / 4.0) ** (-1.0 / (d + 4))
             return std  # "knn": scaled by _knn_factor once the index exists
         if isinstance(bw, Real) and not isinstance(bw, bool):
-            if not (np.isfinite(bw) and bw > 0):
-                raise ValueError(f"bandwidth must be a positive finite float, got {bw!r}")
             return np.full(d, float(bw))
         try:
             arr = np.asarray(bw, dtype=np.float64)
@@ -352,28 +357,6 @@ class NUQKernelRegressor(RegressorMixin, BaseEstimator):
         if not np.all(np.isfinite(arr) & (arr > 0)):
             raise ValueError("bandwidth values must all be positive and finite")
         return arr.copy()
-
-    def _check_params(self):
-        k = self.n_neighbors
-        if not isinstance(k, Integral) or isinstance(k, bool) or k < 1:
-            raise ValueError(f"n_neighbors must be a positive integer, got {k!r}")
-        p = self.prior_count
-        if not isinstance(p, Real) or isinstance(p, bool) or not (np.isfinite(p) and p >= 0):
-            raise ValueError(f"prior_count must be a finite float >= 0, got {p!r}")
-        b = self.batch_size
-        if not isinstance(b, Integral) or isinstance(b, bool) or b < 1:
-            raise ValueError(f"batch_size must be a positive integer, got {b!r}")
-        if self.variance_scale not in _VARIANCE_SCALES:
-            raise ValueError(
-                f"variance_scale={self.variance_scale!r} is not supported; expected one of "
-                f"{_VARIANCE_SCALES}"
-            )
-        j = self.n_jobs
-        if j is not None and (not isinstance(j, Integral) or isinstance(j, bool) or j == 0):
-            raise ValueError(
-                f"n_jobs must be None or a non-zero integer (-1 for all cores), got {j!r}"
-            )
-        check_device(self.device)
 
     def fit(self, X, y, sample_weight=None):
         """Store the training data and build the neighbour index.
@@ -400,7 +383,7 @@ class NUQKernelRegressor(RegressorMixin, BaseEstimator):
         -------
         self : NUQKernelRegressor
         """
-        self._check_params()
+        validate_params(self)
         X_in = X
         X, y = validate_data(self, X, y, dtype=np.float64, y_numeric=True, reset=True)
         self._log_sw = None
@@ -572,16 +555,9 @@ class NUQKernelRegressor(RegressorMixin, BaseEstimator):
                 o[s:s + len(p)] = p
 
         if _use_joblib_over_chunks(self, len(starts)):
-            # a joblib backend (threads, or dask/ray/... via joblib.parallel_config) over
-            # chunks; results are consumed as they come, so memory stays bounded, except on
-            # backends that cannot return a generator (joblib's multiprocessing and Ray's,
-            # a MultiprocessingBackend subclass): there the chunks' results are collected
-            # in a list first (the outputs twice)
-            try:
-                parallel = Parallel(n_jobs=self.n_jobs, prefer="threads", return_as="generator")
-            except ValueError:  # multiprocessing and Ray's backend cannot return a generator
-                parallel = Parallel(n_jobs=self.n_jobs, prefer="threads", return_as="list")
-            results = parallel(delayed(_predict_chunk)(self, X[s:s + bs]) for s in starts)
+            # the active joblib backend (threads, or one chosen with joblib.parallel_config)
+            # over chunks, results consumed as they come where it can (scale.backends)
+            results = map_chunks(_predict_chunk, self, (X[s:s + bs] for s in starts), self.n_jobs)
             for s, part in zip(starts, results):
                 store(s, part)
         else:
@@ -589,15 +565,6 @@ class NUQKernelRegressor(RegressorMixin, BaseEstimator):
             for s in starts:
                 store(s, self._chunk(X[s:s + bs]))
         return out
-
-    def __sizeof__(self):
-        # lets dask's joblib backend see the fitted estimator as large and scatter it once
-        size = object.__sizeof__(self)
-        for name in ("_X_scaled", "_y"):
-            arr = self.__dict__.get(name)
-            if arr is not None:
-                size += arr.nbytes
-        return size
 
     def predict(self, X, return_std=False):
         """Kernel-regression prediction.

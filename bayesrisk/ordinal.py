@@ -10,7 +10,6 @@ the later epochs, the targets of each batch whose predicted ``U_d`` is above a q
 from __future__ import annotations
 
 import copy
-import numbers
 import warnings
 
 import numpy as np
@@ -20,7 +19,16 @@ from sklearn.utils import check_random_state
 from sklearn.utils.validation import _check_sample_weight, check_is_fitted, validate_data
 from torch import nn
 
-from ._validation import check_confidence_level
+from ._validation import (
+    Checked,
+    Constraint,
+    Interval,
+    StrOptions,
+    check_confidence_level,
+    check_device,
+    check_tsud_quantile,
+    validate_params,
+)
 from .bins import SPACINGS, bin_centers, bin_widths, make_bin_edges
 from .decomposition import UncertaintyDecomposition
 from .distribution import BinnedDistribution, pmf_moments
@@ -79,12 +87,18 @@ class OrdinalMLP(nn.Module):
         return self.head(self.body(x))
 
 
-def _is_int(value):
-    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+_FINITE = Interval("real", finite=True)
+_POSITIVE_INT = Interval("int", 1, None)
 
 
-def _is_real(value):
-    return isinstance(value, numbers.Real) and not isinstance(value, bool)
+def _is_range(tr):
+    """``(low, high)`` of finite numbers with ``low < high`` (the ``target_range`` rule)."""
+    return (isinstance(tr, (tuple, list, np.ndarray)) and len(tr) == 2
+            and all(_FINITE.is_satisfied_by(v) for v in tr) and tr[0] < tr[1])
+
+
+def _is_layer_sizes(hls):
+    return isinstance(hls, (tuple, list)) and all(_POSITIVE_INT.is_satisfied_by(h) for h in hls)
 
 
 def _seed_from(random_state):
@@ -299,84 +313,38 @@ class OrdinalDistributionRegressor(RegressorMixin, TransformerMixin, BaseEstimat
         self.random_state = random_state
         self.verbose = verbose
 
+    _param_constraints = {
+        "n_bins": [Interval("int", 2, None)],
+        "spacing": [StrOptions(SPACINGS)],
+        "bin_offset": [None, _FINITE],
+        "target_range": [None, Constraint(_is_range, "a pair (low, high) of finite numbers with low < high")],
+        "hidden_layer_sizes": [Constraint(_is_layer_sizes, "a tuple of positive integers")],
+        "dropout": [Interval("real", 0, 1, closed="left")],
+        "module": [None, Constraint(lambda m: callable(m) and not isinstance(m, nn.Module),
+                                    "a torch.nn.Module class or factory (not an instance), called as "
+                                    "module(n_features_in, n_bins, **module_kwargs) in fit")],
+        "module_kwargs": [None, dict],
+        "optimizer": [StrOptions(_OPTIMIZERS), Constraint(callable, "a torch.optim.Optimizer class")],
+        "lr": [Interval("real", 0, None, closed="neither", finite=True)],
+        "weight_decay": [Interval("real", 0, None, closed="left", finite=True)],
+        "batch_size": [_POSITIVE_INT],
+        "max_epochs": [_POSITIVE_INT],
+        "early_stopping": ["boolean"],
+        "validation_fraction": [Interval("real", 0, 1, closed="neither")],
+        "n_iter_no_change": [_POSITIVE_INT],
+        "tol": [Interval("real", 0, None, closed="left")],
+        "tsud_quantile": [Checked(check_tsud_quantile)],
+        "tsud_start": [Interval("real", 0, 1)],
+        "embedding": [StrOptions(_EMBEDDINGS)],
+        "device": [Checked(check_device)],
+        "verbose": [Interval("int"), "boolean"],
+    }
+
     def __sklearn_tags__(self):
         tags = super().__sklearn_tags__()
         # transform always returns float32 (the network's precision)
         tags.transformer_tags.preserves_dtype = ["float32"]
         return tags
-
-    # ------------------------------------------------------------------ validation
-    def _validate_params(self):
-        def bad(name, expected):
-            raise ValueError(f"{name} must be {expected}, got {getattr(self, name)!r}")
-
-        if not _is_int(self.n_bins) or self.n_bins < 2:
-            bad("n_bins", "an integer >= 2")
-        if self.spacing not in SPACINGS:
-            bad("spacing", f"one of {SPACINGS}")
-        if self.bin_offset is not None and not (_is_real(self.bin_offset) and np.isfinite(self.bin_offset)):
-            bad("bin_offset", "None or a finite number")
-        if self.target_range is not None:
-            tr = self.target_range
-            ok = (
-                isinstance(tr, (tuple, list, np.ndarray))
-                and len(tr) == 2
-                and all(_is_real(v) and np.isfinite(v) for v in tr)
-            )
-            if not ok or not tr[0] < tr[1]:
-                bad("target_range", "None or a pair (low, high) of finite numbers with low < high")
-        hls = self.hidden_layer_sizes
-        if not isinstance(hls, (tuple, list)) or not all(_is_int(h) and h >= 1 for h in hls):
-            bad("hidden_layer_sizes", "a tuple of positive integers")
-        if not _is_real(self.dropout) or not 0.0 <= self.dropout < 1.0:
-            bad("dropout", "a number in [0, 1)")
-        if isinstance(self.module, nn.Module):
-            raise TypeError(
-                "module must be a torch.nn.Module class or factory, not an instance "
-                f"(got {type(self.module).__name__} instance); it is called as "
-                "module(n_features_in, n_bins, **module_kwargs) in fit"
-            )
-        if self.module is not None and not callable(self.module):
-            bad("module", "None or a callable returning a torch.nn.Module")
-        if self.module_kwargs is not None and not isinstance(self.module_kwargs, dict):
-            bad("module_kwargs", "None or a dict")
-        if isinstance(self.optimizer, str):
-            if self.optimizer not in _OPTIMIZERS:
-                bad("optimizer", f"one of {tuple(_OPTIMIZERS)} or a torch.optim.Optimizer class")
-        elif not callable(self.optimizer):
-            bad("optimizer", f"one of {tuple(_OPTIMIZERS)} or a torch.optim.Optimizer class")
-        if not _is_real(self.lr) or not self.lr > 0 or not np.isfinite(self.lr):
-            bad("lr", "a positive finite number")
-        if not _is_real(self.weight_decay) or not self.weight_decay >= 0 or not np.isfinite(self.weight_decay):
-            bad("weight_decay", "a finite number >= 0")
-        if not _is_int(self.batch_size) or self.batch_size < 1:
-            bad("batch_size", "an integer >= 1")
-        if not _is_int(self.max_epochs) or self.max_epochs < 1:
-            bad("max_epochs", "an integer >= 1")
-        if not isinstance(self.early_stopping, (bool, np.bool_)):
-            bad("early_stopping", "a bool")
-        if not _is_real(self.validation_fraction) or not 0.0 < self.validation_fraction < 1.0:
-            bad("validation_fraction", "a number in (0, 1)")
-        if not _is_int(self.n_iter_no_change) or self.n_iter_no_change < 1:
-            bad("n_iter_no_change", "an integer >= 1")
-        if not _is_real(self.tol) or not self.tol >= 0:
-            bad("tol", "a number >= 0")
-        if self.tsud_quantile is not None and (
-            not _is_real(self.tsud_quantile) or not 0.0 < self.tsud_quantile <= 1.0
-        ):
-            bad("tsud_quantile", "None or a number in (0, 1]")
-        if not _is_real(self.tsud_start) or not 0.0 <= self.tsud_start <= 1.0:
-            bad("tsud_start", "a number in [0, 1]")
-        if self.embedding not in _EMBEDDINGS:
-            bad("embedding", f"one of {_EMBEDDINGS}")
-        try:
-            device = torch.device(self.device)
-        except (RuntimeError, TypeError) as err:
-            raise ValueError(f"device must be a valid torch device, got {self.device!r}: {err}") from None
-        if device.type == "cuda" and not torch.cuda.is_available():
-            raise ValueError(f"device={self.device!r} was requested but CUDA is not available")
-        if not _is_int(self.verbose) and not isinstance(self.verbose, bool):
-            bad("verbose", "an integer")
 
     # ------------------------------------------------------------------ setup
     def _learn_range(self, y):
@@ -614,7 +582,7 @@ class OrdinalDistributionRegressor(RegressorMixin, TransformerMixin, BaseEstimat
         -------
         self
         """
-        self._validate_params()
+        validate_params(self)
         X, y = self._validate_fit_data(X, y, reset=True)
         n = X.shape[0]
         if self.early_stopping:
@@ -684,7 +652,7 @@ class OrdinalDistributionRegressor(RegressorMixin, TransformerMixin, BaseEstimat
         """
         first = not hasattr(self, "module_")
         if first:
-            self._validate_params()
+            validate_params(self)
         X, y = self._validate_fit_data(X, y, reset=first)
         if first:
             self._initialize(X, y)

@@ -29,8 +29,9 @@ from __future__ import annotations
 import inspect
 
 import numpy as np
-from scipy.stats import norm
 
+from ._validation import check_confidence_level
+from .decomposition import gaussian_interval
 from .metrics import ause_score, coverage_score, crps_score, mean_interval_width, nll_score
 
 __all__ = [
@@ -45,6 +46,10 @@ __all__ = [
     "make_interval_width_scorer",
     "make_nll_scorer",
     "make_crps_scorer",
+    "KINDS",
+    "UncertaintyScorer",
+    "unwrap_pipeline",
+    "predict_uncertainty",
     "predict_interval",
     "predict_mean_std",
     "get_scorer_dict",
@@ -71,18 +76,22 @@ _AUSE_DEFAULTS = {
 }
 
 
-def _check_level(confidence_level) -> float:
-    level = float(confidence_level)
-    if not 0.0 < level < 1.0:
-        raise ValueError(f"confidence_level must lie in (0, 1), got {confidence_level!r}")
-    return level
-
-
-def _unwrap_pipeline(estimator, X):
+def unwrap_pipeline(estimator, X):
     """For a fitted sklearn Pipeline: its final step and X transformed by the steps before it.
 
     Lets the scorers reach ``predict_uncertainty``/``predict_interval`` of e.g.
-    ``make_pipeline(StandardScaler(), BayesRiskRegressor(...))``.
+    ``make_pipeline(StandardScaler(), BayesRiskRegressor(...))``; any other estimator is
+    returned with X unchanged.
+
+    Parameters
+    ----------
+    estimator : fitted estimator or Pipeline
+    X : array-like of shape (n_samples, n_features)
+
+    Returns
+    -------
+    final : the estimator (the Pipeline's last step, recursively)
+    X : X as that estimator receives it
     """
     from sklearn.pipeline import Pipeline
 
@@ -93,8 +102,24 @@ def _unwrap_pipeline(estimator, X):
     return estimator, X
 
 
-def _predict_uncertainty(estimator, X):
-    estimator, X = _unwrap_pipeline(estimator, X)
+def predict_uncertainty(estimator, X):
+    """``predict_uncertainty(X)`` of any estimator with one, a fitted ``Pipeline`` unwrapped.
+
+    Parameters
+    ----------
+    estimator : fitted estimator (or Pipeline whose last step has ``predict_uncertainty``)
+    X : array-like of shape (n_samples, n_features)
+
+    Returns
+    -------
+    UncertaintyDecomposition
+
+    Raises
+    ------
+    TypeError
+        When the (final) estimator has no ``predict_uncertainty``.
+    """
+    estimator, X = unwrap_pipeline(estimator, X)
     if not hasattr(estimator, "predict_uncertainty"):
         raise TypeError(
             f"{type(estimator).__name__} has no predict_uncertainty(X); AUSE scorers need an "
@@ -126,14 +151,13 @@ def predict_interval(estimator, X, confidence_level=0.95):
     lower, upper : ndarray of shape (n_samples,)
         Interval bounds in target units.
     """
-    level = _check_level(confidence_level)
-    final, Xf = _unwrap_pipeline(estimator, X)
+    level = check_confidence_level(confidence_level, scalar=True)
+    final, Xf = unwrap_pipeline(estimator, X)
     if hasattr(final, "predict_interval"):
         lo, hi = final.predict_interval(Xf, confidence_level=level)
         return np.asarray(lo), np.asarray(hi)
-    z = norm.ppf(0.5 + level / 2.0)
     mean, std = predict_mean_std(estimator, X)
-    return mean - z * std, mean + z * std
+    return gaussian_interval(mean, std, level)
 
 
 def predict_mean_std(estimator, X):
@@ -153,7 +177,7 @@ def predict_mean_std(estimator, X):
     mean, std : ndarray of shape (n_samples,)
         Target units.
     """
-    estimator, X = _unwrap_pipeline(estimator, X)
+    estimator, X = unwrap_pipeline(estimator, X)
     if hasattr(estimator, "predict_uncertainty"):
         res = estimator.predict_uncertainty(X)
         total = np.asarray(res.get("total"), dtype=np.float64)
@@ -173,8 +197,12 @@ def predict_mean_std(estimator, X):
     return np.asarray(mean), np.asarray(std)
 
 
-class _UncertaintyScorer:
-    """Shared behaviour: repr in the ``make_*`` form, equality, greater-is-better."""
+class UncertaintyScorer:
+    """Base of the scorers: repr in the ``make_*`` form, equality, greater-is-better.
+
+    Subclasses set ``_factory`` (the ``make_*`` name of the repr), ``_sign`` (-1 for a
+    loss) and implement ``_params()`` and ``__call__(estimator, X, y, sample_weight=None)``.
+    """
 
     _factory = ""
     _sign = 1
@@ -204,7 +232,7 @@ class _UncertaintyScorer:
         return y
 
 
-class AUSEScorer(_UncertaintyScorer):
+class AUSEScorer(UncertaintyScorer):
     """``-AUSE`` of one uncertainty component (greater is better); see :func:`make_ause_scorer`."""
 
     _factory = "make_ause_scorer"
@@ -232,18 +260,18 @@ class AUSEScorer(_UncertaintyScorer):
     def __call__(self, estimator, X, y, sample_weight=None) -> float:
         if sample_weight is not None:
             raise ValueError("AUSE scorers do not support sample_weight")
-        res = _predict_uncertainty(estimator, X)
+        res = predict_uncertainty(estimator, X)
         unc = res.get(self.kind)
         return -ause_score(self._y(y), res.mean, unc, **self.ause_kwargs)
 
 
-class CoverageScorer(_UncertaintyScorer):
+class CoverageScorer(UncertaintyScorer):
     """Empirical coverage of the estimator's intervals; see :func:`make_coverage_scorer`."""
 
     _factory = "make_coverage_scorer"
 
     def __init__(self, confidence_level=0.95):
-        self.confidence_level = _check_level(confidence_level)
+        self.confidence_level = check_confidence_level(confidence_level, scalar=True)
 
     def _params(self) -> dict:
         return {"confidence_level": self.confidence_level}
@@ -280,7 +308,7 @@ class IntervalWidthScorer(CoverageScorer):
         return -mean_interval_width(lo, hi)
 
 
-class ProperScorer(_UncertaintyScorer):
+class ProperScorer(UncertaintyScorer):
     """Minus a proper score (Gaussian NLL or CRPS) of ``N(mean, total)``; see
     :func:`make_nll_scorer` and :func:`make_crps_scorer`."""
 

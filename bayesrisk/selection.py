@@ -22,8 +22,9 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .metrics import _ERRORS, _as_numeric, _check_no_nan, _errors, _prepare, _valid_mask
-from .scorers import KINDS, _predict_uncertainty, _UncertaintyScorer
+from ._validation import as_numeric_array, check_mask, check_no_nan, prepare_arrays
+from .metrics import ERRORS, pointwise_errors
+from .scorers import KINDS, UncertaintyScorer, predict_uncertainty
 
 __all__ = [
     "RiskCoverageCurve",
@@ -49,8 +50,8 @@ def _flat_inputs(y_true, y_pred, uncertainty, mask):
 
     ``uncertainty`` may be ``+inf`` (e.g. NUQ without prior far from the data); NaN is an
     error inside the mask."""
-    flat, _ = _prepare({"y_true": y_true, "y_pred": y_pred, "uncertainty": uncertainty}, mask,
-                       allow_inf=("uncertainty",))
+    flat, _ = prepare_arrays({"y_true": y_true, "y_pred": y_pred, "uncertainty": uncertainty}, mask,
+                          allow_inf=("uncertainty",))
     return [np.asarray(a, dtype=np.float64) for a in flat]
 
 
@@ -147,7 +148,7 @@ def risk_coverage_curve(y_true, y_pred, uncertainty, *, error="abs", mask=None) 
     0.0
     """
     yt, yp, unc = _flat_inputs(y_true, y_pred, uncertainty, mask)
-    err = _errors(yt, yp, error)
+    err = pointwise_errors(yt, yp, error)
     risk, thresholds = _risk_curve(err, unc)
     oracle, _ = _risk_curve(err, err)
     n = len(err)
@@ -232,8 +233,8 @@ def accept_mask(uncertainty, coverage, *, mask=None, per_image=False) -> np.ndar
     [False, True, False, True]
     """
     cov = _check_fraction("coverage", coverage, closed_low=True)
-    unc = _as_numeric("uncertainty", uncertainty)
-    valid = _valid_mask(mask, unc.shape, "uncertainty")
+    unc = as_numeric_array("uncertainty", uncertainty)
+    valid = check_mask(mask, unc.shape, "uncertainty")
     if per_image:
         if unc.ndim < 2:
             raise ValueError(f"per_image=True needs a batch of maps (ndim >= 2), got shape {unc.shape}")
@@ -242,7 +243,7 @@ def accept_mask(uncertainty, coverage, *, mask=None, per_image=False) -> np.ndar
     flat = np.asarray(unc, dtype=np.float64).ravel()
     keep = np.ones(flat.shape, bool) if valid is None else valid.ravel()
     values = flat[keep]
-    _check_no_nan("uncertainty", values, allow_inf=True)
+    check_no_nan("uncertainty", values, allow_inf=True)
     n_accept = int(round(cov * len(values)))
     chosen = np.argsort(values, kind="stable")[:n_accept]
     out = np.zeros(flat.shape, bool)
@@ -296,13 +297,13 @@ class SelectiveThreshold(NamedTuple):
 
     def accept(self, uncertainty) -> np.ndarray:
         """Boolean mask ``uncertainty <= threshold`` for new data (any shape)."""
-        return np.asarray(_as_numeric("uncertainty", uncertainty)) <= self.threshold
+        return np.asarray(as_numeric_array("uncertainty", uncertainty)) <= self.threshold
 
 
 def _threshold_table(y_true, y_pred, uncertainty, error, mask):
     """Candidate thresholds (distinct uncertainties), their coverage and exact risk."""
     yt, yp, unc = _flat_inputs(y_true, y_pred, uncertainty, mask)
-    err = _errors(yt, yp, error)
+    err = pointwise_errors(yt, yp, error)
     order = np.argsort(unc, kind="stable")
     u, e = unc[order], err[order]
     ends = np.flatnonzero(np.r_[u[1:] != u[:-1], True])  # last index of each tie group
@@ -425,7 +426,7 @@ def accepted_pixels(prediction, density, *, kind="total", mask=None) -> np.ndarr
 
 
 # --------------------------------------------------------------------------- scorers
-class AURCScorer(_UncertaintyScorer):
+class AURCScorer(UncertaintyScorer):
     """``-AURC`` (or ``-excess AURC``) of one uncertainty component; see :func:`make_aurc_scorer`."""
 
     _factory = "make_aurc_scorer"
@@ -434,8 +435,8 @@ class AURCScorer(_UncertaintyScorer):
     def __init__(self, kind="total", error="abs", excess=False):
         if kind not in KINDS:
             raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
-        if error not in _ERRORS:
-            raise ValueError(f"error must be one of {_ERRORS}, got {error!r}")
+        if error not in ERRORS:
+            raise ValueError(f"error must be one of {ERRORS}, got {error!r}")
         self.kind, self.error, self.excess = kind, error, bool(excess)
 
     def _params(self) -> dict:
@@ -444,12 +445,12 @@ class AURCScorer(_UncertaintyScorer):
     def __call__(self, estimator, X, y, sample_weight=None) -> float:
         if sample_weight is not None:
             raise ValueError("AURC scorers do not support sample_weight")
-        res = _predict_uncertainty(estimator, X)
+        res = predict_uncertainty(estimator, X)
         curve = risk_coverage_curve(self._y(y), res.mean, res.get(self.kind), error=self.error)
         return -(curve.excess_aurc if self.excess else curve.aurc)
 
 
-class SelectiveRiskScorer(_UncertaintyScorer):
+class SelectiveRiskScorer(UncertaintyScorer):
     """``-selective risk`` at a fixed coverage; see :func:`make_selective_risk_scorer`."""
 
     _factory = "make_selective_risk_scorer"
@@ -458,8 +459,8 @@ class SelectiveRiskScorer(_UncertaintyScorer):
     def __init__(self, coverage=0.8, kind="total", error="abs"):
         if kind not in KINDS:
             raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
-        if error not in _ERRORS:
-            raise ValueError(f"error must be one of {_ERRORS}, got {error!r}")
+        if error not in ERRORS:
+            raise ValueError(f"error must be one of {ERRORS}, got {error!r}")
         self.coverage = _check_fraction("coverage", coverage)
         self.kind, self.error = kind, error
 
@@ -469,7 +470,7 @@ class SelectiveRiskScorer(_UncertaintyScorer):
     def __call__(self, estimator, X, y, sample_weight=None) -> float:
         if sample_weight is not None:
             raise ValueError("selective-risk scorers do not support sample_weight")
-        res = _predict_uncertainty(estimator, X)
+        res = predict_uncertainty(estimator, X)
         return -selective_risk(self._y(y), res.mean, res.get(self.kind), self.coverage,
                                error=self.error)
 

@@ -28,6 +28,7 @@ MODULES = [
     ("bayesrisk.shift", "Domain shift"),
     ("bayesrisk.baselines", "Baselines (general)"),
     ("bayesrisk.persistence", "Files"),
+    ("bayesrisk._validation", "Validation helpers (parameter constraints, shared checks)"),
     ("bayesrisk.stereo.io", "Stereo: file formats"),
     ("bayesrisk.stereo.transforms", "Stereo: transforms"),
     ("bayesrisk.stereo.datasets", "Stereo: datasets"),

@@ -15,9 +15,9 @@ from __future__ import annotations
 import inspect
 
 import numpy as np
-from scipy.stats import norm
 from sklearn.utils.validation import check_is_fitted
 
+from .._validation import check_confidence_level
 from ..decomposition import UncertaintyDecomposition
 
 __all__ = ["member_seeds", "member_moments", "combine_members", "EnsembleUncertaintyMixin"]
@@ -137,16 +137,19 @@ class EnsembleUncertaintyMixin:
     def predict_interval(self, X, confidence_level=0.95):
         """Gaussian interval ``mean -+ z sqrt(data + model)``, target units.
 
+        Parameters
+        ----------
+        X : array-like of shape (n_samples, n_features)
+        confidence_level : float or array-like of floats in (0, 1), default=0.95
+            One level, or several (MAPIE-style).
+
         Returns
         -------
-        lo, hi : ndarrays of shape (n_samples,)
+        lo, hi : ndarrays of shape (n_samples,) for one level, (n_samples, n_levels) for a
+            list of levels
         """
-        if not 0 < float(confidence_level) < 1:
-            raise ValueError(f"confidence_level must be in (0, 1), got {confidence_level!r}")
-        res = self.predict_uncertainty(X)
-        z = norm.ppf(0.5 + 0.5 * float(confidence_level))
-        half = z * res.std
-        return res.mean - half, res.mean + half
+        levels = check_confidence_level(confidence_level)
+        return self.predict_uncertainty(X).interval(levels)
 
 
 def set_seed(estimator, seed):

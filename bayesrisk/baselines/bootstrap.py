@@ -14,19 +14,18 @@ Data = mean of the members' data variances, model = variance of their means
 """
 from __future__ import annotations
 
-import numbers
-
 import numpy as np
 from sklearn.base import BaseEstimator, MetaEstimatorMixin, RegressorMixin, clone
 from sklearn.utils.validation import check_is_fitted, has_fit_parameter, validate_data
 
+from .._validation import Interval, StrOptions, validate_params
 from ._ensemble import EnsembleUncertaintyMixin, _accepts, member_moments, member_seeds, set_seed
 
 __all__ = ["BootstrapRegressor", "DeepEnsembleRegressor"]
 
 _KINDS = ("wild", "multiplier", "pairs")
 _WILD = ("rademacher", "normal")
-_DATA = ("auto", "members", "residual", None)
+_DATA = ("auto", "members", "residual")  # or None
 
 
 def _default_estimator():
@@ -42,11 +41,10 @@ class _MemberEnsemble(EnsembleUncertaintyMixin, MetaEstimatorMixin, RegressorMix
         tags.target_tags.single_output = True
         return tags
 
-    def _check_common(self):
-        if not isinstance(self.n_estimators, numbers.Integral) or self.n_estimators < 2:
-            raise ValueError(f"n_estimators must be an integer >= 2, got {self.n_estimators!r}")
-        if self.data_uncertainty not in _DATA:
-            raise ValueError(f"data_uncertainty must be one of {_DATA}, got {self.data_uncertainty!r}")
+    _param_constraints = {
+        "n_estimators": [Interval("int", 2, None)],
+        "data_uncertainty": [StrOptions(_DATA), None],
+    }
 
     def _member_outputs(self, X):
         check_is_fitted(self, "estimators_")
@@ -104,6 +102,12 @@ class BootstrapRegressor(_MemberEnsemble):
     ((3,), True)
     """
 
+    _param_constraints = {
+        **_MemberEnsemble._param_constraints,
+        "kind": [StrOptions(_KINDS)],
+        "wild_distribution": [StrOptions(_WILD)],
+    }
+
     def __init__(self, estimator=None, n_estimators=10, kind="wild", wild_distribution="rademacher",
                  data_uncertainty="auto", random_state=None):
         self.estimator = estimator
@@ -125,11 +129,7 @@ class BootstrapRegressor(_MemberEnsemble):
         -------
         self
         """
-        self._check_common()
-        if self.kind not in _KINDS:
-            raise ValueError(f"kind must be one of {_KINDS}, got {self.kind!r}")
-        if self.wild_distribution not in _WILD:
-            raise ValueError(f"wild_distribution must be one of {_WILD}, got {self.wild_distribution!r}")
+        validate_params(self)
         X, y = validate_data(self, X, y, y_numeric=True, reset=True, dtype=np.float64)
         template = _default_estimator() if self.estimator is None else self.estimator
         seeds = member_seeds(self.random_state, int(self.n_estimators) + 1)
@@ -215,7 +215,7 @@ class DeepEnsembleRegressor(_MemberEnsemble):
         -------
         self
         """
-        self._check_common()
+        validate_params(self)
         X, y = validate_data(self, X, y, y_numeric=True, reset=True, dtype=np.float64)
         template = _default_estimator() if self.estimator is None else self.estimator
         if "random_state" not in template.get_params(deep=False):

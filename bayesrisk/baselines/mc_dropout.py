@@ -6,15 +6,15 @@ mode); each pass gives a PMF, hence a mean ``mu_t`` and a variance ``v_t``. Data
 """
 from __future__ import annotations
 
-import numbers
-
 import numpy as np
 import torch
 from sklearn.base import BaseEstimator, MetaEstimatorMixin, RegressorMixin, clone
 from sklearn.utils.validation import check_is_fitted, validate_data
 from torch import nn
 
+from .._validation import Interval, validate_params
 from ..distribution import BinnedDistribution
+from ..ordinal import OrdinalDistributionRegressor
 from ._ensemble import EnsembleUncertaintyMixin, member_seeds
 
 __all__ = ["MCDropoutRegressor"]
@@ -51,6 +51,10 @@ class MCDropoutRegressor(EnsembleUncertaintyMixin, MetaEstimatorMixin, Regressor
     """
 
     data_uncertainty = "members"
+    _param_constraints = {
+        "n_samples": [Interval("int", 2, None)],
+        "estimator": [None, OrdinalDistributionRegressor],
+    }
 
     def __init__(self, estimator=None, n_samples=20, random_state=0):
         self.estimator = estimator
@@ -64,13 +68,8 @@ class MCDropoutRegressor(EnsembleUncertaintyMixin, MetaEstimatorMixin, Regressor
         -------
         self
         """
-        from ..ordinal import OrdinalDistributionRegressor
-
-        if not isinstance(self.n_samples, numbers.Integral) or self.n_samples < 2:
-            raise ValueError(f"n_samples must be an integer >= 2, got {self.n_samples!r}")
+        validate_params(self)
         template = OrdinalDistributionRegressor(dropout=0.1) if self.estimator is None else self.estimator
-        if not isinstance(template, OrdinalDistributionRegressor):
-            raise TypeError(f"estimator must be an OrdinalDistributionRegressor, got {type(template).__name__}")
         X, y = validate_data(self, X, y, y_numeric=True, reset=True, dtype=np.float64)
         self.estimator_ = clone(template).fit(X, y)
         if not any(isinstance(m, nn.modules.dropout._DropoutNd) for m in self.estimator_.module_.modules()):

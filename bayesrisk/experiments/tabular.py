@@ -10,10 +10,9 @@ from __future__ import annotations
 import time
 
 import numpy as np
-from scipy.stats import norm
 from sklearn.preprocessing import StandardScaler
 
-from ..decomposition import UncertaintyDecomposition
+from ..decomposition import UncertaintyDecomposition, gaussian_interval
 from ..metrics import ause_score, coverage_score, mean_interval_width
 
 __all__ = ["make_problem", "tabular_table", "bins_table", "TABULAR_COLUMNS", "PROBLEMS"]
@@ -165,8 +164,7 @@ def _evaluate(method, Xte, yte, ood):
         res = method.predict_uncertainty(Xte)
         t = time.perf_counter() - t0
         mean, total = np.asarray(res.mean, float), np.asarray(res.total, float)
-        z = norm.ppf(0.975)
-        lo, hi = mean - z * np.sqrt(total), mean + z * np.sqrt(total)
+        lo, hi = gaussian_interval(mean, np.sqrt(total), 0.95)
         row["ause_total"] = ause_score(yte, mean, total)
         row["mean_data"] = float(np.mean(res.data)) if res.data is not None else float("nan")
         if res.model is not None:

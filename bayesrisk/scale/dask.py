@@ -12,7 +12,7 @@ Two ways to run NUQ on a Dask cluster, with the same numbers as one process:
            res = nuq.predict_uncertainty(X)           # X: in-memory numpy array
 
    The fitted estimator is scattered once to the workers (it reports its size through
-   ``__sizeof__``), each chunk is a task.
+   ``__sizeof__``, :class:`bayesrisk.scale.backends.ArraySizeMixin`), each chunk is a task.
 
 2. :func:`predict_uncertainty_blockwise` for queries that are themselves a dask array
    (larger than memory, read from zarr/HDF5/npy stacks): one task per row block, outputs

@@ -28,6 +28,7 @@ from sklearn.base import clone
 from torch import nn
 from torch.utils.data import Dataset
 
+from .._validation import check_confidence_level, check_tsud_quantile
 from ..baselines._ensemble import member_seeds
 from ..distribution import pmf_interval, pmf_moments
 from ..losses import laplace_nll_loss
@@ -290,8 +291,7 @@ class TSUDWeights(Dataset):
     """
 
     def __init__(self, dataset, score, quantile):
-        if not 0 < float(quantile) <= 1:
-            raise ValueError(f"quantile must be in (0, 1], got {quantile}")
+        check_tsud_quantile(quantile, "quantile", allow_none=False)
         self.dataset, self.quantile = dataset, float(quantile)
         self._keep = []
         n_valid = n_dropped = 0
@@ -395,8 +395,7 @@ class SEDNetHead:
         if self.loss not in ("smooth_l1", "kg", "uc"):
             raise ValueError(f"loss must be 'smooth_l1', 'kg' or 'uc', got {self.loss!r}")
         if self.tsud_quantile is not None:
-            if not 0 < float(self.tsud_quantile) <= 1:
-                raise ValueError(f"tsud_quantile must be in (0, 1] or None, got {self.tsud_quantile}")
+            check_tsud_quantile(self.tsud_quantile)
             if self.loss == "smooth_l1":
                 raise ValueError("tsud_quantile needs a sigma head: use loss='kg' or 'uc' (smooth_l1 has none)")
             epochs = self.tsud_finetune_epochs
@@ -521,8 +520,7 @@ class SEDNetHead:
     @torch.no_grad()
     def predict(self, left, right, *, confidence_level=0.95) -> StereoPrediction:
         """Backbone disparity (px), data = 2 sigma**2 (px**2), Laplace interval; model=None."""
-        if not 0 < confidence_level < 1:
-            raise ValueError(f"confidence_level must be in (0, 1), got {confidence_level}")
+        check_confidence_level(confidence_level, scalar=True)
         disp, sigma, logits = self._sigma_map(self.backbone_, self.mlp_, getattr(self, "x_scale_", None), left, right)
         if sigma is None:
             edges = torch.as_tensor(self.backbone_.bin_edges_, dtype=torch.float32)

@@ -18,7 +18,9 @@ from sklearn.base import BaseEstimator, clone
 from sklearn.utils.validation import check_is_fitted
 
 from .. import __version__
+from .._validation import check_confidence_level
 from ..bins import SPACINGS
+from ..decomposition import gaussian_interval
 from ..distribution import pmf_confidence, pmf_entropy, pmf_interval, pmf_moments
 from ..nuq import NUQKernelRegressor, TruncationWarning
 from ..persistence import load_checked, save_checked
@@ -536,8 +538,7 @@ class StereoUncertaintyPipeline(BaseEstimator):
             False gives the raw PMF variance, tau**2 and the PMF's central interval.
         """
         check_is_fitted(self, "model_")
-        if not 0 < confidence_level < 1:
-            raise ValueError(f"confidence_level must be in (0, 1), got {confidence_level}")
+        check_confidence_level(confidence_level, scalar=True)
         single = not (torch.is_tensor(left) and left.ndim == 4)
         if is_grayscale(left) != is_grayscale(right):
             warnings.warn(f"{'left' if is_grayscale(left) else 'right'} image is grayscale and the other is colour; "
@@ -713,7 +714,7 @@ class StereoUncertaintyPipeline(BaseEstimator):
             "model_scale": float(scales[1]) if len(scales) > 1 else 0.0,
             "scores": scores.astype(np.float32),
             "n_pixels": int(len(e)), "scenes": names, "nll": float(info["nll"]),
-            "coverage_before": float(np.mean(np.abs(e) <= 1.959964 * np.sqrt(Z.sum(axis=1)))),
+            "coverage_before": float(np.mean(np.abs(e) <= gaussian_interval(0.0, np.sqrt(Z.sum(axis=1)))[1])),
         }
         return self
 

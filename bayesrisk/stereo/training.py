@@ -17,6 +17,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset
 
+from .._validation import check_tsud_quantile
 from ..distribution import pmf_moments
 from ..losses import ordinal_regression_loss, smooth_l1_loss, tsud_mask
 from ..persistence import load_checked, save_checked
@@ -64,8 +65,7 @@ class TrainConfig:
             raise ValueError(f"weight_decay must be a finite number >= 0, got {self.weight_decay!r}")
         if self.optimizer not in ("adam", "adamw", "sgd"):
             raise ValueError(f"optimizer must be 'adam', 'adamw' or 'sgd', got {self.optimizer!r}")
-        if self.tsud_quantile is not None and not 0 < self.tsud_quantile <= 1:
-            raise ValueError(f"tsud_quantile must be in (0, 1] or None, got {self.tsud_quantile}")
+        check_tsud_quantile(self.tsud_quantile)
         if not 0 <= self.tsud_start <= 1:
             raise ValueError(f"tsud_start must be a fraction in [0, 1], got {self.tsud_start}")
         self.lr_decay_epochs = tuple(int(e) for e in self.lr_decay_epochs)
