@@ -87,7 +87,7 @@ def _cmd_train(args) -> int:
         nuq_pixels_per_image=args.nuq_pixels, device=args.device, random_state=args.seed,
         verbose=0 if args.quiet else 1,
     )
-    pipe._model_config(), pipe._train_config()  # parameter errors before the folder is created
+    pipe.check_params()  # parameter errors before the folder is created
     created = not out.exists()
     out.mkdir(parents=True, exist_ok=True)
     try:
@@ -293,7 +293,7 @@ def _cmd_evaluate(args) -> int:
 
 def _training_overlap(pipe, dataset) -> list:
     """Names of ``dataset`` items the pipeline was trained on (same dataset class), sorted."""
-    trained = getattr(pipe, "train_data_", None) or {}
+    trained = getattr(pipe, "training_data_", None) or {}
     if trained.get("dataset") != type(dataset).__name__ or not hasattr(dataset, "names"):
         return []
     return sorted(set(trained.get("names") or ()) & set(dataset.names))

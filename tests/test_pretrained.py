@@ -99,14 +99,14 @@ def test_inference_scale_returns_maps_at_input_size_in_input_pixels(tiny_pipelin
     half = pipe.predict(s["left"], s["right"])
     assert half.disparity.shape == full.disparity.shape and half.inference_scale == 0.5
     # the same as predicting the resized pair at scale 1, upsampled and doubled back to input px
-    import bayesrisk.stereo.pipeline as pm
+    from bayesrisk.stereo.inference_scale import resize_images, resize_map
 
-    lt, rt = pm._resize(s["left"][None], 0.5), pm._resize(s["right"][None], 0.5)
+    lt, rt = resize_images(s["left"][None], 0.5), resize_images(s["right"][None], 0.5)
     pipe.inference_scale = 1.0
     small = pipe.predict(lt, rt)
-    expected = pm._resize_map(torch.from_numpy(small.disparity), full.disparity.shape) * 2.0
+    expected = resize_map(torch.from_numpy(small.disparity), full.disparity.shape) * 2.0
     np.testing.assert_allclose(half.disparity, expected[0].numpy(), rtol=1e-5, atol=1e-5)
-    exp_var = pm._resize_map(torch.from_numpy(small.data_uncertainty), full.disparity.shape) * 4.0
+    exp_var = resize_map(torch.from_numpy(small.data_uncertainty), full.disparity.shape) * 4.0
     np.testing.assert_allclose(half.data_uncertainty, exp_var[0].numpy(), rtol=1e-4, atol=1e-5)
 
 
@@ -139,7 +139,9 @@ def test_calibrate_sets_scales_and_conformal_interval(tiny_pipeline, tiny_stereo
     raw = pipe.predict(s["left"], s["right"], calibrated=False)
     np.testing.assert_allclose(pred.data_uncertainty, cal["data_scale"] * raw.data_uncertainty, rtol=1e-5, atol=1e-8)
     half = (pred.upper - pred.lower) / 2
-    q = pipe._conformal_quantile(0.9)
+    from bayesrisk.stereo.calibration import conformal_quantile
+
+    q = conformal_quantile(cal["scores"], 0.9)
     mask = pred.lower > 0  # the lower bound is clipped at 0 px
     np.testing.assert_allclose(half[mask], q * np.sqrt(pred.total_uncertainty[mask]), rtol=1e-4)
     # in-sample, the conformal interval covers at least the nominal share of the calibration pixels
@@ -208,9 +210,9 @@ def test_from_checkpoint_rebuilds_the_trained_network(tiny_stereo, tmp_path):
 
 
 def test_pretrained_names_what_is_available(monkeypatch, tmp_path):
-    import bayesrisk.stereo.pipeline as pm
+    import bayesrisk.stereo.model_file as mf
 
-    monkeypatch.setattr(pm, "PRETRAINED_DIR", tmp_path)
+    monkeypatch.setattr(mf, "PRETRAINED_DIR", tmp_path)
     with pytest.raises(FileNotFoundError, match="no pretrained model 'nope'"):
         StereoUncertaintyPipeline.pretrained("nope")
 

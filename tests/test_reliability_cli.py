@@ -214,12 +214,12 @@ def test_evaluation_on_training_scenes_is_refused(tiny_pipeline, tmp_path, capsy
 
     pipe = StereoUncertaintyPipeline.load(tiny_pipeline.save(tmp_path / "m.bayesrisk"))
     # the case: train --subset 2 and evaluate --subset 2 (same seed) pick the same scenes
-    pipe.train_data_ = {"dataset": "BundledMiddlebury", "names": make_dataset("bundled", subset=2).names}
+    pipe.training_data_ = {"dataset": "BundledMiddlebury", "names": make_dataset("bundled", subset=2).names}
     model = pipe.save(tmp_path / "subset.bayesrisk")
     args = ["evaluate", str(model), "--dataset", "bundled", "--downscale", "4", "--max-disp", "16", "--quiet"]
     assert main([*args, "--subset", "2"]) == 2
     assert "2 of the 2 evaluation pairs were used to train this model" in capsys.readouterr().err
-    pipe.train_data_ = {"dataset": "BundledMiddlebury", "names": ["tsukuba", "venus"]}
+    pipe.training_data_ = {"dataset": "BundledMiddlebury", "names": ["tsukuba", "venus"]}
     model = pipe.save(tmp_path / "bundled.bayesrisk")
     args[1] = str(model)
     assert main([*args, "--scenes", "tsukuba,cones"]) == 2
@@ -269,5 +269,5 @@ def test_cli_resume_may_add_epochs(finished_run, tmp_path):
     shutil.copytree(finished_run, run)
     assert main([*TRAIN, "--out", str(run), "--resume", "--overwrite", "--epochs", "2"]) == 0
     assert [h["epoch"] for h in StereoUncertaintyPipeline.load(run / "model.bayesrisk").history_] == [0, 1]
-    trained = StereoUncertaintyPipeline.load(run / "model.bayesrisk").train_data_
+    trained = StereoUncertaintyPipeline.load(run / "model.bayesrisk").training_data_
     assert trained == {"dataset": "BundledMiddlebury", "names": ["tsukuba", "venus"]}

@@ -226,9 +226,9 @@ def test_weights_of_another_size_are_named(model_payload, tmp_path):
 def test_training_scenes_are_saved_with_the_model(tiny_pipeline, tmp_path):
     from bayesrisk.stereo import StereoUncertaintyPipeline
 
-    assert tiny_pipeline.train_data_["dataset"] == "SyntheticStereo"
+    assert tiny_pipeline.training_data_["dataset"] == "SyntheticStereo"
     back = StereoUncertaintyPipeline.load(tiny_pipeline.save(tmp_path / "m.bayesrisk"))
-    assert back.train_data_ == tiny_pipeline.train_data_
+    assert back.training_data_ == tiny_pipeline.training_data_
 
 
 def test_training_without_resume_support_still_trains_from_scratch(tmp_path):

@@ -1,6 +1,7 @@
 """The per-pixel result of a stereo prediction, and the conversion of user images to tensors."""
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -8,7 +9,7 @@ import torch
 
 from ..decomposition import HALF_GAUSSIAN_FACTOR, UncertaintyDecomposition
 
-__all__ = ["StereoPrediction", "to_image_tensor", "is_grayscale"]
+__all__ = ["StereoPrediction", "to_image_tensor", "is_grayscale", "image_pair"]
 
 
 @dataclass
@@ -56,6 +57,21 @@ class StereoPrediction:
     def decomposition(self) -> UncertaintyDecomposition:
         return UncertaintyDecomposition(mean=self.disparity, data=self.data_uncertainty, model=self.model_uncertainty)
 
+    @classmethod
+    def from_tensors(cls, mean, data, model, lower, upper, *, confidence_level, pmf=None, inference_scale=1.0,
+                     single=False) -> "StereoPrediction":
+        """From (B, H, W) tensors (``pmf`` (B, K, H, W)): float32 maps, a float64 model map;
+        ``single`` drops the batch axis of B = 1."""
+        def out(t, dtype=np.float32):
+            if t is None:
+                return None
+            a = t.numpy().astype(dtype, copy=False)
+            return a[0] if single else a
+
+        return cls(disparity=out(mean), data_uncertainty=out(data), model_uncertainty=out(model, np.float64),
+                   lower=out(lower), upper=out(upper), confidence_level=float(confidence_level), pmf=out(pmf),
+                   inference_scale=inference_scale)
+
     def maps(self) -> dict:
         """The named maps (those that exist), for writing to disk."""
         maps = {
@@ -74,6 +90,21 @@ def is_grayscale(image) -> bool:
     if torch.is_tensor(image):
         return image.ndim >= 3 and image.shape[-3] == 1
     return np.ndim(image) == 2
+
+
+def image_pair(left, right):
+    """A rectified pair (see :func:`to_image_tensor`) as two (B, 3, H, W) tensors of one shape,
+    at least 16x16; a grayscale view beside a colour one is expanded, with a warning."""
+    if is_grayscale(left) != is_grayscale(right):
+        warnings.warn(f"{'left' if is_grayscale(left) else 'right'} image is grayscale and the other is colour; "
+                      "the grayscale one is expanded to three channels", UserWarning, stacklevel=3)
+    lt, rt = to_image_tensor(left, "left"), to_image_tensor(right, "right")
+    if lt.shape != rt.shape:
+        raise ValueError(f"left and right images differ in shape: {tuple(lt.shape)} vs {tuple(rt.shape)}")
+    h, w = lt.shape[-2:]
+    if min(h, w) < 16:
+        raise ValueError(f"images must be at least 16x16 px, got {h}x{w}")
+    return lt, rt
 
 
 def to_image_tensor(image, name: str) -> torch.Tensor:

@@ -1,0 +1,88 @@
+"""Calibration of a stereo pipeline's uncertainty on held-out scenes (docs/calibration.md).
+
+On sampled valid pixels of calibration scenes the raw predictions give errors e, data
+variances U_d and tau**2 (px**2). The core :func:`bayesrisk.calibration.fit_risk_scales` fits
+scales a, b >= 0 with total = a U_d + b tau**2 by Gaussian maximum likelihood, and the sorted
+normalised scores |e| / sqrt(total) give a split-conformal interval
+``mean -/+ q sqrt(total)`` of any level (q: the :func:`~bayesrisk.calibration.conformal_rank`-th
+smallest score). The result is the pipeline's ``calibration_`` dict:
+
+``data_scale`` (a), ``model_scale`` (b, 0 without a model part), ``scores`` (sorted float32, at
+most ``MAX_STORED_SCORES`` evenly spaced order statistics), ``n_pixels``, ``scenes`` (names),
+``nll`` (per-pixel Gaussian NLL of the fit, nats), ``coverage_before`` (share of errors inside
+the uncalibrated Gaussian 95 % interval).
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from ..calibration import conformal_rank, fit_risk_scales
+
+__all__ = ["MAX_STORED_SCORES", "calibration_pixels", "fit_calibration", "conformal_quantile", "calibrated_maps"]
+
+#: Calibration scores kept (as evenly spaced order statistics): the same quantiles, a small file.
+MAX_STORED_SCORES = 100_000
+
+
+def calibration_pixels(predict, dataset, *, pixels_per_image, seed):
+    """Errors and variance parts of up to ``pixels_per_image`` valid pixels per image.
+
+    ``predict(left, right)`` gives the raw :class:`StereoPrediction`; image ``i`` draws its pixels
+    with ``default_rng([seed, 7, i])``. Returns e (n,) px, parts (n, 1 or 2) px**2 (U_d, tau**2)
+    and the names of the images.
+    """
+    errors, parts, names = [], [], []
+    for i in range(len(dataset)):
+        sample = dataset[i]
+        if "disparity" not in sample:
+            raise ValueError(f"calibration sample {i} has no ground truth ('disparity', 'valid')")
+        pred = predict(sample["left"], sample["right"])
+        idx = np.flatnonzero(sample["valid"].numpy().ravel())
+        if len(idx) == 0:
+            continue
+        rng = np.random.default_rng([int(seed), 7, i])
+        if len(idx) > pixels_per_image:
+            idx = np.sort(rng.choice(idx, int(pixels_per_image), replace=False))
+        errors.append(pred.disparity.ravel()[idx].astype(np.float64) - sample["disparity"].numpy().ravel()[idx])
+        cols = [pred.data_uncertainty.ravel()[idx]]
+        if pred.model_uncertainty is not None:
+            cols.append(pred.model_uncertainty.ravel()[idx])
+        parts.append(np.stack(cols, axis=1).astype(np.float64))
+        names.append(str(sample.get("name", i)))
+    if not errors:
+        raise ValueError("no valid ground-truth pixels in the calibration dataset")
+    return np.concatenate(errors), np.concatenate(parts), names
+
+
+def fit_calibration(e, Z, names, *, test_level=0.05) -> dict:
+    """The ``calibration_`` dict (module doc) of errors e (n,) px and parts Z (n, m) px**2."""
+    scales, info = fit_risk_scales(Z, e ** 2, test_level=test_level)
+    total = Z @ scales
+    scores = np.sort(np.abs(e) / np.sqrt(np.maximum(total, 1e-12)))
+    if len(scores) > MAX_STORED_SCORES:
+        scores = scores[np.linspace(0, len(scores) - 1, MAX_STORED_SCORES).round().astype(np.int64)]
+    return {
+        "data_scale": float(scales[0]),
+        "model_scale": float(scales[1]) if len(scales) > 1 else 0.0,
+        "scores": scores.astype(np.float32),
+        "n_pixels": int(len(e)), "scenes": names, "nll": float(info["nll"]),
+        "coverage_before": float(np.mean(np.abs(e) <= 1.959964 * np.sqrt(Z.sum(axis=1)))),
+    }
+
+
+def conformal_quantile(scores, confidence_level: float) -> float:
+    """Split-conformal quantile of sorted ``scores`` at ``confidence_level`` (inf if too few)."""
+    k = conformal_rank(len(scores), confidence_level)
+    return float("inf") if k > len(scores) else float(scores[k - 1])
+
+
+def calibrated_maps(calibration: dict, mean, data, model, confidence_level):
+    """Scaled parts ``a U_d``, ``b tau**2`` (px**2) and the conformal bounds
+    ``[max(mean - q sqrt(total), 0), mean + q sqrt(total)]`` (px). Returns (data, model, bounds)."""
+    data = data * calibration["data_scale"]
+    if model is not None:
+        model = model * calibration["model_scale"]
+    q = conformal_quantile(calibration["scores"], confidence_level)
+    half = q * torch.sqrt(data.double() + (0.0 if model is None else model.double())).float()
+    return data, model, [(mean - half).clamp_min(0), mean + half]

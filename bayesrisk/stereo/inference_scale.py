@@ -1,0 +1,65 @@
+"""Prediction at a reduced scale (the pipeline's ``inference_scale``).
+
+The pair is resized by a factor s <= 1 before the network, and every map is brought back to
+the input size afterwards: disparities and interval bounds are divided by the horizontal
+factor, variances (px**2) by its square, so outputs are always in px of the input images.
+"auto" runs a coarse pass at half size and picks the largest factor that brings the 98th
+percentile of the disparity to 80 % of ``max_disp``.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from ..distribution import pmf_moments
+
+__all__ = ["resize_images", "resize_map", "resolve_scale", "maps_to_input"]
+
+
+def resize_images(images: torch.Tensor, scale: float) -> torch.Tensor:
+    """(B, 3, H, W) images resized by ``scale`` (antialiased bilinear), at least 16x16."""
+    h, w = images.shape[-2:]
+    size = (max(16, round(h * scale)), max(16, round(w * scale)))
+    return F.interpolate(images, size=size, mode="bilinear", antialias=True, align_corners=False).clamp_(0, 1)
+
+
+def resize_map(maps: torch.Tensor, size) -> torch.Tensor:
+    """(B, h, w) maps bilinearly resampled to ``size`` (values unchanged: rescale them yourself)."""
+    return F.interpolate(maps[:, None].double() if maps.dtype == torch.float64 else maps[:, None].float(),
+                         size=tuple(size), mode="bilinear", align_corners=False)[:, 0].to(maps.dtype)
+
+
+def resolve_scale(inference_scale, forward, left, right, centers, max_disp) -> float:
+    """The factor of one prediction: ``inference_scale`` checked, or "auto" resolved with a
+    coarse ``forward`` of the (B, 3, H, W) pair (``centers``: bin centres px)."""
+    s = inference_scale
+    if isinstance(s, str):
+        if s != "auto":
+            raise ValueError(f"inference_scale must be a number in (0, 1] or 'auto', got {s!r}")
+        h, w = left.shape[-2:]
+        coarse = 0.5
+        if min(h, w) * coarse < 32:
+            return 1.0
+        logits, _ = forward(resize_images(left, coarse), resize_images(right, coarse))
+        mean, _ = pmf_moments(logits, centers, dim=1)
+        p98 = float(torch.quantile(mean.flatten()[:: max(1, mean.numel() // 200_000)], 0.98)) / coarse
+        s = min(1.0, 0.8 * float(max_disp) / max(p98, 1e-6))
+        s = max(s, 32.0 / min(h, w), 0.2)
+        return 1.0 if s >= 0.9 else float(s)
+    if isinstance(s, bool) or not isinstance(s, (int, float, np.integer, np.floating)) or not 0 < s <= 1:
+        raise ValueError(f"inference_scale must be a number in (0, 1] or 'auto', got {s!r}")
+    return float(s)
+
+
+def maps_to_input(mean, data, model, bounds, size, *, data_is_variance):
+    """Maps of the resized pair -> maps of the input ``size`` (H, W), in its px (px**2).
+
+    ``bounds`` is a list of interval bounds (px; may be empty); ``data`` is rescaled as a
+    variance only when ``data_is_variance``. Returns (mean, data, model, bounds).
+    """
+    factor = size[1] / mean.shape[-1]  # px of the input per px of the resized pair, horizontally
+    mean, *bounds = (resize_map(t, size) * factor for t in (mean, *bounds))
+    data = resize_map(data, size) * (factor ** 2 if data_is_variance else 1.0)
+    model = None if model is None else resize_map(model, size) * factor ** 2
+    return mean, data, model, bounds

@@ -1,0 +1,261 @@
+"""Uncertainty strategies of the stereo pipeline: small objects behind two interfaces.
+
+In the manner of MAPIE's conformity-score classes, each way of computing an uncertainty map
+is one class, and the pipeline picks one of each from its parameters
+(:func:`make_data_uncertainty`, :func:`make_model_uncertainty`):
+
+- :class:`DataUncertainty` (``data_uncertainty``): the network's PMF -> (mean, data map).
+  :class:`PMFVariance` (px**2, the default; the only one that makes ``total`` a variance),
+  :class:`PMFEntropy` (nats), :class:`PMFConfidence` (1 - max probability).
+- :class:`ModelUncertainty` (``model_uncertainty``): a pair -> :class:`UncertaintyMaps`.
+  :class:`NoModelUncertainty` (None), :class:`NUQMaps` ("nuq": NUQ's tau**2 on the 1/4-grid
+  embeddings, optionally PCA-projected and queried on a strided grid), :class:`MCDropoutMaps`
+  ("mc_dropout": seeded stochastic passes, combined by :func:`combine_passes`).
+
+The NUQ stage's fit side lives here too: :func:`make_nuq` / :func:`fit_nuq` (the estimator or a
+search over one) and :func:`fit_projection` / :func:`project` (the PCA of ``nuq_components``).
+Shapes: logits (B, K, H, W) over K bins with centres ``centers`` (K,) px; maps (B, H, W).
+"""
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from typing import Callable, ClassVar, NamedTuple, Optional
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from sklearn.base import clone
+
+from ..distribution import pmf_confidence, pmf_entropy, pmf_moments
+from ..nuq import NUQKernelRegressor
+
+__all__ = ["UncertaintyMaps", "DataUncertainty", "PMFVariance", "PMFEntropy", "PMFConfidence",
+           "DATA_UNCERTAINTIES", "make_data_uncertainty", "ModelUncertainty", "NoModelUncertainty", "NUQMaps",
+           "MCDropoutMaps", "make_model_uncertainty", "combine_passes", "make_nuq", "fit_nuq", "fit_projection",
+           "project"]
+
+#: forward(left, right) -> (logits (B, K, H, W), embeddings (B, E, ceil(H/4), ceil(W/4))), CPU tensors.
+Forward = Callable[[torch.Tensor, torch.Tensor], tuple]
+
+
+class UncertaintyMaps(NamedTuple):
+    """The maps of one prediction on the network's input grid."""
+
+    mean: torch.Tensor  #: (B, H, W) disparity, px
+    data: torch.Tensor  #: (B, H, W) data map, in the unit of the data strategy
+    model: Optional[torch.Tensor]  #: (B, H, W) model variance, px**2 (None: no model part)
+    logits: torch.Tensor  #: (B, K, H, W) log-PMF whose central interval is the uncalibrated one
+
+
+# ------------------------------------------------------------------------------ data maps
+class DataUncertainty(ABC):
+    """PMF -> data-uncertainty map. Call: ``mean, data = strategy(logits, centers)``."""
+
+    name: ClassVar[str]
+    #: True for a variance in px**2: it scales with the square of an inference resize and can
+    #: be calibrated (``calibrate``).
+    is_variance: ClassVar[bool] = False
+
+    def __call__(self, logits: torch.Tensor, centers: torch.Tensor):
+        mean, var = pmf_moments(logits, centers, dim=1)
+        return mean, self.data_map(logits, var)
+
+    @abstractmethod
+    def data_map(self, logits: torch.Tensor, var: torch.Tensor) -> torch.Tensor:
+        """(B, H, W) map from the logits and the PMF variance (px**2)."""
+
+
+class PMFVariance(DataUncertainty):
+    """Variance of the PMF over the bin centres, px**2 (the paper's U_d)."""
+
+    name, is_variance = "variance", True
+
+    def data_map(self, logits, var):
+        return var
+
+
+class PMFEntropy(DataUncertainty):
+    """Entropy of the PMF, nats."""
+
+    name = "entropy"
+
+    def data_map(self, logits, var):
+        return pmf_entropy(logits, dim=1)
+
+
+class PMFConfidence(DataUncertainty):
+    """One minus the largest bin probability (no unit)."""
+
+    name = "confidence"
+
+    def data_map(self, logits, var):
+        return 1.0 - pmf_confidence(logits, dim=1)
+
+
+DATA_UNCERTAINTIES = {cls.name: cls for cls in (PMFVariance, PMFEntropy, PMFConfidence)}
+
+
+def make_data_uncertainty(name) -> DataUncertainty:
+    """The data strategy called ``name`` ("variance", "entropy" or "confidence")."""
+    if name not in DATA_UNCERTAINTIES:
+        raise ValueError(f"data_uncertainty must be 'variance', 'entropy' or 'confidence', got {name!r}")
+    return DATA_UNCERTAINTIES[name]()
+
+
+# ------------------------------------------------------------------------------ model maps
+class ModelUncertainty(ABC):
+    """A pair -> :class:`UncertaintyMaps`; the strategy runs the network through ``forward``."""
+
+    name: ClassVar[Optional[str]]
+
+    @abstractmethod
+    def maps(self, forward: Forward, left, right, data: DataUncertainty, centers) -> UncertaintyMaps:
+        """Maps of the (B, 3, H, W) pair ``left``, ``right`` (network input size)."""
+
+
+class NoModelUncertainty(ModelUncertainty):
+    """Disparity and data uncertainty only (``model_uncertainty=None``)."""
+
+    name = None
+
+    def maps(self, forward, left, right, data, centers):
+        logits, _ = forward(left, right)
+        return UncertaintyMaps(*data(logits, centers), None, logits)
+
+
+class NUQMaps(ModelUncertainty):
+    """NUQ's model variance tau**2 (px**2) of the 1/4-grid embeddings, upsampled bilinearly.
+
+    ``estimator``: the fitted NUQ (None until the model-uncertainty stage is fitted);
+    ``projection``: ``{"mean": (E,), "components": (n, E)}`` float32 or None (raw embeddings);
+    ``query_stride``: query every ``stride``-th cell in each direction, then upsample.
+    """
+
+    name = "nuq"
+
+    def __init__(self, estimator=None, projection=None, query_stride=1):
+        if isinstance(query_stride, bool) or not isinstance(query_stride, (int, np.integer)) or query_stride < 1:
+            raise ValueError(f"nuq_query_stride must be a positive integer, got {query_stride!r}")
+        self.estimator, self.projection, self.query_stride = estimator, projection, int(query_stride)
+
+    def maps(self, forward, left, right, data, centers):
+        if self.estimator is None:
+            raise ValueError("the model-uncertainty stage is not fitted: call fit_uncertainty(dataset) first "
+                             "(or set model_uncertainty=None for disparity and data uncertainty only)")
+        logits, emb = forward(left, right)
+        mean, data_map = data(logits, centers)
+        return UncertaintyMaps(mean, data_map, self.tau2(emb, tuple(left.shape[-2:])), logits)
+
+    def tau2(self, emb: torch.Tensor, size) -> torch.Tensor:
+        """(B, H, W) float64 tau**2 of embeddings (B, E, h, w) on the 1/4 grid, cropped to ``size``."""
+        stride = self.query_stride
+        _, _, gh, gw = emb.shape
+        emb = emb[:, :, ::stride, ::stride]
+        b, e, qh, qw = emb.shape
+        flat = project(emb.permute(0, 2, 3, 1).reshape(-1, e).numpy(), self.projection)
+        tau2 = np.asarray(self.estimator.predict_uncertainty(flat).model, dtype=np.float64)
+        tau2 = torch.from_numpy(tau2).reshape(b, 1, qh, qw)
+        if stride > 1:
+            tau2 = F.interpolate(tau2, size=(gh, gw), mode="bilinear", align_corners=False)
+        tau2 = F.interpolate(tau2, size=(gh * 4, gw * 4), mode="bilinear", align_corners=False)
+        return tau2[:, 0, : size[0], : size[1]].clamp_min(0)
+
+
+class MCDropoutMaps(ModelUncertainty):
+    """MC dropout: ``n_samples`` stochastic passes of ``network``, pass ``t`` seeded by
+    ``seed * 7919 + t`` (the global torch RNG state is restored afterwards).
+
+    ``dropout`` is the network's dropout rate (``GwcNetConfig.dropout``), which must be > 0.
+    """
+
+    name = "mc_dropout"
+
+    def __init__(self, network=None, *, dropout, n_samples=8, seed=0):
+        if not dropout > 0:
+            raise ValueError("model_uncertainty='mc_dropout' needs dropout: pass model_params={'dropout': 0.2}")
+        if int(n_samples) < 2:
+            raise ValueError(f"mc_samples must be >= 2, got {n_samples}")
+        self.network, self.n_samples, self.seed = network, int(n_samples), int(seed)
+
+    def maps(self, forward, left, right, data, centers):
+        means, datas, prob_sum = [], [], None
+        gen_state = torch.get_rng_state()
+        self.network.set_mc_dropout(True)
+        try:
+            for t in range(self.n_samples):
+                torch.manual_seed(self.seed * 7_919 + t)
+                logits, _ = forward(left, right)
+                m, d = data(logits, centers)
+                means.append(m)
+                datas.append(d)
+                prob_sum = torch.softmax(logits, 1) if prob_sum is None else prob_sum + torch.softmax(logits, 1)
+        finally:
+            self.network.set_mc_dropout(False)
+            torch.set_rng_state(gen_state)
+        return combine_passes(means, datas, prob_sum)
+
+
+def combine_passes(means, datas, prob_sum) -> UncertaintyMaps:
+    """Members (passes) -> mean of their means, mean of their data maps, population variance
+    of their means (px**2) and the log of their mixture PMF (``prob_sum`` / count)."""
+    means = torch.stack(means)
+    mixture_log = torch.log((prob_sum / len(datas)).clamp_min(1e-30))
+    return UncertaintyMaps(means.mean(0), torch.stack(datas).mean(0), means.var(0, unbiased=False), mixture_log)
+
+
+def make_model_uncertainty(name, *, nuq=None, projection=None, query_stride=1, network=None, dropout=0.0,
+                           mc_samples=8, seed=0) -> ModelUncertainty:
+    """The model strategy called ``name`` ("nuq", "mc_dropout" or None) with its settings:
+    NUQ's fitted estimator, projection and query stride; MC dropout's network, dropout rate,
+    number of passes and seed."""
+    if name == "nuq":
+        return NUQMaps(nuq, projection, query_stride)
+    if name == "mc_dropout":
+        return MCDropoutMaps(network, dropout=dropout, n_samples=mc_samples, seed=seed)
+    if name is None:
+        return NoModelUncertainty()
+    raise ValueError(f"model_uncertainty must be 'nuq', 'mc_dropout' or None, got {name!r}")
+
+
+# ------------------------------------------------------------------------------ the NUQ stage's fit
+def make_nuq(nuq):
+    """A fresh clone of the ``nuq`` parameter (None: ``NUQKernelRegressor()``), checked."""
+    if nuq is None:
+        return NUQKernelRegressor()
+    inner = getattr(nuq, "estimator", nuq)  # a GridSearchCV over a NUQ estimator
+    if not hasattr(inner, "predict_uncertainty"):
+        raise TypeError("nuq must be an estimator with fit and predict_uncertainty (e.g. NUQKernelRegressor), "
+                        "or a GridSearchCV/RandomizedSearchCV over one")
+    return clone(nuq)
+
+
+def fit_nuq(nuq, X, y):
+    """Fit :func:`make_nuq` (``nuq``) on embeddings X (n, E) and targets y (n,) px.
+
+    Returns (estimator, search): a hyper-parameter search gives its refitted
+    ``best_estimator_`` and itself; a plain estimator gives (estimator, None).
+    """
+    fitted = make_nuq(nuq).fit(X, y)
+    best = getattr(fitted, "best_estimator_", fitted)
+    return best, (fitted if fitted is not best else None)
+
+
+def fit_projection(X, n_components, seed) -> dict:
+    """PCA of ``n_components`` on X (n, E): ``{"mean": (E,), "components": (n_components, E)}`` float32."""
+    from sklearn.decomposition import PCA
+
+    n = n_components
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not 1 <= n <= X.shape[1]:
+        raise ValueError(f"nuq_components must be None or an integer in [1, {X.shape[1]}] (the "
+                         f"embedding dimension), got {n!r}")
+    pca = PCA(n_components=int(n), random_state=int(seed)).fit(X)
+    return {"mean": pca.mean_.astype(np.float32), "components": pca.components_.astype(np.float32)}
+
+
+def project(X, projection):
+    """Embeddings (n, E) -> NUQ features: PCA-projected and float16-rounded (float32 array)
+    with a ``projection``; unchanged when ``projection`` is None."""
+    if projection is None:
+        return X
+    Z = (np.asarray(X, np.float32) - projection["mean"]) @ projection["components"].T
+    return Z.astype(np.float16).astype(np.float32)
