@@ -43,7 +43,7 @@ __all__ = ["CalibratedUncertaintyRegressor", "fit_risk_scales", "conformal_rank"
 
 _PARTS = ("data", "model")
 _COMPONENTS = ("auto", "data", "model")
-_CV_SPLITS = Constraint(lambda cv: hasattr(cv, "split") or (hasattr(cv, "__iter__") and not isinstance(cv, str)),
+_CV_SPLITS = Constraint(lambda cv: not isinstance(cv, str) and (hasattr(cv, "split") or hasattr(cv, "__iter__")),
                         "a CV splitter (or an iterable of (train, test) index arrays)")
 #: relative floor on the variances (w.r.t. their calibration mean) so a zero variance never
 #: turns a finite error into an infinite score or likelihood

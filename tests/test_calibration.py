@@ -315,7 +315,7 @@ def test_too_few_calibration_samples_gives_infinite_interval():
 
 @pytest.mark.parametrize("params, match", [
     ({"cv": 1}, "cv must be >= 2"),
-    ({"cv": "loo"}, "cv="),
+    ({"cv": "loo"}, "cv must be .*got 'loo'"),
     ({"calibration_size": 1.0}, "calibration_size"),
     ({"calibration_size": 1}, "calibration_size"),
     ({"components": "both"}, "components"),
