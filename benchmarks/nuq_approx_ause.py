@@ -323,7 +323,9 @@ def main(argv=None):
         print(f"network on {len(dataset)} scene(s) {scenes} (downscale {downscale}), once:")
         images = evaluation_inputs(pipe, dataset)
     network_s = time.perf_counter() - t0
-    cells = pipe._project(_flat_cells(images))  # NUQ's features (PCA-reduced when the pipeline has one)
+    from bayesrisk.stereo.uncertainty import project
+
+    cells = project(_flat_cells(images), getattr(pipe, "embedding_projection_", None))  # NUQ's features (PCA-reduced when the pipeline has one)
     pick = np.sort(np.random.default_rng(0).choice(len(cells), size=min(n_recall, len(cells)), replace=False))
     recall_q = np.asarray(cells[pick], dtype=np.float64)
 
