@@ -395,6 +395,7 @@ class TorchIVF:
 
     _GROUP = 16  # slot width multiple; groups of the centroid selection
     _SELECT_GROUP = 8  # groups of the candidate selection (measured: 8 beats 16 on 12 x 192 slots)
+    _CAP_FACTOR = 1.5  # slot = this x the mean cell size; bigger cells are cut
 
     def __init__(self, nlist=None, nprobe=12, n_iter=12, max_train_per_list=64, margin=2, seed=0,
                  device="cpu", n_jobs=None, query_block=2048):
@@ -447,7 +448,7 @@ class TorchIVF:
         Xt = torch.as_tensor(Xc.astype(np.float32), device=dev)
         labels = self._assign(Xt, self._kmeans(Xt, nlist)).cpu().numpy()
         g = self._GROUP
-        cap = max(g, -(-int(np.ceil(1.5 * n / nlist)) // g) * g)
+        cap = max(g, -(-int(np.ceil(self._CAP_FACTOR * n / nlist)) // g) * g)
         cells = []  # point indices of each cell, big cells cut along their principal axis
         order = np.argsort(labels, kind="stable")
         for rows in np.split(order, np.cumsum(np.bincount(labels, minlength=nlist))[:-1]):
@@ -519,8 +520,9 @@ class TorchIVF:
             self._exact = TorchBruteForce(device=self.device, n_jobs=self.n_jobs).fit(self._X)
         return self._exact.kneighbors(Q, k)
 
-    def _candidates(self, qa, k2):
-        """Candidate slot positions (b, k2) of the augmented queries ``qa`` (b, d+1)."""
+    def _candidates(self, qa, k2, buffers=None):
+        """Candidate slot positions (b, k2) of the augmented queries ``qa`` (b, d+1);
+        ``buffers``: a dict that keeps this worker's two key buffers between blocks."""
         import torch
 
         b = len(qa)
@@ -528,19 +530,35 @@ class TorchIVF:
         cap = self.slot_
         probe = _smallest(qa @ self._Caug.T, self.nlist_, p, self._GROUP)[1]
         cells = probe.reshape(-1).cpu().numpy()
-        order = np.argsort(cells, kind="stable")
-        bounds = np.searchsorted(cells[order], np.arange(self.nlist_ + 1))
-        items = [c for c in range(self.nlist_) if bounds[c + 1] > bounds[c]]
-        queries = torch.as_tensor(order // p, device=qa.device)
-        # keys in cell order (each cell's GEMM writes one contiguous block), then per query
-        keys = torch.empty((b * p, cap), dtype=torch.float32, device=qa.device)
-
-        for c in items:
-            s, e = int(bounds[c]), int(bounds[c + 1])
-            torch.mm(qa[queries[s:e]], self._Xaug[c].T, out=keys[s:e])
-        inverse = torch.empty(b * p, dtype=torch.int64, device=qa.device)
-        inverse[torch.as_tensor(order, device=qa.device)] = torch.arange(b * p, device=qa.device)
-        rows = keys.index_select(0, inverse)
+        order = np.argsort(cells, kind="stable")  # (query, probe) pairs grouped by cell
+        counts = np.bincount(cells, minlength=self.nlist_)
+        bounds = np.concatenate([[0], np.cumsum(counts)])
+        queries = order // p
+        # one batched GEMM per size class of cells (queries per cell padded to a power of
+        # two) instead of one GEMM per cell; `src` maps each (query, probe) pair to its row
+        used = np.flatnonzero(counts)
+        size = 2 ** np.ceil(np.log2(counts[used])).astype(np.int64)
+        n_rows = int(size.sum())
+        buffers = {} if buffers is None else buffers  # reused across a worker's blocks
+        if buffers.get("keys") is None or buffers["keys"].shape[0] < n_rows or buffers["rows"].shape[0] < b * p:
+            buffers["keys"] = torch.empty((max(n_rows, 2 * b * p), cap), dtype=torch.float32, device=qa.device)
+            buffers["rows"] = torch.empty((b * p, cap), dtype=torch.float32, device=qa.device)
+        keys, rows = buffers["keys"], buffers["rows"][:b * p]
+        src = np.empty(b * p, dtype=np.int64)
+        base = 0
+        for m in np.unique(size):
+            cs = used[size == m]
+            local = np.arange(m)
+            r = bounds[cs][:, None] + local[None, :]  # rows of these cells in cell order
+            valid = local[None, :] < counts[cs][:, None]
+            qi = np.where(valid, queries[np.minimum(r, b * p - 1)], 0)
+            A = qa[torch.as_tensor(qi.reshape(-1), device=qa.device)].view(len(cs), m, -1)
+            B = self._Xaug[torch.as_tensor(cs, device=qa.device)]
+            out = keys[base:base + len(cs) * m].view(len(cs), m, cap)
+            torch.bmm(A, B.transpose(1, 2), out=out)
+            src[order[r[valid]]] = base + (np.arange(len(cs))[:, None] * m + local[None, :])[valid]
+            base += len(cs) * m
+        torch.index_select(keys, 0, torch.as_tensor(src, device=qa.device), out=rows)
         rows = rows.view(b, p * cap)
         kk = min(k2, p * cap)
         v, j = _smallest(rows, p * cap, kk, self._SELECT_GROUP)
@@ -561,10 +579,11 @@ class TorchIVF:
         q_norm = np.sqrt(np.einsum("ij,ij->i", Qc, Qc))
         big = self._max_norm ** 2 + 2.0 * q_norm * self._max_norm >= _FLOAT32_SAFE_KEY
         def work(starts):
+            buffers = {}
             with torch.no_grad():
                 for s in starts:
                     qa = torch.as_tensor(_query_aug(Qc[s:s + int(self.query_block)]), device=self._Xaug.device)
-                    pos = self._candidates(qa, k2).cpu().numpy()
+                    pos = self._candidates(qa, k2, buffers).cpu().numpy()
                     idx[s:s + len(qa)] = np.where(pos >= 0, self._slots[np.maximum(pos, 0)], -1)
 
         starts = list(range(0, len(Q), int(self.query_block)))

@@ -15,14 +15,16 @@ Usage::
 
 ``--model pretrained|PATH`` times a fitted pipeline end to end instead (the shipped model by
 default): on a ``--height`` x ``--width`` pair (``--left``/``--right`` image files, or a synthetic
-scene), the network part (inference-scale pass + forward, what any disparity network pays), the data
-uncertainty alone (``_data_maps``: PMF mean and variance; with the softmax-based formula of before
-as a reference), the model uncertainty alone (``_nuq_maps``: NUQ tau**2 on the query grid,
-upsampled) and the full ``predict`` (everything, calibrated interval included), and prints the
-overhead of the uncertainty (predict - network) as a percentage of the network part. With
-``--nuq-algorithm a,b,...`` the NUQ is refitted with each search and every variant is timed in the
-same run, interleaved (medians of ``--repeats``); a calibrated pipeline keeps its calibration for
-the refitted NUQ (``refit_nuq`` drops it; its cost does not depend on the fitted scales)::
+scene), ``predict`` and, inside that same call (wrappers of the pipeline's steps), its network part
+(inference-scale pass + forward, what any disparity network pays), its data uncertainty
+(``_data_maps``: PMF mean and variance) and its model uncertainty (``_nuq_maps``: NUQ tau**2 on the
+query grid, upsampled); the softmax-based moments of before are timed on the same logits as a
+reference. It prints the overhead of the uncertainty (predict - network) as a percentage of the
+network part, in wall time and in process CPU time (the steadier figure on a shared machine, exact
+with ``--threads 1``). With ``--nuq-algorithm a,b,...`` the NUQ is refitted with each search and
+every variant is timed in the same run, interleaved (medians of ``--repeats``); a calibrated
+pipeline keeps its calibration for the refitted NUQ (``refit_nuq`` drops it; its cost does not
+depend on the fitted scales)::
 
     python benchmarks/stereo_speed.py --model pretrained --height 375 --width 1242 --repeats 3
     python benchmarks/stereo_speed.py --model pretrained --left L.png --right R.png --nuq-algorithm torch,torch-ivf
@@ -206,12 +208,6 @@ def pipeline_speed(args):
     edges = torch.as_tensor(pipe.bin_edges_, dtype=torch.float32)
     centers = 0.5 * (edges[1:] + edges[:-1])
 
-    @torch.no_grad()
-    def network():
-        scale = pipe._resolve_scale(lt, rt, centers)
-        a, b = (lt, rt) if scale == 1.0 else (pipe_mod._resize(lt, scale), pipe_mod._resize(rt, scale))
-        return pipe._forward(a, b), scale, a
-
     # one NUQ per algorithm, refitted on the stored embeddings (None: the pipeline's own)
     names = args.nuq_algorithm.split(",") if args.nuq_algorithm else [None]
     if args.with_before:
@@ -234,53 +230,89 @@ def pipeline_speed(args):
         pipe.nuq_ = nuq
         pipe_mod.pmf_moments = _softmax_moments if key == BEFORE else tiled_moments
 
-    (_, emb), scale, a = network()
+    # the parts are timed inside predict: instance-level wrappers of the pipeline's steps
+    # (network = the inference-scale pass, which runs its own forward, + the forward)
+    state = {"acc": None, "in_scale": False, "logits": None}
+
+    def wrap(name, part):
+        step = getattr(pipe, name)
+
+        def timed_step(*a, **k):
+            if state["acc"] is None or (name == "_forward" and state["in_scale"]):
+                return step(*a, **k)
+            state["in_scale"] = name == "_resolve_scale"
+            t0, c0 = time.perf_counter(), time.process_time()
+            try:
+                out = step(*a, **k)
+            finally:
+                state["in_scale"] = False
+            state["acc"][part][0] += time.perf_counter() - t0
+            state["acc"][part][1] += time.process_time() - c0
+            if name == "_data_maps":
+                state["logits"] = a[0]
+            return out
+        setattr(pipe, name, timed_step)
+
+    steps = (("_resolve_scale", "network"), ("_forward", "network"), ("_data_maps", "data"), ("_nuq_maps", "model"))
+    for name, part in steps:
+        if hasattr(pipe, name):
+            wrap(name, part)
     for key, (nuq, _) in variants.items():  # warm-up (allocations, search structures)
         use(key, nuq)
         pipe.predict(left, right)
-    times = {key: {"network": [], "data": [], "data_softmax": [], "model": [], "predict": []} for key in variants}
-    with torch.no_grad():
-        for _ in range(args.repeats):
-            for key, (nuq, _) in variants.items():
-                use(key, nuq)
-                t = times[key]
-                t0 = time.perf_counter()
-                (logits, emb), scale, a = network()
-                t["network"].append(time.perf_counter() - t0)
-                t0 = time.perf_counter()
-                pipe._data_maps(logits, centers)
-                t["data"].append(time.perf_counter() - t0)
-                t0 = time.perf_counter()
-                _softmax_moments(logits, centers)
-                t["data_softmax"].append(time.perf_counter() - t0)
-                if nuq is not None:
-                    t0 = time.perf_counter()
-                    pipe._nuq_maps(emb, tuple(a.shape[-2:]))
-                    t["model"].append(time.perf_counter() - t0)
-                t0 = time.perf_counter()
-                pred = pipe.predict(left, right)
-                t["predict"].append(time.perf_counter() - t0)
+    parts = ("network", "data", "model", "predict", "data_softmax")
+    times = {key: {p: [] for p in parts} for key in variants}
+    cpu = {key: {p: [] for p in parts} for key in variants}  # process CPU time (all threads)
+    for _ in range(args.repeats):
+        for key, (nuq, _) in variants.items():
+            use(key, nuq)
+            state["acc"] = {p: [0.0, 0.0] for p in ("network", "data", "model")}
+            t0, c0 = time.perf_counter(), time.process_time()
+            pred = pipe.predict(left, right)
+            times[key]["predict"].append(time.perf_counter() - t0)
+            cpu[key]["predict"].append(time.process_time() - c0)
+            for p, (w, c) in state["acc"].items():
+                times[key][p].append(w)
+                cpu[key][p].append(c)
+            state["acc"] = None
+            logits, state["logits"] = state["logits"], None
+            if logits is not None:  # the softmax-based moments on the same logits, for reference
+                with torch.no_grad():
+                    t0, c0 = time.perf_counter(), time.process_time()
+                    _softmax_moments(logits, centers)
+                    times[key]["data_softmax"].append(time.perf_counter() - t0)
+                    cpu[key]["data_softmax"].append(time.process_time() - c0)
+            del logits
+    for name, _ in steps:
+        pipe.__dict__.pop(name, None)
     use(None, pipe.nuq_)
+    scale = pred.inference_scale
+    grid = ((lt.shape[-2] * scale + 3) // 4, (lt.shape[-1] * scale + 3) // 4)
     rows = []
     for key, (nuq, fit_s) in variants.items():
         med = {k: (float(np.median(v)) if v else 0.0) for k, v in times[key].items()}
+        med_cpu = {k: (float(np.median(v)) if v else 0.0) for k, v in cpu[key].items()}
         net, full = med["network"], med["predict"]
         row = {"model": args.model, "nuq_algorithm": key, "input": list(lt.shape[-2:]), "threads": args.threads,
                "inference_scale": scale, "repeats": args.repeats, "network_s": net, "data_s": med["data"],
                "data_softmax_s": med["data_softmax"], "model_s": med["model"], "predict_s": full,
                "uncertainty_overhead": (full - net) / net, "nuq_fit_s": fit_s,
-               "nuq_queries": int(np.prod(emb.shape[-2:]) // max(1, int(pipe.nuq_query_stride)) ** 2),
+               "cpu_s": med_cpu, "cpu_overhead": (med_cpu["predict"] - med_cpu["network"]) / med_cpu["network"],
+               "nuq_queries": int(np.prod(grid) // max(1, int(pipe.nuq_query_stride)) ** 2),
                "nuq_points": int(len(pipe.nuq_train_targets_)) if nuq is not None else 0,
                "nuq_dim": int(pipe.nuq_train_embeddings_.shape[1]) if nuq is not None else 0,
                "calibrated": getattr(pipe, "calibration_", None) is not None,
                "mean_disparity": float(pred.disparity.mean())}
         rows.append(row)
         print(f"{args.model} [NUQ {key}]: input {tuple(row['input'])} x{args.threads} threads, inference scale "
-              f"{scale:.3g}, median of {args.repeats}: network {net:.3f} s | data uncertainty {med['data']:.3f} s "
+              f"{scale:.3g}, median of {args.repeats}, inside predict: network {net:.3f} s | data uncertainty "
+              f"{med['data']:.3f} s "
               f"({100 * med['data'] / net:.1f} %; softmax reference {med['data_softmax']:.3f} s) | model "
               f"uncertainty {med['model']:.3f} s ({100 * med['model'] / net:.1f} %; ~{row['nuq_queries']} queries "
               f"against {row['nuq_points']} points in {row['nuq_dim']} dims) | predict {full:.3f} s -> "
-              f"uncertainty adds {100 * row['uncertainty_overhead']:.1f} %", flush=True)
+              f"uncertainty adds {100 * row['uncertainty_overhead']:.1f} % (CPU time: network "
+              f"{med_cpu['network']:.3f} s, data {med_cpu['data']:.3f} s, model {med_cpu['model']:.3f} s, predict "
+              f"{med_cpu['predict']:.3f} s -> {100 * row['cpu_overhead']:.1f} %)", flush=True)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(rows, f, indent=1)

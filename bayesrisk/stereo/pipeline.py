@@ -359,8 +359,11 @@ class StereoUncertaintyPipeline(BaseEstimator):
         proj = getattr(self, "embedding_projection_", None)
         if proj is None:
             return X
-        Z = (np.asarray(X, np.float32) - proj["mean"]) @ proj["components"].T
-        return Z.astype(np.float16).astype(np.float32)
+        # torch, not numpy: numpy's BLAS threads spin after the call and slow the NUQ search
+        X = np.asarray(X, np.float32)
+        Xt = torch.from_numpy(X) if X.flags.writeable else torch.tensor(X)
+        Z = (Xt - torch.from_numpy(proj["mean"])) @ torch.from_numpy(proj["components"]).T
+        return Z.numpy().astype(np.float16).astype(np.float32)
 
     @classmethod
     def from_checkpoint(cls, path, **params) -> "StereoUncertaintyPipeline":
