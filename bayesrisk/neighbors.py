@@ -454,7 +454,7 @@ class TorchIVF:
         for rows in np.split(order, np.cumsum(np.bincount(labels, minlength=nlist))[:-1]):
             if len(rows) > cap:
                 A = Xc[rows] - Xc[rows].mean(axis=0)
-                axis = np.linalg.svd(A, full_matrices=False)[2][0]
+                axis = np.linalg.eigh(A.T @ A)[1][:, -1]  # principal axis
                 rows = rows[np.argsort(A @ axis, kind="stable")]
                 cells.extend(np.array_split(rows, -(-len(rows) // cap)))
             elif len(rows):
@@ -486,7 +486,11 @@ class TorchIVF:
         for s in range(0, len(T), block):
             t = T[s:s + block]
             qa = torch.cat([-2.0 * t, torch.ones(len(t), 1, dtype=t.dtype, device=t.device)], 1)
-            out[s:s + len(t)] = (qa @ Caug.T).argmin(1)
+            D = qa @ Caug.T
+            if D.device.type == "cpu":  # numpy's argmin is ~5x faster than torch's here
+                out[s:s + len(t)] = torch.from_numpy(D.numpy().argmin(1))
+            else:
+                out[s:s + len(t)] = D.argmin(1)
         return out
 
     def _kmeans(self, Xt, nlist):
@@ -500,9 +504,15 @@ class TorchIVF:
         for _ in range(int(self.n_iter)):
             lab = self._assign(T, C)
             counts = torch.bincount(lab, minlength=nlist)
-            sums = torch.zeros_like(C).index_add_(0, lab, T)
             full = counts > 0
-            C[full] = sums[full] / counts[full, None].to(C.dtype)
+            if T.device.type == "cpu":  # sorted segment sums: ~3x faster than index_add_
+                lab_np, cnt = lab.numpy(), counts.numpy()
+                starts = (np.cumsum(cnt) - cnt)[cnt > 0]
+                sums = np.add.reduceat(T.numpy()[np.argsort(lab_np, kind="stable")], starts, axis=0)
+                C[full] = torch.from_numpy(sums) / counts[full, None].to(C.dtype)
+            else:
+                sums = torch.zeros_like(C).index_add_(0, lab, T)
+                C[full] = sums[full] / counts[full, None].to(C.dtype)
             empty = torch.nonzero(~full).ravel()
             if len(empty):  # re-seed empty cells on random training points
                 C[empty] = T[torch.randint(len(T), (len(empty),), generator=g).to(Xt.device)]
