@@ -257,5 +257,8 @@ def project(X, projection):
     with a ``projection``; unchanged when ``projection`` is None."""
     if projection is None:
         return X
-    Z = (np.asarray(X, np.float32) - projection["mean"]) @ projection["components"].T
-    return Z.astype(np.float16).astype(np.float32)
+    # torch, not numpy: numpy's BLAS threads spin after the call and slow the NUQ search
+    X = np.asarray(X, np.float32)
+    Xt = torch.from_numpy(X) if X.flags.writeable else torch.tensor(X)
+    Z = (Xt - torch.from_numpy(projection["mean"])) @ torch.from_numpy(projection["components"]).T
+    return Z.numpy().astype(np.float16).astype(np.float32)
