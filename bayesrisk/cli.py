@@ -343,6 +343,7 @@ def _inference_scale(text: str):
     return value
 
 
+# Long on purpose (~90 lines): the flat list of the subcommands' argparse declarations, read top to bottom.
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
 

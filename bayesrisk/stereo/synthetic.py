@@ -148,6 +148,8 @@ def _thin_mask(rng, h, w) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- rendering
+# Long on purpose (~110 lines): one pass over the scene's layers in the order of the random draws;
+# every seeded dataset (tests, demo, shipped recipe) depends on that order, so it is not split.
 def render_scene(rng: np.random.Generator, height: int = 128, width: int = 160,
                  max_disp: float = 48, textures="natural", texture_images=None,
                  n_objects=(3, 8), textureless_prob=0.15, repeated_prob=0.15,
