@@ -476,8 +476,8 @@ def pmf_moments(logits, centers, dim=-1, widths=None):
     return mean, var
 
 
-#: elements (bins x pixels) per tile of :func:`_moments_tiled`: 8 MiB of float32 (measured best of 2-16 MiB)
-_MOMENT_TILE = 1 << 21
+#: elements (bins x pixels) per tile of :func:`_moments_tiled`: 4 MiB of float32 (measured best of 2-16 MiB)
+_MOMENT_TILE = 1 << 20
 
 
 def _moments_tiled(logits, c, dim, w=None):
@@ -487,9 +487,9 @@ def _moments_tiled(logits, c, dim, w=None):
     then the mass and the first two moments (and the within-bin term) in one small
     float64 GEMM with ``[1, c, c**2 (, w**2/12)]``; no softmax tensor of the logits' size
     is written. The float64 sums make ``E[c**2] - mean**2`` exact to ~1e-12 relative, so
-    the result is at least as accurate as the float32 two-pass formulas. The ops run with
-    torch's own threads (measured on 2 loaded cores: 8 MiB tiles with torch's threads 0.14 s
-    on a KITTI cost volume, 4 MiB tiles over joblib threads 0.20 s, softmax path 0.75 s).
+    the result is at least as accurate as the float32 two-pass formulas. Tiles are spread
+    over ``torch.get_num_threads()`` threads, each running torch with one intra-op thread
+    (``torch.set_num_threads(1)`` meanwhile, restored afterwards).
     """
     torch = _torch()
     x = logits.movedim(dim, 0)
@@ -504,17 +504,42 @@ def _moments_tiled(logits, c, dim, w=None):
     c64 = c.double()
     W = torch.stack([torch.ones_like(c64), c64, c64 * c64]
                     + ([w.double().square() / 12.0] if w is not None else []))
-    for o in range(0, outer, rows):
-        for i in range(0, inner, chunk):
+    tiles = [(o, i) for o in range(0, outer, rows) for i in range(0, inner, chunk)]
+
+    def work(part):
+        e_buf = torch.empty(K * rows * chunk, dtype=logits.dtype)  # reused: no allocation per tile
+        e64_buf = torch.empty(K * rows * chunk, dtype=torch.float64)
+        for o, i in part:
             t = x[:, o:o + rows, i:i + chunk]
-            e = (t - t.amax(0, keepdim=True)).exp_()
-            S = W @ e.reshape(K, -1).double()
+            n = t.shape[1] * t.shape[2]
+            e = e_buf[:K * n].view(t.shape)
+            torch.sub(t, t.amax(0, keepdim=True), out=e).exp_()
+            e64 = e64_buf[:K * n].view(K, n)
+            e64.copy_(e.view(K, n))
+            S = W @ e64
             mu = S[1] / S[0]
             v = (S[2] / S[0] - mu * mu).clamp_min_(0.0)
             if w is not None:
                 v += S[3] / S[0]
-            mean[o:o + rows, i:i + chunk] = mu.view(e.shape[1:])
-            var[o:o + rows, i:i + chunk] = v.view(e.shape[1:])
+            mean[o:o + rows, i:i + chunk] = mu.view(t.shape[1:])
+            var[o:o + rows, i:i + chunk] = v.view(t.shape[1:])
+
+    n_workers = min(torch.get_num_threads(), len(tiles))
+    if n_workers <= 1:
+        work(tiles)
+    else:
+        # threads over tiles, one torch thread each (as the NUQ search, bayesrisk.neighbors):
+        # torch's own threads on these cache-sized ops stall on a loaded machine (measured
+        # 0.14-0.7 s for the same call, against 0.19-0.20 s with these threads)
+        from joblib import Parallel, delayed
+
+        old = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            Parallel(n_jobs=n_workers, require="sharedmem")(
+                delayed(work)(tiles[j::n_workers]) for j in range(n_workers))
+        finally:
+            torch.set_num_threads(old)
     return mean.view(rest), var.view(rest)
 
 
