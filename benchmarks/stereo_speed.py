@@ -15,11 +15,11 @@ Usage::
 
 ``--model pretrained|PATH`` times a fitted pipeline end to end instead (the shipped model by
 default): on a ``--height`` x ``--width`` pair (``--left``/``--right`` image files, or a synthetic
-scene), ``predict`` and, inside that same call (wrappers of the pipeline's steps), its network part
-(inference-scale pass + forward, what any disparity network pays), its data uncertainty
-(``_data_maps``: PMF mean and variance) and its model uncertainty (``_nuq_maps``: NUQ tau**2 on the
-query grid, upsampled); the softmax-based moments of before are timed on the same logits as a
-reference. It prints the overhead of the uncertainty (predict - network) as a percentage of the
+scene), ``predict`` and, inside that same call (wrappers on the pipeline instance), its network
+part (inference-scale pass + forward, what any disparity network pays), its data uncertainty (the
+data strategy of ``bayesrisk.stereo.uncertainty``: PMF mean and variance) and its model uncertainty
+(``NUQMaps.tau2``: NUQ tau**2 on the query grid, upsampled); the softmax-based moments of before are
+timed on the same logits as a reference. It prints the overhead of the uncertainty (predict - network) as a percentage of the
 network part, in wall time and in process CPU time (the steadier figure on a shared machine, exact
 with ``--threads 1``). With ``--nuq-algorithm a,b,...`` the NUQ is refitted with each search and
 every variant is timed in the same run, interleaved (medians of ``--repeats``); a calibrated
@@ -223,40 +223,63 @@ def pipeline_speed(args):
         pipe.refit_nuq(NUQKernelRegressor(**dict(pipe.nuq_.get_params(deep=False), algorithm=algorithm)))
         variants[name] = (pipe.nuq_, time.perf_counter() - t0)
         pipe.calibration_ = calibration
-    tiled_moments = pipe_mod.pmf_moments
+    # the modules that call pmf_moments on the predict path (imported there by name)
+    import bayesrisk.stereo.inference_scale as scale_mod
+    import bayesrisk.stereo.uncertainty as unc_mod
+    moment_users = [m for m in (pipe_mod, scale_mod, unc_mod) if hasattr(m, "pmf_moments")]
+    tiled_moments = unc_mod.pmf_moments
 
     def use(key, nuq):
-        """Select a variant: its NUQ, and for BEFORE the softmax moments in the pipeline module."""
+        """Select a variant: its NUQ, and for BEFORE the softmax moments wherever predict calls them."""
         pipe.nuq_ = nuq
-        pipe_mod.pmf_moments = _softmax_moments if key == BEFORE else tiled_moments
+        for m in moment_users:
+            m.pmf_moments = _softmax_moments if key == BEFORE else tiled_moments
 
-    # the parts are timed inside predict: instance-level wrappers of the pipeline's steps
-    # (network = the inference-scale pass, which runs its own forward, + the forward)
+    # the parts are timed inside predict, by wrappers on this pipeline instance: the network
+    # (the inference-scale pass, which runs its own forward, + the forward), the data-uncertainty
+    # strategy's call and the NUQ strategy's tau2 (bayesrisk.stereo.uncertainty)
     state = {"acc": None, "in_scale": False, "logits": None}
 
-    def wrap(name, part):
-        step = getattr(pipe, name)
-
+    def timer(part, fn, name=""):
         def timed_step(*a, **k):
             if state["acc"] is None or (name == "_forward" and state["in_scale"]):
-                return step(*a, **k)
+                return fn(*a, **k)
             state["in_scale"] = name == "_resolve_scale"
             t0, c0 = time.perf_counter(), time.process_time()
             try:
-                out = step(*a, **k)
+                out = fn(*a, **k)
             finally:
                 state["in_scale"] = False
             state["acc"][part][0] += time.perf_counter() - t0
             state["acc"][part][1] += time.process_time() - c0
-            if name == "_data_maps":
+            if part == "data":
                 state["logits"] = a[0]
             return out
-        setattr(pipe, name, timed_step)
+        return timed_step
 
-    steps = (("_resolve_scale", "network"), ("_forward", "network"), ("_data_maps", "data"), ("_nuq_maps", "model"))
-    for name, part in steps:
-        if hasattr(pipe, name):
-            wrap(name, part)
+    class TimedData:
+        """The data-uncertainty strategy, its call timed."""
+
+        def __init__(self, inner):
+            self.inner, self.call = inner, timer("data", inner.__call__)
+
+        def __call__(self, *a, **k):
+            return self.call(*a, **k)
+
+        def __getattr__(self, name):
+            return getattr(self.inner, name)
+
+    strategies = pipe._strategies
+
+    def timed_strategies(*a, **k):
+        data, model = strategies(*a, **k)
+        if hasattr(model, "tau2"):
+            model.tau2 = timer("model", model.tau2)
+        return TimedData(data), model
+
+    pipe._resolve_scale = timer("network", pipe._resolve_scale, "_resolve_scale")
+    pipe._forward = timer("network", pipe._forward, "_forward")
+    pipe._strategies = timed_strategies
     for key, (nuq, _) in variants.items():  # warm-up (allocations, search structures)
         use(key, nuq)
         pipe.predict(left, right)
@@ -283,7 +306,7 @@ def pipeline_speed(args):
                     times[key]["data_softmax"].append(time.perf_counter() - t0)
                     cpu[key]["data_softmax"].append(time.process_time() - c0)
             del logits
-    for name, _ in steps:
+    for name in ("_resolve_scale", "_forward", "_strategies"):
         pipe.__dict__.pop(name, None)
     use(None, pipe.nuq_)
     scale = pred.inference_scale
