@@ -90,3 +90,17 @@ def test_strips_are_shared_by_every_path(tiny_pipeline):
     assert torch.equal(last, logits) and torch.equal(means, head_means(strips.logits, pipe.bin_edges_))
     with pytest.raises(ValueError, match="max_forward_pixels"):
         run_network(model, left, right, max_forward_pixels=80 * 8)
+
+
+def test_strips_refuse_a_limit_that_would_not_advance():
+    """rows == 4 size multiples advanced by 0 rows per strip (an endless loop): refused now."""
+    import torch
+
+    from bayesrisk.stereo.inference import _strips
+
+    class _Net:
+        size_multiple = 16
+
+    left = torch.zeros(1, 3, 160, 64)
+    with pytest.raises(ValueError, match="too small"):
+        _strips(_Net(), left, left, 64 * 64, "cpu", False)

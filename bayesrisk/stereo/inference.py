@@ -132,9 +132,9 @@ def _strips(model, left, right, limit, device, all_heads) -> NetworkOutput:
     hp, wp = left.shape[-2:]
     overlap = 2 * mult
     rows = (limit // wp) // mult * mult
-    if rows < 4 * mult:
+    if rows < 5 * mult:  # each strip advances rows - 2 overlap = rows - 4 mult rows: must be > 0
         raise ValueError(f"max_forward_pixels={limit} is too small for images {wp} px wide: "
-                         f"need at least {4 * mult * wp}")
+                         f"need at least {5 * mult * wp}")
     if rows >= hp:
         return _one_pass(model, left, right, device, all_heads)
     parts, covered, top = [], 0, 0
