@@ -367,12 +367,14 @@ class TorchIVF:
     nprobe : int, default=12
         Cells visited per query (recall and time grow with it). The defaults were chosen
         on the shipped stereo model's 32-dim NUQ embeddings (60 000 points, KITTI
-        queries): recall@20 0.978, ~5x less CPU time than the exact search
+        queries): recall@20 0.972, ~5x less CPU time than the exact search
         (docs/performance.md).
-    n_iter : int, default=12
+    n_iter : int, default=8
         k-means iterations.
-    max_train_per_list : int, default=64
-        k-means runs on at most this many points per cell (a seeded subsample).
+    max_train_per_list : int, default=32
+        k-means runs on at most this many points per cell (a seeded subsample). With
+        ``n_iter`` it sets the fit time (0.3 s for 60 000 points on one core; 12 and 64:
+        0.98 s for recall 0.978 instead of 0.972), which a pipeline pays at every load.
     margin : int, default=2
         Spare candidates re-ranked in float64 (float32 near-ties at the k-th place).
     seed : int, default=0
@@ -397,7 +399,7 @@ class TorchIVF:
     _SELECT_GROUP = 8  # groups of the candidate selection (measured: 8 beats 16 on 12 x 192 slots)
     _CAP_FACTOR = 1.5  # slot = this x the mean cell size; bigger cells are cut
 
-    def __init__(self, nlist=None, nprobe=12, n_iter=12, max_train_per_list=64, margin=2, seed=0,
+    def __init__(self, nlist=None, nprobe=12, n_iter=8, max_train_per_list=32, margin=2, seed=0,
                  device="cpu", n_jobs=None, query_block=2048):
         self.nlist = nlist
         self.nprobe = nprobe
