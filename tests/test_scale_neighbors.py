@@ -208,7 +208,7 @@ def test_torch_ivf_is_approximate_with_exact_distances():
 def test_torch_ivf_cuts_big_cells_and_falls_back_to_exact_for_short_rows():
     rng = np.random.default_rng(0)
     X = np.concatenate([rng.normal(size=(900, 3)), 50 + rng.normal(size=(20, 3))])  # one dense blob
-    ivf = TorchIVF(nlist=2, nprobe=1, n_iter=5).fit(X)
+    ivf = TorchIVF(nlist=2, nprobe=1, n_iter=5, max_train_per_list=500).fit(X)  # k-means sees both blobs
     sizes = (ivf._slots.reshape(ivf.nlist_, ivf.slot_) >= 0).sum(1)
     assert sizes.max() <= ivf.slot_ and sizes.sum() == len(X) and ivf.nlist_ > 2  # the blob was cut
     Q = np.array([[50.0, 50.0, 50.0]])  # its cell holds 20 points < k: answered exactly
