@@ -350,10 +350,10 @@ class TorchIVF:
     GEMMs, on at most ``max_train_per_list * nlist`` seeded points), cuts cells larger
     than ``1.5 n_samples / nlist`` along their principal axis (so that every cell fits
     one padded slot) and stores the points cell by cell. A search ranks the cells by
-    centroid distance and brute-forces the points of the ``nprobe`` nearest: one GEMM
-    per cell for all the queries that probe it, written into a per-query row of
-    ``nprobe`` slots, then the exact two-stage selection of :class:`TorchBruteForce`
-    over that row. The ``k + margin`` best candidates are re-ranked by exact float64
+    centroid distance and brute-forces the points of the ``nprobe`` nearest (the keys of
+    all queries probing a cell in one batched GEMM per size class of cells), gathers
+    them into a per-query row of ``nprobe`` slots and runs the exact two-stage selection
+    of :class:`TorchBruteForce` over that row. The ``k + margin`` best candidates are re-ranked by exact float64
     distances. The neighbour set is approximate (a true neighbour in an unprobed cell
     is missed: measure recall on your data), the returned distances are exact. Rows
     whose probed cells hold fewer than ``k`` points, and queries too large for a
@@ -390,7 +390,7 @@ class TorchIVF:
     --------
     >>> import numpy as np
     >>> X = np.random.default_rng(0).normal(size=(2000, 4))
-    >>> sq, idx = TorchIVF(nprobe=60).fit(X).kneighbors(X[:2], 1)   # every cell: exact
+    >>> sq, idx = TorchIVF(nprobe=1000).fit(X).kneighbors(X[:2], 1)   # every cell: exact
     >>> idx.ravel().tolist(), sq.ravel().tolist()
     ([0, 1], [0.0, 0.0])
     """
@@ -442,7 +442,8 @@ class TorchIVF:
                 "the (bandwidth-scaled) features are too large for a squared distance in "
                 "float64; rescale them or use a larger bandwidth"
             )
-        if self._max_norm ** 2 >= _FLOAT32_SAFE_KEY:  # a float32 key would overflow: exact search
+        self._exact_only = self._max_norm ** 2 >= _FLOAT32_SAFE_KEY
+        if self._exact_only:  # a float32 key would overflow: exact search for every query
             self._exact = TorchBruteForce(device=self.device, n_jobs=self.n_jobs).fit(X)
             return self
         dev = torch.device(self.device)
@@ -583,7 +584,7 @@ class TorchIVF:
 
         _check_k(k, self.n_samples_)
         Q = np.ascontiguousarray(Q, dtype=np.float64)
-        if self._exact is not None and not hasattr(self, "_Xaug"):
+        if self._exact_only:
             return self._exact.kneighbors(Q, k)
         k2 = int(min(self.n_samples_, k + self.margin))
         idx = np.empty((len(Q), k2), dtype=np.int64)
