@@ -230,7 +230,7 @@ def test_torch_ivf_pickles_builds_from_strings_and_checks_params():
     with pytest.raises(ValueError, match="nlist"):
         TorchIVF(nlist=-1).fit(X)
     huge = np.random.default_rng(0).normal(size=(200, 4)) * 1e19  # float32 keys would overflow
-    sq, idx = TorchIVF().fit(huge).kneighbors(huge[:3], 2)
+    sq, idx = ivf.fit(huge).kneighbors(huge[:3], 2)  # refit: no stale index of the first fit
     assert idx[:, 0].tolist() == [0, 1, 2] and np.all(sq[:, 0] == 0)
 
 
