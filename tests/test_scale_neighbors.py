@@ -208,7 +208,7 @@ def test_torch_ivf_is_approximate_with_exact_distances():
 def test_torch_ivf_cuts_big_cells_and_falls_back_to_exact_for_short_rows():
     rng = np.random.default_rng(0)
     X = np.concatenate([rng.normal(size=(900, 3)), 50 + rng.normal(size=(20, 3))])  # one dense blob
-    ivf = TorchIVF(nlist=2, nprobe=1, n_iter=5).fit(X)
+    ivf = TorchIVF(nlist=2, nprobe=1, n_iter=5, max_train_per_list=500).fit(X)  # k-means sees both blobs
     sizes = (ivf._slots.reshape(ivf.nlist_, ivf.slot_) >= 0).sum(1)
     assert sizes.max() <= ivf.slot_ and sizes.sum() == len(X) and ivf.nlist_ > 2  # the blob was cut
     Q = np.array([[50.0, 50.0, 50.0]])  # its cell holds 20 points < k: answered exactly
@@ -230,7 +230,7 @@ def test_torch_ivf_pickles_builds_from_strings_and_checks_params():
     with pytest.raises(ValueError, match="nlist"):
         TorchIVF(nlist=-1).fit(X)
     huge = np.random.default_rng(0).normal(size=(200, 4)) * 1e19  # float32 keys would overflow
-    sq, idx = TorchIVF().fit(huge).kneighbors(huge[:3], 2)
+    sq, idx = ivf.fit(huge).kneighbors(huge[:3], 2)  # refit: no stale index of the first fit
     assert idx[:, 0].tolist() == [0, 1, 2] and np.all(sq[:, 0] == 0)
 
 
