@@ -265,3 +265,26 @@ def test_pretrained_versions_table_is_generated():
     block = re.search(r"<!-- generated:pretrained-versions -->\n(.*?)<!-- /generated:pretrained-versions -->",
                       text, flags=re.S)
     assert block is not None and block.group(1) == versions_markdown(results)
+
+
+def test_fine_tuning_recipe_starts_from_the_shipped_weights(monkeypatch, tmp_path):
+    import json
+
+    from bayesrisk.experiments import pretrain
+
+    # earlier runs' stored recipes still compare equal (new fields are left out at their defaults)
+    stored = Path(__file__).resolve().parents[1] / "pretrain" / "real-v1" / "recipe.json"
+    assert pretrain.RECIPES["real-v1"].to_dict() == json.loads(stored.read_text())
+    assert pretrain.initial_weights(pretrain.RECIPES["real-v1"]) is None
+    v3 = pretrain.RECIPES["real-v3"]
+    assert v3.to_dict()["init_weights"] == "real-v1" and v3.to_dict()["augment"] == {"asymmetric_prob": 0.5}
+    weights = pretrain.initial_weights(v3)
+    shipped = StereoUncertaintyPipeline.pretrained()
+    assert all(torch.equal(weights[k], v) for k, v in shipped.model_.state_dict().items())
+    # another network configuration, or a missing file, is refused by name
+    import dataclasses
+
+    with pytest.raises(ValueError, match="another network configuration"):
+        pretrain.initial_weights(dataclasses.replace(v3, model_params={"input_norm": "instance"}))
+    with pytest.raises(FileNotFoundError, match="real-v0"):
+        pretrain.initial_weights(dataclasses.replace(v3, init_weights="real-v0"))

@@ -74,15 +74,21 @@ class PretrainRecipe:
     lr_decay_epochs: tuple | None = None
     #: TSUD from epoch ``ceil(tsud_start * epochs)``
     tsud_start: float = 0.5
+    #: fine-tuning: the named recipe whose shipped/finalized model gives the starting weights
+    #: (``<PRETRAINED_DIR>/<name>.bayesrisk``); None = random init
+    init_weights: str | None = None
+    #: extra ``StereoAugment`` keyword arguments (e.g. ``{"asymmetric_prob": 0.5}``)
+    augment: dict = field(default_factory=dict)
+
+    #: fields added after the first runs, left out of :meth:`to_dict` at their defaults so that
+    #: the stored recipe of an earlier run still compares equal
+    _LATER_DEFAULTS = {"lr_decay_epochs": None, "tsud_start": 0.5, "init_weights": None, "augment": {}}
 
     def to_dict(self) -> dict:
         out = json.loads(json.dumps(dataclasses.asdict(self)))
-        # the two schedule fields came later: left out at their defaults, so that the stored
-        # recipe of a run made before them still compares equal
-        if self.lr_decay_epochs is None:
-            del out["lr_decay_epochs"]
-        if self.tsud_start == 0.5:
-            del out["tsud_start"]
+        for key, default in self._LATER_DEFAULTS.items():
+            if out.get(key) == default:
+                del out[key]
         return out
 
     @property
@@ -95,10 +101,17 @@ class PretrainRecipe:
 #: The named recipes. ``real-v2`` continues ``real-v1``'s 20 trained epochs (start it from
 #: ``pretrain/real-v1/checkpoint.bayesrisk`` with ``--init-checkpoint``) to 44: the same data and
 #: augmentation, the same learning rate on the trained epochs (halved at 15), halved again at 33,
-#: TSUD from epoch 10 as before (10 / 44 of the run).
+#: TSUD from epoch 10 as before (10 / 44 of the run). ``real-v3`` fine-tunes ``real-v1``'s weights
+#: for 12 epochs (a new run: new optimizer, TSUD throughout, LR 5e-4 = real-v1's last, halved at 8)
+#: on data aimed at the out-of-domain groups: zoom down to 0.35 (more small disparities, ETH3D's
+#: 2-20 px), ground planes in half of the synthetic scenes (street scenes), independent colour
+#: jitter of the two views in half of the samples.
 RECIPES = {
     "real-v1": PretrainRecipe(),
     "real-v2": PretrainRecipe(name="real-v2", epochs=44, lr_decay_epochs=(15, 33), tsud_start=10 / 44),
+    "real-v3": PretrainRecipe(name="real-v3", init_weights="real-v1", epochs=12, lr=5e-4, lr_decay_epochs=(8,),
+                              tsud_start=0.0, scale_range=(0.35, 1.1), ground_prob=0.5,
+                              augment={"asymmetric_prob": 0.5}),
 }
 
 
@@ -127,7 +140,8 @@ def training_set(data_root, recipe: PretrainRecipe):
         ground_prob=recipe.ground_prob, thin_prob=recipe.thin_prob))
     real_cached = CachedDataset(ConcatDataset([real, bundled]))
     pool = ConcatDataset([synthetic] + [real_cached] * recipe.real_repeats)
-    augment = StereoAugment(recipe.crop_size, scale_range=recipe.scale_range, max_disp=recipe.max_disp)
+    augment = StereoAugment(recipe.crop_size, scale_range=recipe.scale_range, max_disp=recipe.max_disp,
+                            **recipe.augment)
     described = {
         "real_scenes": list(TRAIN_SCENES), "bundled_scenes": list(BUNDLED_TRAIN_SCENES),
         "synthetic_scenes": recipe.n_synthetic, "gt_offsets": GT_OFFSETS,
@@ -145,6 +159,27 @@ def make_pipeline(recipe: PretrainRecipe, *, verbose=1, device="cpu"):
         epochs=recipe.epochs, batch_size=recipe.batch_size, crop_size=None, lr=recipe.lr,
         lr_decay_epochs=recipe.decay_epochs, tsud_start=recipe.tsud_start, tsud_quantile=recipe.tsud_quantile,
         model_uncertainty=None, random_state=recipe.seed, verbose=verbose, device=device)
+
+
+def initial_weights(recipe: PretrainRecipe):
+    """The network weights a fine-tuning recipe starts from (None: random init).
+
+    Read from the finalized model file ``<PRETRAINED_DIR>/<recipe.init_weights>.bayesrisk``; its
+    network configuration must equal the recipe's.
+    """
+    if recipe.init_weights is None:
+        return None
+    from ..stereo.pipeline import PRETRAINED_DIR, StereoUncertaintyPipeline
+
+    path = PRETRAINED_DIR / f"{recipe.init_weights}.bayesrisk"
+    if not path.exists():
+        raise FileNotFoundError(f"recipe {recipe.name!r} starts from {recipe.init_weights!r}, but {path} does not exist")
+    base = StereoUncertaintyPipeline.load(path)
+    expected = make_pipeline(recipe, verbose=0).check_params().network.to_dict()
+    if base.model_config_.to_dict() != expected:
+        raise ValueError(f"{path} has another network configuration than recipe {recipe.name!r}: "
+                         f"{base.model_config_.to_dict()} != {expected}")
+    return base.model_.state_dict()
 
 
 def train(data_root, work, recipe: PretrainRecipe | None = None, *, verbose=1, device="cpu",
@@ -176,7 +211,8 @@ def train(data_root, work, recipe: PretrainRecipe | None = None, *, verbose=1, d
     (work / "data.json").write_text(json.dumps(described, indent=1))
     pipe = make_pipeline(recipe, verbose=verbose, device=device)
     t0 = time.perf_counter()
-    pipe.fit(train_set, checkpoint_path=work / "checkpoint.bayesrisk", resume=True)
+    pipe.fit(train_set, checkpoint_path=work / "checkpoint.bayesrisk", resume=True,
+             initial_state_dict=initial_weights(recipe))
     print(f"training finished in {(time.perf_counter() - t0) / 60:.1f} min; checkpoint {work / 'checkpoint.bayesrisk'}")
     return pipe
 
