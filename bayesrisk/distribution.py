@@ -22,6 +22,13 @@ variance is ``var(within_bin=True)``.
 functions ``pmf_moments``, ``pmf_interval``, ``pmf_entropy`` and ``pmf_confidence``
 work directly on logits with the class axis at ``dim`` (e.g. ``(B, K, H, W)`` stereo
 cost volumes, ``dim=1``), are vectorised and stable for logits of magnitude ``1e4``.
+
+Point estimates other than the mean (:func:`pmf_point_estimate`): the mean is the Bayes
+estimate under the squared loss; under the absolute loss it is the median
+(:func:`pmf_median`), and under a tolerance loss ``1{|y - y_hat| > t}`` (stereo's D1) a point
+of the densest window, approximated by the mean of the bins within ``radius`` bins of the most
+probable one (:func:`pmf_mode_mean`). On a bimodal PMF (a stereo pixel on a depth edge) the
+mean lies between the modes, where the true value never is; the other two stay on a mode.
 """
 from __future__ import annotations
 
@@ -37,6 +44,10 @@ __all__ = [
     "pmf_interval",
     "pmf_entropy",
     "pmf_confidence",
+    "pmf_median",
+    "pmf_mode_mean",
+    "pmf_point_estimate",
+    "POINT_ESTIMATES",
 ]
 
 
@@ -638,3 +649,138 @@ def pmf_confidence(logits, dim=-1):
     torch = _torch()
     dim = _norm_dim(logits, dim)
     return torch.exp(logits.amax(dim) - torch.logsumexp(logits, dim))
+
+
+#: Point estimates of a PMF (:func:`pmf_point_estimate`).
+POINT_ESTIMATES = ("mean", "median", "mode")
+
+
+def pmf_median(logits, centers, dim=-1):
+    """Median of ``softmax(logits)`` read as a piecewise-uniform density (no gradient).
+
+    Bin ``k`` spans the midpoints between neighbouring centres (the outer bins extend half
+    their neighbour's spacing), its mass spread evenly; the median is where that CDF
+    crosses 1/2. Bayes estimate under the absolute loss.
+
+    Parameters
+    ----------
+    logits : torch.Tensor of shape (..., K, ...)
+    centers : torch.Tensor or array-like of shape (K,), increasing, target units.
+    dim : int, default=-1
+
+    Returns
+    -------
+    torch.Tensor, logits' shape without ``dim``, target units.
+
+    Examples
+    --------
+    >>> import torch
+    >>> from bayesrisk.distribution import pmf_median
+    >>> float(pmf_median(torch.log(torch.tensor([0.25, 0.5, 0.25])), [0.0, 1.0, 2.0]))
+    1.0
+    """
+    torch = _torch()
+    dim = _norm_dim(logits, dim)
+    n_bins = logits.shape[dim]
+    c = torch.as_tensor(np.asarray(centers) if not torch.is_tensor(centers) else centers)
+    c = c.to(device=logits.device, dtype=logits.dtype)
+    if c.ndim != 1 or c.shape[0] != n_bins:
+        raise ValueError(f"centers must have shape ({n_bins},), got {tuple(c.shape)}")
+    if n_bins == 1:
+        return c[0].expand(logits.select(dim, 0).shape).clone()
+    mid = (c[1:] + c[:-1]) / 2
+    lower = torch.cat([c[:1] - (mid[:1] - c[:1]), mid])
+    upper = torch.cat([mid, c[-1:] + (c[-1:] - mid[-1:])])
+    with torch.no_grad():
+        p = torch.softmax(logits, dim=dim)
+        cdf = p.cumsum(dim)
+        j = (cdf < 0.5).sum(dim, keepdim=True).clamp_(max=n_bins - 1)
+        below = (cdf.gather(dim, (j - 1).clamp_(min=0)) * (j > 0)).squeeze(dim)
+        pj = p.gather(dim, j).squeeze(dim).clamp_(min=torch.finfo(p.dtype).tiny)
+        j = j.squeeze(dim)
+        frac = ((0.5 - below) / pj).clamp_(0.0, 1.0)
+        return lower[j] + frac * (upper[j] - lower[j])
+
+
+def pmf_mode_mean(logits, centers, dim=-1, radius=4):
+    """Mean of ``softmax(logits)`` restricted to the bins within ``radius`` bins of its most
+    probable bin (no gradient).
+
+    A point on the PMF's main mode (the Bayes estimate under a tolerance loss, approximately);
+    only ``2 radius + 1`` logits per sample are read after the argmax.
+
+    Parameters
+    ----------
+    logits : torch.Tensor of shape (..., K, ...)
+    centers : torch.Tensor or array-like of shape (K,), target units.
+    dim : int, default=-1
+    radius : int >= 0
+        Half-width of the window, in bins (0: the centre of the most probable bin).
+
+    Returns
+    -------
+    torch.Tensor, logits' shape without ``dim``, target units.
+
+    Examples
+    --------
+    >>> import torch
+    >>> from bayesrisk.distribution import pmf_mode_mean
+    >>> p = torch.tensor([0.3, 0.05, 0.0, 0.05, 0.6])       # bimodal: mean 2.6, between the modes
+    >>> round(float(pmf_mode_mean(torch.log(p), [0.0, 1.0, 2.0, 3.0, 4.0], radius=1)), 3)
+    3.923
+    """
+    torch = _torch()
+    dim = _norm_dim(logits, dim)
+    if isinstance(radius, bool) or not isinstance(radius, (int, np.integer)) or radius < 0:
+        raise ValueError(f"radius must be an int >= 0 (bins), got {radius!r}")
+    n_bins = logits.shape[dim]
+    c = torch.as_tensor(np.asarray(centers) if not torch.is_tensor(centers) else centers)
+    c = c.to(device=logits.device, dtype=logits.dtype)
+    if c.ndim != 1 or c.shape[0] != n_bins:
+        raise ValueError(f"centers must have shape ({n_bins},), got {tuple(c.shape)}")
+    with torch.no_grad():
+        top = logits.argmax(dim, keepdim=True)
+        offsets = _along(torch.arange(-int(radius), int(radius) + 1, device=logits.device), logits, dim, "offsets")
+        idx = top + offsets.long()
+        inside = (idx >= 0) & (idx < n_bins)
+        idx = idx.clamp(0, n_bins - 1)
+        window = logits.gather(dim, idx).masked_fill(~inside, float("-inf"))
+        weights = torch.softmax(window, dim=dim)
+        return (weights * c[idx]).sum(dim)
+
+
+def pmf_point_estimate(logits, centers, dim=-1, estimate="mean", radius=4, widths=None):
+    """A point estimate of ``softmax(logits)`` and its expected squared error under the PMF.
+
+    Parameters
+    ----------
+    logits, centers, dim, widths : as in :func:`pmf_moments`.
+    estimate : {"mean", "median", "mode"}
+        "mean": :func:`pmf_moments` (squared loss; differentiable); "median":
+        :func:`pmf_median` (absolute loss); "mode": :func:`pmf_mode_mean` with ``radius``
+        (tolerance loss).
+    radius : int >= 0
+        Window half-width in bins for "mode".
+
+    Returns
+    -------
+    point : torch.Tensor, logits' shape without ``dim``, target units.
+    risk : torch.Tensor, same shape, target units squared: ``E_p[(Y - point)**2] = var +
+        (mean - point)**2`` (the PMF variance for "mean"), the data uncertainty of that point.
+
+    Examples
+    --------
+    >>> import torch
+    >>> from bayesrisk.distribution import pmf_point_estimate
+    >>> logits = torch.log(torch.tensor([0.5, 0.0, 0.0, 0.5]))
+    >>> [float(v) for v in pmf_point_estimate(logits, [0.0, 1.0, 2.0, 3.0], estimate="mode", radius=0)]
+    [0.0, 4.5]
+    """
+    if estimate not in POINT_ESTIMATES:
+        raise ValueError(f"estimate must be one of {POINT_ESTIMATES}, got {estimate!r}")
+    mean, var = pmf_moments(logits, centers, dim=dim, widths=widths)
+    if estimate == "mean":
+        return mean, var
+    point = pmf_median(logits, centers, dim=dim) if estimate == "median" else pmf_mode_mean(
+        logits, centers, dim=dim, radius=radius)
+    return point, var + (mean - point) ** 2

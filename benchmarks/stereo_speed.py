@@ -223,11 +223,13 @@ def pipeline_speed(args):
         pipe.refit_nuq(NUQKernelRegressor(**dict(pipe.nuq_.get_params(deep=False), algorithm=algorithm)))
         variants[name] = (pipe.nuq_, time.perf_counter() - t0)
         pipe.calibration_ = calibration
-    # the modules that call pmf_moments on the predict path (imported there by name)
+    # the modules that call pmf_moments on the predict path (imported there by name; the data
+    # strategy calls it through distribution.pmf_point_estimate)
+    import bayesrisk.distribution as dist_mod
     import bayesrisk.stereo.inference_scale as scale_mod
     import bayesrisk.stereo.uncertainty as unc_mod
-    moment_users = [m for m in (pipe_mod, scale_mod, unc_mod) if hasattr(m, "pmf_moments")]
-    tiled_moments = unc_mod.pmf_moments
+    moment_users = [m for m in (pipe_mod, scale_mod, unc_mod, dist_mod) if hasattr(m, "pmf_moments")]
+    tiled_moments = dist_mod.pmf_moments
 
     def use(key, nuq):
         """Select a variant: its NUQ, and for BEFORE the softmax moments wherever predict calls them."""

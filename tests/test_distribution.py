@@ -266,3 +266,56 @@ def test_pmf_moments_keeps_the_autograd_path():
     mean, var = pmf_moments(logits, torch.arange(6.0))
     (mean.sum() + var.sum()).backward()
     assert logits.grad is not None and torch.isfinite(logits.grad).all()
+
+
+# ------------------------------------------------------------------ point estimates
+def test_median_and_mode_stay_on_a_mode_where_the_mean_falls_between():
+    import torch
+
+    from bayesrisk.distribution import pmf_median, pmf_mode_mean, pmf_point_estimate
+
+    centers = torch.arange(10, dtype=torch.float64)
+    p = torch.full((10,), 1e-9, dtype=torch.float64)
+    p[1], p[8], p[7] = 0.35, 0.45, 0.2                          # two surfaces: around 1 and around 8
+    logits = torch.log(p).reshape(1, 10, 1, 1)
+    mean, var = pmf_point_estimate(logits, centers, dim=1)
+    mode, risk = pmf_point_estimate(logits, centers, dim=1, estimate="mode", radius=1)
+    assert 4 < float(mean) < 6                                   # between the modes
+    assert float(mode) == pytest.approx((7 * 0.2 + 8 * 0.45) / 0.65, abs=1e-6)
+    # the risk of a point is its expected squared error under the PMF, never below the variance
+    expected = float((p / p.sum() * (centers - mode.reshape(())) ** 2).sum())
+    assert float(risk) == pytest.approx(expected, rel=1e-6) and float(risk) > float(var)
+    # median of the piecewise-uniform density: F crosses 1/2 inside bin 7 ([6.5, 7.5], mass 0.2)
+    below = float(p[:7].sum() / p.sum())
+    assert float(pmf_median(logits, centers, dim=1)) == pytest.approx(6.5 + (0.5 - below) / float(p[7] / p.sum()),
+                                                                         abs=1e-6)
+
+
+def test_point_estimates_agree_on_a_symmetric_unimodal_pmf_and_keep_shapes():
+    import torch
+
+    from bayesrisk.distribution import pmf_point_estimate
+
+    centers = torch.arange(16, dtype=torch.float32) + 0.5
+    logits = -0.5 * ((centers.reshape(1, 16, 1, 1) - 7.5) / 1.5) ** 2 + torch.zeros(2, 16, 3, 4)
+    mean, var = pmf_point_estimate(logits, centers, dim=1)
+    for estimate in ("median", "mode"):
+        point, risk = pmf_point_estimate(logits, centers, dim=1, estimate=estimate, radius=3)
+        assert point.shape == (2, 3, 4) and risk.shape == (2, 3, 4)
+        assert torch.allclose(point, mean, atol=1e-4) and torch.allclose(risk, var, rtol=1e-4)
+
+
+def test_mode_window_at_the_edge_of_the_bins_and_bad_settings():
+    import torch
+
+    from bayesrisk.distribution import pmf_mode_mean, pmf_point_estimate
+
+    logits = torch.log(torch.tensor([0.6, 0.3, 0.1, 1e-9]))
+    assert float(pmf_mode_mean(logits, [0.0, 1.0, 2.0, 3.0], radius=2)) == pytest.approx(0.5, abs=1e-6)
+    assert float(pmf_mode_mean(logits, [0.0, 1.0, 2.0, 3.0], radius=0)) == 0.0
+    with pytest.raises(ValueError, match="radius"):
+        pmf_mode_mean(logits, [0.0, 1.0, 2.0, 3.0], radius=-1)
+    with pytest.raises(ValueError, match="estimate must be one of"):
+        pmf_point_estimate(logits, [0.0, 1.0, 2.0, 3.0], estimate="argmax")
+    with pytest.raises(ValueError, match="centers must have shape"):
+        pmf_mode_mean(logits, [0.0, 1.0])

@@ -288,3 +288,24 @@ def test_fine_tuning_recipe_starts_from_the_shipped_weights(monkeypatch, tmp_pat
         pretrain.initial_weights(dataclasses.replace(v3, model_params={"input_norm": "instance"}))
     with pytest.raises(FileNotFoundError, match="real-v0"):
         pretrain.initial_weights(dataclasses.replace(v3, init_weights="real-v0"))
+
+
+def test_point_estimate_mode_changes_the_disparity_and_needs_its_own_calibration(tiny_pipeline, tiny_stereo):
+    pipe = copy.deepcopy(tiny_pipeline)
+    s = tiny_stereo[0]
+    mean_pred = pipe.predict(s["left"], s["right"])
+    pipe.set_params(point_estimate="mode", mode_radius=2)
+    mode_pred = pipe.predict(s["left"], s["right"])
+    assert mode_pred.disparity.shape == mean_pred.disparity.shape
+    assert not np.allclose(mode_pred.disparity, mean_pred.disparity)
+    # the variance map is the expected squared error of the point: never below the PMF variance
+    assert np.all(mode_pred.data_uncertainty >= mean_pred.data_uncertainty * (1 - 1e-5) - 1e-6)
+    pipe.calibrate(tiny_stereo)
+    assert pipe.calibration_["point_estimate"] == "mode" and pipe.calibration_["mode_radius"] == 2
+    pipe.predict(s["left"], s["right"])
+    pipe.set_params(point_estimate="mean")
+    with pytest.raises(ValueError, match=r"calibration was fitted for the disparity mode \(radius 2\)"):
+        pipe.predict(s["left"], s["right"])
+    assert pipe.predict(s["left"], s["right"], calibrated=False).disparity.shape == mean_pred.disparity.shape
+    with pytest.raises(ValueError, match="point_estimate must be one of"):
+        pipe.set_params(point_estimate="argmax").check_params()

@@ -228,6 +228,23 @@ EVAL_GROUPS = {
 TRAIN_SGBM_RANGE = 128  # StereoSGBM range while tuning on the training scenes (Middlebury HalfSize, ETH3D)
 SGBM_BLOCK_SIZES = (3, 5, 7, 9, 11)
 NUQ_SETTINGS = {"nuq_pixels_per_image": 1500, "nuq_max_pixels": 60_000, "nuq_components": 32, "nuq_query_stride": 2}
+#: NUQ's neighbour search in the shipped file: the approximate IVF index (AUSE(model) within 0.003
+#: of the exact search on every val group, 3-5x faster: docs/performance.md)
+SHIPPED_NUQ_ALGORITHM = "torch-ivf"
+#: the disparity read from the PMF, chosen on the val-real groups (``point_ablation`` in
+#: finalize.json): the mean over +-8 bins around the PMF's most probable bin
+INFERENCE_SETTINGS = {"point_estimate": "mode", "mode_radius": 8}
+#: the point estimates compared by the ablation (pipeline parameters)
+POINT_ESTIMATE_VARIANTS = {"mean": {"point_estimate": "mean"}, "median": {"point_estimate": "median"},
+                           "mode (radius 4)": {"point_estimate": "mode", "mode_radius": 4},
+                           "mode (radius 8)": {"point_estimate": "mode", "mode_radius": 8}}
+
+
+def shipped_nuq(exact=False):
+    """The NUQ estimator of the shipped file (``exact``: the same with the exact search)."""
+    from ..nuq import NUQKernelRegressor
+
+    return NUQKernelRegressor(algorithm="torch" if exact else SHIPPED_NUQ_ALGORITHM)
 
 
 def _group_dataset(data_root, source, scenes):
@@ -281,13 +298,13 @@ def _summary_row(evaluation, **extra) -> dict:
     return dict(evaluation.summary(), seconds=float(sum(seconds) / len(seconds)), **extra)
 
 
-def _evaluate_groups(pipe, data_root, sgbm_block=None):
+def _evaluate_groups(pipe, data_root, sgbm_block=None, *, calibrated=True):
     """Rows (ours, SGBM library, SGBM tuned) per evaluation group, and per-group per-image tables."""
     label = (getattr(pipe, "training_info_", None) or {}).get("recipe", {}).get("name", "ours")
     rows, per_group = [], {}
     for group, (source, scenes, sgbm_range) in EVAL_GROUPS.items():
         ds = _group_dataset(data_root, source, scenes)
-        ours = pipe.evaluate(ds)
+        ours = pipe.evaluate(ds, calibrated=calibrated)
         rows.append(_summary_row(ours, name=f"{group}: ours ({label})", group=group, method="ours"))
         per_group[group] = ours.to_markdown(label="all (pixel-weighted)")
         if sgbm_block is not None:
@@ -305,20 +322,32 @@ def _compression_ablation(pipe, data_root):
     shipped = {k: NUQ_SETTINGS[k] for k in ("nuq_components", "nuq_query_stride")}
     raw_X, y = pipe.nuq_train_embeddings_, pipe.nuq_train_targets_
     out = {}
-    pipe.set_params(nuq_components=None, nuq_query_stride=1)
+    pipe.set_params(nuq_components=None, nuq_query_stride=1, nuq=shipped_nuq(exact=True))
     pipe.embedding_projection_, pipe.calibration_ = None, None
     pipe.nuq_train_embeddings_ = raw_X
     pipe._fit_nuq()
     rows, _ = _evaluate_groups(pipe, data_root)
     out["exact"] = {r["group"]: r["ause_model"] for r in rows}
-    pipe.set_params(**shipped)
+    pipe.set_params(**shipped, nuq=shipped_nuq())
     pipe.nuq_train_embeddings_ = pipe._fit_projection(raw_X)  # private: same PCA the fit would learn
     pipe.nuq_train_targets_ = y
     pipe._fit_nuq()
     rows, _ = _evaluate_groups(pipe, data_root)
     out["shipped"] = {r["group"]: r["ause_model"] for r in rows}
-    out["shipped_settings"] = shipped
+    out["shipped_settings"] = dict(shipped, nuq_algorithm=SHIPPED_NUQ_ALGORITHM)
     out["embedding_dim"] = int(raw_X.shape[1])
+    return out
+
+
+def _point_ablation(pipe, data_root):
+    """EPE and D1 per group (uncalibrated) for each of :data:`POINT_ESTIMATE_VARIANTS`; leaves
+    ``pipe`` with :data:`INFERENCE_SETTINGS`."""
+    out = {}
+    for name, settings in POINT_ESTIMATE_VARIANTS.items():
+        pipe.set_params(**settings)
+        rows, _ = _evaluate_groups(pipe, data_root, calibrated=False)
+        out[name] = {r["group"]: {"epe": r["epe"], "d1": r["d1"]} for r in rows}
+    pipe.set_params(**INFERENCE_SETTINGS)
     return out
 
 
@@ -368,9 +397,11 @@ def finalize(data_root, work, recipe: PretrainRecipe | None = None, *, ship=Fals
     nuq_seconds = time.perf_counter() - t0
     compression = _compression_ablation(pipe, data_root) if ablation else None
     if not ablation:
-        pipe.set_params(**{k: NUQ_SETTINGS[k] for k in ("nuq_components", "nuq_query_stride")})
+        pipe.set_params(**{k: NUQ_SETTINGS[k] for k in ("nuq_components", "nuq_query_stride")}, nuq=shipped_nuq())
         pipe.nuq_train_embeddings_ = pipe._fit_projection(pipe.nuq_train_embeddings_)
         pipe._fit_nuq()
+    points = _point_ablation(pipe, data_root) if ablation else None
+    pipe.set_params(**INFERENCE_SETTINGS)
     pipe.calibrate(calibration_set(data_root, recipe))
     scales = _scale_ablation(pipe, data_root) if ablation else None
     pipe.training_info_ = _training_info(pipe, work, recipe, described)
@@ -379,7 +410,7 @@ def finalize(data_root, work, recipe: PretrainRecipe | None = None, *, ship=Fals
     cal = pipe.calibration_
     result = {"table": format_markdown_table(rows), "rows": rows, "per_group": per_group,
               "sgbm_block_epe": sgbm_scores, "sgbm_block": block, "compression": compression, "scale_ablation": scales,
-              "calibration": {k: v for k, v in cal.items() if k != "scores"},
+              "point_ablation": points, "calibration": {k: v for k, v in cal.items() if k != "scores"},
               "nuq_seconds": nuq_seconds, "training_info": pipe.training_info_}
     (work / "finalize.json").write_text(json.dumps(result, indent=1, default=float))
     target = Path(out_model) if out_model else work / f"{recipe.name}.bayesrisk"
@@ -463,9 +494,13 @@ def versions_markdown(results: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def reevaluate(data_root, work, recipe: PretrainRecipe | None = None, *, recalibrate=True, ship=False):
+def reevaluate(data_root, work, recipe: PretrainRecipe | None = None, *, recalibrate=True, ship=False,
+               update_settings=False):
     """Recalibrate (optionally) the finalized model of ``work`` and redo the evaluation table,
-    keeping the ablations of the previous ``finalize.json``. Returns (pipeline, result)."""
+    keeping the ablations of the previous ``finalize.json``. ``update_settings``: first apply
+    today's :data:`INFERENCE_SETTINGS` (after measuring :func:`_point_ablation`) and refit NUQ
+    with :func:`shipped_nuq` on the stored embeddings (implies ``recalibrate``). Returns
+    (pipeline, result)."""
     from ..stereo.evaluation import format_markdown_table
     from ..stereo.pipeline import PRETRAINED_DIR, StereoUncertaintyPipeline
 
@@ -473,6 +508,14 @@ def reevaluate(data_root, work, recipe: PretrainRecipe | None = None, *, recalib
     work = Path(work)
     result = json.loads((work / "finalize.json").read_text())
     pipe = StereoUncertaintyPipeline.load(work / f"{recipe.name}.bayesrisk")
+    if update_settings:
+        pipe.refit_nuq(shipped_nuq())
+        result["point_ablation"] = _point_ablation(pipe, data_root)
+        if result.get("compression"):
+            result["compression"]["shipped_settings"]["nuq_algorithm"] = SHIPPED_NUQ_ALGORITHM
+            result["compression"]["note"] = ("AUSE columns measured with the exact search; the file now searches "
+                                             f"with {SHIPPED_NUQ_ALGORITHM} (docs/performance.md)")
+        recalibrate = True
     if recalibrate:
         pipe.calibrate(calibration_set(data_root, recipe))
     from .report import _source_commit
@@ -508,6 +551,8 @@ def main(argv=None) -> int:
                         help="train: continue this earlier run's checkpoint (e.g. pretrain/real-v1/checkpoint.bayesrisk)")
     parser.add_argument("--ship", action="store_true",
                         help="finalize: also install the model as the package's pretrained model")
+    parser.add_argument("--update-settings", action="store_true",
+                        help="reevaluate: apply today's point estimate and NUQ search to the finalized model first")
     parser.add_argument("--no-ablation", action="store_true",
                         help="finalize: skip the NUQ-compression and inference-scale ablations (faster)")
     args = parser.parse_args(argv)
@@ -519,5 +564,5 @@ def main(argv=None) -> int:
     if args.stage in ("all", "finalize"):
         finalize(args.data_root, args.work, recipe, ship=args.ship, ablation=not args.no_ablation)
     if args.stage == "reevaluate":
-        reevaluate(args.data_root, args.work, recipe, ship=args.ship)
+        reevaluate(args.data_root, args.work, recipe, ship=args.ship, update_settings=args.update_settings)
     return 0

@@ -10,7 +10,8 @@ smallest score). The result is the pipeline's ``calibration_`` dict:
 ``data_scale`` (a), ``model_scale`` (b, 0 without a model part), ``scores`` (sorted float32, at
 most ``MAX_STORED_SCORES`` evenly spaced order statistics), ``n_pixels``, ``scenes`` (names),
 ``nll`` (per-pixel Gaussian NLL of the fit, nats), ``coverage_before`` (share of errors inside
-the uncalibrated Gaussian 95 % interval).
+the uncalibrated Gaussian 95 % interval), and the pipeline's ``point_estimate`` / ``mode_radius``
+it was fitted for (:func:`point_setting`; ``predict`` refuses a calibration of another point).
 """
 from __future__ import annotations
 
@@ -20,7 +21,8 @@ import torch
 from ..calibration import conformal_rank, fit_risk_scales
 from ..decomposition import gaussian_interval
 
-__all__ = ["MAX_STORED_SCORES", "calibration_pixels", "fit_calibration", "conformal_quantile", "calibrated_maps"]
+__all__ = ["MAX_STORED_SCORES", "calibration_pixels", "fit_calibration", "conformal_quantile", "calibrated_maps",
+           "point_setting"]
 
 #: Calibration scores kept (as evenly spaced order statistics): the same quantiles, a small file.
 MAX_STORED_SCORES = 100_000
@@ -70,6 +72,14 @@ def fit_calibration(e, Z, names, *, test_level=0.05) -> dict:
         "n_pixels": int(len(e)), "scenes": names, "nll": float(info["nll"]),
         "coverage_before": float(np.mean(np.abs(e) <= gaussian_interval(0.0, np.sqrt(Z.sum(axis=1)))[1])),
     }
+
+
+def point_setting(params: dict) -> str:
+    """The disparity point estimate named by ``params`` (pipeline parameters or a calibration
+    dict; a calibration written before the option had the PMF mean): "mean", "median" or
+    "mode (radius R)"."""
+    estimate = params.get("point_estimate", "mean")
+    return f"mode (radius {int(params.get('mode_radius', 4))})" if estimate == "mode" else str(estimate)
 
 
 def conformal_quantile(scores, confidence_level: float) -> float:

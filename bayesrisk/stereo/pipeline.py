@@ -23,7 +23,7 @@ from sklearn.utils.validation import check_is_fitted
 
 from .._validation import check_confidence_level
 from ..distribution import pmf_interval
-from .calibration import calibrated_maps, calibration_pixels, fit_calibration
+from .calibration import calibrated_maps, calibration_pixels, fit_calibration, point_setting
 from .config import PipelineConfig, route_params
 from .embeddings import extract_embeddings
 from .evaluation import StereoEvaluation, evaluate_prediction
@@ -72,6 +72,16 @@ class StereoUncertaintyPipeline(BaseEstimator):
     data_uncertainty : {"variance", "entropy", "confidence"}
         Data-uncertainty map from the PMF: variance (px**2, default), entropy (nats) or
         1 - max probability. Only "variance" is in px**2 and makes ``total`` a variance.
+    point_estimate : {"mean", "median", "mode"}
+        Disparity read from the PMF (:func:`bayesrisk.distribution.pmf_point_estimate`):
+        "mean" (the paper's; Bayes estimate under the squared error), "median" (absolute
+        error) or "mode": the PMF's mean over the ``mode_radius`` bins on each side of its most
+        probable bin (a point on the main mode; on a depth edge the mean lies between the two
+        surfaces). The variance data map is then the PMF's expected squared error of that
+        point, ``var + (mean - point)**2`` px**2. Recalibrate after changing it.
+    mode_radius : int >= 0
+        Half-width of the "mode" window, in bins (px with the default bins, at the inference
+        scale).
     model_uncertainty : {"nuq", "mc_dropout", None}
         "nuq" (kernel regression on embeddings, default), "mc_dropout" (``mc_samples``
         stochastic passes; needs ``model_params={"dropout": p}``: model = variance of the
@@ -146,6 +156,8 @@ class StereoUncertaintyPipeline(BaseEstimator):
         model_params=None,
         head="ordinal",
         data_uncertainty="variance",
+        point_estimate="mean",
+        mode_radius=4,
         model_uncertainty="nuq",
         mc_samples=8,
         epochs=10,
@@ -175,6 +187,8 @@ class StereoUncertaintyPipeline(BaseEstimator):
         self.model_params = model_params
         self.head = head
         self.data_uncertainty = data_uncertainty
+        self.point_estimate = point_estimate
+        self.mode_radius = mode_radius
         self.model_uncertainty = model_uncertainty
         self.mc_samples = mc_samples
         self.epochs = epochs
@@ -213,7 +227,7 @@ class StereoUncertaintyPipeline(BaseEstimator):
     def _strategies(self, network_config=None):
         """The (data, model) uncertainty strategies of the current parameters and fitted stages."""
         config = self.model_config_ if network_config is None else network_config
-        data = make_data_uncertainty(self.data_uncertainty)
+        data = make_data_uncertainty(self.data_uncertainty, self.point_estimate, self.mode_radius)
         return data, make_model_uncertainty(
             self.model_uncertainty, nuq=getattr(self, "nuq_", None), projection=getattr(self, "embedding_projection_", None),
             query_stride=self.nuq_query_stride, network=getattr(self, "model_", None), dropout=config.dropout,
@@ -368,6 +382,10 @@ class StereoUncertaintyPipeline(BaseEstimator):
         data_strategy, model_strategy = self._strategies()
         mean, data, model, logits = model_strategy.maps(self._forward, lt, rt, data_strategy, centers)
         calibration = getattr(self, "calibration_", None) if calibrated else None
+        if calibration is not None and point_setting(calibration) != point_setting(self.get_params(deep=False)):
+            raise ValueError(f"the calibration was fitted for the disparity {point_setting(calibration)}, the pipeline now "
+                             f"reads {point_setting(self.get_params(deep=False))}: call calibrate() again "
+                             "(or predict(..., calibrated=False))")
         # a calibrated pipeline returns the conformal interval below: the PMF's is not needed
         bounds = [] if calibration is not None else list(pmf_interval(logits, edges, confidence_level, dim=1))
         if scale != 1.0:
@@ -403,7 +421,8 @@ class StereoUncertaintyPipeline(BaseEstimator):
             raise ValueError("the calibration dataset is empty")
         e, Z, names = calibration_pixels(lambda left, right: self.predict(left, right, calibrated=False), dataset,
                                          pixels_per_image=pixels_per_image, seed=self.random_state)
-        self.calibration_ = fit_calibration(e, Z, names, test_level=test_level)
+        self.calibration_ = dict(fit_calibration(e, Z, names, test_level=test_level),
+                                 point_estimate=self.point_estimate, mode_radius=int(self.mode_radius))
         return self
 
     def evaluate(self, dataset, *, keep_predictions=False, calibrated=True) -> StereoEvaluation:
@@ -458,8 +477,8 @@ class StereoUncertaintyPipeline(BaseEstimator):
     # ------------------------------------------------------------------ former private hooks
     # (used by benchmarks/nuq_approx_ause.py; the strategies of uncertainty.py are the API)
     def _data_maps(self, logits, centers):
-        """PMF mean (px) and the data-uncertainty map chosen by ``data_uncertainty``."""
-        return make_data_uncertainty(self.data_uncertainty)(logits, centers)
+        """Disparity (``point_estimate``, px) and the data-uncertainty map chosen by ``data_uncertainty``."""
+        return make_data_uncertainty(self.data_uncertainty, self.point_estimate, self.mode_radius)(logits, centers)
 
     def _nuq_maps(self, emb, size):
         """NUQ model variance tau**2 (px**2) on the 1/4 grid, bilinearly upsampled to ``size``."""

@@ -26,7 +26,7 @@ import torch
 import torch.nn.functional as F
 from sklearn.base import clone
 
-from ..distribution import pmf_confidence, pmf_entropy, pmf_moments
+from ..distribution import POINT_ESTIMATES, pmf_confidence, pmf_entropy, pmf_point_estimate
 from ..nuq import NUQKernelRegressor
 
 __all__ = ["UncertaintyMaps", "DataUncertainty", "PMFVariance", "PMFEntropy", "PMFConfidence",
@@ -49,24 +49,37 @@ class UncertaintyMaps(NamedTuple):
 
 # ------------------------------------------------------------------------------ data maps
 class DataUncertainty(ABC):
-    """PMF -> data-uncertainty map. Call: ``mean, data = strategy(logits, centers)``."""
+    """PMF -> (disparity, data-uncertainty map). Call: ``disparity, data = strategy(logits, centers)``.
+
+    ``point_estimate`` picks the disparity read from the PMF (:func:`~bayesrisk.distribution.pmf_point_estimate`:
+    "mean", "median" or "mode" with ``mode_radius`` bins); the variance the maps see is the
+    expected squared error of that disparity under the PMF (the PMF variance for "mean").
+    """
 
     name: ClassVar[str]
     #: True for a variance in px**2: it scales with the square of an inference resize and can
     #: be calibrated (``calibrate``).
     is_variance: ClassVar[bool] = False
 
+    def __init__(self, point_estimate="mean", mode_radius=4):
+        if point_estimate not in POINT_ESTIMATES:
+            raise ValueError(f"point_estimate must be one of {POINT_ESTIMATES}, got {point_estimate!r}")
+        if isinstance(mode_radius, bool) or not isinstance(mode_radius, (int, np.integer)) or mode_radius < 0:
+            raise ValueError(f"mode_radius must be an int >= 0 (bins), got {mode_radius!r}")
+        self.point_estimate, self.mode_radius = point_estimate, int(mode_radius)
+
     def __call__(self, logits: torch.Tensor, centers: torch.Tensor):
-        mean, var = pmf_moments(logits, centers, dim=1)
-        return mean, self.data_map(logits, var)
+        point, risk = pmf_point_estimate(logits, centers, dim=1, estimate=self.point_estimate, radius=self.mode_radius)
+        return point, self.data_map(logits, risk)
 
     @abstractmethod
     def data_map(self, logits: torch.Tensor, var: torch.Tensor) -> torch.Tensor:
-        """(B, H, W) map from the logits and the PMF variance (px**2)."""
+        """(B, H, W) map from the logits and the expected squared error of the point (px**2)."""
 
 
 class PMFVariance(DataUncertainty):
-    """Variance of the PMF over the bin centres, px**2 (the paper's U_d)."""
+    """Variance of the PMF over the bin centres, px**2 (the paper's U_d); for a point other
+    than the mean, the PMF's expected squared error of that point."""
 
     name, is_variance = "variance", True
 
@@ -95,11 +108,12 @@ class PMFConfidence(DataUncertainty):
 DATA_UNCERTAINTIES = {cls.name: cls for cls in (PMFVariance, PMFEntropy, PMFConfidence)}
 
 
-def make_data_uncertainty(name) -> DataUncertainty:
-    """The data strategy called ``name`` ("variance", "entropy" or "confidence")."""
+def make_data_uncertainty(name, point_estimate="mean", mode_radius=4) -> DataUncertainty:
+    """The data strategy called ``name`` ("variance", "entropy" or "confidence") reading the
+    disparity ``point_estimate`` ("mean", "median" or "mode" with ``mode_radius`` bins)."""
     if name not in DATA_UNCERTAINTIES:
         raise ValueError(f"data_uncertainty must be 'variance', 'entropy' or 'confidence', got {name!r}")
-    return DATA_UNCERTAINTIES[name]()
+    return DATA_UNCERTAINTIES[name](point_estimate, mode_radius)
 
 
 # ------------------------------------------------------------------------------ model maps
