@@ -28,22 +28,74 @@ MODULES = [
     ("bayesrisk.shift", "Domain shift"),
     ("bayesrisk.baselines", "Baselines (general)"),
     ("bayesrisk.persistence", "Files"),
-    ("bayesrisk._validation", "Validation helpers (parameter constraints, shared checks)"),
+    ("bayesrisk.scale.sampling", "Scale: pixel sampling"),
+    ("bayesrisk.scale.backends", "Scale: joblib backends"),
+    ("bayesrisk.scale.dask", "Scale: Dask"),
+    ("bayesrisk.scale.distributed", "Scale: distributed training"),
     ("bayesrisk.stereo.io", "Stereo: file formats"),
     ("bayesrisk.stereo.transforms", "Stereo: transforms"),
+    ("bayesrisk.stereo.augment", "Stereo: training augmentation"),
     ("bayesrisk.stereo.datasets", "Stereo: datasets"),
     ("bayesrisk.stereo.synthetic", "Stereo: synthetic scenes"),
     ("bayesrisk.stereo.models.gwcnet", "Stereo: GwcNet"),
+    ("bayesrisk.stereo.models.feature", "Stereo: GwcNet feature extractor"),
+    ("bayesrisk.stereo.models.cost_volume", "Stereo: GwcNet cost volume"),
+    ("bayesrisk.stereo.models.aggregation", "Stereo: GwcNet cost aggregation"),
+    ("bayesrisk.stereo.models.heads", "Stereo: GwcNet heads"),
     ("bayesrisk.stereo.training", "Stereo: training"),
     ("bayesrisk.stereo.inference", "Stereo: running the network"),
+    ("bayesrisk.stereo.inference_scale", "Stereo: inference scale"),
+    ("bayesrisk.stereo.prediction", "Stereo: prediction result"),
+    ("bayesrisk.stereo.uncertainty", "Stereo: uncertainty strategies"),
+    ("bayesrisk.stereo.embeddings", "Stereo: NUQ training set"),
+    ("bayesrisk.stereo.calibration", "Stereo: calibration"),
+    ("bayesrisk.stereo.config", "Stereo: parameter routing"),
+    ("bayesrisk.stereo.model_file", "Stereo: model file"),
     ("bayesrisk.stereo.pipeline", "Stereo: pipeline"),
     ("bayesrisk.stereo.evaluation", "Stereo: evaluation"),
     ("bayesrisk.stereo.baselines", "Stereo: baselines"),
     ("bayesrisk.stereo.sgbm", "Stereo: StereoSGBM"),
     ("bayesrisk.stereo.viz", "Stereo: figures"),
-    ("bayesrisk.experiments.demo", "Experiments: the demo (`bayesrisk demo`)"),
     ("bayesrisk.stereo.tools", "Stereo: uncertainty tools"),
+    ("bayesrisk.cli", "Command line"),
+    ("bayesrisk.experiments.runner", "Experiments: the runner (`python -m bayesrisk.experiments`)"),
+    ("bayesrisk.experiments.profiles", "Experiments: profiles"),
+    ("bayesrisk.experiments.tabular", "Experiments: tabular tables"),
+    ("bayesrisk.experiments.stereo_tables", "Experiments: stereo tables"),
+    ("bayesrisk.experiments.report", "Experiments: report files"),
+    ("bayesrisk.experiments.demo", "Experiments: the demo (`bayesrisk demo`)"),
+    ("bayesrisk.experiments.pretrain", "Experiments: the shipped model's recipes"),
 ]
+
+#: Public modules that are not sections of their own: packages that re-export names of the
+#: modules listed above, and the ``python -m`` entry points.
+NOT_LISTED = {
+    "bayesrisk": "re-exports the core estimators",
+    "bayesrisk.__main__": "entry point of bayesrisk.cli",
+    "bayesrisk.scale": "re-exports bayesrisk.scale.sampling.sample_pixels",
+    "bayesrisk.stereo": "re-exports the stereo modules' main names",
+    "bayesrisk.stereo.models": "re-exports bayesrisk.stereo.models.gwcnet and heads",
+    "bayesrisk.experiments": "re-exports bayesrisk.experiments.runner and profiles",
+    "bayesrisk.experiments.__main__": "entry point of bayesrisk.experiments.runner",
+}
+
+
+def public_modules() -> list[str]:
+    """Every module of the package whose dotted name has no private (``_``) part."""
+    import pkgutil
+
+    import bayesrisk
+
+    names = ["bayesrisk"] + [m.name for m in pkgutil.walk_packages(bayesrisk.__path__, "bayesrisk.")]
+    return sorted(n for n in names
+                  if n.endswith(".__main__") or not any(p.startswith("_") for p in n.split(".")))
+
+
+def unlisted_modules() -> list[str]:
+    """Public modules that neither have a section nor are in NOT_LISTED nor lie inside a listed package."""
+    listed = {name for name, _ in MODULES}
+    return [n for n in public_modules()
+            if n not in listed and n not in NOT_LISTED and not any(n.startswith(p + ".") for p in listed)]
 
 
 def _first_paragraph(obj) -> str:

@@ -40,3 +40,24 @@ def test_results_tables_are_the_generated_files():
     assert blocks, "docs/results.md has no generated table block"
     for m in blocks:
         assert m.group("body") == gen.table_body(m.group("name")), f"table {m.group('name')} differs from its file"
+
+
+def _gen_api():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("gen_api", ROOT / "docs" / "gen_api.py")
+    gen = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(gen)
+    return gen
+
+
+def test_api_reference_lists_every_public_module():
+    """docs/gen_api.py has a section for each public module (or says why it has none)."""
+    gen = _gen_api()
+    assert gen.unlisted_modules() == [], "add these modules to MODULES (or NOT_LISTED) in docs/gen_api.py"
+    assert not [m for m, _ in gen.MODULES if any(p.startswith("_") for p in m.split("."))]
+
+
+def test_api_reference_is_the_generated_file():
+    """docs/api.md is what ``python docs/gen_api.py`` writes now (regenerate it after docstring changes)."""
+    assert (ROOT / "docs" / "api.md").read_text() == _gen_api().render()
