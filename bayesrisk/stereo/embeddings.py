@@ -1,9 +1,10 @@
 """NUQ's training set: network embeddings and target disparities of sampled 1/4-grid cells.
 
 Image pixel (y, x) lies in embedding cell (y // 4, x // 4) (the network input is padded at the
-bottom and on the right, see ``StereoUncertaintyPipeline._forward``). A cell's target is the
-mean ground truth of its valid full-resolution pixels; cells with under half of their 16
-pixels valid are skipped.
+bottom and on the right, :func:`bayesrisk.stereo.inference.pad_to_multiple`). A cell's target is
+the mean ground truth of its valid full-resolution pixels; cells with under half of their 16
+pixels valid are skipped. Each image's cells are drawn by :func:`bayesrisk.scale.sample_pixels`
+(``strategy="random"``).
 """
 from __future__ import annotations
 
@@ -11,18 +12,20 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from ..scale.sampling import sample_pixels
+from .inference import EMBEDDING_STRIDE, pad_to_multiple
+
 __all__ = ["cell_targets", "extract_embeddings"]
 
 
 def cell_targets(disparity: torch.Tensor, valid: torch.Tensor):
     """Per 4x4 cell of an (H, W) map: (mean valid disparity px, valid fraction), both (ceil(H/4), ceil(W/4))."""
     disp, valid = disparity.float(), valid.float()
-    h, w = disp.shape
-    ph, pw = (-h) % 4, (-w) % 4
-    disp = F.pad(torch.where(valid > 0, disp, 0.0), (0, pw, 0, ph))[None, None]  # NaN * 0 is NaN
-    valid = F.pad(valid, (0, pw, 0, ph))[None, None]
-    frac = F.avg_pool2d(valid, 4)[0, 0]
-    return F.avg_pool2d(disp, 4)[0, 0] / frac.clamp_min(1e-6), frac
+    disp = torch.where(valid > 0, disp, 0.0)  # not disp * valid: NaN * 0 is NaN
+    disp = pad_to_multiple(disp, EMBEDDING_STRIDE, mode="zero")[0][None, None]
+    valid = pad_to_multiple(valid, EMBEDDING_STRIDE, mode="zero")[0][None, None]
+    frac = F.avg_pool2d(valid, EMBEDDING_STRIDE)[0, 0]
+    return F.avg_pool2d(disp, EMBEDDING_STRIDE)[0, 0] / frac.clamp_min(1e-6), frac
 
 
 @torch.no_grad()
@@ -30,8 +33,10 @@ def extract_embeddings(forward, dataset, *, pixels_per_image, max_pixels, seed, 
     """Embeddings and targets of up to ``pixels_per_image`` valid cells per image of ``dataset``.
 
     ``forward(left, right) -> (logits, embeddings (1, E, h, w))`` runs the network. Image ``i``
-    draws its cells with ``default_rng([seed, i])``; beyond ``max_pixels`` in total a uniform
-    subsample (``default_rng([seed, 2**20])``) is kept, in dataset order.
+    draws its cells with ``sample_pixels(cells, pixels_per_image, seed=[seed, i])`` (the same
+    picks as ``default_rng([seed, i])`` choosing among the valid cells in row-major order); beyond
+    ``max_pixels`` in total a uniform subsample (``default_rng([seed, 2**20])``) is kept, in
+    dataset order.
 
     Returns
     -------
@@ -49,14 +54,12 @@ def extract_embeddings(forward, dataset, *, pixels_per_image, max_pixels, seed, 
         _, emb = forward(sample["left"].unsqueeze(0), sample["right"].unsqueeze(0))
         mean, frac = cell_targets(sample["disparity"], sample["valid"])
         emb = emb[0, :, : frac.shape[0], : frac.shape[1]]
-        cells = torch.nonzero(frac >= 0.5, as_tuple=False)
-        if len(cells) == 0:
+        pick = torch.from_numpy(sample_pixels((frac >= 0.5).numpy(), budget, seed=[int(seed), i]))
+        if len(pick) == 0:
             continue
-        rng = np.random.default_rng([int(seed), i])
-        pick = rng.choice(len(cells), size=min(budget, len(cells)), replace=False)
-        cells = cells[torch.from_numpy(np.sort(pick))]
-        feats.append(emb[:, cells[:, 0], cells[:, 1]].T.numpy().astype(np.float32))
-        ys.append(mean[cells[:, 0], cells[:, 1]].numpy().astype(np.float32))
+        rows, cols = pick // frac.shape[1], pick % frac.shape[1]
+        feats.append(emb[:, rows, cols].T.numpy().astype(np.float32))
+        ys.append(mean[rows, cols].numpy().astype(np.float32))
     if not feats:
         raise ValueError("no valid ground-truth pixels in the dataset: cannot fit the model-uncertainty estimator")
     X, y = np.concatenate(feats), np.concatenate(ys)
