@@ -8,7 +8,7 @@ the pipeline's NUQ training set (``nuq_train_embeddings_``, ``nuq_train_targets_
 reports
 
 - fit and predict time (predict: NUQ on every 1/4-grid cell of the evaluation images,
-  mapped to full resolution by the pipeline's own ``_nuq_maps``);
+  mapped to full resolution by the pipeline's own strategy, ``bayesrisk.stereo.uncertainty.NUQMaps``);
 - recall@k of the backend's neighbour sets against the exact torch search, on a seeded
   subsample of the evaluation cells (``--recall-queries``);
 - AUSE of the model uncertainty and of the total (data + model) against the true error,
@@ -18,8 +18,9 @@ reports
   exact one on the valid pixels.
 
 The network part mirrors ``StereoUncertaintyPipeline.predict``/``evaluate``: the same
-image conversion (``to_image_tensor``), padding and strips (``_forward``), data maps
-(``_data_maps``) and NUQ maps (``_nuq_maps``), so the exact row's AUSE equals
+image conversion (``to_image_tensor``), padding and strips (``run_network``), inference
+scale (``resolve_scale``), data maps (``make_data_uncertainty``) and NUQ maps (``NUQMaps``),
+so the exact row's AUSE equals
 ``pipe.evaluate(dataset).summary()`` when the pipeline's NUQ is itself exact.
 
 Usage::
@@ -93,6 +94,18 @@ def _algorithm(name, args):
     return name
 
 
+def pipeline_forward(pipe):
+    """``forward(left, right) -> (final-head logits, embeddings)`` of ``pipe``'s network, as its
+    ``predict`` runs it (:func:`~bayesrisk.stereo.inference.run_network`: padding and strips)."""
+    from bayesrisk.stereo.inference import run_network
+
+    def forward(left, right):
+        out = run_network(pipe.model_, left, right, device=pipe.device, max_forward_pixels=pipe.max_forward_pixels)
+        return out.logits[-1], out.embedding
+
+    return forward
+
+
 def evaluation_inputs(pipe, dataset, verbose=True, group=None):
     """Run the network once per image: what the NUQ maps and the metrics need.
 
@@ -103,11 +116,13 @@ def evaluation_inputs(pipe, dataset, verbose=True, group=None):
     """
     import torch
 
-    from bayesrisk.stereo.pipeline import _resize
+    from bayesrisk.stereo.inference_scale import resize_images, resize_map, resolve_scale
     from bayesrisk.stereo.prediction import to_image_tensor
+    from bayesrisk.stereo.uncertainty import make_data_uncertainty
 
     edges = torch.as_tensor(pipe.bin_edges_, dtype=torch.float32)
     centers = 0.5 * (edges[1:] + edges[:-1])
+    forward, data_strategy = pipeline_forward(pipe), make_data_uncertainty(pipe.data_uncertainty)
     images = []
     with torch.no_grad():
         for i in range(len(dataset)):
@@ -115,17 +130,15 @@ def evaluation_inputs(pipe, dataset, verbose=True, group=None):
             lt = to_image_tensor(sample["left"], "left")
             rt = to_image_tensor(sample["right"], "right")
             h, w = lt.shape[-2:]
-            scale = pipe._resolve_scale(lt, rt, centers)
+            scale = resolve_scale(pipe.inference_scale, forward, lt, rt, centers, pipe.max_disp)
             if scale != 1.0:
-                lt, rt = _resize(lt, scale), _resize(rt, scale)
-            logits, emb = pipe._forward(lt, rt)
-            mean, data = pipe._data_maps(logits, centers)
+                lt, rt = resize_images(lt, scale), resize_images(rt, scale)
+            logits, emb = forward(lt, rt)
+            mean, data = data_strategy(logits, centers)
             factor = w / lt.shape[-1]
             if scale != 1.0:
-                from bayesrisk.stereo.pipeline import _resize_map
-
-                mean = _resize_map(mean, (h, w)) * factor
-                data = _resize_map(data, (h, w)) * (factor ** 2 if pipe.data_uncertainty == "variance" else 1.0)
+                mean = resize_map(mean, (h, w)) * factor
+                data = resize_map(data, (h, w)) * (factor ** 2 if data_strategy.is_variance else 1.0)
             images.append({
                 "name": sample.get("name", str(i)),
                 "gt": sample["disparity"].numpy(),
@@ -147,11 +160,12 @@ def evaluation_inputs(pipe, dataset, verbose=True, group=None):
 
 def model_map(view, im):
     """The pipeline's NUQ map of one evaluation image at its input size (px**2)."""
-    model = view._nuq_maps(im["emb"], im["size"])
-    if tuple(im["size"]) != tuple(im.get("full_size", im["size"])):
-        from bayesrisk.stereo.pipeline import _resize_map
+    from bayesrisk.stereo.inference_scale import resize_map
+    from bayesrisk.stereo.uncertainty import NUQMaps
 
-        model = _resize_map(model, im["full_size"]) * im["factor"] ** 2
+    model = NUQMaps(view.nuq_, view.embedding_projection_, view.nuq_query_stride).tau2(im["emb"], im["size"])
+    if tuple(im["size"]) != tuple(im.get("full_size", im["size"])):
+        model = resize_map(model, im["full_size"]) * im["factor"] ** 2
     return model.numpy().astype(np.float64, copy=False)[0]
 
 
