@@ -35,7 +35,7 @@ from .model_file import (DEFAULT_PRETRAINED, PIPELINE_KIND, PRETRAINED_DIR, load
 from .models.gwcnet import GwcNet
 from .prediction import StereoPrediction, image_pair
 from .training import EpochSeededCrops, check_training_samples, dataset_fingerprint, train_stereo_model
-from .uncertainty import (NUQMaps, fit_nuq, fit_projection, make_data_uncertainty, make_model_uncertainty, make_nuq,
+from .uncertainty import (fit_nuq, fit_projection, make_data_uncertainty, make_model_uncertainty, make_nuq,
                           project)
 
 __all__ = ["StereoUncertaintyPipeline", "StereoPrediction", "PIPELINE_KIND"]
@@ -454,13 +454,3 @@ class StereoUncertaintyPipeline(BaseEstimator):
         checkpoint). Call :meth:`fit_uncertainty` next to fit NUQ.
         """
         return pipeline_from_checkpoint(cls, path, **params)
-
-    # ------------------------------------------------------------------ former private hooks
-    # (used by benchmarks/nuq_approx_ause.py; the strategies of uncertainty.py are the API)
-    def _data_maps(self, logits, centers):
-        """PMF mean (px) and the data-uncertainty map chosen by ``data_uncertainty``."""
-        return make_data_uncertainty(self.data_uncertainty)(logits, centers)
-
-    def _nuq_maps(self, emb, size):
-        """NUQ model variance tau**2 (px**2) on the 1/4 grid, bilinearly upsampled to ``size``."""
-        return NUQMaps(self.nuq_, self.embedding_projection_, self.nuq_query_stride).tau2(emb, size)
