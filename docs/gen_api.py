@@ -123,10 +123,7 @@ def render() -> str:
     lines = ["# API reference", "", "Generated from the docstrings by `python docs/gen_api.py`; "
              "see each object's docstring (`help(...)`) for parameters, shapes and units.", ""]
     for modname, title in MODULES:
-        try:
-            module = importlib.import_module(modname)
-        except ImportError:
-            continue
+        module = importlib.import_module(modname)  # every module imports without the extras
         lines += [f"## {title} — `{modname}`", "", _first_paragraph(module), ""]
         for name in _public_names(module):
             obj = getattr(module, name, None)
