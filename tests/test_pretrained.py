@@ -243,24 +243,26 @@ def test_pretrained_doc_table_is_the_generated_report():
     import re
 
     from bayesrisk.experiments.pretrain import report_markdown
+    from bayesrisk.stereo.model_file import DEFAULT_PRETRAINED
 
     root = Path(__file__).resolve().parents[1]
-    result = json.loads((root / "pretrain" / "real-v1" / "finalize.json").read_text())
+    result = json.loads((root / "pretrain" / DEFAULT_PRETRAINED / "finalize.json").read_text())
     text = (root / "docs" / "pretrained.md").read_text()
     block = re.search(r"<!-- generated:pretrained -->\n(.*?)<!-- /generated:pretrained -->", text, flags=re.S)
     assert block is not None and block.group(1) == report_markdown(result)
 
 
 def test_pretrained_versions_table_is_generated():
-    """The real-v1 / real-v2 comparison in docs/pretrained.md is versions_markdown of the
-    committed finalize.json files."""
+    """The comparison of the recorded models in docs/pretrained.md is versions_markdown of
+    every committed pretrain/<name>/finalize.json."""
     import json
     import re
 
     from bayesrisk.experiments.pretrain import versions_markdown
 
     root = Path(__file__).resolve().parents[1]
-    results = {n: json.loads((root / "pretrain" / n / "finalize.json").read_text()) for n in ("real-v1", "real-v2")}
+    results = {f.parent.name: json.loads(f.read_text()) for f in sorted((root / "pretrain").glob("*/finalize.json"))}
+    assert len(results) >= 2
     text = (root / "docs" / "pretrained.md").read_text()
     block = re.search(r"<!-- generated:pretrained-versions -->\n(.*?)<!-- /generated:pretrained-versions -->",
                       text, flags=re.S)

@@ -426,6 +426,8 @@ def finalize(data_root, work, recipe: PretrainRecipe | None = None, *, ship=Fals
 
 def report_markdown(result: dict) -> str:
     """The generated part of docs/pretrained.md from a ``finalize.json`` result."""
+    from ..stereo.calibration import point_setting
+
     info, cal = result["training_info"], result["calibration"]
     lines = [
         f"Model `{info['recipe']['name']}`: {info['epochs_trained']} epochs "
@@ -465,6 +467,15 @@ def report_markdown(result: dict) -> str:
                   "| group | exact | shipped | difference |", "|---|---|---|---|"]
         for g, v in comp["exact"].items():
             lines.append(f"| {g} | {v:.4f} | {comp['shipped'][g]:.4f} | {comp['shipped'][g] - v:+.4f} |")
+    points = result.get("point_ablation")
+    if points:
+        names = list(points)
+        lines += ["", "Disparity read from the PMF (EPE px / D1 %, uncalibrated; the network and NUQ are the same; "
+                      f"shipped: {point_setting(cal)}):", "",
+                  "| group | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+        for g in points[names[0]]:
+            lines.append(f"| {g} | " + " | ".join(f"{points[n][g]['epe']:.3f} / {100 * points[n][g]['d1']:.2f}"
+                                                 for n in names) + " |")
     scales = result.get("scale_ablation")
     if scales:
         lines += ["", "Inference scale (EPE px / D1 % / s per pair; the network is the same):", "",
@@ -479,19 +490,47 @@ def report_markdown(result: dict) -> str:
 def versions_markdown(results: dict) -> str:
     """Per evaluation group, the rows of several finalized models side by side (``results``:
     model name -> its ``finalize.json``), with the tuned StereoSGBM of the first for reference."""
-    lines = ["| group | model | epochs | EPE (px) | D1 (%) | AUSE data | AUSE model | 95CI (%) |",
-             "|---|---|---|---|---|---|---|---|"]
+    from ..stereo.calibration import point_setting
+
+    lines = ["| group | model | epochs | disparity | EPE (px) | D1 (%) | AUSE data | AUSE model | 95CI (%) |",
+             "|---|---|---|---|---|---|---|---|---|"]
     first = next(iter(results.values()))
     for group in EVAL_GROUPS:
         for name, result in results.items():
             row = next(r for r in result["rows"] if r["group"] == group and r["method"] == "ours")
-            lines.append(f"| {group} | {name} | {result['training_info']['epochs_trained']} | {row['epe']:.3f} | "
+            lines.append(f"| {group} | {name} | {result['training_info']['epochs_trained']} | "
+                         f"{point_setting(result['calibration'])} | {row['epe']:.3f} | "
                          f"{100 * row['d1']:.2f} | {row['ause_data']:.4f} | {row['ause_model']:.4f} | "
                          f"{100 * row['ci95']:.2f} |")
         sgbm = next(r for r in first["rows"] if r["group"] == group and r["method"] == "sgbm_tuned")
-        lines.append(f"| {group} | StereoSGBM, tuned (block {first['sgbm_block']}) | – | {sgbm['epe']:.3f} | "
+        lines.append(f"| {group} | StereoSGBM, tuned (block {first['sgbm_block']}) | – | – | {sgbm['epe']:.3f} | "
                      f"{100 * sgbm['d1']:.2f} | – | – | – |")
     return "\n".join(lines) + "\n"
+
+
+def write_pretrained_docs(doc="docs/pretrained.md", records="pretrain", shipped=None) -> Path:
+    """Rewrite the generated blocks of ``doc``: ``pretrained`` (:func:`report_markdown` of the
+    shipped model's ``<records>/<name>/finalize.json``) and ``pretrained-versions``
+    (:func:`versions_markdown` of every ``<records>/*/finalize.json``). Returns the doc path."""
+    import re
+
+    from ..stereo.model_file import DEFAULT_PRETRAINED
+
+    doc, records = Path(doc), Path(records)
+    results = {f.parent.name: json.loads(f.read_text()) for f in sorted(records.glob("*/finalize.json"))}
+    shipped = shipped or DEFAULT_PRETRAINED
+    if shipped not in results:
+        raise FileNotFoundError(f"no {records / shipped / 'finalize.json'} for the shipped model {shipped!r}")
+    text = doc.read_text()
+    for tag, body in (("pretrained", report_markdown(results[shipped])), ("pretrained-versions", versions_markdown(results))):
+        pattern = re.compile(rf"(<!-- generated:{tag} -->\n).*?(<!-- /generated:{tag} -->)", flags=re.S)
+        if not pattern.search(text):
+            raise ValueError(f"{doc} has no <!-- generated:{tag} --> block")
+        text = pattern.sub(lambda m: m.group(1) + body + m.group(2), text)
+    from .._files import atomic_write_bytes
+
+    atomic_write_bytes(text.encode(), doc, overwrite=True)
+    return doc
 
 
 def reevaluate(data_root, work, recipe: PretrainRecipe | None = None, *, recalibrate=True, ship=False,
@@ -540,9 +579,10 @@ def main(argv=None) -> int:
 
     parser = argparse.ArgumentParser(prog="python -m bayesrisk.experiments pretrain", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("stage", nargs="?", default="all", choices=("all", "train", "finalize", "reevaluate"),
-                        help="all = train + finalize; reevaluate = recalibrate the finalized model and redo its table")
-    parser.add_argument("--data-root", required=True, help="folder holding real/ (the real stereo scenes)")
+    parser.add_argument("stage", nargs="?", default="all", choices=("all", "train", "finalize", "reevaluate", "docs"),
+                        help="all = train + finalize; reevaluate = recalibrate the finalized model and redo its table; "
+                             "docs = rewrite docs/pretrained.md's generated blocks from pretrain/*/finalize.json")
+    parser.add_argument("--data-root", help="folder holding real/ (the real stereo scenes; all stages but docs)")
     parser.add_argument("--work", default="pretrain-work", help="checkpoint and log folder (resumable)")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     parser.add_argument("--device", default="cpu")
@@ -558,6 +598,11 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
+    if args.stage == "docs":
+        print(f"wrote {write_pretrained_docs()}")
+        return 0
+    if args.data_root is None:
+        parser.error(f"stage {args.stage!r} needs --data-root")
     recipe = RECIPES[args.recipe]
     if args.stage in ("all", "train"):
         train(args.data_root, args.work, recipe, device=args.device, init_checkpoint=args.init_checkpoint)
