@@ -311,3 +311,29 @@ def test_point_estimate_mode_changes_the_disparity_and_needs_its_own_calibration
     assert pipe.predict(s["left"], s["right"], calibrated=False).disparity.shape == mean_pred.disparity.shape
     with pytest.raises(ValueError, match="point_estimate must be one of"):
         pipe.set_params(point_estimate="argmax").check_params()
+
+
+def test_write_pretrained_docs_rewrites_only_its_blocks(tmp_path):
+    import json
+    import shutil
+
+    from bayesrisk.experiments.pretrain import report_markdown, write_pretrained_docs
+
+    root = Path(__file__).resolve().parents[1]
+    records = tmp_path / "pretrain"
+    for name in ("real-v1", "real-v2"):
+        (records / name).mkdir(parents=True)
+        shutil.copyfile(root / "pretrain" / name / "finalize.json", records / name / "finalize.json")
+    doc = tmp_path / "doc.md"
+    doc.write_text("intro\n<!-- generated:pretrained -->\nold\n<!-- /generated:pretrained -->\nmiddle\n"
+                   "<!-- generated:pretrained-versions -->\nold\n<!-- /generated:pretrained-versions -->\nend\n")
+    write_pretrained_docs(doc, records, shipped="real-v1")
+    text = doc.read_text()
+    assert text.startswith("intro\n") and "\nmiddle\n" in text and text.endswith("end\n") and "\nold\n" not in text
+    assert report_markdown(json.loads((records / "real-v1" / "finalize.json").read_text())) in text
+    with pytest.raises(FileNotFoundError, match="real-v9"):
+        write_pretrained_docs(doc, records, shipped="real-v9")
+    doc.write_text("no blocks\n")
+    with pytest.raises(ValueError, match="generated:pretrained"):
+        write_pretrained_docs(doc, records, shipped="real-v1")
+    assert doc.read_text() == "no blocks\n"
