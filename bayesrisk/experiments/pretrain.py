@@ -467,6 +467,8 @@ def report_markdown(result: dict) -> str:
                   "| group | exact | shipped | difference |", "|---|---|---|---|"]
         for g, v in comp["exact"].items():
             lines.append(f"| {g} | {v:.4f} | {comp['shipped'][g]:.4f} | {comp['shipped'][g] - v:+.4f} |")
+        if comp.get("note"):
+            lines += ["", f"({comp['note']}.)"]
     points = result.get("point_ablation")
     if points:
         names = list(points)
