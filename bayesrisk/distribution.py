@@ -476,8 +476,7 @@ def pmf_moments(logits, centers, dim=-1, widths=None):
         w = _along(widths, logits, dim, "widths")
         if w.shape[dim] != logits.shape[dim]:
             raise ValueError(f"widths has {w.shape[dim]} entries but logits has {logits.shape[dim]} bins")
-    if (logits.device.type == "cpu" and logits.dtype in (torch.float32, torch.float64)
-            and not (torch.is_grad_enabled() and logits.requires_grad) and logits.numel() > 0):
+    if _tiled_eligible(logits):
         return _moments_tiled(logits, c.reshape(-1), dim, None if w is None else w.reshape(-1))
     p = torch.softmax(logits, dim=dim)
     mean = (p * c).sum(dim)
@@ -491,8 +490,16 @@ def pmf_moments(logits, centers, dim=-1, widths=None):
 _MOMENT_TILE = 1 << 20
 
 
-def _moments_tiled(logits, c, dim, w=None):
-    """:func:`pmf_moments` without autograd, tile by tile (CPU).
+def _tiled_eligible(logits) -> bool:
+    """Whether :func:`_moments_tiled` serves ``logits`` (CPU float, no autograd, not empty)."""
+    torch = _torch()
+    return (logits.device.type == "cpu" and logits.dtype in (torch.float32, torch.float64)
+            and not (torch.is_grad_enabled() and logits.requires_grad) and logits.numel() > 0)
+
+
+def _moments_tiled(logits, c, dim, w=None, radius=None):
+    """:func:`pmf_moments` without autograd, tile by tile (CPU); with ``radius``, also
+    :func:`pmf_mode_mean` from the same tiles (returns mean, var, mode).
 
     Per cache-sized tile of ``_MOMENT_TILE`` values: shift by the maximum, one ``exp``,
     then the mass and the first two moments (and the within-bin term) in one small
@@ -500,7 +507,9 @@ def _moments_tiled(logits, c, dim, w=None):
     is written. The float64 sums make ``E[c**2] - mean**2`` exact to ~1e-12 relative, so
     the result is at least as accurate as the float32 two-pass formulas. Tiles are spread
     over ``torch.get_num_threads()`` threads, each running torch with one intra-op thread
-    (``torch.set_num_threads(1)`` meanwhile, restored afterwards).
+    (``torch.set_num_threads(1)`` meanwhile, restored afterwards). The mode window reads the
+    most probable bin from the same maximum and sums the ``2 radius + 1`` window weights of the
+    tile's ``exp`` by one gather per offset, while the tile is in cache.
     """
     torch = _torch()
     x = logits.movedim(dim, 0)
@@ -512,6 +521,8 @@ def _moments_tiled(logits, c, dim, w=None):
     rows, chunk = (max(1, cols // inner), inner) if inner <= cols else (1, cols)
     mean = torch.empty((outer, inner), dtype=logits.dtype)
     var = torch.empty((outer, inner), dtype=logits.dtype)
+    mode = torch.empty((outer, inner), dtype=logits.dtype) if radius is not None else None
+    c_t = c.to(logits.dtype)
     c64 = c.double()
     W = torch.stack([torch.ones_like(c64), c64, c64 * c64]
                     + ([w.double().square() / 12.0] if w is not None else []))
@@ -524,9 +535,15 @@ def _moments_tiled(logits, c, dim, w=None):
             t = x[:, o:o + rows, i:i + chunk]
             n = t.shape[1] * t.shape[2]
             e = e_buf[:K * n].view(t.shape)
-            torch.sub(t, t.amax(0, keepdim=True), out=e).exp_()
+            if radius is None:
+                torch.sub(t, t.amax(0, keepdim=True), out=e).exp_()
+            else:
+                top_value, top = t.max(0, keepdim=True)
+                torch.sub(t, top_value, out=e).exp_()
             e64 = e64_buf[:K * n].view(K, n)
             e64.copy_(e.view(K, n))
+            if radius is not None:
+                mode[o:o + rows, i:i + chunk] = _window_mean(e.view(K, n), c_t, top.view(1, n), radius).view(t.shape[1:])
             S = W @ e64
             mu = S[1] / S[0]
             v = (S[2] / S[0] - mu * mu).clamp_min_(0.0)
@@ -551,7 +568,26 @@ def _moments_tiled(logits, c, dim, w=None):
                 delayed(work)(tiles[j::n_workers]) for j in range(n_workers))
         finally:
             torch.set_num_threads(old)
+    if radius is not None:
+        return mean.view(rest), var.view(rest), mode.view(rest)
     return mean.view(rest), var.view(rest)
+
+
+def _window_mean(e, c, top, radius):
+    """Mean of the bin centres ``c`` (K,) weighted by ``e`` (K, n) over the bins within
+    ``radius`` of ``top`` (1, n): one gather of n weights per offset; returns (n,)."""
+    torch = _torch()
+    K = e.shape[0]
+    num = torch.zeros_like(e[:1])
+    den = torch.zeros_like(e[:1])
+    for offset in range(-radius, radius + 1):
+        idx = top + offset
+        inside = (idx >= 0) & (idx < K)
+        idx.clamp_(0, K - 1)
+        weight = e.gather(0, idx).mul_(inside)
+        den += weight
+        num += weight * c[idx]
+    return (num / den).squeeze(0)
 
 
 def pmf_interval(logits, edges, confidence_level=0.95, dim=-1):
@@ -702,6 +738,11 @@ def pmf_median(logits, centers, dim=-1):
         return lower[j] + frac * (upper[j] - lower[j])
 
 
+def _check_radius(radius):
+    if isinstance(radius, bool) or not isinstance(radius, (int, np.integer)) or radius < 0:
+        raise ValueError(f"radius must be an int >= 0 (bins), got {radius!r}")
+
+
 def pmf_mode_mean(logits, centers, dim=-1, radius=4):
     """Mean of ``softmax(logits)`` restricted to the bins within ``radius`` bins of its most
     probable bin (no gradient).
@@ -731,8 +772,7 @@ def pmf_mode_mean(logits, centers, dim=-1, radius=4):
     """
     torch = _torch()
     dim = _norm_dim(logits, dim)
-    if isinstance(radius, bool) or not isinstance(radius, (int, np.integer)) or radius < 0:
-        raise ValueError(f"radius must be an int >= 0 (bins), got {radius!r}")
+    _check_radius(radius)
     n_bins = logits.shape[dim]
     c = torch.as_tensor(np.asarray(centers) if not torch.is_tensor(centers) else centers)
     c = c.to(device=logits.device, dtype=logits.dtype)
@@ -778,6 +818,15 @@ def pmf_point_estimate(logits, centers, dim=-1, estimate="mean", radius=4, width
     """
     if estimate not in POINT_ESTIMATES:
         raise ValueError(f"estimate must be one of {POINT_ESTIMATES}, got {estimate!r}")
+    if estimate == "mode" and widths is None and _tiled_eligible(logits):
+        # one tiled pass for the moments and the window (CPU, no autograd)
+        _check_radius(radius)
+        dim = _norm_dim(logits, dim)
+        c = _along(centers, logits, dim, "centers").reshape(-1)
+        if c.shape[0] != logits.shape[dim]:
+            raise ValueError(f"centers must have shape ({logits.shape[dim]},), got {tuple(c.shape)}")
+        mean, var, point = _moments_tiled(logits, c, dim, radius=int(radius))
+        return point, var + (mean - point) ** 2
     mean, var = pmf_moments(logits, centers, dim=dim, widths=widths)
     if estimate == "mean":
         return mean, var

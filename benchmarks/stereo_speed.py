@@ -214,9 +214,10 @@ def pipeline_speed(args):
         names = [BEFORE] + names
     variants = {}
     calibration = getattr(pipe, "calibration_", None)  # refit_nuq drops it; kept for timing (same work)
+    loaded = pipe.nuq_
     for name in names:
-        if name is None or pipe.nuq_ is None:
-            variants[name or "as loaded"] = (pipe.nuq_, float("nan"))
+        if name is None or loaded is None:
+            variants[name or "as loaded"] = (loaded, float("nan"))
             continue
         t0 = time.perf_counter()
         algorithm = "torch" if name == BEFORE else name

@@ -319,3 +319,18 @@ def test_mode_window_at_the_edge_of_the_bins_and_bad_settings():
         pmf_point_estimate(logits, [0.0, 1.0, 2.0, 3.0], estimate="argmax")
     with pytest.raises(ValueError, match="centers must have shape"):
         pmf_mode_mean(logits, [0.0, 1.0])
+
+
+def test_tiled_mode_equals_the_gather_mode_on_large_and_odd_layouts():
+    import torch
+
+    from bayesrisk.distribution import pmf_mode_mean, pmf_point_estimate
+
+    torch.manual_seed(0)
+    for shape, dim in [((2, 40, 30, 50), 1), ((5, 3000, 2), 0), ((3, 7), 1)]:
+        x = torch.randn(*shape, dtype=torch.float64) * 4
+        centers = torch.linspace(0.0, 10.0, shape[dim], dtype=torch.float64)
+        for radius in (0, 2, 50):
+            with torch.no_grad():  # the tiled CPU path
+                tiled, _ = pmf_point_estimate(x, centers, dim=dim, estimate="mode", radius=radius)
+            assert torch.allclose(tiled, pmf_mode_mean(x, centers, dim=dim, radius=radius), atol=1e-9)
