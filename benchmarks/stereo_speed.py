@@ -177,7 +177,7 @@ def _softmax_moments(logits, centers, dim=1, widths=None):
     return mean, var
 
 
-BEFORE = "before: torch, softmax moments"
+BEFORE = "before: torch, softmax moments, PMF mean"
 
 
 def pipeline_speed(args):
@@ -232,11 +232,18 @@ def pipeline_speed(args):
     moment_users = [m for m in (pipe_mod, scale_mod, unc_mod, dist_mod) if hasattr(m, "pmf_moments")]
     tiled_moments = dist_mod.pmf_moments
 
+    point = {k: pipe.get_params()[k] for k in ("point_estimate", "mode_radius")}
+
     def use(key, nuq):
-        """Select a variant: its NUQ, and for BEFORE the softmax moments wherever predict calls them."""
+        """Select a variant: its NUQ, and for BEFORE the softmax moments wherever predict calls
+        them and the PMF mean as the disparity (the code before the speed work; its calibration
+        is the loaded one relabelled, which costs the same)."""
         pipe.nuq_ = nuq
         for m in moment_users:
             m.pmf_moments = _softmax_moments if key == BEFORE else tiled_moments
+        pipe.set_params(**({"point_estimate": "mean"} if key == BEFORE else point))
+        if calibration is not None:
+            pipe.calibration_ = dict(calibration, **({"point_estimate": "mean"} if key == BEFORE else point))
 
     # the parts are timed inside predict, by wrappers on this pipeline instance: the network
     # (the inference-scale pass, which runs its own forward, + the forward), the data-uncertainty
