@@ -29,6 +29,8 @@ estimate under the squared loss; under the absolute loss it is the median
 of the densest window, approximated by the mean of the bins within ``radius`` bins of the most
 probable one (:func:`pmf_mode_mean`). On a bimodal PMF (a stereo pixel on a depth edge) the
 mean lies between the modes, where the true value never is; the other two stay on a mode.
+:meth:`BinnedDistribution.point` and :meth:`BinnedDistribution.risk` are the numpy
+counterparts (the expected squared error of the point, its data uncertainty).
 """
 from __future__ import annotations
 
@@ -210,16 +212,125 @@ class BinnedDistribution:
         -------
         ndarray of shape (...), target units squared, >= 0.
         """
-        centers = self.centers
-        dev = centers - self.mean()[..., None]
-        out = np.einsum("...k,...k->...", self._pmf, dev * dev)
-        if within_bin:
-            out = out + self._pmf @ (self.widths**2 / 12.0)
-        return out
+        return self.risk(self.mean(), within_bin=within_bin)
 
     def std(self, within_bin=False):
         """Standard deviation ``sqrt(var(within_bin))``, target units, shape (...)."""
         return np.sqrt(self.var(within_bin=within_bin))
+
+    def median(self):
+        """Median of the piecewise-uniform density: ``ppf(0.5)``, where its CDF crosses 1/2.
+
+        The Bayes estimate under the absolute loss. The bins are the real ones
+        (``edges``); :func:`pmf_median`, which sees only the centres, rebuilds them from the
+        midpoints between centres and agrees with this for uniform bins.
+
+        Returns
+        -------
+        ndarray of shape (...), target units.
+
+        Examples
+        --------
+        >>> d = BinnedDistribution([[0.25, 0.5, 0.25], [0.5, 0.0, 0.5]], edges=[0.0, 1.0, 2.0, 3.0])
+        >>> d.median()
+        array([1.5, 1. ])
+        """
+        return self.ppf(0.5)
+
+    def mode_mean(self, radius=4):
+        """Mean over the bins within ``radius`` bins of the most probable bin, renormalised.
+
+        With ``k* = argmax_k p_k`` (the first one on ties), ``sum_{|k-k*|<=r} p_k c_k /
+        sum_{|k-k*|<=r} p_k``: a point on the PMF's main mode (approximately the Bayes estimate
+        under a tolerance loss), as :func:`pmf_mode_mean`. The window is cut at the ends of
+        the bins.
+
+        Parameters
+        ----------
+        radius : int >= 0, default=4
+            Half-width of the window, in bins (0: the centre of the most probable bin).
+
+        Returns
+        -------
+        ndarray of shape (...), target units.
+
+        Examples
+        --------
+        >>> d = BinnedDistribution([[0.3, 0.05, 0.0, 0.05, 0.6]], edges=np.arange(6.0) - 0.5)
+        >>> d.mean(), d.mode_mean(radius=0), d.mode_mean(radius=1).round(3)
+        (array([2.6]), array([4.]), array([3.923]))
+        """
+        if isinstance(radius, (bool, np.bool_)) or not isinstance(radius, (int, np.integer)) or radius < 0:
+            raise ValueError(f"radius must be an int >= 0 (bins), got {radius!r}")
+        r = min(int(radius), self.n_bins - 1)  # a wider window holds the same bins
+        top = np.argmax(self._pmf, axis=-1)[..., None]
+        idx = top + np.arange(-r, r + 1)
+        inside = (idx >= 0) & (idx < self.n_bins)
+        idx = np.clip(idx, 0, self.n_bins - 1)
+        weights = np.where(inside, np.take_along_axis(self._pmf, idx, axis=-1), 0.0)
+        return np.einsum("...k,...k->...", weights, self.centers[idx]) / weights.sum(axis=-1)
+
+    def point(self, estimate="mean", radius=4):
+        """A point estimate of the distribution (see :func:`pmf_point_estimate`).
+
+        Parameters
+        ----------
+        estimate : {"mean", "median", "mode"}, default="mean"
+            "mean": :meth:`mean` (Bayes estimate under the squared loss); "median":
+            :meth:`median` (absolute loss); "mode": :meth:`mode_mean` with ``radius``
+            (tolerance loss).
+        radius : int >= 0, default=4
+            Window half-width in bins for "mode" (ignored otherwise).
+
+        Returns
+        -------
+        ndarray of shape (...), target units. Its data uncertainty is :meth:`risk` of it.
+
+        Examples
+        --------
+        >>> d = BinnedDistribution([[0.5, 0.0, 0.0, 0.5]], edges=[0.0, 1.0, 2.0, 3.0, 4.0])
+        >>> [float(d.point(e, radius=0)[0]) for e in ("mean", "median", "mode")]
+        [2.0, 1.0, 0.5]
+        """
+        if estimate not in POINT_ESTIMATES:
+            raise ValueError(f"estimate must be one of {POINT_ESTIMATES}, got {estimate!r}")
+        if estimate == "mean":
+            return self.mean()
+        if estimate == "median":
+            return self.median()
+        return self.mode_mean(radius)
+
+    def risk(self, point, within_bin=False):
+        """Expected squared error of ``point``: ``sum_k p_k (c_k - point)**2``.
+
+        The data uncertainty of a point other than the mean (docs/algorithms.md section 2,
+        "Other point estimates"): it equals ``var() + (mean() - point)**2 >= var()``, and
+        ``risk(mean())`` is :meth:`var`.
+
+        Parameters
+        ----------
+        point : array-like, broadcastable to the batch shape ``(...)``
+            Target units.
+        within_bin : bool, default=False
+            Add ``sum_k p_k w_k**2 / 12``, as in :meth:`var` (then the result is the expected
+            squared error under the piecewise-uniform density).
+
+        Returns
+        -------
+        ndarray of the broadcast shape, target units squared, >= 0.
+
+        Examples
+        --------
+        >>> d = BinnedDistribution([[0.5, 0.0, 0.0, 0.5]], edges=[0.0, 1.0, 2.0, 3.0, 4.0])
+        >>> d.var(), d.risk(d.point("mode", radius=0))
+        (array([2.25]), array([4.5]))
+        """
+        point = np.asarray(point, dtype=np.float64)
+        dev = self.centers - point[..., None]
+        out = np.einsum("...k,...k->...", self._pmf, dev * dev)
+        if within_bin:
+            out = out + self._pmf @ (self.widths**2 / 12.0)
+        return out
 
     def entropy(self):
         """Shannon entropy of the PMF, ``-sum_k p_k log p_k`` (nats, ``0 log 0 = 0``).

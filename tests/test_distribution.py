@@ -319,3 +319,76 @@ def test_mode_window_at_the_edge_of_the_bins_and_bad_settings():
         pmf_point_estimate(logits, [0.0, 1.0, 2.0, 3.0], estimate="argmax")
     with pytest.raises(ValueError, match="centers must have shape"):
         pmf_mode_mean(logits, [0.0, 1.0])
+
+
+# ------------------------------------------------------------------ numpy point estimates
+@pytest.mark.parametrize("radius", [0, 1, 4, 100])
+def test_numpy_point_estimates_match_the_torch_functions(radius):
+    from bayesrisk.distribution import pmf_median, pmf_mode_mean, pmf_point_estimate
+
+    rng = np.random.RandomState(5)
+    K = 12
+    edges = make_bin_edges(K, -3.0, 9.0)  # uniform: the torch median's midpoint bins are the real ones
+    logits = 3 * rng.randn(4, 5, K)
+    logits[..., rng.rand(K) < 0.2] -= 50.0
+    d = BinnedDistribution.from_logits(logits, edges)
+    t = torch.from_numpy(logits)
+    centers = bin_centers(edges)
+    np.testing.assert_allclose(d.median(), pmf_median(t, centers).numpy(), rtol=1e-10, atol=1e-10)
+    np.testing.assert_allclose(d.mode_mean(radius), pmf_mode_mean(t, centers, radius=radius).numpy(),
+                               rtol=1e-10, atol=1e-10)
+    for estimate in ("mean", "median", "mode"):
+        point, risk = pmf_point_estimate(t, centers, estimate=estimate, radius=radius, widths=bin_widths(edges))
+        mine = d.point(estimate, radius=radius)
+        assert mine.shape == (4, 5)
+        np.testing.assert_allclose(mine, point.numpy(), rtol=1e-10, atol=1e-10)
+        np.testing.assert_allclose(d.risk(mine, within_bin=True), risk.numpy(), rtol=1e-9, atol=1e-10)
+
+
+def test_numpy_median_uses_the_real_edges_of_uneven_bins():
+    d = BinnedDistribution([0.2, 0.2, 0.6], edges=[0.0, 1.0, 2.0, 12.0])  # batch shape ()
+    assert d.median().shape == ()
+    # F(2) = 0.4; the remaining 0.1 of mass is 1/6 of bin [2, 12]
+    assert float(d.median()) == pytest.approx(2.0 + 10.0 / 6.0)
+    np.testing.assert_array_equal(d.median(), d.ppf(0.5))
+    assert float(d.cdf(d.median())) == pytest.approx(0.5)
+
+
+def test_risk_of_the_mean_is_the_variance_and_mode_edges_and_ties():
+    d = _random_dist(2, shape=(3, 4))
+    np.testing.assert_array_equal(d.risk(d.mean()), d.var())
+    np.testing.assert_array_equal(d.risk(d.mean(), within_bin=True), d.var(within_bin=True))
+    np.testing.assert_array_equal(d.point(), d.mean())
+    for estimate in ("median", "mode"):
+        point = d.point(estimate, radius=1)
+        risk = d.risk(point)
+        np.testing.assert_allclose(risk, d.var() + (d.mean() - point) ** 2, rtol=1e-10)
+        assert np.all(risk >= d.var() - 1e-12)
+    # the window is cut at the first bin; the first maximum wins a tie; a radius over K is all bins
+    e = BinnedDistribution([[0.6, 0.3, 0.1, 0.0], [0.4, 0.1, 0.1, 0.4]], edges=np.arange(5.0) - 0.5)
+    np.testing.assert_allclose(e.mode_mean(radius=2), [0.5, (0.1 + 0.2) / 0.6])
+    np.testing.assert_array_equal(e.mode_mean(radius=0), [0.0, 0.0])
+    np.testing.assert_allclose(e.mode_mean(radius=10**9), e.mean())
+    # risk broadcasts a point against the batch
+    np.testing.assert_allclose(e.risk(0.0), e.pmf @ e.centers**2)
+
+
+@pytest.mark.parametrize("radius", [-1, 1.5, True, "2", None])
+def test_numpy_point_estimate_bad_settings(radius):
+    d = _random_dist(0)
+    with pytest.raises(ValueError, match="radius must be an int >= 0"):
+        d.point("mode", radius=radius)
+    with pytest.raises(ValueError, match="estimate must be one of"):
+        d.point("argmax")
+
+
+@settings(max_examples=60, deadline=None)
+@given(d=dist_strategy, radius=st.integers(0, 12))
+def test_point_estimate_properties(d, radius):
+    var = d.var(within_bin=True)
+    for estimate in ("mean", "median", "mode"):
+        point = d.point(estimate, radius=radius)
+        assert point.shape == d.shape
+        assert np.all(point >= d.edges[0]) and np.all(point <= d.edges[-1])
+        assert np.all(d.risk(point, within_bin=True) >= var * (1 - 1e-9) - 1e-12)
+    np.testing.assert_allclose(d.cdf(d.median()), 0.5, atol=1e-9)
