@@ -4,7 +4,8 @@
 the target range with the ordinal-regression (cumulative BCE) loss
 (:func:`bayesrisk.losses.ordinal_regression_loss`). The prediction is the PMF's mean over
 bin centres and its variance is the data (aleatoric) uncertainty ``U_d``
-(docs/algorithms.md section 2). Optional TSUD (training on small-uncertainty data) drops, in
+(docs/algorithms.md section 2); ``point_estimate`` reads the median or the main mode
+instead, with that point's expected squared error as ``U_d``. Optional TSUD (training on small-uncertainty data) drops, in
 the later epochs, the targets of each batch whose predicted ``U_d`` is above a quantile.
 """
 from __future__ import annotations
@@ -31,7 +32,7 @@ from ._validation import (
 )
 from .bins import SPACINGS, bin_centers, bin_widths, make_bin_edges
 from .decomposition import UncertaintyDecomposition
-from .distribution import BinnedDistribution, pmf_moments
+from .distribution import POINT_ESTIMATES, BinnedDistribution, pmf_moments
 from .losses import ordinal_regression_loss, tsud_mask
 
 __all__ = ["OrdinalDistributionRegressor", "OrdinalMLP"]
@@ -138,7 +139,9 @@ class OrdinalDistributionRegressor(RegressorMixin, TransformerMixin, BaseEstimat
     range. It is trained with the ordinal regression loss (cumulative BCE over the
     thresholds). The prediction is ``sum_k p_k c_k`` over bin centres and the data
     uncertainty is the PMF variance ``sum_k p_k (c_k - y_hat)**2`` (target units
-    squared), see docs/algorithms.md section 2.
+    squared), see docs/algorithms.md section 2. ``point_estimate`` reads the median or
+    the main mode of the PMF instead (fewer large errors on multimodal targets), with that
+    point's expected squared error as the data uncertainty.
 
     Parameters
     ----------
@@ -197,6 +200,21 @@ class OrdinalDistributionRegressor(RegressorMixin, TransformerMixin, BaseEstimat
         Add the within-bin variance ``sum_k p_k w_k**2 / 12`` to the data uncertainty
         (``predict(return_std=True)``, ``predict_uncertainty`` and TSUD). Off by default
         as in the paper.
+    point_estimate : {"mean", "median", "mode"}, default="mean"
+        The point read from the PMF by ``predict``, ``predict_uncertainty`` and ``score``
+        (:meth:`BinnedDistribution.point`). "mean": ``sum_k p_k c_k``, the Bayes estimate
+        under the squared error (the paper's); "median": the median of the piecewise-uniform
+        density (absolute error); "mode": the mean of the bins within ``mode_radius`` bins
+        of the most probable one, renormalised (a tolerance loss ``1{|y - y_hat| > t}``).
+        On a bimodal PMF the mean lies between the modes; the other two stay on one. The
+        data uncertainty is then the point's expected squared error under the PMF,
+        ``sum_k p_k (c_k - y_hat)**2 = var + (mean - y_hat)**2`` (docs/algorithms.md
+        section 2, "Other point estimates"). Inference only: training, TSUD (on the PMF
+        variance) and ``predict_interval`` (the PMF's central interval) do not depend on it,
+        so it may be changed with ``set_params`` after ``fit``.
+    mode_radius : int >= 0, default=4
+        Half-width, in bins, of the window of ``point_estimate="mode"`` (0: the centre of
+        the most probable bin); ignored otherwise.
     embedding : {"logits", "penultimate"}, default="logits"
         What ``transform`` returns: the ``K`` logits, or the input of the last layer
         (``module.embed(x)`` if the module has it, else the input of its last leaf
@@ -283,6 +301,8 @@ class OrdinalDistributionRegressor(RegressorMixin, TransformerMixin, BaseEstimat
         tsud_quantile=None,
         tsud_start=0.5,
         within_bin_variance=False,
+        point_estimate="mean",
+        mode_radius=4,
         embedding="logits",
         device="cpu",
         random_state=None,
@@ -308,6 +328,8 @@ class OrdinalDistributionRegressor(RegressorMixin, TransformerMixin, BaseEstimat
         self.tsud_quantile = tsud_quantile
         self.tsud_start = tsud_start
         self.within_bin_variance = within_bin_variance
+        self.point_estimate = point_estimate
+        self.mode_radius = mode_radius
         self.embedding = embedding
         self.device = device
         self.random_state = random_state
@@ -335,6 +357,8 @@ class OrdinalDistributionRegressor(RegressorMixin, TransformerMixin, BaseEstimat
         "tol": [Interval("real", 0, None, closed="left")],
         "tsud_quantile": [Checked(check_tsud_quantile)],
         "tsud_start": [Interval("real", 0, 1)],
+        "point_estimate": [StrOptions(POINT_ESTIMATES)],
+        "mode_radius": [Interval("int", 0, None)],
         "embedding": [StrOptions(_EMBEDDINGS)],
         "device": [Checked(check_device)],
         "verbose": [Interval("int"), "boolean"],
@@ -705,8 +729,19 @@ class OrdinalDistributionRegressor(RegressorMixin, TransformerMixin, BaseEstimat
         """
         return BinnedDistribution.from_logits(self._outputs(X), self.bin_edges_)
 
+    def _point_and_risk(self, dist, risk=True):
+        """The ``point_estimate`` of ``dist`` and its data uncertainty (the PMF variance for
+        "mean", else the point's expected squared error); ``risk=False``: None for it."""
+        # checked here too: point_estimate may be set after fit (it is inference only)
+        validate_params(self, {k: self._param_constraints[k] for k in ("point_estimate", "mode_radius")})
+        wb = self.within_bin_variance
+        if self.point_estimate == "mean":
+            return dist.mean(), dist.var(within_bin=wb) if risk else None
+        point = dist.point(self.point_estimate, radius=int(self.mode_radius))
+        return point, dist.risk(point, within_bin=wb) if risk else None
+
     def predict(self, X, return_std=False):
-        """Predicted mean ``sum_k p_k c_k`` (and the data-uncertainty std).
+        """Predicted point (the mean ``sum_k p_k c_k`` by default) and its data-uncertainty std.
 
         Parameters
         ----------
@@ -714,22 +749,23 @@ class OrdinalDistributionRegressor(RegressorMixin, TransformerMixin, BaseEstimat
         return_std : bool, default=False
             Also return the standard deviation of the total predictive variance, as
             every estimator of the library; this estimator has no model part, so it is
-            ``sqrt(U_d)`` (target units). For data + model use
-            :class:`~bayesrisk.meta.BayesRiskRegressor`.
+            ``sqrt(U_d)`` (target units), with ``U_d`` the PMF variance for the mean and the
+            point's expected squared error otherwise (``point_estimate``). For data + model
+            use :class:`~bayesrisk.meta.BayesRiskRegressor`.
 
         Returns
         -------
-        mean : ndarray of shape (n_samples,), target units
+        point : ndarray of shape (n_samples,), target units
+            The ``point_estimate`` of the predicted PMF.
         std : ndarray of shape (n_samples,), only if ``return_std``
         """
-        dist = self.predict_distribution(X)
-        mean = dist.mean()
+        point, risk = self._point_and_risk(self.predict_distribution(X), risk=return_std)
         if return_std:
-            return mean, dist.std(within_bin=self.within_bin_variance)
-        return mean
+            return point, np.sqrt(risk)
+        return point
 
     def predict_interval(self, X, confidence_level=0.95, interpolate=False):
-        """Central interval of the predicted PMF.
+        """Central interval of the predicted PMF (whatever ``point_estimate`` is).
 
         Parameters
         ----------
@@ -755,11 +791,12 @@ class OrdinalDistributionRegressor(RegressorMixin, TransformerMixin, BaseEstimat
         Returns
         -------
         UncertaintyDecomposition
-            ``mean`` (n_samples,), ``data`` = PMF variance (target units squared),
-            ``model=None``.
+            ``mean`` (n_samples,): the ``point_estimate`` (as ``predict``); ``data``: its
+            expected squared error under the PMF, the PMF variance for the mean (target
+            units squared); ``model=None``.
         """
-        dist = self.predict_distribution(X)
-        return UncertaintyDecomposition(mean=dist.mean(), data=dist.var(within_bin=self.within_bin_variance))
+        point, risk = self._point_and_risk(self.predict_distribution(X))
+        return UncertaintyDecomposition(mean=point, data=risk)
 
     def transform(self, X):
         """Embeddings: the logits, or the penultimate activations (``embedding``).

@@ -31,7 +31,7 @@ SAMPLE_WEIGHT_XFAIL = {
 }
 
 
-@parametrize_with_checks([_small()], expected_failed_checks=lambda est: SAMPLE_WEIGHT_XFAIL)
+@parametrize_with_checks([_small(), _small(point_estimate="mode", mode_radius=1)], expected_failed_checks=lambda est: SAMPLE_WEIGHT_XFAIL)
 def test_sklearn_estimator_checks(estimator, check):
     check(estimator)
 
@@ -239,6 +239,11 @@ def test_verbose_progress_bar(capsys):
         (dict(optimizer="lbfgs"), "optimizer must be one of"),
         (dict(embedding="features"), "embedding must be one of"),
         (dict(device="tpu9"), "device must be a valid torch device"),
+        (dict(point_estimate="argmax"), "point_estimate must be one of \\('mean', 'median', 'mode'\\)"),
+        (dict(point_estimate=None), "point_estimate must be one of"),
+        (dict(point_estimate="mode", mode_radius=-1), "mode_radius must be an integer >= 0"),
+        (dict(mode_radius=2.0), "mode_radius must be an integer >= 0"),
+        (dict(mode_radius=True), "mode_radius must be an integer >= 0"),
     ],
 )
 def test_bad_parameters(params, match):
@@ -339,3 +344,81 @@ def test_confidence_level_lists_and_return_std():
     np.testing.assert_allclose(std ** 2, reg.predict_uncertainty(X[:5]).total)
     with pytest.raises(ValueError, match="confidence_level"):
         reg.predict_interval(X[:5], confidence_level=[0.5, 1.0])
+
+
+# --------------------------------------------------------------- point estimates
+def _two_modes(rng, n):
+    """y = +1 with probability 0.75 where x > 0 (0.25 where x < 0), else -1; small noise."""
+    X = rng.uniform(-1, 1, size=(n, 1))
+    p_up = np.where(X[:, 0] > 0, 0.75, 0.25)
+    y = np.where(rng.rand(n) < p_up, 1.0, -1.0) + 0.05 * rng.randn(n)
+    return X, y
+
+
+@pytest.fixture(scope="module")
+def bimodal_fit():
+    rng = np.random.RandomState(0)
+    X, y = _two_modes(rng, 800)
+    X_test, y_test = _two_modes(rng, 3000)
+    reg = OrdinalDistributionRegressor(n_bins=24, target_range=(-1.6, 1.6), max_epochs=15, lr=1e-2,
+                                       hidden_layer_sizes=(32,), random_state=0).fit(X, y)
+    return reg, X, y, X_test, y_test
+
+
+def test_median_and_mode_beat_the_mean_on_two_modes(bimodal_fit):
+    reg, X, y, X_test, y_test = bimodal_fit
+    mae, tol_err, u = {}, {}, {}
+    for estimate in ("mean", "median", "mode"):
+        reg.set_params(point_estimate=estimate, mode_radius=2)
+        pred, std = reg.predict(X_test, return_std=True)
+        mae[estimate] = float(np.mean(np.abs(pred - y_test)))
+        tol_err[estimate] = float(np.mean(np.abs(pred - y_test) > 0.3))  # a D1-like tolerance error
+        u[estimate] = reg.predict_uncertainty(X_test)
+        np.testing.assert_array_equal(u[estimate].mean, pred)
+        np.testing.assert_allclose(std ** 2, u[estimate].data, rtol=1e-12)
+    reg.set_params(point_estimate="mean", mode_radius=4)
+    print(f"MAE {mae}, fraction |error| > 0.3 {tol_err}")
+    # the mean sits between the modes (~0.5 from the nearer one): MAE ~0.75 against ~0.5 on a mode
+    assert mae["median"] < mae["mean"] - 0.1 and mae["mode"] < mae["mean"] - 0.1
+    assert tol_err["mode"] < 0.5 * tol_err["mean"]
+    # the data uncertainty of a point is its expected squared error: never below the variance,
+    # and its gap is (mean - point)^2
+    var = u["mean"].data
+    for estimate in ("median", "mode"):
+        assert np.all(u[estimate].data >= var * (1 - 1e-12))
+        np.testing.assert_allclose(u[estimate].data - var, (u["mean"].mean - u[estimate].mean) ** 2,
+                                   rtol=1e-6, atol=1e-10)
+        assert np.mean(u[estimate].data) > np.mean(var) + 0.1
+    # the interval is the PMF's whatever the point
+    dist = reg.predict_distribution(X_test[:50])
+    lo, hi = reg.set_params(point_estimate="mode").predict_interval(X_test[:50])
+    reg.set_params(point_estimate="mean")
+    np.testing.assert_array_equal(lo, dist.interval()[0])
+    np.testing.assert_array_equal(hi, dist.interval()[1])
+
+
+def test_point_estimate_is_inference_only_and_matches_the_distribution(bimodal_fit):
+    reg, X, y, X_test, _ = bimodal_fit
+    Q = X_test[:40]
+    dist = reg.predict_distribution(Q)
+    # the default is exactly the PMF mean and variance (the estimator's results before the option)
+    mean, std = reg.predict(Q, return_std=True)
+    np.testing.assert_array_equal(mean, dist.mean())
+    np.testing.assert_array_equal(std, dist.std())
+    np.testing.assert_array_equal(reg.predict_uncertainty(Q).data, dist.var())
+    # a model fitted with another point_estimate has the same network; set_params after fit works
+    mode = clone(reg).set_params(point_estimate="mode", mode_radius=1).fit(X, y)
+    np.testing.assert_array_equal(mode.transform(Q), reg.transform(Q))
+    np.testing.assert_array_equal(mode.predict(Q), dist.mode_mean(1))
+    med = pickle.loads(pickle.dumps(mode.set_params(point_estimate="median", within_bin_variance=True)))
+    point, std = med.predict(Q, return_std=True)
+    np.testing.assert_array_equal(point, dist.median())
+    np.testing.assert_allclose(std ** 2, dist.risk(dist.median(), within_bin=True), rtol=1e-12)
+    # a bad value set after fit is refused at predict time, naming the parameter
+    with pytest.raises(ValueError, match="point_estimate must be one of"):
+        clone(reg).set_params(point_estimate="Mode").fit(X, y)
+    bad = pickle.loads(pickle.dumps(reg)).set_params(mode_radius=-3, point_estimate="mode")
+    with pytest.raises(ValueError, match="mode_radius must be an integer >= 0, got -3"):
+        bad.predict(Q)
+    with pytest.raises(ValueError, match="point_estimate must be one of"):
+        bad.set_params(point_estimate="max").predict_uncertainty(Q)
