@@ -5,8 +5,9 @@ the target range with the ordinal-regression (cumulative BCE) loss
 (:func:`bayesrisk.losses.ordinal_regression_loss`). The prediction is the PMF's mean over
 bin centres and its variance is the data (aleatoric) uncertainty ``U_d``
 (docs/algorithms.md section 2); ``point_estimate`` reads the median or the main mode
-instead, with that point's expected squared error as ``U_d``. Optional TSUD (training on small-uncertainty data) drops, in
-the later epochs, the targets of each batch whose predicted ``U_d`` is above a quantile.
+instead, with that point's expected squared error as ``U_d``. Optional TSUD (training on
+small-uncertainty data) drops, in the later epochs, the targets of each batch whose predicted
+``U_d`` (the PMF variance) is above a quantile.
 """
 from __future__ import annotations
 

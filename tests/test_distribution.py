@@ -338,7 +338,8 @@ def test_numpy_point_estimates_match_the_torch_functions(radius):
     np.testing.assert_allclose(d.mode_mean(radius), pmf_mode_mean(t, centers, radius=radius).numpy(),
                                rtol=1e-10, atol=1e-10)
     for estimate in ("mean", "median", "mode"):
-        point, risk = pmf_point_estimate(t, centers, estimate=estimate, radius=radius, widths=bin_widths(edges))
+        point, risk = pmf_point_estimate(t, centers, estimate=estimate, radius=radius,
+                                         widths=bin_widths(edges))
         mine = d.point(estimate, radius=radius)
         assert mine.shape == (4, 5)
         np.testing.assert_allclose(mine, point.numpy(), rtol=1e-10, atol=1e-10)

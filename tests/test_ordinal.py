@@ -31,7 +31,8 @@ SAMPLE_WEIGHT_XFAIL = {
 }
 
 
-@parametrize_with_checks([_small(), _small(point_estimate="mode", mode_radius=1)], expected_failed_checks=lambda est: SAMPLE_WEIGHT_XFAIL)
+@parametrize_with_checks([_small(), _small(point_estimate="mode", mode_radius=1)],
+                         expected_failed_checks=lambda est: SAMPLE_WEIGHT_XFAIL)
 def test_sklearn_estimator_checks(estimator, check):
     check(estimator)
 
