@@ -331,15 +331,17 @@ def _fraction(text: str) -> float:
 
 
 def _inference_scale(text: str):
-    """argparse type of --scale: 'auto' or a number in (0, 1]."""
+    """argparse type of --scale: 'auto' or a number in (0, MAX_SCALE]."""
+    from .stereo.inference_scale import MAX_SCALE
+
     if text == "auto":
         return text
     try:
         value = float(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected 'auto' or a number in (0, 1], got {text!r}") from None
-    if not 0 < value <= 1:
-        raise argparse.ArgumentTypeError(f"expected 'auto' or a number in (0, 1], got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected 'auto' or a number in (0, {MAX_SCALE:g}], got {text!r}") from None
+    if not 0 < value <= MAX_SCALE:
+        raise argparse.ArgumentTypeError(f"expected 'auto' or a number in (0, {MAX_SCALE:g}], got {text!r}")
     return value
 
 
@@ -404,7 +406,7 @@ def build_parser() -> argparse.ArgumentParser:
     predict.add_argument("--no-colorbar", action="store_true", help="PNG maps without the colour bar")
     predict.add_argument("--device", default=None, help="torch device (default: the one saved with the model)")
     predict.add_argument("--scale", default=None, type=_inference_scale,
-                         help="inference scale in (0, 1] or 'auto' (default: the model's setting); the maps are "
+                         help="inference scale in (0, 4] or 'auto' (default: the model's setting); the maps are "
                               "always in px (px^2) of the input images")
     predict.add_argument("--accept-density", type=_fraction, metavar="D",
                          help="also write <stem>_accepted.png: the share D in [0, 1] of pixels with the lowest "

@@ -113,13 +113,44 @@ def test_inference_scale_returns_maps_at_input_size_in_input_pixels(tiny_pipelin
 def test_inference_scale_validation_and_pmf_refusal(tiny_pipeline, tiny_stereo):
     s = tiny_stereo[0]
     pipe = copy.copy(tiny_pipeline)
-    for bad in (0, 1.5, "big", True):
+    for bad in (0, 4.5, "big", True):
         pipe.inference_scale = bad
         with pytest.raises(ValueError, match="inference_scale"):
             pipe.predict(s["left"], s["right"])
     pipe.inference_scale = 0.5
     with pytest.raises(ValueError, match="return_pmf"):
         pipe.predict(s["left"], s["right"], return_pmf=True)
+
+
+def test_enlarged_inference_and_the_auto_upper_limit(tiny_pipeline, tiny_stereo, monkeypatch):
+    import bayesrisk.stereo.pipeline as pipeline_module
+    from bayesrisk.stereo import inference_scale as isc
+
+    s = tiny_stereo[0]
+    pipe = copy.copy(tiny_pipeline)
+    pipe.inference_scale = 2.0
+    big = pipe.predict(s["left"], s["right"])
+    assert big.inference_scale == 2.0 and big.disparity.shape == tuple(s["left"].shape[-2:])
+    # "auto" on a scene whose disparities are small: bounded by max_auto_scale
+    calls = []
+
+    def small_disparities(logits, centers, dim):
+        calls.append(1)
+        return torch.full(logits.shape[:dim] + logits.shape[dim + 1:], 1.0), None
+
+    monkeypatch.setattr(isc, "pmf_moments", small_disparities)
+    big_images = torch.rand(1, 3, 96, 128), torch.rand(1, 3, 96, 128)
+    forward = pipe._forward
+    centers = torch.arange(16) + 0.5
+    assert isc.resolve_scale("auto", forward, *big_images, centers, 16) == 1.0          # default: never enlarge
+    assert isc.resolve_scale("auto", forward, *big_images, centers, 16, 2.5) == 2.5     # capped by the limit
+    assert len(calls) == 2
+    with pytest.raises(ValueError, match="max_auto_scale must be a number in"):
+        isc.resolve_scale("auto", forward, *big_images, centers, 16, 0.5)
+    pipe.max_auto_scale = 5
+    with pytest.raises(ValueError, match="max_auto_scale"):
+        pipe.check_params()
+    assert pipeline_module.check_max_auto_scale(1) == 1.0
 
 
 def test_auto_scale_is_one_for_small_images(tiny_pipeline, tiny_stereo):

@@ -1,10 +1,15 @@
-"""Prediction at a reduced scale (the pipeline's ``inference_scale``).
+"""Prediction at another scale (the pipeline's ``inference_scale``).
 
-The pair is resized by a factor s <= 1 before the network, and every map is brought back to
-the input size afterwards: disparities and interval bounds are divided by the horizontal
-factor, variances (px**2) by its square, so outputs are always in px of the input images.
-"auto" runs a coarse pass at half size and picks the largest factor that brings the 98th
-percentile of the disparity to 80 % of ``max_disp``.
+The pair is resized by a factor s (0 < s <= ``MAX_SCALE``) before the network, and every map is
+brought back to the input size afterwards: disparities and interval bounds are divided by the
+horizontal factor, variances (px**2) by its square, so outputs are always in px of the input
+images. A factor below 1 fits wide disparity ranges into ``max_disp`` (and is faster); above 1 it
+gives scenes with small disparities more bins and more feature cells per pixel of disparity
+(and costs s**2 the time).
+
+"auto" runs a coarse pass at half size and picks the factor that brings the 98th percentile of
+the disparity to 80 % of ``max_disp``, within ``[max(0.2, 32 / min(H, W)), max_auto_scale]``
+(``max_auto_scale = 1``: never enlarge, the default); factors within 10 % of 1 become 1.
 """
 from __future__ import annotations
 
@@ -14,7 +19,21 @@ import torch.nn.functional as F
 
 from ..distribution import pmf_moments
 
-__all__ = ["resize_images", "resize_map", "resolve_scale", "maps_to_input"]
+__all__ = ["resize_images", "resize_map", "resolve_scale", "check_max_auto_scale", "maps_to_input", "MAX_SCALE"]
+
+#: the largest resize factor accepted (an enlargement of 4 costs 16x the forward's time and memory)
+MAX_SCALE = 4.0
+
+
+def _is_number(value) -> bool:
+    return not isinstance(value, bool) and isinstance(value, (int, float, np.integer, np.floating))
+
+
+def check_max_auto_scale(value) -> float:
+    """``max_auto_scale`` checked: a number in [1, MAX_SCALE]."""
+    if not _is_number(value) or not 1 <= value <= MAX_SCALE:
+        raise ValueError(f"max_auto_scale must be a number in [1, {MAX_SCALE:g}], got {value!r}")
+    return float(value)
 
 
 def resize_images(images: torch.Tensor, scale: float) -> torch.Tensor:
@@ -30,13 +49,15 @@ def resize_map(maps: torch.Tensor, size) -> torch.Tensor:
                          size=tuple(size), mode="bilinear", align_corners=False)[:, 0].to(maps.dtype)
 
 
-def resolve_scale(inference_scale, forward, left, right, centers, max_disp) -> float:
+def resolve_scale(inference_scale, forward, left, right, centers, max_disp, max_auto_scale=1.0) -> float:
     """The factor of one prediction: ``inference_scale`` checked, or "auto" resolved with a
-    coarse ``forward`` of the (B, 3, H, W) pair (``centers``: bin centres px)."""
+    coarse ``forward`` of the (B, 3, H, W) pair (``centers``: bin centres px) within
+    ``max_auto_scale``."""
     s = inference_scale
     if isinstance(s, str):
         if s != "auto":
-            raise ValueError(f"inference_scale must be a number in (0, 1] or 'auto', got {s!r}")
+            raise ValueError(f"inference_scale must be a number in (0, {MAX_SCALE:g}] or 'auto', got {s!r}")
+        upper = check_max_auto_scale(max_auto_scale)
         h, w = left.shape[-2:]
         coarse = 0.5
         if min(h, w) * coarse < 32:
@@ -44,11 +65,11 @@ def resolve_scale(inference_scale, forward, left, right, centers, max_disp) -> f
         logits, _ = forward(resize_images(left, coarse), resize_images(right, coarse))
         mean, _ = pmf_moments(logits, centers, dim=1)
         p98 = float(torch.quantile(mean.flatten()[:: max(1, mean.numel() // 200_000)], 0.98)) / coarse
-        s = min(1.0, 0.8 * float(max_disp) / max(p98, 1e-6))
+        s = min(upper, 0.8 * float(max_disp) / max(p98, 1e-6))
         s = max(s, 32.0 / min(h, w), 0.2)
-        return 1.0 if s >= 0.9 else float(s)
-    if isinstance(s, bool) or not isinstance(s, (int, float, np.integer, np.floating)) or not 0 < s <= 1:
-        raise ValueError(f"inference_scale must be a number in (0, 1] or 'auto', got {s!r}")
+        return 1.0 if 0.9 <= s < 1.1 else float(s)
+    if not _is_number(s) or not 0 < s <= MAX_SCALE:
+        raise ValueError(f"inference_scale must be a number in (0, {MAX_SCALE:g}] or 'auto', got {s!r}")
     return float(s)
 
 

@@ -28,7 +28,7 @@ from .config import PipelineConfig, route_params
 from .embeddings import extract_embeddings
 from .evaluation import StereoEvaluation, evaluate_prediction
 from .inference import run_network
-from .inference_scale import maps_to_input, resize_images, resolve_scale
+from .inference_scale import check_max_auto_scale, maps_to_input, resize_images, resolve_scale
 from .inference_scale import resize_images as _resize, resize_map as _resize_map  # noqa: F401 (old names)
 from .model_file import (DEFAULT_PRETRAINED, PIPELINE_KIND, PRETRAINED_DIR, load_pipeline,  # noqa: F401
                          pipeline_from_checkpoint, pretrained_path, record_part, save_pipeline, training_record)
@@ -113,11 +113,14 @@ class StereoUncertaintyPipeline(BaseEstimator):
         tau**2 bilinearly (1: every cell). tau**2 varies slowly; 2 queries 4x fewer points.
     max_forward_pixels : int or None
         Images with more padded pixels are processed in horizontal strips (bounded memory).
-    inference_scale : float in (0, 1] or "auto"
+    inference_scale : float in (0, 4] or "auto"
         Predict on the pair resized by this factor, then bring every map back to the input
-        size, in px (px**2) of the input (:mod:`bayesrisk.stereo.inference_scale`). Use it when
-        the scene's disparities exceed ``max_disp`` or to trade accuracy for speed. "auto"
-        picks the factor from a coarse pass (``prediction.inference_scale`` reports it).
+        size, in px (px**2) of the input (:mod:`bayesrisk.stereo.inference_scale`). Below 1
+        when the scene's disparities exceed ``max_disp`` or to trade accuracy for speed; above
+        1 for scenes with small disparities (s**2 the time). "auto" picks the factor from a
+        coarse pass (``prediction.inference_scale`` reports it).
+    max_auto_scale : float in [1, 4]
+        The largest factor "auto" may pick (1: it only shrinks). The shipped model uses 2.
     device : str
         Torch device for training and inference ("cpu", "cuda").
     random_state : int
@@ -176,6 +179,7 @@ class StereoUncertaintyPipeline(BaseEstimator):
         nuq_query_stride=1,
         max_forward_pixels=None,
         inference_scale=1.0,
+        max_auto_scale=1.0,
         device="cpu",
         random_state=0,
         verbose=1,
@@ -207,6 +211,7 @@ class StereoUncertaintyPipeline(BaseEstimator):
         self.nuq_query_stride = nuq_query_stride
         self.max_forward_pixels = max_forward_pixels
         self.inference_scale = inference_scale
+        self.max_auto_scale = max_auto_scale
         self.device = device
         self.random_state = random_state
         self.verbose = verbose
@@ -220,6 +225,7 @@ class StereoUncertaintyPipeline(BaseEstimator):
         the network and training configurations they route to (:mod:`bayesrisk.stereo.config`)."""
         config = route_params(self.get_params(deep=False))
         self._strategies(config.network)
+        check_max_auto_scale(self.max_auto_scale)
         if self.model_uncertainty == "nuq":
             make_nuq(self.nuq)
         return config
@@ -399,7 +405,7 @@ class StereoUncertaintyPipeline(BaseEstimator):
 
     def _resolve_scale(self, lt, rt, centers) -> float:
         """The resize factor of this prediction (``inference_scale``; "auto": see the class doc)."""
-        return resolve_scale(self.inference_scale, self._forward, lt, rt, centers, self.max_disp)
+        return resolve_scale(self.inference_scale, self._forward, lt, rt, centers, self.max_disp, self.max_auto_scale)
 
     @torch.no_grad()
     def calibrate(self, dataset, *, pixels_per_image=20_000, test_level=0.05):
