@@ -231,9 +231,13 @@ NUQ_SETTINGS = {"nuq_pixels_per_image": 1500, "nuq_max_pixels": 60_000, "nuq_com
 #: NUQ's neighbour search in the shipped file: the approximate IVF index (AUSE(model) within 0.003
 #: of the exact search on every val group, 3-5x faster: docs/performance.md)
 SHIPPED_NUQ_ALGORITHM = "torch-ivf"
-#: the disparity read from the PMF, chosen on the val-real groups (``point_ablation`` in
-#: finalize.json): the mean over +-8 bins around the PMF's most probable bin
-INFERENCE_SETTINGS = {"point_estimate": "mode", "mode_radius": 8}
+#: inference settings chosen on the val-real groups: the disparity read from the PMF
+#: (``point_ablation`` in finalize.json: the mean over +-8 bins around the PMF's most probable
+#: bin) and how far "auto" may enlarge a pair with small disparities (``auto_scale_ablation``:
+#: 1.5 and 2 tie on the validation groups, 1.5 costs about half the time of 2 where it enlarges)
+INFERENCE_SETTINGS = {"point_estimate": "mode", "mode_radius": 8, "max_auto_scale": 1.5}
+#: the ``max_auto_scale`` values compared by the ablation
+AUTO_SCALE_VARIANTS = (1.0, 1.5, 2.0)
 #: the point estimates compared by the ablation (pipeline parameters)
 POINT_ESTIMATE_VARIANTS = {"mean": {"point_estimate": "mean"}, "median": {"point_estimate": "median"},
                            "mode (radius 4)": {"point_estimate": "mode", "mode_radius": 4},
@@ -351,6 +355,18 @@ def _point_ablation(pipe, data_root):
     return out
 
 
+def _auto_scale_ablation(pipe, data_root):
+    """EPE, D1 and s per pair per group (uncalibrated, "auto" scale) for each of
+    :data:`AUTO_SCALE_VARIANTS`; leaves ``pipe`` with :data:`INFERENCE_SETTINGS`."""
+    out = {}
+    for limit in AUTO_SCALE_VARIANTS:
+        pipe.set_params(inference_scale="auto", max_auto_scale=limit)
+        rows, _ = _evaluate_groups(pipe, data_root, calibrated=False)
+        out[str(limit)] = {r["group"]: {"epe": r["epe"], "d1": r["d1"], "seconds": r["seconds"]} for r in rows}
+    pipe.set_params(**INFERENCE_SETTINGS)
+    return out
+
+
 def _scale_ablation(pipe, data_root):
     """EPE and D1 per group at inference_scale 1 (the input size) against "auto"."""
     out = {}
@@ -401,6 +417,7 @@ def finalize(data_root, work, recipe: PretrainRecipe | None = None, *, ship=Fals
         pipe.nuq_train_embeddings_ = pipe._fit_projection(pipe.nuq_train_embeddings_)
         pipe._fit_nuq()
     points = _point_ablation(pipe, data_root) if ablation else None
+    auto_scales = _auto_scale_ablation(pipe, data_root) if ablation else None
     pipe.set_params(**INFERENCE_SETTINGS)
     pipe.calibrate(calibration_set(data_root, recipe))
     scales = _scale_ablation(pipe, data_root) if ablation else None
@@ -410,7 +427,8 @@ def finalize(data_root, work, recipe: PretrainRecipe | None = None, *, ship=Fals
     cal = pipe.calibration_
     result = {"table": format_markdown_table(rows), "rows": rows, "per_group": per_group,
               "sgbm_block_epe": sgbm_scores, "sgbm_block": block, "compression": compression, "scale_ablation": scales,
-              "point_ablation": points, "calibration": {k: v for k, v in cal.items() if k != "scores"},
+              "point_ablation": points, "auto_scale_ablation": auto_scales,
+              "inference_settings": dict(INFERENCE_SETTINGS), "calibration": {k: v for k, v in cal.items() if k != "scores"},
               "nuq_seconds": nuq_seconds, "training_info": pipe.training_info_}
     (work / "finalize.json").write_text(json.dumps(result, indent=1, default=float))
     target = Path(out_model) if out_model else work / f"{recipe.name}.bayesrisk"
@@ -478,6 +496,16 @@ def report_markdown(result: dict) -> str:
         for g in points[names[0]]:
             lines.append(f"| {g} | " + " | ".join(f"{points[n][g]['epe']:.3f} / {100 * points[n][g]['d1']:.2f}"
                                                  for n in names) + " |")
+    autos = result.get("auto_scale_ablation")
+    if autos:
+        limits = list(autos)
+        lines += ["", "How far \"auto\" may enlarge a pair (`max_auto_scale`; EPE px / D1 % / s per pair, uncalibrated; "
+                      f"shipped: {result.get('inference_settings', {}).get('max_auto_scale', '?')}):", "",
+                  "| group | " + " | ".join(f"max_auto_scale {v}" for v in limits) + " |", "|---|" + "---|" * len(limits)]
+        for g in autos[limits[0]]:
+            lines.append(f"| {g} | " + " | ".join(
+                f"{autos[v][g]['epe']:.3f} / {100 * autos[v][g]['d1']:.2f} / {cell(autos[v][g].get('seconds'), '{:.2f}')}"
+                for v in limits) + " |")
     scales = result.get("scale_ablation")
     if scales:
         lines += ["", "Inference scale (EPE px / D1 % / s per pair; the network is the same):", "",
@@ -539,9 +567,9 @@ def reevaluate(data_root, work, recipe: PretrainRecipe | None = None, *, recalib
                update_settings=False):
     """Recalibrate (optionally) the finalized model of ``work`` and redo the evaluation table,
     keeping the ablations of the previous ``finalize.json``. ``update_settings``: first apply
-    today's :data:`INFERENCE_SETTINGS` (after measuring :func:`_point_ablation`) and refit NUQ
-    with :func:`shipped_nuq` on the stored embeddings (implies ``recalibrate``). Returns
-    (pipeline, result)."""
+    today's :data:`INFERENCE_SETTINGS` (after measuring the point-estimate and auto-scale
+    ablations the record lacks) and refit NUQ with :func:`shipped_nuq` on the stored
+    embeddings (implies ``recalibrate``). Returns (pipeline, result)."""
     from ..stereo.evaluation import format_markdown_table
     from ..stereo.pipeline import PRETRAINED_DIR, StereoUncertaintyPipeline
 
@@ -551,7 +579,12 @@ def reevaluate(data_root, work, recipe: PretrainRecipe | None = None, *, recalib
     pipe = StereoUncertaintyPipeline.load(work / f"{recipe.name}.bayesrisk")
     if update_settings:
         pipe.refit_nuq(shipped_nuq())
-        result["point_ablation"] = _point_ablation(pipe, data_root)
+        if "point_ablation" not in result:
+            result["point_ablation"] = _point_ablation(pipe, data_root)
+        if "auto_scale_ablation" not in result:
+            result["auto_scale_ablation"] = _auto_scale_ablation(pipe, data_root)
+        pipe.set_params(**INFERENCE_SETTINGS)
+        result["inference_settings"] = dict(INFERENCE_SETTINGS)
         if result.get("compression"):
             result["compression"]["shipped_settings"]["nuq_algorithm"] = SHIPPED_NUQ_ALGORITHM
             result["compression"]["note"] = ("AUSE columns measured with the exact search; the file now searches "
