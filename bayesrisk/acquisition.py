@@ -103,7 +103,10 @@ def rank_for_labeling(estimator, X_pool, by="model", n=None, *, batch="top", div
     by : {"model", "total", "data", "model_bound", "std", "random"}, default="model"
         Ranking score, see :func:`acquisition_scores`. "model" (``tau^2``) targets inputs
         unlike the training set; "data" is included for comparison (it favours noisy
-        regions, which rarely pays off).
+        regions, which rarely pays off). With few labels in several dimensions the inputs
+        unlike the training set are mostly the corners of the input space, and labelling
+        them can lose to random labelling (friedman1 in docs/uncertainty_tools.md
+        section 3).
     n : int or None
         Return the top ``n`` only (default: the whole ranking).
     batch : {"top", "diverse"}, default="top"
