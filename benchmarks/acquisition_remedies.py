@@ -15,6 +15,8 @@ and loop as ``uncertainty_tools_tabular.py --only acquisition`` (20 labels, 8 ba
   of feature j divided by a relevance weight w_j (the forest's ``feature_importances_``, square
   root, or ``sklearn.inspection.permutation_importance`` on the labelled set; scaled to max 1,
   floored at 1e-3), k-means in that metric.
+- ``tau2 x pool density (diverse)``: tau^2 times the pool's kernel mass at the candidate (NUQ's
+  kernel and bandwidth; information density, Settles & Craven 2008), diverse batches as above.
 - ``tree variance (diverse)``: a different statistic, the variance of the forest's trees
   (query by committee) instead of tau^2.
 - ``variance reduction``: greedy batch maximising the expected reduction of the pool's summed
@@ -27,8 +29,8 @@ and loop as ``uncertainty_tools_tabular.py --only acquisition`` (20 labels, 8 ba
 Also prints where the picks lie on friedman1 (mean |x - 0.5| of relevant and irrelevant
 coordinates; share of coordinates in the outer 20 % of [0, 1]).
 
-    python benchmarks/acquisition_remedies.py                     # all, ~25 min on one core
-    python benchmarks/acquisition_remedies.py --problems friedman1 --strategies tau2,oracle,vr
+    python benchmarks/acquisition_remedies.py                     # all, 5 seeds, ~14 min on one core
+    python benchmarks/acquisition_remedies.py --problems friedman1,diabetes --seeds 10 --strategies tau2,vr,vr-mae
 """
 from __future__ import annotations
 
@@ -172,6 +174,17 @@ def _variance_reduction(mae=False, bandwidth_factor=1.0):
     return pick
 
 
+def _density_weighted(est, X_pool, n, rng):
+    """tau^2 times the pool's own kernel mass (information density, Settles & Craven 2008), diverse."""
+    nuq = est.nuq_
+    Z = np.asarray(est._embed(np.asarray(X_pool)), float)
+    Zs = Z / nuq.bandwidth_
+    sq = ((Zs[:, None, :] - Zs[None, :, :]) ** 2).sum(-1)
+    density = np.exp(nuq.kernel_.log_weight(sq)).sum(1)
+    score = nuq.predict_uncertainty(Z).model * density
+    return _diverse_top_raw((Z - Z.mean(0)) / np.where(Z.std(0) > 0, Z.std(0), 1), score, n, 10, rng)
+
+
 def _make(kind):
     if kind == "base":
         return BayesRiskRegressor(_forest(), nuq=_nuq())
@@ -190,6 +203,7 @@ STRATEGIES = {
     "oracle": ("tau2 diverse, relevant 5 only (oracle)", "oracle", _metric_diverse),
     "importance": ("tau2 diverse, sqrt(importance) metric", "sqrt_importance", _metric_diverse),
     "permutation": ("tau2 diverse, permutation-importance metric", "permutation", _metric_diverse),
+    "density": ("tau2 x pool density (diverse)", "base", _density_weighted),
     "trees": ("tree variance (diverse)", "trees", _library("model", "diverse")),
     "vr": ("variance reduction", "base", _variance_reduction()),
     "vr-mae": ("variance reduction (MAE)", "base", _variance_reduction(mae=True)),
