@@ -228,11 +228,13 @@ def _cmd_predict(args) -> int:
         pipe.set_params(inference_scale=args.scale)
     from .stereo import tools
 
-    reference = tools.shift_reference_from_embeddings(pipe) if args.shift_report else None
+    reference = (tools.shift_reference_from_embeddings(pipe, quantity=args.shift_quantity)
+                 if args.shift_report else None)
     failures = 0
     for lp, rp in pairs:
         try:
-            pred = pipe.predict(read_image(lp), read_image(rp))
+            left_img, right_img = read_image(lp), read_image(rp)
+            pred = pipe.predict(left_img, right_img)
             writers = _pair_outputs(pred, lp.stem, out, args)
             if args.accept_density is not None:  # the least uncertain (total) share of the pixels
                 mask = tools.accepted_pixels(pred, args.accept_density)
@@ -240,7 +242,9 @@ def _cmd_predict(args) -> int:
                     lambda path, overwrite, mask=mask: tools.write_mask_png(path, mask, overwrite=overwrite))
             _write_pair(writers, out, lp.stem, args.overwrite)
             if reference is not None:
-                print(reference.score([pred.model_uncertainty], names=[lp.name]).summary_line())
+                # a second network pass: the raw per-cell quantity the reference summarises
+                values = tools.shift_values(pipe, left_img, right_img, quantity=args.shift_quantity)
+                print(reference.score([values], names=[lp.name]).summary_line())
             print(f"ok   {lp.name}: mean disparity {pred.disparity.mean():.2f} px, "
                   f"mean U_d {pred.data_uncertainty.mean():.3f} px², mean τ² {pred.model_uncertainty.mean():.3f} px²"
                   if pred.model_uncertainty is not None else
@@ -284,7 +288,8 @@ def _cmd_evaluate(args) -> int:
     if args.shift_report:
         from .stereo import tools
 
-        print(tools.shift_report(pipe, tools.shift_reference_from_embeddings(pipe), dataset).to_markdown())
+        reference = tools.shift_reference_from_embeddings(pipe, quantity=args.shift_quantity)
+        print(tools.shift_report(pipe, reference, dataset).to_markdown())
     if args.json:
         atomic_write_bytes(evaluation.to_json().encode(), args.json, overwrite=args.overwrite)
         print(f"wrote {args.json}")
@@ -411,6 +416,9 @@ def build_parser() -> argparse.ArgumentParser:
                               "total uncertainty")
     predict.add_argument("--shift-report", action="store_true",
                          help="print how unlike the training data each pair is (tau^2 against the training images)")
+    predict.add_argument("--shift-quantity", choices=("tau2", "distance"), default="tau2",
+                         help="what --shift-report summarises per cell: NUQ's tau^2 or the distance to the nearest "
+                              "training embedding (default: %(default)s; docs/uncertainty_tools.md section 4)")
     predict.add_argument("--overwrite", action="store_true", help="replace existing output files")
     predict.set_defaults(func=_cmd_predict)
 
@@ -430,6 +438,9 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--device", default=None, help="torch device (default: the one saved with the model)")
     evaluate.add_argument("--shift-report", action="store_true",
                           help="also print the domain-shift table (tau^2 against the training images)")
+    evaluate.add_argument("--shift-quantity", choices=("tau2", "distance"), default="tau2",
+                          help="what --shift-report summarises per cell: NUQ's tau^2 or the distance to the nearest "
+                               "training embedding (default: %(default)s)")
     evaluate.add_argument("--overwrite", action="store_true", help="replace an existing --json file")
     evaluate.add_argument("--quiet", action="store_true", help="no progress bar")
     evaluate.set_defaults(func=_cmd_evaluate)

@@ -663,6 +663,47 @@ class NUQKernelRegressor(ArraySizeMixin, RegressorMixin, BaseEstimator):
                 out[s:s + len(Q)] = safe + np.log(np.exp(log_w - safe[:, None]).sum(axis=1))
         return out if log else np.exp(out)
 
+    def neighbor_distance(self, X, n_neighbors=1):
+        """Distance to the ``n_neighbors``-th nearest training point, bandwidth-scaled.
+
+        The metric is the one of the kernel, ``||(x - s) / h||``, so a distance of 1 is one
+        bandwidth. Unlike ``tau^2 = sigma^2 / (S + p_N)`` it measures how unfamiliar ``x`` is
+        without the local target variance and without the prior's bound ``c v / p_N`` (which
+        ``tau^2`` reaches wherever ``S << p_N``). With an approximate index the neighbours,
+        hence the distances, are approximate too.
+
+        Parameters
+        ----------
+        X : array-like of shape (n_queries, n_features)
+        n_neighbors : int in [1, n_samples_fit_], default=1
+
+        Returns
+        -------
+        ndarray of shape (n_queries,)
+            Non-negative distances, in bandwidths.
+
+        Examples
+        --------
+        >>> import numpy as np
+        >>> from bayesrisk.nuq import NUQKernelRegressor
+        >>> X = np.linspace(0, 1, 11)[:, None]
+        >>> nuq = NUQKernelRegressor(bandwidth=0.5, n_neighbors=5).fit(X, X[:, 0])
+        >>> nuq.neighbor_distance([[0.5], [3.0]]).round(3).tolist()
+        [0.0, 4.0]
+        """
+        check_is_fitted(self)
+        k = n_neighbors
+        if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not 1 <= k <= self.n_samples_fit_:
+            raise ValueError(f"n_neighbors must be an integer in [1, {self.n_samples_fit_}] (the training "
+                             f"samples), got {k!r}")
+        X = validate_data(self, X, dtype=(np.float64, np.float32), reset=False)
+        out = np.empty(len(X))
+        for s in range(0, len(X), self.batch_size):
+            Q = np.asarray(X[s:s + self.batch_size], dtype=np.float64) / self.bandwidth_
+            sq, _ = self._search(Q, int(k))
+            out[s:s + len(Q)] = np.sqrt(np.maximum(sq[:, -1], 0.0))
+        return out
+
 
 def _check_log_weights(log_w, kernel):
     """Refuse kernel weights that are NaN or infinite (log weight NaN or +inf)."""

@@ -167,6 +167,7 @@ class ShiftReport:
     flagged: np.ndarray
     pixel_quantile: float
     n_reference: int
+    quantity: str = "tau^2"
 
     def __len__(self) -> int:
         return len(self.names)
@@ -175,7 +176,7 @@ class ShiftReport:
         """One human-readable line about image ``i``."""
         j = int(np.argmax(self.percentile[i]))
         verdict = ("UNLIKE the training data" if self.flagged[i] else "within the training range")
-        return (f"shift {self.names[i]}: {self.statistic_names[j]} tau^2 above "
+        return (f"shift {self.names[i]}: {self.statistic_names[j]} {self.quantity} above "
                 f"{self.percentile[i, j]:.0f}% of {self.n_reference} reference images "
                 f"(score {self.score[i]:+.2f}), {100 * self.exceed_fraction[i]:.1f}% of pixels above "
                 f"the reference {100 * self.pixel_quantile:g}th percentile: {verdict}")
@@ -207,6 +208,10 @@ class ShiftReference(BaseEstimator):
         Reference values kept (uniform subsample) for the pooled quantile.
     random_state : int, RandomState or None, default=0
         Subsampling of the pooled values.
+    quantity : str, default="tau^2"
+        Name of what the values measure, for the report's text only (any non-negative
+        per-pixel quantity works: e.g. the distance to the nearest training embedding,
+        :meth:`bayesrisk.nuq.NUQKernelRegressor.neighbor_distance`).
 
     Attributes
     ----------
@@ -230,14 +235,17 @@ class ShiftReference(BaseEstimator):
     """
 
     def __init__(self, percentiles=(90, 99), pixel_quantile=0.99, flag_percentile=99.0,
-                 max_pooled=200_000, random_state=0):
+                 max_pooled=200_000, random_state=0, quantity="tau^2"):
         self.percentiles = percentiles
         self.pixel_quantile = pixel_quantile
         self.flag_percentile = flag_percentile
         self.max_pooled = max_pooled
         self.random_state = random_state
+        self.quantity = quantity
 
     def _check_params(self):
+        if not isinstance(self.quantity, str) or not self.quantity.strip():
+            raise ValueError(f"quantity must be a non-empty string (a name for the report), got {self.quantity!r}")
         if not 0 < float(self.pixel_quantile) < 1:
             raise ValueError(f"pixel_quantile must lie in (0, 1), got {self.pixel_quantile!r}")
         if not 0 < float(self.flag_percentile) <= 100:
@@ -308,4 +316,5 @@ class ShiftReference(BaseEstimator):
             percentile=percentile, zscore=z, exceed_fraction=exceed, score=z.mean(axis=1),
             flagged=(percentile >= float(self.flag_percentile)).any(axis=1),
             pixel_quantile=float(self.pixel_quantile), n_reference=int(self.n_reference_),
+            quantity=str(self.quantity),
         )

@@ -1,4 +1,6 @@
 """Domain-shift report: statistics, percentile ranks, scale-freeness, AUROC, stereo, CLI."""
+import warnings
+
 import numpy as np
 import pytest
 
@@ -95,3 +97,78 @@ def test_stereo_references_and_cli(tiny_pipeline, tiny_stereo, tmp_path, capsys)
                  "--formats", "npy", "--shift-report"]) == 0
     out = capsys.readouterr().out
     assert "shift im3.png:" in out and "reference images" in out
+
+
+def test_neighbor_distance_matches_brute_force(rng):
+    from sklearn.neighbors import NearestNeighbors
+
+    from bayesrisk.nuq import NUQKernelRegressor
+
+    X = rng.normal(size=(300, 3))
+    nuq = NUQKernelRegressor(bandwidth=[0.5, 1.0, 2.0], n_neighbors=10)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # truncation: irrelevant to the distances
+        nuq.fit(X, X[:, 0])
+    Q = np.vstack([rng.normal(size=(20, 3)), [[9.0, 0.0, 0.0]]])
+    h = np.array([0.5, 1.0, 2.0])
+    dist, _ = NearestNeighbors(n_neighbors=3).fit(X / h).kneighbors(Q / h)
+    np.testing.assert_allclose(nuq.neighbor_distance(Q), dist[:, 0], rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(nuq.neighbor_distance(Q, n_neighbors=3), dist[:, 2], rtol=1e-6, atol=1e-9)
+    assert nuq.neighbor_distance(Q)[-1] > 10  # far outside the data: many bandwidths away
+    for bad in (0, 301, 1.5, True):
+        with pytest.raises(ValueError, match="n_neighbors"):
+            nuq.neighbor_distance(Q, n_neighbors=bad)
+
+
+def test_quantity_label_in_report():
+    ref = ShiftReference(quantity="NN distance").fit([np.ones(3), 2 * np.ones(3)])
+    line = ref.score([5 * np.ones(3)]).summary_line()
+    assert "mean NN distance above 100% of 2 reference images" in line and "UNLIKE" in line
+    with pytest.raises(ValueError, match="quantity"):
+        ShiftReference(quantity="").fit([np.ones(3)] * 2)
+
+
+def test_stereo_shift_quantities(tiny_pipeline, tiny_stereo, tmp_path, capsys):
+    import copy
+
+    from bayesrisk.cli import main
+    from bayesrisk.stereo.datasets import BUNDLED_MIDDLEBURY_DIR
+    from bayesrisk.stereo.synthetic import SyntheticStereo
+    from bayesrisk.stereo.tools import (shift_reference_from_dataset, shift_reference_from_embeddings,
+                                        shift_report, shift_values)
+    from bayesrisk.stereo.uncertainty import project
+
+    pipe = copy.deepcopy(tiny_pipeline)
+    # a calibration whose model scale is 0 (as the shipped model's): the calibrated tau^2 map is 0,
+    # the shift tools must still see the raw tau^2
+    pipe.calibration_ = {"data_scale": 1.0, "model_scale": 0.0, "scores": np.linspace(0.1, 3.0, 50)}
+    s = tiny_stereo[0]
+    assert float(np.max(pipe.predict(s["left"], s["right"]).model_uncertainty)) == 0.0
+    both = shift_values(pipe, s["left"], s["right"], quantity=("tau2", "distance"))
+    st = pipe.nuq_query_stride
+    cells = -(-(-(-s["left"].shape[1] // 4)) // st) * -(-(-(-s["left"].shape[2] // 4)) // st)
+    assert both["tau2"].shape == both["distance"].shape == (cells,)
+    assert both["tau2"].max() > 0 and both["distance"].min() >= 0
+    np.testing.assert_allclose(shift_values(pipe, s["left"], s["right"]), both["tau2"])
+
+    held_out = SyntheticStereo(4, height=32, width=64, max_disp=16, seed=7, with_occluded=False)
+    for quantity, label in (("tau2", "tau^2"), ("distance", "NN distance")):
+        ref = shift_reference_from_dataset(pipe, held_out, quantity=quantity)
+        assert ref.quantity == label and ref.statistics_.min() > 0
+        rep = shift_report(pipe, ref, tiny_stereo)  # the quantity is read from the reference
+        assert len(rep) == 4 and label in rep.summary_line(0)
+    emb_ref = shift_reference_from_embeddings(pipe, quantity="distance")
+    X = pipe.nuq_train_embeddings_[:40]  # training cells: their own nearest neighbour is themselves
+    assert np.allclose(pipe.nuq_.neighbor_distance(X), 0.0) and emb_ref.statistics_.min() > 0  # left-out refits
+    with pytest.raises(ValueError, match="quantity"):
+        shift_reference_from_dataset(pipe, held_out, quantity="mass")
+    with pytest.raises(ValueError, match="pass quantity="):
+        shift_report(pipe, ShiftReference().set_params(quantity="other").fit([np.ones(3)] * 2), tiny_stereo)
+
+    model = pipe.save(tmp_path / "tiny.bayesrisk")
+    left = BUNDLED_MIDDLEBURY_DIR / "tsukuba" / "im3.png"
+    right = BUNDLED_MIDDLEBURY_DIR / "tsukuba" / "im4.png"
+    assert main(["predict", str(model), str(left), str(right), "--out", str(tmp_path / "o"),
+                 "--formats", "npy", "--shift-report", "--shift-quantity", "distance"]) == 0
+    out = capsys.readouterr().out
+    assert "shift im3.png:" in out and "NN distance above" in out

@@ -28,6 +28,7 @@ _EXPORTS = {
     "shift_reference_from_dataset": "bayesrisk.stereo.tools",
     "shift_reference_from_embeddings": "bayesrisk.stereo.tools",
     "shift_report": "bayesrisk.stereo.tools",
+    "shift_values": "bayesrisk.stereo.tools",
 }
 
 __all__ = list(_EXPORTS)

@@ -25,6 +25,8 @@ __all__ = [
     "StereoNoiseReport",
     "rank_noisy_pixels",
     "rank_pairs_for_labeling",
+    "SHIFT_QUANTITIES",
+    "shift_values",
     "shift_reference_from_dataset",
     "shift_reference_from_embeddings",
     "shift_report",
@@ -203,35 +205,127 @@ def rank_pairs_for_labeling(pipe, dataset, *, by="model", statistic="mean", n=No
 
 
 # --------------------------------------------------------------------------- domain shift
-def shift_reference_from_dataset(pipe, dataset, **reference_params) -> ShiftReference:
-    """A :class:`~bayesrisk.shift.ShiftReference` from the ``tau^2`` maps of in-domain images.
+#: what a stereo shift reference summarises, per cell of the NUQ query grid -> its report label
+SHIFT_QUANTITIES = {"tau2": "tau^2", "distance": "NN distance"}
+
+
+def _check_quantity(quantity):
+    if not isinstance(quantity, str) or quantity not in SHIFT_QUANTITIES:
+        raise ValueError(f"quantity must be one of {tuple(SHIFT_QUANTITIES)}, got {quantity!r}")
+    return quantity
+
+
+def _check_nuq(pipe):
+    check_is_fitted(pipe, "model_")
+    if getattr(pipe, "nuq_", None) is None:
+        raise ValueError("the pipeline has no fitted NUQ (fit it with model_uncertainty='nuq')")
+
+
+def _query_features(pipe, left, right):
+    """NUQ features (n_cells, d) of one pair: the network's 1/4-grid embeddings at the
+    prediction's inference scale, every ``nuq_query_stride``-th cell, projected as for NUQ."""
+    import torch
+
+    from .inference_scale import resize_images
+    from .prediction import image_pair
+    from .uncertainty import project
+
+    _check_nuq(pipe)
+    lt, rt = image_pair(left, right)
+    edges = torch.as_tensor(pipe.bin_edges_, dtype=torch.float32)
+    with torch.no_grad():
+        scale = pipe._resolve_scale(lt, rt, 0.5 * (edges[1:] + edges[:-1]))
+        if scale != 1.0:
+            lt, rt = resize_images(lt, scale), resize_images(rt, scale)
+        _, emb = pipe._forward(lt, rt)
+    stride = int(pipe.nuq_query_stride)
+    emb = emb[:, :, ::stride, ::stride]
+    flat = emb.permute(0, 2, 3, 1).reshape(-1, emb.shape[1]).numpy()
+    return project(flat, getattr(pipe, "embedding_projection_", None))
+
+
+def _cell_values(nuq, Z, quantity):
+    if quantity == "tau2":
+        return np.asarray(nuq.predict_uncertainty(Z).model, dtype=np.float64)
+    return nuq.neighbor_distance(Z, n_neighbors=1)
+
+
+def shift_values(pipe, left, right, quantity="tau2"):
+    """Per-cell values that a stereo shift reference summarises, for one pair.
+
+    One network pass (at the pipeline's inference scale) gives the 1/4-grid embeddings; on
+    every ``nuq_query_stride``-th cell, projected as for NUQ:
+
+    - ``"tau2"``: NUQ's raw model variance ``tau^2 = sigma^2 / (S + p_N)`` in px**2 of the
+      network's input (uncalibrated: a calibrated pipeline's ``b tau^2`` can be 0 everywhere,
+      as the shipped model's b = 0);
+    - ``"distance"``: the distance to the nearest NUQ training embedding, in bandwidths
+      (:meth:`~bayesrisk.nuq.NUQKernelRegressor.neighbor_distance`): unfamiliarity alone,
+      without the local label variance and without ``tau^2``'s ceiling ``v / p_N``.
+
+    Parameters
+    ----------
+    pipe : fitted StereoUncertaintyPipeline with NUQ
+    left, right : a pair, as for ``pipe.predict`` (one pair)
+    quantity : {"tau2", "distance"} or a sequence of them, default="tau2"
+
+    Returns
+    -------
+    ndarray of shape (n_cells,), or a dict quantity -> array for a sequence
+    """
+    many = not isinstance(quantity, str)
+    names = [_check_quantity(q) for q in (quantity if many else [quantity])]
+    Z = _query_features(pipe, left, right)
+    out = {q: _cell_values(pipe.nuq_, Z, q) for q in names}
+    return out if many else out[names[0]]
+
+
+def _dataset_values(pipe, dataset, quantity):
+    if len(dataset) == 0:
+        raise ValueError("dataset is empty")
+    names, values = [], []
+    for i in range(len(dataset)):
+        sample = dataset[i]
+        names.append(_name(sample, i))
+        values.append(shift_values(pipe, sample["left"], sample["right"], quantity))
+    return names, values
+
+
+def shift_reference_from_dataset(pipe, dataset, *, quantity="tau2", **reference_params) -> ShiftReference:
+    """A :class:`~bayesrisk.shift.ShiftReference` from in-domain images.
 
     Parameters
     ----------
     pipe : fitted StereoUncertaintyPipeline (with NUQ)
     dataset : in-domain samples, ideally not the training images (a validation split)
+    quantity : {"tau2", "distance"}, default="tau2"
+        What is summarised per image (:func:`shift_values`).
     **reference_params : passed to ``ShiftReference``.
     """
-    maps = [_model_map(pred, name) for _, name, _, pred in predict_dataset(pipe, dataset)]
-    return ShiftReference(**reference_params).fit(maps)
+    _check_quantity(quantity)
+    _check_nuq(pipe)
+    _, values = _dataset_values(pipe, dataset, quantity)
+    return ShiftReference(**{"quantity": SHIFT_QUANTITIES[quantity], **reference_params}).fit(values)
 
 
-def shift_reference_from_embeddings(pipe, *, block_size=None, max_images=32, pixels_per_image=256,
+def shift_reference_from_embeddings(pipe, *, quantity="tau2", block_size=None, max_images=32, pixels_per_image=256,
                                     n_folds=8, random_state=0, **reference_params) -> ShiftReference:
     """A shift reference from the pipeline's stored NUQ training embeddings (no images needed).
 
     The embeddings are stored image by image (``nuq_pixels_per_image`` cells each when the
     images have that many valid cells), so contiguous blocks of ``block_size`` rows stand
     for training images. Up to ``max_images`` blocks are split into ``n_folds`` folds; each
-    fold's cells get ``tau^2`` from a NUQ (same bandwidth) refitted without that fold's
-    blocks, so a block is scored like a new in-domain image. The refit has ``1/n_folds``
-    fewer samples, which can raise ``tau^2`` by up to ``n_folds / (n_folds - 1)`` (where the
-    kernel mass dominates the prior); the reference is then slightly conservative (fewer
-    images flagged), so keep ``n_folds`` large.
+    fold's cells get their ``quantity`` from a NUQ (same bandwidth) refitted without that
+    fold's blocks, so a block is scored like a new in-domain image. The refit has
+    ``1/n_folds`` fewer samples, which can raise ``tau^2`` by up to ``n_folds / (n_folds - 1)``
+    (where the kernel mass dominates the prior) and the distances slightly; the reference is
+    then slightly conservative (fewer images flagged), so keep ``n_folds`` large.
 
     Parameters
     ----------
     pipe : fitted StereoUncertaintyPipeline with ``model_uncertainty="nuq"``
+    quantity : {"tau2", "distance"}, default="tau2"
+        What is summarised per image (:func:`shift_values`).
     block_size : int or None
         Rows per pseudo-image (default ``pipe.nuq_pixels_per_image``).
     max_images : int, default=32
@@ -249,13 +343,16 @@ def shift_reference_from_embeddings(pipe, *, block_size=None, max_images=32, pix
     Notes
     -----
     When training images had fewer valid cells than ``nuq_pixels_per_image`` or the total
-    was capped at ``nuq_max_pixels``, blocks straddle images; a reference from held-out
-    images (:func:`shift_reference_from_dataset`) is then more faithful.
+    was capped at ``nuq_max_pixels``, blocks straddle images (the shipped model: 212 training
+    images subsampled to 60 000 cells, blocks of 1 500 rows, mostly synthetic scenes); a
+    reference from held-out images (:func:`shift_reference_from_dataset`) is then more
+    faithful.
     """
+    _check_quantity(quantity)
     check_is_fitted(pipe, "model_")
     X = getattr(pipe, "nuq_train_embeddings_", None)
     y = getattr(pipe, "nuq_train_targets_", None)
-    if X is None or pipe.nuq_ is None:
+    if X is None or getattr(pipe, "nuq_", None) is None:
         raise ValueError("the pipeline has no stored NUQ embeddings (fit it with model_uncertainty='nuq')")
     size = int(pipe.nuq_pixels_per_image if block_size is None else block_size)
     if size < 1 or int(n_folds) < 2:
@@ -277,21 +374,35 @@ def shift_reference_from_embeddings(pipe, *, block_size=None, max_images=32, pix
         fitted = clone(nuq).fit(X[~out], y[~out])
         for b in fold:
             rows = b * size + np.sort(rng.choice(size, min(int(pixels_per_image), size), replace=False))
-            maps.append(np.asarray(fitted.predict_uncertainty(X[rows]).model, dtype=np.float64))
-    return ShiftReference(**reference_params).fit(maps)
+            maps.append(_cell_values(fitted, X[rows], quantity))
+    return ShiftReference(**{"quantity": SHIFT_QUANTITIES[quantity], **reference_params}).fit(maps)
 
 
-def shift_report(pipe, reference, dataset):
+def shift_report(pipe, reference, dataset, *, quantity=None):
     """Shift report of the pairs of ``dataset`` against ``reference``.
+
+    Parameters
+    ----------
+    pipe : fitted StereoUncertaintyPipeline (with NUQ)
+    reference : ShiftReference
+        From :func:`shift_reference_from_dataset` or :func:`shift_reference_from_embeddings`.
+    dataset : samples with ``left`` and ``right``
+    quantity : {"tau2", "distance"} or None
+        None: the one the reference was built with (read from its ``quantity`` label).
 
     Returns
     -------
     ShiftReport
         One row per pair; ``report.summary_line(i)`` is a printable line.
     """
-    names, maps = [], []
-    for _, name, _, pred in predict_dataset(pipe, dataset):
-        names.append(name)
-        maps.append(_model_map(pred, name))
-    return reference.score(maps, names=names)
-
+    check_is_fitted(reference, "statistics_")
+    if quantity is None:
+        by_label = {label: key for key, label in SHIFT_QUANTITIES.items()}
+        if reference.quantity not in by_label:
+            raise ValueError(f"the reference summarises {reference.quantity!r}, not one of the stereo quantities "
+                             f"{tuple(SHIFT_QUANTITIES)}: pass quantity=")
+        quantity = by_label[reference.quantity]
+    _check_quantity(quantity)
+    _check_nuq(pipe)
+    names, values = _dataset_values(pipe, dataset, quantity)
+    return reference.score(values, names=names)
