@@ -18,9 +18,17 @@ training image has its ground truth shifted by 4-8 px (wrong labels). Then:
 Stereo acquisition (choosing pairs to label and fine-tuning) is not benchmarked: one
 round of retraining costs as much as this whole script.
 
+``--model pretrained --data-root ../shared/data`` measures the domain-shift report of the
+shipped model instead (no training; :func:`shift_pretrained`): in-domain = the 9 indoor
+Middlebury scenes it never trained on, out-of-domain = the KITTI 2012 street frame and the
+ETH3D playground (each with non-overlapping crops), procedural scenes with noise textures,
+random-dot pairs; AUROC and flag rates per kind, for ``quantity="tau2"`` and ``"distance"``
+(~8 min on one core).
+
     python benchmarks/uncertainty_tools_stereo.py --quick   # ~1-2 min on one core
     python benchmarks/uncertainty_tools_stereo.py           # more scenes and epochs
     python benchmarks/uncertainty_tools_stereo.py --quick --bandwidth scott --no-plots
+    python benchmarks/uncertainty_tools_stereo.py --model pretrained --data-root ../shared/data
 
 NUQ is the library's default (``bandwidth="knn"``, ``tau^2 = sigma^2/(S + p_N)``,
 docs/algorithms.md) unless ``--bandwidth`` names another rule.
@@ -70,13 +78,144 @@ def table(header, rows):
     return "\n".join(lines + ["| " + " | ".join(r) + " |" for r in rows])
 
 
+def random_dot_pair(i, height=256, width=384, margin=64):
+    """A seeded random-dot stereogram: 2x2-px binary dots, background disparity 8 + 24 i px and
+    a centred rectangle 30 px nearer (right view = left dots shifted by the disparity)."""
+    import torch
+
+    rng = np.random.default_rng([99, i])
+    dots = np.kron((rng.random((height // 2, (width + 2 * margin) // 2)) < 0.5).astype(np.float32),
+                   np.ones((2, 2), np.float32))
+    d = np.full((height, width), 8.0 + 24 * i)
+    d[height // 4: height // 4 + height // 2, width // 3: width // 3 + width // 3] += 30
+    cols = np.arange(width)[None, :] + margin
+    left = dots[:, margin: margin + width]
+    right = dots[np.arange(height)[:, None], np.clip(cols - np.round(d).astype(int), 0, dots.shape[1] - 1)]
+    as_rgb = lambda a: torch.from_numpy(np.repeat(a[None], 3, 0).copy())  # noqa: E731
+    return {"left": as_rgb(left), "right": as_rgb(right), "name": f"random-dot {i}"}
+
+
+def shift_images(data_root):
+    """(kind, name, sample) of the in-domain and out-of-domain images of :func:`shift_pretrained`."""
+    from bayesrisk.experiments.pretrain import CALIBRATION_SCENES, TEST_SCENES, VAL_SCENES
+    from bayesrisk.stereo.datasets import BundledMiddlebury, RealScenes
+    from bayesrisk.stereo.synthetic import SyntheticStereo
+
+    real = Path(data_root) / "real"
+    indoor = [s for s in VAL_SCENES if s.startswith("Middlebury")] + list(CALIBRATION_SCENES)
+    for ds in (RealScenes(real, scenes=indoor, max_disp=128), BundledMiddlebury(TEST_SCENES, max_disp=128)):
+        for i in range(len(ds)):
+            yield "in-domain", ds[i]["name"], ds[i]
+    for scene, kind, n_crops in (("KITTI2012/000070_10", "KITTI street", 3), ("ETH3D/playground_1l", "ETH3D outdoor", 2)):
+        s = RealScenes(real, scenes=[scene], max_disp=128)[0]
+        yield kind, scene, s
+        step = s["left"].shape[-1] // n_crops  # non-overlapping full-height crops
+        for c in range(n_crops):
+            yield kind, f"{scene} crop {c}", {k: s[k][:, :, c * step:(c + 1) * step] for k in ("left", "right")}
+    syn = SyntheticStereo(4, height=192, width=384, max_disp=128, seed=77, textures="noise", with_occluded=False)
+    for i in range(len(syn)):
+        yield "synthetic, noise textures", f"noise-textured {i}", syn[i]
+    for i in range(3):
+        yield "random-dot", f"random-dot {i}", random_dot_pair(i)
+
+
+def shift_pretrained(data_root, features_out=None):
+    """Domain-shift AUROC of the shipped model (see the module docstring)."""
+    import torch
+
+    torch.set_num_threads(1)
+    from bayesrisk.shift import ShiftReference, roc_auc
+    from bayesrisk.stereo.pipeline import StereoUncertaintyPipeline
+    from bayesrisk.stereo.tools import SHIFT_QUANTITIES, _query_features, shift_reference_from_embeddings
+
+    t0 = time.perf_counter()
+    pipe = StereoUncertaintyPipeline.pretrained()
+    nuq = pipe.nuq_
+    ceiling = float(np.exp(nuq.log_variance_constant_) * nuq.y_var_ / nuq.prior_count)
+    kinds, names, values, diag, feats = [], [], {q: [] for q in SHIFT_QUANTITIES}, [], {}
+    for kind, name, sample in shift_images(data_root):
+        t = time.perf_counter()
+        Z = _query_features(pipe, sample["left"], sample["right"])  # what tools.shift_values computes
+        dec = nuq.predict_uncertainty(Z)
+        dist = nuq.neighbor_distance(Z)
+        log_mass = nuq.kernel_mass(Z)
+        kinds.append(kind)
+        names.append(name)
+        values["tau2"].append(np.asarray(dec.model, np.float64))
+        values["distance"].append(dist)
+        diag.append([kind, name, f"{np.mean(dist):.2f}", f"{np.percentile(dist, 99):.2f}",
+                     f"{np.mean(dec.model):.3g}", f"{np.percentile(dec.model, 99):.3g}",
+                     f"{np.mean(dec.data):.0f}", f"{100 * np.mean(log_mass < np.log(nuq.prior_count)):.1f}"])
+        if features_out:
+            feats[f"{kind}|{name}"] = Z
+        print(f"  {kind}: {name} {tuple(sample['left'].shape[1:])} {time.perf_counter() - t:.1f} s", flush=True)
+    if features_out:
+        np.savez_compressed(features_out, **feats)
+    kinds = np.array(kinds)
+    ind = np.flatnonzero(kinds == "in-domain")
+    groups = [k for k in dict.fromkeys(kinds) if k != "in-domain"]
+    groups = [(g, np.flatnonzero(kinds == g)) for g in groups] + [("all out-of-domain", np.flatnonzero(kinds != "in-domain"))]
+
+    def parts(rep):
+        return [rep.score, *(rep.statistics[:, j] for j in range(rep.statistics.shape[1])), rep.exceed_fraction]
+
+    head = ["quantity", "out-of-domain (n)", "AUROC score", "AUROC mean", "AUROC p90", "AUROC p99",
+            "AUROC share above ref q99", "in-domain flagged", "out-of-domain flagged"]
+    tables = {}
+    # held-out reference: leave one in-domain image out, reference = the other 8
+    # (ShiftReference(...).fit(their values) is what shift_reference_from_dataset computes)
+    for ref_label in ("held-out indoor Middlebury, leave one out", "stored NUQ embeddings"):
+        rows = []
+        for q, label in SHIFT_QUANTITIES.items():
+            v = values[q]
+            for g, idx in groups:
+                if ref_label.startswith("stored"):
+                    ref = shift_reference_from_embeddings(pipe, quantity=q)
+                    r_in, r_out = ref.score([v[i] for i in ind]), ref.score([v[i] for i in idx])
+                    auc = [roc_auc(a, b) for a, b in zip(parts(r_in), parts(r_out))]
+                    f_in, f_out = r_in.flagged.mean(), r_out.flagged.mean()
+                else:
+                    aucs, f_in, f_out = [], [], []
+                    for i in ind:
+                        ref = ShiftReference(quantity=label).fit([v[j] for j in ind if j != i])
+                        r_in, r_out = ref.score([v[i]]), ref.score([v[j] for j in idx])
+                        aucs.append([roc_auc(a, b) for a, b in zip(parts(r_in), parts(r_out))])
+                        f_in.append(r_in.flagged[0])
+                        f_out.append(r_out.flagged.mean())
+                    auc, f_in, f_out = np.mean(aucs, axis=0), np.mean(f_in), np.mean(f_out)
+                rows.append([q, f"{g} ({len(idx)})", *(f"{a:.2f}" for a in auc), f"{f_in:.0%}", f"{f_out:.0%}"])
+        tables[ref_label] = rows
+    print(f"\nshipped model; in-domain = {len(ind)} indoor Middlebury scenes never trained on; "
+          f"{time.perf_counter() - t0:.0f} s so far")
+    for ref_label, rows in tables.items():
+        print(f"\n## Domain shift, shipped model, reference = {ref_label}\n")
+        print(table(head, rows))
+    print("\n## Domain shift, shipped model: per image (NUQ query cells; distance in bandwidths)\n")
+    print(table(["kind", "image", "mean NN distance", "p99 NN distance", "mean tau^2", "p99 tau^2",
+                 "mean sigma^2", "cells with S < p_N (%)"], diag))
+    print(f"\ntau^2 ceiling c v / p_N = {ceiling:.3g} px^2 (reached where S << p_N)")
+    print(f"\ntotal {time.perf_counter() - t0:.0f} s wall, {time.process_time():.0f} s CPU (pretrained shift)")
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--no-plots", action="store_true")
     parser.add_argument("--bandwidth", default=None,
                         help="NUQ bandwidth rule (default: the library's default, 'knn'); e.g. scott")
+    parser.add_argument("--model", choices=("small", "pretrained"), default="small",
+                        help="small: train the small pipeline and run every tool (default); pretrained: the "
+                             "domain-shift measurement of the shipped model only (needs --data-root)")
+    parser.add_argument("--data-root", default=None, help="the shared data folder (holds real/), for --model pretrained")
+    parser.add_argument("--save-features", default=None, help="--model pretrained: also write the NUQ query "
+                        "features of every image to this .npz")
     args = parser.parse_args(argv)
+    if args.model == "pretrained":
+        if args.data_root is None:
+            parser.error("--model pretrained needs --data-root (the folder that holds real/)")
+        warnings.filterwarnings("ignore")
+        shift_pretrained(args.data_root, args.save_features)
+        return
     print(f"NUQ bandwidth: {args.bandwidth or 'library default (knn)'}")
     warnings.filterwarnings("ignore")
     import torch
