@@ -178,7 +178,7 @@ class ShiftReport:
         verdict = ("UNLIKE the training data" if self.flagged[i] else "within the training range")
         return (f"shift {self.names[i]}: {self.statistic_names[j]} {self.quantity} above "
                 f"{self.percentile[i, j]:.0f}% of {self.n_reference} reference images "
-                f"(score {self.score[i]:+.2f}), {100 * self.exceed_fraction[i]:.1f}% of pixels above "
+                f"(score {self.score[i]:+.2f}), {100 * self.exceed_fraction[i]:.1f}% of its values above "
                 f"the reference {100 * self.pixel_quantile:g}th percentile: {verdict}")
 
     def to_markdown(self) -> str:
