@@ -61,3 +61,15 @@ def test_api_reference_lists_every_public_module():
 def test_api_reference_is_the_generated_file():
     """docs/api.md is what ``python docs/gen_api.py`` writes now (regenerate it after docstring changes)."""
     assert (ROOT / "docs" / "api.md").read_text() == _gen_api().render()
+
+
+def test_uncertainty_tools_doc_is_its_template_filled_from_the_logs(tmp_path):
+    """docs/uncertainty_tools.md = fill.py(uncertainty_tools.md.in): tables come from the benchmark logs."""
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[1]
+    here = root / "docs" / "results" / "uncertainty_tools"
+    out = tmp_path / "filled.md"
+    subprocess.run([sys.executable, str(here / "fill.py"), str(here / "uncertainty_tools.md.in"), str(out)], check=True)
+    assert out.read_text() == (root / "docs" / "uncertainty_tools.md").read_text()
