@@ -829,10 +829,7 @@ def pmf_median(logits, centers, dim=-1):
     torch = _torch()
     dim = _norm_dim(logits, dim)
     n_bins = logits.shape[dim]
-    c = torch.as_tensor(np.asarray(centers) if not torch.is_tensor(centers) else centers)
-    c = c.to(device=logits.device, dtype=logits.dtype)
-    if c.ndim != 1 or c.shape[0] != n_bins:
-        raise ValueError(f"centers must have shape ({n_bins},), got {tuple(c.shape)}")
+    c = _centers_vector(centers, logits, dim)
     if n_bins == 1:
         return c[0].expand(logits.select(dim, 0).shape).clone()
     mid = (c[1:] + c[:-1]) / 2
@@ -847,6 +844,17 @@ def pmf_median(logits, centers, dim=-1):
         j = j.squeeze(dim)
         frac = ((0.5 - below) / pj).clamp_(0.0, 1.0)
         return lower[j] + frac * (upper[j] - lower[j])
+
+
+def _centers_vector(centers, logits, dim):
+    """``centers`` as a (K,) tensor on the logits' device and dtype (K = ``logits.shape[dim]``)."""
+    torch = _torch()
+    n_bins = logits.shape[dim]
+    c = torch.as_tensor(np.asarray(centers) if not torch.is_tensor(centers) else centers)
+    c = c.to(device=logits.device, dtype=logits.dtype)
+    if c.ndim != 1 or c.shape[0] != n_bins:
+        raise ValueError(f"centers must have shape ({n_bins},), got {tuple(c.shape)}")
+    return c
 
 
 def _check_radius(radius):
@@ -885,10 +893,7 @@ def pmf_mode_mean(logits, centers, dim=-1, radius=4):
     dim = _norm_dim(logits, dim)
     _check_radius(radius)
     n_bins = logits.shape[dim]
-    c = torch.as_tensor(np.asarray(centers) if not torch.is_tensor(centers) else centers)
-    c = c.to(device=logits.device, dtype=logits.dtype)
-    if c.ndim != 1 or c.shape[0] != n_bins:
-        raise ValueError(f"centers must have shape ({n_bins},), got {tuple(c.shape)}")
+    c = _centers_vector(centers, logits, dim)
     with torch.no_grad():
         top = logits.argmax(dim, keepdim=True)
         offsets = _along(torch.arange(-int(radius), int(radius) + 1, device=logits.device), logits, dim, "offsets")
@@ -933,10 +938,7 @@ def pmf_point_estimate(logits, centers, dim=-1, estimate="mean", radius=4, width
         # one tiled pass for the moments and the window (CPU, no autograd)
         _check_radius(radius)
         dim = _norm_dim(logits, dim)
-        c = _along(centers, logits, dim, "centers").reshape(-1)
-        if c.shape[0] != logits.shape[dim]:
-            raise ValueError(f"centers must have shape ({logits.shape[dim]},), got {tuple(c.shape)}")
-        mean, var, point = _moments_tiled(logits, c, dim, radius=int(radius))
+        mean, var, point = _moments_tiled(logits, _centers_vector(centers, logits, dim), dim, radius=int(radius))
         return point, var + (mean - point) ** 2
     mean, var = pmf_moments(logits, centers, dim=dim, widths=widths)
     if estimate == "mean":
