@@ -132,7 +132,11 @@ def shift_pretrained(data_root, features_out=None):
     pipe = StereoUncertaintyPipeline.pretrained()
     nuq = pipe.nuq_
     ceiling = float(np.exp(nuq.log_variance_constant_) * nuq.y_var_ / nuq.prior_count)
-    kinds, names, values, diag, feats = [], [], {q: [] for q in SHIFT_QUANTITIES}, [], {}
+    # the library's quantities, plus the network's own data uncertainty as a baseline (the
+    # PMF risk per pixel, uncalibrated; a softmax-confidence score in the manner of
+    # Hendrycks & Gimpel 2017, summarised by the same ShiftReference)
+    quantities = dict(SHIFT_QUANTITIES, data="U_d (baseline)")
+    kinds, names, values, diag, feats = [], [], {q: [] for q in quantities}, [], {}
     for kind, name, sample in shift_images(data_root):
         t = time.perf_counter()
         Z = _query_features(pipe, sample["left"], sample["right"])  # what tools.shift_values computes
@@ -143,6 +147,8 @@ def shift_pretrained(data_root, features_out=None):
         names.append(name)
         values["tau2"].append(np.asarray(dec.model, np.float64))
         values["distance"].append(dist)
+        data_map = pipe.predict(sample["left"], sample["right"], calibrated=False).data_uncertainty
+        values["data"].append(np.asarray(data_map, np.float64).ravel()[::16])
         diag.append([kind, name, f"{np.mean(dist):.2f}", f"{np.percentile(dist, 99):.2f}",
                      f"{np.mean(dec.model):.3g}", f"{np.percentile(dec.model, 99):.3g}",
                      f"{np.mean(dec.data):.0f}", f"{100 * np.mean(log_mass < np.log(nuq.prior_count)):.1f}"])
@@ -166,7 +172,9 @@ def shift_pretrained(data_root, features_out=None):
     # (ShiftReference(...).fit(their values) is what shift_reference_from_dataset computes)
     for ref_label in ("held-out indoor Middlebury, leave one out", "stored NUQ embeddings"):
         rows = []
-        for q, label in SHIFT_QUANTITIES.items():
+        for q, label in quantities.items():
+            if q not in SHIFT_QUANTITIES and ref_label.startswith("stored"):
+                continue  # the stored embeddings give no data-uncertainty reference
             v = values[q]
             for g, idx in groups:
                 if ref_label.startswith("stored"):
