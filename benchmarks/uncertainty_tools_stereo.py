@@ -192,6 +192,18 @@ def shift_pretrained(data_root, features_out=None):
                         f_out.append(r_out.flagged.mean())
                     auc, f_in, f_out = np.mean(aucs, axis=0), np.mean(f_in), np.mean(f_out)
                 rows.append([q, f"{g} ({len(idx)})", *(f"{a:.2f}" for a in auc), f"{f_in:.0%}", f"{f_out:.0%}"])
+        if not ref_label.startswith("stored"):
+            # the two complementary signals together: the mean of their shift scores
+            for g, idx in groups:
+                aucs = []
+                for i in ind:
+                    refs = {q: ShiftReference(quantity=quantities[q]).fit([values[q][j] for j in ind if j != i])
+                            for q in ("data", "distance")}
+                    s_in = np.mean([refs[q].score([values[q][i]]).score for q in refs], axis=0)
+                    s_out = np.mean([refs[q].score([values[q][j] for j in idx]).score for q in refs], axis=0)
+                    aucs.append(roc_auc(s_in, s_out))
+                rows.append(["data + distance (mean score)", f"{g} ({len(idx)})", f"{np.mean(aucs):.2f}",
+                             *["–"] * (len(head) - 3)])
         tables[ref_label] = rows
     print(f"\nshipped model; in-domain = {len(ind)} indoor Middlebury scenes never trained on; "
           f"{time.perf_counter() - t0:.0f} s so far")
