@@ -126,16 +126,15 @@ def shift_pretrained(data_root, features_out=None):
     torch.set_num_threads(1)
     from bayesrisk.shift import ShiftReference, roc_auc
     from bayesrisk.stereo.pipeline import StereoUncertaintyPipeline
-    from bayesrisk.stereo.tools import SHIFT_QUANTITIES, _query_features, shift_reference_from_embeddings
+    from bayesrisk.stereo.tools import SHIFT_QUANTITIES, _query_features, shift_reference_from_embeddings, shift_values
 
     t0 = time.perf_counter()
     pipe = StereoUncertaintyPipeline.pretrained()
     nuq = pipe.nuq_
     ceiling = float(np.exp(nuq.log_variance_constant_) * nuq.y_var_ / nuq.prior_count)
-    # the library's quantities, plus the network's own data uncertainty as a baseline (the
-    # PMF risk per pixel, uncalibrated; a softmax-confidence score in the manner of
-    # Hendrycks & Gimpel 2017, summarised by the same ShiftReference)
-    quantities = dict(SHIFT_QUANTITIES, data="U_d (baseline)")
+    # the library's quantities; "data" (the network's own uncalibrated data uncertainty, a
+    # confidence score in the manner of Hendrycks & Gimpel 2017) has no embeddings reference
+    quantities = dict(SHIFT_QUANTITIES)
     kinds, names, values, diag, feats = [], [], {q: [] for q in quantities}, [], {}
     for kind, name, sample in shift_images(data_root):
         t = time.perf_counter()
@@ -147,8 +146,7 @@ def shift_pretrained(data_root, features_out=None):
         names.append(name)
         values["tau2"].append(np.asarray(dec.model, np.float64))
         values["distance"].append(dist)
-        data_map = pipe.predict(sample["left"], sample["right"], calibrated=False).data_uncertainty
-        values["data"].append(np.asarray(data_map, np.float64).ravel()[::16])
+        values["data"].append(shift_values(pipe, sample["left"], sample["right"], quantity="data"))
         diag.append([kind, name, f"{np.mean(dist):.2f}", f"{np.percentile(dist, 99):.2f}",
                      f"{np.mean(dec.model):.3g}", f"{np.percentile(dec.model, 99):.3g}",
                      f"{np.mean(dec.data):.0f}", f"{100 * np.mean(log_mass < np.log(nuq.prior_count)):.1f}"])
@@ -173,7 +171,7 @@ def shift_pretrained(data_root, features_out=None):
     for ref_label in ("held-out indoor Middlebury, leave one out", "stored NUQ embeddings"):
         rows = []
         for q, label in quantities.items():
-            if q not in SHIFT_QUANTITIES and ref_label.startswith("stored"):
+            if q == "data" and ref_label.startswith("stored"):
                 continue  # the stored embeddings give no data-uncertainty reference
             v = values[q]
             for g, idx in groups:

@@ -172,3 +172,21 @@ def test_stereo_shift_quantities(tiny_pipeline, tiny_stereo, tmp_path, capsys):
                  "--formats", "npy", "--shift-report", "--shift-quantity", "distance"]) == 0
     out = capsys.readouterr().out
     assert "shift im3.png:" in out and "NN distance above" in out
+
+
+def test_stereo_shift_data_quantity(tiny_pipeline, tiny_stereo):
+    from bayesrisk.stereo.synthetic import SyntheticStereo
+    from bayesrisk.stereo.tools import (shift_reference_from_dataset, shift_reference_from_embeddings,
+                                        shift_report, shift_values)
+
+    s = tiny_stereo[0]
+    values = shift_values(tiny_pipeline, s["left"], s["right"], quantity="data")
+    raw = tiny_pipeline.predict(s["left"], s["right"], calibrated=False).data_uncertainty
+    step = 4 * tiny_pipeline.nuq_query_stride
+    np.testing.assert_allclose(values, raw[::step, ::step].ravel())           # the uncalibrated map, on a grid
+    held_out = SyntheticStereo(4, height=32, width=64, max_disp=16, seed=7, with_occluded=False)
+    ref = shift_reference_from_dataset(tiny_pipeline, held_out, quantity="data")
+    assert ref.quantity == "U_d"
+    assert "U_d" in shift_report(tiny_pipeline, ref, tiny_stereo).summary_line(0)
+    with pytest.raises(ValueError, match="needs images"):
+        shift_reference_from_embeddings(tiny_pipeline, quantity="data")

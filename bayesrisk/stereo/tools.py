@@ -206,7 +206,9 @@ def rank_pairs_for_labeling(pipe, dataset, *, by="model", statistic="mean", n=No
 
 # --------------------------------------------------------------------------- domain shift
 #: what a stereo shift reference summarises, per cell of the NUQ query grid -> its report label
-SHIFT_QUANTITIES = {"tau2": "tau^2", "distance": "NN distance"}
+SHIFT_QUANTITIES = {"tau2": "tau^2", "distance": "NN distance", "data": "U_d"}
+#: the quantities read from NUQ's query cells (the others come from the prediction's maps)
+_NUQ_QUANTITIES = ("tau2", "distance")
 
 
 def _check_quantity(quantity):
@@ -261,13 +263,18 @@ def shift_values(pipe, left, right, quantity="tau2"):
       as the shipped model's b = 0);
     - ``"distance"``: the distance to the nearest NUQ training embedding, in bandwidths
       (:meth:`~bayesrisk.nuq.NUQKernelRegressor.neighbor_distance`): unfamiliarity alone,
-      without the local label variance and without ``tau^2``'s ceiling ``v / p_N``.
+      without the local label variance and without ``tau^2``'s ceiling ``v / p_N``;
+    - ``"data"``: the network's own uncalibrated data uncertainty (``predict(...,
+      calibrated=False).data_uncertainty``, px**2 of the input) on a grid of the same density
+      (every ``4 * nuq_query_stride``-th pixel in each direction): the network's confidence, the
+      classical out-of-distribution baseline, and the better domain signal of the shipped
+      model (docs/uncertainty_tools.md §4). Needs no NUQ, but no embeddings reference either.
 
     Parameters
     ----------
     pipe : fitted StereoUncertaintyPipeline with NUQ
     left, right : a pair, as for ``pipe.predict`` (one pair)
-    quantity : {"tau2", "distance"} or a sequence of them, default="tau2"
+    quantity : {"tau2", "distance", "data"} or a sequence of them, default="tau2"
 
     Returns
     -------
@@ -275,8 +282,15 @@ def shift_values(pipe, left, right, quantity="tau2"):
     """
     many = not isinstance(quantity, str)
     names = [_check_quantity(q) for q in (quantity if many else [quantity])]
-    Z = _query_features(pipe, left, right)
-    out = {q: _cell_values(pipe.nuq_, Z, q) for q in names}
+    out = {}
+    if any(q in _NUQ_QUANTITIES for q in names):
+        Z = _query_features(pipe, left, right)
+        out.update({q: _cell_values(pipe.nuq_, Z, q) for q in names if q in _NUQ_QUANTITIES})
+    if "data" in names:
+        check_is_fitted(pipe, "model_")
+        step = 4 * int(pipe.nuq_query_stride)
+        data = pipe.predict(left, right, calibrated=False).data_uncertainty
+        out["data"] = np.asarray(data, dtype=np.float64)[::step, ::step].ravel()
     return out if many else out[names[0]]
 
 
@@ -298,12 +312,13 @@ def shift_reference_from_dataset(pipe, dataset, *, quantity="tau2", **reference_
     ----------
     pipe : fitted StereoUncertaintyPipeline (with NUQ)
     dataset : in-domain samples, ideally not the training images (a validation split)
-    quantity : {"tau2", "distance"}, default="tau2"
+    quantity : {"tau2", "distance", "data"}, default="tau2"
         What is summarised per image (:func:`shift_values`).
     **reference_params : passed to ``ShiftReference``.
     """
     _check_quantity(quantity)
-    _check_nuq(pipe)
+    if quantity in _NUQ_QUANTITIES:
+        _check_nuq(pipe)
     _, values = _dataset_values(pipe, dataset, quantity)
     return ShiftReference(**{"quantity": SHIFT_QUANTITIES[quantity], **reference_params}).fit(values)
 
@@ -348,7 +363,9 @@ def shift_reference_from_embeddings(pipe, *, quantity="tau2", block_size=None, m
     reference from held-out images (:func:`shift_reference_from_dataset`) is then more
     faithful.
     """
-    _check_quantity(quantity)
+    if _check_quantity(quantity) not in _NUQ_QUANTITIES:
+        raise ValueError(f"quantity={quantity!r} needs images (the stored embeddings have no PMF): use "
+                         f"shift_reference_from_dataset(pipe, held-out pairs, quantity={quantity!r})")
     check_is_fitted(pipe, "model_")
     X = getattr(pipe, "nuq_train_embeddings_", None)
     y = getattr(pipe, "nuq_train_targets_", None)
@@ -387,7 +404,7 @@ def shift_report(pipe, reference, dataset, *, quantity=None):
     reference : ShiftReference
         From :func:`shift_reference_from_dataset` or :func:`shift_reference_from_embeddings`.
     dataset : samples with ``left`` and ``right``
-    quantity : {"tau2", "distance"} or None
+    quantity : {"tau2", "distance", "data"} or None
         None: the one the reference was built with (read from its ``quantity`` label).
 
     Returns
@@ -402,7 +419,7 @@ def shift_report(pipe, reference, dataset, *, quantity=None):
             raise ValueError(f"the reference summarises {reference.quantity!r}, not one of the stereo quantities "
                              f"{tuple(SHIFT_QUANTITIES)}: pass quantity=")
         quantity = by_label[reference.quantity]
-    _check_quantity(quantity)
-    _check_nuq(pipe)
+    if _check_quantity(quantity) in _NUQ_QUANTITIES:
+        _check_nuq(pipe)
     names, values = _dataset_values(pipe, dataset, quantity)
     return reference.score(values, names=names)
