@@ -260,8 +260,7 @@ class BinnedDistribution:
         >>> d.mean(), d.mode_mean(radius=0), d.mode_mean(radius=1).round(3)
         (array([2.6]), array([4.]), array([3.923]))
         """
-        if isinstance(radius, (bool, np.bool_)) or not isinstance(radius, (int, np.integer)) or radius < 0:
-            raise ValueError(f"radius must be an int >= 0 (bins), got {radius!r}")
+        _check_radius(radius)
         r = min(int(radius), self.n_bins - 1)  # a wider window holds the same bins
         top = np.argmax(self._pmf, axis=-1)[..., None]
         idx = top + np.arange(-r, r + 1)
@@ -858,7 +857,8 @@ def _centers_vector(centers, logits, dim):
 
 
 def _check_radius(radius):
-    if isinstance(radius, bool) or not isinstance(radius, (int, np.integer)) or radius < 0:
+    """``radius`` of a mode window: an int >= 0 (bins), not a bool."""
+    if isinstance(radius, (bool, np.bool_)) or not isinstance(radius, (int, np.integer)) or radius < 0:
         raise ValueError(f"radius must be an int >= 0 (bins), got {radius!r}")
 
 
