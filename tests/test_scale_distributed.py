@@ -51,6 +51,7 @@ def _worker(rank, world, tmp):
     model, data, edges, cfg = _setup()
     hist = train_distributed(model, data, edges, cfg, checkpoint_path=f"{tmp}/ddp.pt", verbose=0)
     torch.save({"hist": hist, "state": model.state_dict()}, f"{tmp}/rank{rank}.pt")
+    dist.barrier()  # leave together (see _bad_worker)
     dist.destroy_process_group()
 
 
@@ -88,6 +89,10 @@ def _bad_worker(rank, world, tmp, value):
         msg = str(exc)
     with open(f"{tmp}/err{rank}.txt", "w") as f:
         f.write(msg)
+    # both ranks leave together: destroying the group while the other rank still tears down its
+    # gloo pairs aborted a process at exit now and then ("terminate called without an active
+    # exception", ~1 run in 10), after the behaviour under test had already happened
+    dist.barrier()
     dist.destroy_process_group()
 
 
