@@ -867,7 +867,7 @@ def pmf_mode_mean(logits, centers, dim=-1, radius=4):
     probable bin (no gradient).
 
     A point on the PMF's main mode (the Bayes estimate under a tolerance loss, approximately);
-    only ``2 radius + 1`` logits per sample are read after the argmax.
+    the window is summed by :func:`_window_mean`, as in the tiled moment pass.
 
     Parameters
     ----------
@@ -895,14 +895,11 @@ def pmf_mode_mean(logits, centers, dim=-1, radius=4):
     n_bins = logits.shape[dim]
     c = _centers_vector(centers, logits, dim)
     with torch.no_grad():
-        top = logits.argmax(dim, keepdim=True)
-        offsets = _along(torch.arange(-int(radius), int(radius) + 1, device=logits.device), logits, dim, "offsets")
-        idx = top + offsets.long()
-        inside = (idx >= 0) & (idx < n_bins)
-        idx = idx.clamp(0, n_bins - 1)
-        window = logits.gather(dim, idx).masked_fill(~inside, float("-inf"))
-        weights = torch.softmax(window, dim=dim)
-        return (weights * c[idx]).sum(dim)
+        x = logits.movedim(dim, 0)
+        rest = x.shape[1:]
+        x = x.reshape(n_bins, -1)
+        top_value, top = x.max(0, keepdim=True)  # the first most probable bin on ties, as argmax
+        return _window_mean((x - top_value).exp(), c, top, int(radius)).reshape(rest)
 
 
 def pmf_point_estimate(logits, centers, dim=-1, estimate="mean", radius=4, widths=None):
