@@ -607,19 +607,14 @@ def _tiled_eligible(logits) -> bool:
             and not (torch.is_grad_enabled() and logits.requires_grad) and logits.numel() > 0)
 
 
-def _moments_tiled(logits, c, dim, w=None, radius=None):
-    """:func:`pmf_moments` without autograd, tile by tile (CPU); with ``radius``, also
-    :func:`pmf_mode_mean` from the same tiles (returns mean, var, mode).
+def _tiled(logits, dim, tile_fn, n_out):
+    """Apply ``tile_fn`` to cache-sized tiles of ``logits`` (CPU, no autograd): ``n_out`` maps of
+    the logits' shape without ``dim``.
 
-    Per cache-sized tile of ``_MOMENT_TILE`` values: shift by the maximum, one ``exp``,
-    then the mass and the first two moments (and the within-bin term) in one small
-    float64 GEMM with ``[1, c, c**2 (, w**2/12)]``; no softmax tensor of the logits' size
-    is written. The float64 sums make ``E[c**2] - mean**2`` exact to ~1e-12 relative, so
-    the result is at least as accurate as the float32 two-pass formulas. Tiles are spread
-    over ``torch.get_num_threads()`` threads, each running torch with one intra-op thread
-    (``torch.set_num_threads(1)`` meanwhile, restored afterwards). The mode window reads the
-    most probable bin from the same maximum and sums the ``2 radius + 1`` window weights of the
-    tile's ``exp`` by one gather per offset, while the tile is in cache.
+    ``tile_fn(t, buffers)`` gets a (K, n) view of ``_MOMENT_TILE`` values or fewer (bins first)
+    and a per-worker dict for reusable buffers, and returns ``n_out`` tensors of shape (n,).
+    Tiles are spread over ``torch.get_num_threads()`` threads, each running torch with one
+    intra-op thread (``torch.set_num_threads(1)`` meanwhile, restored afterwards).
     """
     torch = _torch()
     x = logits.movedim(dim, 0)
@@ -629,38 +624,15 @@ def _moments_tiled(logits, c, dim, w=None, radius=None):
     outer = x.shape[1]
     cols = max(1, _MOMENT_TILE // K)
     rows, chunk = (max(1, cols // inner), inner) if inner <= cols else (1, cols)
-    mean = torch.empty((outer, inner), dtype=logits.dtype)
-    var = torch.empty((outer, inner), dtype=logits.dtype)
-    mode = torch.empty((outer, inner), dtype=logits.dtype) if radius is not None else None
-    c_t = c.to(logits.dtype)
-    c64 = c.double()
-    W = torch.stack([torch.ones_like(c64), c64, c64 * c64]
-                    + ([w.double().square() / 12.0] if w is not None else []))
+    outs = [torch.empty((outer, inner), dtype=logits.dtype) for _ in range(n_out)]
     tiles = [(o, i) for o in range(0, outer, rows) for i in range(0, inner, chunk)]
 
     def work(part):
-        e_buf = torch.empty(K * rows * chunk, dtype=logits.dtype)  # reused: no allocation per tile
-        e64_buf = torch.empty(K * rows * chunk, dtype=torch.float64)
+        buffers = {}
         for o, i in part:
             t = x[:, o:o + rows, i:i + chunk]
-            n = t.shape[1] * t.shape[2]
-            e = e_buf[:K * n].view(t.shape)
-            if radius is None:
-                torch.sub(t, t.amax(0, keepdim=True), out=e).exp_()
-            else:
-                top_value, top = t.max(0, keepdim=True)
-                torch.sub(t, top_value, out=e).exp_()
-            e64 = e64_buf[:K * n].view(K, n)
-            e64.copy_(e.view(K, n))
-            if radius is not None:
-                mode[o:o + rows, i:i + chunk] = _window_mean(e.view(K, n), c_t, top.view(1, n), radius).view(t.shape[1:])
-            S = W @ e64
-            mu = S[1] / S[0]
-            v = (S[2] / S[0] - mu * mu).clamp_min_(0.0)
-            if w is not None:
-                v += S[3] / S[0]
-            mean[o:o + rows, i:i + chunk] = mu.view(t.shape[1:])
-            var[o:o + rows, i:i + chunk] = v.view(t.shape[1:])
+            for out, value in zip(outs, tile_fn(t.reshape(K, -1), buffers)):
+                out[o:o + rows, i:i + chunk] = value.view(t.shape[1:])
 
     n_workers = min(torch.get_num_threads(), len(tiles))
     if n_workers <= 1:
@@ -678,26 +650,104 @@ def _moments_tiled(logits, c, dim, w=None, radius=None):
                 delayed(work)(tiles[j::n_workers]) for j in range(n_workers))
         finally:
             torch.set_num_threads(old)
-    if radius is not None:
-        return mean.view(rest), var.view(rest), mode.view(rest)
-    return mean.view(rest), var.view(rest)
+    return tuple(out.view(rest) for out in outs)
 
 
-def _window_mean(e, c, top, radius):
-    """Mean of the bin centres ``c`` (K,) weighted by ``e`` (K, n) over the bins within
-    ``radius`` of ``top`` (1, n): one gather of n weights per offset; returns (n,)."""
+def _buffer(buffers, name, n, dtype):
+    """A reusable 1-d buffer of at least ``n`` values from a worker's ``buffers``: its first ``n``."""
     torch = _torch()
-    K = e.shape[0]
-    num = torch.zeros_like(e[:1])
-    den = torch.zeros_like(e[:1])
-    for offset in range(-radius, radius + 1):
-        idx = top + offset
-        inside = (idx >= 0) & (idx < K)
-        idx.clamp_(0, K - 1)
-        weight = e.gather(0, idx).mul_(inside)
-        den += weight
-        num += weight * c[idx]
-    return (num / den).squeeze(0)
+    buf = buffers.get(name)
+    if buf is None or buf.numel() < n:
+        buf = buffers[name] = torch.empty(n, dtype=dtype)
+    return buf[:n]
+
+
+def _moments_tiled(logits, c, dim, w=None, radius=None):
+    """:func:`pmf_moments` without autograd, tile by tile (CPU); with ``radius``, also
+    :func:`pmf_mode_mean` from the same tiles (returns mean, var, mode).
+
+    Per cache-sized tile (:func:`_tiled`): shift by the maximum, one ``exp``, then the mass and
+    the first two moments (and the within-bin term) in one small float64 GEMM with
+    ``[1, c, c**2 (, w**2/12)]``; no softmax tensor of the logits' size is written. The float64
+    sums make ``E[c**2] - mean**2`` exact to ~1e-12 relative, so the result is at least as
+    accurate as the float32 two-pass formulas. The mode window reads the most probable bin from
+    the same maximum and sums its ``2 radius + 1`` weights from the tile's ``exp`` while the tile
+    is in cache (:func:`_window_mean`).
+    """
+    torch = _torch()
+    c_t = c.to(logits.dtype)
+    step = _uniform_step(c_t)
+    c64 = c.double()
+    W = torch.stack([torch.ones_like(c64), c64, c64 * c64]
+                    + ([w.double().square() / 12.0] if w is not None else []))
+
+    def tile(t, buffers):
+        K, n = t.shape
+        e = _buffer(buffers, "exp", K * n, logits.dtype).view(K, n)
+        if radius is None:
+            torch.sub(t, t.amax(0, keepdim=True), out=e).exp_()
+        else:
+            top_value, top = t.max(0, keepdim=True)
+            torch.sub(t, top_value, out=e).exp_()
+        e64 = _buffer(buffers, "exp64", K * n, torch.float64).view(K, n)
+        e64.copy_(e)
+        S = W @ e64
+        mu = S[1] / S[0]
+        v = (S[2] / S[0] - mu * mu).clamp_min_(0.0)
+        if w is not None:
+            v += S[3] / S[0]
+        if radius is None:
+            return mu, v
+        return mu, v, _window_mean(e, c_t, top, radius, step=step)
+
+    return _tiled(logits, dim, tile, 2 if radius is None else 3)
+
+
+def _mode_tiled(logits, c, dim, radius):
+    """:func:`pmf_mode_mean` tile by tile (CPU, no autograd): the maximum with its index, then
+    ``exp`` of the ``2 radius + 1`` window logits only (no ``exp`` of the whole tile)."""
+    c = c.to(logits.dtype)
+    step = _uniform_step(c)
+
+    def tile(t, buffers):
+        top_value, top = t.max(0, keepdim=True)
+        return (_window_mean(t, c, top, radius, top_value=top_value, step=step),)
+
+    return _tiled(logits, dim, tile, 1)[0]
+
+
+def _uniform_step(c):
+    """The spacing of the bin centres ``c`` (K,) when they are evenly spaced (to 1e-6 of it), else None."""
+    if c.numel() < 2:
+        return None
+    d = (c[1:] - c[:-1]).double()
+    step = float(d[0])
+    if step == 0.0 or float((d - step).abs().max()) > 1e-6 * abs(step):
+        return None
+    return step
+
+
+def _window_mean(v, c, top, radius, top_value=None, step=None):
+    """Mean of the bin centres ``c`` (K,) over the ``2 radius + 1`` bins around ``top`` (1, n),
+    weighted by ``v`` (K, n), or by ``exp(v - top_value)`` when ``top_value`` (1, n) is given
+    (``v`` are then logits); bins outside ``[0, K)`` weigh 0. One gather of the (2 radius + 1, n)
+    window; with evenly spaced centres (``step``: their spacing, :func:`_uniform_step`) the mean
+    is ``c[top] + step * (mean offset)``, without gathering centres. Returns (n,)."""
+    torch = _torch()
+    K = v.shape[0]
+    radius = min(radius, K - 1)  # a wider window holds the same bins
+    offsets = torch.arange(-radius, radius + 1, device=v.device)[:, None]
+    idx = top + offsets
+    held = idx.clamp(0, K - 1)
+    weight = v.gather(0, held)
+    if top_value is not None:
+        weight = weight.sub_(top_value).exp_()
+    weight = torch.where(held == idx, weight, torch.zeros((), dtype=weight.dtype, device=weight.device))
+    den = weight.sum(0)
+    if step is not None:
+        shift = (offsets.to(weight.dtype).T @ weight)[0] / den
+        return c[top[0]] + step * shift
+    return (weight * c[held]).sum(0) / den
 
 
 def pmf_interval(logits, edges, confidence_level=0.95, dim=-1):
@@ -895,14 +945,17 @@ def pmf_mode_mean(logits, centers, dim=-1, radius=4):
     n_bins = logits.shape[dim]
     c = _centers_vector(centers, logits, dim)
     with torch.no_grad():
+        if _tiled_eligible(logits):
+            return _mode_tiled(logits, c, dim, int(radius))
         x = logits.movedim(dim, 0)
         rest = x.shape[1:]
         x = x.reshape(n_bins, -1)
         top_value, top = x.max(0, keepdim=True)  # the first most probable bin on ties, as argmax
-        return _window_mean((x - top_value).exp(), c, top, int(radius)).reshape(rest)
+        return _window_mean(x, c, top, int(radius), top_value=top_value,
+                            step=_uniform_step(c)).reshape(rest)
 
 
-def pmf_point_estimate(logits, centers, dim=-1, estimate="mean", radius=4, widths=None):
+def pmf_point_estimate(logits, centers, dim=-1, estimate="mean", radius=4, widths=None, return_risk=True):
     """A point estimate of ``softmax(logits)`` and its expected squared error under the PMF.
 
     Parameters
@@ -914,12 +967,16 @@ def pmf_point_estimate(logits, centers, dim=-1, estimate="mean", radius=4, width
         (tolerance loss).
     radius : int >= 0
         Window half-width in bins for "mode".
+    return_risk : bool, default=True
+        False: return the point only (for "median" and "mode" the moments are then not
+        computed: on the CPU the mode reads only the window's ``exp``, about half the cost).
 
     Returns
     -------
     point : torch.Tensor, logits' shape without ``dim``, target units.
     risk : torch.Tensor, same shape, target units squared: ``E_p[(Y - point)**2] = var +
         (mean - point)**2`` (the PMF variance for "mean"), the data uncertainty of that point.
+        Only with ``return_risk=True``.
 
     Examples
     --------
@@ -931,6 +988,12 @@ def pmf_point_estimate(logits, centers, dim=-1, estimate="mean", radius=4, width
     """
     if estimate not in POINT_ESTIMATES:
         raise ValueError(f"estimate must be one of {POINT_ESTIMATES}, got {estimate!r}")
+    if not return_risk:
+        if estimate == "mean":
+            return pmf_moments(logits, centers, dim=dim, widths=widths)[0]
+        if estimate == "median":
+            return pmf_median(logits, centers, dim=dim)
+        return pmf_mode_mean(logits, centers, dim=dim, radius=radius)
     if estimate == "mode" and widths is None and _tiled_eligible(logits):
         # one tiled pass for the moments and the window (CPU, no autograd)
         _check_radius(radius)

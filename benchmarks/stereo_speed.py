@@ -21,7 +21,9 @@ data strategy of ``bayesrisk.stereo.uncertainty``: PMF mean and variance) and it
 (``NUQMaps.tau2``: NUQ tau**2 on the query grid, upsampled); the softmax-based moments of before are
 timed on the same logits as a reference. It prints the overhead of the uncertainty (predict - network) as a percentage of the
 network part, in wall time and in process CPU time (the steadier figure on a shared machine, exact
-with ``--threads 1``). With ``--nuq-algorithm a,b,...`` the NUQ is refitted with each search and
+with ``--threads 1``), and, timed in the same loop, ``predict_disparity`` (the network and the
+disparity's point estimate, no uncertainty: what a user of the disparity alone pays) with the
+overhead of ``predict`` over it. With ``--nuq-algorithm a,b,...`` the NUQ is refitted with each search and
 every variant is timed in the same run, interleaved (medians of ``--repeats``); a calibrated
 pipeline keeps its calibration for the refitted NUQ (``refit_nuq`` drops it; its cost does not
 depend on the fitted scales)::
@@ -293,7 +295,7 @@ def pipeline_speed(args):
     for key, (nuq, _) in variants.items():  # warm-up (allocations, search structures)
         use(key, nuq)
         pipe.predict(left, right)
-    parts = ("network", "data", "model", "predict", "data_softmax")
+    parts = ("network", "data", "model", "predict", "data_softmax", "disparity")
     times = {key: {p: [] for p in parts} for key in variants}
     cpu = {key: {p: [] for p in parts} for key in variants}  # process CPU time (all threads)
     for _ in range(args.repeats):
@@ -316,6 +318,11 @@ def pipeline_speed(args):
                     times[key]["data_softmax"].append(time.perf_counter() - t0)
                     cpu[key]["data_softmax"].append(time.process_time() - c0)
             del logits
+            # the disparity alone (network + point estimate, no uncertainty): predict_disparity
+            t0, c0 = time.perf_counter(), time.process_time()
+            pipe.predict_disparity(left, right)
+            times[key]["disparity"].append(time.perf_counter() - t0)
+            cpu[key]["disparity"].append(time.process_time() - c0)
     for name in ("_resolve_scale", "_forward", "_strategies"):
         pipe.__dict__.pop(name, None)
     use(None, pipe.nuq_)
@@ -329,7 +336,9 @@ def pipeline_speed(args):
         row = {"model": args.model, "nuq_algorithm": key, "input": list(lt.shape[-2:]), "threads": args.threads,
                "inference_scale": scale, "repeats": args.repeats, "network_s": net, "data_s": med["data"],
                "data_softmax_s": med["data_softmax"], "model_s": med["model"], "predict_s": full,
-               "uncertainty_overhead": (full - net) / net, "nuq_fit_s": fit_s,
+               "uncertainty_overhead": (full - net) / net, "nuq_fit_s": fit_s, "disparity_s": med["disparity"],
+               "overhead_vs_disparity": (full - med["disparity"]) / med["disparity"],
+               "cpu_overhead_vs_disparity": (med_cpu["predict"] - med_cpu["disparity"]) / med_cpu["disparity"],
                "cpu_s": med_cpu, "cpu_overhead": (med_cpu["predict"] - med_cpu["network"]) / med_cpu["network"],
                "nuq_queries": int(np.prod(grid) // max(1, int(pipe.nuq_query_stride)) ** 2),
                "nuq_points": int(len(pipe.nuq_train_targets_)) if nuq is not None else 0,
@@ -345,7 +354,10 @@ def pipeline_speed(args):
               f"against {row['nuq_points']} points in {row['nuq_dim']} dims) | predict {full:.3f} s -> "
               f"uncertainty adds {100 * row['uncertainty_overhead']:.1f} % (CPU time: network "
               f"{med_cpu['network']:.3f} s, data {med_cpu['data']:.3f} s, model {med_cpu['model']:.3f} s, predict "
-              f"{med_cpu['predict']:.3f} s -> {100 * row['cpu_overhead']:.1f} %)", flush=True)
+              f"{med_cpu['predict']:.3f} s -> {100 * row['cpu_overhead']:.1f} %) | predict_disparity (network + "
+              f"point estimate, no uncertainty) {med['disparity']:.3f} s -> predict adds "
+              f"{100 * row['overhead_vs_disparity']:.1f} % to it (CPU {med_cpu['disparity']:.3f} s -> "
+              f"{100 * row['cpu_overhead_vs_disparity']:.1f} %)", flush=True)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(rows, f, indent=1)

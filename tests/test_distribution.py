@@ -1,5 +1,6 @@
 import numpy as np
 import pytest
+from scipy.special import softmax as scipy_softmax
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -321,7 +322,17 @@ def test_mode_window_at_the_edge_of_the_bins_and_bad_settings():
         pmf_mode_mean(logits, [0.0, 1.0])
 
 
-def test_tiled_mode_equals_the_gather_mode_on_large_and_odd_layouts():
+def _reference_mode_mean(x, centers, dim, radius):
+    """Mode window mean from the softmax, by a mask over the bins (numpy, float64)."""
+    p = np.moveaxis(scipy_softmax(x.detach().double().numpy(), axis=dim), dim, -1)
+    c = np.asarray(centers, dtype=np.float64)
+    top = p.argmax(-1)[..., None]
+    inside = np.abs(np.arange(p.shape[-1]) - top) <= radius
+    return (p * inside * c).sum(-1) / (p * inside).sum(-1)
+
+
+@pytest.mark.parametrize("uniform", [True, False])
+def test_tiled_mode_paths_match_a_softmax_reference_on_large_and_odd_layouts(uniform):
     import torch
 
     from bayesrisk.distribution import pmf_mode_mean, pmf_point_estimate
@@ -329,11 +340,40 @@ def test_tiled_mode_equals_the_gather_mode_on_large_and_odd_layouts():
     torch.manual_seed(0)
     for shape, dim in [((2, 40, 30, 50), 1), ((5, 3000, 2), 0), ((3, 7), 1)]:
         x = torch.randn(*shape, dtype=torch.float64) * 4
-        centers = torch.linspace(0.0, 10.0, shape[dim], dtype=torch.float64)
+        K = shape[dim]
+        centers = torch.linspace(0.0, 10.0, K, dtype=torch.float64)
+        if not uniform:  # uneven centres: the window gathers them instead of using the spacing
+            centers = centers + 0.3 * torch.rand(K, dtype=torch.float64) * (10.0 / K)
+            centers, _ = centers.sort()
         for radius in (0, 2, 50):
-            with torch.no_grad():  # the tiled CPU path
-                tiled, _ = pmf_point_estimate(x, centers, dim=dim, estimate="mode", radius=radius)
-            assert torch.allclose(tiled, pmf_mode_mean(x, centers, dim=dim, radius=radius), atol=1e-9)
+            ref = _reference_mode_mean(x, centers.numpy(), dim, radius)
+            with torch.no_grad():  # the tiled CPU paths: fused with the moments, and the window alone
+                fused, _ = pmf_point_estimate(x, centers, dim=dim, estimate="mode", radius=radius)
+                alone = pmf_point_estimate(x, centers, dim=dim, estimate="mode", radius=radius, return_risk=False)
+            assert torch.equal(fused, alone)
+            np.testing.assert_allclose(fused.numpy(), ref, rtol=1e-9, atol=1e-9)
+            # logits that require grad take the untiled path: same values
+            untiled = pmf_mode_mean(x.clone().requires_grad_(True), centers, dim=dim, radius=radius)
+            np.testing.assert_allclose(untiled.numpy(), ref, rtol=1e-9, atol=1e-9)
+    x32 = torch.randn(2, 64, 9, 11) * 3  # float32 logits, as the stereo network's
+    c32 = torch.arange(64.0) * 0.5 + 0.25
+    ref = _reference_mode_mean(x32, c32.numpy(), 1, 8)
+    np.testing.assert_allclose(pmf_mode_mean(x32, c32, dim=1, radius=8).numpy(), ref, atol=2e-5)
+
+
+def test_point_estimate_without_risk_is_the_point_of_each_estimate():
+    import torch
+
+    from bayesrisk.distribution import pmf_point_estimate
+
+    torch.manual_seed(1)
+    x = torch.randn(3, 12, 5, dtype=torch.float64)
+    centers = torch.arange(12.0, dtype=torch.float64)
+    for estimate in ("mean", "median", "mode"):
+        point, _ = pmf_point_estimate(x, centers, dim=1, estimate=estimate, radius=2)
+        alone = pmf_point_estimate(x, centers, dim=1, estimate=estimate, radius=2, return_risk=False)
+        assert torch.is_tensor(alone) and alone.shape == (3, 5)
+        torch.testing.assert_close(alone, point, rtol=1e-12, atol=1e-12)
 
 
 # ------------------------------------------------------------------ numpy point estimates

@@ -185,6 +185,28 @@ def test_unfitted_pipeline_refuses_to_predict(tiny_stereo):
 
     with pytest.raises(NotFittedError):
         StereoUncertaintyPipeline().predict(*_pair(tiny_stereo))
+    with pytest.raises(NotFittedError):
+        StereoUncertaintyPipeline().predict_disparity(*_pair(tiny_stereo))
+
+
+@pytest.mark.parametrize("settings", [dict(), dict(point_estimate="mode", mode_radius=2),
+                                      dict(point_estimate="median", inference_scale=0.75)])
+def test_predict_disparity_is_the_disparity_of_predict(tiny_pipeline, tiny_stereo, settings):
+    pipe = clone(tiny_pipeline)
+    pipe.__dict__.update({k: v for k, v in tiny_pipeline.__dict__.items() if k.endswith("_")})
+    pipe.set_params(**settings)
+    left, right = _pair(tiny_stereo)
+    alone = pipe.predict_disparity(left, right)
+    full = pipe.predict(left, right, calibrated=False).disparity
+    assert alone.shape == (32, 64) and alone.dtype == np.float32
+    np.testing.assert_array_equal(alone, full)
+    l2 = torch.stack([tiny_stereo[0]["left"], tiny_stereo[1]["left"]])
+    r2 = torch.stack([tiny_stereo[0]["right"], tiny_stereo[1]["right"]])
+    batch = pipe.predict_disparity(l2, r2)
+    assert batch.shape == (2, 32, 64)
+    np.testing.assert_allclose(batch[0], alone, atol=1e-4)  # a batch rounds the convolutions differently
+    with pytest.raises(ValueError, match="differ in shape"):
+        pipe.predict_disparity(left, right[:, :20])
 
 
 def test_nuq_bandwidth_selected_by_grid_search_with_the_ause_scorer(tiny_stereo, tmp_path):

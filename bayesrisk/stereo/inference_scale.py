@@ -19,7 +19,7 @@ import torch.nn.functional as F
 
 from ..distribution import pmf_moments
 
-__all__ = ["resize_images", "resize_map", "resolve_scale", "check_max_auto_scale", "maps_to_input", "MAX_SCALE"]
+__all__ = ["resize_images", "resize_map", "resolve_scale", "check_max_auto_scale", "maps_to_input", "disparity_to_input", "MAX_SCALE"]
 
 #: the largest resize factor accepted (an enlargement of 4 costs 16x the forward's time and memory)
 MAX_SCALE = 4.0
@@ -47,6 +47,12 @@ def resize_map(maps: torch.Tensor, size) -> torch.Tensor:
     """(B, h, w) maps bilinearly resampled to ``size`` (values unchanged: rescale them yourself)."""
     return F.interpolate(maps[:, None].double() if maps.dtype == torch.float64 else maps[:, None].float(),
                          size=tuple(size), mode="bilinear", align_corners=False)[:, 0].to(maps.dtype)
+
+
+def disparity_to_input(disparity: torch.Tensor, size) -> torch.Tensor:
+    """A (B, h, w) disparity map (px, or an interval bound) of the resized pair -> (B, H, W) in px
+    of the input ``size`` (H, W): resampled and multiplied by the horizontal factor ``W / w``."""
+    return resize_map(disparity, size) * (size[1] / disparity.shape[-1])
 
 
 def resolve_scale(inference_scale, forward, left, right, centers, max_disp, max_auto_scale=1.0) -> float:
@@ -80,7 +86,7 @@ def maps_to_input(mean, data, model, bounds, size, *, data_is_variance):
     variance only when ``data_is_variance``. Returns (mean, data, model, bounds).
     """
     factor = size[1] / mean.shape[-1]  # px of the input per px of the resized pair, horizontally
-    mean, *bounds = (resize_map(t, size) * factor for t in (mean, *bounds))
+    mean, *bounds = (disparity_to_input(t, size) for t in (mean, *bounds))
     data = resize_map(data, size) * (factor ** 2 if data_is_variance else 1.0)
     model = None if model is None else resize_map(model, size) * factor ** 2
     return mean, data, model, bounds

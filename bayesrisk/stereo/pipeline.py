@@ -28,7 +28,7 @@ from .config import PipelineConfig, route_params
 from .embeddings import extract_embeddings
 from .evaluation import StereoEvaluation, evaluate_prediction
 from .inference import run_network
-from .inference_scale import check_max_auto_scale, maps_to_input, resize_images, resolve_scale
+from .inference_scale import check_max_auto_scale, disparity_to_input, maps_to_input, resize_images, resolve_scale
 from .inference_scale import resize_images as _resize, resize_map as _resize_map  # noqa: F401 (old names)
 from .model_file import (DEFAULT_PRETRAINED, PIPELINE_KIND, PRETRAINED_DIR, load_pipeline,  # noqa: F401
                          pipeline_from_checkpoint, pretrained_path, record_part, save_pipeline, training_record)
@@ -374,17 +374,10 @@ class StereoUncertaintyPipeline(BaseEstimator):
         """
         check_is_fitted(self, "model_")
         check_confidence_level(confidence_level, scalar=True)
-        single = not (torch.is_tensor(left) and left.ndim == 4)
-        lt, rt = image_pair(left, right)
-        size = tuple(lt.shape[-2:])
-        edges = torch.as_tensor(self.bin_edges_, dtype=torch.float32)
-        centers = 0.5 * (edges[1:] + edges[:-1])
-        scale = self._resolve_scale(lt, rt, centers)
+        single, lt, rt, size, edges, centers, scale = self._network_input(left, right)
         if scale != 1.0 and return_pmf:
             raise ValueError("return_pmf=True needs inference_scale=1 (the PMF lives on the bins of the "
                              f"resized pair); this prediction used inference_scale={scale:.3g}")
-        if scale != 1.0:
-            lt, rt = resize_images(lt, scale), resize_images(rt, scale)
         data_strategy, model_strategy = self._strategies()
         mean, data, model, logits = model_strategy.maps(self._forward, lt, rt, data_strategy, centers)
         calibration = getattr(self, "calibration_", None) if calibrated else None
@@ -402,6 +395,39 @@ class StereoUncertaintyPipeline(BaseEstimator):
         return StereoPrediction.from_tensors(
             mean, data, model, *bounds, confidence_level=confidence_level, inference_scale=scale, single=single,
             pmf=torch.softmax(logits, dim=1) if return_pmf else None)
+
+    @torch.no_grad()
+    def predict_disparity(self, left, right) -> np.ndarray:
+        """The disparity map alone, px of the input images: float32 (H, W), or (B, H, W) for a
+        (B, 3, H, W) batch tensor.
+
+        The network and the ``point_estimate`` of its PMF only: no uncertainty maps, no NUQ
+        search, no interval (the cost of a plain stereo network; docs/performance.md). The values
+        are :meth:`predict`'s ``disparity`` (with ``model_uncertainty="mc_dropout"``: the
+        deterministic network's, not the mean of the passes). Same inputs as :meth:`predict`.
+        """
+        check_is_fitted(self, "model_")
+        single, lt, rt, size, _, centers, scale = self._network_input(left, right)
+        logits, _ = self._forward(lt, rt)
+        disparity = self._strategies()[0].point(logits, centers)
+        if scale != 1.0:
+            disparity = disparity_to_input(disparity, size)
+        out = disparity.numpy().astype(np.float32, copy=False)
+        return out[0] if single else out
+
+    def _network_input(self, left, right):
+        """The checked pair, resized for this prediction: ``(single, left, right, size, edges,
+        centers, scale)`` with (B, 3, h, w) tensors, the input ``size`` (H, W), the bin edges and
+        centres (px of the resized pair) and the resize factor."""
+        single = not (torch.is_tensor(left) and left.ndim == 4)
+        lt, rt = image_pair(left, right)
+        size = tuple(lt.shape[-2:])
+        edges = torch.as_tensor(self.bin_edges_, dtype=torch.float32)
+        centers = 0.5 * (edges[1:] + edges[:-1])
+        scale = self._resolve_scale(lt, rt, centers)
+        if scale != 1.0:
+            lt, rt = resize_images(lt, scale), resize_images(rt, scale)
+        return single, lt, rt, size, edges, centers, scale
 
     def _resolve_scale(self, lt, rt, centers) -> float:
         """The resize factor of this prediction (``inference_scale``; "auto": see the class doc)."""

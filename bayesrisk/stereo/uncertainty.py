@@ -72,6 +72,11 @@ class DataUncertainty(ABC):
         point, risk = pmf_point_estimate(logits, centers, dim=1, estimate=self.point_estimate, radius=self.mode_radius)
         return point, self.data_map(logits, risk)
 
+    def point(self, logits: torch.Tensor, centers: torch.Tensor) -> torch.Tensor:
+        """The (B, H, W) disparity alone (px): the same values as ``self(logits, centers)[0]``."""
+        return pmf_point_estimate(logits, centers, dim=1, estimate=self.point_estimate, radius=self.mode_radius,
+                                  return_risk=False)
+
     @abstractmethod
     def data_map(self, logits: torch.Tensor, var: torch.Tensor) -> torch.Tensor:
         """(B, H, W) map from the logits and the expected squared error of the point (px**2)."""
