@@ -45,6 +45,7 @@ _EXPORTS = {
     "rank_for_labeling": "bayesrisk.acquisition",
     "active_learning_curve": "bayesrisk.acquisition",
     "ShiftReference": "bayesrisk.shift",
+    "CombinedShiftReference": "bayesrisk.shift",
     "batch_statistics": "bayesrisk.shift",
 }
 

@@ -211,6 +211,30 @@ def _write_pair(writers: dict, out: Path, stem: str, overwrite: bool) -> None:
         j.unlink(missing_ok=True)
 
 
+def _prediction_means(pipe, pred, left, right) -> str:
+    """The means the ``ok`` line of ``predict`` prints, each labelled calibrated or raw.
+
+    A calibrated pipeline predicts ``a U_d`` and ``b tau**2``; its raw ``tau**2`` is printed too,
+    since ``b tau**2`` is 0 everywhere when b = 0 (the shipped model).
+    """
+    calibration = getattr(pipe, "calibration_", None)
+    text = f"mean disparity {pred.disparity.mean():.2f} px, "
+    if calibration is None:
+        text += f"mean U_d {pred.data_uncertainty.mean():.3f} px² (raw)"
+        if pred.model_uncertainty is not None:
+            text += f", mean τ² {pred.model_uncertainty.mean():.3g} px² (raw)"
+        return text
+    text += f"mean a·U_d {pred.data_uncertainty.mean():.3f} px² (calibrated, a = {calibration['data_scale']:.3g})"
+    if pred.model_uncertainty is None:
+        return text
+    b = float(calibration["model_scale"])
+    # the calibrated map is b tau**2 exactly; with b = 0 only a raw prediction (a second pass) has tau**2
+    raw = (pred.model_uncertainty.mean() / b if b > 0
+           else pipe.predict(left, right, calibrated=False).model_uncertainty.mean())
+    return text + (f", mean b·τ² {pred.model_uncertainty.mean():.3g} px² (calibrated, b = {b:.3g}), "
+                   f"mean τ² {raw:.3g} px² (raw)")
+
+
 def _cmd_predict(args) -> int:
     from .stereo.io import read_image
     from .stereo.pipeline import StereoUncertaintyPipeline
@@ -245,11 +269,7 @@ def _cmd_predict(args) -> int:
                 # a second network pass: the raw per-cell quantity the reference summarises
                 values = tools.shift_values(pipe, left_img, right_img, quantity=args.shift_quantity)
                 print(reference.score([values], names=[lp.name]).summary_line())
-            print(f"ok   {lp.name}: mean disparity {pred.disparity.mean():.2f} px, "
-                  f"mean U_d {pred.data_uncertainty.mean():.3f} px², mean τ² {pred.model_uncertainty.mean():.3f} px²"
-                  if pred.model_uncertainty is not None else
-                  f"ok   {lp.name}: mean disparity {pred.disparity.mean():.2f} px, "
-                  f"mean U_d {pred.data_uncertainty.mean():.3f} px²")
+            print(f"ok   {lp.name}: {_prediction_means(pipe, pred, left_img, right_img)}")
         except Exception as exc:  # report per-file failures and go on with the rest
             failures += 1
             print(f"FAIL {lp.name}: {type(exc).__name__}: {_message(exc)}", file=sys.stderr)

@@ -10,6 +10,12 @@ reference images, a z-score of the *logarithm* of the statistic (a constant fact
 upper quantile. A pair whose statistics lie above (nearly) all reference images is flagged
 as out of the training domain.
 
+Several quantities of the same images (say ``tau^2`` and the data uncertainty, which catch
+different kinds of shift) combine in :class:`CombinedShiftReference`: each quantity's score
+becomes a Gaussian tail probability against its reference, and a pair is as shifted as its
+most extreme quantity (Bonferroni-corrected), so one quantity that sees nothing does not
+dilute another that sees the shift.
+
 ``ShiftReference`` is torch-free; :mod:`bayesrisk.stereo.tools` builds one from a
 fitted :class:`~bayesrisk.stereo.StereoUncertaintyPipeline`.
 """
@@ -18,15 +24,19 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.stats import norm
 from sklearn.base import BaseEstimator
 from sklearn.utils import check_random_state
 from sklearn.utils.validation import check_is_fitted
 
-__all__ = ["batch_statistics", "ShiftReference", "ShiftReport", "roc_auc"]
+__all__ = ["batch_statistics", "ShiftReference", "ShiftReport", "CombinedShiftReference", "combine_shift_reports",
+           "roc_auc"]
 
 _TINY = 1e-300
 #: floor of the reference's log-statistic spread (1 %): keeps z finite for identical references
 _MIN_LOG_STD = 0.01
+#: floor of the spread of the reference images' own scores (standardized scores at most 10x the score)
+_MIN_SCORE_STD = 0.1
 
 
 def _as_batches(values, groups=None, masks=None) -> list:
@@ -152,9 +162,20 @@ class ShiftReport:
         (about ``1 - pixel_quantile`` in domain).
     score : ndarray of shape (n,)
         The shift score: mean z-score over the statistics (larger = more unlike the
-        training data); use it to rank or threshold images.
+        training data); use it to rank or threshold images. A combined report
+        (:func:`combine_shift_reports`): the largest standardized score over the quantities.
     flagged : ndarray of bool, shape (n,)
-        Some statistic lies at or above the reference's ``flag_percentile``.
+        Some statistic lies at or above the reference's ``flag_percentile`` (combined: the
+        Bonferroni ``tail_probability`` is at most ``alpha``).
+    score_std : float or None
+        Std s of the reference images' own scores (None for a combined report, whose score
+        is already standardized).
+    tail_probability : ndarray of shape (n,) or None
+        One-sided Gaussian tail ``P(Z > score / s)``: about uniform on in-domain images, small
+        when shifted (combined: the Bonferroni bound ``min(1, m * smallest tail)`` over the m
+        quantities).
+    statistic_quantities : list of str or None
+        What each statistic column summarises, for a combined report (None: ``quantity``).
     """
 
     names: list
@@ -168,6 +189,9 @@ class ShiftReport:
     pixel_quantile: float
     n_reference: int
     quantity: str = "tau^2"
+    score_std: float | None = None
+    tail_probability: np.ndarray | None = None
+    statistic_quantities: list | None = None
 
     def __len__(self) -> int:
         return len(self.names)
@@ -176,14 +200,18 @@ class ShiftReport:
         """One human-readable line about image ``i``."""
         j = int(np.argmax(self.percentile[i]))
         verdict = ("UNLIKE the training data" if self.flagged[i] else "within the training range")
-        return (f"shift {self.names[i]}: {self.statistic_names[j]} {self.quantity} above "
+        quantity = self.quantity if self.statistic_quantities is None else self.statistic_quantities[j]
+        return (f"shift {self.names[i]}: {self.statistic_names[j]} {quantity} above "
                 f"{self.percentile[i, j]:.0f}% of {self.n_reference} reference images "
                 f"(score {self.score[i]:+.2f}), {100 * self.exceed_fraction[i]:.1f}% of its values above "
                 f"the reference {100 * self.pixel_quantile:g}th percentile: {verdict}")
 
     def to_markdown(self) -> str:
         """Markdown table: one row per image."""
-        head = ["image", *(f"{s} %ile" for s in self.statistic_names), "> ref q (%)", "score", "shifted"]
+        quantities = self.statistic_quantities
+        head = ["image", *(f"{s} %ile" if quantities is None else f"{q} {s} %ile"
+                           for q, s in zip(quantities or self.statistic_names, self.statistic_names)),
+                "> ref q (%)", "score", "shifted"]
         rows = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
         for i, name in enumerate(self.names):
             cells = [str(name), *(f"{p:.0f}" for p in self.percentile[i]),
@@ -219,6 +247,9 @@ class ShiftReference(BaseEstimator):
     statistic_names_ : list of str
     log_mean_, log_std_ : ndarray of shape (n_stats,)
         Mean and std of the log statistics (std floored at 0.01, i.e. 1 %).
+    score_std_ : float
+        Std of the reference images' own scores (floored at 0.1), the unit of the tail
+        probability.
     pixel_threshold_ : float
         ``pixel_quantile`` of the pooled reference values.
 
@@ -280,6 +311,8 @@ class ShiftReference(BaseEstimator):
         self.statistic_names_ = names
         self.log_mean_ = logs.mean(axis=0)
         self.log_std_ = np.maximum(logs.std(axis=0, ddof=1), _MIN_LOG_STD)
+        own = ((logs - self.log_mean_) / self.log_std_).mean(axis=1)
+        self.score_std_ = max(float(own.std(ddof=1)), _MIN_SCORE_STD)
         self.pixel_threshold_ = float(np.quantile(pooled, float(self.pixel_quantile)))
         self.n_reference_ = len(stats)
         return self
@@ -305,6 +338,7 @@ class ShiftReference(BaseEstimator):
         ties = (ref[None, :, :] == stats[:, None, :]).sum(axis=1)
         percentile = 100.0 * (below + 0.5 * ties) / len(ref)
         z = (np.log(np.maximum(stats, _TINY)) - self.log_mean_) / self.log_std_
+        score = z.mean(axis=1)
         exceed = np.array([float(np.mean(b > self.pixel_threshold_)) for b in batches])
         if names is None:
             names = [str(i) for i in range(len(batches))]
@@ -313,8 +347,149 @@ class ShiftReference(BaseEstimator):
             raise ValueError(f"{len(names)} names for {len(batches)} images")
         return ShiftReport(
             names=names, statistic_names=list(self.statistic_names_), statistics=stats,
-            percentile=percentile, zscore=z, exceed_fraction=exceed, score=z.mean(axis=1),
+            percentile=percentile, zscore=z, exceed_fraction=exceed, score=score,
             flagged=(percentile >= float(self.flag_percentile)).any(axis=1),
             pixel_quantile=float(self.pixel_quantile), n_reference=int(self.n_reference_),
-            quantity=str(self.quantity),
+            quantity=str(self.quantity), score_std=self.score_std_, tail_probability=norm.sf(score / self.score_std_),
         )
+
+
+def combine_shift_reports(reports, *, alpha=0.05) -> ShiftReport:
+    """One report of the same images from the reports of several quantities: a pair is as
+    shifted as its most extreme quantity.
+
+    Each report's score is standardized by its reference's spread (``score / s``, whose
+    Gaussian tail is the report's ``tail_probability``); the combined ``score`` is the largest
+    standardized score, ``tail_probability`` the Bonferroni bound ``min(1, m * smallest
+    tail)``, and a pair is ``flagged`` when that bound is at most ``alpha`` (not when any
+    quantity flags it: the union of the per-quantity percentile flags raises the false
+    alarms m-fold, 44 % of the in-domain pairs on the shipped model, docs/uncertainty_tools.md
+    §4). The statistic columns are concatenated (``statistic_quantities`` says whose),
+    ``exceed_fraction`` is the largest.
+
+    Parameters
+    ----------
+    reports : sequence of ShiftReport
+        Of the same images in the same order, each from :meth:`ShiftReference.score`.
+    alpha : float in (0, 1), default=0.05
+        Share of in-domain pairs flagged, under the Gaussian model of the scores.
+
+    Returns
+    -------
+    ShiftReport
+        ``quantity`` reads ``"any of <q1>, <q2>, ..."``.
+    """
+    reports = list(reports)
+    if not reports:
+        raise ValueError("combine_shift_reports needs at least one report")
+    if not 0 < float(alpha) < 1:
+        raise ValueError(f"alpha must lie in (0, 1), got {alpha!r}")
+    names = reports[0].names
+    for r in reports[1:]:
+        if r.names != names:
+            raise ValueError(f"the reports score different images: {r.names[:3]}... vs {names[:3]}...")
+    for r in reports:
+        if r.score_std is None:
+            raise ValueError(f"report of {r.quantity!r} is not a single-quantity report of ShiftReference.score")
+    standardized = np.stack([r.score / r.score_std for r in reports])
+    tail = np.minimum(1.0, len(reports) * np.min([r.tail_probability for r in reports], axis=0))
+    return ShiftReport(
+        names=list(names),
+        statistic_names=[s for r in reports for s in r.statistic_names],
+        statistics=np.hstack([r.statistics for r in reports]),
+        percentile=np.hstack([r.percentile for r in reports]),
+        zscore=np.hstack([r.zscore for r in reports]),
+        exceed_fraction=np.max([r.exceed_fraction for r in reports], axis=0),
+        score=standardized.max(axis=0),
+        flagged=tail <= float(alpha),
+        pixel_quantile=reports[0].pixel_quantile,
+        n_reference=min(r.n_reference for r in reports),
+        quantity="any of " + ", ".join(r.quantity for r in reports),
+        tail_probability=tail,
+        statistic_quantities=[r.quantity for r in reports for _ in r.statistic_names],
+    )
+
+
+class CombinedShiftReference(BaseEstimator):
+    """Shift references of several quantities of the same images, scored together
+    (:func:`combine_shift_reports`: as shifted as the most extreme quantity).
+
+    Parameters
+    ----------
+    quantities : sequence of str, default=("tau^2", "U_d")
+        Names of the quantities (keys of the values passed to ``fit`` and ``score``).
+    reference_params : dict or None
+        Parameters of every :class:`ShiftReference` (not ``quantity``).
+    alpha : float in (0, 1), default=0.05
+        Bonferroni level of the combined flag.
+
+    Attributes
+    ----------
+    references_ : dict quantity -> fitted ShiftReference
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from bayesrisk.shift import CombinedShiftReference
+    >>> rng = np.random.default_rng(0)
+    >>> ref = CombinedShiftReference(quantities=("a", "b")).fit(
+    ...     {"a": [rng.gamma(2.0, 1.0, 500) for _ in range(20)], "b": [rng.gamma(2.0, 1.0, 500) for _ in range(20)]})
+    >>> new = {"a": [rng.gamma(2.0, 1.0, 500)] * 2, "b": [rng.gamma(2.0, 1.0, 500), rng.gamma(2.0, 5.0, 500)]}
+    >>> report = ref.score(new)                            # only "b" sees the second image shifted
+    >>> report.flagged.tolist()
+    [False, True]
+    """
+
+    def __init__(self, quantities=("tau^2", "U_d"), reference_params=None, alpha=0.05):
+        self.quantities = quantities
+        self.reference_params = reference_params
+        self.alpha = alpha
+
+    @property
+    def quantity(self) -> str:
+        """The combined report's label, ``"any of <q1>, <q2>, ..."``."""
+        return "any of " + ", ".join(str(q) for q in self.quantities)
+
+    def _values(self, values):
+        names = [str(q) for q in self.quantities]
+        if not names or len(set(names)) != len(names):
+            raise ValueError(f"quantities must be distinct names, at least one, got {self.quantities!r}")
+        missing = [q for q in names if q not in values]
+        if missing:
+            raise ValueError(f"values has no {missing} (it has {sorted(values)})")
+        return {q: values[q] for q in names}
+
+    def fit(self, values):
+        """Fit one :class:`ShiftReference` per quantity.
+
+        Parameters
+        ----------
+        values : mapping quantity -> per-image values (as :meth:`ShiftReference.fit`)
+            Of the same reference images for every quantity.
+
+        Returns
+        -------
+        self
+        """
+        params = dict(self.reference_params or {})
+        if "quantity" in params:
+            raise ValueError("reference_params must not set 'quantity' (it comes from quantities)")
+        self.references_ = {q: ShiftReference(**params, quantity=q).fit(v) for q, v in self._values(values).items()}
+        return self
+
+    def score(self, values, *, names=None) -> ShiftReport:
+        """Combined shift report (:func:`combine_shift_reports`) of new images.
+
+        Parameters
+        ----------
+        values : mapping quantity -> per-image values, of the same images for every quantity
+        names : sequence of str, optional
+
+        Returns
+        -------
+        ShiftReport
+        """
+        check_is_fitted(self, "references_")
+        values = self._values(values)
+        return combine_shift_reports([self.references_[q].score(v, names=names) for q, v in values.items()],
+                                     alpha=self.alpha)

@@ -126,3 +126,24 @@ def test_stereo_pairs_ranked_by_tau2(tiny_pipeline, tiny_stereo):
     assert len(top) == 1
     with pytest.raises(ValueError, match="statistic"):
         rank_pairs_for_labeling(tiny_pipeline, Mixed(), statistic="median")
+
+
+def test_stereo_pairs_ranked_by_raw_tau2_when_calibration_has_no_model_part(tiny_pipeline, tiny_stereo):
+    import copy
+
+    from bayesrisk.stereo.tools import rank_pairs_for_labeling
+
+    pipe = copy.deepcopy(tiny_pipeline)
+    # model scale 0 (as the shipped model's): the calibrated tau^2 map is 0 on every pair
+    pipe.calibration_ = {"data_scale": 2.0, "model_scale": 0.0, "scores": np.linspace(0.1, 3.0, 50)}
+    s = tiny_stereo[0]
+    assert float(np.max(pipe.predict(s["left"], s["right"]).model_uncertainty)) == 0.0
+    order, scores = rank_pairs_for_labeling(pipe, tiny_stereo, by="model")
+    raw = [float(np.mean(tiny_pipeline.predict(tiny_stereo[i]["left"], tiny_stereo[i]["right"]).model_uncertainty))
+           for i in range(len(tiny_stereo))]
+    np.testing.assert_allclose(scores, raw)                    # the raw tau^2, not b tau^2 = 0
+    assert scores.min() > 0 and np.array_equal(order, np.argsort(-np.array(raw), kind="stable"))
+    # "total" and "data" stay the calibrated maps: a U_d + b tau^2 = 2 U_d here
+    _, total = rank_pairs_for_labeling(pipe, tiny_stereo, by="total", statistic="p90")
+    _, data = rank_pairs_for_labeling(tiny_pipeline, tiny_stereo, by="data", statistic="p90")
+    np.testing.assert_allclose(total, 2.0 * data, rtol=1e-5)

@@ -1,10 +1,11 @@
 """Domain-shift report: statistics, percentile ranks, scale-freeness, AUROC, stereo, CLI."""
+import re
 import warnings
 
 import numpy as np
 import pytest
 
-from bayesrisk.shift import ShiftReference, batch_statistics, roc_auc
+from bayesrisk.shift import CombinedShiftReference, ShiftReference, batch_statistics, combine_shift_reports, roc_auc
 
 
 @pytest.fixture
@@ -44,6 +45,49 @@ def test_scale_free(reference_maps, rng):
     np.testing.assert_allclose(a.percentile, b.percentile)
     np.testing.assert_allclose(a.score, b.score, atol=1e-9)
     np.testing.assert_array_equal(a.exceed_fraction, b.exceed_fraction)
+
+
+def test_combined_reference_flags_a_shift_seen_by_one_quantity(reference_maps, rng):
+    other = [rng.lognormal(0.0, 0.5, size=(16, 16)) * rng.uniform(0.8, 1.25) for _ in range(30)]
+    ref = CombinedShiftReference(quantities=("tau^2", "U_d")).fit({"tau^2": reference_maps, "U_d": other})
+    n = 10
+    tau2 = [rng.gamma(2.0, 1.0, size=(16, 16)) for _ in range(2 * n)]
+    u_d = [rng.lognormal(0.0, 0.5, size=(16, 16)) * (1.0 if i < n else 4.0) for i in range(2 * n)]
+    rep = ref.score({"tau^2": tau2, "U_d": u_d})              # the last n: shifted in U_d only
+    singles = [ref.references_[q].score(v) for q, v in (("tau^2", tau2), ("U_d", u_d))]
+    np.testing.assert_allclose(rep.score, np.max([r.score / r.score_std for r in singles], axis=0))
+    np.testing.assert_allclose(rep.tail_probability,
+                               np.minimum(1.0, 2 * np.min([r.tail_probability for r in singles], axis=0)))
+    assert roc_auc(rep.score[:n], rep.score[n:]) == 1.0 and rep.flagged[n:].all()
+    np.testing.assert_array_equal(rep.flagged, rep.tail_probability <= 0.05)
+    assert np.median(rep.tail_probability[:n]) > 0.2 and rep.tail_probability[n:].max() < 1e-3
+    assert roc_auc(rep.score[:n], rep.score[n:]) > roc_auc(np.mean([r.score for r in singles], axis=0)[:n],
+                                                           np.mean([r.score for r in singles], axis=0)[n:]) - 1e-12
+    assert rep.statistics.shape == (2 * n, 6) and rep.quantity == ref.quantity == "any of tau^2, U_d"
+    line = rep.summary_line(n)
+    assert "U_d above 100% of 30 reference images" in line and "UNLIKE" in line
+    assert "| U_d p99 %ile |" in rep.to_markdown()
+    # in domain, a single quantity's tail probability is about uniform
+    assert 0.2 < np.median(singles[0].tail_probability) < 0.8
+
+
+def test_combined_reference_errors(reference_maps):
+    ref = CombinedShiftReference(quantities=("a", "b")).fit({"a": reference_maps, "b": reference_maps})
+    with pytest.raises(ValueError, match=r"no \['b'\]"):
+        ref.score({"a": reference_maps})
+    with pytest.raises(ValueError, match="distinct"):
+        CombinedShiftReference(quantities=("a", "a")).fit({"a": reference_maps})
+    with pytest.raises(ValueError, match="quantity"):
+        CombinedShiftReference(quantities=("a",), reference_params={"quantity": "x"}).fit({"a": reference_maps})
+    single = ShiftReference().fit(reference_maps)
+    with pytest.raises(ValueError, match="different images"):
+        combine_shift_reports([single.score(reference_maps[:2]), single.score(reference_maps[:3])])
+    with pytest.raises(ValueError, match="single-quantity"):
+        combine_shift_reports([ref.score({"a": reference_maps, "b": reference_maps})])
+    with pytest.raises(ValueError, match="at least one"):
+        combine_shift_reports([])
+    with pytest.raises(ValueError, match="alpha"):
+        combine_shift_reports([single.score(reference_maps[:2])], alpha=1.0)
 
 
 def test_roc_auc_by_hand():
@@ -172,7 +216,26 @@ def test_stereo_shift_quantities(tiny_pipeline, tiny_stereo, tmp_path, capsys):
                  "--formats", "npy", "--shift-report", "--shift-quantity", "distance"]) == 0
     out = capsys.readouterr().out
     assert "shift im3.png:" in out and "NN distance above" in out
+    # the ok line labels the calibrated means and adds the raw tau^2 (b tau^2 is 0 with b = 0)
+    assert "mean b·τ² 0 px² (calibrated, b = 0)" in out and "(calibrated, a = 1)" in out
+    assert float(re.search(r"mean τ² (\S+) px² \(raw\)", out).group(1)) > 0
 
+
+
+def test_predict_line_prints_the_raw_tau2_whatever_the_model_scale(tiny_pipeline, tiny_stereo):
+    import copy
+
+    from bayesrisk.cli import _prediction_means
+
+    s = tiny_stereo[0]
+    line = _prediction_means(tiny_pipeline, tiny_pipeline.predict(s["left"], s["right"]), s["left"], s["right"])
+    tau2 = re.search(r"mean τ² (\S+) px² \(raw\)", line).group(1)
+    assert "mean U_d" in line and "calibrated" not in line and float(tau2) > 0
+    for b in (0.0, 0.5):  # b = 0: a second, raw pass; b > 0: the calibrated mean / b
+        pipe = copy.deepcopy(tiny_pipeline)
+        pipe.calibration_ = {"data_scale": 1.0, "model_scale": b, "scores": np.linspace(0.1, 3.0, 50)}
+        line = _prediction_means(pipe, pipe.predict(s["left"], s["right"]), s["left"], s["right"])
+        assert f"(calibrated, b = {b:g}), mean τ² {tau2} px² (raw)" in line
 
 def test_stereo_shift_data_quantity(tiny_pipeline, tiny_stereo):
     from bayesrisk.stereo.synthetic import SyntheticStereo
@@ -190,3 +253,30 @@ def test_stereo_shift_data_quantity(tiny_pipeline, tiny_stereo):
     assert "U_d" in shift_report(tiny_pipeline, ref, tiny_stereo).summary_line(0)
     with pytest.raises(ValueError, match="needs images"):
         shift_reference_from_embeddings(tiny_pipeline, quantity="data")
+
+
+def test_stereo_combined_shift_reference(tiny_pipeline, tiny_stereo):
+    from bayesrisk.shift import CombinedShiftReference
+    from bayesrisk.stereo.synthetic import SyntheticStereo
+    from bayesrisk.stereo.tools import (shift_reference_from_dataset, shift_reference_from_embeddings,
+                                        shift_report, shift_values)
+
+    s = tiny_stereo[0]
+    every = shift_values(tiny_pipeline, s["left"], s["right"], quantity="any")
+    assert sorted(every) == ["data", "distance", "tau2"]
+    held_out = SyntheticStereo(4, height=32, width=64, max_disp=16, seed=7, with_occluded=False)
+    ref = shift_reference_from_dataset(tiny_pipeline, held_out, quantity="any", percentiles=(90,))
+    assert isinstance(ref, CombinedShiftReference) and list(ref.quantities) == ["tau^2", "NN distance", "U_d"]
+    assert ref.references_["U_d"].statistic_names_ == ["mean", "p90"]
+    rep = shift_report(tiny_pipeline, ref, tiny_stereo)
+    assert len(rep) == 4 and rep.statistics.shape == (4, 6) and rep.quantity == "any of tau^2, NN distance, U_d"
+    single = shift_report(tiny_pipeline, ref.references_["U_d"], tiny_stereo)
+    assert np.all(rep.score >= single.score / single.score_std - 1e-12)
+    pair = shift_reference_from_dataset(tiny_pipeline, held_out, quantity=("tau2", "data"))
+    assert list(pair.quantities) == ["tau^2", "U_d"] and len(shift_report(tiny_pipeline, pair, tiny_stereo)) == 4
+    with pytest.raises(ValueError, match="leave quantity=None"):
+        shift_report(tiny_pipeline, ref, tiny_stereo, quantity="tau2")
+    with pytest.raises(ValueError, match="needs images"):
+        shift_reference_from_embeddings(tiny_pipeline, quantity="any")
+    with pytest.raises(ValueError, match="distinct"):
+        shift_reference_from_dataset(tiny_pipeline, held_out, quantity=("tau2", "tau2"))

@@ -16,7 +16,7 @@ from sklearn.utils.validation import check_is_fitted
 
 from ..curation import noise_scores
 from ..selection import accepted_pixels
-from ..shift import ShiftReference
+from ..shift import CombinedShiftReference, ShiftReference
 
 __all__ = [
     "accepted_pixels",
@@ -26,6 +26,7 @@ __all__ = [
     "rank_noisy_pixels",
     "rank_pairs_for_labeling",
     "SHIFT_QUANTITIES",
+    "ANY_QUANTITY",
     "shift_values",
     "shift_reference_from_dataset",
     "shift_reference_from_embeddings",
@@ -62,20 +63,23 @@ def write_mask_png(path, mask, *, overwrite=False):
     return atomic_write_bytes(buf.tobytes(), path, overwrite=overwrite)
 
 
-def predict_dataset(pipe, dataset):
+def predict_dataset(pipe, dataset, *, calibrated=True):
     """Yield ``(index, name, sample, prediction)`` for every sample of ``dataset``.
 
     Parameters
     ----------
     pipe : fitted StereoUncertaintyPipeline
     dataset : sequence of stereo samples (``left``, ``right`` tensors (3, H, W))
+    calibrated : bool, default=True
+        Passed to ``pipe.predict``: False gives the raw maps (PMF variance, ``tau^2``) of a
+        calibrated pipeline.
     """
     check_is_fitted(pipe, "model_")
     if len(dataset) == 0:
         raise ValueError("dataset is empty")
     for i in range(len(dataset)):
         sample = dataset[i]
-        yield i, _name(sample, i), sample, pipe.predict(sample["left"], sample["right"])
+        yield i, _name(sample, i), sample, pipe.predict(sample["left"], sample["right"], calibrated=calibrated)
 
 
 def _model_map(pred, name):
@@ -176,7 +180,11 @@ def rank_pairs_for_labeling(pipe, dataset, *, by="model", statistic="mean", n=No
     pipe : fitted StereoUncertaintyPipeline
     dataset : samples with ``left`` and ``right`` (ground truth not needed)
     by : {"model", "total", "data"}, default="model"
-        Map that scores the pixels (``tau^2`` by default).
+        Map that scores the pixels. "model": the raw NUQ ``tau^2`` (uncalibrated, as
+        :func:`shift_values`: a calibrated pipeline's ``b tau^2`` is 0 everywhere when b = 0,
+        as for the shipped model, and would rank nothing); "total" and "data": the maps
+        ``pipe.predict`` returns, i.e. the calibrated ``a U_d + b tau^2`` and ``a U_d`` of a
+        calibrated pipeline (the raw ones otherwise).
     statistic : {"mean", "p90", "p95", "p99"}, default="mean"
         How a pair's map is summarised ("p90": its 90th percentile, which favours pairs
         with an unfamiliar region over uniformly harder ones).
@@ -188,14 +196,14 @@ def rank_pairs_for_labeling(pipe, dataset, *, by="model", statistic="mean", n=No
     order : ndarray of int
         Dataset indices, most informative first.
     scores : ndarray of shape (len(dataset),)
-        Each pair's statistic (dataset order), px**2.
+        Each pair's statistic (dataset order), px**2 of the input.
     """
     if by not in ("model", "total", "data"):
         raise ValueError(f"by must be 'model', 'total' or 'data', got {by!r}")
     if statistic not in _PAIR_STATISTICS:
         raise ValueError(f"statistic must be one of {_PAIR_STATISTICS}, got {statistic!r}")
     scores = []
-    for _, name, _, pred in predict_dataset(pipe, dataset):
+    for _, name, _, pred in predict_dataset(pipe, dataset, calibrated=by != "model"):
         if by == "model":
             _model_map(pred, name)
         scores.append(_pair_statistic(pred.decomposition.get(by), statistic))
@@ -209,12 +217,28 @@ def rank_pairs_for_labeling(pipe, dataset, *, by="model", statistic="mean", n=No
 SHIFT_QUANTITIES = {"tau2": "tau^2", "distance": "NN distance", "data": "U_d"}
 #: the quantities read from NUQ's query cells (the others come from the prediction's maps)
 _NUQ_QUANTITIES = ("tau2", "distance")
+#: the ``quantity`` of a reference that combines all of SHIFT_QUANTITIES (a pair is flagged
+#: when any of them is extreme, :class:`~bayesrisk.shift.CombinedShiftReference`)
+ANY_QUANTITY = "any"
 
 
 def _check_quantity(quantity):
     if not isinstance(quantity, str) or quantity not in SHIFT_QUANTITIES:
         raise ValueError(f"quantity must be one of {tuple(SHIFT_QUANTITIES)}, got {quantity!r}")
     return quantity
+
+
+def _reference_quantities(quantity):
+    """The stereo quantities of a reference's ``quantity``: one name, ``"any"`` (all) or a
+    sequence of names (combined). Returns (list of names, combined?)."""
+    if isinstance(quantity, str):
+        if quantity == ANY_QUANTITY:
+            return list(SHIFT_QUANTITIES), True
+        return [_check_quantity(quantity)], False
+    names = [_check_quantity(q) for q in quantity]
+    if not names or len(set(names)) != len(names):
+        raise ValueError(f"a combined quantity needs distinct names of {tuple(SHIFT_QUANTITIES)}, got {quantity!r}")
+    return names, True
 
 
 def _check_nuq(pipe):
@@ -274,14 +298,13 @@ def shift_values(pipe, left, right, quantity="tau2"):
     ----------
     pipe : fitted StereoUncertaintyPipeline with NUQ
     left, right : a pair, as for ``pipe.predict`` (one pair)
-    quantity : {"tau2", "distance", "data"} or a sequence of them, default="tau2"
+    quantity : {"tau2", "distance", "data"}, "any" (all three) or a sequence of them, default="tau2"
 
     Returns
     -------
-    ndarray of shape (n_cells,), or a dict quantity -> array for a sequence
+    ndarray of shape (n_cells,), or a dict quantity -> array for "any" or a sequence
     """
-    many = not isinstance(quantity, str)
-    names = [_check_quantity(q) for q in (quantity if many else [quantity])]
+    names, many = _reference_quantities(quantity)
     out = {}
     if any(q in _NUQ_QUANTITIES for q in names):
         Z = _query_features(pipe, left, right)
@@ -294,33 +317,48 @@ def shift_values(pipe, left, right, quantity="tau2"):
     return out if many else out[names[0]]
 
 
-def _dataset_values(pipe, dataset, quantity):
+def _dataset_values(pipe, dataset, quantities):
+    """Names of the pairs and, per quantity, the list of their per-cell values."""
     if len(dataset) == 0:
         raise ValueError("dataset is empty")
-    names, values = [], []
+    if any(q in _NUQ_QUANTITIES for q in quantities):
+        _check_nuq(pipe)
+    names, values = [], {q: [] for q in quantities}
     for i in range(len(dataset)):
         sample = dataset[i]
         names.append(_name(sample, i))
-        values.append(shift_values(pipe, sample["left"], sample["right"], quantity))
+        for q, v in shift_values(pipe, sample["left"], sample["right"], tuple(quantities)).items():
+            values[q].append(v)
     return names, values
 
 
-def shift_reference_from_dataset(pipe, dataset, *, quantity="tau2", **reference_params) -> ShiftReference:
-    """A :class:`~bayesrisk.shift.ShiftReference` from in-domain images.
+def shift_reference_from_dataset(pipe, dataset, *, quantity="tau2",
+                                 **reference_params) -> ShiftReference | CombinedShiftReference:
+    """A shift reference from in-domain images.
 
     Parameters
     ----------
     pipe : fitted StereoUncertaintyPipeline (with NUQ)
     dataset : in-domain samples, ideally not the training images (a validation split)
-    quantity : {"tau2", "distance", "data"}, default="tau2"
-        What is summarised per image (:func:`shift_values`).
-    **reference_params : passed to ``ShiftReference``.
+    quantity : {"tau2", "distance", "data", "any"} or a sequence of the first three, default="tau2"
+        What is summarised per image (:func:`shift_values`). "any" or a sequence: a
+        :class:`~bayesrisk.shift.CombinedShiftReference` of those quantities ("any": all
+        three), whose report flags a pair when any of them is extreme (the data
+        uncertainty and ``tau^2`` catch different shifts, docs/uncertainty_tools.md §4).
+    **reference_params : passed to every ``ShiftReference``.
+
+    Returns
+    -------
+    ShiftReference, or CombinedShiftReference (its quantities: the report labels of
+    ``SHIFT_QUANTITIES``)
     """
-    _check_quantity(quantity)
-    if quantity in _NUQ_QUANTITIES:
-        _check_nuq(pipe)
-    _, values = _dataset_values(pipe, dataset, quantity)
-    return ShiftReference(**{"quantity": SHIFT_QUANTITIES[quantity], **reference_params}).fit(values)
+    names, combined = _reference_quantities(quantity)
+    _, values = _dataset_values(pipe, dataset, names)
+    if combined:
+        return CombinedShiftReference(quantities=[SHIFT_QUANTITIES[q] for q in names],
+                                      reference_params=reference_params).fit(
+            {SHIFT_QUANTITIES[q]: v for q, v in values.items()})
+    return ShiftReference(**{"quantity": SHIFT_QUANTITIES[names[0]], **reference_params}).fit(values[names[0]])
 
 
 def shift_reference_from_embeddings(pipe, *, quantity="tau2", block_size=None, max_images=32, pixels_per_image=256,
@@ -363,7 +401,7 @@ def shift_reference_from_embeddings(pipe, *, quantity="tau2", block_size=None, m
     reference from held-out images (:func:`shift_reference_from_dataset`) is then more
     faithful.
     """
-    if _check_quantity(quantity) not in _NUQ_QUANTITIES:
+    if quantity == ANY_QUANTITY or _check_quantity(quantity) not in _NUQ_QUANTITIES:
         raise ValueError(f"quantity={quantity!r} needs images (the stored embeddings have no PMF): use "
                          f"shift_reference_from_dataset(pipe, held-out pairs, quantity={quantity!r})")
     check_is_fitted(pipe, "model_")
@@ -401,25 +439,35 @@ def shift_report(pipe, reference, dataset, *, quantity=None):
     Parameters
     ----------
     pipe : fitted StereoUncertaintyPipeline (with NUQ)
-    reference : ShiftReference
+    reference : ShiftReference or CombinedShiftReference
         From :func:`shift_reference_from_dataset` or :func:`shift_reference_from_embeddings`.
     dataset : samples with ``left`` and ``right``
     quantity : {"tau2", "distance", "data"} or None
-        None: the one the reference was built with (read from its ``quantity`` label).
+        None: the one the reference was built with (read from its ``quantity`` label; a
+        combined reference always scores its own quantities).
 
     Returns
     -------
     ShiftReport
         One row per pair; ``report.summary_line(i)`` is a printable line.
     """
+    by_label = {label: key for key, label in SHIFT_QUANTITIES.items()}
+    if isinstance(reference, CombinedShiftReference):
+        check_is_fitted(reference, "references_")
+        if quantity is not None:
+            raise ValueError(f"a combined reference scores its own quantities {list(reference.quantities)}: "
+                             "leave quantity=None")
+        unknown = [label for label in reference.quantities if label not in by_label]
+        if unknown:
+            raise ValueError(f"the combined reference summarises {unknown[0]!r}, not one of the stereo "
+                             f"quantities' labels {tuple(by_label)}")
+        names, values = _dataset_values(pipe, dataset, [by_label[label] for label in reference.quantities])
+        return reference.score({SHIFT_QUANTITIES[q]: v for q, v in values.items()}, names=names)
     check_is_fitted(reference, "statistics_")
     if quantity is None:
-        by_label = {label: key for key, label in SHIFT_QUANTITIES.items()}
         if reference.quantity not in by_label:
             raise ValueError(f"the reference summarises {reference.quantity!r}, not one of the stereo quantities "
                              f"{tuple(SHIFT_QUANTITIES)}: pass quantity=")
         quantity = by_label[reference.quantity]
-    if _check_quantity(quantity) in _NUQ_QUANTITIES:
-        _check_nuq(pipe)
-    names, values = _dataset_values(pipe, dataset, quantity)
-    return reference.score(values, names=names)
+    names, values = _dataset_values(pipe, dataset, [_check_quantity(quantity)])
+    return reference.score(values[quantity], names=names)
