@@ -22,8 +22,8 @@ round of retraining costs as much as this whole script.
 shipped model instead (no training; :func:`shift_pretrained`): in-domain = the 9 indoor
 Middlebury scenes it never trained on, out-of-domain = the KITTI 2012 street frame and the
 ETH3D playground (each with non-overlapping crops), procedural scenes with noise textures,
-random-dot pairs; AUROC and flag rates per kind, for ``quantity="tau2"`` and ``"distance"``
-(~8 min on one core).
+random-dot pairs; AUROC and flag rates per kind, for ``quantity="tau2"``, ``"distance"``,
+``"data"`` and their combinations (``"any"``) (~3-4 min on one core).
 
     python benchmarks/uncertainty_tools_stereo.py --quick   # ~1-2 min on one core
     python benchmarks/uncertainty_tools_stereo.py           # more scenes and epochs
@@ -124,7 +124,7 @@ def shift_pretrained(data_root, features_out=None):
     import torch
 
     torch.set_num_threads(1)
-    from bayesrisk.shift import ShiftReference, roc_auc
+    from bayesrisk.shift import CombinedShiftReference, ShiftReference, roc_auc
     from bayesrisk.stereo.pipeline import StereoUncertaintyPipeline
     from bayesrisk.stereo.tools import SHIFT_QUANTITIES, _query_features, shift_reference_from_embeddings, shift_values
 
@@ -202,6 +202,23 @@ def shift_pretrained(data_root, features_out=None):
                     aucs.append(roc_auc(s_in, s_out))
                 rows.append(["data + distance (mean score)", f"{g} ({len(idx)})", f"{np.mean(aucs):.2f}",
                              *["–"] * (len(head) - 3)])
+            # what shift_reference_from_dataset(quantity="any") fits: a pair is as shifted as its most
+            # extreme quantity (largest standardized score; flagged when its Bonferroni tail is <= 0.05)
+            combos = (("any (max of tau2, distance, data)", tuple(quantities)),
+                      ("any (max of distance, data)", ("distance", "data")))
+            for combo, qs in combos:
+                for g, idx in groups:
+                    aucs, f_in, f_out = [], [], []
+                    for i in ind:
+                        ref = CombinedShiftReference(quantities=qs).fit({q: [values[q][j] for j in ind if j != i]
+                                                                         for q in qs})
+                        r_in = ref.score({q: [values[q][i]] for q in qs})
+                        r_out = ref.score({q: [values[q][j] for j in idx] for q in qs})
+                        aucs.append(roc_auc(r_in.score, r_out.score))
+                        f_in.append(r_in.flagged[0])
+                        f_out.append(r_out.flagged.mean())
+                    rows.append([combo, f"{g} ({len(idx)})", f"{np.mean(aucs):.2f}", *["–"] * (len(head) - 5),
+                                 f"{np.mean(f_in):.0%}", f"{np.mean(f_out):.0%}"])
         tables[ref_label] = rows
     print(f"\nshipped model; in-domain = {len(ind)} indoor Middlebury scenes never trained on; "
           f"{time.perf_counter() - t0:.0f} s so far")

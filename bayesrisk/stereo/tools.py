@@ -217,8 +217,8 @@ def rank_pairs_for_labeling(pipe, dataset, *, by="model", statistic="mean", n=No
 SHIFT_QUANTITIES = {"tau2": "tau^2", "distance": "NN distance", "data": "U_d"}
 #: the quantities read from NUQ's query cells (the others come from the prediction's maps)
 _NUQ_QUANTITIES = ("tau2", "distance")
-#: the ``quantity`` of a reference that combines all of SHIFT_QUANTITIES (a pair is flagged
-#: when any of them is extreme, :class:`~bayesrisk.shift.CombinedShiftReference`)
+#: the ``quantity`` of a reference that combines all of SHIFT_QUANTITIES (a pair is as shifted
+#: as its most extreme quantity, :class:`~bayesrisk.shift.CombinedShiftReference`)
 ANY_QUANTITY = "any"
 
 
@@ -343,8 +343,9 @@ def shift_reference_from_dataset(pipe, dataset, *, quantity="tau2",
     quantity : {"tau2", "distance", "data", "any"} or a sequence of the first three, default="tau2"
         What is summarised per image (:func:`shift_values`). "any" or a sequence: a
         :class:`~bayesrisk.shift.CombinedShiftReference` of those quantities ("any": all
-        three), whose report flags a pair when any of them is extreme (the data
-        uncertainty and ``tau^2`` catch different shifts, docs/uncertainty_tools.md §4).
+        three), whose report scores a pair by its most extreme quantity and flags it by the
+        Bonferroni tail (the data uncertainty and ``tau^2`` catch different shifts,
+        docs/uncertainty_tools.md §4).
     **reference_params : passed to every ``ShiftReference``.
 
     Returns
