@@ -124,8 +124,9 @@ def _pairs(left: Path, right: Path):
     return pairs
 
 
-def _pair_outputs(pred, stem: str, out: Path, args) -> dict:
-    """``{path: write(path, overwrite)}`` for every file of one pair, before any is written.
+def _pair_outputs(maps: dict, stem: str, out: Path, args) -> dict:
+    """``{path: write(path, overwrite)}`` for every file of one pair's ``maps`` (name -> array),
+    before any is written.
 
     Maps are written as float32 (the in-memory model map is float64; see docs/reliability.md).
     """
@@ -138,7 +139,7 @@ def _pair_outputs(pred, stem: str, out: Path, args) -> dict:
     from .stereo.viz import save_colorized
 
     writers = {}
-    for name, arr in pred.maps().items():
+    for name, arr in maps.items():
         arr = np.asarray(arr, dtype=np.float32)
         base = out / f"{stem}_{name}"
         if "npy" in args.formats:
@@ -211,7 +212,7 @@ def _write_pair(writers: dict, out: Path, stem: str, overwrite: bool) -> None:
         j.unlink(missing_ok=True)
 
 
-def _prediction_means(pipe, pred, left, right) -> str:
+def _prediction_means(pipe, pred) -> str:
     """The means the ``ok`` line of ``predict`` prints, each labelled calibrated or raw.
 
     A calibrated pipeline predicts ``a U_d`` and ``b tau**2``; its raw ``tau**2`` is printed too,
@@ -228,17 +229,17 @@ def _prediction_means(pipe, pred, left, right) -> str:
     if pred.model_uncertainty is None:
         return text
     b = float(calibration["model_scale"])
-    # the calibrated map is b tau**2 exactly; with b = 0 only a raw prediction (a second pass) has tau**2
-    raw = (pred.model_uncertainty.mean() / b if b > 0
-           else pipe.predict(left, right, calibrated=False).model_uncertainty.mean())
     return text + (f", mean b·τ² {pred.model_uncertainty.mean():.3g} px² (calibrated, b = {b:.3g}), "
-                   f"mean τ² {raw:.3g} px² (raw)")
+                   f"mean τ² {pred.tau2.mean():.3g} px² (raw)")
 
 
 def _cmd_predict(args) -> int:
     from .stereo.io import read_image
     from .stereo.pipeline import StereoUncertaintyPipeline
 
+    if args.disparity_only and (args.accept_density is not None or args.shift_report):
+        raise ValueError("--disparity-only computes no uncertainty: it cannot be combined with "
+                         "--accept-density or --shift-report")
     out = Path(args.out)
     _check_out_folder(out)
     if args.model is not None and not Path(args.model).is_file():  # a missing model (or a folder) is named first
@@ -258,8 +259,13 @@ def _cmd_predict(args) -> int:
     for lp, rp in pairs:
         try:
             left_img, right_img = read_image(lp), read_image(rp)
+            if args.disparity_only:
+                disparity = pipe.predict_disparity(left_img, right_img)
+                _write_pair(_pair_outputs({"disparity": disparity}, lp.stem, out, args), out, lp.stem, args.overwrite)
+                print(f"ok   {lp.name}: mean disparity {disparity.mean():.2f} px (disparity only)")
+                continue
             pred = pipe.predict(left_img, right_img)
-            writers = _pair_outputs(pred, lp.stem, out, args)
+            writers = _pair_outputs(pred.maps(), lp.stem, out, args)
             if args.accept_density is not None:  # the least uncertain (total) share of the pixels
                 mask = tools.accepted_pixels(pred, args.accept_density)
                 writers[out / f"{lp.stem}_accepted.png"] = (
@@ -269,7 +275,7 @@ def _cmd_predict(args) -> int:
                 # a second network pass: the raw per-cell quantity the reference summarises
                 values = tools.shift_values(pipe, left_img, right_img, quantity=args.shift_quantity)
                 print(reference.score([values], names=[lp.name]).summary_line())
-            print(f"ok   {lp.name}: {_prediction_means(pipe, pred, left_img, right_img)}")
+            print(f"ok   {lp.name}: {_prediction_means(pipe, pred)}")
         except Exception as exc:  # report per-file failures and go on with the rest
             failures += 1
             print(f"FAIL {lp.name}: {type(exc).__name__}: {_message(exc)}", file=sys.stderr)
@@ -441,6 +447,9 @@ def build_parser() -> argparse.ArgumentParser:
     predict.add_argument("--shift-quantity", choices=("tau2", "distance"), default="tau2",
                          help="what --shift-report summarises per cell: NUQ's tau^2 or the distance to the nearest "
                               "training embedding (default: %(default)s; docs/uncertainty_tools.md section 4)")
+    predict.add_argument("--disparity-only", action="store_true",
+                         help="write the disparity alone: the network and its point estimate, no uncertainty "
+                              "maps (faster: no NUQ search, no PMF moments)")
     predict.add_argument("--overwrite", action="store_true", help="replace existing output files")
     predict.set_defaults(func=_cmd_predict)
 

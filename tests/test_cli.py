@@ -41,6 +41,22 @@ def test_predict_single_pair_writes_maps(saved_model, tmp_path, capsys):
     assert "exists" in capsys.readouterr().err
 
 
+def test_predict_disparity_only_writes_the_disparity_of_the_full_predict(saved_model, tmp_path, capsys):
+    left, right = _tsukuba_pair(tmp_path)
+    full, alone = tmp_path / "full", tmp_path / "alone"
+    pair = [str(left / "tsukuba.png"), str(right / "tsukuba.png")]
+    assert main(["predict", str(saved_model), *pair, "--out", str(full), "--formats", "npy"]) == 0
+    assert main(["predict", str(saved_model), *pair, "--out", str(alone), "--formats", "npy,kitti",
+                 "--disparity-only"]) == 0
+    assert "(disparity only)" in capsys.readouterr().out
+    assert sorted(p.name for p in alone.iterdir()) == ["tsukuba_disparity.npy", "tsukuba_disparity_kitti.png"]
+    np.testing.assert_array_equal(np.load(alone / "tsukuba_disparity.npy"), np.load(full / "tsukuba_disparity.npy"))
+    rc = main(["predict", str(saved_model), *pair, "--out", str(tmp_path / "x"), "--disparity-only",
+               "--accept-density", "0.5"])
+    assert rc != 0 and "--disparity-only computes no uncertainty" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
+
+
 def test_predict_folder_reports_failures_and_goes_on(saved_model, tmp_path, capsys):
     left, right = _tsukuba_pair(tmp_path)
     (left / "broken.png").write_bytes(b"\x89PNG\r\n\x1a\n not really a png")

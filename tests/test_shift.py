@@ -221,21 +221,26 @@ def test_stereo_shift_quantities(tiny_pipeline, tiny_stereo, tmp_path, capsys):
     assert float(re.search(r"mean τ² (\S+) px² \(raw\)", out).group(1)) > 0
 
 
-
 def test_predict_line_prints_the_raw_tau2_whatever_the_model_scale(tiny_pipeline, tiny_stereo):
     import copy
 
     from bayesrisk.cli import _prediction_means
 
     s = tiny_stereo[0]
-    line = _prediction_means(tiny_pipeline, tiny_pipeline.predict(s["left"], s["right"]), s["left"], s["right"])
+    raw_pred = tiny_pipeline.predict(s["left"], s["right"])
+    assert raw_pred.raw_model_uncertainty is None and raw_pred.tau2 is raw_pred.model_uncertainty
+    line = _prediction_means(tiny_pipeline, raw_pred)
     tau2 = re.search(r"mean τ² (\S+) px² \(raw\)", line).group(1)
     assert "mean U_d" in line and "calibrated" not in line and float(tau2) > 0
-    for b in (0.0, 0.5):  # b = 0: a second, raw pass; b > 0: the calibrated mean / b
+    for b in (0.0, 0.5):  # the calibrated prediction carries the raw tau^2 beside b tau^2 (one pass)
         pipe = copy.deepcopy(tiny_pipeline)
         pipe.calibration_ = {"data_scale": 1.0, "model_scale": b, "scores": np.linspace(0.1, 3.0, 50)}
-        line = _prediction_means(pipe, pipe.predict(s["left"], s["right"]), s["left"], s["right"])
+        pred = pipe.predict(s["left"], s["right"])
+        np.testing.assert_array_equal(pred.tau2, raw_pred.model_uncertainty)
+        np.testing.assert_allclose(pred.model_uncertainty, b * raw_pred.model_uncertainty)
+        line = _prediction_means(pipe, pred)
         assert f"(calibrated, b = {b:g}), mean τ² {tau2} px² (raw)" in line
+
 
 def test_stereo_shift_data_quantity(tiny_pipeline, tiny_stereo):
     from bayesrisk.stereo.synthetic import SyntheticStereo

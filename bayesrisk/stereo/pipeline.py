@@ -390,11 +390,13 @@ class StereoUncertaintyPipeline(BaseEstimator):
         if scale != 1.0:
             mean, data, model, bounds = maps_to_input(mean, data, model, bounds, size,
                                                       data_is_variance=data_strategy.is_variance)
+        raw_model = None
         if calibration is not None:
+            raw_model = model
             data, model, bounds = calibrated_maps(calibration, mean, data, model, confidence_level)
         return StereoPrediction.from_tensors(
             mean, data, model, *bounds, confidence_level=confidence_level, inference_scale=scale, single=single,
-            pmf=torch.softmax(logits, dim=1) if return_pmf else None)
+            pmf=torch.softmax(logits, dim=1) if return_pmf else None, raw_model=raw_model)
 
     @torch.no_grad()
     def predict_disparity(self, left, right) -> np.ndarray:

@@ -21,12 +21,17 @@ class StereoPrediction:
 
     Attributes
     ----------
-    disparity : PMF mean, px.
-    data_uncertainty : PMF variance, px**2.
-    model_uncertainty : NUQ model variance tau**2, px**2 (float64: it can be tiny, see the user guide).
-    model_uncertainty_bound : the paper's U_m = 2 sqrt(2/pi) tau, px.
+    disparity : the PMF's point estimate (the pipeline's ``point_estimate``; the mean by default), px.
+    data_uncertainty : the PMF's expected squared error of ``disparity`` (its variance for the mean),
+        px**2; calibrated: ``a U_d``.
+    model_uncertainty : NUQ model variance tau**2, px**2 (float64: it can be tiny, see the user
+        guide); calibrated: ``b tau**2``.
+    raw_model_uncertainty : tau**2 before calibration, px**2 float64, when ``model_uncertainty`` is
+        calibrated (None otherwise); :attr:`tau2` reads whichever is raw.
+    model_uncertainty_bound : the paper's U_m = 2 sqrt(2/pi) tau, px (of ``model_uncertainty``).
     total_uncertainty : data + model variance, px**2 (squared-loss Bayes risk).
-    lower, upper : central interval of the PMF at ``confidence_level`` (bin edges), px.
+    lower, upper : the interval at ``confidence_level``, px: the PMF's central interval (bin
+        edges), or calibrated the conformal ``disparity -/+ q sqrt(total)``.
     pmf : (K, H, W) or (B, K, H, W) probabilities, only when asked for.
     inference_scale : the resize factor the network ran at (1 = input size); every map is
         nevertheless in px (px**2) of the input images.
@@ -40,6 +45,13 @@ class StereoPrediction:
     confidence_level: float
     pmf: np.ndarray | None = None
     inference_scale: float = 1.0
+    raw_model_uncertainty: np.ndarray | None = None
+
+    @property
+    def tau2(self) -> np.ndarray | None:
+        """NUQ's tau**2 before any calibration, px**2 (None without a model part): what the
+        domain-shift and acquisition tools read, since a calibrated ``b tau**2`` is 0 when b = 0."""
+        return self.model_uncertainty if self.raw_model_uncertainty is None else self.raw_model_uncertainty
 
     @property
     def model_uncertainty_bound(self) -> np.ndarray | None:
@@ -59,9 +71,9 @@ class StereoPrediction:
 
     @classmethod
     def from_tensors(cls, mean, data, model, lower, upper, *, confidence_level, pmf=None, inference_scale=1.0,
-                     single=False) -> "StereoPrediction":
-        """From (B, H, W) tensors (``pmf`` (B, K, H, W)): float32 maps, a float64 model map;
-        ``single`` drops the batch axis of B = 1."""
+                     single=False, raw_model=None) -> "StereoPrediction":
+        """From (B, H, W) tensors (``pmf`` (B, K, H, W)): float32 maps, float64 model maps
+        (``raw_model``: tau**2 before calibration); ``single`` drops the batch axis of B = 1."""
         def out(t, dtype=np.float32):
             if t is None:
                 return None
@@ -70,7 +82,7 @@ class StereoPrediction:
 
         return cls(disparity=out(mean), data_uncertainty=out(data), model_uncertainty=out(model, np.float64),
                    lower=out(lower), upper=out(upper), confidence_level=float(confidence_level), pmf=out(pmf),
-                   inference_scale=inference_scale)
+                   inference_scale=inference_scale, raw_model_uncertainty=out(raw_model, np.float64))
 
     def maps(self) -> dict:
         """The named maps (those that exist), for writing to disk."""
