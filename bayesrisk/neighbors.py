@@ -119,30 +119,73 @@ def _smallest(D, m, kk, g, offs=None):
     return v, i
 
 
+def _merge_best(best_d, best_i, v, i, k2):
+    """The ``k2`` smallest of two candidate sets per row: keys (b, n1), (b, n2) and their
+    columns, unsorted (all of them when ``n1 + n2 <= k2``)."""
+    import torch
+
+    d = torch.cat([best_d, v], 1)
+    idx = torch.cat([best_i, i], 1)
+    if d.shape[1] > k2:
+        d, j = torch.topk(d, k2, dim=1, largest=False, sorted=False)
+        idx = idx.gather(1, j)
+    return d, idx
+
+
+def _merge_pool(best_d, best_i, pool, thr, k2):
+    """Merge pooled groups (``(rows (n,), keys (n, g), columns (n, g))`` pieces, taken
+    while the threshold was ``thr`` (b,)) into the running best (b, k2): their members
+    below ``thr`` are laid out in a (b, max count) +inf-padded matrix, then ``topk``."""
+    import torch
+
+    r, v, c = (torch.cat(part) for part in zip(*pool))
+    g = v.shape[1]
+    j = (v < thr[r][:, None]).view(-1).nonzero().squeeze(1)  # flat positions below thr
+    rows = r[j // g]
+    order = torch.argsort(rows, stable=True)
+    j, rows = j[order], rows[order]
+    v, c = v.view(-1)[j], c.view(-1)[j]
+    b = best_d.shape[0]
+    cnt = torch.bincount(rows, minlength=b)
+    pos = torch.arange(len(rows), device=v.device) - (torch.cumsum(cnt, 0) - cnt)[rows]
+    width = int(cnt.max()) if len(rows) else 0
+    P = torch.full((b, width), float("inf"), dtype=v.dtype, device=v.device)
+    I = torch.zeros((b, width), dtype=c.dtype, device=v.device)
+    P[rows, pos] = v
+    I[rows, pos] = c
+    return _merge_best(best_d, best_i, P, I, k2)
+
+
 class TorchBruteForce:
     """Exact blocked brute-force k-NN on torch.
 
     Candidates are ranked in float32 by ``||x||^2 - 2 <q, x>`` (``||q||^2`` is
     constant per query and left out), computed by one GEMM of the augmented
     rows ``[-2q, 1]`` and ``[x, ||x||^2]``, on features centred on the index
-    mean to limit cancellation. Each index block is reduced with an exact
+    mean to limit cancellation. The first index block is reduced with an exact
     two-stage selection (minimum over ``group`` interleaved columns, the best
-    ``k'`` groups, then ``topk`` among their members) and the blocks are merged
+    ``k'`` groups, then ``topk`` among their members); later blocks only contribute
+    the members of groups whose minimum is below each query's current ``k'``-th best
+    key (threshold pruning, exact by the same argument; see ``_search_block``), merged
     with ``topk``. ``k' = k + margin`` candidates are then re-ranked by float64
     distances computed directly (``sum((q - x)**2)``, always >= 0), so float32
     rounding cannot change the returned set except for near-ties below float32
     resolution of the ranking key. Query blocks whose key could exceed ``1e36``
     (float32 overflows at ``3.4e38``: features or queries of norm ``~1e18`` after
     bandwidth scaling) are ranked with a float64 key in numpy instead. Memory per worker
-    is ``query_block * index_block`` float32 values (16 MiB by default).
+    is ``query_block * index_block`` float32 values (4 MiB by default) plus the pruned
+    candidates (at most ``4 (k + margin) query_block`` groups).
 
     Parameters
     ----------
     device : str or torch.device, default="cpu"
     query_block : int, default=256
         Queries per block.
-    index_block : int, default=16384
-        Indexed points per block (with ``query_block``: a 16 MiB block per worker).
+    index_block : int, default=4096
+        Indexed points per block (with ``query_block``: a 4 MiB block per worker;
+        measured on a 2-core Xeon at N = 10^5, d = 64: the GEMM alone runs ~1.5x faster
+        into 4 MiB blocks than into 16 MiB ones, and pruning makes the per-block
+        selection cheap enough for the smaller blocks).
     margin : int, default=8
         Spare float32 candidates re-ranked in float64.
     group : int, default=16
@@ -164,7 +207,7 @@ class TorchBruteForce:
     ([0, 1], [0.0, 0.0])
     """
 
-    def __init__(self, device="cpu", query_block=256, index_block=16384, margin=8, group=16,
+    def __init__(self, device="cpu", query_block=256, index_block=4096, margin=8, group=16,
                  n_jobs=None):
         self.device = device
         self.n_jobs = n_jobs
@@ -181,8 +224,15 @@ class TorchBruteForce:
         self._X = X
         self._center = X.mean(axis=0)
         dev = torch.device(self.device)
-        Xc = X - self._center
-        sq_norm = np.einsum("ij,ij->i", Xc, Xc)
+        # centred rows in cache-sized blocks (no N x d float64 temporary): the float32
+        # features and the float64 squared norms of the augmented rows
+        aug = np.empty((len(X), X.shape[1] + 1), dtype=np.float32)
+        sq_norm = np.empty(len(X))
+        for s in range(0, len(X), 4096):
+            Xc = X[s:s + 4096] - self._center
+            np.einsum("ij,ij->i", Xc, Xc, out=sq_norm[s:s + 4096])
+            with np.errstate(over="ignore"):  # overflowing rows: zeroed below
+                aug[s:s + 4096, :-1] = Xc
         self._max_norm = float(np.sqrt(sq_norm.max())) if len(X) else 0.0
         if not np.isfinite(self._max_norm):
             raise ValueError(
@@ -192,9 +242,7 @@ class TorchBruteForce:
         # augmented rows [x, ||x||^2] so that one GEMM with [-2q, 1] gives the ranking key;
         # features whose key would overflow float32 are searched in float64 instead
         self._float32_ok = self._key_bound(0.0) < _FLOAT32_SAFE_KEY
-        aug = np.empty((len(X), X.shape[1] + 1), dtype=np.float32)
         if self._float32_ok:
-            aug[:, :-1] = Xc
             aug[:, -1] = sq_norm
         else:
             aug[:] = 0.0  # unused: every query takes the float64 path
@@ -239,37 +287,62 @@ class TorchBruteForce:
         return state
 
     def _search_block(self, q, k2):
-        """float32 candidate indices (b, k2) for the augmented queries ``q`` (b, d+1)."""
+        """float32 candidate indices (b, k2) for the augmented queries ``q`` (b, d+1).
+
+        The first index block(s) are reduced by :func:`_smallest` until each row holds
+        ``k2`` candidates; ``thr`` (b,) is then each row's ``k2``-th best key. Every later
+        block is pruned against it: only groups whose minimum is ``< thr`` can hold a
+        point below ``thr`` (exact, as in :func:`_smallest`), so only their members are
+        gathered into a pool, which is merged into the running best (and ``thr`` lowered)
+        once it holds more than ``k2 * b`` groups. A point ``>= thr`` is never needed: the
+        running best already holds ``k2`` points ``<= thr`` (ties are broken arbitrarily,
+        as by ``topk``). A block where more than ``4 k2 b`` groups pass (data nearer to
+        the queries than the first blocks) is reduced by :func:`_smallest` instead.
+        """
         import torch
 
         Xaug, N = self._Xaug, self.n_samples_
         b = q.shape[0]
         g = self.group
+        dev = q.device
         M = max(g, (min(self.index_block, N) + g - 1) // g * g)  # multiple of g
         width = M // g
-        buf = torch.empty((b, M), dtype=torch.float32, device=q.device)
-        offsets = torch.arange(g, device=q.device) * width
-        best_d, best_i = [], []
+        buf = torch.empty((b, M), dtype=torch.float32, device=dev)
+        offsets = torch.arange(g, device=dev) * width
+        best_d = torch.empty((b, 0), dtype=torch.float32, device=dev)
+        best_i = torch.empty((b, 0), dtype=torch.int64, device=dev)
+        pool, n_pool = [], 0  # (rows (n,), keys (n, g), columns (n, g)) of groups below thr
         for s in range(0, N, M):
             e = min(s + M, N)
             m = e - s
-            kk = min(k2, m)
             if m == M:
                 D, w, offs = buf, width, offsets
             else:  # last, shorter block: pad to a multiple of g with +inf
                 w = (m + g - 1) // g
-                D = torch.full((b, w * g), float("inf"), dtype=torch.float32, device=q.device)
-                offs = torch.arange(g, device=q.device) * w
+                D = torch.full((b, w * g), float("inf"), dtype=torch.float32, device=dev)
+                offs = torch.arange(g, device=dev) * w
             torch.mm(q, Xaug[s:e].T, out=D[:, :m])
-            v, i = _smallest(D, m, kk, g, offs)
-            best_d.append(v)
-            best_i.append(i + s)
-        d = torch.cat(best_d, 1)
-        i = torch.cat(best_i, 1)
-        if d.shape[1] > k2:
-            d, j = torch.topk(d, k2, dim=1, largest=False, sorted=False)
-            i = i.gather(1, j)
-        return i
+            if best_d.shape[1] == k2:
+                G = D.view(b, g, w).amin(1)
+                r, c = (G < thr[:, None]).nonzero(as_tuple=True)
+                if len(r) == 0:
+                    continue
+                if len(r) <= 4 * k2 * b:
+                    cols = c[:, None] + offs
+                    pool.append((r, D.view(-1).take(r[:, None] * (w * g) + cols), cols + s))
+                    n_pool += len(r)
+                    if n_pool > k2 * b:
+                        best_d, best_i = _merge_pool(best_d, best_i, pool, thr, k2)
+                        pool, n_pool = [], 0
+                        thr = best_d.amax(1)
+                    continue
+            v, i = _smallest(D, m, min(k2, m), g, offs)
+            best_d, best_i = _merge_best(best_d, best_i, v, i + s, k2)
+            if best_d.shape[1] == k2:
+                thr = best_d.amax(1)
+        if pool:
+            best_d, best_i = _merge_pool(best_d, best_i, pool, thr, k2)
+        return best_i
 
     def kneighbors(self, Q, k):
         """Return ``(sq_dist, idx)`` of the ``k`` nearest indexed points to each query.

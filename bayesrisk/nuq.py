@@ -430,11 +430,12 @@ class NUQKernelRegressor(ArraySizeMixin, RegressorMixin, BaseEstimator):
         self.y_var_ = float(np.average((self._y - self.y_mean_) ** 2, weights=w))
         self.n_samples_fit_ = n
         if X_in is not None and (np.may_share_memory(X, X_in) or not X.flags.c_contiguous):
-            Xs = np.ascontiguousarray(X / scale)
+            Xs = np.divide(X, scale, out=np.empty(X.shape))  # one C-ordered copy
         else:  # X is our own float64 copy: scale it in place (saves N*d*8 bytes)
             X /= scale
             Xs = X
-        top = float(np.abs(Xs).max()) if Xs.size else 0.0
+        # max |x/h| without an N x d temporary (X is finite: no NaN to propagate)
+        top = max(float(Xs.max()), -float(Xs.min())) if Xs.size else 0.0
         if not top <= _MAX_SCALED:
             raise ValueError(
                 f"the bandwidth-scaled features reach |x/h| = {top:.3g}: squared distances "

@@ -7,16 +7,21 @@ times, the speed ratio and the max abs difference of the predictions.
 
 Two references are measured in the same run: the float32 GEMM of the same distance
 products alone (the ``n_queries x (d + 1)`` by ``(d + 1) x N`` products of the torch
-search's augmented rows, in the same 256 x 16384 blocks into one reused buffer, torch's
-default threads) -- the floor of any exact GEMM-based search -- and, if faiss is
-installed, a raw faiss ``IndexFlatL2`` search plus the kernel sums. Printed ratios:
-KNN / NUQ (target >= 2) and NUQ / GEMM (target <= 1.5).
+search's augmented rows, in 256-query blocks into one reused buffer, torch's default
+threads, with 16384- and with ``TorchBruteForce``'s default 4096-point index blocks; the
+faster of the two is the reference) -- the floor of any exact GEMM-based search -- and,
+if faiss is installed, a raw faiss ``IndexFlatL2`` search plus the kernel sums. Printed
+ratios: KNN / NUQ (target >= 2) and NUQ / GEMM (target <= 1.5).
+
+Before timing, one small warm-up run (2 000 points, 500 queries, same d) imports torch
+and touches every code path; each size is then run ``--repeat`` times (default 3) and
+the best time of each step is kept.
 
 Usage::
 
     python benchmarks/nuq_speed.py --sizes small            # N=100k, d=64, 20k queries
     python benchmarks/nuq_speed.py --sizes large            # N=1M,  d=32, 100k queries
-    python benchmarks/nuq_speed.py --sizes all --repeat 3
+    python benchmarks/nuq_speed.py --sizes all --repeat 1   # one timed run per size
     python benchmarks/nuq_speed.py --sizes large --scale 0.1   # 10x fewer points/queries
 """
 from __future__ import annotations
@@ -29,6 +34,9 @@ import numpy as np
 from sklearn.neighbors import KNeighborsRegressor
 
 from bayesrisk.nuq import NUQKernelRegressor, TruncationWarning
+
+#: index blocks of the GEMM reference: TorchBruteForce's default before and since 2026-12-15
+GEMM_BLOCKS = (16384, 4096)
 
 SIZES = {
     "small": dict(n=100_000, d=64, n_queries=20_000, k=20),
@@ -54,7 +62,7 @@ def rbf_weights(h):
 
 
 def gemm_baseline(X, Q, query_block=256, index_block=16384):
-    """Time of the float32 GEMM of the distance products alone (blocked, no selection)."""
+    """Time (s) of the float32 GEMM of the distance products alone (blocked, no selection)."""
     import torch
 
     A = torch.from_numpy(np.ascontiguousarray(Q, dtype=np.float32))
@@ -119,12 +127,13 @@ def run(name, n, d, n_queries, k, repeat):
         print(f"  run {r + 1}: NUQ fit {t_fit_nuq:.2f}s predict {t_pred_nuq:.2f}s | "
               f"KNN fit {t_fit_knn:.2f}s predict {t_pred_knn:.2f}s | max|diff| {diff:.2e}")
         assert np.all(np.isfinite(res.model)), "non-finite model uncertainty"
-        t_gemm = gemm_baseline(X, Q)
-        best["gemm"] = min(best.get("gemm", np.inf), t_gemm)
+        t_gemm = {blk: gemm_baseline(X, Q, index_block=blk) for blk in GEMM_BLOCKS}
+        best["gemm"] = min(best.get("gemm", np.inf), *t_gemm.values())
         t_faiss = faiss_baseline(X, y, Q, k, h)
         if t_faiss is not None:
             best["faiss"] = min(best.get("faiss", np.inf), t_faiss)
-        print(f"  run {r + 1}: float32 GEMM of the distance products {t_gemm:.2f}s"
+        gemm_txt = ", ".join(f"{t:.2f}s ({blk}-point blocks)" for blk, t in t_gemm.items())
+        print(f"  run {r + 1}: float32 GEMM of the distance products {gemm_txt}"
               + ("" if t_faiss is None else f" | faiss flat + kernel sums {t_faiss:.2f}s"))
     nuq_total = best["nuq_fit"] + best["nuq_predict"]
     knn_total = best["knn_fit"] + best["knn_predict"]
@@ -141,20 +150,36 @@ def run(name, n, d, n_queries, k, repeat):
                 gemm=best["gemm"], faiss=best.get("faiss"))
 
 
+def warm_up(d, k):
+    """One small untimed run of every measured step (torch import, thread pools, caches)."""
+    X, y, Q = make_data(2000, d, 500, seed=1)
+    h = float(np.sqrt(d))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", TruncationWarning)
+        NUQKernelRegressor(bandwidth=h, n_neighbors=k, prior_count=0.0).fit(X, y) \
+            .predict_uncertainty(Q)
+    KNeighborsRegressor(n_neighbors=k, weights=rbf_weights(h)).fit(X, y).predict(Q)
+    for blk in GEMM_BLOCKS:
+        gemm_baseline(X, Q, index_block=blk)
+    faiss_baseline(X, y, Q, k, h)
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", choices=["small", "large", "all"], default="small")
-    parser.add_argument("--repeat", type=int, default=1, help="runs per size (best is kept)")
+    parser.add_argument("--repeat", type=int, default=3, help="runs per size (best is kept)")
     parser.add_argument("--scale", type=float, default=1.0,
                         help="multiply N and the number of queries (e.g. 0.1 on a busy machine)")
     args = parser.parse_args(argv)
     names = ["small", "large"] if args.sizes == "all" else [args.sizes]
     import torch
 
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; "
+          f"best of {args.repeat} run(s) per size after one small warm-up run")
     results = []
     for name in names:
         cfg = dict(SIZES[name])
+        warm_up(cfg["d"], cfg["k"])
         cfg["n"] = max(cfg["k"], int(cfg["n"] * args.scale))
         cfg["n_queries"] = max(1, int(cfg["n_queries"] * args.scale))
         results.append(run(name, repeat=args.repeat, **cfg))

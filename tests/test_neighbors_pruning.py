@@ -1,0 +1,85 @@
+"""TorchBruteForce's threshold-pruned search against a float64 numpy brute force."""
+import numpy as np
+import pytest
+
+import bayesrisk.neighbors as nb
+from bayesrisk.neighbors import TorchBruteForce
+
+
+def _reference(X, Q, k):
+    """k smallest squared distances per row, float64, sorted."""
+    sq = ((Q[:, None, :] - X[None, :, :]) ** 2).sum(-1)
+    return np.sort(sq, axis=1)[:, :k], sq
+
+
+def _check(X, Q, k, **params):
+    sq, idx = TorchBruteForce(n_jobs=1, **params).fit(X).kneighbors(Q, k)
+    ref, full = _reference(X, Q, k)
+    assert idx.shape == sq.shape == (len(Q), k)
+    assert all(len(set(row)) == k for row in idx.tolist())  # no point returned twice
+    np.testing.assert_allclose(sq, np.take_along_axis(full, idx, axis=1), rtol=1e-12)
+    np.testing.assert_allclose(sq, ref, rtol=1e-12, atol=1e-12)  # same distances: ties may swap
+    return idx
+
+
+def _count_pool_merges(monkeypatch):
+    calls = []
+    merge = nb._merge_pool
+
+    def counting(*args):
+        calls.append(1)
+        return merge(*args)
+
+    monkeypatch.setattr(nb, "_merge_pool", counting)
+    return calls
+
+
+@pytest.mark.parametrize("n,index_block,group,k", [
+    (1000, 128, 16, 10),   # 8 blocks, the last one partial (104 points)
+    (1000, 96, 32, 25),    # index_block rounded up to a multiple of the group
+    (777, 64, 4, 40),      # k + margin close to the block size
+    (2000, 4096, 16, 12),  # N < index_block: one block
+])
+def test_random_data_matches_reference(monkeypatch, n, index_block, group, k):
+    rng = np.random.default_rng(n + k)
+    X = rng.normal(size=(n, 8)) + 5.0
+    Q = np.concatenate([X[:30] + 1e-3 * rng.normal(size=(30, 8)), rng.normal(size=(40, 8)) + 5.0])
+    calls = _count_pool_merges(monkeypatch)
+    idx = _check(X, Q, k, index_block=index_block, group=group, query_block=32)
+    assert np.all(idx[:30, 0] == np.arange(30))
+    assert bool(calls) == (n > index_block)  # the pruned path ran wherever there were later blocks
+
+
+def test_ties_and_duplicates():
+    rng = np.random.default_rng(1)
+    X = rng.integers(0, 3, size=(900, 3)).astype(np.float64)  # 27 distinct points, many copies
+    Q = np.concatenate([X[:20], rng.integers(0, 3, size=(20, 3)) + 0.5])
+    _check(X, Q, 15, index_block=64, group=8)
+    _check(np.ones((300, 4)), np.zeros((5, 4)), 7, index_block=32, group=4)  # all equal
+
+
+@pytest.mark.parametrize("n,k", [(1, 1), (3, 2), (3, 3), (50, 49), (50, 50), (130, 120)])
+def test_tiny_n_and_k_close_to_n(n, k):
+    rng = np.random.default_rng(n)
+    X = rng.normal(size=(n, 5))
+    _check(X, rng.normal(size=(9, 5)), k, index_block=16, group=4)
+
+
+def test_block_smaller_than_k():
+    # k + margin = 18 > index_block = 4: several blocks are merged before a threshold exists
+    rng = np.random.default_rng(2)
+    X = rng.normal(size=(101, 6))
+    _check(X, rng.normal(size=(17, 6)), 10, index_block=4, group=2)
+
+
+def test_far_queries_and_data_ordered_towards_them(monkeypatch):
+    rng = np.random.default_rng(3)
+    X = rng.normal(size=(3000, 6))
+    far = 1e3 * np.ones((12, 6)) + rng.normal(size=(12, 6))
+    calls = _count_pool_merges(monkeypatch)
+    _check(X, far, 9, index_block=256, group=16)  # few groups pass the threshold
+    assert calls
+    # points sorted by decreasing distance to the queries: every later block beats the
+    # threshold, so most blocks take the unpruned fallback
+    order = np.argsort(-((X - far[0]) ** 2).sum(1))
+    _check(X[order], far, 9, index_block=256, group=16)
