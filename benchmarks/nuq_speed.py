@@ -7,11 +7,13 @@ times, the speed ratio and the max abs difference of the predictions.
 
 Two references are measured in the same run: the float32 GEMM of the same distance
 products alone (the ``n_queries x (d + 1)`` by ``(d + 1) x N`` products of the torch
-search's augmented rows, in 256-query blocks into one reused buffer, torch's default
-threads, with 16384- and with ``TorchBruteForce``'s default 4096-point index blocks; the
-faster of the two is the reference) -- the floor of any exact GEMM-based search -- and,
-if faiss is installed, a raw faiss ``IndexFlatL2`` search plus the kernel sums. Printed
-ratios: KNN / NUQ (target >= 2) and NUQ / GEMM (target <= 1.5).
+search's augmented rows, in 256-query blocks into a reused buffer) -- the floor of any
+exact GEMM-based search -- once as before 2026-12-15 (16384-point index blocks, torch's own
+threads in each ``mm``) and once as ``TorchBruteForce`` runs (4096-point index blocks,
+query blocks over ``torch.get_num_threads()`` workers with one torch thread each); the
+faster of the two is the reference. And, if faiss is installed, a raw faiss
+``IndexFlatL2`` search plus the kernel sums. Printed ratios: KNN / NUQ (target >= 2) and
+NUQ / GEMM (target <= 1.5).
 
 Before timing, one small warm-up run (2 000 points, 500 queries, same d) imports torch
 and touches every code path; each size is then run ``--repeat`` times (default 3) and
@@ -35,8 +37,9 @@ from sklearn.neighbors import KNeighborsRegressor
 
 from bayesrisk.nuq import NUQKernelRegressor, TruncationWarning
 
-#: index blocks of the GEMM reference: TorchBruteForce's default before and since 2026-12-15
-GEMM_BLOCKS = (16384, 4096)
+#: GEMM references (index block, per_worker): the one measured before 2026-12-15 (torch's
+#: threads per ``mm``), and the way TorchBruteForce runs its default 4096-point blocks
+GEMM_VARIANTS = ((16384, False), (4096, True))
 
 SIZES = {
     "small": dict(n=100_000, d=64, n_queries=20_000, k=20),
@@ -61,22 +64,40 @@ def rbf_weights(h):
     return weights
 
 
-def gemm_baseline(X, Q, query_block=256, index_block=16384):
-    """Time (s) of the float32 GEMM of the distance products alone (blocked, no selection)."""
+def gemm_baseline(X, Q, index_block, per_worker=False, query_block=256):
+    """Time (s) of the float32 GEMM of the distance products alone (blocked, no selection).
+
+    ``per_worker=False``: one loop over the blocks, torch's own threads in each ``mm``;
+    ``True``: as ``TorchBruteForce`` runs, query blocks spread over ``torch.get_num_threads()``
+    joblib threads with one torch thread each, a reused buffer per worker.
+    """
     import torch
+    from joblib import Parallel, delayed
 
     A = torch.from_numpy(np.ascontiguousarray(Q, dtype=np.float32))
     A = torch.cat([A, torch.ones(len(A), 1)], 1)
     B = torch.from_numpy(np.ascontiguousarray(X, dtype=np.float32))
     B = torch.cat([B, torch.ones(len(B), 1)], 1)
-    C = torch.empty(query_block, index_block)
+    starts = list(range(0, len(A), query_block))
 
-    def run():
-        for s in range(0, len(A), query_block):
+    def work(my_starts):
+        C = torch.empty(query_block, index_block)
+        for s in my_starts:
             a = A[s:s + query_block]
             for j in range(0, len(B), index_block):
                 b = B[j:j + index_block]
                 torch.mm(a, b.T, out=C[:len(a), :len(b)])
+
+    def run():
+        n = torch.get_num_threads()
+        if not per_worker:
+            return work(starts)
+        old = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            Parallel(n_jobs=n, require="sharedmem")(delayed(work)(starts[w::n]) for w in range(n))
+        finally:
+            torch.set_num_threads(old)
 
     return timed(run)[0]
 
@@ -127,12 +148,14 @@ def run(name, n, d, n_queries, k, repeat):
         print(f"  run {r + 1}: NUQ fit {t_fit_nuq:.2f}s predict {t_pred_nuq:.2f}s | "
               f"KNN fit {t_fit_knn:.2f}s predict {t_pred_knn:.2f}s | max|diff| {diff:.2e}")
         assert np.all(np.isfinite(res.model)), "non-finite model uncertainty"
-        t_gemm = {blk: gemm_baseline(X, Q, index_block=blk) for blk in GEMM_BLOCKS}
+        t_gemm = {v: gemm_baseline(X, Q, *v) for v in GEMM_VARIANTS}
         best["gemm"] = min(best.get("gemm", np.inf), *t_gemm.values())
         t_faiss = faiss_baseline(X, y, Q, k, h)
         if t_faiss is not None:
             best["faiss"] = min(best.get("faiss", np.inf), t_faiss)
-        gemm_txt = ", ".join(f"{t:.2f}s ({blk}-point blocks)" for blk, t in t_gemm.items())
+        gemm_txt = ", ".join(
+            f"{t:.2f}s ({blk}-point blocks, {'1 thread per worker' if pw else 'torch threads'})"
+            for (blk, pw), t in t_gemm.items())
         print(f"  run {r + 1}: float32 GEMM of the distance products {gemm_txt}"
               + ("" if t_faiss is None else f" | faiss flat + kernel sums {t_faiss:.2f}s"))
     nuq_total = best["nuq_fit"] + best["nuq_predict"]
@@ -159,8 +182,8 @@ def warm_up(d, k):
         NUQKernelRegressor(bandwidth=h, n_neighbors=k, prior_count=0.0).fit(X, y) \
             .predict_uncertainty(Q)
     KNeighborsRegressor(n_neighbors=k, weights=rbf_weights(h)).fit(X, y).predict(Q)
-    for blk in GEMM_BLOCKS:
-        gemm_baseline(X, Q, index_block=blk)
+    for v in GEMM_VARIANTS:
+        gemm_baseline(X, Q, *v)
     faiss_baseline(X, y, Q, k, h)
 
 
