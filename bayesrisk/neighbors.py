@@ -363,20 +363,23 @@ class TorchBruteForce:
         Q = np.ascontiguousarray(Q, dtype=np.float64)
         k2 = min(self.n_samples_, k + self.margin)
         out_i = np.empty((len(Q), k2), dtype=np.int64)
+        sq = np.empty((len(Q), k2))
 
         def work(starts):
             for s in starts:
-                Qc = Q[s:s + self.query_block] - self._center
+                e = s + self.query_block
+                Qc = Q[s:e] - self._center
                 if not bool(np.all(self._key_bound(np.sqrt(np.einsum("ij,ij->i", Qc, Qc)))
                                    < _FLOAT32_SAFE_KEY)):
-                    out_i[s:s + len(Qc)] = self._search_float64(Qc, k2)
-                    continue
-                qa = np.empty((len(Qc), Qc.shape[1] + 1), dtype=np.float32)
-                qa[:, :-1] = -2.0 * Qc
-                qa[:, -1] = 1.0
-                with torch.no_grad():
-                    q = torch.as_tensor(qa, device=self._Xaug.device)
-                    out_i[s:s + len(q)] = self._search_block(q, k2).cpu().numpy()
+                    out_i[s:e] = self._search_float64(Qc, k2)
+                else:
+                    qa = np.empty((len(Qc), Qc.shape[1] + 1), dtype=np.float32)
+                    qa[:, :-1] = -2.0 * Qc
+                    qa[:, -1] = 1.0
+                    with torch.no_grad():
+                        q = torch.as_tensor(qa, device=self._Xaug.device)
+                        out_i[s:e] = self._search_block(q, k2).cpu().numpy()
+                sq[s:e] = exact_sq_dist(Q[s:e], self._X, out_i[s:e])  # re-rank in the worker
 
         starts = list(range(0, len(Q), self.query_block))
         if self._Xaug.device.type != "cpu":
@@ -396,7 +399,6 @@ class TorchBruteForce:
                         delayed(work)(starts[w::n_workers]) for w in range(n_workers))
             finally:
                 torch.set_num_threads(old)
-        sq = exact_sq_dist(Q, self._X, out_i)
         return _sort_rows(sq, out_i, k)
 
 
