@@ -133,9 +133,10 @@ def _merge_best(best_d, best_i, v, i, k2):
 
 
 def _merge_pool(best_d, best_i, pool, thr, k2):
-    """Merge pooled groups (``(rows (n,), keys (n, g), columns (n, g))`` pieces, taken
-    while the threshold was ``thr`` (b,)) into the running best (b, k2): their members
-    below ``thr`` are laid out in a (b, max count) +inf-padded matrix, then ``topk``."""
+    """Merge pooled groups (``(rows (n,), keys (n, g), columns (n, g))`` pieces) into the
+    running best (b, k2) whose largest key per row is ``thr`` (b,): their members below
+    ``thr`` (no other can enter) are laid out in a (b, max count) +inf-padded matrix,
+    then ``topk``."""
     import torch
 
     r, v, c = (torch.cat(part) for part in zip(*pool))
@@ -183,9 +184,9 @@ class TorchBruteForce:
         Queries per block.
     index_block : int, default=4096
         Indexed points per block (with ``query_block``: a 4 MiB block per worker;
-        measured on a 2-core Xeon at N = 10^5, d = 64: the GEMM alone runs ~1.5x faster
-        into 4 MiB blocks than into 16 MiB ones, and pruning makes the per-block
-        selection cheap enough for the smaller blocks).
+        measured on a 2-core Xeon at N = 10^5, d = 64: the GEMM alone runs 10--40 %
+        faster into 4 MiB blocks than into 16 MiB ones, and pruning makes the per-block
+        selection cheap enough for the smaller blocks; docs/performance.md).
     margin : int, default=8
         Spare float32 candidates re-ranked in float64.
     group : int, default=16
