@@ -15,8 +15,8 @@ training image has its ground truth shifted by 4-8 px (wrong labels). Then:
    embeddings (what ``bayesrisk predict --shift-report`` uses) and from a held-out
    synthetic validation set.
 
-Stereo acquisition (choosing pairs to label and fine-tuning) is not benchmarked: one
-round of retraining costs as much as this whole script.
+Stereo acquisition (choosing pairs to label and fine-tuning) has its own script,
+``benchmarks/acquisition_stereo.py``.
 
 ``--model pretrained --data-root ../shared/data`` measures the domain-shift report of the
 shipped model instead (no training; :func:`shift_pretrained`): in-domain = the 9 indoor
