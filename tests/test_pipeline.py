@@ -387,6 +387,32 @@ def test_refit_nuq_changes_only_the_model_uncertainty(tiny_pipeline, tiny_stereo
     assert np.allclose(view.predict(s["left"], s["right"]).model_uncertainty, before.model_uncertainty, rtol=1e-10)
 
 
+def test_refit_nuq_on_raw_embeddings_fits_a_new_projection(tiny_pipeline, tiny_stereo):
+    import copy
+
+    s = tiny_stereo[0]
+    before = tiny_pipeline.predict(s["left"], s["right"])
+    raw = tiny_pipeline.nuq_train_embeddings_
+    assert tiny_pipeline.nuq_components is None and tiny_pipeline.embedding_projection_ is None
+    view = copy.copy(tiny_pipeline)
+    view.set_params(nuq_components=4)
+    view.refit_nuq(embeddings=raw)
+    assert view.embedding_projection_["components"].shape == (4, raw.shape[1])
+    assert view.nuq_train_embeddings_.shape == (len(raw), 4)
+    assert tiny_pipeline.nuq_train_embeddings_ is raw and tiny_pipeline.embedding_projection_ is None
+    assert np.isfinite(view.predict(s["left"], s["right"]).model_uncertainty).all()
+    view.set_params(nuq_components=None)  # back to the raw features: the original maps
+    view.refit_nuq(tiny_pipeline.nuq_, embeddings=raw)
+    assert view.embedding_projection_ is None
+    assert np.allclose(view.predict(s["left"], s["right"]).model_uncertainty, before.model_uncertainty, rtol=1e-10)
+    with pytest.raises(ValueError, match="one row per stored training target"):
+        view.refit_nuq(embeddings=raw[:-1])
+    bad = np.array(raw, copy=True)
+    bad[0, 0] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        view.refit_nuq(embeddings=bad)
+
+
 def test_refit_nuq_needs_stored_embeddings(tiny_stereo):
     pipe = StereoUncertaintyPipeline(max_disp=16, epochs=1, crop_size=None, model_uncertainty=None, verbose=0)
     with pytest.raises(ValueError, match="model_uncertainty='nuq'"):

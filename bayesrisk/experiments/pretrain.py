@@ -324,18 +324,14 @@ def _compression_ablation(pipe, data_root):
     """AUSE(model) on the validation groups: exact search on the raw E-dim embeddings against the
     shipped compact NUQ (PCA + float16 + query stride). Leaves ``pipe`` with the shipped NUQ."""
     shipped = {k: NUQ_SETTINGS[k] for k in ("nuq_components", "nuq_query_stride")}
-    raw_X, y = pipe.nuq_train_embeddings_, pipe.nuq_train_targets_
+    raw_X = pipe.nuq_train_embeddings_
     out = {}
-    pipe.set_params(nuq_components=None, nuq_query_stride=1, nuq=shipped_nuq(exact=True))
-    pipe.embedding_projection_, pipe.calibration_ = None, None
-    pipe.nuq_train_embeddings_ = raw_X
-    pipe._fit_nuq()
+    pipe.set_params(nuq_components=None, nuq_query_stride=1)
+    pipe.refit_nuq(shipped_nuq(exact=True), embeddings=raw_X)
     rows, _ = _evaluate_groups(pipe, data_root)
     out["exact"] = {r["group"]: r["ause_model"] for r in rows}
-    pipe.set_params(**shipped, nuq=shipped_nuq())
-    pipe.nuq_train_embeddings_ = pipe._fit_projection(raw_X)  # private: same PCA the fit would learn
-    pipe.nuq_train_targets_ = y
-    pipe._fit_nuq()
+    pipe.set_params(**shipped)
+    pipe.refit_nuq(shipped_nuq(), embeddings=raw_X)  # the same PCA the fit would learn
     rows, _ = _evaluate_groups(pipe, data_root)
     out["shipped"] = {r["group"]: r["ause_model"] for r in rows}
     out["shipped_settings"] = dict(shipped, nuq_algorithm=SHIPPED_NUQ_ALGORITHM)
@@ -413,9 +409,8 @@ def finalize(data_root, work, recipe: PretrainRecipe | None = None, *, ship=Fals
     nuq_seconds = time.perf_counter() - t0
     compression = _compression_ablation(pipe, data_root) if ablation else None
     if not ablation:
-        pipe.set_params(**{k: NUQ_SETTINGS[k] for k in ("nuq_components", "nuq_query_stride")}, nuq=shipped_nuq())
-        pipe.nuq_train_embeddings_ = pipe._fit_projection(pipe.nuq_train_embeddings_)
-        pipe._fit_nuq()
+        pipe.set_params(**{k: NUQ_SETTINGS[k] for k in ("nuq_components", "nuq_query_stride")})
+        pipe.refit_nuq(shipped_nuq(), embeddings=pipe.nuq_train_embeddings_)
     points = _point_ablation(pipe, data_root) if ablation else None
     auto_scales = _auto_scale_ablation(pipe, data_root) if ablation else None
     pipe.set_params(**INFERENCE_SETTINGS)

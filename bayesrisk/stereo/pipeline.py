@@ -306,19 +306,33 @@ class StereoUncertaintyPipeline(BaseEstimator):
             self._fit_nuq()
         return self
 
-    def refit_nuq(self, nuq=None):
+    def refit_nuq(self, nuq=None, *, embeddings=None):
         """Refit the model-uncertainty estimator on the stored training embeddings.
 
         The network is kept; only ``nuq_`` (and ``nuq`` / ``nuq_search_``) change, e.g. to try
         another kernel, bandwidth or neighbour backend without retraining. ``nuq``: a
         :class:`~bayesrisk.nuq.NUQKernelRegressor` or a search over one (cloned), None = the
-        current ``nuq`` parameter. Returns self.
+        current ``nuq`` parameter. ``embeddings``: (n, E) raw network embeddings of the stored
+        training cells (one row per ``nuq_train_targets_`` entry, e.g. those of a fit with
+        ``nuq_components=None``) to refit on instead: they are PCA-projected by a newly fitted
+        ``embedding_projection_`` when ``nuq_components`` is set, and replace
+        ``nuq_train_embeddings_`` (how a compact NUQ is derived from a raw one). Returns self.
         """
         check_is_fitted(self, "model_")
         if self.nuq_train_embeddings_ is None:
             raise ValueError("refit_nuq needs a pipeline fitted with model_uncertainty='nuq' (no stored embeddings)")
         if nuq is not None:
             self.set_params(nuq=nuq)
+        if embeddings is not None:
+            X = np.asarray(embeddings, dtype=np.float32)
+            n = len(self.nuq_train_targets_)
+            if X.ndim != 2 or X.shape[0] != n:
+                raise ValueError(f"embeddings must have shape (n, E) with n = {n} (one row per stored training "
+                                 f"target), got shape {X.shape}")
+            if not np.isfinite(X).all():
+                raise ValueError("embeddings contain NaN or infinite values")
+            self.embedding_projection_ = None
+            self.nuq_train_embeddings_ = X if self.nuq_components is None else self._fit_projection(X)
         t0 = time.perf_counter()
         self._fit_nuq()
         self.nuq_seconds_ = time.perf_counter() - t0
