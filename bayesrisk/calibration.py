@@ -24,8 +24,10 @@ import numpy as np
 from scipy.optimize import minimize
 from scipy.stats import chi2
 from sklearn.base import BaseEstimator, MetaEstimatorMixin, RegressorMixin, clone
+from sklearn.cluster import KMeans
 from sklearn.model_selection import KFold, check_cv, train_test_split
 from sklearn.pipeline import Pipeline
+from sklearn.preprocessing import StandardScaler
 from sklearn.utils import check_random_state
 from sklearn.utils.validation import (
     _check_sample_weight,
@@ -327,9 +329,23 @@ class CalibratedUncertaintyRegressor(MetaEstimatorMixin, RegressorMixin, BaseEst
         A part is kept only if it improves the likelihood significantly at this level
         (likelihood-ratio test, :func:`fit_risk_scales`); otherwise its scale is exactly 0
         and ``calibration_report_`` says so. ``None`` keeps the likelihood optimum.
+    shift_holdout : int >= 2 or None, default=None
+        Also fit the risk scales on predictions *away from* the training data, where an
+        in-distribution calibration split has almost no samples and so cannot tell how much
+        the model part ``tau^2`` is worth. The samples the base models are fitted on (the
+        training part for "split", all samples for cross-fitting) are grouped into
+        ``shift_holdout`` regions (k-means on the standardised inputs, seeded by
+        ``random_state``); each region is held out once, a clone is fitted on the other
+        regions and predicts it. These out-of-region errors join the calibration samples in
+        the likelihood fit of ``a``, ``b`` and ``c`` only: the conformal scores stay those
+        of the calibration samples, so the coverage guarantee on exchangeable data is the
+        same as without it. Costs ``shift_holdout`` extra fits of the base; not available
+        with ``cv="prefit"`` (no training data). ``None``: scales from the calibration
+        samples alone.
     random_state : int, RandomState instance or None, default=None
-        Seeds the calibration split (``cv="split"``) or the fold shuffling (int ``cv``).
-        The base estimator's own randomness is controlled by its parameters.
+        Seeds the calibration split (``cv="split"``), the fold shuffling (int ``cv``) and
+        the regions of ``shift_holdout``. The base estimator's own randomness is
+        controlled by its parameters.
 
     Attributes
     ----------
@@ -357,8 +373,13 @@ class CalibratedUncertaintyRegressor(MetaEstimatorMixin, RegressorMixin, BaseEst
     variance_floor_ : float
         ``1e-12`` times the mean calibrated total; variances below it are raised to it when
         scoring and in the intervals (never in ``predict_uncertainty``).
+    shift_regions_ : ndarray of int of shape (n_fitted,) or None
+        With ``shift_holdout``: the region of each sample the base models were fitted on
+        (row order of those samples: the training part for "split", all rows for
+        cross-fitting); ``None`` otherwise.
     calibration_report_ : dict
-        ``n_calibration``, ``components``, ``data_scale``, ``model_scale``,
+        ``n_calibration``, ``n_shift`` (out-of-region samples in the scale fit, 0 without
+        ``shift_holdout``), ``components``, ``data_scale``, ``model_scale``,
         ``variance_offset``, ``model_part_informative``, ``nll`` (per-sample Gaussian NLL
         of the fit, nats), ``nll_without`` (per part, "offset" included: the NLL refitted
         without it), ``cv`` and ``message`` (a sentence for the user).
@@ -398,13 +419,14 @@ class CalibratedUncertaintyRegressor(MetaEstimatorMixin, RegressorMixin, BaseEst
     """
 
     def __init__(self, estimator=None, cv="split", calibration_size=0.25, components="auto",
-                 fit_offset=True, test_level=0.05, random_state=None):
+                 fit_offset=True, test_level=0.05, shift_holdout=None, random_state=None):
         self.estimator = estimator
         self.cv = cv
         self.calibration_size = calibration_size
         self.components = components
         self.fit_offset = fit_offset
         self.test_level = test_level
+        self.shift_holdout = shift_holdout
         self.random_state = random_state
 
     def __sklearn_tags__(self):
@@ -423,6 +445,7 @@ class CalibratedUncertaintyRegressor(MetaEstimatorMixin, RegressorMixin, BaseEst
         "test_level": [None, Interval("real", 0, 0.5, closed="neither")],
         "cv": [StrOptions(("split", "prefit")), Interval("int"), _CV_SPLITS],
         "calibration_size": [Interval("real", 0, 1, closed="neither"), Interval("int")],
+        "shift_holdout": [None, Interval("int", 2, None)],
     }
 
     def _check_sizes(self, n_samples):
@@ -433,6 +456,10 @@ class CalibratedUncertaintyRegressor(MetaEstimatorMixin, RegressorMixin, BaseEst
                 raise ValueError(f"cv must be >= 2 folds for cross-fitting, got {cv}")
             if cv > n_samples:
                 raise ValueError(f"cv={cv} folds but only {n_samples} samples")
+        if self.shift_holdout is not None and isinstance(cv, str) and cv == "prefit":
+            raise ValueError(
+                "shift_holdout refits the base on parts of its training data, which "
+                "cv='prefit' does not have; use cv='split' or cross-fitting")
         if not (isinstance(cv, str) and cv == "split"):
             return
         if isinstance(cs, numbers.Integral):
@@ -541,8 +568,17 @@ class CalibratedUncertaintyRegressor(MetaEstimatorMixin, RegressorMixin, BaseEst
         self.components_ = tuple(p for p in _PARTS if p in parts)
         err = y[cal] - mean
         names = self.components_ + (("offset",) if self.fit_offset else ())
-        P = np.column_stack([parts[p] for p in self.components_] + [np.ones(len(err))] * self.fit_offset)
-        scales, info = fit_risk_scales(P, err**2, test_level=self.test_level)
+        design = (lambda prt, m: np.column_stack(
+            [prt[p] for p in self.components_] + [np.ones(m)] * self.fit_offset))
+        P = design(parts, len(err))
+        P_fit, e2_fit = P, err**2
+        self.shift_regions_ = None
+        if self.shift_holdout is not None:
+            fitted_rows = train if isinstance(self.cv, str) else np.arange(n)
+            e_shift, p_shift = self._out_of_region(base, X, y, fitted_rows, sw, fit_params, rs)
+            P_fit = np.vstack([P, design(p_shift, len(e_shift))])
+            e2_fit = np.concatenate([e2_fit, e_shift**2])
+        scales, info = fit_risk_scales(P_fit, e2_fit, test_level=self.test_level)
         by_name = dict(zip(names, scales))
         self.data_scale_ = float(by_name.get("data", 0.0))
         self.model_scale_ = float(by_name.get("model", 0.0))
@@ -558,6 +594,31 @@ class CalibratedUncertaintyRegressor(MetaEstimatorMixin, RegressorMixin, BaseEst
         self.calibration_report_ = self._report(info)
         return self
 
+    def _out_of_region(self, base, X, y, rows, sw, fit_params, rs):
+        """Errors ``(m,)`` and parts ``{name: (m,)}`` of ``rows``, each predicted by a clone
+        fitted on the other k-means regions of ``rows`` (``shift_holdout``)."""
+        k = self.shift_holdout
+        if len(rows) < 2 * k:
+            raise ValueError(
+                f"shift_holdout={k} regions need at least {2 * k} samples to fit the base on, "
+                f"got {len(rows)}")
+        Z = StandardScaler().fit_transform(X[rows])
+        seed = int(rs.randint(np.iinfo(np.int32).max))
+        regions = KMeans(n_clusters=k, n_init=3, random_state=seed).fit_predict(Z)
+        self.shift_regions_ = regions
+        errors, chunks = [], []
+        for g in range(k):
+            held = regions == g
+            if not held.any() or held.all():
+                continue
+            fit_rows, pred_rows = rows[~held], rows[held]
+            est = self._fit_clone(base, X[fit_rows], y[fit_rows], sw(fit_rows), fit_params)
+            m_g, p_g = _base_parts(est, X[pred_rows], self.uncertainty_method_)
+            errors.append(y[pred_rows] - m_g)
+            chunks.append(self._select(p_g))
+        return np.concatenate(errors), {p: np.concatenate([c[p] for c in chunks])
+                                        for p in self.components_}
+
     def _report(self, info):
         if "model" not in self.components_:
             msg = ("the base gives no model part" if self.components == "auto"
@@ -567,8 +628,12 @@ class CalibratedUncertaintyRegressor(MetaEstimatorMixin, RegressorMixin, BaseEst
         else:
             msg = ("b = 0: the model part carried no information on this calibration data "
                    "(no significant likelihood gain)")
+        if self.shift_regions_ is not None:
+            msg += (f"; scales fitted on {self.calibration_scores_.size} calibration and "
+                    f"{self.shift_regions_.size} out-of-region samples")
         return {
             "n_calibration": int(self.calibration_scores_.size),
+            "n_shift": 0 if self.shift_regions_ is None else int(self.shift_regions_.size),
             "cv": self.cv if isinstance(self.cv, (str, numbers.Integral)) else type(self.cv).__name__,
             "components": self.components_,
             "data_scale": self.data_scale_,

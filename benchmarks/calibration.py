@@ -17,8 +17,10 @@ adaptive ``bandwidth="knn"``, tau^2 = sigma^2/(S + p_N); ``--nuq-bandwidth scott
 Scott's rule), ``ours CV+`` (``cv=5``), MAPIE 1.x
 ``SplitConformalRegressor`` (absolute residual score) and ``CrossConformalRegressor(method="plus")``,
 the uncalibrated base (Gaussian ``mean -+ z sqrt(U_d + tau^2)``), ``ours, data only``
-(``components="data"``, the model part switched off) and ``ours, no LR test``
-(``test_level=None``: every part kept at its likelihood optimum).
+(``components="data"``, the model part switched off), ``ours, no LR test``
+(``test_level=None``: every part kept at its likelihood optimum) and ``ours, shift hold-out``
+(``shift_holdout=5``: the same split, the scales also fitted on predictions of five k-means
+regions of the training part, each by a model fitted without it).
 
 Run::
 
@@ -57,6 +59,8 @@ from bayesrisk.metrics import coverage_score, crps_score, mean_interval_width, n
 from bayesrisk.nuq import NUQKernelRegressor  # noqa: E402
 
 LEVELS = (0.9, 0.95)
+#: k-means regions of ``ours, shift hold-out`` (``shift_holdout``)
+SHIFT_REGIONS = 5
 STEREO_TABLE = ROOT / "benchmarks" / "data" / "stereo_embeddings.npz"
 
 
@@ -176,9 +180,12 @@ def run_one(problem, seed, quick, bandwidth, rows, scales):
     no_test.fit(Xtr[cal], ytr[cal])
     cvplus = CalibratedUncertaintyRegressor(make_base(seed, quick, bandwidth), cv=5,
                                             random_state=seed).fit(Xtr, ytr)
+    shifted = CalibratedUncertaintyRegressor(make_base(seed, quick, bandwidth), cv="split",
+                                             calibration_size=0.25, shift_holdout=SHIFT_REGIONS,
+                                             random_state=seed).fit(Xtr, ytr)
     scales.append(dict(problem=label, seed=seed, a=ours.data_scale_, b=ours.model_scale_,
                        kept=ours.model_part_informative_,
-                       b_free=no_test.model_scale_))
+                       b_free=no_test.model_scale_, b_shift=shifted.model_scale_))
 
     m_split = SplitConformalRegressor(make_pipeline(StandardScaler(), make_forest(seed, quick)),
                                       confidence_level=list(LEVELS), prefit=False)
@@ -190,7 +197,7 @@ def run_one(problem, seed, quick, bandwidth, rows, scales):
     for domain, idx in tests.items():
         Xt, yt = X[idx], y[idx]
         for name, est in (("ours split", ours), ("ours CV+", cvplus), ("ours, data only", data_only),
-                          ("ours, no LR test", no_test)):
+                          ("ours, no LR test", no_test), ("ours, shift hold-out", shifted)):
             iv, mean, sd = _ours(est, Xt)
             _record(rows, label, seed, name, yt, iv, mean, sd, domain)
         res = ours.estimator_[-1].predict_uncertainty(ours.estimator_[:-1].transform(Xt))
@@ -212,7 +219,8 @@ def _group(rows, **match):
     return [r for r in rows if all(r[k] == v for k, v in match.items())]
 
 
-INTERVAL_METHODS = ("ours split", "ours CV+", "MAPIE split", "MAPIE CV+", "base, uncalibrated")
+INTERVAL_METHODS = ("ours split", "ours, shift hold-out", "ours CV+", "MAPIE split", "MAPIE CV+",
+                    "base, uncalibrated")
 
 
 def coverage_tables(rows, problems):
@@ -240,7 +248,7 @@ def target_table(rows, problems, extrapolation=None):
     sets = [(p, "test") for p in problems]
     if extrapolation is not None:
         sets.append((extrapolation, "in range"))
-    methods = ("ours split", "ours CV+", "MAPIE split", "MAPIE CV+")
+    methods = ("ours split", "ours, shift hold-out", "ours CV+", "MAPIE split", "MAPIE CV+")
     body = []
     for p, domain in sets:
         for level in LEVELS:
@@ -258,7 +266,7 @@ def target_table(rows, problems, extrapolation=None):
 
 
 def proper_table(rows, problems):
-    methods = ("base, uncalibrated", "ours split", "ours CV+")
+    methods = ("base, uncalibrated", "ours split", "ours, shift hold-out", "ours CV+")
     body = []
     for p in problems:
         cells = [p]
@@ -277,19 +285,23 @@ def scale_table(scales, problems):
     for p in problems:
         g = [s for s in scales if s["problem"] == p]
         free = [s for s in g if "b_free" in s]
+        shift = [s for s in g if "b_shift" in s]
         body.append([p, f"{np.median([s['a'] for s in g]):.3g}", f"{np.median([s['b'] for s in g]):.3g}",
                      f"{sum(s['kept'] for s in g)}/{len(g)}",
-                     f"{sum(s['b_free'] > 0 for s in free)}/{len(free)}" if free else "n/a"])
+                     f"{sum(s['b_free'] > 0 for s in free)}/{len(free)}" if free else "n/a",
+                     f"{sum(s['b_shift'] > 0 for s in shift)}/{len(shift)}" if shift else "n/a"])
     return "**Risk scales** of `ours split` (median over seeds; b kept = model part significant at " \
-           "the LR test, b > 0; last column: b > 0 at the likelihood optimum, `test_level=None`)\n\n" + \
-        _table(["problem", "a (data)", "b (model)", "b kept", "b > 0, no LR test"], body)
+           "the LR test, b > 0; then: b > 0 at the likelihood optimum, `test_level=None`, and " \
+           "b kept by `ours, shift hold-out`)\n\n" + \
+        _table(["problem", "a (data)", "b (model)", "b kept", "b > 0, no LR test",
+                "b kept, shift hold-out"], body)
 
 
 def extrapolation_table(rows, label):
     body = []
     for domain in ("in range", "outside"):
-        for m in ("ours split", "ours, no LR test", "ours, data only", "base, uncalibrated",
-                  "MAPIE split", "MAPIE CV+"):
+        for m in ("ours split", "ours, shift hold-out", "ours, no LR test", "ours, data only",
+                  "base, uncalibrated", "MAPIE split", "MAPIE CV+"):
             cells = [domain, m]
             for level in LEVELS:
                 g = _group(rows, problem=label, method=m, level=level, domain=domain)

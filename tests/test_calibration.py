@@ -225,16 +225,70 @@ def test_sample_weight_reaches_the_base():
         CalibratedUncertaintyRegressor(GaussianProcessRegressor()).fit(X, y, sample_weight=w)
 
 
+def _line_off_the_data(seed, n=800):
+    """1-d training inputs in [0, 1]; test inputs inside and in [1, 1.5] (extrapolation)."""
+    rng = np.random.default_rng(seed)
+    f = (lambda x: np.sin(4 * x) * (1 + x))
+    X, Xi, Xo = rng.uniform(0, 1, (n, 1)), rng.uniform(0, 1, (400, 1)), rng.uniform(1, 1.5, (400, 1))
+    noisy = (lambda A: f(A[:, 0]) + 0.1 * rng.normal(size=len(A)))
+    return X, noisy(X), (Xi, noisy(Xi)), (Xo, noisy(Xo))
+
+
+def test_shift_holdout_widens_intervals_off_the_data():
+    """Calibrated in distribution, the intervals do not grow in [1, 1.5] (coverage ~15 %);
+    with the scales also fitted on out-of-region predictions they do, and in range they
+    keep their coverage."""
+    base = BayesRiskRegressor(KNeighborsRegressor(10), data_uncertainty="nuq",
+                              nuq=NUQKernelRegressor(bandwidth=0.03, n_neighbors=10))
+    cov = {None: [], 5: []}
+    for seed in range(3):
+        X, y, inside, outside = _line_off_the_data(seed)
+        for shift in cov:
+            est = CalibratedUncertaintyRegressor(base, shift_holdout=shift, random_state=seed).fit(X, y)
+            cov[shift].append([coverage_score(Y, *est.predict_interval(A, 0.9)) for A, Y in (inside, outside)])
+    plain, shifted = np.mean(cov[None], axis=0), np.mean(cov[5], axis=0)
+    assert plain[1] < 0.3 and shifted[1] > 0.75, (plain, shifted)
+    assert shifted[0] > 0.85 and plain[0] > 0.85
+    # the conformal scores are still the calibration samples' only
+    assert est.calibration_scores_.shape == (200,)
+    assert est.calibration_report_["n_shift"] == 600 and est.shift_regions_.shape == (600,)
+    assert set(np.unique(est.shift_regions_)) == set(range(5))
+
+
+def test_shift_holdout_with_cross_fitting_and_reproducible():
+    X, y, _, (Xo, _) = _line_off_the_data(0, n=300)
+    base = BayesRiskRegressor(KNeighborsRegressor(10), nuq=NUQKernelRegressor(n_neighbors=10))
+    a = CalibratedUncertaintyRegressor(base, cv=3, shift_holdout=3, random_state=1).fit(X, y)
+    assert a.calibration_report_["n_shift"] == 300 and a.calibration_scores_.shape == (300,)
+    b = clone(a).fit(X, y)
+    np.testing.assert_array_equal(a.shift_regions_, b.shift_regions_)
+    np.testing.assert_array_equal(a.predict_interval(Xo)[1], b.predict_interval(Xo)[1])
+    plain = CalibratedUncertaintyRegressor(base, cv=3, random_state=1).fit(X, y)
+    assert plain.shift_regions_ is None and plain.calibration_report_["n_shift"] == 0
+    # same folds with and without: shift_holdout draws its seed after the splits
+    np.testing.assert_array_equal(plain.calibration_indices_, a.calibration_indices_)
+
+
+def test_shift_holdout_refused_with_prefit_or_too_few_samples():
+    X, y = _hetero(50, 0)
+    fitted = _ToyUncertainty().fit(X, y)
+    with pytest.raises(ValueError, match="cv='prefit'"):
+        CalibratedUncertaintyRegressor(fitted, cv="prefit", shift_holdout=3).fit(X, y)
+    with pytest.raises(ValueError, match="shift_holdout=20 regions need at least 40"):
+        CalibratedUncertaintyRegressor(_ToyUncertainty(), shift_holdout=20).fit(X, y)
+
+
 # ------------------------------------------------------------------ coverage
-@pytest.mark.parametrize("components", ["data", "auto"])
-def test_split_coverage_over_many_seeds(components):
-    """"data" without offset: one part, the exact split-conformal case; "auto": 3 parts."""
+@pytest.mark.parametrize("components, shift", [("data", None), ("auto", None), ("auto", 3)])
+def test_split_coverage_over_many_seeds(components, shift):
+    """"data" without offset: one part, the exact split-conformal case; "auto": 3 parts;
+    with ``shift_holdout`` the scales see out-of-region samples, the scores do not."""
     levels = [0.8, 0.9, 0.95]
     cov = []
-    for seed in range(150):
+    for seed in range(150 if shift is None else 80):
         X, y = _hetero(1200, seed)
         est = CalibratedUncertaintyRegressor(_ToyUncertainty(model="signal"), components=components,
-                                             fit_offset=components == "auto",
+                                             fit_offset=components == "auto", shift_holdout=shift,
                                              calibration_size=200, random_state=seed)
         est.fit(X[:400], y[:400])
         out = est.predict_interval(X[400:], confidence_level=levels)
@@ -321,6 +375,7 @@ def test_too_few_calibration_samples_gives_infinite_interval():
     ({"components": "both"}, "components"),
     ({"test_level": 0.7}, "test_level"),
     ({"fit_offset": "yes"}, "fit_offset"),
+    ({"shift_holdout": 1}, "shift_holdout"),
 ])
 def test_bad_params(params, match):
     X, y = _hetero(50, 0)
