@@ -73,6 +73,27 @@ def test_fitted_pipelines_are_cached_per_profile(tmp_path):
     assert not (tmp_path / "nocache" / "models").exists()
 
 
+def test_cache_file_depends_on_profile_and_torch_threads(tmp_path):
+    """A network trained with another torch thread count is another network: not reused."""
+    import torch
+
+    from bayesrisk.experiments.stereo_tables import Context
+
+    ctx = Context.__new__(Context)  # only the cache naming; no data built
+    ctx.profile, ctx.cache_dir = get_profile("laptop", quick=True), tmp_path
+    threads = torch.get_num_threads()
+    here = ctx._cache_path("ours_qNone")
+    try:
+        torch.set_num_threads(1 if threads != 1 else 2)
+        other_threads = ctx._cache_path("ours_qNone")
+    finally:
+        torch.set_num_threads(threads)
+    assert here.name.startswith("ours_qNone-") and here.parent == tmp_path
+    assert other_threads != here and ctx._cache_path("ours_qNone") == here
+    ctx.profile = get_profile("laptop", quick=True, seed=1)
+    assert ctx._cache_path("ours_qNone") != here
+
+
 def test_stereo_bins_quick(tmp_path):
     res = run_tables(["bins"], quick=True, out=tmp_path, verbose=0)
     rows = res["bins"]["rows"]

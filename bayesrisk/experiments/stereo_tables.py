@@ -36,9 +36,11 @@ class Context:
         Progress printer.
     cache_dir : path or None
         Where fitted :class:`StereoUncertaintyPipeline` models are saved as
-        ``<key>-<profile hash>.bayesrisk`` (+ ``.json`` with the profile and fit times) and
-        loaded from on later runs of the *same* profile. Existing files are never replaced;
-        delete the folder to retrain after changing the code.
+        ``<key>-<hash>.bayesrisk`` (+ ``.json`` with the profile and fit times) and loaded
+        from on later runs of the *same* profile with the *same* number of torch threads (the
+        hash covers both: the thread count changes the order of float sums, and a 12-epoch
+        training then ends in another network). Existing files are never replaced; delete
+        the folder to retrain after changing the code.
     """
 
     def __init__(self, profile, say=None, cache_dir=None):
@@ -51,7 +53,10 @@ class Context:
         self._cache = {}
 
     def _cache_path(self, key):
-        text = json.dumps(self.profile.to_dict(), sort_keys=True, default=str)
+        import torch
+
+        text = json.dumps({"profile": self.profile.to_dict(), "torch_threads": torch.get_num_threads()},
+                          sort_keys=True, default=str)
         digest = hashlib.sha256(text.encode()).hexdigest()[:10]
         safe = "".join(c if c.isalnum() or c in "._-" else "_" for c in key)
         return self.cache_dir / f"{safe}-{digest}.bayesrisk"
@@ -82,7 +87,10 @@ class Context:
             return
         self.cache_dir.mkdir(parents=True, exist_ok=True)
         model.save(path)
+        import torch
+
         meta = {"key": key, "profile": self.profile.to_dict(), "fit_seconds": seconds,
+                "torch_threads": torch.get_num_threads(),
                 "train_seconds": model.train_seconds_, "nuq_seconds": model.nuq_seconds_}
         path.with_suffix(".json").write_text(json.dumps(meta, indent=1, default=str))
 
