@@ -71,6 +71,7 @@ def _hetero(n, seed, noise_factor=1.0):
     CalibratedUncertaintyRegressor(BayesianRidge(), random_state=0),
     CalibratedUncertaintyRegressor(
         BayesRiskRegressor(Ridge(), nuq=NUQKernelRegressor(n_neighbors=5)), cv=3, random_state=0),
+    CalibratedUncertaintyRegressor(BayesianRidge(), shift_holdout=2, random_state=0),
 ])
 def test_sklearn_compatible(estimator, check):
     check(estimator)
