@@ -576,6 +576,7 @@ class CalibratedUncertaintyRegressor(MetaEstimatorMixin, RegressorMixin, BaseEst
         if self.shift_holdout is not None:
             fitted_rows = train if isinstance(self.cv, str) else np.arange(n)
             e_shift, p_shift = self._out_of_region(base, X, y, fitted_rows, sw, fit_params, rs)
+            self._n_shift = len(e_shift)
             P_fit = np.vstack([P, design(p_shift, len(e_shift))])
             e2_fit = np.concatenate([e2_fit, e_shift**2])
         scales, info = fit_risk_scales(P_fit, e2_fit, test_level=self.test_level)
@@ -616,6 +617,10 @@ class CalibratedUncertaintyRegressor(MetaEstimatorMixin, RegressorMixin, BaseEst
             m_g, p_g = _base_parts(est, X[pred_rows], self.uncertainty_method_)
             errors.append(y[pred_rows] - m_g)
             chunks.append(self._select(p_g))
+        if not errors:
+            raise ValueError(
+                f"shift_holdout={k}: k-means found a single region (too few distinct inputs), "
+                "so no region can be held out")
         return np.concatenate(errors), {p: np.concatenate([c[p] for c in chunks])
                                         for p in self.components_}
 
@@ -628,12 +633,13 @@ class CalibratedUncertaintyRegressor(MetaEstimatorMixin, RegressorMixin, BaseEst
         else:
             msg = ("b = 0: the model part carried no information on this calibration data "
                    "(no significant likelihood gain)")
-        if self.shift_regions_ is not None:
+        n_shift = 0 if self.shift_regions_ is None else self._n_shift
+        if n_shift:
             msg += (f"; scales fitted on {self.calibration_scores_.size} calibration and "
-                    f"{self.shift_regions_.size} out-of-region samples")
+                    f"{n_shift} out-of-region samples")
         return {
             "n_calibration": int(self.calibration_scores_.size),
-            "n_shift": 0 if self.shift_regions_ is None else int(self.shift_regions_.size),
+            "n_shift": int(n_shift),
             "cv": self.cv if isinstance(self.cv, (str, numbers.Integral)) else type(self.cv).__name__,
             "components": self.components_,
             "data_scale": self.data_scale_,

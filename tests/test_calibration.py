@@ -277,6 +277,11 @@ def test_shift_holdout_refused_with_prefit_or_too_few_samples():
         CalibratedUncertaintyRegressor(fitted, cv="prefit", shift_holdout=3).fit(X, y)
     with pytest.raises(ValueError, match="shift_holdout=20 regions need at least 40"):
         CalibratedUncertaintyRegressor(_ToyUncertainty(), shift_holdout=20).fit(X, y)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # k-means: fewer distinct points than clusters
+        with pytest.raises(ValueError, match="a single region"):
+            CalibratedUncertaintyRegressor(_ToyUncertainty(), shift_holdout=3,
+                                           random_state=0).fit(np.zeros_like(X), y)
 
 
 # ------------------------------------------------------------------ coverage
