@@ -272,8 +272,10 @@ def _cmd_predict(args) -> int:
                     lambda path, overwrite, mask=mask: tools.write_mask_png(path, mask, overwrite=overwrite))
             _write_pair(writers, out, lp.stem, args.overwrite)
             if reference is not None:
-                # a second network pass: the raw per-cell quantity the reference summarises
-                values = tools.shift_values(pipe, left_img, right_img, quantity=args.shift_quantity)
+                # the raw per-cell quantity the reference summarises: tau^2 comes with the
+                # prediction; the distance needs a second network pass
+                values = (pred.tau2_cells if args.shift_quantity == "tau2" else
+                          tools.shift_values(pipe, left_img, right_img, quantity=args.shift_quantity))
                 print(reference.score([values], names=[lp.name]).summary_line())
             print(f"ok   {lp.name}: {_prediction_means(pipe, pred)}")
         except Exception as exc:  # report per-file failures and go on with the rest

@@ -194,6 +194,15 @@ def test_stereo_shift_quantities(tiny_pipeline, tiny_stereo, tmp_path, capsys):
     assert both["tau2"].shape == both["distance"].shape == (cells,)
     assert both["tau2"].max() > 0 and both["distance"].min() >= 0
     np.testing.assert_allclose(shift_values(pipe, s["left"], s["right"]), both["tau2"])
+    # the prediction carries the same raw cells (the CLI's shift report reads them: no second pass)
+    pred = pipe.predict(s["left"], s["right"])
+    np.testing.assert_array_equal(pred.tau2_cells, both["tau2"])
+    import torch
+
+    batch = pipe.predict(torch.stack([torch.as_tensor(s["left"])] * 2),
+                         torch.stack([torch.as_tensor(s["right"])] * 2), calibrated=False)
+    assert batch.tau2_cells.shape == (2, cells)
+    np.testing.assert_allclose(batch.tau2_cells[1], both["tau2"], rtol=1e-3)  # batched float32 convs
 
     held_out = SyntheticStereo(4, height=32, width=64, max_disp=16, seed=7, with_occluded=False)
     for quantity, label in (("tau2", "tau^2"), ("distance", "NN distance")):

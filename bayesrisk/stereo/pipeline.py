@@ -393,7 +393,8 @@ class StereoUncertaintyPipeline(BaseEstimator):
             raise ValueError("return_pmf=True needs inference_scale=1 (the PMF lives on the bins of the "
                              f"resized pair); this prediction used inference_scale={scale:.3g}")
         data_strategy, model_strategy = self._strategies()
-        mean, data, model, logits = model_strategy.maps(self._forward, lt, rt, data_strategy, centers)
+        maps = model_strategy.maps(self._forward, lt, rt, data_strategy, centers)
+        mean, data, model, logits = maps.mean, maps.data, maps.model, maps.logits
         calibration = getattr(self, "calibration_", None) if calibrated else None
         if calibration is not None and point_setting(calibration) != point_setting(self.get_params(deep=False)):
             raise ValueError(f"the calibration was fitted for the disparity {point_setting(calibration)}, the pipeline now "
@@ -410,7 +411,8 @@ class StereoUncertaintyPipeline(BaseEstimator):
             data, model, bounds = calibrated_maps(calibration, mean, data, model, confidence_level)
         return StereoPrediction.from_tensors(
             mean, data, model, *bounds, confidence_level=confidence_level, inference_scale=scale, single=single,
-            pmf=torch.softmax(logits, dim=1) if return_pmf else None, raw_model=raw_model)
+            pmf=torch.softmax(logits, dim=1) if return_pmf else None, raw_model=raw_model,
+            tau2_cells=maps.tau2_cells)
 
     @torch.no_grad()
     def predict_disparity(self, left, right) -> np.ndarray:

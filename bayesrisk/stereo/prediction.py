@@ -35,6 +35,11 @@ class StereoPrediction:
     pmf : (K, H, W) or (B, K, H, W) probabilities, only when asked for.
     inference_scale : the resize factor the network ran at (1 = input size); every map is
         nevertheless in px (px**2) of the input images.
+    tau2_cells : NUQ's raw tau**2 on its query cells (every ``nuq_query_stride``-th cell of the
+        network's 1/4 grid, row-major) before upsampling, float64 (n_cells,) or (B, n_cells), in
+        px**2 of the *network's* input (not rescaled by ``inference_scale``): the per-cell values
+        that :func:`bayesrisk.stereo.tools.shift_values` gives for ``quantity="tau2"``, so a shift
+        score needs no second pass. None without NUQ.
     """
 
     disparity: np.ndarray
@@ -46,6 +51,7 @@ class StereoPrediction:
     pmf: np.ndarray | None = None
     inference_scale: float = 1.0
     raw_model_uncertainty: np.ndarray | None = None
+    tau2_cells: np.ndarray | None = None
 
     @property
     def tau2(self) -> np.ndarray | None:
@@ -71,9 +77,10 @@ class StereoPrediction:
 
     @classmethod
     def from_tensors(cls, mean, data, model, lower, upper, *, confidence_level, pmf=None, inference_scale=1.0,
-                     single=False, raw_model=None) -> "StereoPrediction":
+                     single=False, raw_model=None, tau2_cells=None) -> "StereoPrediction":
         """From (B, H, W) tensors (``pmf`` (B, K, H, W)): float32 maps, float64 model maps
-        (``raw_model``: tau**2 before calibration); ``single`` drops the batch axis of B = 1."""
+        (``raw_model``: tau**2 before calibration; ``tau2_cells``: (B, n_cells) ndarray);
+        ``single`` drops the batch axis of B = 1."""
         def out(t, dtype=np.float32):
             if t is None:
                 return None
@@ -82,7 +89,8 @@ class StereoPrediction:
 
         return cls(disparity=out(mean), data_uncertainty=out(data), model_uncertainty=out(model, np.float64),
                    lower=out(lower), upper=out(upper), confidence_level=float(confidence_level), pmf=out(pmf),
-                   inference_scale=inference_scale, raw_model_uncertainty=out(raw_model, np.float64))
+                   inference_scale=inference_scale, raw_model_uncertainty=out(raw_model, np.float64),
+                   tau2_cells=None if tau2_cells is None else (tau2_cells[0] if single else tau2_cells))
 
     def maps(self) -> dict:
         """The named maps (those that exist), for writing to disk."""

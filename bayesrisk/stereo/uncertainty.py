@@ -45,6 +45,8 @@ class UncertaintyMaps(NamedTuple):
     data: torch.Tensor  #: (B, H, W) data map, in the unit of the data strategy
     model: Optional[torch.Tensor]  #: (B, H, W) model variance, px**2 (None: no model part)
     logits: torch.Tensor  #: (B, K, H, W) log-PMF whose central interval is the uncalibrated one
+    #: (B, n_cells) float64 NUQ tau**2 on its query cells before upsampling, px**2 (None: no NUQ)
+    tau2_cells: Optional[np.ndarray] = None
 
 
 # ------------------------------------------------------------------------------ data maps
@@ -163,17 +165,28 @@ class NUQMaps(ModelUncertainty):
                              "(or set model_uncertainty=None for disparity and data uncertainty only)")
         logits, emb = forward(left, right)
         mean, data_map = data(logits, centers)
-        return UncertaintyMaps(mean, data_map, self.tau2(emb, tuple(left.shape[-2:])), logits)
+        cells = self.cell_tau2(emb)
+        tau2 = self.upsample(cells, tuple(emb.shape[-2:]), tuple(left.shape[-2:]))
+        return UncertaintyMaps(mean, data_map, tau2, logits, cells.reshape(len(cells), -1))
+
+    def cell_tau2(self, emb: torch.Tensor) -> np.ndarray:
+        """(B, qh, qw) float64 tau**2 (px**2) of embeddings (B, E, h, w) on the 1/4 grid, on every
+        ``query_stride``-th cell."""
+        emb = emb[:, :, ::self.query_stride, ::self.query_stride]
+        b, e, qh, qw = emb.shape
+        flat = project(emb.permute(0, 2, 3, 1).reshape(-1, e).numpy(), self.projection)
+        return np.asarray(self.estimator.predict_uncertainty(flat).model, dtype=np.float64).reshape(b, qh, qw)
 
     def tau2(self, emb: torch.Tensor, size) -> torch.Tensor:
         """(B, H, W) float64 tau**2 of embeddings (B, E, h, w) on the 1/4 grid, cropped to ``size``."""
+        return self.upsample(self.cell_tau2(emb), tuple(emb.shape[-2:]), size)
+
+    def upsample(self, cells: np.ndarray, grid, size) -> torch.Tensor:
+        """Query-cell values (B, qh, qw) -> (B, H, W) on the pixel grid: bilinear to the 1/4 grid
+        ``grid`` = (gh, gw), then to 4x it, cropped to ``size``."""
         stride = self.query_stride
-        _, _, gh, gw = emb.shape
-        emb = emb[:, :, ::stride, ::stride]
-        b, e, qh, qw = emb.shape
-        flat = project(emb.permute(0, 2, 3, 1).reshape(-1, e).numpy(), self.projection)
-        tau2 = np.asarray(self.estimator.predict_uncertainty(flat).model, dtype=np.float64)
-        tau2 = torch.from_numpy(tau2).reshape(b, 1, qh, qw)
+        gh, gw = grid
+        tau2 = torch.from_numpy(cells)[:, None]
         if stride > 1:
             tau2 = F.interpolate(tau2, size=(gh, gw), mode="bilinear", align_corners=False)
         tau2 = F.interpolate(tau2, size=(gh * 4, gw * 4), mode="bilinear", align_corners=False)
