@@ -85,6 +85,21 @@ def _check_k(k, n_samples):
         )
 
 
+_SELECTIONS = ("auto", "torch", "numba")
+
+
+def _select_numba():
+    """The numba selection module, or an ImportError that names the ``fast`` extra."""
+    try:
+        from . import _select_numba as mod
+    except ImportError as exc:
+        raise ImportError(
+            "TorchBruteForce(selection='numba') needs numba: pip install 'bayesrisk[fast]' "
+            "(or pip install numba)"
+        ) from exc
+    return mod
+
+
 #: largest ranking key searched in float32 (float32 overflows at 3.4e38; margin for the GEMM)
 _FLOAT32_SAFE_KEY = 1e36
 
@@ -198,6 +213,22 @@ class TorchBruteForce:
         different threads at once); much faster than torch's own per-op
         threading for cache-sized blocks. ``None`` means ``torch.get_num_threads()``
         workers, -1 all cores.
+    selection : {"auto", "torch", "numba"}, default="auto"
+        How each key block is reduced to the running ``k + margin`` best. ``"torch"``:
+        the group-minimum / threshold-pruning torch ops described above (any device).
+        ``"numba"`` (CPU only, needs numba: ``pip install 'bayesrisk[fast]'``): a
+        compiled loop that checks each row's keys in chunks of 128 against the row's
+        current ``k'``-th best and inserts the rare smaller ones into a sorted list
+        (``bayesrisk._select_numba``; ``group`` is unused); same candidates, ties
+        aside. ``"auto"``: ``"numba"`` on the CPU when numba is installed, else
+        ``"torch"`` (measured faster, docs/performance.md). The one that ran is
+        ``selection_``. The first numba search on a machine compiles the kernel
+        (about 2--4 s, then cached on disk by numba).
+
+    Attributes
+    ----------
+    selection_ : str
+        ``"torch"`` or ``"numba"``: the selection of the last ``fit`` / ``kneighbors``.
 
     Examples
     --------
@@ -209,8 +240,9 @@ class TorchBruteForce:
     """
 
     def __init__(self, device="cpu", query_block=256, index_block=4096, margin=8, group=16,
-                 n_jobs=None):
+                 n_jobs=None, selection="auto"):
         self.device = device
+        self.selection = selection
         self.n_jobs = n_jobs
         self.query_block = query_block
         self.index_block = index_block
@@ -221,6 +253,7 @@ class TorchBruteForce:
         import torch
 
         X = np.ascontiguousarray(X, dtype=np.float64)
+        self.selection_ = self._resolve_selection()
         self.n_samples_, self.n_features_ = X.shape
         self._X = X
         self._center = X.mean(axis=0)
@@ -249,6 +282,26 @@ class TorchBruteForce:
             aug[:] = 0.0  # unused: every query takes the float64 path
         self._Xaug = torch.as_tensor(aug, device=dev)
         return self
+
+    def _resolve_selection(self):
+        """``"torch"`` or ``"numba"``: the selection that ``self.selection`` asks for here."""
+        import torch
+
+        if self.selection not in _SELECTIONS:
+            raise ValueError(f"selection must be one of {_SELECTIONS}, got {self.selection!r}")
+        cpu = torch.device(self.device).type == "cpu"
+        if self.selection == "torch" or (self.selection == "auto" and not cpu):
+            return "torch"
+        if self.selection == "numba":
+            if not cpu:
+                raise ValueError(f"selection='numba' runs on the CPU only, got device={self.device!r}")
+            _select_numba()
+            return "numba"
+        try:  # "auto" on the CPU
+            _select_numba()
+        except ImportError:
+            return "torch"
+        return "numba"
 
     def _key_bound(self, q_norm):
         """Upper bound of ``|ranking key|`` for queries of (centred) norm ``q_norm``."""
@@ -345,6 +398,25 @@ class TorchBruteForce:
             best_d, best_i = _merge_pool(best_d, best_i, pool, thr, k2)
         return best_i
 
+    def _search_block_numba(self, q, k2):
+        """As :meth:`_search_block` (CPU), each key block reduced by the numba kernel
+        :func:`bayesrisk._select_numba.merge_block` into a reused ``(b, index_block)`` buffer."""
+        import torch
+
+        merge_block = _select_numba().merge_block
+        Xaug, N = self._Xaug, self.n_samples_
+        b = q.shape[0]
+        M = min(self.index_block, N)
+        buf = torch.empty((b, M), dtype=torch.float32)
+        D = buf.numpy()
+        keys = np.full((b, k2), np.inf, dtype=np.float32)
+        cols = np.zeros((b, k2), dtype=np.int64)
+        for s in range(0, N, M):
+            e = min(s + M, N)
+            torch.mm(q, Xaug[s:e].T, out=buf[:, :e - s])
+            merge_block(D, e - s, s, keys, cols)
+        return torch.from_numpy(cols)
+
     def kneighbors(self, Q, k):
         """Return ``(sq_dist, idx)`` of the ``k`` nearest indexed points to each query.
 
@@ -361,6 +433,8 @@ class TorchBruteForce:
         import torch
 
         _check_k(k, self.n_samples_)
+        self.selection_ = self._resolve_selection()
+        search = self._search_block_numba if self.selection_ == "numba" else self._search_block
         Q = np.ascontiguousarray(Q, dtype=np.float64)
         k2 = min(self.n_samples_, k + self.margin)
         out_i = np.empty((len(Q), k2), dtype=np.int64)
@@ -379,7 +453,7 @@ class TorchBruteForce:
                     qa[:, -1] = 1.0
                     with torch.no_grad():
                         q = torch.as_tensor(qa, device=self._Xaug.device)
-                        out_i[s:e] = self._search_block(q, k2).cpu().numpy()
+                        out_i[s:e] = search(q, k2).cpu().numpy()
                 sq[s:e] = exact_sq_dist(Q[s:e], self._X, out_i[s:e])  # re-rank in the worker
 
         starts = list(range(0, len(Q), self.query_block))

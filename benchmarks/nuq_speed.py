@@ -15,6 +15,11 @@ faster of the two is the reference. And, if faiss is installed, a raw faiss
 ``IndexFlatL2`` search plus the kernel sums. Printed ratios: KNN / NUQ (target >= 2) and
 NUQ / GEMM (target <= 1.5).
 
+NUQ runs as users get it (``NUQKernelRegressor`` defaults: ``TorchBruteForce`` with
+``selection="auto"``, i.e. the numba selection where numba is installed); the selection
+that ran is printed; ``--selection torch`` (or ``numba``) times NUQ with
+``algorithm=TorchBruteForce(selection=...)`` instead.
+
 Before timing, one small warm-up run (2 000 points, 500 queries, same d) imports torch
 and touches every code path; each size is then run ``--repeat`` times (default 3) and
 the best time of each step is kept.
@@ -25,6 +30,7 @@ Usage::
     python benchmarks/nuq_speed.py --sizes large            # N=1M,  d=32, 100k queries
     python benchmarks/nuq_speed.py --sizes all --repeat 1   # one timed run per size
     python benchmarks/nuq_speed.py --sizes large --scale 0.1   # 10x fewer points/queries
+    python benchmarks/nuq_speed.py --sizes small --selection torch  # the torch selection
 """
 from __future__ import annotations
 
@@ -35,6 +41,7 @@ import warnings
 import numpy as np
 from sklearn.neighbors import KNeighborsRegressor
 
+from bayesrisk.neighbors import TorchBruteForce
 from bayesrisk.nuq import NUQKernelRegressor, TruncationWarning
 
 #: GEMM references (index block, per_worker): the one measured before 2026-12-15 (torch's
@@ -125,14 +132,20 @@ def timed(fn):
     return time.perf_counter() - t0, out
 
 
-def run(name, n, d, n_queries, k, repeat):
+def make_nuq(h, k, selection):
+    """NUQ as users get it (``selection="auto"``), or on a TorchBruteForce with ``selection``."""
+    algorithm = "auto" if selection == "auto" else TorchBruteForce(selection=selection)
+    return NUQKernelRegressor(bandwidth=h, n_neighbors=k, prior_count=0.0, algorithm=algorithm)
+
+
+def run(name, n, d, n_queries, k, repeat, selection="auto"):
     X, y, Q = make_data(n, d, n_queries)
     # bandwidth ~ typical k-NN distance so the weights are neither all 1 nor all 0
     h = float(np.sqrt(d))
     print(f"\n[{name}] N={n} d={d} queries={n_queries} k={k} h={h:.3g}")
     best = {}
     for r in range(repeat):
-        nuq = NUQKernelRegressor(bandwidth=h, n_neighbors=k, prior_count=0.0)
+        nuq = make_nuq(h, k, selection)
         knn = KNeighborsRegressor(n_neighbors=k, weights=rbf_weights(h))
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", TruncationWarning)
@@ -164,7 +177,9 @@ def run(name, n, d, n_queries, k, repeat):
           f"{best['nuq_predict']:.2f}), KNeighborsRegressor {knn_total:.2f}s "
           f"(fit {best['knn_fit']:.2f} + predict {best['knn_predict']:.2f}); "
           f"speed-up x{knn_total / nuq_total:.2f}; NUQ truncation_ratio_ "
-          f"{nuq.truncation_ratio_:.3g}; max|diff| {diff:.2e}")
+          f"{nuq.truncation_ratio_:.3g}; max|diff| {diff:.2e}; "
+          f"search {type(nuq.neighbors_).__name__}"
+          f"(selection_={getattr(nuq.neighbors_, 'selection_', '-')!r})")
     faiss_txt = "not installed" if "faiss" not in best else f"{best['faiss']:.2f}s"
     print(f"  best: float32 GEMM {best['gemm']:.2f}s, faiss flat + kernel sums {faiss_txt}; "
           f"KNN/NUQ x{knn_total / nuq_total:.2f} (target >= 2), "
@@ -173,14 +188,17 @@ def run(name, n, d, n_queries, k, repeat):
                 gemm=best["gemm"], faiss=best.get("faiss"))
 
 
-def warm_up(d, k):
-    """One small untimed run of every measured step (torch import, thread pools, caches)."""
+def warm_up(d, k, selection="auto"):
+    """One small run of every measured step (torch import, thread pools, caches, the numba
+    kernel's compilation or cache load); prints the time of its NUQ part."""
     X, y, Q = make_data(2000, d, 500, seed=1)
     h = float(np.sqrt(d))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", TruncationWarning)
-        NUQKernelRegressor(bandwidth=h, n_neighbors=k, prior_count=0.0).fit(X, y) \
-            .predict_uncertainty(Q)
+        t, nuq = timed(lambda: make_nuq(h, k, selection).fit(X, y))
+        t += timed(lambda: nuq.predict_uncertainty(Q))[0]
+    print(f"warm-up: first NUQ fit + predict in this process {t:.2f}s (2 000 points, 500 "
+          f"queries; selection_={getattr(nuq.neighbors_, 'selection_', '-')!r})")
     KNeighborsRegressor(n_neighbors=k, weights=rbf_weights(h)).fit(X, y).predict(Q)
     for v in GEMM_VARIANTS:
         gemm_baseline(X, Q, *v)
@@ -193,6 +211,8 @@ def main(argv=None):
     parser.add_argument("--repeat", type=int, default=3, help="runs per size (best is kept)")
     parser.add_argument("--scale", type=float, default=1.0,
                         help="multiply N and the number of queries (e.g. 0.1 on a busy machine)")
+    parser.add_argument("--selection", choices=["auto", "torch", "numba"], default="auto",
+                        help="TorchBruteForce selection of NUQ's search (auto: the default)")
     args = parser.parse_args(argv)
     names = ["small", "large"] if args.sizes == "all" else [args.sizes]
     import torch
@@ -202,10 +222,10 @@ def main(argv=None):
     results = []
     for name in names:
         cfg = dict(SIZES[name])
-        warm_up(cfg["d"], cfg["k"])
+        warm_up(cfg["d"], cfg["k"], args.selection)
         cfg["n"] = max(cfg["k"], int(cfg["n"] * args.scale))
         cfg["n_queries"] = max(1, int(cfg["n_queries"] * args.scale))
-        results.append(run(name, repeat=args.repeat, **cfg))
+        results.append(run(name, repeat=args.repeat, selection=args.selection, **cfg))
     print("\nsize   NUQ[s]  KNN[s]  GEMM[s] faiss[s]  KNN/NUQ  NUQ/GEMM  max|diff|")
     for r in results:
         fa = "    -   " if r["faiss"] is None else f"{r['faiss']:8.2f}"
