@@ -189,19 +189,23 @@ class TorchBruteForce:
     resolution of the ranking key. Query blocks whose key could exceed ``1e36``
     (float32 overflows at ``3.4e38``: features or queries of norm ``~1e18`` after
     bandwidth scaling) are ranked with a float64 key in numpy instead. Memory per worker
-    is ``query_block * index_block`` float32 values (4 MiB by default) plus the pruned
-    candidates (at most ``4 (k + margin) query_block`` groups).
+    is ``query_block * index_block`` float32 values (4 MiB by default with the torch
+    selection, 1 MiB with numba) plus, for torch, the pruned candidates (at most
+    ``4 (k + margin) query_block`` groups).
 
     Parameters
     ----------
     device : str or torch.device, default="cpu"
     query_block : int, default=256
         Queries per block.
-    index_block : int, default=4096
-        Indexed points per block (with ``query_block``: a 4 MiB block per worker;
-        measured on a 2-core Xeon at N = 10^5, d = 64: the GEMM alone runs 10--40 %
-        faster into 4 MiB blocks than into 16 MiB ones, and pruning makes the per-block
-        selection cheap enough for the smaller blocks; docs/performance.md).
+    index_block : int or None, default=None
+        Indexed points per block. ``None``: 4096 with the torch selection (with
+        ``query_block``: a 4 MiB block per worker; measured on a 2-core Xeon at
+        N = 10^5, d = 64: the GEMM alone runs 10--40 % faster into 4 MiB blocks than
+        into 16 MiB ones, and pruning makes the per-block selection cheap enough for
+        the smaller blocks), 1024 with numba (a 1 MiB block that the kernel reads back
+        from L2; 5--7 % less CPU time than 4096 in the same measurement;
+        docs/performance.md).
     margin : int, default=8
         Spare float32 candidates re-ranked in float64.
     group : int, default=16
@@ -239,7 +243,7 @@ class TorchBruteForce:
     ([0, 1], [0.0, 0.0])
     """
 
-    def __init__(self, device="cpu", query_block=256, index_block=4096, margin=8, group=16,
+    def __init__(self, device="cpu", query_block=256, index_block=None, margin=8, group=16,
                  n_jobs=None, selection="auto"):
         self.device = device
         self.selection = selection
@@ -303,6 +307,12 @@ class TorchBruteForce:
             return "torch"
         return "numba"
 
+    def _index_block(self):
+        """``index_block``, or the default of the resolved selection when it is None."""
+        if self.index_block is not None:
+            return self.index_block
+        return 1024 if getattr(self, "selection_", "torch") == "numba" else 4096
+
     def _key_bound(self, q_norm):
         """Upper bound of ``|ranking key|`` for queries of (centred) norm ``q_norm``."""
         m = self._max_norm
@@ -314,8 +324,9 @@ class TorchBruteForce:
         Xc = self._X - self._center
         best_d = np.full((len(Qc), 0), np.inf)
         best_i = np.zeros((len(Qc), 0), dtype=np.int64)
-        for s in range(0, self.n_samples_, self.index_block):
-            B = Xc[s:s + self.index_block]
+        step = self._index_block()
+        for s in range(0, self.n_samples_, step):
+            B = Xc[s:s + step]
             D = np.einsum("ij,ij->i", B, B)[None, :] - 2.0 * (Qc @ B.T)
             cols = np.broadcast_to(np.arange(s, s + len(B)), D.shape)
             D = np.concatenate([best_d, D], axis=1)
@@ -359,7 +370,7 @@ class TorchBruteForce:
         b = q.shape[0]
         g = self.group
         dev = q.device
-        M = max(g, (min(self.index_block, N) + g - 1) // g * g)  # multiple of g
+        M = max(g, (min(self._index_block(), N) + g - 1) // g * g)  # multiple of g
         width = M // g
         buf = torch.empty((b, M), dtype=torch.float32, device=dev)
         offsets = torch.arange(g, device=dev) * width
@@ -406,7 +417,7 @@ class TorchBruteForce:
         merge_block = _select_numba().merge_block
         Xaug, N = self._Xaug, self.n_samples_
         b = q.shape[0]
-        M = min(self.index_block, N)
+        M = min(self._index_block(), N)
         buf = torch.empty((b, M), dtype=torch.float32)
         D = buf.numpy()
         keys = np.full((b, k2), np.inf, dtype=np.float32)
