@@ -87,6 +87,12 @@ def _check_k(k, n_samples):
 
 _SELECTIONS = ("auto", "torch", "numba")
 
+#: TorchBruteForce(selection="auto") takes the numba selection from this many (query, point)
+#: pairs on: measured on the 2-core Xeon (CPU time, N = 10^5, d = 64) it saves ~1.3 ns per
+#: pair over the torch selection and costs ~0.6 s once per process (import + kernel load),
+#: so it pays from ~5e8 pairs in CPU time and ~1e9 in wall time with two workers
+AUTO_NUMBA_MIN_PAIRS = 10**9
+
 
 def _select_numba():
     """The numba selection module, or an ImportError that names the ``fast`` extra."""
@@ -224,15 +230,17 @@ class TorchBruteForce:
         compiled loop that checks each row's keys in chunks of 128 against the row's
         current ``k'``-th best and inserts the rare smaller ones into a sorted list
         (``bayesrisk._select_numba``; ``group`` is unused); same candidates, ties
-        aside. ``"auto"``: ``"numba"`` on the CPU when numba is installed, else
-        ``"torch"`` (measured faster, docs/performance.md). The one that ran is
-        ``selection_``. The first numba search on a machine compiles the kernel
-        (about 2--4 s, then cached on disk by numba).
+        aside; about half the CPU time of ``"torch"`` at N = 10^5, d = 64
+        (docs/performance.md). Its first use in a process costs about 0.6 s of CPU
+        (importing numba, loading the compiled kernel from numba's disk cache; the
+        first use on a machine compiles it, about 1 s more). ``"auto"``: ``"numba"``
+        for a CPU search of at least :data:`AUTO_NUMBA_MIN_PAIRS` (query, point) pairs
+        when numba is installed (where its saving repays that cost), else ``"torch"``.
 
     Attributes
     ----------
     selection_ : str
-        ``"torch"`` or ``"numba"``: the selection of the last ``fit`` / ``kneighbors``.
+        ``"torch"`` or ``"numba"``: the selection of the last ``kneighbors`` call.
 
     Examples
     --------
@@ -257,7 +265,7 @@ class TorchBruteForce:
         import torch
 
         X = np.ascontiguousarray(X, dtype=np.float64)
-        self.selection_ = self._resolve_selection()
+        self._resolve_selection(0)  # check the parameter (and numba for "numba") early
         self.n_samples_, self.n_features_ = X.shape
         self._X = X
         self._center = X.mean(axis=0)
@@ -287,14 +295,16 @@ class TorchBruteForce:
         self._Xaug = torch.as_tensor(aug, device=dev)
         return self
 
-    def _resolve_selection(self):
-        """``"torch"`` or ``"numba"``: the selection that ``self.selection`` asks for here."""
+    def _resolve_selection(self, n_pairs):
+        """``"torch"`` or ``"numba"``: the selection that ``self.selection`` asks for on this
+        device, for a search of ``n_pairs`` (query, point) pairs."""
         import torch
 
         if self.selection not in _SELECTIONS:
             raise ValueError(f"selection must be one of {_SELECTIONS}, got {self.selection!r}")
         cpu = torch.device(self.device).type == "cpu"
-        if self.selection == "torch" or (self.selection == "auto" and not cpu):
+        if self.selection == "torch" or (self.selection == "auto" and (
+                not cpu or n_pairs < AUTO_NUMBA_MIN_PAIRS)):
             return "torch"
         if self.selection == "numba":
             if not cpu:
@@ -444,7 +454,7 @@ class TorchBruteForce:
         import torch
 
         _check_k(k, self.n_samples_)
-        self.selection_ = self._resolve_selection()
+        self.selection_ = self._resolve_selection(len(Q) * self.n_samples_)
         search = self._search_block_numba if self.selection_ == "numba" else self._search_block
         Q = np.ascontiguousarray(Q, dtype=np.float64)
         k2 = min(self.n_samples_, k + self.margin)

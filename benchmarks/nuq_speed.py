@@ -16,8 +16,8 @@ faster of the two is the reference. And, if faiss is installed, a raw faiss
 NUQ / GEMM (target <= 1.5).
 
 NUQ runs as users get it (``NUQKernelRegressor`` defaults: ``TorchBruteForce`` with
-``selection="auto"``, i.e. the numba selection where numba is installed); the selection
-that ran is printed; ``--selection torch`` (or ``numba``) times NUQ with
+``selection="auto"``, i.e. the numba selection where numba is installed and the search has
+at least ``AUTO_NUMBA_MIN_PAIRS`` pairs, as here); the selection that ran is printed; ``--selection torch`` (or ``numba``) times NUQ with
 ``algorithm=TorchBruteForce(selection=...)`` instead.
 
 Before timing, one small warm-up run (2 000 points, 500 queries, same d) imports torch
@@ -199,6 +199,14 @@ def warm_up(d, k, selection="auto"):
         t += timed(lambda: nuq.predict_uncertainty(Q))[0]
     print(f"warm-up: first NUQ fit + predict in this process {t:.2f}s (2 000 points, 500 "
           f"queries; selection_={getattr(nuq.neighbors_, 'selection_', '-')!r})")
+    if selection != "torch":  # too small for "auto" to pick numba: load its kernel here
+        try:
+            t = timed(lambda: TorchBruteForce(selection="numba").fit(X).kneighbors(Q, k))[0]
+        except ImportError:
+            print("warm-up: numba not installed")
+        else:
+            print(f"warm-up: first numba search in this process {t:.2f}s (import, kernel load "
+                  "or compilation)")
     KNeighborsRegressor(n_neighbors=k, weights=rbf_weights(h)).fit(X, y).predict(Q)
     for v in GEMM_VARIANTS:
         gemm_baseline(X, Q, *v)

@@ -96,15 +96,18 @@ def test_far_queries_and_data_ordered_towards_them(monkeypatch, selection):
     _check(X[order], far, 9, selection, index_block=256, group=16)
 
 
-def test_numba_threads_pickle_and_auto():
+def test_numba_threads_pickle_and_auto(monkeypatch):
     pytest.importorskip("numba")
     import pickle
 
     rng = np.random.default_rng(4)
     X, Q = rng.normal(size=(3000, 7)), rng.normal(size=(600, 7))
     nn = TorchBruteForce(n_jobs=2, query_block=64, index_block=500).fit(X)
-    assert nn.selection_ == "numba"  # "auto" with numba installed
+    nn.kneighbors(Q[:5], 3)
+    assert nn.selection_ == "torch"  # "auto": too small a search to repay numba's start-up
+    monkeypatch.setattr(nb, "AUTO_NUMBA_MIN_PAIRS", len(Q) * len(X))
     sq, idx = nn.kneighbors(Q, 11)
+    assert nn.selection_ == "numba"
     np.testing.assert_allclose(sq, _reference(X, Q, 11)[0], rtol=1e-12)
     sq2, idx2 = pickle.loads(pickle.dumps(nn)).kneighbors(Q, 11)
     np.testing.assert_array_equal(idx2, idx)
@@ -118,10 +121,11 @@ def test_selection_without_numba_and_bad_values(monkeypatch):
     monkeypatch.setitem(sys.modules, "numba", None)  # import numba raises ImportError
     monkeypatch.delitem(sys.modules, "bayesrisk._select_numba", raising=False)
     monkeypatch.delattr(bayesrisk, "_select_numba", raising=False)
+    monkeypatch.setattr(nb, "AUTO_NUMBA_MIN_PAIRS", 0)
     X = np.random.default_rng(5).normal(size=(50, 3))
     nn = TorchBruteForce().fit(X)
-    assert nn.selection_ == "torch"
     assert nn.kneighbors(X[:2], 1)[1].ravel().tolist() == [0, 1]
+    assert nn.selection_ == "torch"
     with pytest.raises(ImportError, match=r"bayesrisk\[fast\]"):
         TorchBruteForce(selection="numba").fit(X)
     with pytest.raises(ValueError, match="selection must be one of"):
