@@ -33,6 +33,7 @@ Examples
 from __future__ import annotations
 
 import copy
+import sys
 
 import numpy as np
 from joblib import Parallel, delayed, effective_n_jobs
@@ -87,11 +88,12 @@ def _check_k(k, n_samples):
 
 _SELECTIONS = ("auto", "torch", "numba")
 
-#: TorchBruteForce(selection="auto") takes the numba selection from this many (query, point)
-#: pairs on: measured on the 2-core Xeon (CPU time, N = 10^5, d = 64) it saves ~1.3 ns per
-#: pair over the torch selection and costs ~0.6 s once per process (import + kernel load),
-#: so it pays from ~5e8 pairs in CPU time and ~1e9 in wall time with two workers
-AUTO_NUMBA_MIN_PAIRS = 10**9
+#: TorchBruteForce(selection="auto") takes the numba selection for a call of this many
+#: (query, point) pairs or more (and for any call once its kernel is loaded): measured on the
+#: 2-core Xeon (CPU time, N = 10^5, d = 64) it saves ~1.3 ns per pair over the torch selection
+#: and costs ~0.6 s of CPU once per process (import + kernel load): it pays from ~5e8 pairs
+#: (one NUQ predict chunk of 10 000 queries against 50 000 points)
+AUTO_NUMBA_MIN_PAIRS = 5 * 10**8
 
 
 def _select_numba():
@@ -104,6 +106,12 @@ def _select_numba():
             "(or pip install numba)"
         ) from exc
     return mod
+
+
+def _numba_loaded():
+    """Whether the numba kernel is already compiled or loaded in this process (no start-up cost)."""
+    mod = sys.modules.get(__package__ + "._select_numba")
+    return mod is not None and bool(mod.merge_block.signatures)
 
 
 #: largest ranking key searched in float32 (float32 overflows at 3.4e38; margin for the GEMM)
@@ -234,8 +242,9 @@ class TorchBruteForce:
         (docs/performance.md). Its first use in a process costs about 0.6 s of CPU
         (importing numba, loading the compiled kernel from numba's disk cache; the
         first use on a machine compiles it, about 1 s more). ``"auto"``: ``"numba"``
-        for a CPU search of at least :data:`AUTO_NUMBA_MIN_PAIRS` (query, point) pairs
-        when numba is installed (where its saving repays that cost), else ``"torch"``.
+        for a CPU search when numba is installed and the call has at least
+        :data:`AUTO_NUMBA_MIN_PAIRS` (query, point) pairs (where its saving repays that
+        cost) or the kernel is already loaded in this process; else ``"torch"``.
 
     Attributes
     ----------
@@ -303,15 +312,18 @@ class TorchBruteForce:
         if self.selection not in _SELECTIONS:
             raise ValueError(f"selection must be one of {_SELECTIONS}, got {self.selection!r}")
         cpu = torch.device(self.device).type == "cpu"
-        if self.selection == "torch" or (self.selection == "auto" and (
-                not cpu or n_pairs < AUTO_NUMBA_MIN_PAIRS)):
+        if self.selection == "torch" or (self.selection == "auto" and not cpu):
             return "torch"
         if self.selection == "numba":
             if not cpu:
                 raise ValueError(f"selection='numba' runs on the CPU only, got device={self.device!r}")
             _select_numba()
             return "numba"
-        try:  # "auto" on the CPU
+        if _numba_loaded():  # "auto" on the CPU, from here on
+            return "numba"
+        if n_pairs < AUTO_NUMBA_MIN_PAIRS:
+            return "torch"
+        try:
             _select_numba()
         except ImportError:
             return "torch"
@@ -353,6 +365,10 @@ class TorchBruteForce:
         if self.n_jobs is None:
             return torch.get_num_threads()
         return effective_n_jobs(self.n_jobs)
+
+    def __setstate__(self, state):
+        state.setdefault("selection", "auto")  # pickled before the parameter existed
+        self.__dict__.update(state)
 
     def __getstate__(self):
         state = self.__dict__.copy()

@@ -103,14 +103,23 @@ def test_numba_threads_pickle_and_auto(monkeypatch):
     rng = np.random.default_rng(4)
     X, Q = rng.normal(size=(3000, 7)), rng.normal(size=(600, 7))
     nn = TorchBruteForce(n_jobs=2, query_block=64, index_block=500).fit(X)
+    monkeypatch.setattr(nb, "_numba_loaded", lambda: False)  # as in a fresh process
     nn.kneighbors(Q[:5], 3)
     assert nn.selection_ == "torch"  # "auto": too small a search to repay numba's start-up
     monkeypatch.setattr(nb, "AUTO_NUMBA_MIN_PAIRS", len(Q) * len(X))
     sq, idx = nn.kneighbors(Q, 11)
     assert nn.selection_ == "numba"
+    monkeypatch.undo()
+    nn.kneighbors(Q[:5], 3)
+    assert nn.selection_ == "numba"  # loaded now: "auto" takes it for any call
     np.testing.assert_allclose(sq, _reference(X, Q, 11)[0], rtol=1e-12)
     sq2, idx2 = pickle.loads(pickle.dumps(nn)).kneighbors(Q, 11)
     np.testing.assert_array_equal(idx2, idx)
+    state = nn.__getstate__()
+    del state["selection"]  # pickled by an earlier bayesrisk
+    old = TorchBruteForce.__new__(TorchBruteForce)
+    old.__setstate__(state)
+    np.testing.assert_array_equal(old.kneighbors(Q, 11)[1], idx)
 
 
 def test_selection_without_numba_and_bad_values(monkeypatch):
@@ -122,6 +131,7 @@ def test_selection_without_numba_and_bad_values(monkeypatch):
     monkeypatch.delitem(sys.modules, "bayesrisk._select_numba", raising=False)
     monkeypatch.delattr(bayesrisk, "_select_numba", raising=False)
     monkeypatch.setattr(nb, "AUTO_NUMBA_MIN_PAIRS", 0)
+    monkeypatch.setattr(nb, "_numba_loaded", lambda: False)
     X = np.random.default_rng(5).normal(size=(50, 3))
     nn = TorchBruteForce().fit(X)
     assert nn.kneighbors(X[:2], 1)[1].ravel().tolist() == [0, 1]
