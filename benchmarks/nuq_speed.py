@@ -9,9 +9,10 @@ Two references are measured in the same run: the float32 GEMM of the same distan
 products alone (the ``n_queries x (d + 1)`` by ``(d + 1) x N`` products of the torch
 search's augmented rows, in 256-query blocks into a reused buffer) -- the floor of any
 exact GEMM-based search -- once as before 2026-12-15 (16384-point index blocks, torch's own
-threads in each ``mm``) and once as ``TorchBruteForce`` runs (4096-point index blocks,
-query blocks over ``torch.get_num_threads()`` workers with one torch thread each); the
-faster of the two is the reference. And, if faiss is installed, a raw faiss
+threads in each ``mm``) and twice as ``TorchBruteForce`` runs (4096- and 1024-point index
+blocks, the defaults of its torch and numba selections; query blocks over
+``torch.get_num_threads()`` workers with one torch thread each); the fastest is the
+reference. And, if faiss is installed, a raw faiss
 ``IndexFlatL2`` search plus the kernel sums. Printed ratios: KNN / NUQ (target >= 2) and
 NUQ / GEMM (target <= 1.5).
 
@@ -41,12 +42,12 @@ import warnings
 import numpy as np
 from sklearn.neighbors import KNeighborsRegressor
 
-from bayesrisk.neighbors import TorchBruteForce
+from bayesrisk.neighbors import TorchBruteForce, _run_one_thread_workers
 from bayesrisk.nuq import NUQKernelRegressor, TruncationWarning
 
 #: GEMM references (index block, per_worker): the one measured before 2026-12-15 (torch's
-#: threads per ``mm``), and the way TorchBruteForce runs its default 4096-point blocks
-GEMM_VARIANTS = ((16384, False), (4096, True))
+#: threads per ``mm``), and the way TorchBruteForce runs its default blocks (torch and numba)
+GEMM_VARIANTS = ((16384, False), (4096, True), (1024, True))
 
 SIZES = {
     "small": dict(n=100_000, d=64, n_queries=20_000, k=20),
@@ -76,10 +77,9 @@ def gemm_baseline(X, Q, index_block, per_worker=False, query_block=256):
 
     ``per_worker=False``: one loop over the blocks, torch's own threads in each ``mm``;
     ``True``: as ``TorchBruteForce`` runs, query blocks spread over ``torch.get_num_threads()``
-    joblib threads with one torch thread each, a reused buffer per worker.
+    joblib threads with one torch thread each (its own helper), a reused buffer per worker.
     """
     import torch
-    from joblib import Parallel, delayed
 
     A = torch.from_numpy(np.ascontiguousarray(Q, dtype=np.float32))
     A = torch.cat([A, torch.ones(len(A), 1)], 1)
@@ -96,15 +96,9 @@ def gemm_baseline(X, Q, index_block, per_worker=False, query_block=256):
                 torch.mm(a, b.T, out=C[:len(a), :len(b)])
 
     def run():
-        n = torch.get_num_threads()
         if not per_worker:
             return work(starts)
-        old = torch.get_num_threads()
-        torch.set_num_threads(1)
-        try:
-            Parallel(n_jobs=n, require="sharedmem")(delayed(work)(starts[w::n]) for w in range(n))
-        finally:
-            torch.set_num_threads(old)
+        _run_one_thread_workers(work, starts, torch.get_num_threads())
 
     return timed(run)[0]
 
