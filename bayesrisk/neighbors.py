@@ -348,7 +348,8 @@ class TorchBruteForce:
             return "torch"
         if self.selection == "numba":
             if not cpu:
-                raise ValueError(f"selection='numba' runs on the CPU only, got device={self.device!r}")
+                raise ValueError(
+                    f"selection='numba' runs on the CPU only, got device={self.device!r}")
             _select_numba()
             return "numba"
         if _numba_loaded():  # "auto" on the CPU, from here on
@@ -468,8 +469,9 @@ class TorchBruteForce:
         return best_i
 
     def _search_block_numba(self, q, k2):
-        """As :meth:`_search_block` (CPU), each key block reduced by the numba kernel
-        :func:`bayesrisk._select_numba.merge_block` into a reused ``(b, index_block)`` buffer."""
+        """As :meth:`_search_block` (CPU): each key block is computed into a reused
+        ``(b, index_block)`` buffer and merged into the running best by the numba kernel
+        :func:`bayesrisk._select_numba.merge_block`."""
         import torch
 
         merge_block = _select_numba().merge_block

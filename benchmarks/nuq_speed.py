@@ -17,9 +17,11 @@ reference. And, if faiss is installed, a raw faiss
 NUQ / GEMM (target <= 1.5).
 
 NUQ runs as users get it (``NUQKernelRegressor`` defaults: ``TorchBruteForce`` with
-``selection="auto"``, i.e. the numba selection where numba is installed and the search has
-at least ``AUTO_NUMBA_MIN_PAIRS`` pairs, as here); the selection that ran is printed; ``--selection torch`` (or ``numba``) times NUQ with
-``algorithm=TorchBruteForce(selection=...)`` instead.
+``selection="auto"``, i.e. the numba selection where numba is installed and a search call
+has at least ``AUTO_NUMBA_MIN_PAIRS`` pairs or the kernel is loaded; the warm-up loads it,
+so every timed search takes it, as in a process that has searched once); the selection that
+ran is printed, and the warm-up's first-call costs. ``--selection torch`` (or ``numba``)
+times NUQ with ``algorithm=TorchBruteForce(selection=...)`` instead.
 
 Before timing, one small warm-up run (2 000 points, 500 queries, same d) imports torch
 and touches every code path; each size is then run ``--repeat`` times (default 3) and

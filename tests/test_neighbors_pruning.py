@@ -58,7 +58,8 @@ def test_random_data_matches_reference(monkeypatch, selection, n, index_block, g
     calls = _count_pool_merges(monkeypatch)
     idx = _check(X, Q, k, selection, index_block=index_block, group=group, query_block=32)
     assert np.all(idx[:30, 0] == np.arange(30))
-    assert bool(calls) == (selection == "torch" and n > index_block)  # the pruned path ran wherever there were later blocks
+    # the torch selection's pruned path ran wherever there were later blocks
+    assert bool(calls) == (selection == "torch" and n > index_block)
 
 
 def test_ties_and_duplicates(selection):
