@@ -273,7 +273,7 @@ class TorchBruteForce:
         aside; about half the CPU time of ``"torch"`` at N = 10^5, d = 64
         (docs/performance.md). Its first use in a process costs about 0.6 s of CPU
         (importing numba, loading the compiled kernel from numba's disk cache; the
-        first use on a machine compiles it, about 1 s more). ``"auto"``: ``"numba"``
+        first use on a machine compiles it, about 0.4 s more). ``"auto"``: ``"numba"``
         for a CPU search when numba is installed and the call has at least
         :data:`AUTO_NUMBA_MIN_PAIRS` (query, point) pairs (where its saving repays that
         cost) or the kernel is already loaded in this process; else ``"torch"``.
