@@ -33,6 +33,7 @@ Examples
 from __future__ import annotations
 
 import copy
+import sys
 
 import numpy as np
 from joblib import Parallel, delayed, effective_n_jobs
@@ -72,6 +73,38 @@ def exact_sq_dist(Q, X, idx, block=256):
     return out
 
 
+def _run_one_thread_workers(work, starts, n_workers):
+    """Run ``work(part)`` on ``starts`` split round-robin over ``n_workers`` joblib threads
+    (inline for one), each with one torch intra-op thread.
+
+    ``torch.set_num_threads(1)`` is called in the calling thread (restored afterwards) and
+    in each worker: OpenMP's thread count is a per-thread setting, and a worker that does
+    not set it runs every GEMM on a team of all cores whose idle members spin (measured
+    with two workers on the 2-core Xeon: 1.7x the CPU time of the bare GEMMs into
+    4096-point blocks, 3.7x into 1024-point ones; docs/performance.md). The workers must
+    write disjoint parts of shared outputs: ``require="sharedmem"`` keeps them threads
+    even inside ``parallel_config(backend="loky" | ...)``.
+    """
+    import torch
+
+    n_workers = min(n_workers, len(starts))
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+
+    def one_thread(part):
+        torch.set_num_threads(1)
+        work(part)
+
+    try:
+        if n_workers <= 1:
+            work(starts)
+        else:
+            Parallel(n_jobs=n_workers, require="sharedmem")(
+                delayed(one_thread)(starts[w::n_workers]) for w in range(n_workers))
+    finally:
+        torch.set_num_threads(old)
+
+
 def _sort_rows(sq_dist, idx, k):
     order = np.argsort(sq_dist, axis=1, kind="stable")[:, :k]
     return (np.take_along_axis(sq_dist, order, axis=1),
@@ -83,6 +116,34 @@ def _check_k(k, n_samples):
         raise ValueError(
             f"n_neighbors must be an integer in [1, n_samples={n_samples}], got {k!r}"
         )
+
+
+_SELECTIONS = ("auto", "torch", "numba")
+
+#: TorchBruteForce(selection="auto") takes the numba selection for a call of this many
+#: (query, point) pairs or more (and for any call once its kernel is loaded): measured on the
+#: 2-core Xeon (CPU time, N = 10^5, d = 64) it saves ~1.3 ns per pair over the torch selection
+#: and costs ~0.6 s of CPU once per process (import + kernel load): it pays from ~5e8 pairs
+#: (one NUQ predict chunk of 10 000 queries against 50 000 points)
+AUTO_NUMBA_MIN_PAIRS = 5 * 10**8
+
+
+def _select_numba():
+    """The numba selection module, or an ImportError that names the ``fast`` extra."""
+    try:
+        from . import _select_numba as mod
+    except ImportError as exc:
+        raise ImportError(
+            "TorchBruteForce(selection='numba') needs numba: pip install 'bayesrisk[fast]' "
+            "(or pip install numba)"
+        ) from exc
+    return mod
+
+
+def _numba_loaded():
+    """Whether the numba kernel is already compiled or loaded in this process (no start-up cost)."""
+    mod = sys.modules.get(__package__ + "._select_numba")
+    return mod is not None and bool(mod.merge_block.signatures)
 
 
 #: largest ranking key searched in float32 (float32 overflows at 3.4e38; margin for the GEMM)
@@ -174,19 +235,23 @@ class TorchBruteForce:
     resolution of the ranking key. Query blocks whose key could exceed ``1e36``
     (float32 overflows at ``3.4e38``: features or queries of norm ``~1e18`` after
     bandwidth scaling) are ranked with a float64 key in numpy instead. Memory per worker
-    is ``query_block * index_block`` float32 values (4 MiB by default) plus the pruned
-    candidates (at most ``4 (k + margin) query_block`` groups).
+    is ``query_block * index_block`` float32 values (4 MiB by default with the torch
+    selection, 1 MiB with numba) plus, for torch, the pruned candidates (at most
+    ``4 (k + margin) query_block`` groups).
 
     Parameters
     ----------
     device : str or torch.device, default="cpu"
     query_block : int, default=256
         Queries per block.
-    index_block : int, default=4096
-        Indexed points per block (with ``query_block``: a 4 MiB block per worker;
-        measured on a 2-core Xeon at N = 10^5, d = 64: the GEMM alone runs 10--40 %
-        faster into 4 MiB blocks than into 16 MiB ones, and pruning makes the per-block
-        selection cheap enough for the smaller blocks; docs/performance.md).
+    index_block : int or None, default=None
+        Indexed points per block. ``None``: 4096 with the torch selection (with
+        ``query_block``: a 4 MiB block per worker; measured on a 2-core Xeon at
+        N = 10^5, d = 64: the GEMM alone runs 10--40 % faster into 4 MiB blocks than
+        into 16 MiB ones, and pruning makes the per-block selection cheap enough for
+        the smaller blocks), 1024 with numba (a 1 MiB block that the kernel reads back
+        from L2; 5--7 % less CPU time than 4096 in the same measurement;
+        docs/performance.md).
     margin : int, default=8
         Spare float32 candidates re-ranked in float64.
     group : int, default=16
@@ -198,6 +263,25 @@ class TorchBruteForce:
         different threads at once); much faster than torch's own per-op
         threading for cache-sized blocks. ``None`` means ``torch.get_num_threads()``
         workers, -1 all cores.
+    selection : {"auto", "torch", "numba"}, default="auto"
+        How each key block is reduced to the running ``k + margin`` best. ``"torch"``:
+        the group-minimum / threshold-pruning torch ops described above (any device).
+        ``"numba"`` (CPU only, needs numba: ``pip install 'bayesrisk[fast]'``): a
+        compiled loop that checks each row's keys in chunks of 128 against the row's
+        current ``k'``-th best and inserts the rare smaller ones into a sorted list
+        (``bayesrisk._select_numba``; ``group`` is unused); same candidates, ties
+        aside; about half the CPU time of ``"torch"`` at N = 10^5, d = 64
+        (docs/performance.md). Its first use in a process costs about 0.6 s of CPU
+        (importing numba, loading the compiled kernel from numba's disk cache; the
+        first use on a machine compiles it, about 0.4 s more). ``"auto"``: ``"numba"``
+        for a CPU search when numba is installed and the call has at least
+        :data:`AUTO_NUMBA_MIN_PAIRS` (query, point) pairs (where its saving repays that
+        cost) or the kernel is already loaded in this process; else ``"torch"``.
+
+    Attributes
+    ----------
+    selection_ : str
+        ``"torch"`` or ``"numba"``: the selection of the last ``kneighbors`` call.
 
     Examples
     --------
@@ -208,9 +292,10 @@ class TorchBruteForce:
     ([0, 1], [0.0, 0.0])
     """
 
-    def __init__(self, device="cpu", query_block=256, index_block=4096, margin=8, group=16,
-                 n_jobs=None):
+    def __init__(self, device="cpu", query_block=256, index_block=None, margin=8, group=16,
+                 n_jobs=None, selection="auto"):
         self.device = device
+        self.selection = selection
         self.n_jobs = n_jobs
         self.query_block = query_block
         self.index_block = index_block
@@ -221,6 +306,7 @@ class TorchBruteForce:
         import torch
 
         X = np.ascontiguousarray(X, dtype=np.float64)
+        self._resolve_selection(0)  # check the parameter (and numba for "numba") early
         self.n_samples_, self.n_features_ = X.shape
         self._X = X
         self._center = X.mean(axis=0)
@@ -250,6 +336,38 @@ class TorchBruteForce:
         self._Xaug = torch.as_tensor(aug, device=dev)
         return self
 
+    def _resolve_selection(self, n_pairs):
+        """``"torch"`` or ``"numba"``: the selection that ``self.selection`` asks for on this
+        device, for a search of ``n_pairs`` (query, point) pairs."""
+        import torch
+
+        if self.selection not in _SELECTIONS:
+            raise ValueError(f"selection must be one of {_SELECTIONS}, got {self.selection!r}")
+        cpu = torch.device(self.device).type == "cpu"
+        if self.selection == "torch" or (self.selection == "auto" and not cpu):
+            return "torch"
+        if self.selection == "numba":
+            if not cpu:
+                raise ValueError(
+                    f"selection='numba' runs on the CPU only, got device={self.device!r}")
+            _select_numba()
+            return "numba"
+        if _numba_loaded():  # "auto" on the CPU, from here on
+            return "numba"
+        if n_pairs < AUTO_NUMBA_MIN_PAIRS:
+            return "torch"
+        try:
+            _select_numba()
+        except ImportError:
+            return "torch"
+        return "numba"
+
+    def _index_block(self):
+        """``index_block``, or the default of the resolved selection when it is None."""
+        if self.index_block is not None:
+            return self.index_block
+        return 1024 if getattr(self, "selection_", "torch") == "numba" else 4096
+
     def _key_bound(self, q_norm):
         """Upper bound of ``|ranking key|`` for queries of (centred) norm ``q_norm``."""
         m = self._max_norm
@@ -261,8 +379,9 @@ class TorchBruteForce:
         Xc = self._X - self._center
         best_d = np.full((len(Qc), 0), np.inf)
         best_i = np.zeros((len(Qc), 0), dtype=np.int64)
-        for s in range(0, self.n_samples_, self.index_block):
-            B = Xc[s:s + self.index_block]
+        step = self._index_block()
+        for s in range(0, self.n_samples_, step):
+            B = Xc[s:s + step]
             D = np.einsum("ij,ij->i", B, B)[None, :] - 2.0 * (Qc @ B.T)
             cols = np.broadcast_to(np.arange(s, s + len(B)), D.shape)
             D = np.concatenate([best_d, D], axis=1)
@@ -279,6 +398,10 @@ class TorchBruteForce:
         if self.n_jobs is None:
             return torch.get_num_threads()
         return effective_n_jobs(self.n_jobs)
+
+    def __setstate__(self, state):
+        state.setdefault("selection", "auto")  # pickled before the parameter existed
+        self.__dict__.update(state)
 
     def __getstate__(self):
         state = self.__dict__.copy()
@@ -306,7 +429,7 @@ class TorchBruteForce:
         b = q.shape[0]
         g = self.group
         dev = q.device
-        M = max(g, (min(self.index_block, N) + g - 1) // g * g)  # multiple of g
+        M = max(g, (min(self._index_block(), N) + g - 1) // g * g)  # multiple of g
         width = M // g
         buf = torch.empty((b, M), dtype=torch.float32, device=dev)
         offsets = torch.arange(g, device=dev) * width
@@ -345,6 +468,26 @@ class TorchBruteForce:
             best_d, best_i = _merge_pool(best_d, best_i, pool, thr, k2)
         return best_i
 
+    def _search_block_numba(self, q, k2):
+        """As :meth:`_search_block` (CPU): each key block is computed into a reused
+        ``(b, index_block)`` buffer and merged into the running best by the numba kernel
+        :func:`bayesrisk._select_numba.merge_block`."""
+        import torch
+
+        merge_block = _select_numba().merge_block
+        Xaug, N = self._Xaug, self.n_samples_
+        b = q.shape[0]
+        M = min(self._index_block(), N)
+        buf = torch.empty((b, M), dtype=torch.float32)
+        D = buf.numpy()
+        keys = np.full((b, k2), np.inf, dtype=np.float32)
+        cols = np.zeros((b, k2), dtype=np.int64)
+        for s in range(0, N, M):
+            e = min(s + M, N)
+            torch.mm(q, Xaug[s:e].T, out=buf[:, :e - s])
+            merge_block(D, e - s, s, keys, cols)
+        return torch.from_numpy(cols)
+
     def kneighbors(self, Q, k):
         """Return ``(sq_dist, idx)`` of the ``k`` nearest indexed points to each query.
 
@@ -361,6 +504,8 @@ class TorchBruteForce:
         import torch
 
         _check_k(k, self.n_samples_)
+        self.selection_ = self._resolve_selection(len(Q) * self.n_samples_)
+        search = self._search_block_numba if self.selection_ == "numba" else self._search_block
         Q = np.ascontiguousarray(Q, dtype=np.float64)
         k2 = min(self.n_samples_, k + self.margin)
         out_i = np.empty((len(Q), k2), dtype=np.int64)
@@ -379,27 +524,14 @@ class TorchBruteForce:
                     qa[:, -1] = 1.0
                     with torch.no_grad():
                         q = torch.as_tensor(qa, device=self._Xaug.device)
-                        out_i[s:e] = self._search_block(q, k2).cpu().numpy()
+                        out_i[s:e] = search(q, k2).cpu().numpy()
                 sq[s:e] = exact_sq_dist(Q[s:e], self._X, out_i[s:e])  # re-rank in the worker
 
         starts = list(range(0, len(Q), self.query_block))
         if self._Xaug.device.type != "cpu":
             work(starts)
-        else:
-            # one torch thread per worker: cache-sized blocks without fork/join per op
-            n_workers = min(self._n_workers(), len(starts))
-            old = torch.get_num_threads()
-            torch.set_num_threads(1)
-            try:
-                if n_workers <= 1:
-                    work(starts)
-                else:
-                    # require="sharedmem": the workers write into out_i, so they must be
-                    # threads even inside parallel_config(backend="loky" | ...)
-                    Parallel(n_jobs=n_workers, require="sharedmem")(
-                        delayed(work)(starts[w::n_workers]) for w in range(n_workers))
-            finally:
-                torch.set_num_threads(old)
+        else:  # one torch thread per worker: cache-sized blocks without fork/join per op
+            _run_one_thread_workers(work, starts, self._n_workers())
         return _sort_rows(sq, out_i, k)
 
 
@@ -679,18 +811,8 @@ class TorchIVF:
         if self._Xaug.device.type != "cpu":
             work(starts)
         else:  # as TorchBruteForce: threads over query blocks, one torch thread each
-            n_workers = min(torch.get_num_threads() if self.n_jobs is None else effective_n_jobs(self.n_jobs),
-                            len(starts))
-            old = torch.get_num_threads()
-            torch.set_num_threads(1)
-            try:
-                if n_workers <= 1:
-                    work(starts)
-                else:  # the workers write disjoint rows of idx
-                    Parallel(n_jobs=n_workers, require="sharedmem")(
-                        delayed(work)(starts[w::n_workers]) for w in range(n_workers))
-            finally:
-                torch.set_num_threads(old)
+            _run_one_thread_workers(work, starts, torch.get_num_threads() if self.n_jobs is None
+                                    else effective_n_jobs(self.n_jobs))
         found = idx >= 0
         short = big | (found.sum(axis=1) < k)
         idx = np.where(found, idx, 0)
