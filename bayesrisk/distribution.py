@@ -634,22 +634,12 @@ def _tiled(logits, dim, tile_fn, n_out):
             for out, value in zip(outs, tile_fn(t.reshape(K, -1), buffers)):
                 out[o:o + rows, i:i + chunk] = value.view(t.shape[1:])
 
-    n_workers = min(torch.get_num_threads(), len(tiles))
-    if n_workers <= 1:
-        work(tiles)
-    else:
-        # threads over tiles, one torch thread each (as the NUQ search, bayesrisk.neighbors):
-        # torch's own threads on these cache-sized ops stall on a loaded machine (measured
-        # 0.14-0.7 s for the same call, against 0.19-0.20 s with these threads)
-        from joblib import Parallel, delayed
+    # threads over tiles, one torch thread each (as the NUQ search, bayesrisk.neighbors):
+    # torch's own threads on these cache-sized ops stall on a loaded machine (measured
+    # 0.14-0.7 s for the same call, against 0.19-0.20 s with these threads)
+    from ._threads import run_one_thread_workers
 
-        old = torch.get_num_threads()
-        torch.set_num_threads(1)
-        try:
-            Parallel(n_jobs=n_workers, require="sharedmem")(
-                delayed(work)(tiles[j::n_workers]) for j in range(n_workers))
-        finally:
-            torch.set_num_threads(old)
+    run_one_thread_workers(work, tiles, torch.get_num_threads())
     return tuple(out.view(rest) for out in outs)
 
 

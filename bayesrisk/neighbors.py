@@ -36,7 +36,9 @@ import copy
 import sys
 
 import numpy as np
-from joblib import Parallel, delayed, effective_n_jobs
+from joblib import effective_n_jobs
+
+from ._threads import run_one_thread_workers
 
 __all__ = [
     "CustomNeighbors",
@@ -71,38 +73,6 @@ def exact_sq_dist(Q, X, idx, block=256):
         diff = X[idx[s:s + block]] - Q[s:s + block, None, :]
         out[s:s + block] = np.einsum("ijk,ijk->ij", diff, diff)
     return out
-
-
-def _run_one_thread_workers(work, starts, n_workers):
-    """Run ``work(part)`` on ``starts`` split round-robin over ``n_workers`` joblib threads
-    (inline for one), each with one torch intra-op thread.
-
-    ``torch.set_num_threads(1)`` is called in the calling thread (restored afterwards) and
-    in each worker: OpenMP's thread count is a per-thread setting, and a worker that does
-    not set it runs every GEMM on a team of all cores whose idle members spin (measured
-    with two workers on the 2-core Xeon: 1.7x the CPU time of the bare GEMMs into
-    4096-point blocks, 3.7x into 1024-point ones; docs/performance.md). The workers must
-    write disjoint parts of shared outputs: ``require="sharedmem"`` keeps them threads
-    even inside ``parallel_config(backend="loky" | ...)``.
-    """
-    import torch
-
-    n_workers = min(n_workers, len(starts))
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-
-    def one_thread(part):
-        torch.set_num_threads(1)
-        work(part)
-
-    try:
-        if n_workers <= 1:
-            work(starts)
-        else:
-            Parallel(n_jobs=n_workers, require="sharedmem")(
-                delayed(one_thread)(starts[w::n_workers]) for w in range(n_workers))
-    finally:
-        torch.set_num_threads(old)
 
 
 def _sort_rows(sq_dist, idx, k):
@@ -531,7 +501,7 @@ class TorchBruteForce:
         if self._Xaug.device.type != "cpu":
             work(starts)
         else:  # one torch thread per worker: cache-sized blocks without fork/join per op
-            _run_one_thread_workers(work, starts, self._n_workers())
+            run_one_thread_workers(work, starts, self._n_workers())
         return _sort_rows(sq, out_i, k)
 
 
@@ -811,7 +781,7 @@ class TorchIVF:
         if self._Xaug.device.type != "cpu":
             work(starts)
         else:  # as TorchBruteForce: threads over query blocks, one torch thread each
-            _run_one_thread_workers(work, starts, torch.get_num_threads() if self.n_jobs is None
+            run_one_thread_workers(work, starts, torch.get_num_threads() if self.n_jobs is None
                                     else effective_n_jobs(self.n_jobs))
         found = idx >= 0
         short = big | (found.sum(axis=1) < k)

@@ -44,7 +44,8 @@ import warnings
 import numpy as np
 from sklearn.neighbors import KNeighborsRegressor
 
-from bayesrisk.neighbors import TorchBruteForce, _run_one_thread_workers
+from bayesrisk._threads import run_one_thread_workers
+from bayesrisk.neighbors import TorchBruteForce
 from bayesrisk.nuq import NUQKernelRegressor, TruncationWarning
 
 #: GEMM references (index block, per_worker): the one measured before 2026-12-15 (torch's
@@ -100,7 +101,7 @@ def gemm_baseline(X, Q, index_block, per_worker=False, query_block=256):
     def run():
         if not per_worker:
             return work(starts)
-        _run_one_thread_workers(work, starts, torch.get_num_threads())
+        run_one_thread_workers(work, starts, torch.get_num_threads())
 
     return timed(run)[0]
 

@@ -165,32 +165,26 @@ class NUQMaps(ModelUncertainty):
                              "(or set model_uncertainty=None for disparity and data uncertainty only)")
         logits, emb = forward(left, right)
         mean, data_map = data(logits, centers)
-        cells = self.cell_tau2(emb)
-        tau2 = self.upsample(cells, tuple(emb.shape[-2:]), tuple(left.shape[-2:]))
-        return UncertaintyMaps(mean, data_map, tau2, logits, cells.reshape(len(cells), -1))
+        tau2, cells = self.tau2(emb, tuple(left.shape[-2:]), return_cells=True)
+        return UncertaintyMaps(mean, data_map, tau2, logits, cells)
 
-    def cell_tau2(self, emb: torch.Tensor) -> np.ndarray:
-        """(B, qh, qw) float64 tau**2 (px**2) of embeddings (B, E, h, w) on the 1/4 grid, on every
-        ``query_stride``-th cell."""
-        emb = emb[:, :, ::self.query_stride, ::self.query_stride]
+    def tau2(self, emb: torch.Tensor, size, return_cells=False):
+        """(B, H, W) float64 tau**2 (px**2) of embeddings (B, E, h, w) on the 1/4 grid, cropped
+        to ``size``: NUQ on every ``query_stride``-th cell, upsampled bilinearly. With
+        ``return_cells``, also the (B, n_cells) values on those cells (row-major, before
+        upsampling)."""
+        stride = self.query_stride
+        _, _, gh, gw = emb.shape
+        emb = emb[:, :, ::stride, ::stride]
         b, e, qh, qw = emb.shape
         flat = project(emb.permute(0, 2, 3, 1).reshape(-1, e).numpy(), self.projection)
-        return np.asarray(self.estimator.predict_uncertainty(flat).model, dtype=np.float64).reshape(b, qh, qw)
-
-    def tau2(self, emb: torch.Tensor, size) -> torch.Tensor:
-        """(B, H, W) float64 tau**2 of embeddings (B, E, h, w) on the 1/4 grid, cropped to ``size``."""
-        return self.upsample(self.cell_tau2(emb), tuple(emb.shape[-2:]), size)
-
-    def upsample(self, cells: np.ndarray, grid, size) -> torch.Tensor:
-        """Query-cell values (B, qh, qw) -> (B, H, W) on the pixel grid: bilinear to the 1/4 grid
-        ``grid`` = (gh, gw), then to 4x it, cropped to ``size``."""
-        stride = self.query_stride
-        gh, gw = grid
-        tau2 = torch.from_numpy(cells)[:, None]
+        cells = np.asarray(self.estimator.predict_uncertainty(flat).model, dtype=np.float64).reshape(b, qh * qw)
+        tau2 = torch.from_numpy(cells).reshape(b, 1, qh, qw)
         if stride > 1:
             tau2 = F.interpolate(tau2, size=(gh, gw), mode="bilinear", align_corners=False)
         tau2 = F.interpolate(tau2, size=(gh * 4, gw * 4), mode="bilinear", align_corners=False)
-        return tau2[:, 0, : size[0], : size[1]].clamp_min(0)
+        tau2 = tau2[:, 0, : size[0], : size[1]].clamp_min(0)
+        return (tau2, cells) if return_cells else tau2
 
 
 class MCDropoutMaps(ModelUncertainty):
