@@ -489,11 +489,8 @@ class TorchBruteForce:
                                    < _FLOAT32_SAFE_KEY)):
                     out_i[s:e] = self._search_float64(Qc, k2)
                 else:
-                    qa = np.empty((len(Qc), Qc.shape[1] + 1), dtype=np.float32)
-                    qa[:, :-1] = -2.0 * Qc
-                    qa[:, -1] = 1.0
                     with torch.no_grad():
-                        q = torch.as_tensor(qa, device=self._Xaug.device)
+                        q = torch.as_tensor(_query_aug(Qc), device=self._Xaug.device)
                         out_i[s:e] = search(q, k2).cpu().numpy()
                 sq[s:e] = exact_sq_dist(Q[s:e], self._X, out_i[s:e])  # re-rank in the worker
 
