@@ -341,7 +341,9 @@ class CalibratedUncertaintyRegressor(MetaEstimatorMixin, RegressorMixin, BaseEst
         of the calibration samples, so the coverage guarantee on exchangeable data is the
         same as without it. Costs ``shift_holdout`` extra fits of the base; not available
         with ``cv="prefit"`` (no training data). ``None``: scales from the calibration
-        samples alone.
+        samples alone. Experimental: in ``benchmarks/calibration.py`` it raised the coverage
+        outside the training range at small sizes but not at full size
+        (docs/calibration.md).
     random_state : int, RandomState instance or None, default=None
         Seeds the calibration split (``cv="split"``), the fold shuffling (int ``cv``) and
         the regions of ``shift_holdout``. The base estimator's own randomness is
