@@ -44,6 +44,22 @@ def _setup():
     return model, data, edges, cfg
 
 
+def _leave():
+    """Both ranks leave together, then exit without the interpreter's teardown.
+
+    Destroying the group while the other rank still tears down its gloo pairs aborted a
+    process at exit now and then ("terminate called without an active exception", ~1 run in
+    10), and with the barrier it still did rarely (SIGABRT in CI, 2026-12-15), always after the
+    behaviour under test had happened and its files were written: gloo's threads are destroyed
+    during static destruction. ``os._exit(0)`` skips that teardown (the worker's files are
+    closed by then; a failure before this point still fails the test)."""
+    dist.barrier()
+    dist.destroy_process_group()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)
+
+
 def _worker(rank, world, tmp):
     torch.set_num_threads(1)
     dist.init_process_group("gloo", init_method=f"file://{tmp}/rendezvous", rank=rank,
@@ -51,8 +67,7 @@ def _worker(rank, world, tmp):
     model, data, edges, cfg = _setup()
     hist = train_distributed(model, data, edges, cfg, checkpoint_path=f"{tmp}/ddp.pt", verbose=0)
     torch.save({"hist": hist, "state": model.state_dict()}, f"{tmp}/rank{rank}.pt")
-    dist.barrier()  # leave together (see _bad_worker)
-    dist.destroy_process_group()
+    _leave()
 
 
 class _BadGroundTruth(torch.utils.data.Dataset):
@@ -89,11 +104,7 @@ def _bad_worker(rank, world, tmp, value):
         msg = str(exc)
     with open(f"{tmp}/err{rank}.txt", "w") as f:
         f.write(msg)
-    # both ranks leave together: destroying the group while the other rank still tears down its
-    # gloo pairs aborted a process at exit now and then ("terminate called without an active
-    # exception", ~1 run in 10), after the behaviour under test had already happened
-    dist.barrier()
-    dist.destroy_process_group()
+    _leave()
 
 
 @pytest.mark.parametrize("value,match", [(float("nan"), "NaN/non-finite values marked valid"),
