@@ -252,17 +252,11 @@ def _query_features(pipe, left, right):
     prediction's inference scale, every ``nuq_query_stride``-th cell, projected as for NUQ."""
     import torch
 
-    from .inference_scale import resize_images
-    from .prediction import image_pair
     from .uncertainty import project
 
     _check_nuq(pipe)
-    lt, rt = image_pair(left, right)
-    edges = torch.as_tensor(pipe.bin_edges_, dtype=torch.float32)
-    with torch.no_grad():
-        scale = pipe._resolve_scale(lt, rt, 0.5 * (edges[1:] + edges[:-1]))
-        if scale != 1.0:
-            lt, rt = resize_images(lt, scale), resize_images(rt, scale)
+    with torch.no_grad():  # the same checked, resized input as predict's
+        _, lt, rt, *_ = pipe._network_input(left, right)
         _, emb = pipe._forward(lt, rt)
     stride = int(pipe.nuq_query_stride)
     emb = emb[:, :, ::stride, ::stride]
