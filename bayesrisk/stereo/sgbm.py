@@ -2,7 +2,9 @@
 
 OpenCV returns 16x fixed-point disparities; invalid pixels are ``(minDisparity - 1) * 16``
 (docs/algorithms.md section 5). They are returned here as NaN-free float32 px with a validity mask;
-invalid pixels are filled from the left neighbour so that EPE is defined everywhere.
+pixels without a match are filled by :func:`fill_disparity_holes`, by default as the KITTI stereo
+devkit fills a method's holes before scoring it (background interpolation), so that EPE is
+defined everywhere and SGBM is scored the way its community scores it.
 :func:`sgbm_left_right` adds a left-right consistency map ``|d_L(x) - d_R(x - d_L(x))|`` from a
 second SGBM run on the mirrored, swapped pair.
 
@@ -12,9 +14,15 @@ disparity map by its cost or peak ratio there: a heuristic ranking score, not a 
 """
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
-__all__ = ["matching_cost_volume", "sgbm_cost_uncertainty", "sgbm_disparity", "sgbm_left_right"]
+__all__ = ["FILLS", "SGBMPrediction", "fill_disparity_holes", "matching_cost_volume", "sgbm_cost_uncertainty",
+           "sgbm_disparity", "sgbm_left_right", "sgbm_predictor"]
+
+#: hole-filling rules of :func:`fill_disparity_holes`
+FILLS = ("devkit", "left", "zero")
 
 
 def _to_gray_uint8(image, name):
@@ -34,7 +42,81 @@ def _to_gray_uint8(image, name):
     return np.ascontiguousarray(arr)
 
 
-def sgbm_disparity(left, right, max_disp=64, *, block_size=5, fill_invalid=True):
+def _neighbour_index(valid, axis):
+    """Index along ``axis`` of the nearest valid entry before (``prev``, -1 if none) and after
+    (``next``, ``n`` if none) each entry of a 2-D boolean array, entries themselves included."""
+    n = valid.shape[axis]
+    shape = [1, 1]
+    shape[axis] = n
+    pos = np.arange(n).reshape(shape)
+    prev = np.maximum.accumulate(np.where(valid, pos, -1), axis=axis)
+    nxt = np.flip(np.minimum.accumulate(np.flip(np.where(valid, pos, n), axis=axis), axis=axis), axis=axis)
+    return prev, nxt
+
+
+def _background(values_prev, values_next, has_prev, has_next):
+    """The devkit's rule for one hole: the smaller neighbour, or the one neighbour there is."""
+    both = np.minimum(values_prev, values_next)
+    return np.where(has_prev & has_next, both, np.where(has_prev, values_prev, values_next))
+
+
+def fill_disparity_holes(disparity, valid, method="devkit"):
+    """Fill the invalid pixels of a disparity map so that every pixel can be scored.
+
+    Parameters
+    ----------
+    disparity : (H, W) float, px
+        Values at invalid pixels are ignored.
+    valid : (H, W) bool
+        True where ``disparity`` holds a match.
+    method : {"devkit", "left", "zero"}
+        "devkit" (default): the KITTI stereo devkit's background interpolation. Along each row,
+        a run of invalid pixels between two valid ones takes the *smaller* of their two
+        disparities (the background side of an occlusion); a run touching the left or right
+        border takes the one valid neighbour it has. Rows without any valid pixel: above the
+        first or below the last such row they copy the nearest filled row (the devkit's
+        column extrapolation); between two filled rows they take, per column, the smaller of
+        the two (the devkit leaves these invalid and scores them as -1; here the same
+        background rule is applied vertically). A map without a valid pixel becomes zeros.
+        "left": the nearest valid disparity to the left on the row, 0 where there is none
+        (the whole left border of ``max_disp`` columns: this project's earlier fill).
+        "zero": 0 at every invalid pixel.
+
+    Returns
+    -------
+    (H, W) float64, px: ``disparity`` at the valid pixels, filled elsewhere; finite.
+    """
+    if method not in FILLS:
+        raise ValueError(f"method must be one of {FILLS}, got {method!r}")
+    d = np.asarray(disparity, dtype=np.float64)
+    valid = np.asarray(valid, dtype=bool)
+    if d.ndim != 2:
+        raise ValueError(f"disparity must be an (H, W) map, got shape {d.shape}")
+    if valid.shape != d.shape:
+        raise ValueError(f"valid must have the shape of disparity {d.shape}, got {valid.shape}")
+    valid = valid & np.isfinite(d)
+    d = np.where(valid, d, 0.0)
+    h, w = d.shape
+    rows = np.arange(h)[:, None]
+    prev, nxt = _neighbour_index(valid, axis=1)
+    left = d[rows, np.clip(prev, 0, w - 1)]
+    if method == "zero":
+        return d
+    if method == "left":
+        return np.where(prev >= 0, left, 0.0)
+    right = d[rows, np.clip(nxt, 0, w - 1)]
+    out = np.where(valid, d, _background(left, right, prev >= 0, nxt < w))
+    row_ok = valid.any(axis=1)
+    if row_ok.all() or not row_ok.any():
+        return out
+    above, below = _neighbour_index(row_ok[:, None], axis=0)
+    above, below = above[:, 0], below[:, 0]
+    filled = _background(out[np.clip(above, 0, h - 1)], out[np.clip(below, 0, h - 1)],
+                         (above >= 0)[:, None], (below < h)[:, None])
+    return np.where(row_ok[:, None], out, filled)
+
+
+def sgbm_disparity(left, right, max_disp=64, *, block_size=5, fill="devkit"):
     """Semi-global block matching disparity of a rectified pair.
 
     Parameters
@@ -44,8 +126,10 @@ def sgbm_disparity(left, right, max_disp=64, *, block_size=5, fill_invalid=True)
         Disparity search range in px (rounded up to a multiple of 16 as OpenCV requires).
     block_size : int
         Odd matching block size.
-    fill_invalid : bool
-        Replace pixels without a match by the nearest valid disparity to their left.
+    fill : {"devkit", "left", "zero"}
+        How pixels without a match are filled (:func:`fill_disparity_holes`): "devkit" (default)
+        as the KITTI devkit does before scoring, "left" from the left neighbour (0 at the left
+        border), "zero" with 0.
 
     Returns
     -------
@@ -54,9 +138,13 @@ def sgbm_disparity(left, right, max_disp=64, *, block_size=5, fill_invalid=True)
     """
     import cv2
 
+    if fill not in FILLS:
+        raise ValueError(f"fill must be one of {FILLS}, got {fill!r}")
     gl, gr = _to_gray_uint8(left, "left"), _to_gray_uint8(right, "right")
     if gl.shape != gr.shape:
         raise ValueError(f"left and right differ in shape: {gl.shape} vs {gr.shape}")
+    if isinstance(max_disp, bool) or not np.isfinite(max_disp) or max_disp < 1:
+        raise ValueError(f"max_disp must be a positive number of px, got {max_disp!r}")
     num = int(np.ceil(max_disp / 16.0)) * 16
     channels = 1
     matcher = cv2.StereoSGBM_create(
@@ -67,29 +155,22 @@ def sgbm_disparity(left, right, max_disp=64, *, block_size=5, fill_invalid=True)
     )
     raw = matcher.compute(gl, gr)
     matched = raw > -16  # invalid = (minDisparity - 1) * 16 = -16
-    disp = raw.astype(np.float32) / 16.0
-    if fill_invalid:
-        disp = np.where(matched, disp, np.nan)
-        for row in disp:
-            idx = np.where(np.isfinite(row), np.arange(row.size), 0)
-            np.maximum.accumulate(idx, out=idx)
-            filled = row[idx]
-            row[:] = np.where(np.isfinite(filled), filled, 0.0)
-    else:
-        disp[~matched] = 0.0
+    disp = fill_disparity_holes(raw.astype(np.float32) / 16.0, matched, method=fill)
     return disp.astype(np.float32), matched
 
 
 def sgbm_left_right(left, right, max_disp=64, **kwargs):
     """StereoSGBM disparity with a left-right consistency uncertainty.
 
-    The right view's disparity comes from SGBM on the horizontally mirrored, swapped pair.
+    The right view's disparity comes from SGBM on the horizontally mirrored, swapped pair; both
+    views are filled the same way (``fill`` in ``kwargs``, default "devkit").
 
     Parameters
     ----------
     left, right : as in :func:`sgbm_disparity`
     max_disp : int
-    **kwargs : passed to :func:`sgbm_disparity`
+        Search range (px) of both runs.
+    **kwargs : passed to :func:`sgbm_disparity` (``block_size``, ``fill``)
 
     Returns
     -------
@@ -108,6 +189,68 @@ def sgbm_left_right(left, right, max_disp=64, **kwargs):
     rows = np.repeat(np.arange(h)[:, None], w, axis=1)
     lr = np.where(inside, np.abs(d_l - d_r[rows, np.clip(xs, 0, w - 1)]), float(max_disp))
     return d_l, lr.astype(np.float32), matched
+
+
+class SGBMPrediction(NamedTuple):
+    """StereoSGBM's maps in the fields of a :class:`~bayesrisk.stereo.pipeline.StereoPrediction`
+    (what :func:`~bayesrisk.stereo.evaluation.evaluate_predictor` reads).
+
+    ``disparity`` (H, W) float32 px; ``data_uncertainty`` (H, W) float32: the ranking score of
+    :func:`sgbm_predictor` (unit-free, not a variance) or None; ``matched`` (H, W) bool. SGBM has
+    no model part and no interval (None).
+    """
+
+    disparity: np.ndarray
+    data_uncertainty: np.ndarray | None
+    matched: np.ndarray
+    model_uncertainty: None = None
+    lower: None = None
+    upper: None = None
+
+
+#: SGBM uncertainty scores of :func:`sgbm_predictor`
+SGBM_SCORES = ("lr", "pkrn", None)
+
+
+def sgbm_predictor(max_disp=64, *, block_size=5, fill="devkit", score="lr", **score_params):
+    """``predict(left, right) -> SGBMPrediction``: StereoSGBM with its own uncertainty score.
+
+    Parameters
+    ----------
+    max_disp : int
+        Search range (px).
+    block_size, fill
+        As in :func:`sgbm_disparity`.
+    score : {"lr", "pkrn", None}
+        "lr": the left-right check ``|d_L(x) - d_R(x - d_L(x))|`` of :func:`sgbm_left_right`
+        (two SGBM runs); "pkrn": :func:`sgbm_cost_uncertainty` (``score_params`` passed on, e.g.
+        ``window``, ``measure``; ``matched=True`` passes SGBM's match mask); None: no score.
+
+    Returns
+    -------
+    callable ``predict(left, right)`` on images as :func:`sgbm_disparity` takes them (also
+    (3, H, W) tensors in [0, 1]).
+    """
+    if score not in SGBM_SCORES:
+        raise ValueError(f"score must be one of {SGBM_SCORES}, got {score!r}")
+    if score != "pkrn" and score_params:
+        raise ValueError(f"score_params {sorted(score_params)} only apply to score='pkrn'")
+    if fill not in FILLS:
+        raise ValueError(f"fill must be one of {FILLS}, got {fill!r}")
+    params = dict(score_params)
+    with_mask = bool(params.pop("matched", False))
+
+    def predict(left, right):
+        gl, gr = _to_gray_uint8(left, "left"), _to_gray_uint8(right, "right")
+        if score == "lr":
+            disp, unc, matched = sgbm_left_right(gl, gr, max_disp, block_size=block_size, fill=fill)
+            return SGBMPrediction(disp, unc, matched)
+        disp, matched = sgbm_disparity(gl, gr, max_disp, block_size=block_size, fill=fill)
+        unc = None if score is None else sgbm_cost_uncertainty(
+            gl, gr, disp, int(np.ceil(max_disp)), matched=matched if with_mask else None, **params)
+        return SGBMPrediction(disp, unc, matched)
+
+    return predict
 
 
 _MEASURES = ("pkrn", "cost")
@@ -212,9 +355,10 @@ def sgbm_cost_uncertainty(left, right, disparity, max_disp=64, *, window=9, meas
     OpenCV's StereoSGBM does not expose its cost volume, so a simple windowed matching cost
     is recomputed here (:func:`matching_cost_volume`) and read at the given disparity
     ``d_hat`` (rounded to the nearest integer, clipped to ``0 .. max_disp - 1``). The
-    defaults (census 7x7, 9x9 box, ``measure="pkrn"``, with SGBM's ``matched`` mask passed)
-    had the lowest AUSE on the bundled training scenes Cloth3 / Reindeer / Wood2
-    (docs/baselines.md); without the mask ``measure="cost"`` with ``window=21`` did better.
+    defaults (census 7x7, 9x9 box, ``measure="pkrn"``, no ``matched`` mask) had the lowest AUSE
+    on the shipped model's training scenes with SGBM's devkit-filled disparity
+    (docs/baselines.md; ``benchmarks/sgbm_fair.py select``); the mask helped only with the
+    former zero fill, whose holes it flagged.
 
     Parameters
     ----------
