@@ -19,6 +19,24 @@ def test_evaluate_maps_hand_values():
     assert row["ci95"] == pytest.approx(1 / 3)
     assert row["mean_data"] == pytest.approx(0.2)
     assert row["mean_model"] == pytest.approx(2 * np.sqrt(2 / np.pi) * 2.0)
+    # ranking measures in px: the oracle's AURC mean(0, 1/2, 5/3) for the perfect ranking, the
+    # mean error for the constant model part; sparsification area 0 for a perfect ranking
+    assert row["aurc_data"] == pytest.approx((0 + 0.5 + 5 / 3) / 3)
+    assert row["aurc_total"] == pytest.approx(row["aurc_data"]) and row["aurc_model"] == pytest.approx(5 / 3)
+    assert row["area_data"] == pytest.approx(0.0, abs=1e-12) and row["area_model"] > 0
+
+
+def test_sparsification_area_is_the_unnormalised_ause():
+    rng = np.random.default_rng(0)
+    gt, pred, u = rng.uniform(1, 9, (3, 20, 30))
+    row = evaluate_maps(gt, gt > 0, pred, data=u)
+    assert row["area_data"] == pytest.approx(row["ause_data"] * row["epe"])
+    assert np.isnan(row["aurc_model"]) and np.isnan(row["area_model"])
+    ev = StereoEvaluation()
+    ev.add(row)
+    ev.add(evaluate_maps(gt[:5], gt[:5] > 0, pred[:5] + 1, data=-u[:5]))
+    s = ev.summary()
+    assert s["aurc_data"] == pytest.approx((600 * row["aurc_data"] + 150 * ev.rows[1]["aurc_data"]) / 750)
 
 
 def test_missing_parts_are_nan_and_shapes_checked():

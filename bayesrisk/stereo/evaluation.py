@@ -4,6 +4,13 @@ Columns: EPE (px), D1 (fraction), AUSE of data / model / total uncertainty, 95CI
 valid ground truths inside the 95 % interval), mean data uncertainty (px**2) and mean model
 uncertainty U_m (px), as in the paper's tables. Aggregates are pixel-weighted means over images
 (for AUSE this is the paper's protocol: per image, then weighted by valid pixels).
+
+:data:`RANKING_COLUMNS` add, per uncertainty, two ranking measures in px that do not normalise by
+the method's own EPE (so methods of different accuracy compare on one scale): the AURC (area
+under the risk-coverage curve, :func:`bayesrisk.selection.aurc_score`) and the non-normalised
+sparsification area (``ause_score(..., normalize=False)``: the area between the method's and the
+oracle's mean-error-of-the-kept-pixels curves). They are in every row and summary, not in
+:data:`COLUMNS`; pass ``COLUMNS + RANKING_COLUMNS`` to :func:`format_markdown_table` to show them.
 """
 from __future__ import annotations
 
@@ -19,9 +26,10 @@ import numpy as np
 
 from ..decomposition import HALF_GAUSSIAN_FACTOR
 from ..metrics import ause_score, coverage_score, d1_error, epe, sparsification_curve
+from ..selection import aurc_score
 
 __all__ = ["evaluate_maps", "evaluate_prediction", "evaluate_predictor", "StereoEvaluation", "COLUMNS",
-           "PERCENT_KEYS", "format_markdown_table"]
+           "RANKING_COLUMNS", "PERCENT_KEYS", "format_markdown_table"]
 
 #: (key, header, format) of the table columns, in the paper's order.
 COLUMNS = (
@@ -34,6 +42,11 @@ COLUMNS = (
     ("mean_data", "mean U_d (px²)", "{:.4g}"),
     ("mean_model", "mean U_m (px)", "{:.4g}"),
 )
+#: (key, header, format) of the un-normalised ranking measures (px) of each uncertainty: AURC and
+#: the sparsification area (AUSE without dividing by the image's EPE).
+RANKING_COLUMNS = tuple((f"{measure}_{kind}", f"{label} {kind} (px)", "{:.4f}")
+                        for measure, label in (("aurc", "AURC"), ("area", "sparsification area"))
+                        for kind in ("data", "model", "total"))
 #: Keys whose fractions the tables show in percent.
 PERCENT_KEYS = frozenset({"d1", "ci95", "coverage", "kept"})
 
@@ -65,7 +78,7 @@ def evaluate_maps(gt, valid, disparity, *, data=None, model=None, lower=None, up
     if row["n_valid"] == 0:
         warnings.warn(f"{name or 'image'}: no valid ground truth; its metrics are NaN and it is left out of "
                       "the aggregate", UserWarning, stacklevel=2)
-        row.update({key: nan for key, _, _ in COLUMNS})
+        row.update({key: nan for key, _, _ in COLUMNS + RANKING_COLUMNS})
         return row
     y, p = gt[valid], disparity[valid]
     row["epe"] = float(epe(y, p))
@@ -79,10 +92,12 @@ def evaluate_maps(gt, valid, disparity, *, data=None, model=None, lower=None, up
     for kind in ("data", "model", "total"):
         u = parts.get(kind)
         if u is None:
-            row[f"ause_{kind}"] = nan
+            row[f"ause_{kind}"] = row[f"aurc_{kind}"] = row[f"area_{kind}"] = nan
             continue
         u = np.asarray(u, dtype=np.float64)[valid]
         row[f"ause_{kind}"] = float(ause_score(y, p, u))
+        row[f"area_{kind}"] = float(ause_score(y, p, u, normalize=False))
+        row[f"aurc_{kind}"] = float(aurc_score(y, p, u))
         if curves:
             fr, curve, oracle = sparsification_curve(y, p, u)
             row_curves[kind] = {"fractions": np.asarray(fr).tolist(), "curve": np.asarray(curve).tolist(),
@@ -118,8 +133,9 @@ class StereoEvaluation:
     def summary(self) -> dict:
         """Pixel-weighted mean of every column over the images with valid ground truth."""
         out = {"n_images": len(self.rows), "n_valid": int(sum(r["n_valid"] for r in self.rows))}
-        for key, _, _ in COLUMNS:
-            vals = [(r[key], r["n_valid"]) for r in self.rows if r["n_valid"] and not math.isnan(r[key])]
+        for key, _, _ in COLUMNS + RANKING_COLUMNS:
+            vals = [(r[key], r["n_valid"]) for r in self.rows
+                    if r["n_valid"] and not math.isnan(r.get(key, math.nan))]
             weight = sum(n for _, n in vals)
             out[key] = float(sum(v * n for v, n in vals) / weight) if weight else float("nan")
         out["seconds_per_image"] = float(np.nanmean([r["seconds"] for r in self.rows])) if self.rows else float("nan")
@@ -151,11 +167,12 @@ class StereoEvaluation:
         return json.dumps(self.to_dict(), indent=2, default=float)
 
 
-def evaluate_predictor(predict, dataset, name_prefix="") -> StereoEvaluation:
+def evaluate_predictor(predict, dataset, name_prefix="", *, curves=True) -> StereoEvaluation:
     """Evaluate any ``predict(left, right) -> StereoPrediction``-like callable on ``dataset``.
 
     Each item's maps go through :func:`evaluate_maps` (its name: ``name_prefix`` + the item's
-    ``"name"`` or index; ``seconds``: wall time of the ``predict`` call).
+    ``"name"`` or index; ``seconds``: wall time of the ``predict`` call; ``curves``: keep the
+    sparsification curves in the rows).
     """
     evaluation = StereoEvaluation()
     for i in range(len(dataset)):
@@ -165,7 +182,8 @@ def evaluate_predictor(predict, dataset, name_prefix="") -> StereoEvaluation:
         sec = time.perf_counter() - t0
         evaluation.add(evaluate_maps(s["disparity"].numpy(), s["valid"].numpy(), p.disparity,
                                      data=p.data_uncertainty, model=p.model_uncertainty, lower=p.lower,
-                                     upper=p.upper, name=name_prefix + str(s.get("name", i)), seconds=sec))
+                                     upper=p.upper, name=name_prefix + str(s.get("name", i)), seconds=sec,
+                                     curves=curves))
     return evaluation
 
 
