@@ -100,3 +100,26 @@ def test_stereo_bins_quick(tmp_path):
     assert [(r["n_bins"], r["spacing"]) for r in rows] == [(8, "uniform"), (16, "uniform"), (8, "log"), (16, "log")]
     assert rows[2]["min_width"] < rows[0]["min_width"] == rows[0]["max_width"] == 2.0
     assert all(r["epe"] == r["epe"] for r in rows)  # finite
+
+
+def test_sgbm_range_is_a_profile_field_and_keeps_the_cache_hash():
+    from dataclasses import asdict
+
+    prof = get_profile("laptop", quick=True)
+    assert prof.sgbm_range == prof.max_disp and "sgbm_max_disp" not in prof.to_dict()
+    assert prof.to_dict() == {k: v for k, v in asdict(prof).items() if k != "sgbm_max_disp"}
+    wide = get_profile("laptop", quick=True, sgbm_max_disp=32)
+    assert wide.sgbm_range == 32 and wide.to_dict()["sgbm_max_disp"] == 32
+
+
+def test_main_table_sgbm_rows_score_its_uncertainty_on_the_same_pixels():
+    from bayesrisk.experiments.stereo_tables import Context, _sgbm_evaluations
+
+    ctx = Context(get_profile("laptop", quick=True))
+    lr, pkrn = _sgbm_evaluations(ctx)
+    a, b = lr.summary(), pkrn.summary()
+    assert a["n_valid"] == b["n_valid"] == sum(int(ctx.eval[i]["valid"].sum()) for i in range(len(ctx.eval)))
+    assert a["epe"] == pytest.approx(b["epe"])  # one SGBM disparity, two scores
+    for s in (a, b):
+        assert all(s[k] == s[k] for k in ("ause_data", "ause_total", "aurc_total", "area_total"))
+        assert s["ause_model"] != s["ause_model"]  # no model part

@@ -368,3 +368,47 @@ def test_write_pretrained_docs_rewrites_only_its_blocks(tmp_path):
     with pytest.raises(ValueError, match="generated:pretrained"):
         write_pretrained_docs(doc, records, shipped="real-v1")
     assert doc.read_text() == "no blocks\n"
+
+
+def _hand_result(with_scores=True):
+    """A finalize.json-like result of one group: ours, SGBM library / tuned (left-right) / PKRN."""
+    def row(method, epe, d1, **unc):
+        base = {"group": "G", "method": method, "name": f"G: {method}", "epe": epe, "d1": d1, "seconds": 0.5,
+                "ci95": float("nan"), "mean_data": float("nan"), "mean_model": float("nan"),
+                "ause_data": float("nan"), "ause_model": float("nan"), "ause_total": float("nan")}
+        return dict(base, **unc)
+
+    rows = [row("ours", 1.5, 0.08, ause_data=0.21, ause_model=0.4, ause_total=0.19, ci95=0.95, mean_data=2.0,
+                mean_model=0.3, aurc_data=0.61, area_data=0.31, aurc_total=0.59, area_total=0.29),
+            row("sgbm", 1.2, 0.07)]
+    result = {"rows": rows, "sgbm_block": 3, "sgbm_block_epe": {3: 1.0, 5: 1.1},
+              "training_info": {"recipe": {"name": "real-v1"}, "epochs_trained": 20, "training_hours": 1.0,
+                                "training_commit": "abc", "finalize_commit": "def", "torch": "2"},
+              "calibration": {"n_pixels": 10, "data_scale": 1.0, "model_scale": 0.5, "coverage_before": 0.9}}
+    if with_scores:
+        rows += [row("sgbm_tuned", 1.1, 0.069, ause_data=0.27, ause_total=0.27, aurc_data=0.72, area_data=0.30,
+                     aurc_total=0.72, area_total=0.30),
+                 row("sgbm_pkrn", 1.1, 0.069, ause_data=0.33, ause_total=0.33, aurc_data=0.8, area_data=0.36,
+                     aurc_total=0.8, area_total=0.36)]
+        result.update(sgbm_fill="devkit", sgbm_range=None, sgbm_pkrn={"measure": "pkrn", "window": 5})
+    return result
+
+
+def test_report_shows_sgbm_uncertainty_rows_and_ranking_table():
+    from bayesrisk.experiments.pretrain import report_markdown
+
+    text = report_markdown(_hand_result())
+    # the main table: SGBM's score rows carry its AUSE, the library row none
+    assert "| G | StereoSGBM, tuned (block 3), score: left-right check | 1.100 | 6.90 | 0.2700 | – | 0.2700 |" in text
+    assert "| G | StereoSGBM, tuned (block 3), score: census PKRN | 1.100 | 6.90 | 0.3300 | – | 0.3300 |" in text
+    assert "| G | StereoSGBM, library settings | 1.200 | 7.00 | – | – | – |" in text
+    # the ranking table: ours (data, total) and SGBM's two scores with AUSE / area / AURC
+    assert "| group | uncertainty | EPE (px) | AUSE | sparsification area (px) | AURC (px) |" in text
+    assert "| G | ours: data part U_d | 1.500 | 0.2100 | 0.3100 | 0.6100 |" in text
+    assert "| G | ours: calibrated total | 1.500 | 0.1900 | 0.2900 | 0.5900 |" in text
+    assert "| G | StereoSGBM: left-right check | 1.100 | 0.2700 | 0.3000 | 0.7200 |" in text
+    assert "| G | StereoSGBM: census PKRN | 1.100 | 0.3300 | 0.3600 | 0.8000 |" in text
+    assert "KITTI devkit" in text and "each group's" in text and "window 5" in text
+    # a record of before (no SGBM scores): its table as it was, no ranking table
+    old = report_markdown(_hand_result(with_scores=False))
+    assert "| G | StereoSGBM, library settings |" in old and "AURC" not in old and "devkit" not in old

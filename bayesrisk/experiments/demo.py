@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..stereo.evaluation import format_markdown_table
+from ..stereo.evaluation import COLUMNS, RANKING_COLUMNS, format_markdown_table
 from .profiles import Profile, build_calibration_data, build_stereo_data, get_profile, pipeline_params
 from .report import run_metadata, write_text
 
@@ -62,20 +62,17 @@ def _shipped_evaluation(eval_set, say):
     return shipped.evaluate(eval_set)
 
 
-def _sgbm_evaluation(eval_set, max_disp):
-    """StereoSGBM (no uncertainty) on the evaluation scenes."""
-    from ..stereo.evaluation import StereoEvaluation, evaluate_maps
-    from ..stereo.sgbm import sgbm_disparity
+def _sgbm_evaluation(eval_set, max_disp, score="lr"):
+    """StereoSGBM on the evaluation scenes, holes filled as the KITTI devkit does, ranked by its
+    own uncertainty ``score`` (:func:`~bayesrisk.stereo.sgbm.sgbm_predictor`: "lr" or "pkrn")."""
+    from ..stereo.evaluation import evaluate_predictor
+    from ..stereo.sgbm import sgbm_predictor
 
-    sgbm = StereoEvaluation()
-    for i in range(len(eval_set)):
-        sample = eval_set[i]
-        t0 = time.perf_counter()
-        disp, _ = sgbm_disparity(sample["left"].permute(1, 2, 0).numpy(), sample["right"].permute(1, 2, 0).numpy(),
-                                 max_disp=max_disp)
-        sgbm.add(evaluate_maps(sample["disparity"].numpy(), sample["valid"].numpy(), disp,
-                               name=sample["name"], seconds=time.perf_counter() - t0, curves=False))
-    return sgbm
+    return evaluate_predictor(sgbm_predictor(max_disp, score=score), eval_set, curves=False)
+
+
+#: the summary table's columns: the paper's, then AURC and sparsification area (px) of the data and total parts
+DEMO_COLUMNS = COLUMNS + tuple(c for c in RANKING_COLUMNS if not c[0].endswith("_model"))
 
 
 def _figures(out: Path, eval_set, ours) -> list:
@@ -134,7 +131,12 @@ def _report(prof: Profile, meta: dict, evaluations: dict, table: str, figures: l
         table,
         "",
         "U_d is a variance (px²), U_m the paper's bound 2√(2/π)τ (px); total = U_d + τ² (px²), calibrated: a·U_d + b·τ². "
-        "AUSE is computed per image and pixel-weighted over images. StereoSGBM has no uncertainty.",
+        "AUSE is computed per image and pixel-weighted over images; AURC and the sparsification area (AUSE "
+        "not divided by the method's EPE) are in px, on the same pixels for every row. StereoSGBM: range "
+        f"{prof.sgbm_range} px, holes filled as the KITTI devkit does (background interpolation); its AUSE is "
+        "that of its own scores (unit-free rankings, not variances: 'mean U_d' means nothing there): the "
+        "left-right check |d_L(x) − d_R(x − d_L(x))| (a second SGBM run on the mirrored pair) and the census "
+        "PKRN ratio (bayesrisk.stereo.sgbm.sgbm_cost_uncertainty).",
         "",
         "## Per image (ours)",
         "",
@@ -183,15 +185,17 @@ def run_demo(out="bayesrisk-report", *, quick=False, profile: Profile | None = N
 
     ours = pipe.evaluate(eval_set, keep_predictions=True)
     evaluations = {"ours": ours, "raw": pipe.evaluate(eval_set, calibrated=False),
-                   "shipped": _shipped_evaluation(eval_set, say), "sgbm": _sgbm_evaluation(eval_set, prof.max_disp)}
+                   "shipped": _shipped_evaluation(eval_set, say), "sgbm": _sgbm_evaluation(eval_set, prof.sgbm_range),
+                   "sgbm_pkrn": _sgbm_evaluation(eval_set, prof.sgbm_range, score="pkrn")}
     figures = _figures(out, eval_set, ours)
     summary_rows = [dict(ours.summary(), name="GwcNet-small + OR + NUQ, calibrated (this run)"),
                     dict(evaluations["raw"].summary(), name="same, before calibration"),
-                    dict(evaluations["sgbm"].summary(), name="OpenCV StereoSGBM")]
+                    dict(evaluations["sgbm"].summary(), name="OpenCV StereoSGBM, score: left-right check"),
+                    dict(evaluations["sgbm_pkrn"].summary(), name="OpenCV StereoSGBM, score: census PKRN")]
     if evaluations["shipped"] is not None:
         summary_rows.append(dict(evaluations["shipped"].summary(),
                                  name="shipped pretrained model (StereoUncertaintyPipeline.pretrained())"))
-    table = format_markdown_table(summary_rows)
+    table = format_markdown_table(summary_rows, DEMO_COLUMNS)
     pipe.save(out / "model.bayesrisk", overwrite=overwrite)
     total_seconds = time.perf_counter() - t_start
     meta = _demo_meta(prof, pipe, train_seconds, total_seconds)

@@ -271,23 +271,28 @@ def calibration_set(data_root, recipe: PretrainRecipe):
     return RealScenes(Path(data_root) / "real", scenes=CALIBRATION_SCENES, max_disp=recipe.max_disp)
 
 
-def _sgbm_rows(dataset, block_size, max_disp):
-    from ..stereo.evaluation import StereoEvaluation, evaluate_maps
-    from ..stereo.sgbm import sgbm_disparity
+#: StereoSGBM's uncertainty baselines of the tables: the left-right check, and the census PKRN
+#: ratio with the settings of the lowest AUSE on the training scenes (benchmarks/sgbm_fair.py select)
+SGBM_PKRN_SETTINGS = {"measure": "pkrn", "window": 9}
 
-    ev = StereoEvaluation()
-    for i in range(len(dataset)):
-        s = dataset[i]
-        t0 = time.perf_counter()
-        disp, _ = sgbm_disparity(s["left"].permute(1, 2, 0).numpy(), s["right"].permute(1, 2, 0).numpy(),
-                                 max_disp=max_disp, block_size=block_size)
-        ev.add(evaluate_maps(s["disparity"].numpy(), s["valid"].numpy(), disp, name=s["name"],
-                             seconds=time.perf_counter() - t0, curves=False))
-    return ev
+
+def _sgbm_rows(dataset, block_size, max_disp, *, fill="devkit", score=None, **score_params):
+    """StereoSGBM's evaluation (holes filled as ``fill``; ``score``: its uncertainty, see
+    :func:`~bayesrisk.stereo.sgbm.sgbm_predictor`)."""
+    from ..stereo.evaluation import evaluate_predictor
+    from ..stereo.sgbm import sgbm_predictor
+
+    predict = sgbm_predictor(max_disp, block_size=block_size, fill=fill, score=score, **score_params)
+    return evaluate_predictor(predict, dataset, curves=False)
+
+
+def _sgbm_settings(sgbm_range) -> dict:
+    """How the SGBM rows were made (stored in ``finalize.json``, read by the report)."""
+    return {"sgbm_range": sgbm_range, "sgbm_fill": "devkit", "sgbm_pkrn": dict(SGBM_PKRN_SETTINGS)}
 
 
 def tune_sgbm(data_root, recipe: PretrainRecipe) -> tuple[int, dict]:
-    """Block size of StereoSGBM with the lowest EPE on the real training scenes."""
+    """Block size of StereoSGBM with the lowest EPE on the real training scenes (devkit fill)."""
     real, bundled = _real_sets(data_root, recipe)
     from torch.utils.data import ConcatDataset
 
@@ -302,21 +307,28 @@ def _summary_row(evaluation, **extra) -> dict:
     return dict(evaluation.summary(), seconds=float(sum(seconds) / len(seconds)), **extra)
 
 
-def _evaluate_groups(pipe, data_root, sgbm_block=None, *, calibrated=True):
-    """Rows (ours, SGBM library, SGBM tuned) per evaluation group, and per-group per-image tables."""
+def _evaluate_groups(pipe, data_root, sgbm_block=None, *, calibrated=True, sgbm_range=None):
+    """Rows (ours; with ``sgbm_block``: SGBM library settings, SGBM tuned with its left-right
+    check as uncertainty, SGBM tuned with its PKRN score) per evaluation group, and per-group
+    per-image tables. ``sgbm_range``: SGBM's search range (px); None = each group's
+    (:data:`EVAL_GROUPS`)."""
     label = (getattr(pipe, "training_info_", None) or {}).get("recipe", {}).get("name", "ours")
     rows, per_group = [], {}
-    for group, (source, scenes, sgbm_range) in EVAL_GROUPS.items():
+    for group, (source, scenes, group_range) in EVAL_GROUPS.items():
         ds = _group_dataset(data_root, source, scenes)
         ours = pipe.evaluate(ds, calibrated=calibrated)
         rows.append(_summary_row(ours, name=f"{group}: ours ({label})", group=group, method="ours"))
         per_group[group] = ours.to_markdown(label="all (pixel-weighted)")
         if sgbm_block is not None:
-            rows.append(_summary_row(_sgbm_rows(ds, 5, sgbm_range), name=f"{group}: StereoSGBM (library settings)",
-                                     group=group, method="sgbm"))
-            rows.append(_summary_row(_sgbm_rows(ds, sgbm_block, sgbm_range),
-                                     name=f"{group}: StereoSGBM (tuned: block {sgbm_block})", group=group,
-                                     method="sgbm_tuned"))
+            rng = group_range if sgbm_range is None else sgbm_range
+            rows.append(_summary_row(_sgbm_rows(ds, 5, rng), name=f"{group}: StereoSGBM (library settings)",
+                                     group=group, method="sgbm", sgbm_range=rng))
+            rows.append(_summary_row(_sgbm_rows(ds, sgbm_block, rng, score="lr"),
+                                     name=f"{group}: StereoSGBM (tuned: block {sgbm_block}; left-right check)",
+                                     group=group, method="sgbm_tuned", sgbm_range=rng))
+            rows.append(_summary_row(_sgbm_rows(ds, sgbm_block, rng, score="pkrn", **SGBM_PKRN_SETTINGS),
+                                     name=f"{group}: StereoSGBM (tuned: block {sgbm_block}; census PKRN)",
+                                     group=group, method="sgbm_pkrn", sgbm_range=rng))
     return rows, per_group
 
 
@@ -386,8 +398,10 @@ def _training_info(pipe, work, recipe, described):
 
 
 def finalize(data_root, work, recipe: PretrainRecipe | None = None, *, ship=False, out_model=None, verbose=1,
-             ablation=True):
+             ablation=True, sgbm_range=None):
     """NUQ + calibration on the trained network, the evaluation table, and the model file.
+
+    ``sgbm_range``: StereoSGBM's search range (px) in the table; None = each group's (:data:`EVAL_GROUPS`).
 
     Writes ``<work>/finalize.json`` (every number of docs/pretrained.md) and the model file
     (``<work>/<name>.bayesrisk``; ``ship``: also into the package). Returns (pipeline, result).
@@ -418,10 +432,11 @@ def finalize(data_root, work, recipe: PretrainRecipe | None = None, *, ship=Fals
     scales = _scale_ablation(pipe, data_root) if ablation else None
     pipe.training_info_ = _training_info(pipe, work, recipe, described)
     block, sgbm_scores = tune_sgbm(data_root, recipe)
-    rows, per_group = _evaluate_groups(pipe, data_root, sgbm_block=block)
+    rows, per_group = _evaluate_groups(pipe, data_root, sgbm_block=block, sgbm_range=sgbm_range)
     cal = pipe.calibration_
     result = {"table": format_markdown_table(rows), "rows": rows, "per_group": per_group,
-              "sgbm_block_epe": sgbm_scores, "sgbm_block": block, "compression": compression, "scale_ablation": scales,
+              "sgbm_block_epe": sgbm_scores, "sgbm_block": block, **_sgbm_settings(sgbm_range),
+              "compression": compression, "scale_ablation": scales,
               "point_ablation": points, "auto_scale_ablation": auto_scales,
               "inference_settings": dict(INFERENCE_SETTINGS), "calibration": {k: v for k, v in cal.items() if k != "scores"},
               "nuq_seconds": nuq_seconds, "training_info": pipe.training_info_}
@@ -451,8 +466,7 @@ def report_markdown(result: dict) -> str:
         "| group | method | EPE (px) | D1 (%) | AUSE data | AUSE model | AUSE total | 95CI (%) | mean U_d (px²) | mean U_m (px) | s / pair |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    labels = {"ours": "ours (shipped)", "sgbm": "StereoSGBM, library settings",
-              "sgbm_tuned": f"StereoSGBM, tuned (block {result['sgbm_block']})"}
+    labels = _sgbm_labels(result)
 
     def cell(v, fmt, pct=False):
         if v is None or v != v:
@@ -463,7 +477,8 @@ def report_markdown(result: dict) -> str:
         unc = r["method"] == "ours"
         lines.append(
             f"| {r['group']} | {labels[r['method']]} | {cell(r['epe'], '{:.3f}')} | {cell(r['d1'], '{:.2f}', True)} | "
-            + " | ".join(cell(r[k], "{:.4f}") if unc else "–" for k in ("ause_data", "ause_model", "ause_total"))
+            + " | ".join(cell(r.get(k), "{:.4f}") if unc or r["method"] in SGBM_SCORE_ROWS else "–"
+                         for k in ("ause_data", "ause_model", "ause_total"))
             + f" | {cell(r['ci95'], '{:.2f}', True) if unc else '–'} | {cell(r['mean_data'], '{:.4g}') if unc else '–'}"
             f" | {cell(r['mean_model'], '{:.4g}') if unc else '–'} | {cell(r.get('seconds'), '{:.2f}')} |")
     lines += [
@@ -473,6 +488,7 @@ def report_markdown(result: dict) -> str:
         f"StereoSGBM block sizes tried on the training scenes (EPE px): "
         + ", ".join(f"{b}: {e:.3f}" for b, e in result["sgbm_block_epe"].items()) + ".",
     ]
+    lines += _sgbm_ranking_lines(result)
     comp = result.get("compression")
     if comp:
         lines += ["", f"NUQ compression (AUSE model on each group; exact = raw {comp['embedding_dim']}-dim embeddings, "
@@ -510,6 +526,49 @@ def report_markdown(result: dict) -> str:
             lines.append(f"| {g} | {v['epe']:.3f} / {100 * v['d1']:.2f} / {cell(v.get('seconds'), '{:.2f}')} | "
                          f"{a['epe']:.3f} / {100 * a['d1']:.2f} / {cell(a.get('seconds'), '{:.2f}')} |")
     return "\n".join(lines) + "\n"
+
+
+#: the SGBM rows that carry an uncertainty score (its AUSE goes in the data and total columns)
+SGBM_SCORE_ROWS = ("sgbm_tuned", "sgbm_pkrn")
+
+
+def _sgbm_labels(result: dict) -> dict:
+    block = result["sgbm_block"]
+    if "sgbm_fill" not in result:  # a record of before the devkit fill: rows without a score
+        return {"ours": "ours (shipped)", "sgbm": "StereoSGBM, library settings",
+                "sgbm_tuned": f"StereoSGBM, tuned (block {block})"}
+    return {"ours": "ours (shipped)", "sgbm": "StereoSGBM, library settings",
+            "sgbm_tuned": f"StereoSGBM, tuned (block {block}), score: left-right check",
+            "sgbm_pkrn": f"StereoSGBM, tuned (block {block}), score: census PKRN"}
+
+
+def _sgbm_ranking_lines(result: dict) -> list:
+    """How our uncertainty and StereoSGBM's own scores rank their errors, on the same pixels:
+    AUSE, the non-normalised sparsification area and the AURC (px); [] for an older record."""
+    if "sgbm_fill" not in result:
+        return []
+    rng = result.get("sgbm_range")
+    pkrn = result.get("sgbm_pkrn", {})
+    lines = ["", f"StereoSGBM's holes are filled as the KITTI devkit does (background interpolation); its search range is "
+                 + ("each group's (`EVAL_GROUPS`)" if rng is None else f"{rng} px") + ". Its rows' AUSE is that of its "
+                 "own uncertainty score: the left-right check |d_L(x) − d_R(x − d_L(x))| (a second SGBM run on the "
+                 f"mirrored pair) or the census PKRN ratio ({', '.join(f'{k} {v}' for k, v in pkrn.items())}; chosen on "
+                 "the training scenes by `benchmarks/sgbm_fair.py select`).", "",
+              "Ranking of the errors by each uncertainty on the same valid pixels (lower is better; AUSE divides by "
+              "the method's own EPE, the sparsification area and the AURC are in px):", "",
+              "| group | uncertainty | EPE (px) | AUSE | sparsification area (px) | AURC (px) |", "|---|---|---|---|---|---|"]
+    names = {"sgbm_tuned": "StereoSGBM: left-right check", "sgbm_pkrn": "StereoSGBM: census PKRN"}
+    for r in result["rows"]:
+        if r["method"] == "ours":
+            parts = (("data", "ours: data part U_d"), ("total", "ours: calibrated total"))
+        elif r["method"] in names:
+            parts = (("data", names[r["method"]]),)
+        else:
+            continue
+        for kind, name in parts:
+            lines.append(f"| {r['group']} | {name} | {r['epe']:.3f} | {r.get(f'ause_{kind}', float('nan')):.4f} | "
+                         f"{r.get(f'area_{kind}', float('nan')):.4f} | {r.get(f'aurc_{kind}', float('nan')):.4f} |")
+    return lines
 
 
 def versions_markdown(results: dict) -> str:
@@ -559,9 +618,10 @@ def write_pretrained_docs(doc="docs/pretrained.md", records="pretrain", shipped=
 
 
 def reevaluate(data_root, work, recipe: PretrainRecipe | None = None, *, recalibrate=True, ship=False,
-               update_settings=False):
+               update_settings=False, sgbm_range=None):
     """Recalibrate (optionally) the finalized model of ``work`` and redo the evaluation table,
-    keeping the ablations of the previous ``finalize.json``. ``update_settings``: first apply
+    keeping the ablations of the previous ``finalize.json``; StereoSGBM's block size is tuned
+    again (today's fill) and its rows redone (``sgbm_range`` as in :func:`finalize`). ``update_settings``: first apply
     today's :data:`INFERENCE_SETTINGS` (after measuring the point-estimate and auto-scale
     ablations the record lacks) and refit NUQ with :func:`shipped_nuq` on the stored
     embeddings (implies ``recalibrate``). Returns (pipeline, result)."""
@@ -590,7 +650,9 @@ def reevaluate(data_root, work, recipe: PretrainRecipe | None = None, *, recalib
     from .report import _source_commit
 
     pipe.training_info_ = dict(pipe.training_info_, finalize_commit=_source_commit())
-    rows, per_group = _evaluate_groups(pipe, data_root, sgbm_block=result["sgbm_block"])
+    block, sgbm_scores = tune_sgbm(data_root, recipe)
+    rows, per_group = _evaluate_groups(pipe, data_root, sgbm_block=block, sgbm_range=sgbm_range)
+    result.update(sgbm_block=block, sgbm_block_epe=sgbm_scores, **_sgbm_settings(sgbm_range))
     cal = pipe.calibration_
     result.update(table=format_markdown_table(rows), rows=rows, per_group=per_group,
                   calibration={k: v for k, v in cal.items() if k != "scores"}, training_info=pipe.training_info_)
@@ -623,6 +685,8 @@ def main(argv=None) -> int:
                         help="finalize: also install the model as the package's pretrained model")
     parser.add_argument("--update-settings", action="store_true",
                         help="reevaluate: apply today's point estimate and NUQ search to the finalized model first")
+    parser.add_argument("--sgbm-range", type=int, default=None,
+                        help="finalize/reevaluate: StereoSGBM's search range (px); default: each group's (EVAL_GROUPS)")
     parser.add_argument("--no-ablation", action="store_true",
                         help="finalize: skip the NUQ-compression and inference-scale ablations (faster)")
     args = parser.parse_args(argv)
@@ -637,7 +701,9 @@ def main(argv=None) -> int:
     if args.stage in ("all", "train"):
         train(args.data_root, args.work, recipe, device=args.device, init_checkpoint=args.init_checkpoint)
     if args.stage in ("all", "finalize"):
-        finalize(args.data_root, args.work, recipe, ship=args.ship, ablation=not args.no_ablation)
+        finalize(args.data_root, args.work, recipe, ship=args.ship, ablation=not args.no_ablation,
+                 sgbm_range=args.sgbm_range)
     if args.stage == "reevaluate":
-        reevaluate(args.data_root, args.work, recipe, ship=args.ship, update_settings=args.update_settings)
+        reevaluate(args.data_root, args.work, recipe, ship=args.ship, update_settings=args.update_settings,
+                   sgbm_range=args.sgbm_range)
     return 0

@@ -61,9 +61,24 @@ class Profile:
     tabular_samples: int = 600
     tabular_epochs: int = 60
     quick: bool = False
+    #: StereoSGBM's search range (px) in the tables; None = ``max_disp``
+    sgbm_max_disp: int | None = None
+
+    #: fields added later, left out of :meth:`to_dict` at their defaults (the model cache's hash of a
+    #: profile stays that of before)
+    _LATER_DEFAULTS = {"sgbm_max_disp": None}
+
+    @property
+    def sgbm_range(self) -> int:
+        """StereoSGBM's search range (px): ``sgbm_max_disp``, else ``max_disp``."""
+        return self.max_disp if self.sgbm_max_disp is None else int(self.sgbm_max_disp)
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        out = asdict(self)
+        for key, default in self._LATER_DEFAULTS.items():
+            if out.get(key) == default:
+                del out[key]
+        return out
 
 
 # ----------------------------------------------------------------- the demo (``bayesrisk demo``)

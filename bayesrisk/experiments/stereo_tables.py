@@ -16,9 +16,9 @@ import numpy as np
 from sklearn.base import clone
 
 from ..nuq import NUQKernelRegressor
-from ..stereo.baselines import SEDNetHead, StereoBootstrapEnsemble, make_recipe, sgbm_left_right
-from ..stereo.evaluation import StereoEvaluation, evaluate_maps
-from ..stereo.sgbm import sgbm_cost_uncertainty
+from ..stereo.baselines import SEDNetHead, StereoBootstrapEnsemble, make_recipe
+from ..stereo.evaluation import RANKING_COLUMNS, evaluate_predictor
+from ..stereo.sgbm import sgbm_predictor
 from .profiles import build_stereo_data, pipeline_params
 from .report import STEREO_COLUMNS, plot_sparsification
 
@@ -146,22 +146,11 @@ class Context:
 
 
 def _sgbm_evaluations(ctx):
-    """StereoSGBM scored by its left-right check² and by the cost-based PKRN ratio."""
-    lr_check, pkrn = StereoEvaluation(), StereoEvaluation()
-    max_disp = ctx.profile.max_disp
-    for i in range(len(ctx.eval)):
-        s = ctx.eval[i]
-        left, right = s["left"].permute(1, 2, 0).numpy(), s["right"].permute(1, 2, 0).numpy()
-        gt, valid, name = s["disparity"].numpy(), s["valid"].numpy(), str(s.get("name", i))
-        t0 = time.perf_counter()
-        disp, lr, matched = sgbm_left_right(left, right, max_disp=max_disp)
-        t1 = time.perf_counter()
-        score = sgbm_cost_uncertainty(left, right, disp, max_disp, matched=matched)
-        t2 = time.perf_counter()
-        lr_check.add(evaluate_maps(gt, valid, disp, data=lr.astype(np.float64) ** 2, name=name, seconds=t1 - t0))
-        pkrn.add(evaluate_maps(gt, valid, disp, data=score.astype(np.float64), name=name,
-                               seconds=(t1 - t0) / 2 + (t2 - t1)))
-    return lr_check, pkrn
+    """StereoSGBM (KITTI-devkit hole filling, range ``profile.sgbm_range``) scored by its
+    left-right check and by the cost-based PKRN ratio."""
+    rng = ctx.profile.sgbm_range
+    return tuple(evaluate_predictor(sgbm_predictor(rng, score=score), ctx.eval, curves=False)
+                 for score in ("lr", "pkrn"))
 
 
 def main_table(ctx):
@@ -197,7 +186,7 @@ def main_table(ctx):
     ours_t, s = ctx.ours(0.95)
     add("ours + TSUD", ours_t.evaluate(ctx.eval), s)
     lr_check, pkrn = _sgbm_evaluations(ctx)
-    rows.append(ctx.row("OpenCV StereoSGBM (score = LR-check²)", lr_check, 0.0, data_unit="px² (score)"))
+    rows.append(ctx.row("OpenCV StereoSGBM (score = LR-check)", lr_check, 0.0, data_unit="px (score)"))
     rows.append(ctx.row("OpenCV StereoSGBM (score = census PKRN)", pkrn, 0.0, data_unit="ratio (score)"))
     notes = [
         "BS rows: members fine-tuned from the smooth-L1 GwcNet; data = mean of the members' data maps, model = "
@@ -208,10 +197,13 @@ def main_table(ctx):
         "share its disparity; the smooth-L1 row has no uncertainty. SEDNet (UC) + TSUD: a copy of the backbone is "
         f"fine-tuned {ctx.profile.finetune_epochs} epoch(s) without the pixels above the per-image 95 % quantile of "
         "σ, then the UC head is refitted on it (a two-stage stand-in for joint training).",
-        "SGBM rows: unit-free ranking scores, not variances ('mean data' and 95CI mean nothing there): the "
-        "LR-consistency |d_L − d_R(x − d_L)|² (second SGBM run on the mirrored pair), and the census 7×7 / 9×9-box "
-        "matching cost's peak ratio at SGBM's disparity (bayesrisk.stereo.sgbm.sgbm_cost_uncertainty; SGBM's "
-        "unmatched pixels first); predict time of the PKRN row = half the LR run + the cost volume.",
+        f"SGBM rows: search range {ctx.profile.sgbm_range} px, holes filled as the KITTI devkit does (background "
+        "interpolation); unit-free ranking scores, not variances ('mean data' and 95CI mean nothing there): the "
+        "LR-consistency |d_L − d_R(x − d_L)| (second SGBM run on the mirrored pair; predict time includes both "
+        "runs), and the census matching cost's peak ratio at SGBM's disparity (bayesrisk.stereo.sgbm."
+        "sgbm_cost_uncertainty, its defaults; predict time = one SGBM run + the cost volume).",
+        "AURC and sparsification area (AUSE without the division by the row's EPE): px, of the total uncertainty "
+        "(the data part where there is no model part), on the same valid pixels for every row.",
         "AUSE per image, pixel-weighted over images; 95CI from the PMF (mixture PMF for BS; Laplace for SEDNet).",
     ]
     return rows, notes, evals
@@ -331,7 +323,7 @@ def bins_table(ctx):
 
 
 STEREO_EXTRA_COLUMNS = {
-    "main": (("data_unit", "data unit", "{}"),),
+    "main": tuple(c for c in RANKING_COLUMNS if c[0] in ("aurc_total", "area_total")) + (("data_unit", "data unit", "{}"),),
     "bins": (("n_bins", "K", "{:d}"), ("spacing", "spacing", "{}"), ("min_width", "min width (px)", "{:.3g}"),
              ("max_width", "max width (px)", "{:.3g}")),
     "tsud": (("kept", "kept (%)", "{:.1f}"),),
