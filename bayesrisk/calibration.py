@@ -10,9 +10,10 @@ or ``predict(X, return_std=True)``) and learns, on data the base model was not f
 2. a **conformal quantile** of the normalised score ``s = |e| / sqrt(total)``, so that
    ``y_hat -+ q sqrt(total)`` covers a new exchangeable sample with probability ``>= c``.
 
-With ``cv="split"`` (default) a calibration split is held out; with ``cv=K`` (or a
-scikit-learn splitter) the K fold models give out-of-fold scores and the intervals are
-CV+ (Barber et al., 2021), for small data sets. See ``docs/calibration.md``.
+With ``cv="split"`` a calibration split is held out; with ``cv=K`` (or a scikit-learn
+splitter) the K fold models give out-of-fold scores and the intervals are CV+ (Barber et
+al., 2021), for small data sets; the default ``cv="auto"`` is ``cv=5`` up to 5000 samples
+and "split" above. See ``docs/calibration.md``.
 """
 from __future__ import annotations
 
@@ -52,6 +53,11 @@ _CV_SPLITS = Constraint(lambda cv: not isinstance(cv, str) and (hasattr(cv, "spl
 _REL_FLOOR = 1e-12
 #: CV+ works on (n_calibration x n_queries) matrices; queries per block keep them this large
 _CVPLUS_BLOCK = 1 << 22
+#: ``cv="auto"``: cross-fitting with this many folds (CV+) up to AUTO_CV_MAX_SAMPLES samples,
+#: a calibration split above (docs/uci_benchmark.md: on the small UCI sets CV+ beats the split
+#: by 0.1-0.3 nats; above the limit the CV+ interval's n_calibration x n_queries cost grows)
+AUTO_CV_FOLDS = 5
+AUTO_CV_MAX_SAMPLES = 5000
 
 
 class InfiniteIntervalWarning(UserWarning):
@@ -305,8 +311,12 @@ class CalibratedUncertaintyRegressor(MetaEstimatorMixin, RegressorMixin, BaseEst
         ``predict(X, return_std=True)`` (``GaussianProcessRegressor``, ``BayesianRidge``),
         possibly as the last step of a ``Pipeline``. A ``return_std`` base has one variance,
         ``std**2``, calibrated as the data part (one scale). ``None`` means
-        ``BayesRiskRegressor()``. Cloned at fit unless ``cv="prefit"``.
-    cv : "split", "prefit", int >= 2, CV splitter or iterable of splits, default="split"
+        ``BayesRiskRegressor()`` (a ``HistGradientBoostingRegressor(min_samples_leaf=5)`` with
+        NUQ on the input features: the recipe with the best NLL on the UCI benchmark,
+        docs/uci_benchmark.md). Cloned at fit unless ``cv="prefit"``.
+    cv : "auto", "split", "prefit", int >= 2, CV splitter or iterable of splits, default="auto"
+        "auto": 5-fold cross-fitting (CV+, as ``cv=5``) up to 5000 samples, "split" above
+        (``AUTO_CV_FOLDS``, ``AUTO_CV_MAX_SAMPLES``; docs/uci_benchmark.md measures why).
         "split": fit a clone on a random ``1 - calibration_size`` part of the data and
         calibrate on the rest. "prefit": ``estimator`` is already fitted and all of the
         data passed to ``fit`` calibrates it. An int ``K`` or a splitter (``KFold``, ...):
@@ -353,6 +363,8 @@ class CalibratedUncertaintyRegressor(MetaEstimatorMixin, RegressorMixin, BaseEst
     ----------
     estimators_ : list of estimators
         The fitted base models: one for "split"/"prefit", K for cross-fitting.
+    cv_ : "split", "prefit", int or splitter
+        The ``cv`` used (``"auto"`` resolved for the number of training samples).
     estimator_ : estimator
         ``estimators_[0]`` for "split" and "prefit" (absent with cross-fitting).
     uncertainty_method_ : {"predict_uncertainty", "return_std"}
@@ -420,7 +432,7 @@ class CalibratedUncertaintyRegressor(MetaEstimatorMixin, RegressorMixin, BaseEst
     True
     """
 
-    def __init__(self, estimator=None, cv="split", calibration_size=0.25, components="auto",
+    def __init__(self, estimator=None, cv="auto", calibration_size=0.25, components="auto",
                  fit_offset=True, test_level=0.05, shift_holdout=None, random_state=None):
         self.estimator = estimator
         self.cv = cv
@@ -445,14 +457,21 @@ class CalibratedUncertaintyRegressor(MetaEstimatorMixin, RegressorMixin, BaseEst
         "components": [StrOptions(_COMPONENTS)],
         "fit_offset": ["boolean"],
         "test_level": [None, Interval("real", 0, 0.5, closed="neither")],
-        "cv": [StrOptions(("split", "prefit")), Interval("int"), _CV_SPLITS],
+        "cv": [StrOptions(("auto", "split", "prefit")), Interval("int"), _CV_SPLITS],
         "calibration_size": [Interval("real", 0, 1, closed="neither"), Interval("int")],
         "shift_holdout": [None, Interval("int", 2, None)],
     }
 
+    def _resolve_cv(self, n_samples):
+        """``cv`` with "auto" resolved: ``AUTO_CV_FOLDS`` folds (at most one per sample) up to
+        ``AUTO_CV_MAX_SAMPLES`` samples, "split" above."""
+        if isinstance(self.cv, str) and self.cv == "auto":
+            return min(AUTO_CV_FOLDS, n_samples) if n_samples <= AUTO_CV_MAX_SAMPLES else "split"
+        return self.cv
+
     def _check_sizes(self, n_samples):
         """The checks of ``cv`` and ``calibration_size`` against the number of samples."""
-        cv, cs = self.cv, self.calibration_size
+        cv, cs = self._resolve_cv(n_samples), self.calibration_size
         if isinstance(cv, numbers.Integral):
             if cv < 2:
                 raise ValueError(f"cv must be >= 2 folds for cross-fitting, got {cv}")
@@ -523,6 +542,7 @@ class CalibratedUncertaintyRegressor(MetaEstimatorMixin, RegressorMixin, BaseEst
             raise ValueError(f"CalibratedUncertaintyRegressor needs at least 3 samples, got {n} sample(s)")
         validate_params(self)
         self._check_sizes(n)
+        cv = self.cv_ = self._resolve_cv(n)
         if sample_weight is not None:
             sample_weight = _check_sample_weight(sample_weight, X)
         base = BayesRiskRegressor() if self.estimator is None else self.estimator
@@ -530,8 +550,8 @@ class CalibratedUncertaintyRegressor(MetaEstimatorMixin, RegressorMixin, BaseEst
         rs = check_random_state(self.random_state)
         sw = (lambda idx: None) if sample_weight is None else (lambda idx: sample_weight[idx])
 
-        if isinstance(self.cv, str):
-            if self.cv == "prefit":
+        if isinstance(cv, str):
+            if cv == "prefit":
                 check_is_fitted(base)
                 if sample_weight is not None or fit_params:
                     raise ValueError(
@@ -547,8 +567,8 @@ class CalibratedUncertaintyRegressor(MetaEstimatorMixin, RegressorMixin, BaseEst
             folds = np.zeros(len(cal), dtype=np.int64)
             mean, parts = _base_parts(fitted, X[cal], self.uncertainty_method_)
         else:
-            splitter = KFold(self.cv, shuffle=True, random_state=rs) \
-                if isinstance(self.cv, numbers.Integral) else check_cv(self.cv)
+            splitter = KFold(cv, shuffle=True, random_state=rs) \
+                if isinstance(cv, numbers.Integral) else check_cv(cv)
             self.estimators_, chunks = [], []
             for k, (train, test) in enumerate(splitter.split(X, y)):
                 if len(test) == 0:
@@ -558,7 +578,7 @@ class CalibratedUncertaintyRegressor(MetaEstimatorMixin, RegressorMixin, BaseEst
                 m_k, p_k = _base_parts(est, X[test], self.uncertainty_method_)
                 chunks.append((test, np.full(len(test), len(self.estimators_) - 1), m_k, p_k))
             if not chunks:
-                raise ValueError(f"the splitter {self.cv!r} produced no test folds")
+                raise ValueError(f"the splitter {cv!r} produced no test folds")
             cal = np.concatenate([c[0] for c in chunks])
             if np.unique(cal).size != cal.size:
                 raise ValueError("the CV splitter's test folds overlap; CV+ needs disjoint folds")
@@ -576,7 +596,7 @@ class CalibratedUncertaintyRegressor(MetaEstimatorMixin, RegressorMixin, BaseEst
         P_fit, e2_fit = P, err**2
         self.shift_regions_ = None
         if self.shift_holdout is not None:
-            fitted_rows = train if isinstance(self.cv, str) else np.arange(n)
+            fitted_rows = train if isinstance(self.cv_, str) else np.arange(n)
             e_shift, p_shift = self._out_of_region(base, X, y, fitted_rows, sw, fit_params, rs)
             self._n_shift = len(e_shift)
             P_fit = np.vstack([P, design(p_shift, len(e_shift))])
@@ -642,7 +662,7 @@ class CalibratedUncertaintyRegressor(MetaEstimatorMixin, RegressorMixin, BaseEst
         return {
             "n_calibration": int(self.calibration_scores_.size),
             "n_shift": int(n_shift),
-            "cv": self.cv if isinstance(self.cv, (str, numbers.Integral)) else type(self.cv).__name__,
+            "cv": self.cv_ if isinstance(self.cv_, (str, numbers.Integral)) else type(self.cv_).__name__,
             "components": self.components_,
             "data_scale": self.data_scale_,
             "model_scale": self.model_scale_,

@@ -13,7 +13,7 @@ import warnings
 
 import numpy as np
 from sklearn.base import BaseEstimator, MetaEstimatorMixin, RegressorMixin, clone
-from sklearn.linear_model import LinearRegression
+from sklearn.ensemble import HistGradientBoostingRegressor
 from sklearn.pipeline import Pipeline
 from sklearn.utils.validation import (
     _check_sample_weight,
@@ -27,7 +27,7 @@ from .decomposition import UncertaintyDecomposition
 from .distribution import BinnedDistribution
 from .nuq import NUQKernelRegressor
 
-__all__ = ["BayesRiskRegressor"]
+__all__ = ["BayesRiskRegressor", "default_regressor"]
 
 _EMBEDDINGS = ("auto", "transform", "input")
 _DATA_SOURCES = ("auto", "regressor", "nuq")
@@ -44,9 +44,18 @@ def _accepts_return_std(estimator):
         return False
 
 
+def default_regressor():
+    """The regressor of ``BayesRiskRegressor()``: ``HistGradientBoostingRegressor`` with
+    ``min_samples_leaf=5`` (scikit-learn's 20 cannot isolate the few extreme targets of a
+    data set of a few hundred samples once a part of it calibrates: yacht) and
+    ``random_state=0`` (its early stopping, on above 10 000 samples, then splits
+    reproducibly). Chosen on the UCI benchmark, docs/uci_benchmark.md."""
+    return HistGradientBoostingRegressor(min_samples_leaf=5, random_state=0)
+
+
 #: sub-estimator parameters whose ``None`` default stands for an estimator: their
 #: ``name__param`` parameters are exposed and settable (GridSearchCV) as if given
-_DEFAULT_ESTIMATORS = {"regressor": LinearRegression, "nuq": NUQKernelRegressor}
+_DEFAULT_ESTIMATORS = {"regressor": default_regressor, "nuq": NUQKernelRegressor}
 
 
 class BayesRiskRegressor(MetaEstimatorMixin, RegressorMixin, BaseEstimator):
@@ -56,7 +65,9 @@ class BayesRiskRegressor(MetaEstimatorMixin, RegressorMixin, BaseEstimator):
     ----------
     regressor : estimator, default=None
         Any scikit-learn regressor, fitted (with ``prefit=True``) or not. ``None``
-        means ``LinearRegression()``.
+        means :func:`default_regressor`, ``HistGradientBoostingRegressor(min_samples_leaf=5,
+        random_state=0)`` (the best of the recipes measured on the UCI benchmark,
+        docs/uci_benchmark.md); pass ``LinearRegression()`` for a linear model.
     nuq : NUQKernelRegressor or None, default=None
         The kernel regressor for the model uncertainty (cloned at fit). ``None``
         means ``NUQKernelRegressor()``, whose default bandwidth rule ("knn") adapts
@@ -178,7 +189,7 @@ class BayesRiskRegressor(MetaEstimatorMixin, RegressorMixin, BaseEstimator):
         if sample_weight is not None:
             sample_weight = _check_sample_weight(sample_weight, X, dtype=np.float64,
                                                  ensure_non_negative=True)
-        regressor = LinearRegression() if self.regressor is None else self.regressor
+        regressor = default_regressor() if self.regressor is None else self.regressor
         if self.prefit:
             check_is_fitted(regressor)
             self.regressor_ = regressor

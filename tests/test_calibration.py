@@ -5,6 +5,7 @@ import warnings
 import numpy as np
 import pytest
 from sklearn.base import BaseEstimator, RegressorMixin, clone
+from sklearn.ensemble import HistGradientBoostingRegressor
 from sklearn.exceptions import NotFittedError
 from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import RBF, WhiteKernel
@@ -13,8 +14,9 @@ from sklearn.model_selection import KFold
 from sklearn.neighbors import KNeighborsRegressor
 from sklearn.pipeline import make_pipeline
 from sklearn.preprocessing import StandardScaler
-from sklearn.utils.estimator_checks import parametrize_with_checks
+from sklearn.utils.estimator_checks import check_estimator, parametrize_with_checks
 
+import bayesrisk.calibration as calibration
 from bayesrisk import CalibratedUncertaintyRegressor
 from bayesrisk.calibration import InfiniteIntervalWarning, conformal_rank, fit_risk_scales
 from bayesrisk.decomposition import UncertaintyDecomposition
@@ -79,7 +81,7 @@ def test_sklearn_compatible(estimator, check):
 
 def test_clone_pickle_and_reproducible():
     X, y = _hetero(300, 0)
-    est = CalibratedUncertaintyRegressor(_ToyUncertainty(), random_state=3)
+    est = CalibratedUncertaintyRegressor(_ToyUncertainty(), cv="split", random_state=3)
     a = clone(est).fit(X, y)
     b = pickle.loads(pickle.dumps(a))
     np.testing.assert_array_equal(a.predict_interval(X[:20])[0], b.predict_interval(X[:20])[0])
@@ -142,7 +144,7 @@ def test_model_scale_positive_with_a_sparse_region():
 def test_decomposition_is_scaled_parts():
     X, y = _hetero(400, 2)
     base = _ToyUncertainty(model="signal", tiny=1e-35)
-    est = CalibratedUncertaintyRegressor(base, random_state=0, test_level=None).fit(X, y)
+    est = CalibratedUncertaintyRegressor(base, cv="split", random_state=0, test_level=None).fit(X, y)
     ref = est.estimator_.predict_uncertainty(X[:7])
     res = est.predict_uncertainty(X[:7])
     np.testing.assert_allclose(res.data, est.variance_offset_ + est.data_scale_ * ref.data)
@@ -159,12 +161,12 @@ def test_decomposition_is_scaled_parts():
 
 def test_components_data_only_and_return_std_base():
     X, y = _hetero(300, 0)
-    est = CalibratedUncertaintyRegressor(_ToyUncertainty(model="signal"), components="data",
+    est = CalibratedUncertaintyRegressor(_ToyUncertainty(model="signal"), cv="split", components="data",
                                          random_state=0).fit(X, y)
     assert est.components_ == ("data",) and est.model_scale_ == 0.0
     assert est.predict_uncertainty(X[:3]).model is None
     gp = make_pipeline(StandardScaler(), GaussianProcessRegressor(RBF() + WhiteKernel()))
-    est = CalibratedUncertaintyRegressor(gp, random_state=0).fit(X[:150], y[:150])
+    est = CalibratedUncertaintyRegressor(gp, cv="split", random_state=0).fit(X[:150], y[:150])
     assert est.uncertainty_method_ == "return_std" and est.components_ == ("data",)
     assert est.data_scale_ > 0
     with pytest.raises(ValueError, match="gives only"):
@@ -183,12 +185,12 @@ def test_offset_gives_constant_width_when_parts_are_noise():
             noise = 0.01 + 5 * np.abs(np.sin(1e4 * X[:, 0])) ** 4  # spread out, unrelated to y
             return UncertaintyDecomposition(mean=self.predict(X), data=noise, model=noise[::-1])
 
-    est = CalibratedUncertaintyRegressor(Noisy(), random_state=0).fit(X, y)
+    est = CalibratedUncertaintyRegressor(Noisy(), cv="split", random_state=0).fit(X, y)
     assert est.variance_offset_ == pytest.approx(1.0, rel=0.2)
     assert est.data_scale_ == 0.0 and est.model_scale_ == 0.0
     lo, hi = est.predict_interval(X[:50], confidence_level=0.9)
     np.testing.assert_allclose(hi - lo, (hi - lo)[0])
-    off = CalibratedUncertaintyRegressor(Noisy(), fit_offset=False, random_state=0).fit(X, y)
+    off = CalibratedUncertaintyRegressor(Noisy(), cv="split", fit_offset=False, random_state=0).fit(X, y)
     assert off.variance_offset_ == 0.0 and off.data_scale_ + off.model_scale_ > 0
 
 
@@ -219,8 +221,8 @@ def test_sample_weight_reaches_the_base():
     X, y = _hetero(300, 0)
     w = np.ones(300)
     w[:100] = 0.0
-    a = CalibratedUncertaintyRegressor(_ToyUncertainty(), random_state=0).fit(X, y, sample_weight=w)
-    b = CalibratedUncertaintyRegressor(_ToyUncertainty(), random_state=0).fit(X, y)
+    a = CalibratedUncertaintyRegressor(_ToyUncertainty(), cv="split", random_state=0).fit(X, y, sample_weight=w)
+    b = CalibratedUncertaintyRegressor(_ToyUncertainty(), cv="split", random_state=0).fit(X, y)
     assert not np.allclose(a.estimator_.coef_, b.estimator_.coef_)
     with pytest.raises(TypeError, match="sample_weight"):
         CalibratedUncertaintyRegressor(GaussianProcessRegressor()).fit(X, y, sample_weight=w)
@@ -245,7 +247,7 @@ def test_shift_holdout_widens_intervals_off_the_data():
     for seed in range(3):
         X, y, inside, outside = _line_off_the_data(seed)
         for shift in cov:
-            est = CalibratedUncertaintyRegressor(base, shift_holdout=shift, random_state=seed).fit(X, y)
+            est = CalibratedUncertaintyRegressor(base, cv="split", shift_holdout=shift, random_state=seed).fit(X, y)
             cov[shift].append([coverage_score(Y, *est.predict_interval(A, 0.9)) for A, Y in (inside, outside)])
     plain, shifted = np.mean(cov[None], axis=0), np.mean(cov[5], axis=0)
     assert plain[1] < 0.3 and shifted[1] > 0.75, (plain, shifted)
@@ -276,11 +278,11 @@ def test_shift_holdout_refused_with_prefit_or_too_few_samples():
     with pytest.raises(ValueError, match="cv='prefit'"):
         CalibratedUncertaintyRegressor(fitted, cv="prefit", shift_holdout=3).fit(X, y)
     with pytest.raises(ValueError, match="shift_holdout=20 regions need at least 40"):
-        CalibratedUncertaintyRegressor(_ToyUncertainty(), shift_holdout=20).fit(X, y)
+        CalibratedUncertaintyRegressor(_ToyUncertainty(), cv="split", shift_holdout=20).fit(X, y)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # k-means: fewer distinct points than clusters
         with pytest.raises(ValueError, match="a single region"):
-            CalibratedUncertaintyRegressor(_ToyUncertainty(), shift_holdout=3,
+            CalibratedUncertaintyRegressor(_ToyUncertainty(), cv="split", shift_holdout=3,
                                            random_state=0).fit(np.zeros_like(X), y)
 
 
@@ -363,7 +365,7 @@ def test_bad_levels(level, exc):
 
 def test_too_few_calibration_samples_gives_infinite_interval():
     X, y = _hetero(40, 0)
-    est = CalibratedUncertaintyRegressor(_ToyUncertainty(), calibration_size=10, random_state=0).fit(X, y)
+    est = CalibratedUncertaintyRegressor(_ToyUncertainty(), cv="split", calibration_size=10, random_state=0).fit(X, y)
     with pytest.warns(InfiniteIntervalWarning, match="n >= 19"):
         lo, hi = est.predict_interval(X[:3], confidence_level=0.95)
     assert np.all(np.isinf(lo)) and np.all(np.isinf(hi))
@@ -386,7 +388,7 @@ def test_too_few_calibration_samples_gives_infinite_interval():
 def test_bad_params(params, match):
     X, y = _hetero(50, 0)
     with pytest.raises(ValueError, match=match):
-        CalibratedUncertaintyRegressor(_ToyUncertainty(), **params).fit(X, y)
+        CalibratedUncertaintyRegressor(_ToyUncertainty(), **{"cv": "split", **params}).fit(X, y)
 
 
 def test_base_without_uncertainty_is_refused():
@@ -399,3 +401,37 @@ def test_conformal_rank_rounding():
     assert conformal_rank(99, 0.9) == 90
     assert conformal_rank(19, 0.95) == 19
     assert conformal_rank(18, 0.95) == 19
+
+
+# ------------------------------------------------------------------ the default (issue 21)
+def test_default_is_cross_fitted_gradient_boosting(monkeypatch):
+    X, y = _hetero(120, 0)
+    est = CalibratedUncertaintyRegressor(random_state=0).fit(X, y)
+    assert est.cv == "auto" and est.cv_ == 5 and len(est.estimators_) == 5
+    reg = est.estimators_[0].regressor_
+    assert isinstance(reg, HistGradientBoostingRegressor) and reg.min_samples_leaf == 5
+    again = pickle.loads(pickle.dumps(clone(est).fit(X, y)))
+    np.testing.assert_array_equal(est.predict_interval(X[:5])[0], again.predict_interval(X[:5])[0])
+    monkeypatch.setattr(calibration, "AUTO_CV_MAX_SAMPLES", 100)
+    big = CalibratedUncertaintyRegressor(_ToyUncertainty(), random_state=0).fit(X, y)
+    assert big.cv_ == "split" and len(big.estimators_) == 1 and big.estimator_ is big.estimators_[0]
+
+
+def test_default_beats_the_old_linear_default_on_a_nonlinear_problem():
+    rng = np.random.default_rng(0)
+    X = rng.uniform(-2, 2, size=(400, 2))
+    y = np.sin(3 * X[:, 0]) + 0.1 * rng.normal(size=400)
+    new = CalibratedUncertaintyRegressor(random_state=0).fit(X[:300], y[:300])
+    old = CalibratedUncertaintyRegressor(BayesRiskRegressor(LinearRegression()), cv="split",
+                                         random_state=0).fit(X[:300], y[:300])
+    rmse = {name: np.sqrt(np.mean((est.predict(X[300:]) - y[300:]) ** 2))
+            for name, est in (("new", new), ("old", old))}
+    assert rmse["new"] < 0.5 * rmse["old"]
+
+
+@pytest.mark.slow
+def test_default_passes_check_estimator():
+    # like any tree ensemble (and any split of the rows into folds), not weight-equals-repeat
+    check_estimator(CalibratedUncertaintyRegressor(random_state=0), expected_failed_checks={
+        "check_sample_weight_equivalence_on_dense_data":
+            "gradient boosting and the folds are not weight-equals-repeat"})

@@ -5,6 +5,7 @@ from importlib.util import find_spec
 import numpy as np
 import pytest
 from sklearn.base import BaseEstimator, RegressorMixin, clone
+from sklearn.ensemble import HistGradientBoostingRegressor
 from sklearn.exceptions import NotFittedError
 from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import RBF, WhiteKernel
@@ -42,7 +43,7 @@ SAMPLE_WEIGHT_XFAIL = {
 
 
 def _xfails(est):
-    linear = est.regressor is None or isinstance(est.regressor, Ridge)
+    linear = isinstance(est.regressor, Ridge)
     return {} if linear else SAMPLE_WEIGHT_XFAIL
 
 
@@ -230,8 +231,7 @@ def test_default_nuq_parameters_are_routed():
     assert "regressor__alpha" in params
     est.set_params(nuq__bandwidth=0.3)
     assert isinstance(est.nuq, NUQKernelRegressor) and est.nuq.bandwidth == 0.3
-    assert BayesRiskRegressor().set_params(regressor__fit_intercept=False).regressor.fit_intercept \
-        is False
+    assert BayesRiskRegressor().set_params(regressor__max_iter=7).regressor.max_iter == 7
     assert BayesRiskRegressor().get_params()["nuq"] is None  # defaults untouched
     X, y = _data(150)
     gs = GridSearchCV(BayesRiskRegressor(_small_odr(max_epochs=3)),
@@ -291,3 +291,11 @@ def test_default_wrapper_runs_without_warning_and_tau2_grows_off_the_data():
         tau_in = np.median(est.predict_uncertainty(X[inside][700:]).model)
         tau_out = np.median(est.predict_uncertainty(X[~inside]).model)
     assert tau_out > 5 * tau_in, (tau_in, tau_out)
+
+
+def test_default_regressor_is_gradient_boosting():
+    X, y = _data(150)
+    est = BayesRiskRegressor().fit(X, y)
+    assert isinstance(est.regressor_, HistGradientBoostingRegressor)
+    assert est.regressor_.min_samples_leaf == 5 and est.regressor is None
+    assert est.data_uncertainty_ == "nuq" and est.embedding_ == "input"
