@@ -73,3 +73,19 @@ def test_uncertainty_tools_doc_is_its_template_filled_from_the_logs(tmp_path):
     out = tmp_path / "filled.md"
     subprocess.run([sys.executable, str(here / "fill.py"), str(here / "uncertainty_tools.md.in"), str(out)], check=True)
     assert out.read_text() == (root / "docs" / "uncertainty_tools.md").read_text()
+
+
+def test_uci_benchmark_page_is_the_generated_file():
+    """docs/uci_benchmark.md shows the tables that ``python3 docs/gen_uci.py`` renders from
+    docs/results/uci.json (the JSON that benchmarks/uci.py wrote)."""
+    import importlib.util
+    import json
+
+    spec = importlib.util.spec_from_file_location("gen_uci", ROOT / "docs" / "gen_uci.py")
+    gen = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(gen)
+    text = (ROOT / "docs" / "uci_benchmark.md").read_text()
+    result = json.loads((ROOT / "docs" / "results" / "uci.json").read_text())
+    assert gen.BLOCK.search(text), "docs/uci_benchmark.md has no generated block"
+    assert gen.render(text, result) == text, "run python3 docs/gen_uci.py"
+    assert "default" in {s["method"] for s in result["summary"]}

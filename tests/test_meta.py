@@ -9,12 +9,12 @@ from sklearn.ensemble import HistGradientBoostingRegressor
 from sklearn.exceptions import NotFittedError
 from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import RBF, WhiteKernel
-from sklearn.linear_model import Ridge
+from sklearn.linear_model import LinearRegression, Ridge
 from sklearn.model_selection import GridSearchCV
 from sklearn.neighbors import KNeighborsRegressor
 from sklearn.pipeline import make_pipeline
 from sklearn.preprocessing import StandardScaler
-from sklearn.utils.estimator_checks import parametrize_with_checks
+from sklearn.utils.estimator_checks import check_estimator, parametrize_with_checks
 
 from bayesrisk.decomposition import UncertaintyDecomposition
 from bayesrisk.meta import BayesRiskRegressor
@@ -43,12 +43,12 @@ SAMPLE_WEIGHT_XFAIL = {
 
 
 def _xfails(est):
-    linear = isinstance(est.regressor, Ridge)
+    linear = isinstance(est.regressor, (LinearRegression, Ridge))
     return {} if linear else SAMPLE_WEIGHT_XFAIL
 
 
 @parametrize_with_checks([
-    BayesRiskRegressor(),
+    BayesRiskRegressor(LinearRegression()),  # the default's gradient boosting: test_default_passes_check_estimator
     BayesRiskRegressor(Ridge(), data_uncertainty="nuq"),
     BayesRiskRegressor(KNeighborsRegressor(), nuq=NUQKernelRegressor(bandwidth="scott")),
     BayesRiskRegressor(_small_odr()),
@@ -299,3 +299,8 @@ def test_default_regressor_is_gradient_boosting():
     assert isinstance(est.regressor_, HistGradientBoostingRegressor)
     assert est.regressor_.min_samples_leaf == 5 and est.regressor is None
     assert est.data_uncertainty_ == "nuq" and est.embedding_ == "input"
+
+
+@pytest.mark.slow
+def test_default_passes_check_estimator():
+    check_estimator(BayesRiskRegressor(), expected_failed_checks=SAMPLE_WEIGHT_XFAIL)
