@@ -420,7 +420,7 @@ class CalibratedUncertaintyRegressor(MetaEstimatorMixin, RegressorMixin, BaseEst
     >>> from bayesrisk.calibration import CalibratedUncertaintyRegressor
     >>> rng = np.random.default_rng(0)
     >>> X = rng.normal(size=(400, 3)); y = X @ [1.0, 2.0, 0.0] + rng.normal(size=400)
-    >>> cal = CalibratedUncertaintyRegressor(BayesianRidge(), random_state=0).fit(X, y)
+    >>> cal = CalibratedUncertaintyRegressor(BayesianRidge(), cv="split", random_state=0).fit(X, y)
     >>> lo, hi = cal.predict_interval(X[:5], confidence_level=0.9)
     >>> lo.shape, bool(np.all(lo < hi))
     ((5,), True)

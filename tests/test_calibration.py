@@ -73,7 +73,7 @@ def _hetero(n, seed, noise_factor=1.0):
     CalibratedUncertaintyRegressor(BayesianRidge(), random_state=0),
     CalibratedUncertaintyRegressor(
         BayesRiskRegressor(Ridge(), nuq=NUQKernelRegressor(n_neighbors=5)), cv=3, random_state=0),
-    CalibratedUncertaintyRegressor(BayesianRidge(), shift_holdout=2, random_state=0),
+    CalibratedUncertaintyRegressor(BayesianRidge(), cv="split", shift_holdout=2, random_state=0),
 ])
 def test_sklearn_compatible(estimator, check):
     check(estimator)
@@ -113,7 +113,7 @@ def test_fit_risk_scales_recovers_scales_whatever_the_absolute_scale():
 
 def test_model_scale_zero_when_model_part_is_pure_noise():
     X, y = _hetero(2000, 0, noise_factor=5.0)
-    est = CalibratedUncertaintyRegressor(_ToyUncertainty(model="noise"), random_state=0).fit(X, y)
+    est = CalibratedUncertaintyRegressor(_ToyUncertainty(model="noise"), cv="split", random_state=0).fit(X, y)
     assert est.model_scale_ == 0.0
     assert not est.model_part_informative_
     assert "no information" in est.calibration_report_["message"]
@@ -122,7 +122,7 @@ def test_model_scale_zero_when_model_part_is_pure_noise():
     res = est.predict_uncertainty(X[:10])
     np.testing.assert_array_equal(res.model, 0.0)
     # over several seeds the test keeps a pure-noise model part rarely
-    kept = [CalibratedUncertaintyRegressor(_ToyUncertainty(model="noise"), random_state=s)
+    kept = [CalibratedUncertaintyRegressor(_ToyUncertainty(model="noise"), cv="split", random_state=s)
             .fit(*_hetero(600, s)).model_part_informative_ for s in range(10)]
     assert sum(kept) <= 3
 
@@ -134,7 +134,7 @@ def test_model_scale_positive_with_a_sparse_region():
     y = np.sin(4 * X[:, 0]) * (1 + X[:, 0]) + 0.1 * rng.normal(size=len(X))
     base = BayesRiskRegressor(KNeighborsRegressor(10), data_uncertainty="nuq",
                               nuq=NUQKernelRegressor(bandwidth=0.03, n_neighbors=10))
-    est = CalibratedUncertaintyRegressor(base, calibration_size=0.3, random_state=0).fit(X, y)
+    est = CalibratedUncertaintyRegressor(base, cv="split", calibration_size=0.3, random_state=0).fit(X, y)
     assert est.model_scale_ > 0 and est.model_part_informative_
     Xq = np.array([[0.5], [3.0]])
     sd = est.predict(Xq, return_std=True)[1]
@@ -295,7 +295,7 @@ def test_split_coverage_over_many_seeds(components, shift):
     cov = []
     for seed in range(150 if shift is None else 80):
         X, y = _hetero(1200, seed)
-        est = CalibratedUncertaintyRegressor(_ToyUncertainty(model="signal"), components=components,
+        est = CalibratedUncertaintyRegressor(_ToyUncertainty(model="signal"), cv="split", components=components,
                                              fit_offset=components == "auto", shift_holdout=shift,
                                              calibration_size=200, random_state=seed)
         est.fit(X[:400], y[:400])
@@ -342,7 +342,7 @@ def test_cv_plus_bounds_match_definition():
 # ------------------------------------------------------------------ levels and errors
 def test_level_types_and_shapes():
     X, y = _hetero(300, 0)
-    est = CalibratedUncertaintyRegressor(_ToyUncertainty(), random_state=0).fit(X, y)
+    est = CalibratedUncertaintyRegressor(_ToyUncertainty(), cv="split", random_state=0).fit(X, y)
     lo, hi = est.predict_interval(X[:4], confidence_level=np.float32(0.9))
     assert lo.shape == (4,)
     out = est.predict_interval(X[:4], confidence_level=[0.5, 0.9, 0.97])
@@ -358,7 +358,7 @@ def test_level_types_and_shapes():
                                          (None, TypeError)])
 def test_bad_levels(level, exc):
     X, y = _hetero(100, 0)
-    est = CalibratedUncertaintyRegressor(_ToyUncertainty(), random_state=0).fit(X, y)
+    est = CalibratedUncertaintyRegressor(_ToyUncertainty(), cv="split", random_state=0).fit(X, y)
     with pytest.raises(exc, match="confidence_level"):
         est.predict_interval(X[:2], confidence_level=level)
 
