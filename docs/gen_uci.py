@@ -61,7 +61,9 @@ def render_tables(result):
     lines = [f"Command: `{meta['command']}`; splits per dataset: "
              f"{', '.join(map(str, n_splits))}; machine: {meta['machine']}; versions: "
              + ", ".join(f"{k} {v}" for k, v in meta["versions"].items())
-             + f"; wall time {meta['wall_seconds'] / 60:.1f} min.", ""]
+             + f"; wall time {meta['wall_seconds'] / 60:.1f} min (sum of the runs).", ""]
+    if meta.get("merged"):
+        lines[-1:-1] = ["", "Runs merged: " + "; ".join(f"`{c}`" for c in meta["merged"]) + "."]
     for d in datasets:
         lines += [f"**{d}** — mean ± standard error over the splits (NLL in nats, RMSE, CRPS and "
                   "width in the units of y; coverage of the 95 % interval in %)", "",
