@@ -353,15 +353,19 @@ def main(argv=None):
     import torch
     from threadpoolctl import threadpool_limits
 
-    torch.set_num_threads(1)  # one thread per method: the seconds compare like with like
-    threadpool_limits(1)
     rows, start = [], time.perf_counter()
-    for dataset in [d.strip() for d in args.datasets.split(",") if d.strip()]:
-        X, y, n_splits = load_dataset(dataset, root)
-        last = n_splits if args.splits is None else min(n_splits, args.first_split + args.splits)
-        for k in range(args.first_split, last):
-            train, test = load_split(dataset, root, k)
-            rows.extend(run_split(dataset, X, y, train, test, k, methods))
+    torch_threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # one thread per method: the seconds compare like with like
+    try:
+        with threadpool_limits(1):
+            for dataset in [d.strip() for d in args.datasets.split(",") if d.strip()]:
+                X, y, n_splits = load_dataset(dataset, root)
+                last = n_splits if args.splits is None else min(n_splits, args.first_split + args.splits)
+                for k in range(args.first_split, last):
+                    train, test = load_split(dataset, root, k)
+                    rows.extend(run_split(dataset, X, y, train, test, k, methods))
+    finally:
+        torch.set_num_threads(torch_threads)
     import sklearn
 
     meta = {"command": "python3 benchmarks/uci.py " + " ".join(sys.argv[1:] if argv is None else argv),
