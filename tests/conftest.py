@@ -34,3 +34,13 @@ def small_fitted_nuq(algorithm="auto", n=2000, d=6):
     Q = rng.normal(size=(700, d))
     nuq = NUQKernelRegressor(bandwidth=0.35, n_neighbors=30, batch_size=100, algorithm=algorithm).fit(X, y)
     return nuq, Q
+
+
+def load_script(path, name):
+    """Import the script at ``path`` (a benchmark or docs generator, not a package module)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module

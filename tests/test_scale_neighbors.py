@@ -1,6 +1,5 @@
 """faiss backends, NUQ's algorithm options at scale, memory-bounded chunked prediction,
 and a smoke run of benchmarks/nuq_approx_ause.py on a tiny trained pipeline."""
-import importlib.util
 import json
 import pickle
 import sys
@@ -9,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import load_script
 from sklearn.base import clone
 
 from bayesrisk.neighbors import FaissNeighbors, TorchBruteForce, TorchIVF, make_neighbors
@@ -122,10 +122,7 @@ BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "nuq_approx_ause.py
 
 
 def _load_benchmark():
-    spec = importlib.util.spec_from_file_location("nuq_approx_ause", BENCH)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script(BENCH, "nuq_approx_ause")
 
 
 @pytest.fixture(scope="module")

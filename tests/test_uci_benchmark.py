@@ -1,19 +1,21 @@
 """A smoke run of benchmarks/uci.py on a tiny dataset in the UCI folder layout."""
-import importlib.util
 import json
 from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import load_script
 
 BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "uci.py"
 
 
 def _load_benchmark():
-    spec = importlib.util.spec_from_file_location("uci_benchmark", BENCH)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script(BENCH, "uci_benchmark")
+
+
+def _run(uci, tmp_path, methods, out, splits=1):
+    uci.main(["--data", str(tmp_path / "data"), "--datasets", "toy", "--splits", str(splits),
+              "--methods", methods, "--out", str(out)])
 
 
 def _write_dataset(root, n=80, seed=0):
@@ -47,8 +49,7 @@ def test_benchmark_writes_csv_rows(tmp_path):
     uci = _load_benchmark()
     _write_dataset(tmp_path / "data")
     out = tmp_path / "uci.csv"
-    uci.main(["--data", str(tmp_path / "data"), "--datasets", "toy", "--splits", "1",
-              "--methods", "old default,HGB alone", "--out", str(out)])
+    _run(uci, tmp_path, "old default,HGB alone", out)
     lines = out.read_text().splitlines()
     assert len(lines) == 3 and "rmse" in lines[0] and "coverage" in lines[0]
 
@@ -58,9 +59,7 @@ def test_benchmark_scores_the_default_and_its_ablation(tmp_path):
     uci = _load_benchmark()
     _write_dataset(tmp_path / "data")
     out = tmp_path / "uci.json"
-    uci.main(["--data", str(tmp_path / "data"), "--datasets", "toy", "--splits", "2",
-              "--methods", "default,default (no model part),old default,HGB alone",
-              "--out", str(out)])
+    _run(uci, tmp_path, "default,default (no model part),old default,HGB alone", out, splits=2)
     result = json.loads(out.read_text())
     rows = result["rows"]
     assert {r["method"] for r in rows} == {"default", "default (no model part)", "old default", "HGB alone"}
