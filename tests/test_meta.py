@@ -5,15 +5,16 @@ from importlib.util import find_spec
 import numpy as np
 import pytest
 from sklearn.base import BaseEstimator, RegressorMixin, clone
+from sklearn.ensemble import HistGradientBoostingRegressor
 from sklearn.exceptions import NotFittedError
 from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import RBF, WhiteKernel
-from sklearn.linear_model import Ridge
+from sklearn.linear_model import LinearRegression, Ridge
 from sklearn.model_selection import GridSearchCV
 from sklearn.neighbors import KNeighborsRegressor
 from sklearn.pipeline import make_pipeline
 from sklearn.preprocessing import StandardScaler
-from sklearn.utils.estimator_checks import parametrize_with_checks
+from sklearn.utils.estimator_checks import check_estimator, parametrize_with_checks
 
 from bayesrisk.decomposition import UncertaintyDecomposition
 from bayesrisk.meta import BayesRiskRegressor
@@ -42,12 +43,12 @@ SAMPLE_WEIGHT_XFAIL = {
 
 
 def _xfails(est):
-    linear = est.regressor is None or isinstance(est.regressor, Ridge)
+    linear = isinstance(est.regressor, (LinearRegression, Ridge))
     return {} if linear else SAMPLE_WEIGHT_XFAIL
 
 
 @parametrize_with_checks([
-    BayesRiskRegressor(),
+    BayesRiskRegressor(LinearRegression()),  # the default's gradient boosting: test_default_passes_check_estimator
     BayesRiskRegressor(Ridge(), data_uncertainty="nuq"),
     BayesRiskRegressor(KNeighborsRegressor(), nuq=NUQKernelRegressor(bandwidth="scott")),
     BayesRiskRegressor(_small_odr()),
@@ -230,8 +231,7 @@ def test_default_nuq_parameters_are_routed():
     assert "regressor__alpha" in params
     est.set_params(nuq__bandwidth=0.3)
     assert isinstance(est.nuq, NUQKernelRegressor) and est.nuq.bandwidth == 0.3
-    assert BayesRiskRegressor().set_params(regressor__fit_intercept=False).regressor.fit_intercept \
-        is False
+    assert BayesRiskRegressor().set_params(regressor__max_iter=7).regressor.max_iter == 7
     assert BayesRiskRegressor().get_params()["nuq"] is None  # defaults untouched
     X, y = _data(150)
     gs = GridSearchCV(BayesRiskRegressor(_small_odr(max_epochs=3)),
@@ -291,3 +291,16 @@ def test_default_wrapper_runs_without_warning_and_tau2_grows_off_the_data():
         tau_in = np.median(est.predict_uncertainty(X[inside][700:]).model)
         tau_out = np.median(est.predict_uncertainty(X[~inside]).model)
     assert tau_out > 5 * tau_in, (tau_in, tau_out)
+
+
+def test_default_regressor_is_gradient_boosting():
+    X, y = _data(150)
+    est = BayesRiskRegressor().fit(X, y)
+    assert isinstance(est.regressor_, HistGradientBoostingRegressor)
+    assert est.regressor_.min_samples_leaf == 5 and est.regressor is None
+    assert est.data_uncertainty_ == "nuq" and est.embedding_ == "input"
+
+
+@pytest.mark.slow
+def test_default_passes_check_estimator():
+    check_estimator(BayesRiskRegressor(), expected_failed_checks=SAMPLE_WEIGHT_XFAIL)
