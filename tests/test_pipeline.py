@@ -433,3 +433,67 @@ def test_load_does_not_repeat_the_truncation_warning(tiny_pipeline, tmp_path):
         warnings.simplefilter("error", TruncationWarning)
         loaded = StereoUncertaintyPipeline.load(path)
     assert loaded.nuq_.truncation_ratio_ > 0.05  # the same diagnostic, kept on the estimator
+
+
+def test_residual_target_reports_the_excess_risk(tiny_pipeline, tiny_stereo):
+    """nuq_target="residual": NUQ learns the network's residuals (its own disparity minus the
+    ground truth on the training cells) and the model map is b_hat**2, its squared kernel mean."""
+    import copy
+
+    from bayesrisk.stereo.uncertainty import project
+
+    view = copy.copy(tiny_pipeline)
+    view.set_params(nuq_target="residual")
+    view.fit_uncertainty(tiny_stereo)
+    X_disp, y_disp = tiny_pipeline.extract_embeddings(tiny_stereo)
+    np.testing.assert_array_equal(view.nuq_train_embeddings_, X_disp)  # the same cells at scale 1
+    s = tiny_stereo[0]
+    disp = tiny_pipeline.predict(s["left"], s["right"]).disparity
+    # residual targets: the predicted disparity minus the ground truth (y_disp), per cell
+    assert not np.allclose(view.nuq_train_targets_, y_disp)
+    assert abs(np.mean(view.nuq_train_targets_ + y_disp) - disp[s["valid"].numpy()].mean()) < 3.0
+    pred = view.predict(s["left"], s["right"], calibrated=False)
+    np.testing.assert_array_equal(pred.disparity, tiny_pipeline.predict(s["left"], s["right"]).disparity)
+    # the model map on the 1/4 grid, recomputed from the fitted NUQ: mean**2
+    _, emb = view._forward(s["left"][None], s["right"][None])
+    flat = project(emb[0].permute(1, 2, 0).reshape(-1, emb.shape[1]).numpy(), view.embedding_projection_)
+    u = view.nuq_.predict_uncertainty(flat)
+    cells = (u.mean ** 2).reshape(emb.shape[-2:])
+    assert pred.model_uncertainty.mean() == pytest.approx(cells.mean(), rel=0.3)  # bilinear keeps the mean
+    np.testing.assert_allclose(np.ravel(pred.tau2_cells), u.model)  # the shift tools still read tau**2
+    with pytest.raises(ValueError, match="nuq_target"):
+        clone(view).set_params(nuq_target="bias").check_params()
+
+
+def test_scaled_residual_target_is_the_residual_in_units_of_the_pmf_spread(tiny_pipeline, tiny_stereo):
+    """nuq_target="scaled_residual": the same cells, targets residual / sqrt(cell U_d + floor),
+    and the model map is that cell spread times b_hat**2."""
+    import copy
+
+    from bayesrisk.stereo.uncertainty import SCALED_RESIDUAL_FLOOR, NUQMaps, cell_spread
+
+    plain, scaled = copy.copy(tiny_pipeline), copy.copy(tiny_pipeline)
+    plain.set_params(nuq_target="residual")
+    scaled.set_params(nuq_target="scaled_residual")
+    Xr, r = plain.extract_embeddings(tiny_stereo)
+    Xs, z = scaled.extract_embeddings(tiny_stereo)
+    np.testing.assert_array_equal(Xr, Xs)
+    ratio = r[np.abs(z) > 1e-6] / z[np.abs(z) > 1e-6]
+    assert (ratio >= np.sqrt(SCALED_RESIDUAL_FLOOR) * 0.999).all()  # sqrt(U_d + floor), same sign
+    assert np.ptp(ratio) > 0  # a per-cell scale, not one constant
+    scaled.fit_uncertainty(tiny_stereo)
+    s = tiny_stereo[0]
+    _, emb = scaled._forward(s["left"][None], s["right"][None])
+    data = torch.from_numpy(np.asarray(scaled.predict(s["left"], s["right"], calibrated=False).data_uncertainty))[None]
+    maps = NUQMaps(scaled.nuq_, scaled.embedding_projection_, 1, "scaled_residual")
+    with_spread = maps.tau2(emb, (32, 64), data=data)
+    without = NUQMaps(scaled.nuq_, scaled.embedding_projection_, 1, "residual").tau2(emb, (32, 64))
+    spread = cell_spread(data, emb.shape[-2:])
+    assert float(spread.min()) >= SCALED_RESIDUAL_FLOOR
+    pred = scaled.predict(s["left"], s["right"], calibrated=False)
+    np.testing.assert_allclose(pred.model_uncertainty, with_spread[0].numpy(), rtol=1e-6)
+    assert not np.allclose(with_spread, without)
+    with pytest.raises(ValueError, match="needs the data variance"):
+        maps.tau2(emb, (32, 64))
+    with pytest.raises(ValueError, match="scaled_residual"):
+        clone(scaled).set_params(data_uncertainty="entropy").check_params()

@@ -54,3 +54,41 @@ def test_picks_are_the_former_rule_and_pinned():
         assert X.dtype == y.dtype == np.float32
     X, _ = extract_embeddings(_coordinate_forward, data[2:4], pixels_per_image=3, max_pixels=10**9, seed=0)
     assert X.astype(int).tolist() == [[3, 7], [4, 4], [5, 10], [2, 4], [4, 3], [4, 8]]
+
+
+def test_residual_targets_are_point_minus_ground_truth_per_cell():
+    """With ``point``, a cell's target is the mean over its valid pixels of point - ground truth."""
+    data = _dataset(3, seed=4)
+
+    def point(logits):  # a constant disparity of 10 px on the whole (1, h, w) grid
+        return torch.full((1,) + tuple(logits.shape[-2:]), 10.0)
+
+    def forward(left, right):
+        return torch.zeros(1, 2, *left.shape[-2:]), _coordinate_forward(left, right)[1]
+
+    X, y = extract_embeddings(forward, data, pixels_per_image=10**6, max_pixels=10**9, seed=0, point=point)
+    X0, y0 = extract_embeddings(_coordinate_forward, data, pixels_per_image=10**6, max_pixels=10**9, seed=0)
+    np.testing.assert_array_equal(X, X0)  # the same cells
+    np.testing.assert_allclose(y, 10.0 - y0, rtol=1e-5, atol=1e-4)
+
+
+def test_prepare_resizes_the_ground_truth_with_the_pair():
+    """A pair enlarged 2x by ``prepare``: cells of the enlarged grid, disparities doubled."""
+    from bayesrisk.stereo.embeddings import resize_ground_truth
+
+    disp = torch.full((8, 12), 3.0)
+    valid = torch.ones(8, 12, dtype=torch.bool)
+    valid[:, :4] = False
+    d2, v2 = resize_ground_truth(disp, valid, (16, 24))
+    assert d2.shape == v2.shape == (16, 24)
+    assert torch.all(d2[v2] == 6.0) and not v2[:, :8].any() and v2[:, 8:].all()
+    sample = {"left": torch.zeros(3, 8, 12), "right": torch.zeros(3, 8, 12), "disparity": disp, "valid": valid}
+
+    def double(left, right):
+        return (torch.nn.functional.interpolate(left, scale_factor=2.0),
+                torch.nn.functional.interpolate(right, scale_factor=2.0))
+
+    X, y = extract_embeddings(_coordinate_forward, [sample], pixels_per_image=100, max_pixels=100, seed=0,
+                              prepare=double)
+    assert len(X) == 4 * 4  # 4 x 6 cells on the enlarged grid, the first two columns invalid
+    assert X[:, 1].min() == 2 and np.all(y == 6.0)

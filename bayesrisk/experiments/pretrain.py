@@ -244,6 +244,28 @@ POINT_ESTIMATE_VARIANTS = {"mean": {"point_estimate": "mean"}, "median": {"point
                            "mode (radius 8)": {"point_estimate": "mode", "mode_radius": 8}}
 
 
+#: the model part of the shipped file (issue 26; chosen on the val-real groups by
+#: benchmarks/stereo_model_part.py, docs/pretrained.md): NUQ on the network's residuals in units of
+#: its PMF's spread ("scaled_residual") on cells of the real training scenes at the inference scale
+MODEL_PART_SETTINGS = {"nuq_target": "scaled_residual", "nuq_pixels_per_image": 4000}
+
+
+def fit_model_part(pipe, data_root, recipe: PretrainRecipe, *, factor=1.0) -> dict:
+    """Refit ``pipe``'s model-uncertainty stage with :data:`MODEL_PART_SETTINGS` on the real
+    training scenes (network unchanged; the calibration is cleared): NUQ with the "knn"
+    bandwidth of these cells (times ``factor``). Returns what was done (for ``finalize.json``)."""
+    from torch.utils.data import ConcatDataset
+
+    real, bundled = _real_sets(data_root, recipe)
+    pipe.set_params(**MODEL_PART_SETTINGS, nuq=shipped_nuq())
+    t0 = time.perf_counter()
+    pipe.fit_uncertainty(ConcatDataset([real, bundled]))  # the cells, their PCA and the "knn" bandwidth
+    if factor != 1.0:
+        pipe.refit_nuq(shipped_nuq().set_params(bandwidth=[float(h) * factor for h in pipe.nuq_.bandwidth_]))
+    return {"settings": dict(MODEL_PART_SETTINGS), "bandwidth_factor": factor, "n_cells": len(pipe.nuq_train_targets_),
+            "scenes": list(TRAIN_SCENES) + list(BUNDLED_TRAIN_SCENES), "seconds": time.perf_counter() - t0}
+
+
 def shipped_nuq(exact=False):
     """The NUQ estimator of the shipped file (``exact``: the same with the exact search)."""
     from ..nuq import NUQKernelRegressor
@@ -559,12 +581,13 @@ def write_pretrained_docs(doc="docs/pretrained.md", records="pretrain", shipped=
 
 
 def reevaluate(data_root, work, recipe: PretrainRecipe | None = None, *, recalibrate=True, ship=False,
-               update_settings=False):
+               update_settings=False, model_part=False):
     """Recalibrate (optionally) the finalized model of ``work`` and redo the evaluation table,
     keeping the ablations of the previous ``finalize.json``. ``update_settings``: first apply
     today's :data:`INFERENCE_SETTINGS` (after measuring the point-estimate and auto-scale
     ablations the record lacks) and refit NUQ with :func:`shipped_nuq` on the stored
-    embeddings (implies ``recalibrate``). Returns (pipeline, result)."""
+    embeddings (implies ``recalibrate``). ``model_part``: refit the model part with
+    :func:`fit_model_part` (implies ``recalibrate``). Returns (pipeline, result)."""
     from ..stereo.evaluation import format_markdown_table
     from ..stereo.pipeline import PRETRAINED_DIR, StereoUncertaintyPipeline
 
@@ -584,6 +607,9 @@ def reevaluate(data_root, work, recipe: PretrainRecipe | None = None, *, recalib
             result["compression"]["shipped_settings"]["nuq_algorithm"] = SHIPPED_NUQ_ALGORITHM
             result["compression"]["note"] = ("AUSE columns measured with the exact search; the file now searches "
                                              f"with {SHIPPED_NUQ_ALGORITHM} (docs/performance.md)")
+        recalibrate = True
+    if model_part:
+        result["model_part"] = fit_model_part(pipe, data_root, recipe)
         recalibrate = True
     if recalibrate:
         pipe.calibrate(calibration_set(data_root, recipe))
@@ -623,6 +649,8 @@ def main(argv=None) -> int:
                         help="finalize: also install the model as the package's pretrained model")
     parser.add_argument("--update-settings", action="store_true",
                         help="reevaluate: apply today's point estimate and NUQ search to the finalized model first")
+    parser.add_argument("--model-part", action="store_true",
+                        help="reevaluate: refit the model part with MODEL_PART_SETTINGS first (docs/pretrained.md)")
     parser.add_argument("--no-ablation", action="store_true",
                         help="finalize: skip the NUQ-compression and inference-scale ablations (faster)")
     args = parser.parse_args(argv)
@@ -639,5 +667,6 @@ def main(argv=None) -> int:
     if args.stage in ("all", "finalize"):
         finalize(args.data_root, args.work, recipe, ship=args.ship, ablation=not args.no_ablation)
     if args.stage == "reevaluate":
-        reevaluate(args.data_root, args.work, recipe, ship=args.ship, update_settings=args.update_settings)
+        reevaluate(args.data_root, args.work, recipe, ship=args.ship, update_settings=args.update_settings,
+                   model_part=args.model_part)
     return 0

@@ -35,8 +35,9 @@ from .model_file import (DEFAULT_PRETRAINED, PIPELINE_KIND, PRETRAINED_DIR, load
 from .models.gwcnet import GwcNet
 from .prediction import StereoPrediction, image_pair
 from .training import EpochSeededCrops, check_training_samples, dataset_fingerprint, train_stereo_model
-from .uncertainty import (fit_nuq, fit_projection, make_data_uncertainty, make_model_uncertainty, make_nuq,
-                          project)
+from .uncertainty import (check_nuq_target, fit_nuq, fit_projection, make_data_uncertainty, make_model_uncertainty,
+                          make_nuq, project)
+
 
 __all__ = ["StereoUncertaintyPipeline", "StereoPrediction", "PIPELINE_KIND"]
 
@@ -110,7 +111,17 @@ class StereoUncertaintyPipeline(BaseEstimator):
         compact model file and a faster neighbour search. None: the raw E-dim embeddings.
     nuq_query_stride : int
         Query NUQ on every ``stride``-th cell of the 1/4 grid in each direction and upsample
-        tau**2 bilinearly (1: every cell). tau**2 varies slowly; 2 queries 4x fewer points.
+        the model map bilinearly (1: every cell). It varies slowly; 2 queries 4x fewer points.
+    nuq_target : {"disparity", "residual"}
+        What NUQ regresses on the training cells. "disparity" (the paper's NUQ): the ground
+        truth; the model map is NUQ's tau**2. "residual": the network's residual (its disparity,
+        predicted as :meth:`predict` does, at the inference scale, minus the ground truth);
+        the model map is the excess-risk estimate ``b_hat**2`` (px**2), with ``b_hat`` the
+        residuals' kernel mean, the network's local bias (docs/algorithms.md).
+        "scaled_residual" (the shipped model's): the residuals divided by the square root of
+        their cell's data variance, the map ``b_hat**2`` times the cell's data variance (a bias
+        measured in units of the PMF's own spread; needs ``data_uncertainty="variance"``).
+        Refit the model-uncertainty stage and recalibrate after changing it.
     max_forward_pixels : int or None
         Images with more padded pixels are processed in horizontal strips (bounded memory).
     inference_scale : float in (0, 4] or "auto"
@@ -177,6 +188,7 @@ class StereoUncertaintyPipeline(BaseEstimator):
         nuq_max_pixels=200_000,
         nuq_components=None,
         nuq_query_stride=1,
+        nuq_target="disparity",
         max_forward_pixels=None,
         inference_scale=1.0,
         max_auto_scale=1.0,
@@ -209,6 +221,7 @@ class StereoUncertaintyPipeline(BaseEstimator):
         self.nuq_max_pixels = nuq_max_pixels
         self.nuq_components = nuq_components
         self.nuq_query_stride = nuq_query_stride
+        self.nuq_target = nuq_target
         self.max_forward_pixels = max_forward_pixels
         self.inference_scale = inference_scale
         self.max_auto_scale = max_auto_scale
@@ -226,6 +239,9 @@ class StereoUncertaintyPipeline(BaseEstimator):
         config = route_params(self.get_params(deep=False))
         self._strategies(config.network)
         check_max_auto_scale(self.max_auto_scale)
+        if check_nuq_target(self.nuq_target) == "scaled_residual" and self.data_uncertainty != "variance":
+            raise ValueError("nuq_target='scaled_residual' needs data_uncertainty='variance' (residuals are "
+                             f"scaled by the data variance), got data_uncertainty={self.data_uncertainty!r}")
         if self.model_uncertainty == "nuq":
             make_nuq(self.nuq)
         return config
@@ -236,7 +252,8 @@ class StereoUncertaintyPipeline(BaseEstimator):
         data = make_data_uncertainty(self.data_uncertainty, self.point_estimate, self.mode_radius)
         return data, make_model_uncertainty(
             self.model_uncertainty, nuq=getattr(self, "nuq_", None), projection=getattr(self, "embedding_projection_", None),
-            query_stride=self.nuq_query_stride, network=getattr(self, "model_", None), dropout=config.dropout,
+            query_stride=self.nuq_query_stride, nuq_target=self.nuq_target, network=getattr(self, "model_", None),
+            dropout=config.dropout,
             mc_samples=self.mc_samples, seed=self.random_state)
 
     # ------------------------------------------------------------------ fitting
@@ -349,12 +366,32 @@ class StereoUncertaintyPipeline(BaseEstimator):
         self.nuq_, self.nuq_search_ = fit_nuq(self.nuq, self.nuq_train_embeddings_, self.nuq_train_targets_)
 
     def extract_embeddings(self, dataset, *, pixels_per_image=None):
-        """Embeddings (n, E) float32 and target disparities (n,) px of valid 1/4-grid cells of
+        """Embeddings (n, E) float32 and NUQ targets (n,) px of valid 1/4-grid cells of
         ``dataset``: ``pixels_per_image`` (default ``nuq_pixels_per_image``) per image, at most
-        ``nuq_max_pixels``, seeded by ``random_state`` (:mod:`bayesrisk.stereo.embeddings`)."""
-        return extract_embeddings(
-            self._forward, dataset, pixels_per_image=self.nuq_pixels_per_image if pixels_per_image is None else pixels_per_image,
-            max_pixels=self.nuq_max_pixels, seed=self.random_state, verbose=self.verbose)
+        ``nuq_max_pixels``, seeded by ``random_state`` (:mod:`bayesrisk.stereo.embeddings`).
+        The targets are the ground-truth disparities of the pair at its own size, or with
+        ``nuq_target="residual"`` the network's residuals on the pair as :meth:`predict`
+        resizes it (px of the resized pair)."""
+        budget = self.nuq_pixels_per_image if pixels_per_image is None else pixels_per_image
+        point = prepare = spread = None
+        target = check_nuq_target(self.nuq_target)
+        if target != "disparity":
+            data_strategy = self._strategies()[0]
+            edges = torch.as_tensor(self.bin_edges_, dtype=torch.float32)
+            centers = 0.5 * (edges[1:] + edges[:-1])
+
+            def point(logits):
+                return data_strategy.point(logits, centers)
+
+            def prepare(left, right):
+                return self._network_input(left, right)[1:3]
+
+            if target == "scaled_residual":
+                def spread(logits):
+                    return data_strategy(logits, centers)[1]
+        return extract_embeddings(self._forward, dataset, pixels_per_image=budget, max_pixels=self.nuq_max_pixels,
+                                  seed=self.random_state, verbose=self.verbose, point=point, prepare=prepare,
+                                  spread=spread)
 
     # ------------------------------------------------------------------ inference
     def _forward(self, left: torch.Tensor, right: torch.Tensor):

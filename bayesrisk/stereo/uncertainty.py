@@ -8,8 +8,9 @@ is one class, and the pipeline picks one of each from its parameters
   :class:`PMFVariance` (px**2, the default; the only one that makes ``total`` a variance),
   :class:`PMFEntropy` (nats), :class:`PMFConfidence` (1 - max probability).
 - :class:`ModelUncertainty` (``model_uncertainty``): a pair -> :class:`UncertaintyMaps`.
-  :class:`NoModelUncertainty` (None), :class:`NUQMaps` ("nuq": NUQ's tau**2 on the 1/4-grid
-  embeddings, optionally PCA-projected and queried on a strided grid), :class:`MCDropoutMaps`
+  :class:`NoModelUncertainty` (None), :class:`NUQMaps` ("nuq": NUQ on the 1/4-grid embeddings,
+  optionally PCA-projected and queried on a strided grid: its tau**2, or with residual targets
+  the excess risk), :class:`MCDropoutMaps`
   ("mc_dropout": seeded stochastic passes, combined by :func:`combine_passes`).
 
 The NUQ stage's fit side lives here too: :func:`make_nuq` / :func:`fit_nuq` (the estimator or a
@@ -30,7 +31,8 @@ from ..distribution import POINT_ESTIMATES, pmf_confidence, pmf_entropy, pmf_poi
 from ..nuq import NUQKernelRegressor
 
 __all__ = ["UncertaintyMaps", "DataUncertainty", "PMFVariance", "PMFEntropy", "PMFConfidence",
-           "DATA_UNCERTAINTIES", "make_data_uncertainty", "ModelUncertainty", "NoModelUncertainty", "NUQMaps",
+           "DATA_UNCERTAINTIES", "make_data_uncertainty", "ModelUncertainty", "NoModelUncertainty", "NUQ_TARGETS",
+           "check_nuq_target", "SCALED_RESIDUAL_FLOOR", "NUQMaps", "cell_spread",
            "MCDropoutMaps", "make_model_uncertainty", "combine_passes", "make_nuq", "fit_nuq", "fit_projection",
            "project"]
 
@@ -144,20 +146,44 @@ class NoModelUncertainty(ModelUncertainty):
         return UncertaintyMaps(*data(logits, centers), None, logits)
 
 
+#: what NUQ is fitted on (the pipeline's ``nuq_target``) -> what the model map reports
+NUQ_TARGETS = {"disparity": "tau**2 of the disparity's kernel regression (the paper's NUQ)",
+               "residual": "excess risk: the squared kernel mean of the network's residuals (its local bias)",
+               "scaled_residual": "excess risk: the squared kernel mean of the residuals in units of the PMF's "
+                                  "spread, times the cell's U_d"}
+#: floor of a cell's data variance (px**2) when residuals are divided by its square root
+SCALED_RESIDUAL_FLOOR = 0.01
+
+
+def check_nuq_target(target) -> str:
+    """``nuq_target`` checked: "disparity" or "residual"."""
+    if not isinstance(target, str) or target not in NUQ_TARGETS:
+        raise ValueError(f"nuq_target must be one of {tuple(NUQ_TARGETS)}, got {target!r}")
+    return target
+
+
 class NUQMaps(ModelUncertainty):
-    """NUQ's model variance tau**2 (px**2) of the 1/4-grid embeddings, upsampled bilinearly.
+    """NUQ's model part (px**2) of the 1/4-grid embeddings, upsampled bilinearly.
 
     ``estimator``: the fitted NUQ (None until the model-uncertainty stage is fitted);
     ``projection``: ``{"mean": (E,), "components": (n, E)}`` float32 or None (raw embeddings);
-    ``query_stride``: query every ``stride``-th cell in each direction, then upsample.
+    ``query_stride``: query every ``stride``-th cell in each direction, then upsample;
+    ``target``: what the estimator was fitted on (:data:`NUQ_TARGETS`). "disparity": the map
+    is NUQ's tau**2. "residual" (targets ``point - ground truth``): the map is the plug-in
+    estimate ``b_hat**2`` of the network's excess risk ``E[(g_hat - g*)**2]``, with ``b_hat``
+    the kernel mean of the residuals (the network's local bias ``g_hat - g*``).
+    "scaled_residual" (targets ``(point - ground truth) / sqrt(U_d + floor)`` per cell, U_d the
+    cell's mean data variance): ``b_hat`` in units of the PMF's spread, the map
+    ``(U_d + floor) b_hat**2`` (docs/algorithms.md, "The excess-risk model part").
     """
 
     name = "nuq"
 
-    def __init__(self, estimator=None, projection=None, query_stride=1):
+    def __init__(self, estimator=None, projection=None, query_stride=1, target="disparity"):
         if isinstance(query_stride, bool) or not isinstance(query_stride, (int, np.integer)) or query_stride < 1:
             raise ValueError(f"nuq_query_stride must be a positive integer, got {query_stride!r}")
         self.estimator, self.projection, self.query_stride = estimator, projection, int(query_stride)
+        self.target = check_nuq_target(target)
 
     def maps(self, forward, left, right, data, centers):
         if self.estimator is None:
@@ -165,26 +191,58 @@ class NUQMaps(ModelUncertainty):
                              "(or set model_uncertainty=None for disparity and data uncertainty only)")
         logits, emb = forward(left, right)
         mean, data_map = data(logits, centers)
-        tau2, cells = self.tau2(emb, tuple(left.shape[-2:]), return_cells=True)
-        return UncertaintyMaps(mean, data_map, tau2, logits, cells)
+        spread = None
+        if self.target == "scaled_residual":
+            if not data.is_variance:
+                raise ValueError("nuq_target='scaled_residual' needs data_uncertainty='variance'")
+            spread = data_map
+        model, cells = self.tau2(emb, tuple(left.shape[-2:]), return_cells=True, data=spread)
+        return UncertaintyMaps(mean, data_map, model, logits, cells)
 
-    def tau2(self, emb: torch.Tensor, size, return_cells=False):
-        """(B, H, W) float64 tau**2 (px**2) of embeddings (B, E, h, w) on the 1/4 grid, cropped
-        to ``size``: NUQ on every ``query_stride``-th cell, upsampled bilinearly. With
-        ``return_cells``, also the (B, n_cells) values on those cells (row-major, before
-        upsampling)."""
+    def tau2(self, emb: torch.Tensor, size, return_cells=False, data=None):
+        """(B, H, W) float64 model map (px**2) of embeddings (B, E, h, w) on the 1/4 grid,
+        cropped to ``size``: NUQ on every ``query_stride``-th cell, upsampled bilinearly; with
+        ``target="disparity"`` it is tau**2 (hence the name), otherwise the excess risk.
+        With ``return_cells``, also the (B, n_cells) tau**2 on those cells (row-major, before
+        upsampling: the per-cell values the shift tools read). ``data``: the (B, H, W) data
+        variance (px**2) on the network grid, needed by ``target="scaled_residual"``."""
         stride = self.query_stride
         _, _, gh, gw = emb.shape
         emb = emb[:, :, ::stride, ::stride]
         b, e, qh, qw = emb.shape
         flat = project(emb.permute(0, 2, 3, 1).reshape(-1, e).numpy(), self.projection)
-        cells = np.asarray(self.estimator.predict_uncertainty(flat).model, dtype=np.float64).reshape(b, qh * qw)
-        tau2 = torch.from_numpy(cells).reshape(b, 1, qh, qw)
+        result = self.estimator.predict_uncertainty(flat)
+        cells = np.asarray(result.model, dtype=np.float64).reshape(b, qh * qw)
+        values = cells
+        if self.target != "disparity":  # the squared local bias of the network
+            values = np.square(np.asarray(result.mean, dtype=np.float64)).reshape(b, qh * qw)
+        model = torch.from_numpy(values).reshape(b, 1, qh, qw)
         if stride > 1:
-            tau2 = F.interpolate(tau2, size=(gh, gw), mode="bilinear", align_corners=False)
-        tau2 = F.interpolate(tau2, size=(gh * 4, gw * 4), mode="bilinear", align_corners=False)
-        tau2 = tau2[:, 0, : size[0], : size[1]].clamp_min(0)
-        return (tau2, cells) if return_cells else tau2
+            model = F.interpolate(model, size=(gh, gw), mode="bilinear", align_corners=False)
+        if self.target == "scaled_residual":
+            if data is None:
+                raise ValueError("nuq_target='scaled_residual' needs the data variance map")
+            model = model * cell_spread(data, (gh, gw))[:, None]
+        model = F.interpolate(model, size=(gh * 4, gw * 4), mode="bilinear", align_corners=False)
+        model = model[:, 0, : size[0], : size[1]].clamp_min(0)
+        return (model, cells) if return_cells else model
+
+
+def cell_spread(data: torch.Tensor, grid) -> torch.Tensor:
+    """(B, h, w) float64 mean data variance + ``SCALED_RESIDUAL_FLOOR`` (px**2) of each 1/4-grid
+    cell of a (B, H, W) data-variance map (the in-image pixels of edge cells), on a ``grid``
+    (h, w) of at least ceil(H/4) x ceil(W/4) cells (extra cells repeat the last one)."""
+    from .inference import EMBEDDING_STRIDE, pad_to_multiple
+
+    b, h, w = data.shape
+    ones = torch.ones(b, 1, h, w, dtype=torch.float64)
+    padded = pad_to_multiple(data.double()[:, None], EMBEDDING_STRIDE, mode="zero")[0]
+    frac = F.avg_pool2d(pad_to_multiple(ones, EMBEDDING_STRIDE, mode="zero")[0], EMBEDDING_STRIDE)
+    cells = (F.avg_pool2d(padded, EMBEDDING_STRIDE) / frac)[:, 0] + SCALED_RESIDUAL_FLOOR
+    rows, cols = grid
+    cells = F.pad(cells[:, None], (0, max(0, cols - cells.shape[-1]), 0, max(0, rows - cells.shape[-2])),
+                  mode="replicate")[:, 0]
+    return cells[:, :rows, :cols]
 
 
 class MCDropoutMaps(ModelUncertainty):
@@ -229,13 +287,13 @@ def combine_passes(means, datas, prob_sum) -> UncertaintyMaps:
     return UncertaintyMaps(means.mean(0), torch.stack(datas).mean(0), means.var(0, unbiased=False), mixture_log)
 
 
-def make_model_uncertainty(name, *, nuq=None, projection=None, query_stride=1, network=None, dropout=0.0,
-                           mc_samples=8, seed=0) -> ModelUncertainty:
+def make_model_uncertainty(name, *, nuq=None, projection=None, query_stride=1, nuq_target="disparity", network=None,
+                           dropout=0.0, mc_samples=8, seed=0) -> ModelUncertainty:
     """The model strategy called ``name`` ("nuq", "mc_dropout" or None) with its settings:
-    NUQ's fitted estimator, projection and query stride; MC dropout's network, dropout rate,
-    number of passes and seed."""
+    NUQ's fitted estimator, projection, query stride and target; MC dropout's network, dropout
+    rate, number of passes and seed."""
     if name == "nuq":
-        return NUQMaps(nuq, projection, query_stride)
+        return NUQMaps(nuq, projection, query_stride, nuq_target)
     if name == "mc_dropout":
         return MCDropoutMaps(network, dropout=dropout, n_samples=mc_samples, seed=seed)
     if name is None:

@@ -1,0 +1,287 @@
+"""Which model part carries information on a stereo model: NUQ variants side by side (issue 26).
+
+On the shipped model (or any finalized model file) every variant gets the same network outputs:
+each scene of the training, calibration, val-real and test splits of
+``bayesrisk.experiments.pretrain`` is predicted once as ``predict`` does (``inference_scale``
+"auto"), and its 1/4-grid embeddings, the network-resolution disparity and data map, the
+input-size maps and the ground truth are cached (``--cache``). A variant is a NUQ fit plus the
+model map read from it (:class:`bayesrisk.stereo.uncertainty.NUQMaps`, the library's own path):
+
+- disparity targets: the file's NUQ before this study (ground-truth disparities of the stored
+  training cells, bandwidth "knn"): map = tau**2 (the paper's NUQ), or the disagreement
+  (network disparity - NUQ mean)**2 per cell;
+- residual targets: NUQ on the network's residuals (its disparity minus the ground truth) of
+  cells of the real training scenes at the inference scale: map = b_hat**2 (the squared kernel
+  mean: the network's local bias; ``nuq_target="residual"``) or b_hat**2 + tau**2;
+- scaled residual targets: the residuals divided by the square root of the cell's data variance
+  (+ floor), map = that cell variance times b_hat**2 (``nuq_target="scaled_residual"``) or
+  times b_hat**2 + tau**2;
+- with ``--factors``, the residual NUQs also with the "knn" bandwidth multiplied by F.
+
+Each variant is calibrated on the calibration scenes only (risk scales a, b by the likelihood
+with its ratio test, split-conformal 95 % quantile, as ``StereoUncertaintyPipeline.calibrate``)
+and evaluated per group: AUSE of a random ranking, of the data part, of the raw model part and
+of the calibrated total a U_d + b U_m, b, the coverage of the conformal 95 % interval, and the
+mean U_d and U_m (px**2) after calibration. Nothing is chosen on the val-real or test scenes.
+
+Run (about 10 min of network passes on 2 cores, then about a minute per variant)::
+
+    OMP_NUM_THREADS=1 nice -n 5 python3 benchmarks/stereo_model_part.py --data-root ../shared/data \\
+        --cache /tmp/model_part_cache --out docs/model_part_tables.md
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from bayesrisk.calibration import fit_risk_scales  # noqa: E402
+from bayesrisk.metrics import ause_score  # noqa: E402
+from bayesrisk.nuq import NUQKernelRegressor  # noqa: E402
+from bayesrisk.stereo.calibration import conformal_quantile  # noqa: E402
+from bayesrisk.stereo.embeddings import cell_targets, resize_ground_truth  # noqa: E402
+from bayesrisk.stereo.inference_scale import resize_map  # noqa: E402
+from bayesrisk.stereo.uncertainty import NUQMaps, cell_spread, project  # noqa: E402
+
+GROUP_OF_VAL = {"Middlebury": "Middlebury 2005/06 (val-real)", "ETH3D": "ETH3D (val-real)",
+                "KITTI2012": "KITTI 2012 (val-real)"}
+CALIBRATION_PIXELS = 20_000  # per calibration scene, as the pipeline's calibrate
+TRAIN_CELLS = 4_000  # residual cells per training scene
+
+
+def _splits():
+    from bayesrisk.experiments import pretrain as P
+
+    return {"train": ("real", P.TRAIN_SCENES), "train_bundled": ("bundled", P.BUNDLED_TRAIN_SCENES),
+            "calibration": ("real", P.CALIBRATION_SCENES), "val": ("real", P.VAL_SCENES),
+            "test": ("bundled", P.TEST_SCENES)}, P.GT_OFFSETS
+
+
+def cache_scenes(pipe, data_root, cache: Path, verbose=True) -> dict:
+    """{split: [scene dict]} of network outputs, computed once per scene into ``cache``
+    (``<split>__<scene>.npz``): ``feats`` (cells, C) float16 the NUQ features of every 1/4-grid
+    cell (projected as the file's NUQ sees them), ``grid`` (h, w), ``net_mean`` / ``net_data``
+    the network-resolution disparity and data map, ``disp`` / ``data`` the input-size maps,
+    ``gt``, ``valid``, ``scale``."""
+    from bayesrisk.stereo.datasets import BundledMiddlebury, RealScenes
+
+    splits, offsets = _splits()
+    seen = {}
+    original = NUQMaps.maps
+
+    def recording(self, forward, left, right, data, centers):
+        out = original(self, forward, left, right, data, centers)
+        seen["emb"], seen["mean"], seen["data"] = forward(left, right)[1][0], out.mean[0], out.data[0]
+        return out
+
+    cache.mkdir(parents=True, exist_ok=True)
+    scenes = {}
+    for split, (source, names) in splits.items():
+        kw = {"offsets": offsets} if split == "train" else {}
+        ds = (BundledMiddlebury(list(names), max_disp=1e4) if source == "bundled"
+              else RealScenes(Path(data_root) / "real", scenes=list(names), max_disp=1e4, **kw))
+        scenes[split] = []
+        for i, scene in enumerate(ds.names):
+            path = cache / f"{split}__{scene.replace('/', '_')}.npz"
+            if not path.exists():
+                s = ds[i]
+                t0 = time.perf_counter()
+                NUQMaps.maps = recording
+                try:
+                    pred = pipe.predict(s["left"], s["right"], calibrated=False)
+                finally:
+                    NUQMaps.maps = original
+                e, gh, gw = seen["emb"].shape
+                feats = project(seen["emb"].reshape(e, -1).T.numpy(), pipe.embedding_projection_).astype(np.float16)
+                np.savez_compressed(path, feats=feats, grid=np.array([gh, gw]), scale=pred.inference_scale,
+                                    disp=pred.disparity, data=pred.data_uncertainty,
+                                    net_mean=seen["mean"].numpy().astype(np.float32),
+                                    net_data=seen["data"].numpy().astype(np.float32),
+                                    gt=s["disparity"].numpy(), valid=s["valid"].numpy())
+                if verbose:
+                    print(f"  cached {split} {scene} (scale {pred.inference_scale:.2f}, "
+                          f"{time.perf_counter() - t0:.1f} s)", flush=True)
+            z = {k: torch.from_numpy(np.asarray(v)) for k, v in np.load(path).items()}
+            z["name"] = scene
+            scenes[split].append(z)
+    return scenes
+
+
+def _cell_grid(z):
+    """(1, C, h, w) float32 NUQ features of a cached scene's cells."""
+    gh, gw = (int(v) for v in z["grid"])
+    return z["feats"].float().T.reshape(1, -1, gh, gw)
+
+
+def _cell_means(z, values):
+    """Per 1/4-grid cell of a network-resolution (h', w') map: its mean (the edge replicated)."""
+    gh, gw = (int(v) for v in z["grid"])
+    hn, wn = values.shape
+    padded = torch.nn.functional.pad(values.double()[None, None], (0, gw * 4 - wn, 0, gh * 4 - hn), mode="replicate")
+    return torch.nn.functional.avg_pool2d(padded, 4)[0, 0]
+
+
+def residual_training_set(scenes, *, scaled=False, seed=0):
+    """NUQ features and residuals (network px; ``scaled``: divided by the cell's PMF standard
+    deviation) of up to TRAIN_CELLS cells of each training scene whose pixels are at least half
+    valid (the library's ``extract_embeddings`` rule)."""
+    X, y = [], []
+    for i, z in enumerate(scenes["train"] + scenes["train_bundled"]):
+        gt, valid = resize_ground_truth(z["gt"].float(), z["valid"].bool(), z["net_mean"].shape)
+        mean, frac = cell_targets(torch.where(valid, z["net_mean"] - gt, 0.0), valid)
+        if scaled:
+            mean = mean / torch.sqrt(cell_spread(z["net_data"][None], tuple(mean.shape))[0]).float()
+        ok = np.flatnonzero((frac >= 0.5).numpy().ravel())
+        pick = np.sort(np.random.default_rng([seed, i]).choice(ok, min(TRAIN_CELLS, len(ok)), replace=False))
+        X.append(z["feats"].numpy().astype(np.float32)[pick])
+        y.append(mean.numpy().ravel()[pick])
+    return np.concatenate(X), np.concatenate(y).astype(np.float64)
+
+
+def _upsample(cells, size):
+    """(h, w) cell values -> (1, H', W') on the network grid, bilinear as NUQMaps.tau2 does."""
+    gh, gw = cells.shape
+    return torch.nn.functional.interpolate(cells[None, None], size=(gh * 4, gw * 4), mode="bilinear",
+                                           align_corners=False)[0, :, : size[0], : size[1]]
+
+
+_QUERIES = {}
+
+
+def _nuq_cells(estimator, z, stride):
+    """NUQ's (mean, tau**2) on every ``stride``-th cell of a cached scene, upsampled to the cell
+    grid as NUQMaps.tau2 does (memoised per estimator and scene)."""
+    key = (id(estimator), z["name"], stride)
+    if key not in _QUERIES:
+        grid = _cell_grid(z)[:, :, ::stride, ::stride]
+        qh, qw = grid.shape[-2:]
+        u = estimator.predict_uncertainty(grid[0].reshape(grid.shape[1], -1).T.numpy())
+        gh, gw = (int(v) for v in z["grid"])
+        up = [torch.nn.functional.interpolate(torch.from_numpy(np.asarray(v, np.float64)).reshape(1, 1, qh, qw),
+                                              size=(gh, gw), mode="bilinear", align_corners=False)[0, 0]
+              if stride > 1 else torch.from_numpy(np.asarray(v, np.float64)).reshape(gh, gw)
+              for v in (u.mean, u.model)]
+        _QUERIES[key] = tuple(up)
+    return _QUERIES[key]
+
+
+def model_map(variant, z, stride):
+    """(H, W) model map of one cached scene, px**2 of the input. ``variant`` = (form, estimator):
+    form "tau2", "disagreement" ((network disparity - NUQ mean)**2), "b2" (NUQ mean**2),
+    "b2+tau2", each optionally prefixed "scaled " (times the cell's U_d + floor)."""
+    form, estimator = variant
+    size = tuple(z["net_mean"].shape)
+    mean, tau2 = _nuq_cells(estimator, z, stride)
+    scaled = form.startswith("scaled ")
+    form = form.removeprefix("scaled ")
+    cells = {"tau2": lambda: tau2, "b2": lambda: mean ** 2, "b2+tau2": lambda: mean ** 2 + tau2,
+             "disagreement": lambda: (_cell_means(z, z["net_mean"]) - mean) ** 2}[form]()
+    if scaled:
+        cells = cells * cell_spread(z["net_data"][None], tuple(cells.shape))[0]
+    up = _upsample(cells, size)
+    shape = tuple(z["disp"].shape)
+    out = up if tuple(up.shape[-2:]) == shape else resize_map(up, shape) * (shape[1] / size[1]) ** 2
+    return out[0].numpy()
+
+
+def evaluate_variant(name, variant, scenes, stride):
+    """Calibrate on the calibration scenes, evaluate every group: a list of table rows."""
+    maps = {split: [model_map(variant, z, stride) for z in scenes[split]] for split in ("calibration", "val", "test")}
+    e, Z = [], []
+    for i, (z, m) in enumerate(zip(scenes["calibration"], maps["calibration"])):
+        idx = np.flatnonzero(z["valid"].numpy().ravel())
+        idx = np.sort(np.random.default_rng([0, 7, i]).choice(idx, min(CALIBRATION_PIXELS, len(idx)), replace=False))
+        e.append(z["disp"].numpy().ravel()[idx] - z["gt"].numpy().ravel()[idx])
+        Z.append(np.stack([z["data"].numpy().ravel()[idx], m.ravel()[idx]], 1))
+    e, Z = np.concatenate(e).astype(np.float64), np.concatenate(Z).astype(np.float64)
+    (a, b), _ = fit_risk_scales(Z, e ** 2)
+    q = conformal_quantile(np.sort(np.abs(e) / np.sqrt(np.maximum(Z @ [a, b], 1e-12))), 0.95)
+    groups = {}
+    for split in ("val", "test"):
+        for z, m in zip(scenes[split], maps[split]):
+            family = next((k for k in GROUP_OF_VAL if z["name"].startswith(k)), None)
+            groups.setdefault("bundled test" if split == "test" else GROUP_OF_VAL[family], []).append((z, m))
+    rows = []
+    for group, items in groups.items():
+        acc = {k: [] for k in ("random", "data", "model", "total", "cov", "ud", "um")}
+        weights = []
+        for z, m in items:
+            v = z["valid"].numpy().astype(bool)
+            gt, disp, ud, um = z["gt"].numpy()[v], z["disp"].numpy()[v], z["data"].numpy()[v], m[v]
+            total = a * ud + b * um
+            acc["random"].append(ause_score(gt, disp, np.random.default_rng(0).random(v.sum())))
+            acc["data"].append(ause_score(gt, disp, ud))
+            acc["model"].append(ause_score(gt, disp, um))
+            acc["total"].append(ause_score(gt, disp, total))
+            acc["cov"].append(float(np.mean(np.abs(disp - gt) <= q * np.sqrt(total))))
+            acc["ud"].append(float(np.mean(a * ud)))
+            acc["um"].append(float(np.mean(b * um)))
+            weights.append(v.sum())
+        w = np.asarray(weights, float)
+        row = {k: float(np.sum(np.asarray(v) * w) / w.sum()) for k, v in acc.items()}
+        rows.append(dict(row, variant=name, group=group, a=a, b=b))
+    return rows
+
+
+def markdown(rows) -> str:
+    lines = ["| variant | group | AUSE random | AUSE data | AUSE model (raw) | AUSE total (calibrated) | "
+             "total / data | model / random | a | b | 95 % coverage | mean a·U_d (px²) | mean b·U_m (px²) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['variant']} | {r['group']} | {r['random']:.3f} | {r['data']:.3f} | {r['model']:.3f} | "
+                     f"{r['total']:.3f} | {r['total'] / r['data']:.3f} | {r['model'] / r['random']:.2f} | "
+                     f"{r['a']:.3f} | {r['b']:.3g} | {100 * r['cov']:.1f} | {r['ud']:.3g} | {r['um']:.3g} |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--model", default="pretrained", help="'pretrained' or a model file")
+    parser.add_argument("--data-root", default=str(ROOT.parent / "shared" / "data"))
+    parser.add_argument("--cache", default="/tmp/bayesrisk_model_part_cache")
+    parser.add_argument("--factors", default="1,4", help="bandwidth factors of the residual NUQs")
+    parser.add_argument("--out", default=None, help="write the markdown table here")
+    args = parser.parse_args(argv)
+    from bayesrisk.stereo import StereoUncertaintyPipeline
+
+    pipe = (StereoUncertaintyPipeline.pretrained() if args.model == "pretrained"
+            else StereoUncertaintyPipeline.load(args.model))
+    stride = int(pipe.nuq_query_stride)
+    pipe.set_params(nuq_query_stride=1, nuq_target="disparity")  # the cache holds every cell
+    scenes = cache_scenes(pipe, args.data_root, Path(args.cache))
+    shipped = NUQKernelRegressor(algorithm="torch").fit(pipe.nuq_train_embeddings_, pipe.nuq_train_targets_)
+    variants = {"disparity targets: tau2 (the paper's; shipped before)": ("tau2", shipped),
+                "disparity targets: disagreement": ("disagreement", shipped)}
+    for kind in ("residual", "scaled residual"):
+        X, r = residual_training_set(scenes, scaled=kind != "residual")
+        base = NUQKernelRegressor(algorithm="torch").fit(X, r)
+        prefix = "scaled " if kind != "residual" else ""
+        for f in (float(v) for v in args.factors.split(",")):
+            est = base if f == 1 else NUQKernelRegressor(algorithm="torch", bandwidth=(base.bandwidth_ * f).tolist()).fit(X, r)
+            bw = "knn" if f == 1 else f"knn x {f:g}"
+            for form in ("b2", "b2+tau2"):
+                variants[f"{kind} targets ({bw}): {form}"] = (prefix + form, est)
+    rows = []
+    for name, variant in variants.items():
+        t0 = time.perf_counter()
+        rows += evaluate_variant(name, variant, scenes, stride)
+        print(f"  {name}: {time.perf_counter() - t0:.0f} s", flush=True)
+    table = markdown(rows)
+    print(table)
+    if args.out:
+        header = (f"Generated by `benchmarks/stereo_model_part.py --factors {args.factors}` on model "
+                  f"`{args.model}` ({len(X)} residual training cells from the real training scenes; "
+                  f"calibration on {', '.join(z['name'] for z in scenes['calibration'])}).\n\n")
+        Path(args.out).write_text(header + table + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
