@@ -5,7 +5,7 @@ each scene of the training, calibration, val-real and test splits of
 ``bayesrisk.experiments.pretrain`` is predicted once as ``predict`` does (``inference_scale``
 "auto"), and its 1/4-grid embeddings, the network-resolution disparity and data map, the
 input-size maps and the ground truth are cached (``--cache``). A variant is a NUQ fit plus the
-model map read from it (:class:`bayesrisk.stereo.uncertainty.NUQMaps`, the library's own path):
+model map read from it (on the cells and upsampled as :class:`bayesrisk.stereo.uncertainty.NUQMaps` does):
 
 - disparity targets: the file's NUQ before this study (ground-truth disparities of the stored
   training cells, bandwidth "knn"): map = tau**2 (the paper's NUQ), or the disagreement

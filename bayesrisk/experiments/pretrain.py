@@ -250,6 +250,16 @@ POINT_ESTIMATE_VARIANTS = {"mean": {"point_estimate": "mean"}, "median": {"point
 MODEL_PART_SETTINGS = {"nuq_target": "scaled_residual", "nuq_pixels_per_image": 4000}
 
 
+def mark_former_model_part(result: dict) -> dict:
+    """Say in ``result``'s NUQ-compression ablation that it measured the former model part
+    (tau**2 of disparity targets) when :func:`fit_model_part` replaced it afterwards."""
+    comp = result.get("compression")
+    if comp and "former model part" not in comp.get("note", ""):
+        comp["note"] = ((comp["note"] + "; " if comp.get("note") else "") + "measured for the former model part, "
+                        "tau**2 of a NUQ on disparity targets, before the model part was refitted (model_part)")
+    return result
+
+
 def fit_model_part(pipe, data_root, recipe: PretrainRecipe, *, factor=1.0) -> dict:
     """Refit ``pipe``'s model-uncertainty stage with :data:`MODEL_PART_SETTINGS` on the real
     training scenes (network unchanged; the calibration is cleared): NUQ with the "knn"
@@ -670,6 +680,7 @@ def reevaluate(data_root, work, recipe: PretrainRecipe | None = None, *, recalib
         recalibrate = True
     if model_part:
         result["model_part"] = fit_model_part(pipe, data_root, recipe)
+        mark_former_model_part(result)
         recalibrate = True
     if recalibrate:
         pipe.calibrate(calibration_set(data_root, recipe))

@@ -156,7 +156,7 @@ SCALED_RESIDUAL_FLOOR = 0.01
 
 
 def check_nuq_target(target) -> str:
-    """``nuq_target`` checked: "disparity" or "residual"."""
+    """``nuq_target`` checked: one of :data:`NUQ_TARGETS` ("disparity", "residual", "scaled_residual")."""
     if not isinstance(target, str) or target not in NUQ_TARGETS:
         raise ValueError(f"nuq_target must be one of {tuple(NUQ_TARGETS)}, got {target!r}")
     return target
