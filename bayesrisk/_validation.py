@@ -23,6 +23,10 @@ Arguments checked in several places:
 - :func:`check_tsud_quantile`: the TSUD keep-fraction in (0, 1] (or None: TSUD off).
 - :func:`check_device`: a torch device string, checked without importing torch for
   ``"cpu"``.
+- :func:`check_meta_input`: X (and y) of a meta-estimator (``BayesRiskRegressor``,
+  ``CalibratedUncertaintyRegressor``): checked like ``validate_data``, but a DataFrame reaches
+  the wrapped estimator untouched (columns by name, string categoricals), as in scikit-learn's
+  own meta-estimators.
 
 Arrays of the metrics (:mod:`bayesrisk.metrics`, :mod:`bayesrisk.selection`):
 :func:`as_numeric_array`, :func:`check_same_shape`, :func:`check_mask`,
@@ -37,7 +41,7 @@ import numpy as np
 
 __all__ = [
     "InvalidParameterError", "Constraint", "Interval", "StrOptions", "Checked", "validate_params",
-    "check_confidence_level", "check_tsud_quantile", "check_device",
+    "check_confidence_level", "check_tsud_quantile", "check_device", "check_meta_input",
     "as_numeric_array", "check_same_shape", "check_mask", "select_valid", "check_no_nan",
     "prepare_arrays",
 ]
@@ -316,6 +320,63 @@ def check_device(device):
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise ValueError(f"device={device!r} was requested but CUDA is not available")
     return device
+
+
+def _numeric_target(y):
+    """``y`` as a float64 array; a clear error for strings and other non-numbers."""
+    arr = np.asarray(y)
+    if arr.dtype.kind not in "biuf":
+        try:
+            arr = arr.astype(np.float64)
+        except (TypeError, ValueError):
+            first = arr.flat[0] if arr.size else None
+            raise ValueError(
+                f"y must hold numbers (regression targets), got dtype {arr.dtype} with values such "
+                f"as {first!r}; encode the targets as numbers first") from None
+    return arr.astype(np.float64, copy=False)
+
+
+def _is_dataframe(X) -> bool:
+    return hasattr(X, "columns") and hasattr(X, "iloc")
+
+
+def check_meta_input(estimator, X, y="no_validation", *, reset):
+    """X (and y) of a meta-estimator, checked like scikit-learn's ``validate_data``.
+
+    A DataFrame is returned untouched, so the wrapped estimator (a ``Pipeline`` with a
+    ``ColumnTransformer`` selecting columns by name, string categoricals) gets it as the user
+    passed it; only ``n_features_in_`` / ``feature_names_in_`` are set (``reset=True``) or
+    compared (``reset=False``), and y is checked. Any other X is validated and converted
+    (finite numbers, 2-D).
+
+    Parameters
+    ----------
+    estimator : the meta-estimator (its fitted feature attributes are set or checked)
+    X : array-like or DataFrame of shape (n_samples, n_features)
+    y : array-like of shape (n_samples,), or "no_validation" (predict: X only)
+    reset : bool
+        True at fit, False at predict.
+
+    Returns
+    -------
+    X, or (X, y) when ``y`` is given (y a float64 1-D array)
+    """
+    from sklearn.utils.validation import check_array, check_consistent_length, column_or_1d, validate_data
+
+    no_y = isinstance(y, str) and y == "no_validation"
+    if not no_y and y is not None:
+        y = _numeric_target(y)
+    if not _is_dataframe(X):
+        if no_y:
+            return validate_data(estimator, X, reset=reset)
+        return validate_data(estimator, X, y, y_numeric=True, reset=reset)
+    if no_y:
+        validate_data(estimator, X, reset=reset, skip_check_array=True)
+        return X
+    validate_data(estimator, X, y, reset=reset, skip_check_array=True)  # y=None: sklearn's message
+    y = column_or_1d(check_array(y, ensure_2d=False, dtype=np.float64, input_name="y"), warn=True)
+    check_consistent_length(X, y)
+    return X, y
 
 
 # --------------------------------------------------------------------------- metric arrays

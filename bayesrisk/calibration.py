@@ -19,6 +19,7 @@ from __future__ import annotations
 import inspect
 import numbers
 import warnings
+from collections.abc import Iterator
 
 import numpy as np
 from scipy.optimize import minimize
@@ -28,16 +29,19 @@ from sklearn.cluster import KMeans
 from sklearn.model_selection import KFold, check_cv, train_test_split
 from sklearn.pipeline import Pipeline
 from sklearn.preprocessing import StandardScaler
-from sklearn.utils import check_random_state
-from sklearn.utils.validation import (
-    _check_sample_weight,
-    check_is_fitted,
-    validate_data,
-)
+from sklearn.utils import _safe_indexing, check_random_state
+from sklearn.utils.validation import _check_sample_weight, check_is_fitted
 
-from ._validation import Constraint, Interval, StrOptions, check_confidence_level, validate_params
+from ._validation import (
+    Constraint,
+    Interval,
+    StrOptions,
+    check_confidence_level,
+    check_meta_input,
+    validate_params,
+)
 from .decomposition import UncertaintyDecomposition
-from .meta import BayesRiskRegressor, _accepts_return_std
+from .meta import BayesRiskRegressor, DefaultEstimatorParamsMixin, _accepts_return_std
 from .scorers import unwrap_pipeline
 
 __all__ = ["CalibratedUncertaintyRegressor", "fit_risk_scales", "conformal_rank",
@@ -122,10 +126,18 @@ def _base_parts(estimator, X, method):
         mean, std = final.predict(Xf, return_std=True)
         parts = {"data": np.square(np.asarray(std, dtype=np.float64))}
     out = {}
-    for name, value in parts.items():
+    for name, value in {"mean": mean, **parts}.items():
         if value is None:
             continue
-        v = np.asarray(value, dtype=np.float64).reshape(n)
+        v = np.asarray(value, dtype=np.float64)
+        if v.size != n:
+            raise ValueError(
+                f"{type(final).__name__} returned a {name} of {v.size} values (shape {v.shape}) for "
+                f"{n} samples; expected one per sample")
+        v = v.reshape(n)
+        if name == "mean":
+            mean = v
+            continue
         if not np.all(np.isfinite(v)) or np.any(v < 0):
             bad = int(np.sum(~(np.isfinite(v) & (v >= 0))))
             raise ValueError(
@@ -135,7 +147,7 @@ def _base_parts(estimator, X, method):
         out[name] = v
     if not out:
         raise ValueError(f"{type(final).__name__}.predict_uncertainty gave neither data nor model")
-    return np.asarray(mean, dtype=np.float64).reshape(n), out
+    return mean, out
 
 
 def _gaussian_nll(c, Z, e2):
@@ -271,6 +283,55 @@ def _warn_infinite(n, level):
     )
 
 
+def _fold_indices(name, idx, n):
+    """One side of a user's split as an int array in ``[0, n)``, or a clear error."""
+    arr = np.asarray(idx)
+    if arr.dtype == bool:
+        if arr.shape != (n,):
+            raise ValueError(f"{name} is a boolean mask of shape {arr.shape}; expected ({n},)")
+        return np.flatnonzero(arr)
+    if arr.ndim != 1 or (arr.size and arr.dtype.kind not in "iu"):
+        raise ValueError(f"{name} must be a 1-D array of integer row indices, got dtype {arr.dtype} "
+                         f"and shape {arr.shape}")
+    arr = arr.astype(np.int64)
+    if arr.size and (arr.min() < -n or arr.max() >= n):
+        raise ValueError(f"{name} holds index {int(arr.max() if arr.max() >= n else arr.min())} outside "
+                         f"the {n} samples")
+    return arr % n
+
+
+def _cv_splits(cv, X, y, groups, n, rs):
+    """The ``(train, test)`` index pairs of a cross-fitting ``cv``, each checked: integer rows
+    in range, train and test of a fold disjoint (no in-sample calibration)."""
+    if isinstance(cv, numbers.Integral):
+        if groups is not None:
+            raise ValueError(f"groups are used by a group-aware splitter only: pass cv=GroupKFold({cv}) "
+                             f"(cv={cv} shuffles rows into folds and would ignore the groups)")
+        raw = KFold(cv, shuffle=True, random_state=rs).split(X, y)
+    elif hasattr(cv, "split"):
+        raw = cv.split(X, y, groups)
+    else:
+        if groups is not None:
+            raise ValueError("groups cannot be used with explicit (train, test) splits: they are used as given")
+        raw = check_cv(list(cv)).split(X, y)
+    splits = []
+    for k, pair in enumerate(raw):
+        try:
+            train, test = pair
+        except (TypeError, ValueError):
+            raise ValueError(f"cv split {k} is not a (train, test) pair of index arrays") from None
+        train, test = _fold_indices(f"cv split {k}'s train", train, n), _fold_indices(f"cv split {k}'s test", test, n)
+        both = np.intersect1d(train, test)
+        if both.size:
+            raise ValueError(
+                f"cv split {k}: {both.size} rows are in both train and test (e.g. row {int(both[0])}); "
+                "calibrating on rows the model was fitted on makes the intervals too narrow")
+        if len(test) and not len(train):
+            raise ValueError(f"cv split {k} has an empty training part")
+        splits.append((train, test))
+    return splits
+
+
 def _kth_smallest(values, k, axis=0):
     """``k``-th smallest (1-based) along ``axis``; ``+inf`` when ``k`` exceeds the size."""
     size = values.shape[axis]
@@ -282,7 +343,8 @@ def _kth_smallest(values, k, axis=0):
 
 
 # --------------------------------------------------------------------------- estimator
-class CalibratedUncertaintyRegressor(MetaEstimatorMixin, RegressorMixin, BaseEstimator):
+class CalibratedUncertaintyRegressor(DefaultEstimatorParamsMixin, MetaEstimatorMixin, RegressorMixin,
+                                     BaseEstimator):
     """Calibrate a regressor's data and model uncertainty and give conformal intervals.
 
     On samples the base estimator was not fitted on, the estimator learns non-negative
@@ -412,8 +474,9 @@ class CalibratedUncertaintyRegressor(MetaEstimatorMixin, RegressorMixin, BaseEst
     >>> lo, hi = cal.predict_interval(X[:5], confidence_level=0.9)
     >>> lo.shape, bool(np.all(lo < hi))
     ((5,), True)
-    >>> cal.predict_interval(X[:5], confidence_level=[0.9, 0.95]).shape
-    (5, 2, 2)
+    >>> lo2, hi2 = cal.predict_interval(X[:5], confidence_level=[0.9, 0.95])
+    >>> lo2.shape
+    (5, 2)
     >>> res = cal.predict_uncertainty(X[:5])
     >>> std0 = cal.estimator_.predict(X[:5], return_std=True)[1]
     >>> bool(np.allclose(res.total, cal.variance_offset_ + cal.data_scale_ * std0 ** 2))
@@ -441,6 +504,8 @@ class CalibratedUncertaintyRegressor(MetaEstimatorMixin, RegressorMixin, BaseEst
         return tags
 
     # ------------------------------------------------------------------ validation
+    #: what ``estimator=None`` stands for (``estimator__*`` parameters work with it, GridSearchCV)
+    _default_estimators = {"estimator": BayesRiskRegressor}
     _param_constraints = {
         "components": [StrOptions(_COMPONENTS)],
         "fit_offset": ["boolean"],
@@ -499,17 +564,21 @@ class CalibratedUncertaintyRegressor(MetaEstimatorMixin, RegressorMixin, BaseEst
                 f"{sorted(parts)} (a return_std base gives its std**2 as 'data')")
         return {self.components: parts[self.components]}
 
-    def fit(self, X, y, sample_weight=None, **fit_params):
+    def fit(self, X, y, sample_weight=None, groups=None, **fit_params):
         """Fit the base model(s), the risk scales and the conformal scores.
 
         Parameters
         ----------
-        X : array-like of shape (n_samples, n_features)
+        X : array-like of shape (n_samples, n_features) or DataFrame
+            A DataFrame reaches the base estimator untouched (columns by name).
         y : array-like of shape (n_samples,)
             Targets (target units).
         sample_weight : array-like of shape (n_samples,) or None
-            Passed to the base's ``fit`` (to the last step of a Pipeline); the
-            calibration is unweighted.
+            Non-negative; passed to the base's ``fit`` (to the last step of a Pipeline);
+            the calibration is unweighted.
+        groups : array-like of shape (n_samples,) or None
+            Group labels for a group-aware ``cv`` splitter (``GroupKFold``, ...), passed to
+            its ``split``; refused with the other ``cv`` values, which would ignore them.
         **fit_params : dict
             Other arguments of the base's ``fit``.
 
@@ -517,14 +586,21 @@ class CalibratedUncertaintyRegressor(MetaEstimatorMixin, RegressorMixin, BaseEst
         -------
         self : CalibratedUncertaintyRegressor
         """
-        X, y = validate_data(self, X, y, y_numeric=True, reset=True)
-        n = len(X)
+        X, y = check_meta_input(self, X, y, reset=True)
+        n = len(y)
         if n < 3:
             raise ValueError(f"CalibratedUncertaintyRegressor needs at least 3 samples, got {n} sample(s)")
         validate_params(self)
         self._check_sizes(n)
+        if isinstance(self.cv, Iterator):
+            raise ValueError(
+                "cv is an iterator (a generator), which one fit uses up and clone() cannot copy: pass a "
+                "list of (train, test) pairs, e.g. list(KFold(5).split(X)), or the splitter itself")
+        if groups is not None and isinstance(self.cv, str):
+            raise ValueError(f"groups are used by a group-aware cv splitter only; cv={self.cv!r} would "
+                             "ignore them (pass e.g. cv=GroupKFold(5))")
         if sample_weight is not None:
-            sample_weight = _check_sample_weight(sample_weight, X)
+            sample_weight = _check_sample_weight(sample_weight, X, ensure_non_negative=True)
         base = BayesRiskRegressor() if self.estimator is None else self.estimator
         self.uncertainty_method_ = _uncertainty_method(base)
         rs = check_random_state(self.random_state)
@@ -541,21 +617,19 @@ class CalibratedUncertaintyRegressor(MetaEstimatorMixin, RegressorMixin, BaseEst
             else:
                 train, cal = train_test_split(np.arange(n), test_size=self.calibration_size,
                                               random_state=rs)
-                fitted = self._fit_clone(base, X[train], y[train], sw(train), fit_params)
+                fitted = self._fit_clone(base, _safe_indexing(X, train), y[train], sw(train), fit_params)
             self.estimators_ = [fitted]
             self.estimator_ = fitted
             folds = np.zeros(len(cal), dtype=np.int64)
-            mean, parts = _base_parts(fitted, X[cal], self.uncertainty_method_)
+            mean, parts = _base_parts(fitted, _safe_indexing(X, cal), self.uncertainty_method_)
         else:
-            splitter = KFold(self.cv, shuffle=True, random_state=rs) \
-                if isinstance(self.cv, numbers.Integral) else check_cv(self.cv)
             self.estimators_, chunks = [], []
-            for k, (train, test) in enumerate(splitter.split(X, y)):
+            for train, test in _cv_splits(self.cv, X, y, groups, n, rs):
                 if len(test) == 0:
                     continue
-                est = self._fit_clone(base, X[train], y[train], sw(train), fit_params)
+                est = self._fit_clone(base, _safe_indexing(X, train), y[train], sw(train), fit_params)
                 self.estimators_.append(est)
-                m_k, p_k = _base_parts(est, X[test], self.uncertainty_method_)
+                m_k, p_k = _base_parts(est, _safe_indexing(X, test), self.uncertainty_method_)
                 chunks.append((test, np.full(len(test), len(self.estimators_) - 1), m_k, p_k))
             if not chunks:
                 raise ValueError(f"the splitter {self.cv!r} produced no test folds")
@@ -605,7 +679,7 @@ class CalibratedUncertaintyRegressor(MetaEstimatorMixin, RegressorMixin, BaseEst
             raise ValueError(
                 f"shift_holdout={k} regions need at least {2 * k} samples to fit the base on, "
                 f"got {len(rows)}")
-        Z = StandardScaler().fit_transform(X[rows])
+        Z = StandardScaler().fit_transform(_safe_indexing(X, rows))
         seed = int(rs.randint(np.iinfo(np.int32).max))
         regions = KMeans(n_clusters=k, n_init=3, random_state=seed).fit_predict(Z)
         self.shift_regions_ = regions
@@ -615,8 +689,8 @@ class CalibratedUncertaintyRegressor(MetaEstimatorMixin, RegressorMixin, BaseEst
             if not held.any() or held.all():
                 continue
             fit_rows, pred_rows = rows[~held], rows[held]
-            est = self._fit_clone(base, X[fit_rows], y[fit_rows], sw(fit_rows), fit_params)
-            m_g, p_g = _base_parts(est, X[pred_rows], self.uncertainty_method_)
+            est = self._fit_clone(base, _safe_indexing(X, fit_rows), y[fit_rows], sw(fit_rows), fit_params)
+            m_g, p_g = _base_parts(est, _safe_indexing(X, pred_rows), self.uncertainty_method_)
             errors.append(y[pred_rows] - m_g)
             chunks.append(self._select(p_g))
         if not errors:
@@ -669,7 +743,7 @@ class CalibratedUncertaintyRegressor(MetaEstimatorMixin, RegressorMixin, BaseEst
 
     def _validated(self, X):
         check_is_fitted(self)
-        return validate_data(self, X, reset=False)
+        return check_meta_input(self, X, reset=False)
 
     def predict_uncertainty(self, X):
         """Prediction with the calibrated data and model variances.
@@ -717,8 +791,10 @@ class CalibratedUncertaintyRegressor(MetaEstimatorMixin, RegressorMixin, BaseEst
         smallest calibration score. Cross-fitting: CV+ bounds, the ``ceil((n + 1) c)``-th
         largest of ``y_hat_{-k(i)}(x) - s_i sd_{-k(i)}(x)`` and smallest of
         ``y_hat_{-k(i)}(x) + s_i sd_{-k(i)}(x)`` over the calibration samples ``i``
-        (``k(i)`` the fold of ``i``). When ``n`` is too small for the level
-        (``ceil((n + 1) c) > n``) the bounds are infinite and an
+        (``k(i)`` the fold of ``i``). At low levels (below about 0.5) those two CV+ bounds
+        can cross, where the CV+ set is empty: the interval is then the point midway
+        between them (``lower == upper``), never ``lower > upper``. When ``n`` is too small
+        for the level (``ceil((n + 1) c) > n``) the bounds are infinite and an
         :class:`InfiniteIntervalWarning` is issued.
 
         Parameters
@@ -728,11 +804,9 @@ class CalibratedUncertaintyRegressor(MetaEstimatorMixin, RegressorMixin, BaseEst
 
         Returns
         -------
-        (lower, upper) : tuple of ndarrays of shape (n_samples,)
-            For a single level (float or numpy scalar), target units.
-        intervals : ndarray of shape (n_samples, 2, n_levels)
-            For a list of levels: ``[:, 0, j]`` lower and ``[:, 1, j]`` upper bounds of
-            level ``j`` (MAPIE's layout).
+        lower, upper : ndarrays of shape (n_samples,) for one level (float or numpy scalar),
+            (n_samples, n_levels) for a list of levels (column ``j`` for level ``j``; the
+            library's layout, docs/api.md); target units.
         """
         levels = check_confidence_level(confidence_level)
         single = np.ndim(levels) == 0
@@ -746,7 +820,7 @@ class CalibratedUncertaintyRegressor(MetaEstimatorMixin, RegressorMixin, BaseEst
         means, datas, models = self._fold_outputs(X)
         total = sum(v for v in (datas, models) if v is not None)
         sd = np.sqrt(np.maximum(total, self.variance_floor_))
-        out = np.empty((len(X), 2, levels.size))
+        out = np.empty((means.shape[1], 2, levels.size))
         if len(self.estimators_) == 1:
             for j, k in enumerate(ranks):
                 q = self._sorted_scores[k - 1] if k <= n_cal else np.inf
@@ -754,9 +828,13 @@ class CalibratedUncertaintyRegressor(MetaEstimatorMixin, RegressorMixin, BaseEst
                 out[:, 1, j] = means[0] + q * sd[0]
         else:
             self._cv_plus(means, sd, ranks, out)
+            crossed = out[:, 0] > out[:, 1]  # an empty CV+ set (low levels): its midpoint
+            mid = 0.5 * (out[:, 0] + out[:, 1])
+            out[:, 0][crossed] = out[:, 1][crossed] = mid[crossed]
+        lo, hi = out[:, 0], out[:, 1]
         if single:
-            return out[:, 0, 0], out[:, 1, 0]
-        return out
+            return lo[:, 0], hi[:, 0]
+        return lo, hi
 
     def _cv_plus(self, means, sd, ranks, out):
         s = self.calibration_scores_[:, None]

@@ -15,14 +15,9 @@ import numpy as np
 from sklearn.base import BaseEstimator, MetaEstimatorMixin, RegressorMixin, clone
 from sklearn.linear_model import LinearRegression
 from sklearn.pipeline import Pipeline
-from sklearn.utils.validation import (
-    _check_sample_weight,
-    check_is_fitted,
-    has_fit_parameter,
-    validate_data,
-)
+from sklearn.utils.validation import _check_sample_weight, check_is_fitted, has_fit_parameter
 
-from ._validation import StrOptions, check_confidence_level, validate_params
+from ._validation import StrOptions, check_confidence_level, check_meta_input, validate_params
 from .decomposition import UncertaintyDecomposition
 from .distribution import BinnedDistribution
 from .nuq import NUQKernelRegressor
@@ -44,12 +39,35 @@ def _accepts_return_std(estimator):
         return False
 
 
-#: sub-estimator parameters whose ``None`` default stands for an estimator: their
-#: ``name__param`` parameters are exposed and settable (GridSearchCV) as if given
-_DEFAULT_ESTIMATORS = {"regressor": LinearRegression, "nuq": NUQKernelRegressor}
+class DefaultEstimatorParamsMixin:
+    """``name__param`` parameters of sub-estimators whose ``None`` default stands for an
+    estimator (``_default_estimators = {name: factory}``): listed by ``get_params(deep=True)``
+    and settable (``set_params``, ``GridSearchCV``) as if the default had been given."""
+
+    _default_estimators: dict = {}
+
+    def get_params(self, deep=True):
+        """Parameters; with ``deep=True`` also ``<name>__*`` of the default estimators of the
+        sub-estimator parameters left at ``None``."""
+        params = super().get_params(deep=deep)
+        if deep:
+            for name, factory in self._default_estimators.items():
+                if getattr(self, name) is None:
+                    for key, value in factory().get_params(deep=True).items():
+                        params[f"{name}__{key}"] = value
+        return params
+
+    def set_params(self, **params):
+        """Set parameters; ``<name>__x`` with ``<name>=None`` first sets ``<name>`` to its
+        default estimator. Returns self."""
+        for name, factory in self._default_estimators.items():
+            nested = any(key.startswith(name + "__") for key in params)
+            if nested and params.get(name, getattr(self, name)) is None:
+                params = {**params, name: factory()}
+        return super().set_params(**params)
 
 
-class BayesRiskRegressor(MetaEstimatorMixin, RegressorMixin, BaseEstimator):
+class BayesRiskRegressor(DefaultEstimatorParamsMixin, MetaEstimatorMixin, RegressorMixin, BaseEstimator):
     """Wrap a regressor to split its predictive uncertainty into data and model parts.
 
     Parameters
@@ -126,6 +144,8 @@ class BayesRiskRegressor(MetaEstimatorMixin, RegressorMixin, BaseEstimator):
         "data_uncertainty": [StrOptions(_DATA_SOURCES)],
         "nuq": [None, NUQKernelRegressor],
     }
+    #: the estimators that ``regressor=None`` and ``nuq=None`` stand for
+    _default_estimators = {"regressor": LinearRegression, "nuq": NUQKernelRegressor}
 
     def __sklearn_tags__(self):
         tags = super().__sklearn_tags__()
@@ -135,32 +155,14 @@ class BayesRiskRegressor(MetaEstimatorMixin, RegressorMixin, BaseEstimator):
         tags.target_tags.multi_output = False
         return tags
 
-    def get_params(self, deep=True):
-        """Parameters; with ``deep=True`` also ``regressor__*`` and ``nuq__*`` of the
-        default estimators when those are ``None``."""
-        params = super().get_params(deep=deep)
-        if deep:
-            for name, factory in _DEFAULT_ESTIMATORS.items():
-                if getattr(self, name) is None:
-                    for key, value in factory().get_params(deep=True).items():
-                        params[f"{name}__{key}"] = value
-        return params
-
-    def set_params(self, **params):
-        """Set parameters; ``nuq__x`` with ``nuq=None`` first sets ``nuq`` to the default
-        ``NUQKernelRegressor()`` (likewise ``regressor__x``). Returns self."""
-        for name, factory in _DEFAULT_ESTIMATORS.items():
-            nested = any(key.startswith(name + "__") for key in params)
-            if nested and params.get(name, getattr(self, name)) is None:
-                params = {**params, name: factory()}
-        return super().set_params(**params)
-
     def fit(self, X, y, sample_weight=None, **fit_params):
         """Fit the regressor (unless ``prefit``) and NUQ on ``(embedding(X), y)``.
 
         Parameters
         ----------
-        X : array-like of shape (n_samples, n_features)
+        X : array-like of shape (n_samples, n_features) or DataFrame
+            A DataFrame reaches the regressor untouched (columns by name); NUQ's
+            ``embedding="input"`` needs numeric columns.
         y : array-like of shape (n_samples,)
         sample_weight : array-like of shape (n_samples,) or None, default=None
             Passed to ``regressor.fit`` when it accepts ``sample_weight`` (a
@@ -174,7 +176,7 @@ class BayesRiskRegressor(MetaEstimatorMixin, RegressorMixin, BaseEstimator):
         self : BayesRiskRegressor
         """
         validate_params(self)
-        X, y = validate_data(self, X, y, y_numeric=True, reset=True)
+        X, y = check_meta_input(self, X, y, reset=True)
         if sample_weight is not None:
             sample_weight = _check_sample_weight(sample_weight, X, dtype=np.float64,
                                                  ensure_non_negative=True)
@@ -227,6 +229,14 @@ class BayesRiskRegressor(MetaEstimatorMixin, RegressorMixin, BaseEstimator):
         if self.embedding_ == "transform":
             Z = self.regressor_.transform(X)
             return np.asarray(Z, dtype=np.float64).reshape(len(X), -1)
+        if not isinstance(X, np.ndarray):  # a DataFrame, passed untouched to the regressor
+            try:
+                return np.asarray(X, dtype=np.float64)
+            except (TypeError, ValueError):
+                raise ValueError(
+                    "embedding='input' fits NUQ on X itself, but X has non-numeric columns; put the "
+                    "preprocessing in front of the wrapper instead, make_pipeline(ColumnTransformer(...), "
+                    "BayesRiskRegressor(regressor)), or use a regressor with transform") from None
         return X
 
     def predict(self, X, return_std=False):
@@ -247,7 +257,7 @@ class BayesRiskRegressor(MetaEstimatorMixin, RegressorMixin, BaseEstimator):
             res = self.predict_uncertainty(X)
             return res.mean, res.std
         check_is_fitted(self)
-        X = validate_data(self, X, reset=False)
+        X = check_meta_input(self, X, reset=False)
         return np.asarray(self.regressor_.predict(X)).reshape(len(X))
 
     def predict_uncertainty(self, X):
@@ -265,7 +275,7 @@ class BayesRiskRegressor(MetaEstimatorMixin, RegressorMixin, BaseEstimator):
             (target units squared).
         """
         check_is_fitted(self)
-        X = validate_data(self, X, reset=False)
+        X = check_meta_input(self, X, reset=False)
         nuq_res = self.nuq_.predict_uncertainty(self._embed(X))
         if self.data_uncertainty_ == "predict_uncertainty":
             res = self.regressor_.predict_uncertainty(X)
@@ -312,7 +322,7 @@ class BayesRiskRegressor(MetaEstimatorMixin, RegressorMixin, BaseEstimator):
         levels = check_confidence_level(confidence_level)
         check_is_fitted(self)
         if hasattr(self.regressor_, "predict_distribution"):
-            X = validate_data(self, X, reset=False)
+            X = check_meta_input(self, X, reset=False)
             dist = self.regressor_.predict_distribution(X)
             if isinstance(dist, BinnedDistribution):
                 tau2 = self.nuq_.predict_uncertainty(self._embed(X)).model

@@ -148,9 +148,9 @@ def _record(rows, problem, seed, method, y, intervals, mean=None, sd=None, domai
 
 
 def _ours(est, X):
-    out = est.predict_interval(X, confidence_level=list(LEVELS))
+    lo, hi = est.predict_interval(X, confidence_level=list(LEVELS))
     mean, sd = est.predict(X, return_std=True)
-    return {c: (out[:, 0, j], out[:, 1, j]) for j, c in enumerate(LEVELS)}, mean, sd
+    return {c: (lo[:, j], hi[:, j]) for j, c in enumerate(LEVELS)}, mean, sd
 
 
 def _mapie(est, X):

@@ -119,9 +119,32 @@ def _public_names(module):
     return names
 
 
+#: conventions shared by every component, written at the top of the page
+CONVENTIONS = """## Conventions
+
+- **Prediction intervals.** Every `predict_interval(X, confidence_level)` of the library (NUQ,
+  `OrdinalDistributionRegressor`, `BayesRiskRegressor`, `CalibratedUncertaintyRegressor`, the
+  baselines, `UncertaintyDecomposition.interval`, the stereo pipeline) returns a pair
+  `lo, hi`: of shape (n_samples,) for one level, of shape (n_samples, L) for a list or 1-D array
+  of L levels, column `j` for level `j` (target units). MAPIE's (n_samples, 2, L) array is
+  `np.stack([lo, hi], axis=1)`.
+  *Migration (issue 24):* `CalibratedUncertaintyRegressor.predict_interval` with a list of
+  levels used to return that (n, 2, L) array; replace `out = cal.predict_interval(X, levels)`,
+  `out[:, 0, j]`, `out[:, 1, j]` by `lo, hi = cal.predict_interval(X, levels)`, `lo[:, j]`,
+  `hi[:, j]` (or keep `out = np.stack(cal.predict_interval(X, levels), axis=1)`).
+  A single level is unchanged.
+- **Meta-estimators** (`BayesRiskRegressor`, `CalibratedUncertaintyRegressor`) pass a DataFrame
+  to the wrapped estimator untouched and expose `<name>__<param>` of their `None` defaults to
+  `set_params` / `GridSearchCV`.
+- **Bad input** is refused with a `ValueError`/`TypeError` naming it; where the library handles
+  or warns instead, docs/reliability.md says so.
+"""
+
+
 def render() -> str:
     lines = ["# API reference", "", "Generated from the docstrings by `python docs/gen_api.py`; "
-             "see each object's docstring (`help(...)`) for parameters, shapes and units.", ""]
+             "see each object's docstring (`help(...)`) for parameters, shapes and units.", "",
+             CONVENTIONS]
     for modname, title in MODULES:
         module = importlib.import_module(modname)  # every module imports without the extras
         lines += [f"## {title} — `{modname}`", "", _first_paragraph(module), ""]

@@ -210,7 +210,7 @@ def test_explicit_splits_as_cv():
     est = CalibratedUncertaintyRegressor(_ToyUncertainty(), cv=splits).fit(X, y)
     assert len(est.estimators_) == 3
     np.testing.assert_array_equal(np.sort(est.calibration_indices_), np.arange(90))
-    overlapping = [(np.arange(45, 90), np.arange(50)), (np.arange(45), np.arange(40, 90))]
+    overlapping = [(np.arange(50, 90), np.arange(50)), (np.arange(40), np.arange(40, 90))]
     with pytest.raises(ValueError, match="overlap"):
         CalibratedUncertaintyRegressor(_ToyUncertainty(), cv=overlapping).fit(X, y)
 
@@ -297,8 +297,8 @@ def test_split_coverage_over_many_seeds(components, shift):
                                              fit_offset=components == "auto", shift_holdout=shift,
                                              calibration_size=200, random_state=seed)
         est.fit(X[:400], y[:400])
-        out = est.predict_interval(X[400:], confidence_level=levels)
-        cov.append([coverage_score(y[400:], out[:, 0, j], out[:, 1, j]) for j in range(3)])
+        lo, hi = est.predict_interval(X[400:], confidence_level=levels)
+        cov.append([coverage_score(y[400:], lo[:, j], hi[:, j]) for j in range(3)])
     mean = np.mean(cov, axis=0)
     se = np.std(cov, axis=0) / np.sqrt(len(cov))
     assert np.all(mean >= np.array(levels) - 3 * se - 0.002), mean
@@ -343,11 +343,14 @@ def test_level_types_and_shapes():
     est = CalibratedUncertaintyRegressor(_ToyUncertainty(), random_state=0).fit(X, y)
     lo, hi = est.predict_interval(X[:4], confidence_level=np.float32(0.9))
     assert lo.shape == (4,)
-    out = est.predict_interval(X[:4], confidence_level=[0.5, 0.9, 0.97])
-    assert out.shape == (4, 2, 3)
-    np.testing.assert_allclose(out[:, 0, 1], lo, rtol=1e-6)
-    assert np.all(np.diff(out[:, 1, :] - out[:, 0, :], axis=1) > 0)  # wider with the level
-    assert est.predict_interval(X[:4], confidence_level=np.array([0.9])).shape == (4, 2, 1)
+    # a list of levels: the library's (lo, hi) pair of (n, L) arrays, as NUQ, ODR and
+    # BayesRiskRegressor give (issue 24, finding 7; docs/api.md)
+    lo3, hi3 = est.predict_interval(X[:4], confidence_level=[0.5, 0.9, 0.97])
+    assert lo3.shape == hi3.shape == (4, 3)
+    np.testing.assert_allclose(lo3[:, 1], lo, rtol=1e-6)
+    assert np.all(np.diff(hi3 - lo3, axis=1) > 0)  # wider with the level
+    lo1, hi1 = est.predict_interval(X[:4], confidence_level=np.array([0.9]))
+    assert lo1.shape == hi1.shape == (4, 1)
 
 
 @pytest.mark.parametrize("level, exc", [(0.0, ValueError), (1.0, ValueError), (1.5, ValueError),
@@ -399,3 +402,106 @@ def test_conformal_rank_rounding():
     assert conformal_rank(99, 0.9) == 90
     assert conformal_rank(19, 0.95) == 19
     assert conformal_rank(18, 0.95) == 19
+
+
+# ------------------------------------------------------------------ issue 24: seams with other components
+def test_cv_plus_low_levels_never_give_lower_above_upper():
+    """Finding S2: at low levels the two CV+ bounds cross (an empty CV+ set); the interval is
+    then their midpoint, and it still nests inside the higher levels' intervals."""
+    X, y = _hetero(80, 3)
+    est = CalibratedUncertaintyRegressor(BayesianRidge(), cv=5, random_state=0).fit(X, y)
+    lo, hi = est.predict_interval(X, confidence_level=[0.05, 0.5, 0.9])
+    assert np.all(lo <= hi)
+    assert np.all(lo[:, 2] <= lo[:, 0]) and np.all(hi[:, 0] <= hi[:, 2])
+    lo1, hi1 = est.predict_interval(X, confidence_level=0.05)
+    np.testing.assert_array_equal(lo1, lo[:, 0])
+    assert np.any(lo1 == hi1)  # some points do collapse at 5 %
+
+
+def test_custom_splits_are_checked():
+    """Findings S9 and C7: overlapping train/test, out-of-range or float indices, a generator."""
+    X, y = _hetero(40, 0)
+    idx = np.arange(40)
+    overlap = [(idx[:30], idx[20:]), (idx[20:], idx[:20])]
+    with pytest.raises(ValueError, match="in both train and test"):
+        CalibratedUncertaintyRegressor(BayesianRidge(), cv=overlap).fit(X, y)
+    with pytest.raises(ValueError, match="outside the 40 samples"):
+        CalibratedUncertaintyRegressor(BayesianRidge(), cv=[(idx[:20], idx[20:] + 5)]).fit(X, y)
+    with pytest.raises(ValueError, match="integer row indices"):
+        CalibratedUncertaintyRegressor(BayesianRidge(), cv=[(idx[:20], idx[20:] + 0.5)]).fit(X, y)
+    gen = (split for split in KFold(4).split(X))
+    with pytest.raises(ValueError, match="iterator.*list of \\(train, test\\) pairs"):
+        CalibratedUncertaintyRegressor(BayesianRidge(), cv=gen).fit(X, y)
+    # a list of disjoint splits works and can be refitted through clone
+    good = list(KFold(4).split(X))
+    est = CalibratedUncertaintyRegressor(BayesianRidge(), cv=good).fit(X, y)
+    clone(est).fit(X, y)
+    assert len(est.estimators_) == 4
+
+
+def test_groups_reach_the_splitter_not_the_base():
+    """Finding C5: fit(X, y, groups=g) with cv=GroupKFold splits by group."""
+    from sklearn.model_selection import GroupKFold
+
+    X, y = _hetero(60, 0)
+    g = np.repeat(np.arange(6), 10)
+    est = CalibratedUncertaintyRegressor(BayesianRidge(), cv=GroupKFold(3)).fit(X, y, groups=g)
+    for k, e in enumerate(est.estimators_):
+        test = est.calibration_indices_[est.calibration_folds_ == k]
+        assert len(np.unique(g[test])) == 2
+    with pytest.raises(ValueError, match="GroupKFold"):
+        CalibratedUncertaintyRegressor(BayesianRidge(), cv=3).fit(X, y, groups=g)
+    with pytest.raises(ValueError, match="group-aware"):
+        CalibratedUncertaintyRegressor(BayesianRidge()).fit(X, y, groups=g)
+
+
+def test_nested_params_of_the_default_estimator():
+    """Finding C2: estimator=None exposes and accepts estimator__* (GridSearchCV)."""
+    from sklearn.model_selection import GridSearchCV
+
+    est = CalibratedUncertaintyRegressor().set_params(estimator__nuq__n_neighbors=7)
+    assert est.estimator.nuq.n_neighbors == 7
+    assert "estimator__nuq__n_neighbors" in CalibratedUncertaintyRegressor().get_params()
+    # the default in get_params is the estimator fit uses when estimator=None
+    X, y = _hetero(120, 0)
+    fitted = CalibratedUncertaintyRegressor(random_state=0).fit(X, y)
+    assert type(fitted.estimator_) is CalibratedUncertaintyRegressor._default_estimators["estimator"]
+    grid = GridSearchCV(CalibratedUncertaintyRegressor(random_state=0),
+                        {"estimator__nuq__n_neighbors": [5, 20]}, cv=2).fit(X, y)
+    assert grid.best_params_["estimator__nuq__n_neighbors"] in (5, 20)
+
+
+def test_dataframe_reaches_a_wrapped_pipeline_untouched():
+    """Finding C1: columns by name and string categoricals reach the base's ColumnTransformer."""
+    pd = pytest.importorskip("pandas")
+    from sklearn.compose import ColumnTransformer
+    from sklearn.preprocessing import OneHotEncoder
+
+    X, y = _hetero(120, 0)
+    df = pd.DataFrame({"a": X[:, 0], "b": X[:, 1], "c": np.where(X[:, 0] > 0, "hi", "lo")})
+    pipe = make_pipeline(ColumnTransformer([("n", StandardScaler(), ["a", "b"]),
+                                            ("c", OneHotEncoder(), ["c"])]), BayesianRidge())
+    for cv in ("split", 3):
+        est = CalibratedUncertaintyRegressor(pipe, cv=cv, random_state=0).fit(df, y)
+        lo, hi = est.predict_interval(df.iloc[:5], 0.9)
+        assert lo.shape == (5,) and np.all(lo < hi)
+        assert list(est.feature_names_in_) == ["a", "b", "c"]
+    with pytest.raises(ValueError, match="feature names"):
+        est.predict(df[["b", "a", "c"]])
+
+
+def test_bad_targets_and_base_outputs_are_named():
+    """Finding C8 and the weak message on negative sample_weight."""
+    X, y = _hetero(40, 0)
+    with pytest.raises(ValueError, match="y must hold numbers"):
+        CalibratedUncertaintyRegressor(BayesianRidge()).fit(X, np.array(["a"] * 40))
+    with pytest.raises(ValueError, match="Negative values.*sample_weight"):
+        CalibratedUncertaintyRegressor(BayesianRidge()).fit(X, y, sample_weight=-np.ones(40))
+
+    class _ShortVariance(_ToyUncertainty):
+        def predict_uncertainty(self, X):
+            res = super().predict_uncertainty(X)
+            return UncertaintyDecomposition(mean=res.mean, data=np.ones(len(X) + 1))
+
+    with pytest.raises(ValueError, match="data of 11 values .* for 10 samples"):
+        CalibratedUncertaintyRegressor(_ShortVariance(), calibration_size=10).fit(X, y)

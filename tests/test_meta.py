@@ -291,3 +291,26 @@ def test_default_wrapper_runs_without_warning_and_tau2_grows_off_the_data():
         tau_in = np.median(est.predict_uncertainty(X[inside][700:]).model)
         tau_out = np.median(est.predict_uncertainty(X[~inside]).model)
     assert tau_out > 5 * tau_in, (tau_in, tau_out)
+
+
+def test_dataframe_reaches_a_wrapped_pipeline_untouched():
+    """Issue 24, C1: a ColumnTransformer selecting columns by name gets the DataFrame."""
+    pd = pytest.importorskip("pandas")
+    from sklearn.compose import ColumnTransformer
+    from sklearn.linear_model import BayesianRidge
+    from sklearn.preprocessing import OneHotEncoder
+
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(80, 2))
+    y = X @ [1.0, -1.0] + 0.1 * rng.normal(size=80)
+    df = pd.DataFrame({"a": X[:, 0], "b": X[:, 1]})
+    pipe = make_pipeline(ColumnTransformer([("n", StandardScaler(), ["a", "b"])]), BayesianRidge())
+    est = BayesRiskRegressor(pipe, nuq=NUQKernelRegressor(n_neighbors=5)).fit(df, y)
+    res = est.predict_uncertainty(df.iloc[:4])
+    assert res.model.shape == (4,) and list(est.feature_names_in_) == ["a", "b"]
+    # NUQ on the input needs numbers: string columns are named, not a numpy conversion error
+    dfc = df.assign(c=np.where(X[:, 0] > 0, "hi", "lo"))
+    cat = make_pipeline(ColumnTransformer([("n", StandardScaler(), ["a", "b"]), ("c", OneHotEncoder(), ["c"])]),
+                        BayesianRidge())
+    with pytest.raises(ValueError, match="non-numeric columns"):
+        BayesRiskRegressor(cat).fit(dfc, y)
