@@ -44,10 +44,25 @@ def save_checked(payload: dict, path, *, kind: str, overwrite: bool = False) -> 
         on load so that one kind of file is never mistaken for another.
     overwrite : bool
         Replace an existing file. Default False: an existing file raises FileExistsError.
+
+    Raises
+    ------
+    TypeError
+        Before anything is written, when the payload holds a value that :func:`load_checked`
+        would refuse (numpy arrays and scalars, other Python objects), naming where it is.
     """
     buf = io.BytesIO()
     torch.save(payload, buf)
     data = buf.getvalue()
+    try:  # what load_checked will do: a payload it refuses is never written
+        torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
+    except Exception as exc:
+        where, value = _first_unsafe(payload, "payload")
+        what = f"{where} is a {type(value).__module__}.{type(value).__name__}" if where else str(exc).splitlines()[0]
+        raise TypeError(
+            f"cannot save: {what}, which bayesrisk's loader refuses (it loads only tensors and plain "
+            "Python values); convert numpy arrays with torch.from_numpy(...) or .tolist() and numpy "
+            "scalars with .item()") from None
     envelope = {
         "format": FORMAT_NAME,
         "kind": kind,
@@ -101,6 +116,27 @@ def load_checked(path, *, kind: str, map_location="cpu") -> dict:
         raise ValueError(f"{path}: payload is a {type(payload).__name__}, expected a dict")
     payload["_library_version"] = envelope.get("library_version")
     return payload
+
+
+_PLAIN = (str, bytes, int, float, bool, complex, type(None), torch.Tensor, torch.dtype, torch.device, torch.Size)
+
+
+def _first_unsafe(value, where):
+    """(path, value) of the first value in nested dicts/lists/tuples that is not a tensor or a
+    plain Python value (numpy objects and other classes), or (None, None)."""
+    if isinstance(value, dict):
+        items = ((f"{where}[{k!r}]", v) for k, v in value.items())
+    elif type(value) in (list, tuple):
+        items = ((f"{where}[{i}]", v) for i, v in enumerate(value))
+    elif isinstance(value, torch.Tensor) or type(value) in _PLAIN:  # exact types: np.float64 is a float
+        return None, None
+    else:
+        return where, value
+    for path, v in items:
+        found = _first_unsafe(v, path)
+        if found[0] is not None:
+            return found
+    return None, None
 
 
 def _why_unreadable(path, exc) -> str:

@@ -344,3 +344,14 @@ def test_estimator_same_random_state_bitwise(name):
     b = _outputs(_estimators()[name]().fit(X, y), X)
     for u, v in zip(a, b):
         np.testing.assert_array_equal(u, v)
+
+
+@pytest.mark.parametrize("value", [np.zeros(3), np.float64(1.5), np.int64(2)])
+def test_save_refuses_what_load_refuses(tmp_path, value):
+    """Issue 24, S10: a payload load_checked would refuse is refused at save, by its place."""
+    path = tmp_path / "x.bayesrisk"
+    with pytest.raises(TypeError, match=r"payload\['a'\]\['b'\] is a numpy\."):
+        save_checked({"a": {"b": value}, "ok": torch.zeros(2)}, path, kind="t")
+    assert not path.exists()
+    save_checked({"a": {"b": [1, 2.0, "s", None, torch.ones(1)]}}, path, kind="t")
+    assert load_checked(path, kind="t")["a"]["b"][:4] == [1, 2.0, "s", None]

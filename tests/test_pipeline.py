@@ -115,6 +115,15 @@ def test_save_load_roundtrip_identical(tiny_pipeline, tiny_stereo, tmp_path):
     tiny_pipeline.save(path, overwrite=True)
 
 
+def test_numpy_scalar_params_save(tiny_pipeline, tmp_path):
+    """Issue 24, C6: parameters as GridSearchCV.best_params_ holds them (numpy ints) save."""
+    import copy
+
+    pipe = copy.deepcopy(tiny_pipeline).set_params(batch_size=np.int64(2), lr=np.float64(1e-3))
+    loaded = StereoUncertaintyPipeline.load(pipe.save(tmp_path / "m.bayesrisk"))
+    assert loaded.batch_size == 2 and type(loaded.batch_size) is int and loaded.lr == 1e-3
+
+
 def test_same_random_state_gives_identical_predictions(tiny_stereo, tiny_pipeline):
     other = clone(tiny_pipeline).fit(tiny_stereo)
     a = tiny_pipeline.predict(*_pair(tiny_stereo))

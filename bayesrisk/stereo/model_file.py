@@ -85,6 +85,14 @@ def record_part(index: int, doc: str) -> property:
 
 
 # ------------------------------------------------------------------------------ payload
+def _numpy_scalar(value):
+    """``json.dumps`` fallback: numpy scalars (``GridSearchCV.best_params_`` holds them) as
+    Python numbers; anything else stays an error."""
+    if isinstance(value, np.generic) and value.ndim == 0 and value.dtype.kind in "biuf":
+        return value.item()
+    raise TypeError(f"Object of type {type(value).__name__} is not JSON serializable")
+
+
 def build_payload(pipe) -> dict:
     """The payload of a fitted pipeline (module doc)."""
     params = pipe.get_params(deep=False)
@@ -94,7 +102,7 @@ def build_payload(pipe) -> dict:
         if isinstance(value, np.ndarray):
             nuq_params[name] = value.tolist()
     try:
-        params_json, nuq_json = json.dumps(params), json.dumps(nuq_params)
+        params_json, nuq_json = json.dumps(params, default=_numpy_scalar), json.dumps(nuq_params, default=_numpy_scalar)
     except TypeError as exc:
         raise TypeError(f"cannot save: a parameter is not a plain value ({exc}); callables and custom "
                         "neighbour objects cannot be stored without pickle") from exc
