@@ -39,8 +39,9 @@ _MIN_LOG_STD = 0.01
 _MIN_SCORE_STD = 0.1
 
 
-def _as_batches(values, groups=None, masks=None) -> list:
-    """A list of flat finite float64 arrays, one per image/batch."""
+def _as_batches(values, groups=None, masks=None, *, allow_inf=True) -> list:
+    """A list of flat float64 arrays, one per image/batch (no NaN, no negative values; no
+    infinite ones unless ``allow_inf``)."""
     if groups is not None:
         arr = np.asarray(values, dtype=np.float64).ravel()
         g = np.asarray(groups).ravel()
@@ -80,7 +81,25 @@ def _as_batches(values, groups=None, masks=None) -> list:
             raise ValueError(f"image/batch {i} has no values")
         if np.any(np.isnan(b)) or np.any(b < 0):
             raise ValueError(f"image/batch {i} has NaN or negative uncertainty values")
+        if not allow_inf and np.isinf(b).any():
+            raise ValueError(
+                f"reference image/batch {i} has {int(np.isinf(b).sum())} infinite values (e.g. NUQ with "
+                "prior_count=0 far from the data): a reference needs finite statistics; drop those "
+                "values (masks=) or use prior_count > 0")
     return batches
+
+
+def _check_percentiles(percentiles) -> tuple:
+    """``percentiles`` as a tuple of floats in (0, 100), or a clear error."""
+    if isinstance(percentiles, (str, bytes)) or not np.iterable(percentiles):
+        raise ValueError(f"percentiles must be a sequence of numbers in (0, 100), got {percentiles!r}")
+    try:
+        pcts = tuple(float(p) for p in percentiles)
+    except (TypeError, ValueError):
+        raise ValueError(f"percentiles must be a sequence of numbers in (0, 100), got {percentiles!r}") from None
+    if any(not 0 < p < 100 for p in pcts):
+        raise ValueError(f"percentiles must lie in (0, 100), got {percentiles!r}")
+    return pcts
 
 
 def batch_statistics(values, *, groups=None, masks=None, percentiles=(90, 99)):
@@ -111,11 +130,11 @@ def batch_statistics(values, *, groups=None, masks=None, percentiles=(90, 99)):
     >>> names, stats.tolist()
     (['mean', 'p90'], [[50.0, 90.0]])
     """
-    pcts = tuple(float(p) for p in percentiles)
-    if any(not 0 < p < 100 for p in pcts):
-        raise ValueError(f"percentiles must lie in (0, 100), got {percentiles!r}")
+    pcts = _check_percentiles(percentiles)
     batches = _as_batches(values, groups, masks)
-    stats = np.array([[b.mean(), *np.percentile(b, pcts)] if pcts else [b.mean()] for b in batches])
+    big = np.finfo(np.float64).max  # inf values: percentiles between them stay huge, never inf - inf = NaN
+    stats = np.array([[b.mean(), *np.percentile(np.minimum(b, big), pcts)] if pcts else [b.mean()]
+                      for b in batches])
     return stats, ["mean", *(f"p{p:g}" for p in pcts)]
 
 
@@ -135,6 +154,9 @@ def roc_auc(scores_negative, scores_positive) -> float:
     pos = np.asarray(scores_positive, dtype=np.float64).ravel()
     if neg.size == 0 or pos.size == 0:
         raise ValueError("roc_auc needs at least one negative and one positive score")
+    for name, arr in (("scores_negative", neg), ("scores_positive", pos)):
+        if np.isnan(arr).any():
+            raise ValueError(f"roc_auc: {name} has {int(np.isnan(arr).sum())} NaN scores; a NaN ranks nowhere")
     greater = (pos[:, None] > neg[None, :]).sum()
     ties = (pos[:, None] == neg[None, :]).sum()
     return float((greater + 0.5 * ties) / (pos.size * neg.size))
@@ -176,6 +198,12 @@ class ShiftReport:
         quantities).
     statistic_quantities : list of str or None
         What each statistic column summarises, for a combined report (None: ``quantity``).
+    inconclusive : ndarray of bool, shape (n,), or None
+        Every statistic lies at or below the reference's ``100 - flag_percentile`` percentile:
+        the image is *less* uncertain than (nearly) every reference image, which happens
+        when the reference sits near the ceiling of the quantity (a prior-dominated
+        ``tau^2``) or for a degenerate input (a constant image). The score cannot separate
+        there: no verdict either way (``flagged`` is False, the summary says so).
     """
 
     names: list
@@ -192,6 +220,7 @@ class ShiftReport:
     score_std: float | None = None
     tail_probability: np.ndarray | None = None
     statistic_quantities: list | None = None
+    inconclusive: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.names)
@@ -199,15 +228,20 @@ class ShiftReport:
     def summary_line(self, i=0) -> str:
         """One human-readable line about image ``i``."""
         j = int(np.argmax(self.percentile[i]))
-        verdict = ("UNLIKE the training data" if self.flagged[i] else "within the training range")
+        verdict = ("UNLIKE the training data" if self.flagged[i] else
+                   "NO VERDICT (below every reference image: the score cannot separate here)"
+                   if self._inconclusive(i) else "within the training range")
         quantity = self.quantity if self.statistic_quantities is None else self.statistic_quantities[j]
         return (f"shift {self.names[i]}: {self.statistic_names[j]} {quantity} above "
                 f"{self.percentile[i, j]:.0f}% of {self.n_reference} reference images "
                 f"(score {self.score[i]:+.2f}), {100 * self.exceed_fraction[i]:.1f}% of its values above "
                 f"the reference {100 * self.pixel_quantile:g}th percentile: {verdict}")
 
+    def _inconclusive(self, i) -> bool:
+        return self.inconclusive is not None and bool(self.inconclusive[i])
+
     def to_markdown(self) -> str:
-        """Markdown table: one row per image."""
+        """Markdown table: one row per image ("shifted": yes, no, or "no verdict")."""
         quantities = self.statistic_quantities
         head = ["image", *(f"{s} %ile" if quantities is None else f"{q} {s} %ile"
                            for q, s in zip(quantities or self.statistic_names, self.statistic_names)),
@@ -216,7 +250,7 @@ class ShiftReport:
         for i, name in enumerate(self.names):
             cells = [str(name), *(f"{p:.0f}" for p in self.percentile[i]),
                      f"{100 * self.exceed_fraction[i]:.1f}", f"{self.score[i]:+.2f}",
-                     "yes" if self.flagged[i] else "no"]
+                     "yes" if self.flagged[i] else "no verdict" if self._inconclusive(i) else "no"]
             rows.append("| " + " | ".join(cells) + " |")
         return "\n".join(rows)
 
@@ -232,7 +266,7 @@ class ShiftReference(BaseEstimator):
         Quantile of the pooled reference values for ``exceed_fraction``.
     flag_percentile : float in (0, 100], default=99
         An image is flagged when a statistic's percentile rank reaches it.
-    max_pooled : int, default=200_000
+    max_pooled : int >= 1, default=200_000
         Reference values kept (uniform subsample) for the pooled quantile.
     random_state : int, RandomState or None, default=0
         Subsampling of the pooled values.
@@ -281,8 +315,10 @@ class ShiftReference(BaseEstimator):
             raise ValueError(f"pixel_quantile must lie in (0, 1), got {self.pixel_quantile!r}")
         if not 0 < float(self.flag_percentile) <= 100:
             raise ValueError(f"flag_percentile must lie in (0, 100], got {self.flag_percentile!r}")
-        if int(self.max_pooled) < 1:
-            raise ValueError(f"max_pooled must be >= 1, got {self.max_pooled!r}")
+        mp = self.max_pooled
+        if isinstance(mp, (bool, np.bool_)) or not isinstance(mp, (int, np.integer)) or mp < 1:
+            raise ValueError(f"max_pooled must be an integer >= 1, got {mp!r}")
+        _check_percentiles(self.percentiles)
 
     def fit(self, values, *, groups=None, masks=None):
         """Store the statistics of the reference images.
@@ -299,6 +335,7 @@ class ShiftReference(BaseEstimator):
         self
         """
         self._check_params()
+        _as_batches(values, groups, masks, allow_inf=False)
         stats, names = batch_statistics(values, groups=groups, masks=masks, percentiles=self.percentiles)
         if len(stats) < 2:
             raise ValueError(f"a shift reference needs at least 2 reference images, got {len(stats)}")
@@ -339,18 +376,22 @@ class ShiftReference(BaseEstimator):
         percentile = 100.0 * (below + 0.5 * ties) / len(ref)
         z = (np.log(np.maximum(stats, _TINY)) - self.log_mean_) / self.log_std_
         score = z.mean(axis=1)
+        flagged = (percentile >= float(self.flag_percentile)).any(axis=1)
+        inconclusive = ~flagged & (percentile <= 100.0 - float(self.flag_percentile)).all(axis=1)
         exceed = np.array([float(np.mean(b > self.pixel_threshold_)) for b in batches])
         if names is None:
             names = [str(i) for i in range(len(batches))]
+        if isinstance(names, (str, bytes)):
+            raise ValueError(f"names must be a sequence of image names (a list of str), got the string {names!r}")
         names = [str(n) for n in names]
         if len(names) != len(batches):
             raise ValueError(f"{len(names)} names for {len(batches)} images")
         return ShiftReport(
             names=names, statistic_names=list(self.statistic_names_), statistics=stats,
             percentile=percentile, zscore=z, exceed_fraction=exceed, score=score,
-            flagged=(percentile >= float(self.flag_percentile)).any(axis=1),
-            pixel_quantile=float(self.pixel_quantile), n_reference=int(self.n_reference_),
+            flagged=flagged, pixel_quantile=float(self.pixel_quantile), n_reference=int(self.n_reference_),
             quantity=str(self.quantity), score_std=self.score_std_, tail_probability=norm.sf(score / self.score_std_),
+            inconclusive=inconclusive,
         )
 
 
@@ -393,6 +434,8 @@ def combine_shift_reports(reports, *, alpha=0.05) -> ShiftReport:
             raise ValueError(f"report of {r.quantity!r} is not a single-quantity report of ShiftReference.score")
     standardized = np.stack([r.score / r.score_std for r in reports])
     tail = np.minimum(1.0, len(reports) * np.min([r.tail_probability for r in reports], axis=0))
+    inconclusive = (tail > float(alpha)) & np.all(
+        [r.inconclusive if r.inconclusive is not None else np.zeros(len(names), bool) for r in reports], axis=0)
     return ShiftReport(
         names=list(names),
         statistic_names=[s for r in reports for s in r.statistic_names],
@@ -407,6 +450,7 @@ def combine_shift_reports(reports, *, alpha=0.05) -> ShiftReport:
         quantity="any of " + ", ".join(r.quantity for r in reports),
         tail_probability=tail,
         statistic_quantities=[r.quantity for r in reports for _ in r.statistic_names],
+        inconclusive=inconclusive,
     )
 
 

@@ -294,3 +294,45 @@ def test_stereo_combined_shift_reference(tiny_pipeline, tiny_stereo):
         shift_reference_from_embeddings(tiny_pipeline, quantity="any")
     with pytest.raises(ValueError, match="distinct"):
         shift_reference_from_dataset(tiny_pipeline, held_out, quantity=("tau2", "tau2"))
+
+
+# ------------------------------------------------------------------ issue 24
+def test_reference_refuses_infinite_values(reference_maps):
+    """S1: +inf in the reference (NUQ with prior_count=0 far away) is refused at fit; a new
+    image with inf values is scored as shifted, never NaN / "within the training range"."""
+    bad = [m.copy() for m in reference_maps]
+    bad[3][0, 0] = np.inf
+    with pytest.raises(ValueError, match="reference image/batch 3 has 1 infinite"):
+        ShiftReference().fit(bad)
+    ref = ShiftReference().fit(reference_maps)
+    far = np.full((16, 16), np.inf)
+    rep = ref.score([far])
+    assert rep.flagged[0] and not np.isnan(rep.score[0]) and "UNLIKE" in rep.summary_line(0)
+
+
+def test_below_every_reference_image_gives_no_verdict(reference_maps):
+    """S5: a reference near the quantity's ceiling cannot call a far lower image (an all-black
+    pair on the shipped model scores -33) "within the training range"."""
+    ref = ShiftReference().fit(reference_maps)
+    rep = ref.score([np.full((16, 16), 1e-3), reference_maps[0] * 1.01])
+    assert rep.inconclusive.tolist() == [True, False] and not rep.flagged.any()
+    assert "NO VERDICT" in rep.summary_line(0) and "within the training range" in rep.summary_line(1)
+    assert "no verdict" in rep.to_markdown()
+    combined = combine_shift_reports([rep, rep])
+    assert combined.inconclusive.tolist() == [True, False]
+
+
+def test_reference_parameters_and_roc_auc_inputs_are_checked(reference_maps):
+    """S12 (max_pooled=1.7 truncated, names="ab" split, roc_auc with NaN) and the weak
+    messages of max_pooled=None and percentiles="ab"."""
+    for bad in (1.7, None, True, 0):
+        with pytest.raises(ValueError, match="max_pooled must be an integer >= 1"):
+            ShiftReference(max_pooled=bad).fit(reference_maps)
+    for bad in ("ab", ["a"], 5):
+        with pytest.raises(ValueError, match="percentiles must be a sequence of numbers"):
+            ShiftReference(percentiles=bad).fit(reference_maps)
+    ref = ShiftReference().fit(reference_maps)
+    with pytest.raises(ValueError, match="names must be a sequence"):
+        ref.score(reference_maps[:2], names="ab")
+    with pytest.raises(ValueError, match="scores_negative has 1 NaN"):
+        roc_auc([np.nan, 0.1], [0.5])
