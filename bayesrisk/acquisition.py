@@ -24,6 +24,7 @@ __all__ = [
     "ACQUISITION_KINDS",
     "acquisition_scores",
     "rank_for_labeling",
+    "check_top_n",
     "ActiveLearningHistory",
     "active_learning_curve",
 ]
@@ -91,6 +92,14 @@ def _diverse_top(X_pool, score, n, factor, random_state):
     return picks[np.argsort(-score[picks], kind="stable")]
 
 
+def check_top_n(n, size):
+    """``n`` of a "top n" request: an integer in ``[0, size]`` (more than there are is refused,
+    never silently truncated). Returns it as an int."""
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not 0 <= n <= size:
+        raise ValueError(f"n must be an integer in [0, {size}] (the number of candidates), got {n!r}")
+    return int(n)
+
+
 def rank_for_labeling(estimator, X_pool, by="model", n=None, *, batch="top", diversity_factor=10,
                       random_state=None) -> np.ndarray:
     """Indices of the pool samples to label next, most informative first.
@@ -147,8 +156,7 @@ def rank_for_labeling(estimator, X_pool, by="model", n=None, *, batch="top", div
     order = np.argsort(-score, kind="stable")
     if n is None:
         return order
-    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not 0 <= n <= len(order):
-        raise ValueError(f"n must be an integer in [0, {len(order)}], got {n!r}")
+    check_top_n(n, len(order))
     if batch == "diverse" and by != "random":
         return _diverse_top(X_pool, score, int(n), float(diversity_factor), rng)
     return order[: int(n)]
@@ -248,6 +256,10 @@ def active_learning_curve(estimator, X_labeled, y_labeled, X_pool, y_pool, X_tes
     check_consistent_length(X_lab, y_lab)
     check_consistent_length(X_pool, y_pool)
     check_consistent_length(X_test, y_test)
+    for name, values in (("y_labeled", y_lab), ("y_pool", y_pool), ("y_test", y_test)):
+        if not np.all(np.isfinite(values)):
+            raise ValueError(f"{name} has {int(np.sum(~np.isfinite(values)))} NaN or infinite labels; "
+                             "the test error (and the refits) need finite labels")
     if len(X_lab) == 0:
         raise ValueError("the initial labelled set is empty")
     if batch_size * n_rounds > len(X_pool):

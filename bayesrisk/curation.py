@@ -24,6 +24,7 @@ from sklearn.model_selection import check_cv
 from sklearn.utils.validation import check_consistent_length, column_or_1d
 
 from .decomposition import UncertaintyDecomposition
+from .scorers import check_has_uncertainty, predict_uncertainty
 
 __all__ = [
     "out_of_fold_uncertainty",
@@ -77,11 +78,7 @@ def out_of_fold_uncertainty(estimator, X, y, *, cv=5, random_state=0, fit_params
     >>> oof.mean.shape, oof.data.shape
     ((120,), (120,))
     """
-    if not hasattr(estimator, "predict_uncertainty"):
-        raise TypeError(
-            f"{type(estimator).__name__} has no predict_uncertainty(X); curation needs an estimator "
-            "returning a bayesrisk UncertaintyDecomposition (e.g. BayesRiskRegressor)"
-        )
+    check_has_uncertainty(estimator)  # a Pipeline: its final step, as the scorers unwrap it
     y = column_or_1d(y, warn=True)
     check_consistent_length(X, y)
     n = len(y)
@@ -100,7 +97,7 @@ def out_of_fold_uncertainty(estimator, X, y, *, cv=5, random_state=0, fit_params
     seen = np.zeros(n, int)
     for train, test in cv.split(X, y):
         est = clone(estimator).fit(_take(X, train), y[train], **(fit_params or {}))
-        res = est.predict_uncertainty(_take(X, test))
+        res = predict_uncertainty(est, _take(X, test))
         for name in parts:
             value = getattr(res, name)
             if value is None:
@@ -224,7 +221,10 @@ class LabelNoiseReport:
         if threshold is not None:
             if fraction is not None or n is not None:
                 raise ValueError("pass only one of fraction, n or threshold")
-            return np.flatnonzero(~(self.score > float(threshold)))
+            thr = float(threshold)
+            if np.isnan(thr):
+                raise ValueError("threshold is NaN: no score is above or below it; give a number")
+            return np.flatnonzero(~(self.score > thr))
         drop = self.top(fraction=fraction, n=n)
         keep = np.ones(len(self), bool)
         keep[drop] = False

@@ -50,6 +50,7 @@ __all__ = [
     "UncertaintyScorer",
     "unwrap_pipeline",
     "predict_uncertainty",
+    "check_has_uncertainty",
     "predict_interval",
     "predict_mean_std",
     "get_scorer_dict",
@@ -120,12 +121,26 @@ def predict_uncertainty(estimator, X):
         When the (final) estimator has no ``predict_uncertainty``.
     """
     estimator, X = unwrap_pipeline(estimator, X)
-    if not hasattr(estimator, "predict_uncertainty"):
-        raise TypeError(
-            f"{type(estimator).__name__} has no predict_uncertainty(X); AUSE scorers need an "
-            "estimator returning a bayesrisk UncertaintyDecomposition"
-        )
+    check_has_uncertainty(estimator)
     return estimator.predict_uncertainty(X)
+
+
+def check_has_uncertainty(estimator):
+    """Refuse an estimator (a Pipeline: its final step) without ``predict_uncertainty``,
+    naming it and the wrapper that adds one. Returns the final step."""
+    from sklearn.pipeline import Pipeline
+
+    final = estimator
+    while isinstance(final, Pipeline):
+        final = final[-1]
+    if not hasattr(final, "predict_uncertainty"):
+        name = type(final).__name__
+        raise TypeError(
+            f"{name} has no predict_uncertainty(X): this needs an estimator returning a bayesrisk "
+            f"UncertaintyDecomposition; wrap it, e.g. BayesRiskRegressor({name}(...)) or "
+            f"CalibratedUncertaintyRegressor({name}(...))"
+        )
+    return final
 
 
 def predict_interval(estimator, X, confidence_level=0.95):

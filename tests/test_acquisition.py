@@ -147,3 +147,27 @@ def test_stereo_pairs_ranked_by_raw_tau2_when_calibration_has_no_model_part(tiny
     _, total = rank_pairs_for_labeling(pipe, tiny_stereo, by="total", statistic="p90")
     _, data = rank_pairs_for_labeling(tiny_pipeline, tiny_stereo, by="data", statistic="p90")
     np.testing.assert_allclose(total, 2.0 * data, rtol=1e-5)
+
+
+def test_messages_and_nan_labels(fitted):
+    """Issue 24: no "AUSE scorers" in rank_for_labeling's message; NaN labels refused (S12);
+    rank_pairs_for_labeling refuses n above the number of pairs like rank_for_labeling (S12)."""
+    from sklearn.linear_model import BayesianRidge
+
+    X = np.random.default_rng(0).uniform(size=(20, 2))
+    y = X[:, 0]
+    with pytest.raises(TypeError, match="BayesianRidge has no predict_uncertainty") as err:
+        rank_for_labeling(BayesianRidge().fit(X, y), X)
+    assert "AUSE" not in str(err.value)
+    y_test = y[15:].copy()
+    y_test[0] = np.nan
+    with pytest.raises(ValueError, match="y_test has 1 NaN"):
+        active_learning_curve(BayesRiskRegressor(Ridge()), X[:5], y[:5], X[5:15], y[5:15], X[15:], y_test,
+                              batch_size=2, n_rounds=1)
+
+
+def test_stereo_top_n_above_the_pairs_is_refused(tiny_pipeline, tiny_stereo):
+    from bayesrisk.stereo.tools import rank_pairs_for_labeling
+
+    with pytest.raises(ValueError, match=r"n must be an integer in \[0, 4\]"):
+        rank_pairs_for_labeling(tiny_pipeline, tiny_stereo, n=5)

@@ -125,3 +125,22 @@ def test_stereo_noisy_ground_truth_patch_stands_out(tiny_pipeline, tiny_stereo):
     assert sum(int(t.sum()) for t in top) == pytest.approx(patch.sum(), abs=2)
     assert top[1][patch].mean() > 3 * top[1][~patch].mean()
     assert "| 1 |" in report.to_markdown()
+
+
+def test_nan_threshold_and_pipelines(heteroscedastic):
+    """Issue 24: threshold=NaN kept everything (S12); a Pipeline the scorers unwrap was refused,
+    and a model without predict_uncertainty is told how to get one (weak message)."""
+    from sklearn.linear_model import BayesianRidge
+    from sklearn.pipeline import make_pipeline
+    from sklearn.preprocessing import StandardScaler
+
+    X, y, _ = heteroscedastic
+    report = rank_label_noise(_estimator(), X[:60], y[:60], cv=3)
+    with pytest.raises(ValueError, match="threshold is NaN"):
+        report.keep(threshold=float("nan"))
+    with pytest.raises(ValueError, match="threshold is NaN"):
+        filter_label_noise(_estimator(), X[:60], y[:60], threshold=np.nan, cv=3)
+    piped = rank_label_noise(make_pipeline(StandardScaler(), _estimator()), X[:60], y[:60], cv=3)
+    assert piped.score.shape == (60,)
+    with pytest.raises(TypeError, match=r"BayesianRidge has no predict_uncertainty.*BayesRiskRegressor\(BayesianRidge"):
+        rank_label_noise(make_pipeline(StandardScaler(), BayesianRidge()), X, y)

@@ -14,6 +14,7 @@ import numpy as np
 from sklearn.base import clone
 from sklearn.utils.validation import check_is_fitted
 
+from ..acquisition import check_top_n
 from ..curation import noise_scores
 from ..selection import accepted_pixels
 from ..shift import CombinedShiftReference, ShiftReference
@@ -202,6 +203,8 @@ def rank_pairs_for_labeling(pipe, dataset, *, by="model", statistic="mean", n=No
         raise ValueError(f"by must be 'model', 'total' or 'data', got {by!r}")
     if statistic not in _PAIR_STATISTICS:
         raise ValueError(f"statistic must be one of {_PAIR_STATISTICS}, got {statistic!r}")
+    if n is not None:
+        n = check_top_n(n, len(dataset))
     scores = []
     for _, name, _, pred in predict_dataset(pipe, dataset, calibrated=by != "model"):
         if by == "model":
@@ -209,7 +212,7 @@ def rank_pairs_for_labeling(pipe, dataset, *, by="model", statistic="mean", n=No
         scores.append(_pair_statistic(pred.decomposition.get(by), statistic))
     scores = np.array(scores)
     order = np.argsort(-scores, kind="stable")
-    return (order if n is None else order[: int(n)]), scores
+    return (order if n is None else order[:n]), scores
 
 
 # --------------------------------------------------------------------------- domain shift
