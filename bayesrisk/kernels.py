@@ -162,8 +162,10 @@ class PolynomialKernel(Kernel):
 
     Evaluated only on the query's nearest neighbours (found in the
     bandwidth-scaled Euclidean metric); ``<x, x_i>`` uses the *unscaled*
-    features. Negative values (odd degree) are clipped to weight 0, because a
-    smoother needs non-negative weights for the local variance to be a variance.
+    features. With an even integer degree a negative base gives a positive weight, as in
+    scikit-learn (``(-1)^2 = 1``); with an odd or non-integer degree negative values are
+    clipped to weight 0, because a smoother needs non-negative weights for the local
+    variance to be a variance.
 
     The kernel is not integrable, so ``C`` is undefined; the variance constant
     is **defined as 1** (so ``tau^2 = sigma^2 / (S + p_N)`` under both of NUQ's
@@ -205,8 +207,10 @@ class PolynomialKernel(Kernel):
     def log_weight(self, values):
         gamma = 1.0 if self.gamma is None else self.gamma
         base = gamma * np.asarray(values, dtype=np.float64) + self.coef0
+        degree = float(self.degree)
+        even = degree.is_integer() and int(degree) % 2 == 0
         with np.errstate(divide="ignore", invalid="ignore"):
-            out = self.degree * np.log(np.maximum(base, 0.0))
+            out = degree * np.log(np.abs(base) if even else np.maximum(base, 0.0))
         return out
 
     def log_normalizer(self, n_features):

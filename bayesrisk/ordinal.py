@@ -18,7 +18,7 @@ import numpy as np
 import torch
 from sklearn.base import BaseEstimator, RegressorMixin, TransformerMixin
 from sklearn.utils import check_random_state
-from sklearn.utils.validation import _check_sample_weight, check_is_fitted, validate_data
+from sklearn.utils.validation import _check_feature_names_in, _check_sample_weight, check_is_fitted, validate_data
 from torch import nn
 
 from ._validation import (
@@ -820,17 +820,17 @@ class OrdinalDistributionRegressor(RegressorMixin, TransformerMixin, BaseEstimat
         Parameters
         ----------
         input_features : array-like of str or None
-            Ignored apart from a length check against ``n_features_in_``.
+            Checked as scikit-learn's transformers do: its length against
+            ``n_features_in_`` and, when fitted on named columns, the names against
+            ``feature_names_in_``; not used otherwise.
 
         Returns
         -------
         ndarray of str
         """
         check_is_fitted(self, "module_")
-        if input_features is not None and len(input_features) != self.n_features_in_:
-            raise ValueError(
-                f"input_features should have length {self.n_features_in_}, got {len(input_features)}"
-            )
+        if input_features is not None or hasattr(self, "feature_names_in_"):
+            _check_feature_names_in(self, input_features)
         if self.embedding == "logits":
             width = self.n_bins
         else:

@@ -89,3 +89,15 @@ def test_callable_kernel_and_registry():
     with pytest.raises(TypeError, match="kernel must be"):
         get_kernel(3)
     assert issubclass(RBFKernel, Kernel)
+
+
+def test_polynomial_even_degree_matches_sklearn_on_negative_bases():
+    """Issue 24, S12: degree 2, coef0 0 on a negative inner product weighs (-1)^2 = 1 like
+    scikit-learn's polynomial_kernel; an odd degree still clips a negative weight to 0."""
+    from sklearn.metrics.pairwise import polynomial_kernel
+
+    x, s = np.array([[1.0, -2.0]]), np.array([[2.0, 1.5]])  # <x, s> = -1
+    ref = polynomial_kernel(x, s, degree=2, gamma=1.0, coef0=0.0)[0, 0]
+    got = np.exp(PolynomialKernel(degree=2, gamma=1.0, coef0=0.0).log_weight(np.array([-1.0])))[0]
+    assert ref == pytest.approx(1.0) and got == pytest.approx(ref)
+    assert np.exp(PolynomialKernel(degree=3, gamma=1.0, coef0=0.0).log_weight(np.array([-1.0])))[0] == 0.0

@@ -423,3 +423,18 @@ def test_point_estimate_is_inference_only_and_matches_the_distribution(bimodal_f
         bad.predict(Q)
     with pytest.raises(ValueError, match="point_estimate must be one of"):
         bad.set_params(point_estimate="max").predict_uncertainty(Q)
+
+
+def test_feature_names_out_checks_the_fitted_names():
+    """Issue 24, S12: input_features that differ from feature_names_in_ are refused (as by
+    scikit-learn's transformers), not silently accepted."""
+    pd = pytest.importorskip("pandas")
+    X, y = _toy()
+    df = pd.DataFrame(X, columns=[f"f{j}" for j in range(X.shape[1])])
+    reg = _small(max_epochs=1, random_state=0).fit(df, y)
+    out = reg.get_feature_names_out()
+    np.testing.assert_array_equal(reg.get_feature_names_out(list(df.columns)), out)
+    with pytest.raises(ValueError, match="feature_names_in_"):
+        reg.get_feature_names_out(["x"] * X.shape[1])
+    with pytest.raises(ValueError, match="input_features should have length"):
+        _small(max_epochs=1, random_state=0).fit(X, y).get_feature_names_out(["f0"])
