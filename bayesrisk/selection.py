@@ -403,6 +403,13 @@ def accepted_pixels(prediction, density, *, kind="total", mask=None) -> np.ndarr
     -------
     ndarray of bool, shape of the maps; per image exactly ``round(density * n)`` pixels.
 
+    Raises
+    ------
+    ValueError
+        When an image's map is constant over its eligible pixels and ``0 < density < 1``:
+        a constant map cannot rank pixels (e.g. ``kind="model"`` of a calibrated pipeline
+        with ``b = 0``, whose ``b tau^2`` is 0 everywhere; rank by ``prediction.tau2``).
+
     Examples
     --------
     >>> import numpy as np
@@ -422,6 +429,20 @@ def accepted_pixels(prediction, density, *, kind="total", mask=None) -> np.ndarr
     unc = np.asarray(decomposition.get(kind))
     if unc.ndim not in (2, 3):
         raise ValueError(f"expected (H, W) or (B, H, W) maps, got shape {unc.shape}")
+    cov = _check_fraction("density", density, closed_low=True)
+    valid = check_mask(mask, unc.shape, "the maps")
+    maps, masks = (unc, valid) if unc.ndim == 3 else (unc[None], None if valid is None else valid[None])
+    for i, m in enumerate(maps):
+        values = np.asarray(m if masks is None else m[masks[i]], dtype=np.float64)
+        n_accept = int(round(cov * values.size))
+        if 0 < n_accept < values.size and np.all(values == values.flat[0]):
+            hint = (" A calibrated pipeline whose model scale is b = 0 (the shipped model) predicts b tau^2 = 0 "
+                    "everywhere: rank by the raw tau^2, accept_mask(prediction.tau2, density), or use "
+                    "kind='total'." if kind == "model" else "")
+            raise ValueError(
+                f"the {kind!r} uncertainty of image {i} is constant ({values.flat[0]:g} on all {values.size} "
+                f"eligible pixels): it cannot rank pixels, and accepting {n_accept} of them would follow "
+                f"raster order.{hint}")
     return accept_mask(unc, density, mask=mask, per_image=unc.ndim == 3)
 
 

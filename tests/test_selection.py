@@ -191,3 +191,28 @@ def test_cli_predict_writes_accepted_mask(tiny_pipeline, tmp_path, capsys):
               "--out", str(out), "--accept-density", "1.5"])
     assert exc.value.code == 2
     assert "accept-density" in capsys.readouterr().err
+
+
+def test_accepted_pixels_refuses_a_constant_map():
+    """Issue 24, S4: the shipped model's calibrated model map is all 0 (b = 0); ranking it
+    accepted the top rows of the image (raster order). A synthetic prediction with b = 0."""
+    from bayesrisk.stereo.prediction import StereoPrediction
+
+    rng = np.random.default_rng(0)
+    data = rng.uniform(0.5, 2.0, (2, 6, 8))
+    res = UncertaintyDecomposition(mean=np.zeros((2, 6, 8)), data=data, model=np.zeros((2, 6, 8)))
+    pred = StereoPrediction(disparity=res.mean, data_uncertainty=data, model_uncertainty=res.model,
+                            lower=res.mean - 1, upper=res.mean + 1, confidence_level=0.9,
+                            raw_model_uncertainty=rng.uniform(1, 9, (2, 6, 8)))
+    with pytest.raises(ValueError, match=r"'model' uncertainty of image 0 is constant .*prediction\.tau2"):
+        accepted_pixels(pred, 0.5, kind="model")
+    assert accepted_pixels(pred, 0.5, kind="total").sum() == 48  # the other maps still rank
+    for density in (0.0, 1.0):  # nothing to rank: all or nothing
+        assert accepted_pixels(pred, density, kind="model").sum() == density * 96
+    # constant only outside the mask is fine
+    model = res.model.copy()
+    model[:, 0, :] = 5.0
+    mask = np.zeros((2, 6, 8), bool)
+    mask[:, :2] = True
+    ok = UncertaintyDecomposition(mean=res.mean, data=data, model=model)
+    assert accepted_pixels(ok, 0.5, kind="model", mask=mask).sum() == 16
