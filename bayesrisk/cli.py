@@ -305,7 +305,7 @@ def _cmd_evaluate(args) -> int:
     overlap = _training_overlap(pipe, dataset)
     if overlap and not args.allow_train_overlap:
         shown = ", ".join(overlap[:8]) + (f" and {len(overlap) - 8} more" if len(overlap) > 8 else "")
-        raise ValueError(f"{len(overlap)} of the {len(dataset)} evaluation pairs were used to train this model "
+        raise ValueError(f"{len(overlap)} of the {len(dataset)} evaluation pairs were used to train or calibrate this model "
                          f"({shown}); choose disjoint pairs (--scenes, another --subset/--seed or split), or pass "
                          "--allow-train-overlap to evaluate on training data knowingly")
     pipe.verbose = 0 if args.quiet else 1
@@ -324,12 +324,26 @@ def _cmd_evaluate(args) -> int:
     return 0
 
 
+#: lists of scenes in a recipe's provenance (``training_data_["data"]``, the shipped model's
+#: record) that the network was trained or calibrated on
+_RECIPE_SCENE_KEYS = ("real_scenes", "bundled_scenes", "calibration_scenes")
+
+
 def _training_overlap(pipe, dataset) -> list:
-    """Names of ``dataset`` items the pipeline was trained on (same dataset class), sorted."""
-    trained = getattr(pipe, "training_data_", None) or {}
-    if trained.get("dataset") != type(dataset).__name__ or not hasattr(dataset, "names"):
+    """Names of ``dataset`` items the pipeline was trained or calibrated on, sorted.
+
+    Read from both parts of ``training_data_``: the item names ``fit`` records (same dataset
+    class) and a recipe's provenance (the shipped model: its training and calibration scene
+    lists, matched by scene name, the last part of a ``"Middlebury2006/Cloth1_half"`` entry).
+    """
+    record = getattr(pipe, "training_data_", None) or {}
+    names = getattr(dataset, "names", None)
+    if not names:
         return []
-    return sorted(set(trained.get("names") or ()) & set(dataset.names))
+    used = set(record.get("names") or ()) if record.get("dataset") == type(dataset).__name__ else set()
+    data = record.get("data") if isinstance(record.get("data"), dict) else {}
+    scenes = {str(s).rsplit("/", 1)[-1] for key in _RECIPE_SCENE_KEYS for s in data.get(key) or ()}
+    return sorted(n for n in set(map(str, names)) if n in used or n.rsplit("/", 1)[-1] in scenes)
 
 
 def _message(exc) -> str:

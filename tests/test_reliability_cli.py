@@ -218,13 +218,13 @@ def test_evaluation_on_training_scenes_is_refused(tiny_pipeline, tmp_path, capsy
     model = pipe.save(tmp_path / "subset.bayesrisk")
     args = ["evaluate", str(model), "--dataset", "bundled", "--downscale", "4", "--max-disp", "16", "--quiet"]
     assert main([*args, "--subset", "2"]) == 2
-    assert "2 of the 2 evaluation pairs were used to train this model" in capsys.readouterr().err
+    assert "2 of the 2 evaluation pairs were used to train or calibrate this model" in capsys.readouterr().err
     pipe.training_data_ = {"dataset": "BundledMiddlebury", "names": ["tsukuba", "venus"]}
     model = pipe.save(tmp_path / "bundled.bayesrisk")
     args[1] = str(model)
     assert main([*args, "--scenes", "tsukuba,cones"]) == 2
     err = capsys.readouterr().err
-    assert "1 of the 2 evaluation pairs were used to train this model (tsukuba)" in err
+    assert "1 of the 2 evaluation pairs were used to train or calibrate this model (tsukuba)" in err
     assert "--allow-train-overlap" in err
     assert main([*args, "--scenes", "cones"]) == 0
     assert main([*args, "--scenes", "tsukuba", "--allow-train-overlap"]) == 0
@@ -271,3 +271,21 @@ def test_cli_resume_may_add_epochs(finished_run, tmp_path):
     assert [h["epoch"] for h in StereoUncertaintyPipeline.load(run / "model.bayesrisk").history_] == [0, 1]
     trained = StereoUncertaintyPipeline.load(run / "model.bayesrisk").training_data_
     assert trained == {"dataset": "BundledMiddlebury", "names": ["tsukuba", "venus"]}
+
+
+def test_shipped_model_record_guards_its_training_scenes(tiny_pipeline, tmp_path, capsys):
+    """Issue 24, S3: the guard read only fit's record, not a recipe's provenance, so the shipped
+    model was evaluated on its own training scene Cloth3 without a word."""
+    from bayesrisk.cli import _training_overlap
+    from bayesrisk.stereo import StereoUncertaintyPipeline
+    from bayesrisk.stereo.datasets import make_dataset
+
+    shipped = StereoUncertaintyPipeline.pretrained()
+    assert _training_overlap(shipped, make_dataset("bundled", scenes=["Cloth3", "cones"])) == ["Cloth3"]
+    pipe = StereoUncertaintyPipeline.load(tiny_pipeline.save(tmp_path / "m.bayesrisk"))
+    pipe.training_data_ = {"recipe": {"name": "x"}, "data": dict(shipped.training_data_["data"])}
+    model = pipe.save(tmp_path / "recipe.bayesrisk")
+    args = ["evaluate", str(model), "--dataset", "bundled", "--downscale", "4", "--max-disp", "16", "--quiet"]
+    assert main([*args, "--scenes", "Cloth3,Reindeer,cones"]) == 2
+    assert "2 of the 3 evaluation pairs were used to train or calibrate this model (Cloth3, Reindeer)" \
+        in capsys.readouterr().err
