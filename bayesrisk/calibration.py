@@ -273,11 +273,11 @@ def fit_risk_scales(parts, sq_err, test_level=0.05):
     return scales, info
 
 
-def _warn_infinite(n, level):
+def _warn_infinite(n, level, interval="(-inf, inf)"):
     warnings.warn(
         f"{n} calibration samples are too few for confidence_level={level}: the conformal "
         f"quantile needs ceil((n + 1) * level) <= n, i.e. n >= {int(np.ceil(level / (1 - level)))}"
-        "; the interval is (-inf, inf)",
+        f"; the interval is {interval}",
         InfiniteIntervalWarning,
         stacklevel=3,
     )

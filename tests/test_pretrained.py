@@ -1,6 +1,7 @@
 """The pieces behind the shipped model: real-scene loader, augmentation, inference scale,
 calibration, compact NUQ features, checkpoint -> pipeline, pretrained() and the recipe."""
 import copy
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -207,6 +208,27 @@ def test_calibrate_refuses_non_variance_data_maps(tiny_pipeline, tiny_stereo):
     pipe.data_uncertainty = "entropy"
     with pytest.raises(ValueError, match="variance"):
         pipe.calibrate(tiny_stereo)
+
+
+def test_too_few_calibration_scores_warn_and_pixels_per_image_is_named(tiny_pipeline, tiny_stereo):
+    """Issue 24: a level the scores cannot support gave [0, inf] silently (S6); the tabular
+    calibrator's InfiniteIntervalWarning now says so. pixels_per_image=0 blamed zero variances."""
+    from bayesrisk.calibration import InfiniteIntervalWarning
+
+    pipe = copy.copy(tiny_pipeline)
+    with pytest.raises(ValueError, match="pixels_per_image must be an integer >= 1"):
+        pipe.calibrate(tiny_stereo, pixels_per_image=0)
+    pipe.calibrate(tiny_stereo, pixels_per_image=1)  # 4 images: 4 scores
+    s = tiny_stereo[0]
+    with pytest.warns(InfiniteIntervalWarning, match=r"4 calibration samples .* \[0, inf\) px"):
+        pred = pipe.predict(s["left"], s["right"], confidence_level=0.9)
+    assert np.isinf(pred.upper).all()
+    pipe.calibrate(tiny_stereo)
+    with pytest.warns(InfiniteIntervalWarning):
+        pipe.predict(s["left"], s["right"], confidence_level=0.99999)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", InfiniteIntervalWarning)
+        pipe.predict(s["left"], s["right"], confidence_level=0.9)
 
 
 # ----------------------------------------------------------------------------- compact NUQ

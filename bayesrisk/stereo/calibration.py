@@ -18,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from ..calibration import conformal_rank, fit_risk_scales
+from ..calibration import _warn_infinite, conformal_rank, fit_risk_scales
 from ..decomposition import gaussian_interval
 
 __all__ = ["MAX_STORED_SCORES", "calibration_pixels", "fit_calibration", "conformal_quantile", "calibrated_maps",
@@ -83,9 +83,14 @@ def point_setting(params: dict) -> str:
 
 
 def conformal_quantile(scores, confidence_level: float) -> float:
-    """Split-conformal quantile of sorted ``scores`` at ``confidence_level`` (inf if too few)."""
+    """Split-conformal quantile of sorted ``scores`` at ``confidence_level``; with too few scores
+    for the level it is inf and an :class:`~bayesrisk.calibration.InfiniteIntervalWarning` says so
+    (as the tabular calibrator does)."""
     k = conformal_rank(len(scores), confidence_level)
-    return float("inf") if k > len(scores) else float(scores[k - 1])
+    if k > len(scores):
+        _warn_infinite(len(scores), confidence_level, interval="[0, inf) px")
+        return float("inf")
+    return float(scores[k - 1])
 
 
 def calibrated_maps(calibration: dict, mean, data, model, confidence_level):

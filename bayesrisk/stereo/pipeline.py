@@ -469,6 +469,10 @@ class StereoUncertaintyPipeline(BaseEstimator):
                              f"got {self.data_uncertainty!r}")
         if len(dataset) == 0:
             raise ValueError("the calibration dataset is empty")
+        if isinstance(pixels_per_image, bool) or not isinstance(pixels_per_image, (int, np.integer)) \
+                or pixels_per_image < 1:
+            raise ValueError(f"pixels_per_image must be an integer >= 1 (pixels drawn per calibration image), "
+                             f"got {pixels_per_image!r}")
         e, Z, names = calibration_pixels(lambda left, right: self.predict(left, right, calibrated=False), dataset,
                                          pixels_per_image=pixels_per_image, seed=self.random_state)
         self.calibration_ = dict(fit_calibration(e, Z, names, test_level=test_level),
