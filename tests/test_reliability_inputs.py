@@ -234,7 +234,7 @@ IMG = np.random.default_rng(1).integers(0, 256, (32, 64, 3), dtype=np.uint8)
 @pytest.mark.parametrize("left, right, exc, match", [
     (np.full((32, 64, 3), np.nan, np.float32), IMG, ValueError, "left contains NaN or inf"),
     (IMG, np.full((32, 64, 3), np.inf, np.float32), ValueError, "right contains NaN or inf"),
-    (IMG.astype(np.float32), IMG, ValueError, r"left float values must lie in \[0, 1\].*divide by 255"),
+    (IMG.astype(np.float32), IMG, ValueError, r"left float values of dtype float32 must lie in \[0, 1\].*divide by 255"),
     (IMG, IMG[:, :48], ValueError, "left and right images differ in shape"),
     (IMG[:8, :8], IMG[:8, :8], ValueError, "at least 16x16 px, got 8x8"),
     (IMG.astype(object), IMG, TypeError, "left must be a numeric image array, got dtype object"),
@@ -397,3 +397,16 @@ def test_pipeline_gray_left_colour_right_warns(pipe):
 def test_pipeline_evaluate_rejects_samples_without_gt(pipe):
     with pytest.raises(ValueError, match="has no ground truth"):
         pipe.evaluate(_Modified(_drop_gt))
+
+
+def test_pipeline_image_dtypes_issue24(pipe):
+    """Issue 24: a uint8 tensor is read like a uint8 array (it was told to "pass uint8 images");
+    an int64 array is named as such, not as "float values" (weak messages); a uint16 array of
+    8-bit values warns before it is divided by 65535 (S11)."""
+    ref = pipe.predict(IMG, IMG)
+    t = torch.from_numpy(IMG).permute(2, 0, 1)
+    np.testing.assert_array_equal(pipe.predict(t, t).disparity, ref.disparity)
+    with pytest.raises(ValueError, match=r"values of dtype int64 must lie in \[0, 1\].*as uint8"):
+        pipe.predict(IMG.astype(np.int64), IMG.astype(np.int64))
+    with pytest.warns(UserWarning, match=r"uint16 image whose values are all <= 255.*astype\(np.uint8\)"):
+        pipe.predict(IMG.astype(np.uint16), IMG.astype(np.uint16))

@@ -128,14 +128,20 @@ def image_pair(left, right):
 
 
 def to_image_tensor(image, name: str) -> torch.Tensor:
-    """(H, W), (H, W, 3) uint8/float array or (3, H, W)/(B, 3, H, W) tensor -> (B, 3, H, W) in [0, 1]."""
+    """(H, W), (H, W, 3) uint8/uint16/float array or (3, H, W)/(B, 3, H, W) uint8/float tensor ->
+    (B, 3, H, W) in [0, 1] (uint8 divided by 255, uint16 by 65535, floats as they are)."""
+    if torch.is_tensor(image):
+        dtype, integer = image.dtype, not (image.dtype.is_floating_point or image.dtype == torch.bool)
+    else:
+        dtype = np.asarray(image).dtype
+        integer = dtype.kind in "iu"
     if torch.is_tensor(image):
         t = image.detach().to("cpu")
         if t.ndim == 3:
             t = t.unsqueeze(0)
         if t.ndim != 4 or t.shape[1] not in (1, 3):
             raise ValueError(f"{name} tensor must be (3, H, W) or (B, 3, H, W), got shape {tuple(image.shape)}")
-        t = t.float()
+        t = t.float() / 255.0 if t.dtype == torch.uint8 else t.float()  # as a uint8 array, and torchvision's ToDtype(scale=True)
         if t.shape[1] == 1:
             t = t.expand(-1, 3, -1, -1)
     else:
@@ -147,6 +153,10 @@ def to_image_tensor(image, name: str) -> torch.Tensor:
         if arr.ndim != 3 or arr.shape[2] not in (3, 4):
             raise ValueError(f"{name} must be an (H, W) or (H, W, 3) image array, got shape {arr.shape}")
         arr = arr[..., :3]
+        if arr.dtype == np.uint16 and arr.size and arr.max() <= 255:
+            warnings.warn(f"{name} is a uint16 image whose values are all <= 255: it is read as 16-bit "
+                          "(divided by 65535, nearly black); if it holds 8-bit values pass "
+                          "image.astype(np.uint8)", UserWarning, stacklevel=4)
         scale = 255.0 if arr.dtype == np.uint8 else (65535.0 if arr.dtype == np.uint16 else 1.0)
         t = torch.from_numpy(np.ascontiguousarray(arr, dtype=np.float32) / scale).permute(2, 0, 1).unsqueeze(0)
     if t.shape[0] == 0:
@@ -156,8 +166,10 @@ def to_image_tensor(image, name: str) -> torch.Tensor:
     if not torch.isfinite(t).all():
         raise ValueError(f"{name} contains NaN or inf values")
     if t.min() < 0 or t.max() > 1:
+        hint = (f"an integer {dtype} image is read as is: if it holds 0..255 values pass it as uint8 "
+                "(.astype(np.uint8) / .to(torch.uint8))" if integer else "divide by 255 (or pass a uint8 image)")
         raise ValueError(
-            f"{name} float values must lie in [0, 1] (got {float(t.min()):.3g}..{float(t.max()):.3g}); "
-            "pass uint8 images or divide by 255"
+            f"{name} {'float ' if not integer else ''}values of dtype {dtype} must lie in [0, 1] "
+            f"(got {float(t.min()):.3g}..{float(t.max()):.3g}); {hint}"
         )
     return t
