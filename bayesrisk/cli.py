@@ -108,7 +108,22 @@ def _cmd_train(args) -> int:
     return 0
 
 
+def _is_model_file(path: Path) -> bool:
+    """A bayesrisk model (suffix, or a torch zip archive: no image format starts with 'PK')."""
+    if path.suffix == ".bayesrisk":
+        return True
+    try:
+        with open(path, "rb") as fh:
+            return path.is_file() and fh.read(4) == b"PK\x03\x04"
+    except OSError:
+        return False
+
+
 def _pairs(left: Path, right: Path):
+    for role, path in (("LEFT", left), ("RIGHT", right)):
+        if _is_model_file(path):
+            raise ValueError(f"{role} {path} is a model file, not an image: predict takes [MODEL] LEFT RIGHT, a pair "
+                             "of images (or two folders) after the optional model; is RIGHT missing?")
     if left.is_dir() != right.is_dir():
         raise ValueError("LEFT and RIGHT must both be files or both be folders")
     if not left.is_dir():
@@ -116,8 +131,13 @@ def _pairs(left: Path, right: Path):
             if not path.is_file():
                 raise FileNotFoundError(f"{role} image {path} " + ("is not a regular file" if path.exists() else "not found"))
         return [(left, right)]
-    pairs = []
+    pairs, by_stem = [], {}
     for lp in sorted(p for p in left.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES):
+        if lp.stem in by_stem:  # outputs are named by stem: a.png and a.jpg would write the same files
+            raise ValueError(f"{by_stem[lp.stem].name} and {lp.name} in {left} share the name {lp.stem!r}, so their "
+                             f"outputs ({lp.stem}_disparity.npy, ...) would be the same files; rename one or "
+                             "predict them separately")
+        by_stem[lp.stem] = lp
         pairs.append((lp, right / lp.name))
     if not pairs:
         raise ValueError(f"no images ({', '.join(sorted(IMAGE_SUFFIXES))}) in {left}")
@@ -258,7 +278,7 @@ def _cmd_predict(args) -> int:
     failures = 0
     for lp, rp in pairs:
         try:
-            left_img, right_img = read_image(lp), read_image(rp)
+            left_img, right_img = read_image(lp, allow_16bit=args.allow_16bit), read_image(rp, allow_16bit=args.allow_16bit)
             if args.disparity_only:
                 disparity = pipe.predict_disparity(left_img, right_img)
                 _write_pair(_pair_outputs({"disparity": disparity}, lp.stem, out, args), out, lp.stem, args.overwrite)
@@ -348,7 +368,8 @@ def _training_overlap(pipe, dataset) -> list:
 
 def _message(exc) -> str:
     """One-line message of an exception, with the library's ``overwrite=True`` advice said the CLI's way."""
-    text = str(exc)
+    text = str(exc.args[0]) if isinstance(exc, KeyError) and len(exc.args) == 1 else str(exc)  # no repr quotes
+    text = text.replace("pass allow_16bit=True", "pass --allow-16bit")
     if isinstance(exc, FileExistsError):
         text = text.replace("pass overwrite=True", "pass --overwrite")
         if "--overwrite" not in text:
@@ -466,6 +487,8 @@ def build_parser() -> argparse.ArgumentParser:
     predict.add_argument("--disparity-only", action="store_true",
                          help="write the disparity alone: the network and its point estimate, no uncertainty "
                               "maps (faster: no NUQ search, no PMF moments)")
+    predict.add_argument("--allow-16bit", action="store_true",
+                         help="read 16-bit images, scaled to 8 bits (round(v / 257)); refused by default")
     predict.add_argument("--overwrite", action="store_true", help="replace existing output files")
     predict.set_defaults(func=_cmd_predict)
 

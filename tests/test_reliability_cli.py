@@ -289,3 +289,52 @@ def test_shipped_model_record_guards_its_training_scenes(tiny_pipeline, tmp_path
     assert main([*args, "--scenes", "Cloth3,Reindeer,cones"]) == 2
     assert "2 of the 3 evaluation pairs were used to train or calibrate this model (Cloth3, Reindeer)" \
         in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------- issue 24
+def test_folder_stems_that_collide_are_refused(saved_model, pair, tmp_path, capsys):
+    """S8: a.png and a.jpg would write the same outputs; refused before anything is written."""
+    left, right = tmp_path / "L", tmp_path / "R"
+    left.mkdir(), right.mkdir()
+    img = cv2.imread(str(pair[0]))
+    for folder in (left, right):
+        cv2.imwrite(str(folder / "a.png"), img)
+        cv2.imwrite(str(folder / "a.jpg"), img)
+    out = tmp_path / "out"
+    assert main(["predict", str(saved_model), str(left), str(right), "--out", str(out)]) == 2
+    assert "a.jpg and a.png" in capsys.readouterr().err and not out.exists()
+
+
+def test_cli_messages_speak_the_cli(saved_model, pair, tmp_path, capsys):
+    """Weak messages: a 16-bit PNG names --allow-16bit (which now exists); MODEL LEFT without
+    RIGHT says a pair is expected; an unknown scene is printed without repr quotes."""
+    left16, right16 = tmp_path / "l16.png", tmp_path / "r16.png"
+    for src, dst in zip(pair, (left16, right16)):
+        cv2.imwrite(str(dst), cv2.imread(str(src)).astype(np.uint16) * 257)
+    out = tmp_path / "out"
+    assert main(["predict", str(saved_model), str(left16), str(right16), "--out", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert "pass --allow-16bit" in err and "allow_16bit=True" not in err
+    assert main(["predict", str(saved_model), str(left16), str(right16), "--out", str(out), "--allow-16bit"]) == 0
+    capsys.readouterr()
+    assert main(["predict", str(saved_model), str(pair[0]), "--out", str(tmp_path / "o2")]) == 2
+    assert "is a model file, not an image" in capsys.readouterr().err
+    assert main(["train", "--dataset", "bundled", "--scenes", "foo", "--out", str(tmp_path / "t"), "--epochs", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "foo" in err and not err.startswith("error: \"") and not err.startswith("error: '")
+
+
+@pytest.mark.skipif(__import__("torch").cuda.is_available(), reason="needs a CPU-only torch")
+def test_unavailable_device_is_named_up_front(saved_model, pair, tmp_path, capsys):
+    """C3: --device cuda on a CPU-only torch: one clear error (train, predict, check_params,
+    pretrained), not a traceback after the work started."""
+    from bayesrisk.stereo import StereoUncertaintyPipeline
+
+    with pytest.raises(ValueError, match="CUDA is not available"):
+        StereoUncertaintyPipeline(device="cuda").check_params()
+    with pytest.raises(ValueError, match="CUDA is not available"):
+        StereoUncertaintyPipeline.pretrained(device="cuda")
+    assert _predict(saved_model, pair, tmp_path / "o", "--device", "cuda") == 2
+    assert "CUDA is not available" in capsys.readouterr().err
+    assert main(["train", "--dataset", "bundled", "--out", str(tmp_path / "t"), "--device", "cuda:0"]) == 2
+    assert "CUDA is not available" in capsys.readouterr().err and not (tmp_path / "t").exists()

@@ -30,6 +30,7 @@ from sklearn.base import clone
 
 from .. import __version__
 from ..nuq import NUQKernelRegressor, TruncationWarning
+from .._validation import check_device
 from ..persistence import load_checked, save_checked
 from .models.gwcnet import GwcNet, GwcNetConfig
 
@@ -238,6 +239,8 @@ def _network(config: GwcNetConfig, state_dict, path) -> GwcNet:
 
 def load_pipeline(cls, path, *, device=None):
     """The ``cls`` pipeline written to ``path`` by :func:`save_pipeline` (any earlier layout)."""
+    if device is not None:
+        check_device(device)  # before the file is read: an unavailable device is named up front
     payload = load_checked(path, kind=PIPELINE_KIND)
     check_payload(payload, path, cls)
     payload = translate_payload(payload)

@@ -21,7 +21,7 @@ import torch.nn.functional as F
 from sklearn.base import BaseEstimator
 from sklearn.utils.validation import check_is_fitted
 
-from .._validation import check_confidence_level
+from .._validation import check_confidence_level, check_device
 from ..distribution import pmf_interval
 from .calibration import calibrated_maps, calibration_pixels, fit_calibration, point_setting
 from .config import PipelineConfig, route_params
@@ -224,6 +224,7 @@ class StereoUncertaintyPipeline(BaseEstimator):
         """Validate every parameter that needs no data, as :meth:`fit` does first, and return
         the network and training configurations they route to (:mod:`bayesrisk.stereo.config`)."""
         config = route_params(self.get_params(deep=False))
+        check_device(self.device)  # 'cuda' on a CPU-only torch: named here, not as a traceback mid-run
         self._strategies(config.network)
         check_max_auto_scale(self.max_auto_scale)
         if self.model_uncertainty == "nuq":
