@@ -410,3 +410,18 @@ def test_pipeline_image_dtypes_issue24(pipe):
         pipe.predict(IMG.astype(np.int64), IMG.astype(np.int64))
     with pytest.warns(UserWarning, match=r"uint16 image whose values are all <= 255.*astype\(np.uint8\)"):
         pipe.predict(IMG.astype(np.uint16), IMG.astype(np.uint16))
+
+
+def test_pipeline_evaluate_and_calibrate_take_numpy_samples(pipe):
+    """Issue 24, C4: sample dicts holding numpy arrays (not tensors) failed with `.numpy`."""
+    import copy
+
+    from bayesrisk.stereo import SyntheticStereo
+
+    ds = SyntheticStereo(2, height=32, width=64, max_disp=16, seed=3)
+    as_numpy = [{k: (v.permute(1, 2, 0).numpy() if k in ("left", "right") else v.numpy() if torch.is_tensor(v) else v)
+                 for k, v in ds[i].items()} for i in range(2)]  # (H, W, 3) images, (H, W) maps
+    ev = pipe.evaluate(as_numpy)
+    ref = pipe.evaluate(ds)
+    assert ev.summary()["epe"] == pytest.approx(ref.summary()["epe"])
+    copy.copy(pipe).calibrate(as_numpy)

@@ -20,6 +20,7 @@ import torch
 
 from ..calibration import _warn_infinite, conformal_rank, fit_risk_scales
 from ..decomposition import gaussian_interval
+from .evaluation import ground_truth
 
 __all__ = ["MAX_STORED_SCORES", "calibration_pixels", "fit_calibration", "conformal_quantile", "calibrated_maps",
            "point_setting"]
@@ -38,16 +39,15 @@ def calibration_pixels(predict, dataset, *, pixels_per_image, seed):
     errors, parts, names = [], [], []
     for i in range(len(dataset)):
         sample = dataset[i]
-        if "disparity" not in sample:
-            raise ValueError(f"calibration sample {i} has no ground truth ('disparity', 'valid')")
+        gt, valid = ground_truth(dict(sample, name=sample.get("name", i)), "calibration")
         pred = predict(sample["left"], sample["right"])
-        idx = np.flatnonzero(sample["valid"].numpy().ravel())
+        idx = np.flatnonzero(valid.ravel())
         if len(idx) == 0:
             continue
         rng = np.random.default_rng([int(seed), 7, i])
         if len(idx) > pixels_per_image:
             idx = np.sort(rng.choice(idx, int(pixels_per_image), replace=False))
-        errors.append(pred.disparity.ravel()[idx].astype(np.float64) - sample["disparity"].numpy().ravel()[idx])
+        errors.append(pred.disparity.ravel()[idx].astype(np.float64) - gt.ravel()[idx])
         cols = [pred.data_uncertainty.ravel()[idx]]
         if pred.model_uncertainty is not None:
             cols.append(pred.model_uncertainty.ravel()[idx])

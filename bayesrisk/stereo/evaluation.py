@@ -28,7 +28,7 @@ from ..decomposition import HALF_GAUSSIAN_FACTOR
 from ..metrics import ause_score, coverage_score, d1_error, epe, sparsification_curve
 from ..selection import aurc_score
 
-__all__ = ["evaluate_maps", "evaluate_prediction", "evaluate_predictor", "StereoEvaluation", "COLUMNS",
+__all__ = ["evaluate_maps", "evaluate_prediction", "evaluate_predictor", "ground_truth", "StereoEvaluation", "COLUMNS",
            "RANKING_COLUMNS", "PERCENT_KEYS", "format_markdown_table"]
 
 #: (key, header, format) of the table columns, in the paper's order.
@@ -167,6 +167,18 @@ class StereoEvaluation:
         return json.dumps(self.to_dict(), indent=2, default=float)
 
 
+def ground_truth(sample, what="evaluate") -> tuple:
+    """``(disparity float64 (H, W) px, valid bool (H, W))`` of a sample dict whose ``"disparity"``
+    and ``"valid"`` are tensors or numpy arrays; a clear error when either is missing."""
+    if "disparity" not in sample or "valid" not in sample:
+        raise ValueError(f"sample {sample.get('name', '')!s} has no ground truth: {what} needs 'disparity' and 'valid'")
+    arrays = []
+    for key in ("disparity", "valid"):
+        value = sample[key]
+        arrays.append(value.detach().cpu().numpy() if hasattr(value, "detach") else np.asarray(value))
+    return arrays[0].astype(np.float64, copy=False), arrays[1].astype(bool, copy=False)
+
+
 def evaluate_predictor(predict, dataset, name_prefix="", *, curves=True) -> StereoEvaluation:
     """Evaluate any ``predict(left, right) -> StereoPrediction``-like callable on ``dataset``.
 
@@ -180,7 +192,7 @@ def evaluate_predictor(predict, dataset, name_prefix="", *, curves=True) -> Ster
         t0 = time.perf_counter()
         p = predict(s["left"], s["right"])
         sec = time.perf_counter() - t0
-        evaluation.add(evaluate_maps(s["disparity"].numpy(), s["valid"].numpy(), p.disparity,
+        evaluation.add(evaluate_maps(*ground_truth(s), p.disparity,
                                      data=p.data_uncertainty, model=p.model_uncertainty, lower=p.lower,
                                      upper=p.upper, name=name_prefix + str(s.get("name", i)), seconds=sec,
                                      curves=curves))

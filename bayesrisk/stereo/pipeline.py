@@ -26,7 +26,7 @@ from ..distribution import pmf_interval
 from .calibration import calibrated_maps, calibration_pixels, fit_calibration, point_setting
 from .config import PipelineConfig, route_params
 from .embeddings import extract_embeddings
-from .evaluation import StereoEvaluation, evaluate_prediction
+from .evaluation import StereoEvaluation, evaluate_prediction, ground_truth
 from .inference import run_network
 from .inference_scale import check_max_auto_scale, disparity_to_input, maps_to_input, resize_images, resolve_scale
 from .inference_scale import resize_images as _resize, resize_map as _resize_map  # noqa: F401 (old names)
@@ -489,13 +489,12 @@ class StereoUncertaintyPipeline(BaseEstimator):
         evaluation = StereoEvaluation()
         for i in tqdm(range(len(dataset)), desc="evaluate", disable=not self.verbose, leave=False):
             sample = dataset[i]
-            if "disparity" not in sample:
-                raise ValueError(f"sample {i} has no ground truth; evaluate needs 'disparity' and 'valid'")
+            gt, valid = ground_truth(dict(sample, name=sample.get("name", i)))
             t0 = time.perf_counter()
             pred = self.predict(sample["left"], sample["right"], calibrated=calibrated)
             seconds = time.perf_counter() - t0
             evaluation.add(
-                evaluate_prediction(pred, sample["disparity"].numpy(), sample["valid"].numpy(),
+                evaluate_prediction(pred, gt, valid,
                                     name=sample.get("name", str(i)), seconds=seconds),
                 pred if keep_predictions else None,
             )
