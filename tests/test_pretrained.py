@@ -154,6 +154,23 @@ def test_enlarged_inference_and_the_auto_upper_limit(tiny_pipeline, tiny_stereo,
     assert pipeline_module.check_max_auto_scale(1) == 1.0
 
 
+def test_auto_scale_does_not_enlarge_very_elongated_pairs(tiny_pipeline, monkeypatch):
+    """Issue 24, Also: "auto" enlarged a 4000x64 pair 1.28 times (28 s against 3.5 s): beyond
+    AUTO_MAX_ASPECT it runs at 1 with a warning; a normal pair is enlarged as before."""
+    from bayesrisk.stereo import inference_scale as isc
+
+    monkeypatch.setattr(isc, "pmf_moments", lambda logits, centers, dim: (
+        torch.full(logits.shape[:dim] + logits.shape[dim + 1:], 1.0), None))
+    centers = torch.arange(16) + 0.5
+    normal = torch.rand(1, 3, 64, 256)
+    assert isc.resolve_scale("auto", tiny_pipeline._forward, normal, normal, centers, 16, 2.0) == 2.0
+    for shape in ((64, 8 * 64 + 16), (8 * 64 + 16, 64)):
+        wide = torch.rand(1, 3, *shape)
+        with pytest.warns(UserWarning, match=r"would enlarge this .* pair 2\.00 times.*inference_scale=<number>"):
+            assert isc.resolve_scale("auto", tiny_pipeline._forward, wide, wide, centers, 16, 2.0) == 1.0
+    assert isc.resolve_scale(2.0, tiny_pipeline._forward, wide, wide, centers, 16) == 2.0  # a number is obeyed
+
+
 def test_auto_scale_is_one_for_small_images(tiny_pipeline, tiny_stereo):
     pipe = copy.copy(tiny_pipeline)
     pipe.inference_scale = "auto"

@@ -10,8 +10,15 @@ gives scenes with small disparities more bins and more feature cells per pixel o
 "auto" runs a coarse pass at half size and picks the factor that brings the 98th percentile of
 the disparity to 80 % of ``max_disp``, within ``[max(0.2, 32 / min(H, W)), max_auto_scale]``
 (``max_auto_scale = 1``: never enlarge, the default); factors within 10 % of 1 become 1.
+"auto" never enlarges a pair whose longer side is more than ``AUTO_MAX_ASPECT`` times its shorter
+one (a ``UserWarning`` says so): the network's 3-D convolutions are several times slower per voxel
+on such thin cost volumes (a 64x2000 pair took 21 s at scale 1 against 8.8 s for 2000x64, and 47 s
+at the 1.5 that "auto" chose; docs/performance.md), so an enlargement there costs minutes for a
+marginal gain. Pass a number as ``inference_scale`` to enlarge anyway.
 """
 from __future__ import annotations
+
+import warnings
 
 import numpy as np
 import torch
@@ -19,10 +26,13 @@ import torch.nn.functional as F
 
 from ..distribution import pmf_moments
 
-__all__ = ["resize_images", "resize_map", "resolve_scale", "check_max_auto_scale", "maps_to_input", "disparity_to_input", "MAX_SCALE"]
+__all__ = ["resize_images", "resize_map", "resolve_scale", "check_max_auto_scale", "maps_to_input", "disparity_to_input",
+           "MAX_SCALE", "AUTO_MAX_ASPECT"]
 
 #: the largest resize factor accepted (an enlargement of 4 costs 16x the forward's time and memory)
 MAX_SCALE = 4.0
+#: "auto" does not enlarge pairs more elongated than this (longer side / shorter side)
+AUTO_MAX_ASPECT = 8.0
 
 
 def _is_number(value) -> bool:
@@ -73,6 +83,13 @@ def resolve_scale(inference_scale, forward, left, right, centers, max_disp, max_
         p98 = float(torch.quantile(mean.flatten()[:: max(1, mean.numel() // 200_000)], 0.98)) / coarse
         s = min(upper, 0.8 * float(max_disp) / max(p98, 1e-6))
         s = max(s, 32.0 / min(h, w), 0.2)
+        if s >= 1.1 and max(h, w) > AUTO_MAX_ASPECT * min(h, w):
+            warnings.warn(
+                f"inference_scale='auto' would enlarge this {h}x{w} pair {s:.2f} times; it is more than "
+                f"{AUTO_MAX_ASPECT:g} times longer than wide (or tall), where the network is several times slower "
+                "per pixel, so it runs at scale 1; pass inference_scale=<number> to enlarge it anyway",
+                UserWarning, stacklevel=4)
+            return 1.0
         return 1.0 if 0.9 <= s < 1.1 else float(s)
     if not _is_number(s) or not 0 < s <= MAX_SCALE:
         raise ValueError(f"inference_scale must be a number in (0, {MAX_SCALE:g}] or 'auto', got {s!r}")
