@@ -21,12 +21,12 @@ import torch.nn.functional as F
 from sklearn.base import BaseEstimator
 from sklearn.utils.validation import check_is_fitted
 
-from .._validation import check_confidence_level
+from .._validation import check_confidence_level, check_device
 from ..distribution import pmf_interval
 from .calibration import calibrated_maps, calibration_pixels, fit_calibration, point_setting
 from .config import PipelineConfig, route_params
 from .embeddings import extract_embeddings
-from .evaluation import StereoEvaluation, evaluate_prediction
+from .evaluation import StereoEvaluation, evaluate_prediction, ground_truth
 from .inference import run_network
 from .inference_scale import check_max_auto_scale, disparity_to_input, maps_to_input, resize_images, resolve_scale
 from .inference_scale import resize_images as _resize, resize_map as _resize_map  # noqa: F401 (old names)
@@ -237,6 +237,7 @@ class StereoUncertaintyPipeline(BaseEstimator):
         """Validate every parameter that needs no data, as :meth:`fit` does first, and return
         the network and training configurations they route to (:mod:`bayesrisk.stereo.config`)."""
         config = route_params(self.get_params(deep=False))
+        check_device(self.device)  # 'cuda' on a CPU-only torch: named here, not as a traceback mid-run
         self._strategies(config.network)
         check_max_auto_scale(self.max_auto_scale)
         if check_nuq_target(self.nuq_target) == "scaled_residual" and self.data_uncertainty != "variance":
@@ -506,6 +507,10 @@ class StereoUncertaintyPipeline(BaseEstimator):
                              f"got {self.data_uncertainty!r}")
         if len(dataset) == 0:
             raise ValueError("the calibration dataset is empty")
+        if isinstance(pixels_per_image, bool) or not isinstance(pixels_per_image, (int, np.integer)) \
+                or pixels_per_image < 1:
+            raise ValueError(f"pixels_per_image must be an integer >= 1 (pixels drawn per calibration image), "
+                             f"got {pixels_per_image!r}")
         e, Z, names = calibration_pixels(lambda left, right: self.predict(left, right, calibrated=False), dataset,
                                          pixels_per_image=pixels_per_image, seed=self.random_state)
         self.calibration_ = dict(fit_calibration(e, Z, names, test_level=test_level),
@@ -521,13 +526,12 @@ class StereoUncertaintyPipeline(BaseEstimator):
         evaluation = StereoEvaluation()
         for i in tqdm(range(len(dataset)), desc="evaluate", disable=not self.verbose, leave=False):
             sample = dataset[i]
-            if "disparity" not in sample:
-                raise ValueError(f"sample {i} has no ground truth; evaluate needs 'disparity' and 'valid'")
+            gt, valid = ground_truth(dict(sample, name=sample.get("name", i)))
             t0 = time.perf_counter()
             pred = self.predict(sample["left"], sample["right"], calibrated=calibrated)
             seconds = time.perf_counter() - t0
             evaluation.add(
-                evaluate_prediction(pred, sample["disparity"].numpy(), sample["valid"].numpy(),
+                evaluate_prediction(pred, gt, valid,
                                     name=sample.get("name", str(i)), seconds=seconds),
                 pred if keep_predictions else None,
             )
