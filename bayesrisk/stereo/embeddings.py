@@ -22,7 +22,10 @@ import torch.nn.functional as F
 from ..scale.sampling import sample_pixels
 from .inference import EMBEDDING_STRIDE, pad_to_multiple
 
-__all__ = ["cell_targets", "resize_ground_truth", "extract_embeddings"]
+__all__ = ["cell_targets", "cell_spread", "SCALED_RESIDUAL_FLOOR", "resize_ground_truth", "extract_embeddings"]
+
+#: floor of a cell's data variance (px**2) when residuals are divided by its square root
+SCALED_RESIDUAL_FLOOR = 0.01
 
 
 def cell_targets(disparity: torch.Tensor, valid: torch.Tensor):
@@ -33,6 +36,19 @@ def cell_targets(disparity: torch.Tensor, valid: torch.Tensor):
     valid = pad_to_multiple(valid, EMBEDDING_STRIDE, mode="zero")[0][None, None]
     frac = F.avg_pool2d(valid, EMBEDDING_STRIDE)[0, 0]
     return F.avg_pool2d(disp, EMBEDDING_STRIDE)[0, 0] / frac.clamp_min(1e-6), frac
+
+
+def cell_spread(data: torch.Tensor, grid) -> torch.Tensor:
+    """(B, h, w) mean data variance + ``SCALED_RESIDUAL_FLOOR`` (px**2) of each 1/4-grid cell of a
+    (B, H, W) data-variance map (:func:`cell_targets` over all pixels: the in-image pixels of edge
+    cells), on a ``grid`` (h, w) of at least ceil(H/4) x ceil(W/4) cells (extra cells repeat the
+    last one)."""
+    cells = torch.stack([cell_targets(d, torch.ones_like(d, dtype=torch.bool))[0] for d in data])
+    cells = cells.double() + SCALED_RESIDUAL_FLOOR
+    rows, cols = grid
+    cells = F.pad(cells[:, None], (0, max(0, cols - cells.shape[-1]), 0, max(0, rows - cells.shape[-2])),
+                  mode="replicate")[:, 0]
+    return cells[:, :rows, :cols]
 
 
 def resize_ground_truth(disparity: torch.Tensor, valid: torch.Tensor, size):
@@ -88,8 +104,6 @@ def extract_embeddings(forward, dataset, *, pixels_per_image, max_pixels, seed, 
             gt = torch.where(valid.bool(), point(logits)[0].float() - gt.float(), 0.0)
         mean, frac = cell_targets(gt, valid)
         if point is not None and spread is not None:
-            from .uncertainty import cell_spread
-
             mean = mean / torch.sqrt(cell_spread(spread(logits).float(), tuple(mean.shape))[0]).float()
         emb = emb[0, :, : frac.shape[0], : frac.shape[1]]
         pick = torch.from_numpy(sample_pixels((frac >= 0.5).numpy(), budget, seed=[int(seed), i]))

@@ -29,6 +29,7 @@ from sklearn.base import clone
 
 from ..distribution import POINT_ESTIMATES, pmf_confidence, pmf_entropy, pmf_point_estimate
 from ..nuq import NUQKernelRegressor
+from .embeddings import SCALED_RESIDUAL_FLOOR, cell_spread
 
 __all__ = ["UncertaintyMaps", "DataUncertainty", "PMFVariance", "PMFEntropy", "PMFConfidence",
            "DATA_UNCERTAINTIES", "make_data_uncertainty", "ModelUncertainty", "NoModelUncertainty", "NUQ_TARGETS",
@@ -151,8 +152,6 @@ NUQ_TARGETS = {"disparity": "tau**2 of the disparity's kernel regression (the pa
                "residual": "excess risk: the squared kernel mean of the network's residuals (its local bias)",
                "scaled_residual": "excess risk: the squared kernel mean of the residuals in units of the PMF's "
                                   "spread, times the cell's U_d"}
-#: floor of a cell's data variance (px**2) when residuals are divided by its square root
-SCALED_RESIDUAL_FLOOR = 0.01
 
 
 def check_nuq_target(target) -> str:
@@ -226,23 +225,6 @@ class NUQMaps(ModelUncertainty):
         model = F.interpolate(model, size=(gh * 4, gw * 4), mode="bilinear", align_corners=False)
         model = model[:, 0, : size[0], : size[1]].clamp_min(0)
         return (model, cells) if return_cells else model
-
-
-def cell_spread(data: torch.Tensor, grid) -> torch.Tensor:
-    """(B, h, w) float64 mean data variance + ``SCALED_RESIDUAL_FLOOR`` (px**2) of each 1/4-grid
-    cell of a (B, H, W) data-variance map (the in-image pixels of edge cells), on a ``grid``
-    (h, w) of at least ceil(H/4) x ceil(W/4) cells (extra cells repeat the last one)."""
-    from .inference import EMBEDDING_STRIDE, pad_to_multiple
-
-    b, h, w = data.shape
-    ones = torch.ones(b, 1, h, w, dtype=torch.float64)
-    padded = pad_to_multiple(data.double()[:, None], EMBEDDING_STRIDE, mode="zero")[0]
-    frac = F.avg_pool2d(pad_to_multiple(ones, EMBEDDING_STRIDE, mode="zero")[0], EMBEDDING_STRIDE)
-    cells = (F.avg_pool2d(padded, EMBEDDING_STRIDE) / frac)[:, 0] + SCALED_RESIDUAL_FLOOR
-    rows, cols = grid
-    cells = F.pad(cells[:, None], (0, max(0, cols - cells.shape[-1]), 0, max(0, rows - cells.shape[-2])),
-                  mode="replicate")[:, 0]
-    return cells[:, :rows, :cols]
 
 
 class MCDropoutMaps(ModelUncertainty):
