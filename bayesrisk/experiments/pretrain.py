@@ -79,10 +79,14 @@ class PretrainRecipe:
     init_weights: str | None = None
     #: extra ``StereoAugment`` keyword arguments (e.g. ``{"asymmetric_prob": 0.5}``)
     augment: dict = field(default_factory=dict)
+    #: extra street scenes (road, cars, poles, house fronts; ``render_street_scene``), rendered
+    #: at ``synthetic_size`` with seed ``seed + 1`` and added to the pool next to the others
+    n_street: int = 0
 
     #: fields added after the first runs, left out of :meth:`to_dict` at their defaults so that
     #: the stored recipe of an earlier run still compares equal
-    _LATER_DEFAULTS = {"lr_decay_epochs": None, "tsud_start": 0.5, "init_weights": None, "augment": {}}
+    _LATER_DEFAULTS = {"lr_decay_epochs": None, "tsud_start": 0.5, "init_weights": None, "augment": {},
+                       "n_street": 0}
 
     def to_dict(self) -> dict:
         out = json.loads(json.dumps(dataclasses.asdict(self)))
@@ -105,13 +109,17 @@ class PretrainRecipe:
 #: for 12 epochs (a new run: new optimizer, TSUD throughout, LR 5e-4 = real-v1's last, halved at 8)
 #: on data aimed at the out-of-domain groups: zoom down to 0.35 (more small disparities, ETH3D's
 #: 2-20 px), ground planes in half of the synthetic scenes (street scenes), independent colour
-#: jitter of the two views in half of the samples.
+#: jitter of the two views in half of the samples. ``real-v4`` fine-tunes ``real-v1`` the same
+#: way (8 epochs, LR 5e-4 halved at 6, TSUD throughout) with one change to its data: 100 street
+#: scenes (``render_street_scene``) added to the pool.
 RECIPES = {
     "real-v1": PretrainRecipe(),
     "real-v2": PretrainRecipe(name="real-v2", epochs=44, lr_decay_epochs=(15, 33), tsud_start=10 / 44),
     "real-v3": PretrainRecipe(name="real-v3", init_weights="real-v1", epochs=12, lr=5e-4, lr_decay_epochs=(8,),
                               tsud_start=0.0, scale_range=(0.35, 1.1), ground_prob=0.5,
                               augment={"asymmetric_prob": 0.5}),
+    "real-v4": PretrainRecipe(name="real-v4", init_weights="real-v1", epochs=8, lr=5e-4, lr_decay_epochs=(6,),
+                              tsud_start=0.0, n_street=100),
 }
 
 
@@ -139,12 +147,17 @@ def training_set(data_root, recipe: PretrainRecipe):
         max_disp=recipe.max_disp, seed=recipe.seed, texture_images=textures, with_occluded=False,
         ground_prob=recipe.ground_prob, thin_prob=recipe.thin_prob))
     real_cached = CachedDataset(ConcatDataset([real, bundled]))
+    if recipe.n_street:
+        synthetic = ConcatDataset([synthetic, CachedDataset(SyntheticStereo(
+            recipe.n_street, height=recipe.synthetic_size[0], width=recipe.synthetic_size[1],
+            max_disp=recipe.max_disp, seed=recipe.seed + 1, texture_images=textures, with_occluded=False,
+            street_prob=1.0))])
     pool = ConcatDataset([synthetic] + [real_cached] * recipe.real_repeats)
     augment = StereoAugment(recipe.crop_size, scale_range=recipe.scale_range, max_disp=recipe.max_disp,
                             **recipe.augment)
     described = {
         "real_scenes": list(TRAIN_SCENES), "bundled_scenes": list(BUNDLED_TRAIN_SCENES),
-        "synthetic_scenes": recipe.n_synthetic, "gt_offsets": GT_OFFSETS,
+        "synthetic_scenes": recipe.n_synthetic, "street_scenes": recipe.n_street, "gt_offsets": GT_OFFSETS,
         "calibration_scenes": list(CALIBRATION_SCENES),
         "validation_scenes": list(VAL_SCENES), "test_scenes": list(TEST_SCENES),
     }

@@ -33,7 +33,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-__all__ = ["SyntheticStereo", "render_scene", "sample_textures"]
+__all__ = ["SyntheticStereo", "render_scene", "render_street_scene", "sample_textures"]
 
 
 @functools.lru_cache(maxsize=1)
@@ -148,12 +148,73 @@ def _thin_mask(rng, h, w) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- rendering
-# Long on purpose (~110 lines): one pass over the scene's layers in the order of the random draws;
-# every seeded dataset (tests, demo, shipped recipe) depends on that order, so it is not split.
+def _compose_views(rng, layers, tex, masks, disp_c, h, w, cx, cy, d_lo, d_hi, photometric) -> dict:
+    """Render both views of planar layers by z-buffering (larger disparity = nearer).
+
+    ``layers`` are ``(a, b, c)`` planes ``d = a + b (x - cx) + c (y - cy)``; ``tex`` (n, h, wc, 3),
+    ``masks`` (n, h, wc) and ``disp_c`` (n, h, wc) live on the left-coordinate canvas; layer 0 is
+    the background and covers everything. Returns the :func:`render_scene` dict.
+    """
+    n = len(layers)
+    ys = np.arange(h, dtype=np.float32)[:, None]
+    # Left view: z-buffer at integer pixels.
+    zl = np.where(masks[:, :, :w] > 0.5, disp_c[:, :, :w], -np.inf)
+    zl[0] = disp_c[0, :, :w]
+    layer_l = np.argmax(zl, axis=0)
+    disp_l = np.take_along_axis(disp_c[:, :, :w], layer_l[None], 0)[0]
+    left = np.take_along_axis(tex[:, :, :w], layer_l[None, :, :, None], 0)[0]
+
+    # Right view: per layer, inverse-warp to left coordinates and z-buffer.
+    xr = np.arange(w, dtype=np.float32)[None, :]
+    map_y = np.broadcast_to(ys, (h, w)).astype(np.float32)
+    zr = np.empty((n, h, w), np.float32)
+    col_r = np.empty((n, h, w, 3), np.float32)
+    for i, (a, b, c) in enumerate(layers):
+        # xl - (a + b (xl - cx) + c (y - cy)) = xr  ->  xl = (xr + a - b cx + c (y - cy)) / (1 - b)
+        xl = (xr + a - b * cx + c * (ys - cy)) / (1.0 - b)
+        # Where the plane was clipped, fall back to the clipped constant (rare, harmless).
+        dl = np.clip(a + b * (xl - cx) + c * (ys - cy), d_lo, d_hi)
+        xl = (xr + dl).astype(np.float32)
+        map_x = np.ascontiguousarray(xl)
+        col_r[i] = cv2.remap(tex[i], map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        if i == 0:
+            zr[i] = dl
+        else:
+            m = cv2.remap(masks[i], map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                          borderValue=0)
+            zr[i] = np.where(m > 0.5, dl, -np.inf)
+    layer_r = np.argmax(zr, axis=0)
+    right = np.take_along_axis(col_r, layer_r[None, :, :, None], 0)[0]
+
+    # Occlusion: the match x - d leaves the image or falls on another layer (either neighbour).
+    xm = np.arange(w, dtype=np.float32)[None, :] - disp_l
+    x0 = np.floor(xm).astype(np.int64)
+    x1 = x0 + 1
+    rows = np.broadcast_to(np.arange(h)[:, None], (h, w))
+    inside = x0 >= 0
+    x0c, x1c = np.clip(x0, 0, w - 1), np.clip(x1, 0, w - 1)
+    same = (layer_r[rows, x0c] == layer_l) & (layer_r[rows, x1c] == layer_l)
+    occluded = ~(inside & same)
+
+    if photometric:
+        left = _photometric(rng, left)
+        right = _photometric(rng, right)
+    return {
+        "left": np.clip(left, 0, 1).astype(np.float32),
+        "right": np.clip(right, 0, 1).astype(np.float32),
+        "disparity": disp_l.astype(np.float32),
+        "occluded": occluded,
+        "layer": layer_l.astype(np.int16),
+    }
+
+
+# One pass over the scene's layers in the order of the random draws: every seeded dataset (tests,
+# demo, shipped recipe) depends on that order.
 def render_scene(rng: np.random.Generator, height: int = 128, width: int = 160,
                  max_disp: float = 48, textures="natural", texture_images=None,
                  n_objects=(3, 8), textureless_prob=0.15, repeated_prob=0.15,
-                 slant_prob=0.5, photometric=True, ground_prob=0.0, thin_prob=0.0) -> dict:
+                 slant_prob=0.5, photometric=True, ground_prob=0.0, thin_prob=0.0,
+                 street_prob=0.0) -> dict:
     """Render one random scene.
 
     Parameters
@@ -183,6 +244,9 @@ def render_scene(rng: np.random.Generator, height: int = 128, width: int = 160,
     thin_prob : float
         Per-object probability of a thin bar (2-6 px wide) instead of a blob. 0 (default) keeps
         the older generator exactly.
+    street_prob : float
+        Probability that the scene is a street scene instead (:func:`render_street_scene`).
+        0 (default) keeps the older generator exactly.
 
     Returns
     -------
@@ -196,6 +260,8 @@ def render_scene(rng: np.random.Generator, height: int = 128, width: int = 160,
         raise ValueError(f"textures must be 'natural' or 'noise', got {textures!r}")
     if max_disp < 4:
         raise ValueError(f"max_disp must be >= 4, got {max_disp}")
+    if street_prob > 0 and rng.random() < street_prob:
+        return render_street_scene(rng, h, w, max_disp, texture_images, photometric)
     sources = ()
     if textures == "natural":
         sources = sample_textures() + tuple(_as_texture(t) for t in (texture_images or ()))
@@ -250,55 +316,115 @@ def render_scene(rng: np.random.Generator, height: int = 128, width: int = 160,
             masks[i] = _shape_mask(rng, h, wc, (0, wc), (0, h), (0.1 * s, 0.45 * s))
         disp_c[i] = np.clip(a + b * (xs_c - cx) + c * (ys - cy), d_lo, d_hi)
 
-    # Left view: z-buffer at integer pixels.
-    zl = np.where(masks[:, :, :w] > 0.5, disp_c[:, :, :w], -np.inf)
-    zl[0] = disp_c[0, :, :w]
-    layer_l = np.argmax(zl, axis=0)
-    disp_l = np.take_along_axis(disp_c[:, :, :w], layer_l[None], 0)[0]
-    left = np.take_along_axis(tex[:, :, :w], layer_l[None, :, :, None], 0)[0]
+    return _compose_views(rng, layers, tex, masks, disp_c, h, w, cx, cy, d_lo, d_hi, photometric)
 
-    # Right view: per layer, inverse-warp to left coordinates and z-buffer.
-    xr = np.arange(w, dtype=np.float32)[None, :]
-    map_y = np.broadcast_to(ys, (h, w)).astype(np.float32)
-    zr = np.empty((n, h, w), np.float32)
-    col_r = np.empty((n, h, w, 3), np.float32)
+def _street_ground_texture(rng, sources, h, wc, horizon, x_vp, k, d_bottom) -> np.ndarray:
+    """Road texture seen in perspective, with lane markings, on the left canvas (h, wc, 3).
+
+    A ground point of lateral offset X and depth Z (both in camera heights) appears at
+    ``y - horizon = 1 / Z`` (times ``1 / k`` px per unit disparity) and ``x - x_vp = X / Z``; the
+    texture is sampled at ``(X, Z)`` so it is foreshortened towards the horizon as a real road.
+    """
+    ys = np.arange(h, dtype=np.float32)[:, None]
+    xs = np.arange(wc, dtype=np.float32)[None, :]
+    dy = np.maximum(ys - horizon, 0.5)
+    lateral = (xs - x_vp) / dy  # X, camera heights
+    depth = 1.0 / dy  # Z up to a constant
+    src = (_noise_texture(rng, 256, 256) * rng.uniform(0.2, 0.6) + rng.uniform(0.2, 0.5)
+           if rng.random() < 0.5 else _natural_texture(rng, sources, 256, 256))
+    # one texture px per image px at the bottom row
+    su, sv = (h - horizon) * rng.uniform(0.5, 1.0), (h - horizon) ** 2 * rng.uniform(0.5, 1.0)
+    map_x = np.ascontiguousarray(lateral * su + rng.uniform(0, 256), dtype=np.float32)
+    map_y = np.ascontiguousarray(np.broadcast_to(depth * sv + rng.uniform(0, 256), (h, wc)), dtype=np.float32)
+    tex = cv2.remap(src, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+    for _ in range(int(rng.integers(0, 4))):  # dashed or solid lane lines at a fixed X
+        x_line, half_width = rng.uniform(-2.5, 2.5), rng.uniform(0.04, 0.08)
+        line = np.abs(lateral - x_line) < half_width
+        if rng.random() < 0.6:
+            line &= np.mod(depth * (h - horizon) * rng.uniform(0.3, 0.6), 1.0) < 0.5
+        tex[line] = rng.uniform(0.75, 0.95)
+    return tex
+
+
+def render_street_scene(rng: np.random.Generator, height: int = 128, width: int = 160,
+                        max_disp: float = 48, texture_images=None, photometric=True) -> dict:
+    """Render one random street scene: road, sky, house fronts, cars and poles.
+
+    A camera at height 1 above a flat road: the road's disparity grows linearly from 0 at the
+    horizon row to up to ``max_disp`` at the bottom (``d = k (y - horizon)``) and its texture is
+    foreshortened accordingly (lane markings included); above the horizon a nearly flat sky at
+    the smallest disparity. House fronts run along the road on either side (vertical planes
+    whose disparity grows linearly away from the vanishing point, ``d = s |x - x_vp|``), cars
+    are fronto-parallel boxes standing on the road (a body and a cabin, dark windows) and poles
+    thin vertical bars, each as tall and wide as its distance makes it. Occlusions between all
+    of them come from the same z-buffer as :func:`render_scene`, whose dict this returns.
+    """
+    h, w = int(height), int(width)
+    sources = sample_textures() + tuple(_as_texture(t) for t in (texture_images or ()))
+    d_lo, d_hi = 0.5, float(max_disp) - 1.0
+    margin = int(math.ceil(d_hi)) + 2
+    wc = w + margin
+    ys = np.arange(h, dtype=np.float32)[:, None]
+    xs_c = np.arange(wc, dtype=np.float32)[None, :]
+    cx, cy = w / 2.0, h / 2.0
+    horizon = rng.uniform(0.25, 0.5) * h
+    x_vp = cx + rng.uniform(-0.15, 0.15) * w
+    d_bottom = rng.uniform(0.4, 0.97) * d_hi
+    k = d_bottom / (h - 1 - horizon)  # road disparity per row below the horizon
+
+    def ground_row(d):  # the row where the road has disparity d
+        return horizon + d / k
+
+    layers, tex, masks = [], [], []
+
+    def add(plane, texture, mask):
+        layers.append(plane)
+        tex.append(cv2.GaussianBlur(texture.astype(np.float32), (0, 0), 0.8))
+        masks.append(mask.astype(np.float32))
+
+    sky = _flat_texture(rng, h, wc) * 0.4 + rng.uniform(0.5, 0.9)
+    add((d_lo, 0.0, 0.0), np.clip(sky, 0, 1), np.ones((h, wc)))
+    add((k * (cy - horizon), 0.0, k),
+        _street_ground_texture(rng, sources, h, wc, horizon, x_vp, k, d_bottom),
+        np.broadcast_to(ys > horizon, (h, wc)))
+    for side in (-1.0, 1.0):  # house fronts at lateral distance 2-8 camera heights
+        if rng.random() < 0.7:
+            s = k / rng.uniform(2.0, 8.0)
+            d = np.clip(side * s * (xs_c - x_vp), 0, None)
+            top = horizon - rng.uniform(1.0, 8.0) * d / k  # 2-9 camera heights tall
+            x0, x1 = sorted(x_vp + side * rng.uniform(0.02, 1.2, size=2) * w)
+            mask = (ys >= top) & (xs_c >= x0) & (xs_c <= x1) & (d > d_lo)
+            add((side * s * (cx - x_vp), side * s, 0.0), _natural_texture(rng, sources, h, wc), mask)
+    for _ in range(int(rng.integers(0, 5))):  # cars: 1.5 x (1.6-4.5) camera-height boxes
+        d = rng.uniform(0.1, 0.9) * d_bottom
+        row, scale = ground_row(d), d / k
+        if row >= h + 0.3 * scale:
+            continue
+        xc = x_vp + rng.uniform(-4.0, 4.0) * scale
+        half, body = rng.uniform(0.8, 2.2) * scale / 2, rng.uniform(0.45, 0.6) * scale
+        mask = np.zeros((h, wc), np.uint8)
+        cv2.rectangle(mask, (int(xc - half), int(row - body)), (int(xc + half), int(row)), 1, -1)
+        cabin = (int(xc - half * 0.7), int(row - body - 0.4 * scale), int(xc + half * 0.7), int(row - body))
+        cv2.rectangle(mask, cabin[:2], cabin[2:], 1, -1)
+        paint = _flat_texture(rng, h, wc) if rng.random() < 0.6 else _natural_texture(rng, sources, h, wc)
+        paint[cabin[1]:cabin[3], max(cabin[0], 0):max(cabin[2], 0)] *= rng.uniform(0.2, 0.5)
+        add((d, 0.0, 0.0), paint, mask)
+    for _ in range(int(rng.integers(0, 4))):  # poles: 0.1 wide, 3-6 camera heights tall
+        d = rng.uniform(0.1, 0.9) * d_bottom
+        row, scale = ground_row(d), d / k
+        xc = x_vp + rng.choice([-1.0, 1.0]) * rng.uniform(1.0, 5.0) * scale
+        mask = np.zeros((h, wc), np.uint8)
+        thickness = max(2, int(round(0.1 * scale)))
+        cv2.line(mask, (int(xc), int(row)), (int(xc), int(row - rng.uniform(3.0, 6.0) * scale)), 1, thickness)
+        texture = _flat_texture(rng, h, wc) if rng.random() < 0.5 else _natural_texture(rng, sources, h, wc)
+        add((d, 0.0, 0.0), texture, mask)
+
+    n = len(layers)
+    disp_c = np.empty((n, h, wc), np.float32)
     for i, (a, b, c) in enumerate(layers):
-        # xl - (a + b (xl - cx) + c (y - cy)) = xr  ->  xl = (xr + a - b cx + c (y - cy)) / (1 - b)
-        xl = (xr + a - b * cx + c * (ys - cy)) / (1.0 - b)
-        # Where the plane was clipped, fall back to the clipped constant (rare, harmless).
-        dl = np.clip(a + b * (xl - cx) + c * (ys - cy), d_lo, d_hi)
-        xl = (xr + dl).astype(np.float32)
-        map_x = np.ascontiguousarray(xl)
-        col_r[i] = cv2.remap(tex[i], map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        if i == 0:
-            zr[i] = dl
-        else:
-            m = cv2.remap(masks[i], map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                          borderValue=0)
-            zr[i] = np.where(m > 0.5, dl, -np.inf)
-    layer_r = np.argmax(zr, axis=0)
-    right = np.take_along_axis(col_r, layer_r[None, :, :, None], 0)[0]
-
-    # Occlusion: the match x - d leaves the image or falls on another layer (either neighbour).
-    xm = np.arange(w, dtype=np.float32)[None, :] - disp_l
-    x0 = np.floor(xm).astype(np.int64)
-    x1 = x0 + 1
-    rows = np.broadcast_to(np.arange(h)[:, None], (h, w))
-    inside = x0 >= 0
-    x0c, x1c = np.clip(x0, 0, w - 1), np.clip(x1, 0, w - 1)
-    same = (layer_r[rows, x0c] == layer_l) & (layer_r[rows, x1c] == layer_l)
-    occluded = ~(inside & same)
-
-    if photometric:
-        left = _photometric(rng, left)
-        right = _photometric(rng, right)
-    return {
-        "left": np.clip(left, 0, 1).astype(np.float32),
-        "right": np.clip(right, 0, 1).astype(np.float32),
-        "disparity": disp_l.astype(np.float32),
-        "occluded": occluded,
-        "layer": layer_l.astype(np.int16),
-    }
+        disp_c[i] = np.clip(a + b * (xs_c - cx) + c * (ys - cy), d_lo, d_hi)
+    return _compose_views(rng, layers, np.stack(tex), np.stack(masks), disp_c, h, w, cx, cy, d_lo, d_hi,
+                          photometric)
 
 
 def _photometric(rng, img: np.ndarray) -> np.ndarray:
@@ -335,6 +461,9 @@ class SyntheticStereo(Dataset):
     photometric : bool, default True
     ground_prob, thin_prob : float, default 0
         Street-like ground plane backgrounds and thin bars (see :func:`render_scene`).
+    street_prob : float, default 0
+        Fraction of street scenes (road, sky, house fronts, cars, poles;
+        :func:`render_street_scene`).
     with_occluded : bool, default True
         Add the ``occluded`` mask to each item (set False to yield only the contract's keys,
         e.g. to batch synthetic and real samples together with the default collate).
@@ -358,7 +487,8 @@ class SyntheticStereo(Dataset):
     def __init__(self, n_scenes, height=128, width=160, max_disp=48, seed=0,
                  textures="natural", texture_images=None, n_objects=(3, 8),
                  textureless_prob=0.15, repeated_prob=0.15, slant_prob=0.5,
-                 photometric=True, with_occluded=True, transform=None, ground_prob=0.0, thin_prob=0.0):
+                 photometric=True, with_occluded=True, transform=None, ground_prob=0.0, thin_prob=0.0,
+                 street_prob=0.0):
         if int(n_scenes) < 1:
             raise ValueError(f"n_scenes must be >= 1, got {n_scenes}")
         if textures not in ("natural", "noise"):
@@ -383,6 +513,7 @@ class SyntheticStereo(Dataset):
         self.photometric = bool(photometric)
         self.ground_prob = float(ground_prob)
         self.thin_prob = float(thin_prob)
+        self.street_prob = float(street_prob)
         self.with_occluded = bool(with_occluded)
         self.transform = transform
 
@@ -397,7 +528,7 @@ class SyntheticStereo(Dataset):
         return render_scene(rng, self.height, self.width, self.max_disp, self.textures,
                             self.texture_images, self.n_objects, self.textureless_prob,
                             self.repeated_prob, self.slant_prob, self.photometric,
-                            self.ground_prob, self.thin_prob)
+                            self.ground_prob, self.thin_prob, self.street_prob)
 
     def __getitem__(self, index: int) -> dict:
         if -self.n_scenes <= index < 0:
