@@ -59,3 +59,21 @@ def test_texture_images_and_errors():
         SyntheticStereo(1, textures="dots")
     with pytest.raises(IndexError):
         SyntheticStereo(2)[5]
+
+
+def test_street_scenes_geometry():
+    """Street scenes: the GT explains the views, the road's disparity grows towards the bottom
+    (largest near the bottom, sky smallest at the top), and street_prob=0 leaves the old scenes."""
+    ds = SyntheticStereo(4, height=96, width=192, max_disp=64, seed=5, street_prob=1.0, photometric=False)
+    for i in range(4):
+        s = ds[i]
+        e, e0 = _warp_errors(s)
+        assert e < 0.25 * e0 and e < 0.04, (i, e, e0)
+        d = s["disparity"].numpy()
+        assert np.median(d[0]) < 0.25 * d[-1].max() and d[-1].max() > 0.3 * 63, (i, np.median(d[0]), d[-1].max())
+        assert (d > 0).all() and (d < 64).all()
+    old = SyntheticStereo(2, height=64, width=96, max_disp=32, seed=7)[1]
+    assert torch.equal(old["left"], SyntheticStereo(2, height=64, width=96, max_disp=32, seed=7, street_prob=0.0)[1]["left"])
+    mixed = SyntheticStereo(40, height=32, width=64, max_disp=16, seed=2, street_prob=0.5)
+    sky = [float((mixed[i]["disparity"][0] == 0.5).float().mean()) for i in range(40)]
+    assert 5 < sum(f > 0.3 for f in sky) < 35  # about half are streets (the sky at 0.5 px)

@@ -110,7 +110,7 @@ class PretrainRecipe:
 #: on data aimed at the out-of-domain groups: zoom down to 0.35 (more small disparities, ETH3D's
 #: 2-20 px), ground planes in half of the synthetic scenes (street scenes), independent colour
 #: jitter of the two views in half of the samples. ``real-v4`` fine-tunes ``real-v1`` the same
-#: way (8 epochs, LR 5e-4 halved at 6, TSUD throughout) with one change to its data: 100 street
+#: way (5 epochs, LR 5e-4 halved at 4, TSUD throughout) with one change to its data: 100 street
 #: scenes (``render_street_scene``) added to the pool.
 RECIPES = {
     "real-v1": PretrainRecipe(),
@@ -118,7 +118,7 @@ RECIPES = {
     "real-v3": PretrainRecipe(name="real-v3", init_weights="real-v1", epochs=12, lr=5e-4, lr_decay_epochs=(8,),
                               tsud_start=0.0, scale_range=(0.35, 1.1), ground_prob=0.5,
                               augment={"asymmetric_prob": 0.5}),
-    "real-v4": PretrainRecipe(name="real-v4", init_weights="real-v1", epochs=8, lr=5e-4, lr_decay_epochs=(6,),
+    "real-v4": PretrainRecipe(name="real-v4", init_weights="real-v1", epochs=5, lr=5e-4, lr_decay_epochs=(4,),
                               tsud_start=0.0, n_street=100),
 }
 
