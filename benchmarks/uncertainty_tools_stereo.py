@@ -23,7 +23,7 @@ shipped model instead (no training; :func:`shift_pretrained`): in-domain = the 9
 Middlebury scenes it never trained on, out-of-domain = the KITTI 2012 street frame and the
 ETH3D playground (each with non-overlapping crops), procedural scenes with noise textures,
 random-dot pairs; AUROC and flag rates per kind, for ``quantity="tau2"``, ``"distance"``,
-``"data"`` and their combinations (``"any"``) (~3-4 min on one core).
+``"data"``, ``"model"`` and their combinations (``"any"``) (~3-4 min on one core).
 
     python benchmarks/uncertainty_tools_stereo.py --quick   # ~1-2 min on one core
     python benchmarks/uncertainty_tools_stereo.py           # more scenes and epochs
@@ -146,7 +146,9 @@ def shift_pretrained(data_root, features_out=None):
         names.append(name)
         values["tau2"].append(np.asarray(dec.model, np.float64))
         values["distance"].append(dist)
-        values["data"].append(shift_values(pipe, sample["left"], sample["right"], quantity="data"))
+        maps = shift_values(pipe, sample["left"], sample["right"], quantity=("data", "model"))
+        values["data"].append(maps["data"])
+        values["model"].append(maps["model"])
         diag.append([kind, name, f"{np.mean(dist):.2f}", f"{np.percentile(dist, 99):.2f}",
                      f"{np.mean(dec.model):.3g}", f"{np.percentile(dec.model, 99):.3g}",
                      f"{np.mean(dec.data):.0f}", f"{100 * np.mean(log_mass < np.log(nuq.prior_count)):.1f}"])
@@ -171,8 +173,8 @@ def shift_pretrained(data_root, features_out=None):
     for ref_label in ("held-out indoor Middlebury, leave one out", "stored NUQ embeddings"):
         rows = []
         for q, label in quantities.items():
-            if q == "data" and ref_label.startswith("stored"):
-                continue  # the stored embeddings give no data-uncertainty reference
+            if q in ("data", "model") and ref_label.startswith("stored"):
+                continue  # the stored embeddings give no reference of the prediction's maps
             v = values[q]
             for g, idx in groups:
                 if ref_label.startswith("stored"):
@@ -204,8 +206,9 @@ def shift_pretrained(data_root, features_out=None):
                              *["–"] * (len(head) - 3)])
             # what shift_reference_from_dataset(quantity="any") fits: a pair is as shifted as its most
             # extreme quantity (largest standardized score; flagged when its Bonferroni tail is <= 0.05)
-            combos = (("any (max of tau2, distance, data)", tuple(quantities)),
-                      ("any (max of distance, data)", ("distance", "data")))
+            combos = (("any (max of tau2, distance, data, model)", tuple(quantities)),
+                      ("any (max of distance, data)", ("distance", "data")),
+                      ("any (max of data, model)", ("data", "model")))
             for combo, qs in combos:
                 for g, idx in groups:
                     aucs, f_in, f_out = [], [], []

@@ -506,3 +506,5 @@ def test_scaled_residual_target_is_the_residual_in_units_of_the_pmf_spread(tiny_
         maps.tau2(emb, (32, 64))
     with pytest.raises(ValueError, match="scaled_residual"):
         clone(scaled).set_params(data_uncertainty="entropy").check_params()
+    # without NUQ the target is not used, so a recipe may carry it (the experiment profiles do)
+    clone(scaled).set_params(data_uncertainty="entropy", model_uncertainty=None).check_params()

@@ -267,6 +267,12 @@ def test_stereo_shift_data_quantity(tiny_pipeline, tiny_stereo):
     assert "U_d" in shift_report(tiny_pipeline, ref, tiny_stereo).summary_line(0)
     with pytest.raises(ValueError, match="needs images"):
         shift_reference_from_embeddings(tiny_pipeline, quantity="data")
+    # "model": the uncalibrated model part on the same grid, from the same prediction
+    both = shift_values(tiny_pipeline, s["left"], s["right"], quantity=("data", "model"))
+    raw_model = tiny_pipeline.predict(s["left"], s["right"], calibrated=False).model_uncertainty
+    np.testing.assert_allclose(both["model"], raw_model[::step, ::step].ravel())
+    np.testing.assert_allclose(both["data"], values)
+    assert shift_reference_from_dataset(tiny_pipeline, held_out, quantity="model").quantity == "U_m"
 
 
 def test_stereo_combined_shift_reference(tiny_pipeline, tiny_stereo):
@@ -277,13 +283,13 @@ def test_stereo_combined_shift_reference(tiny_pipeline, tiny_stereo):
 
     s = tiny_stereo[0]
     every = shift_values(tiny_pipeline, s["left"], s["right"], quantity="any")
-    assert sorted(every) == ["data", "distance", "tau2"]
+    assert sorted(every) == ["data", "distance", "model", "tau2"]
     held_out = SyntheticStereo(4, height=32, width=64, max_disp=16, seed=7, with_occluded=False)
     ref = shift_reference_from_dataset(tiny_pipeline, held_out, quantity="any", percentiles=(90,))
-    assert isinstance(ref, CombinedShiftReference) and list(ref.quantities) == ["tau^2", "NN distance", "U_d"]
+    assert isinstance(ref, CombinedShiftReference) and list(ref.quantities) == ["tau^2", "NN distance", "U_d", "U_m"]
     assert ref.references_["U_d"].statistic_names_ == ["mean", "p90"]
     rep = shift_report(tiny_pipeline, ref, tiny_stereo)
-    assert len(rep) == 4 and rep.statistics.shape == (4, 6) and rep.quantity == "any of tau^2, NN distance, U_d"
+    assert len(rep) == 4 and rep.statistics.shape == (4, 8) and rep.quantity == "any of tau^2, NN distance, U_d, U_m"
     single = shift_report(tiny_pipeline, ref.references_["U_d"], tiny_stereo)
     assert np.all(rep.score >= single.score / single.score_std - 1e-12)
     pair = shift_reference_from_dataset(tiny_pipeline, held_out, quantity=("tau2", "data"))

@@ -112,10 +112,7 @@ def _report(prof: Profile, meta: dict, evaluations: dict, table: str, figures: l
         f"Training: {prof.n_synthetic} synthetic scenes and the bundled Middlebury scenes "
         f"{', '.join(prof.train_scenes)} (half size); {prof.epochs} epochs, crops {prof.crop_size[0]}x"
         f"{prof.crop_size[1]}, max_disp {prof.max_disp}, TSUD q=0.95 from epoch {int(np.ceil(0.5 * prof.epochs)) + 1}. "
-        f"NUQ on {meta['nuq_training_points']} embeddings of valid training pixels (1/4 grid), RBF bandwidth "
-        f"{meta['nuq_bandwidth']}"
-        + (f" chosen by 3-fold GridSearchCV with the AUSE(model) scorer among {list(prof.nuq_bandwidths)}."
-           if meta["nuq_search"] else "."),
+        + _nuq_sentence(prof, meta),
         f"Calibration (held out from training, never evaluated): {', '.join(prof.calibration_scenes)} (half size), "
         f"{cal['n_pixels']} pixels: data scale a = {cal['data_scale']:.3g}, model scale b = {cal['model_scale']:.3g}"
         + (" (b = 0: the model part carried no information on these scenes)" if cal["model_scale"] == 0 else "")
@@ -130,7 +127,10 @@ def _report(prof: Profile, meta: dict, evaluations: dict, table: str, figures: l
         "",
         table,
         "",
-        "U_d is a variance (px²), U_m the paper's bound 2√(2/π)τ (px); total = U_d + τ² (px²), calibrated: a·U_d + b·τ². "
+        "U_d is a variance (px²); the model part is "
+        + ("NUQ's τ²" if prof.nuq_target == "disparity" else "the network's estimated squared local bias b̂² (px²)")
+        + ", its column U_m the paper's bound 2√(2/π)√(model part) (px); total = U_d + model part (px²), "
+        "calibrated: a·U_d + b·(model part). "
         "AUSE is computed per image and pixel-weighted over images; AURC and the sparsification area (AUSE "
         "not divided by the method's EPE) are in px, on the same pixels for every row. StereoSGBM: range "
         f"{prof.sgbm_range} px, holes filled as the KITTI devkit does (background interpolation); its AUSE is "
@@ -153,6 +153,18 @@ def _report(prof: Profile, meta: dict, evaluations: dict, table: str, figures: l
         lines += [f"### {name}", "", f"![{name}]({fig})", "", f"![{name} sparsification]({curve})", ""]
     lines += ["## Training history", "", _history_table(meta["history"])]
     return "\n".join(lines) + "\n"
+
+
+def _nuq_sentence(prof: Profile, meta: dict) -> str:
+    """How the report's model part was fitted."""
+    where = f"NUQ on {meta['nuq_training_points']} embeddings of "
+    if prof.nuq_target != "disparity":
+        return (where + f"valid pixels of the real training scenes (1/4 grid cells), regressing the network's "
+                f"residuals (nuq_target={prof.nuq_target!r}: the model part is the estimated squared local bias, "
+                f"docs/algorithms.md), bandwidth by the default \"knn\" rule.")
+    return (where + f"valid training pixels (1/4 grid), RBF bandwidth {meta['nuq_bandwidth']}"
+            + (f" chosen by 3-fold GridSearchCV with the AUSE(model) scorer among {list(prof.nuq_bandwidths)}."
+               if meta["nuq_search"] else "."))
 
 
 def _demo_meta(prof: Profile, pipe, train_seconds, total_seconds) -> dict:

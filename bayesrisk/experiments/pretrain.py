@@ -446,6 +446,10 @@ def finalize(data_root, work, recipe: PretrainRecipe | None = None, *, ship=Fals
              ablation=True, sgbm_range=None):
     """NUQ + calibration on the trained network, the evaluation table, and the model file.
 
+    The ablations (NUQ compression, point estimate, auto scale) measure NUQ on disparity targets
+    at the training embeddings; the file's model part is then refitted as shipped
+    (:func:`fit_model_part`) before the calibration.
+
     ``sgbm_range``: StereoSGBM's search range (px) in the table; None = each group's (:data:`EVAL_GROUPS`).
 
     Writes ``<work>/finalize.json`` (every number of docs/pretrained.md) and the model file
@@ -473,6 +477,7 @@ def finalize(data_root, work, recipe: PretrainRecipe | None = None, *, ship=Fals
     points = _point_ablation(pipe, data_root) if ablation else None
     auto_scales = _auto_scale_ablation(pipe, data_root) if ablation else None
     pipe.set_params(**INFERENCE_SETTINGS)
+    model_part = fit_model_part(pipe, data_root, recipe)
     pipe.calibrate(calibration_set(data_root, recipe))
     scales = _scale_ablation(pipe, data_root) if ablation else None
     pipe.training_info_ = _training_info(pipe, work, recipe, described)
@@ -484,7 +489,8 @@ def finalize(data_root, work, recipe: PretrainRecipe | None = None, *, ship=Fals
               "compression": compression, "scale_ablation": scales,
               "point_ablation": points, "auto_scale_ablation": auto_scales,
               "inference_settings": dict(INFERENCE_SETTINGS), "calibration": {k: v for k, v in cal.items() if k != "scores"},
-              "nuq_seconds": nuq_seconds, "training_info": pipe.training_info_}
+              "nuq_seconds": nuq_seconds, "training_info": pipe.training_info_, "model_part": model_part}
+    mark_former_model_part(result)
     (work / "finalize.json").write_text(json.dumps(result, indent=1, default=float))
     target = Path(out_model) if out_model else work / f"{recipe.name}.bayesrisk"
     pipe.save(target, overwrite=True)

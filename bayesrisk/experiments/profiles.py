@@ -63,10 +63,14 @@ class Profile:
     quick: bool = False
     #: StereoSGBM's search range (px) in the tables; None = ``max_disp``
     sgbm_max_disp: int | None = None
+    #: the pipeline's ``nuq_target``; other than "disparity" (the network's residuals), NUQ is
+    #: fitted on the real training scenes only with the default "knn" bandwidth, as in the
+    #: shipped model (docs/algorithms.md, "The excess-risk model part")
+    nuq_target: str = "disparity"
 
     #: fields added later, left out of :meth:`to_dict` at their defaults (the model cache's hash of a
     #: profile stays that of before)
-    _LATER_DEFAULTS = {"sgbm_max_disp": None}
+    _LATER_DEFAULTS = {"sgbm_max_disp": None, "nuq_target": "disparity"}
 
     @property
     def sgbm_range(self) -> int:
@@ -93,7 +97,7 @@ DEMO_EVAL_SCENES = EVAL_SCENES
 DEMO = Profile(name="demo", preset="small", max_disp=64, epochs=14, batch_size=4, lr=2e-3, crop_size=(96, 192),
                n_synthetic=120, synthetic_size=(128, 224), real_repeats=12, train_scenes=DEMO_TRAIN_SCENES,
                calibration_scenes=DEMO_CALIBRATION_SCENES, eval_scenes=DEMO_EVAL_SCENES, eval_downscale=None,
-               nuq_pixels_per_image=400, nuq_bandwidths=(2.0, 4.0, 8.0), seed=0)
+               nuq_pixels_per_image=4000, nuq_bandwidths=(2.0, 4.0, 8.0), seed=0, nuq_target="scaled_residual")
 #: ``bayesrisk demo --quick``: the under-a-minute smoke run.
 DEMO_QUICK = dict(n_synthetic=8, synthetic_size=(64, 96), crop_size=(64, 96), real_repeats=1, epochs=2, batch_size=4,
                   nuq_pixels_per_image=100, nuq_bandwidths=(4.0,), eval_scenes=("tsukuba",), eval_downscale=2.0,
@@ -135,12 +139,16 @@ def get_profile(name="laptop", quick=False, **overrides) -> Profile:
 
 def nuq_estimator(prof: Profile):
     """NUQ of the "ours" rows: a 3-fold GridSearchCV over ``nuq_bandwidths`` scored by the
-    AUSE of the model uncertainty (as in the demo); one bandwidth: that one; none: Scott's rule."""
+    AUSE of the model uncertainty (as in the demo); one bandwidth: that one; none: Scott's rule.
+    Residual targets (``nuq_target``): the default "knn" bandwidth (the AUSE scorer ranks NUQ's
+    own tau**2 against its own targets, which says nothing about the network's errors there)."""
     from sklearn.model_selection import GridSearchCV
 
     from ..nuq import NUQKernelRegressor
     from ..scorers import make_ause_scorer
 
+    if prof.nuq_target != "disparity":
+        return NUQKernelRegressor()
     bandwidths = [float(b) for b in prof.nuq_bandwidths]
     if not bandwidths:
         return None
@@ -154,15 +162,16 @@ def pipeline_params(prof: Profile) -> dict:
     decay = (max(1, int(prof.epochs * 0.75)),) if prof.epochs > 1 else ()
     return dict(preset=prof.preset, max_disp=prof.max_disp, epochs=prof.epochs, batch_size=prof.batch_size,
                 crop_size=prof.crop_size, lr=prof.lr, lr_decay_epochs=decay, nuq=nuq_estimator(prof),
-                nuq_pixels_per_image=prof.nuq_pixels_per_image, device=prof.device, random_state=prof.seed,
-                verbose=0)
+                nuq_pixels_per_image=prof.nuq_pixels_per_image, nuq_target=prof.nuq_target, device=prof.device,
+                random_state=prof.seed, verbose=0)
 
 
 def build_stereo_data(prof: Profile, fraction: float = 1.0):
     """``(train_set, distinct_train_set, eval_set)``.
 
     ``train_set`` may repeat the real scenes (``real_repeats``); ``distinct_train_set`` holds
-    each training image once (NUQ and SEDNet are fitted on it). ``fraction`` < 1 keeps a
+    each training image once (NUQ and SEDNet are fitted on it; with residual ``nuq_target``s: its
+    real scenes only). ``fraction`` < 1 keeps a
     seeded subset of the distinct training images (and repeats the kept real scenes).
     """
     import numpy as np
@@ -204,6 +213,8 @@ def build_stereo_data(prof: Profile, fraction: float = 1.0):
         eval_set = SyntheticStereo(max(1, prof.n_eval_synthetic), height=h, width=w, max_disp=prof.max_disp,
                                    seed=prof.seed + 10_000, texture_images=textures)
     train = parts[0] if len(parts) == 1 else ConcatDataset(parts)
+    if prof.nuq_target != "disparity" and len(distinct) > 1:
+        distinct = distinct[1:]  # residual targets: the real scenes (synthetic residuals say little)
     nuq = distinct[0] if len(distinct) == 1 else ConcatDataset(distinct)
     return train, nuq, eval_set
 

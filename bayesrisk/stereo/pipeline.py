@@ -240,7 +240,8 @@ class StereoUncertaintyPipeline(BaseEstimator):
         check_device(self.device)  # 'cuda' on a CPU-only torch: named here, not as a traceback mid-run
         self._strategies(config.network)
         check_max_auto_scale(self.max_auto_scale)
-        if check_nuq_target(self.nuq_target) == "scaled_residual" and self.data_uncertainty != "variance":
+        if (check_nuq_target(self.nuq_target) == "scaled_residual" and self.model_uncertainty == "nuq"
+                and self.data_uncertainty != "variance"):
             raise ValueError("nuq_target='scaled_residual' needs data_uncertainty='variance' (residuals are "
                              f"scaled by the data variance), got data_uncertainty={self.data_uncertainty!r}")
         if self.model_uncertainty == "nuq":

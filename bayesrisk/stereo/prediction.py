@@ -24,9 +24,10 @@ class StereoPrediction:
     disparity : the PMF's point estimate (the pipeline's ``point_estimate``; the mean by default), px.
     data_uncertainty : the PMF's expected squared error of ``disparity`` (its variance for the mean),
         px**2; calibrated: ``a U_d``.
-    model_uncertainty : NUQ model variance tau**2, px**2 (float64: it can be tiny, see the user
-        guide); calibrated: ``b tau**2``.
-    raw_model_uncertainty : tau**2 before calibration, px**2 float64, when ``model_uncertainty`` is
+    model_uncertainty : the model part U_m, px**2 (float64: it can be tiny, see the user guide):
+        NUQ's model variance tau**2 (``nuq_target="disparity"``) or the network's estimated squared
+        local bias (residual ``nuq_target``\ s, docs/algorithms.md §3); calibrated: ``b U_m``.
+    raw_model_uncertainty : U_m before calibration, px**2 float64, when ``model_uncertainty`` is
         calibrated (None otherwise); :attr:`tau2` reads whichever is raw.
     model_uncertainty_bound : the paper's U_m = 2 sqrt(2/pi) tau, px (of ``model_uncertainty``).
     total_uncertainty : data + model variance, px**2 (squared-loss Bayes risk).
@@ -55,8 +56,9 @@ class StereoPrediction:
 
     @property
     def tau2(self) -> np.ndarray | None:
-        """NUQ's tau**2 before any calibration, px**2 (None without a model part): what the
-        domain-shift and acquisition tools read, since a calibrated ``b tau**2`` is 0 when b = 0."""
+        """The model part before any calibration, px**2 (None without one): NUQ's tau**2 for
+        disparity targets, the squared local bias for residual ``nuq_target``\ s (the name is
+        the older one); what the acquisition tools read, since a calibrated ``b U_m`` is 0 when b = 0."""
         return self.model_uncertainty if self.raw_model_uncertainty is None else self.raw_model_uncertainty
 
     @property

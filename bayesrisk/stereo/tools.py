@@ -217,9 +217,11 @@ def rank_pairs_for_labeling(pipe, dataset, *, by="model", statistic="mean", n=No
 
 # --------------------------------------------------------------------------- domain shift
 #: what a stereo shift reference summarises, per cell of the NUQ query grid -> its report label
-SHIFT_QUANTITIES = {"tau2": "tau^2", "distance": "NN distance", "data": "U_d"}
+SHIFT_QUANTITIES = {"tau2": "tau^2", "distance": "NN distance", "data": "U_d", "model": "U_m"}
 #: the quantities read from NUQ's query cells (the others come from the prediction's maps)
 _NUQ_QUANTITIES = ("tau2", "distance")
+#: the quantities read from the uncalibrated prediction's maps -> its attribute
+_MAP_QUANTITIES = {"data": "data_uncertainty", "model": "model_uncertainty"}
 #: the ``quantity`` of a reference that combines all of SHIFT_QUANTITIES (a pair is as shifted
 #: as its most extreme quantity, :class:`~bayesrisk.shift.CombinedShiftReference`)
 ANY_QUANTITY = "any"
@@ -288,14 +290,17 @@ def shift_values(pipe, left, right, quantity="tau2"):
     - ``"data"``: the network's own uncalibrated data uncertainty (``predict(...,
       calibrated=False).data_uncertainty``, px**2 of the input) on a grid of the same density
       (every ``4 * nuq_query_stride``-th pixel in each direction): the network's confidence, the
-      classical out-of-distribution baseline, and the better domain signal of the shipped
-      model (docs/uncertainty_tools.md §4). Needs no NUQ, but no embeddings reference either.
+      classical out-of-distribution baseline (docs/uncertainty_tools.md §4). Needs no NUQ, but no
+      embeddings reference either;
+    - ``"model"``: the uncalibrated model part on the same grid (``model_uncertainty``, px**2:
+      ``tau**2`` for disparity targets, the estimated squared local bias for residual
+      ``nuq_target``\ s), what a user of the decomposition sees as "model uncertainty".
 
     Parameters
     ----------
     pipe : fitted StereoUncertaintyPipeline with NUQ
     left, right : a pair, as for ``pipe.predict`` (one pair)
-    quantity : {"tau2", "distance", "data"}, "any" (all three) or a sequence of them, default="tau2"
+    quantity : {"tau2", "distance", "data", "model"}, "any" (all four) or a sequence of them, default="tau2"
 
     Returns
     -------
@@ -306,11 +311,16 @@ def shift_values(pipe, left, right, quantity="tau2"):
     if any(q in _NUQ_QUANTITIES for q in names):
         Z = _query_features(pipe, left, right)
         out.update({q: _cell_values(pipe.nuq_, Z, q) for q in names if q in _NUQ_QUANTITIES})
-    if "data" in names:
+    maps = [q for q in names if q in _MAP_QUANTITIES]
+    if maps:
         check_is_fitted(pipe, "model_")
         step = 4 * int(pipe.nuq_query_stride)
-        data = pipe.predict(left, right, calibrated=False).data_uncertainty
-        out["data"] = np.asarray(data, dtype=np.float64)[::step, ::step].ravel()
+        pred = pipe.predict(left, right, calibrated=False)
+        for q in maps:
+            value = getattr(pred, _MAP_QUANTITIES[q])
+            if value is None:
+                raise ValueError(f"quantity {q!r} needs a pipeline with a model part (model_uncertainty='nuq')")
+            out[q] = np.asarray(value, dtype=np.float64)[::step, ::step].ravel()
     return out if many else out[names[0]]
 
 
@@ -337,10 +347,10 @@ def shift_reference_from_dataset(pipe, dataset, *, quantity="tau2",
     ----------
     pipe : fitted StereoUncertaintyPipeline (with NUQ)
     dataset : in-domain samples, ideally not the training images (a validation split)
-    quantity : {"tau2", "distance", "data", "any"} or a sequence of the first three, default="tau2"
+    quantity : {"tau2", "distance", "data", "model", "any"} or a sequence of the first four, default="tau2"
         What is summarised per image (:func:`shift_values`). "any" or a sequence: a
         :class:`~bayesrisk.shift.CombinedShiftReference` of those quantities ("any": all
-        three), whose report scores a pair by its most extreme quantity and flags it by the
+        four), whose report scores a pair by its most extreme quantity and flags it by the
         Bonferroni tail (the data uncertainty and ``tau^2`` catch different shifts,
         docs/uncertainty_tools.md §4).
     **reference_params : passed to every ``ShiftReference``.
