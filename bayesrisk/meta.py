@@ -3,8 +3,10 @@
 The wrapped regressor gives the prediction (and, when it can, the data
 uncertainty); a :class:`~bayesrisk.nuq.NUQKernelRegressor` fitted on the
 regressor's embedding (``transform``) or on the input features gives the model
-uncertainty ``tau^2`` (docs/algorithms.md section 3, the paper's OR + KR recipe for
-any regressor).
+uncertainty: ``tau^2`` of a kernel regression of the targets (docs/algorithms.md
+section 3, the paper's OR + KR recipe for any regressor), or, with
+``nuq_target="residual"``, the excess risk ``b^2 + tau^2`` of a kernel regression of the
+regressor's out-of-fold residuals (section 3, "The excess-risk model part").
 """
 from __future__ import annotations
 
@@ -14,10 +16,23 @@ import warnings
 import numpy as np
 from sklearn.base import BaseEstimator, MetaEstimatorMixin, RegressorMixin, clone
 from sklearn.ensemble import HistGradientBoostingRegressor
+from sklearn.model_selection import KFold
 from sklearn.pipeline import Pipeline
-from sklearn.utils.validation import _check_sample_weight, check_is_fitted, has_fit_parameter
+from sklearn.utils import _safe_indexing
+from sklearn.utils.validation import (
+    _check_method_params,
+    _check_sample_weight,
+    check_is_fitted,
+    has_fit_parameter,
+)
 
-from ._validation import StrOptions, check_confidence_level, check_meta_input, validate_params
+from ._validation import (
+    Interval,
+    StrOptions,
+    check_confidence_level,
+    check_meta_input,
+    validate_params,
+)
 from .decomposition import UncertaintyDecomposition
 from .distribution import BinnedDistribution
 from .nuq import NUQKernelRegressor
@@ -26,6 +41,7 @@ __all__ = ["BayesRiskRegressor", "default_regressor"]
 
 _EMBEDDINGS = ("auto", "transform", "input")
 _DATA_SOURCES = ("auto", "regressor", "nuq")
+_NUQ_TARGETS = ("target", "residual")
 
 
 def _accepts_return_std(estimator):
@@ -108,6 +124,27 @@ class BayesRiskRegressor(DefaultEstimatorParamsMixin, MetaEstimatorMixin, Regres
         If True, ``regressor`` is already fitted and used as is (not cloned); only
         NUQ is fitted. ``clone`` keeps the fitted regressor object, so do not refit
         a prefit wrapper on other data expecting the regressor to follow.
+    nuq_target : {"target", "residual"}, default="target"
+        What NUQ regresses on the embedding, and so what the model part is
+        (docs/algorithms.md section 3):
+
+        - "target": the targets ``y``; the model part is NUQ's ``tau^2 = sigma^2 / (S + p_N)``,
+          the variance of the kernel mean of ``y``.
+        - "residual": the regressor's out-of-fold residuals ``r = g_hat(x) - y``
+          (``residual_cv`` folds; with ``prefit`` the prefit regressor's residuals on the
+          data passed to ``fit``, which it must not have been fitted on). NUQ's kernel mean
+          ``b(x)`` estimates the regressor's local bias ``E[r | x] = g_hat(x) - g*(x)``, and the
+          model part is the posterior expected squared bias ``b^2 + tau_r^2`` (target units
+          squared), ``tau_r^2`` NUQ's variance of ``b``: an estimate of the excess risk
+          ``E[(g_hat - g*)^2]``, large where nearby training points were wrong in the same
+          direction and, through ``tau_r^2``, far from the data. The "nuq" data part is then
+          NUQ's local variance of the residuals around ``b`` (the noise left once the bias is
+          removed). Costs ``residual_cv`` extra fits of the regressor.
+    residual_cv : int >= 2, default=5
+        Folds (shuffled ``KFold``, seeded by ``random_state``) of the out-of-fold residuals
+        of ``nuq_target="residual"``; unused otherwise and with ``prefit``.
+    random_state : int, RandomState instance or None, default=None
+        Seeds the folds of ``residual_cv``; unused otherwise.
 
     Attributes
     ----------
@@ -118,6 +155,9 @@ class BayesRiskRegressor(DefaultEstimatorParamsMixin, MetaEstimatorMixin, Regres
     embedding_ : {"transform", "input"}
     data_uncertainty_ : {"predict_uncertainty", "return_std", "nuq"}
         How the data variance is obtained.
+    residuals_ : ndarray of shape (n_samples,) or None
+        ``nuq_target="residual"``: the residuals ``g_hat(x_i) - y_i`` NUQ was fitted on
+        (out-of-fold; target units); ``None`` otherwise.
     n_features_in_ : int
 
     Notes
@@ -143,17 +183,22 @@ class BayesRiskRegressor(DefaultEstimatorParamsMixin, MetaEstimatorMixin, Regres
     """
 
     def __init__(self, regressor=None, nuq=None, embedding="auto", data_uncertainty="auto",
-                 prefit=False):
+                 prefit=False, nuq_target="target", residual_cv=5, random_state=None):
         self.regressor = regressor
         self.nuq = nuq
         self.embedding = embedding
         self.data_uncertainty = data_uncertainty
         self.prefit = prefit
+        self.nuq_target = nuq_target
+        self.residual_cv = residual_cv
+        self.random_state = random_state
 
     _param_constraints = {
         "embedding": [StrOptions(_EMBEDDINGS)],
         "data_uncertainty": [StrOptions(_DATA_SOURCES)],
         "nuq": [None, NUQKernelRegressor],
+        "nuq_target": [StrOptions(_NUQ_TARGETS)],
+        "residual_cv": [Interval("int", 2, None)],
     }
     #: the estimators that ``regressor=None`` and ``nuq=None`` stand for
     _default_estimators = {"regressor": default_regressor, "nuq": NUQKernelRegressor}
@@ -164,6 +209,8 @@ class BayesRiskRegressor(DefaultEstimatorParamsMixin, MetaEstimatorMixin, Regres
         tags.input_tags.sparse = False
         tags.target_tags.single_output = True
         tags.target_tags.multi_output = False
+        tags.non_deterministic = (self.nuq_target == "residual" and not self.prefit
+                                  and self.random_state is None)
         return tags
 
     def fit(self, X, y, sample_weight=None, **fit_params):
@@ -196,16 +243,7 @@ class BayesRiskRegressor(DefaultEstimatorParamsMixin, MetaEstimatorMixin, Regres
             check_is_fitted(regressor)
             self.regressor_ = regressor
         else:
-            if sample_weight is not None:
-                if has_fit_parameter(regressor, "sample_weight"):
-                    fit_params = {**fit_params, "sample_weight": sample_weight}
-                else:
-                    warnings.warn(
-                        f"{type(regressor).__name__}.fit does not accept sample_weight: the "
-                        "weights reach only NUQ (the model uncertainty), not the regressor",
-                        UserWarning,
-                        stacklevel=2,
-                    )
+            fit_params = self._with_sample_weight(regressor, fit_params, sample_weight)
             self.regressor_ = clone(regressor).fit(X, y, **fit_params)
 
         has_transform = hasattr(self.regressor_, "transform")
@@ -233,8 +271,49 @@ class BayesRiskRegressor(DefaultEstimatorParamsMixin, MetaEstimatorMixin, Regres
             "nuq" if self.data_uncertainty == "nuq" or source is None else source
         )
         nuq = NUQKernelRegressor() if self.nuq is None else clone(self.nuq)
-        self.nuq_ = nuq.fit(self._embed(X), y, sample_weight=sample_weight)
+        if self.nuq_target == "residual":
+            self.residuals_ = self._residuals(regressor, X, y, fit_params)
+            target = self.residuals_
+        else:
+            self.residuals_ = None
+            target = y
+        self.nuq_ = nuq.fit(self._embed(X), target, sample_weight=sample_weight)
         return self
+
+    @staticmethod
+    def _with_sample_weight(regressor, fit_params, sample_weight):
+        """``fit_params`` with ``sample_weight`` added when the regressor takes it (a
+        ``UserWarning`` when it does not: the weights then reach NUQ only)."""
+        if sample_weight is None:
+            return fit_params
+        if has_fit_parameter(regressor, "sample_weight"):
+            return {**fit_params, "sample_weight": sample_weight}
+        warnings.warn(
+            f"{type(regressor).__name__}.fit does not accept sample_weight: the "
+            "weights reach only NUQ (the model uncertainty), not the regressor",
+            UserWarning,
+            stacklevel=3,
+        )
+        return fit_params
+
+    def _residuals(self, regressor, X, y, fit_params):
+        """Residuals ``g_hat(x_i) - y_i`` (n,) by models not fitted on sample ``i``: out of
+        fold over ``residual_cv`` shuffled folds (the per-sample ``fit_params``, with
+        ``sample_weight`` if the regressor takes it, subset per fold), or the prefit
+        regressor's own."""
+        n = len(y)
+        if self.prefit:
+            return np.asarray(self.regressor_.predict(X), dtype=np.float64).reshape(n) - y
+        if n < self.residual_cv:
+            raise ValueError(f"nuq_target='residual' with residual_cv={self.residual_cv} folds needs at "
+                             f"least {self.residual_cv} samples, got n_samples={n}")
+        pred = np.empty(n)
+        folds = KFold(self.residual_cv, shuffle=True, random_state=self.random_state)
+        for train, test in folds.split(np.zeros((n, 1))):
+            params = _check_method_params(X, fit_params, indices=train)
+            est = clone(regressor).fit(_safe_indexing(X, train), y[train], **params)
+            pred[test] = np.asarray(est.predict(_safe_indexing(X, test)), dtype=np.float64).reshape(len(test))
+        return pred - y
 
     def _embed(self, X):
         if self.embedding_ == "transform":
@@ -282,12 +361,14 @@ class BayesRiskRegressor(DefaultEstimatorParamsMixin, MetaEstimatorMixin, Regres
         -------
         UncertaintyDecomposition
             ``mean`` from the regressor; ``data`` per ``data_uncertainty_``; ``model``
-            NUQ's ``tau^2`` on the embedding. ``data`` and ``model`` are variances
-            (target units squared).
+            NUQ's ``tau^2`` on the embedding (``nuq_target="residual"``: ``b^2 + tau_r^2``,
+            the squared kernel mean of the residuals plus its variance). ``data`` and
+            ``model`` are variances (target units squared).
         """
         check_is_fitted(self)
         X = check_meta_input(self, X, reset=False)
         nuq_res = self.nuq_.predict_uncertainty(self._embed(X))
+        model = self._model_part(nuq_res)
         if self.data_uncertainty_ == "predict_uncertainty":
             res = self.regressor_.predict_uncertainty(X)
             mean, data = res.mean, res.data
@@ -302,8 +383,16 @@ class BayesRiskRegressor(DefaultEstimatorParamsMixin, MetaEstimatorMixin, Regres
         return UncertaintyDecomposition(
             mean=np.asarray(mean, dtype=np.float64).reshape(n),
             data=np.asarray(data, dtype=np.float64).reshape(n),
-            model=nuq_res.model,
+            model=model,
         )
+
+    def _model_part(self, nuq_res):
+        """The model variance (n,) from NUQ's output: ``tau^2`` ("target"), or the
+        posterior expected squared bias ``b^2 + tau_r^2`` ("residual"; ``b`` NUQ's kernel
+        mean of the residuals). Target units squared."""
+        if getattr(self, "residuals_", None) is None:
+            return nuq_res.model
+        return np.square(nuq_res.mean) + nuq_res.model
 
     def predict_interval(self, X, confidence_level=0.95, interpolate=False):
         """Central prediction interval of the total (data + model) uncertainty.
@@ -336,6 +425,6 @@ class BayesRiskRegressor(DefaultEstimatorParamsMixin, MetaEstimatorMixin, Regres
             X = check_meta_input(self, X, reset=False)
             dist = self.regressor_.predict_distribution(X)
             if isinstance(dist, BinnedDistribution):
-                tau2 = self.nuq_.predict_uncertainty(self._embed(X)).model
+                tau2 = self._model_part(self.nuq_.predict_uncertainty(self._embed(X)))
                 return dist.widened_interval(tau2, levels, interpolate=interpolate)
         return self.predict_uncertainty(X).interval(levels)

@@ -52,6 +52,7 @@ def _xfails(est):
     BayesRiskRegressor(Ridge(), data_uncertainty="nuq"),
     BayesRiskRegressor(KNeighborsRegressor(), nuq=NUQKernelRegressor(bandwidth="scott")),
     BayesRiskRegressor(_small_odr()),
+    BayesRiskRegressor(LinearRegression(), nuq_target="residual", random_state=0),
 ], expected_failed_checks=_xfails)
 def test_sklearn_compatible(estimator, check):
     check(estimator)
@@ -327,3 +328,107 @@ def test_dataframe_reaches_a_wrapped_pipeline_untouched():
                         BayesianRidge())
     with pytest.raises(ValueError, match="non-numeric columns"):
         BayesRiskRegressor(cat).fit(dfc, y)
+
+
+# --------------------------------------------------------------------------- nuq_target="residual"
+def _quadratic(n=600, seed=0):
+    """y = x^2 + noise on [-1, 1]: a straight line is biased by about +1/3 at x = 0 and
+    -2/3 at the ends (its least-squares fit is the constant 1/3)."""
+    rng = np.random.default_rng(seed)
+    X = rng.uniform(-1, 1, size=(n, 1))
+    return X, X[:, 0] ** 2 + 0.05 * rng.normal(size=n)
+
+
+def test_residual_model_part_is_the_squared_local_bias():
+    X, y = _quadratic()
+    nuq = NUQKernelRegressor(bandwidth=0.05, n_neighbors=50)
+    est = BayesRiskRegressor(LinearRegression(), nuq=nuq, nuq_target="residual", random_state=0).fit(X, y)
+    res = est.predict_uncertainty(np.array([[0.0], [-0.95], [0.95]]))
+    # U_m = b^2 + tau^2 with b the local mean of the residuals g_hat - y: (1/3)^2 at 0, (2/3)^2 near
+    # the ends (minus the 0.95 offset), the line's squared bias; tau^2 is small inside the data
+    np.testing.assert_allclose(res.model, [1 / 9, (0.95**2 - 1 / 3) ** 2, (0.95**2 - 1 / 3) ** 2], rtol=0.2)
+    # the data part is the residuals' local variance around b: the noise, 0.05^2, where the
+    # residual is flat (x = 0; near the ends its slope within the window adds to it)
+    np.testing.assert_allclose(res.data[0], 0.05**2, rtol=0.5)
+    # NUQ on the targets instead: its tau^2 is the variance of a kernel mean, blind to the line's bias
+    plain = BayesRiskRegressor(LinearRegression(), nuq=nuq).fit(X, y)
+    assert np.all(plain.predict_uncertainty(np.array([[0.0]])).model < 0.01 * res.model[0])
+    assert est.residuals_.shape == (600,) and plain.residuals_ is None
+
+
+def test_residual_model_part_widens_far_from_the_training_data():
+    from sklearn.ensemble import RandomForestRegressor
+
+    X, y = _quadratic(400)
+    est = BayesRiskRegressor(RandomForestRegressor(n_estimators=20, min_samples_leaf=3, random_state=0),
+                             nuq_target="residual", random_state=0).fit(X, y)
+    inside = est.predict_uncertainty(np.linspace(-0.8, 0.8, 9)[:, None]).model
+    outside = est.predict_uncertainty(np.array([[1.5], [2.0], [3.0]])).model
+    assert outside.min() > 100 * inside.max(), (inside, outside)
+    # and the intervals with it
+    lo, hi = est.predict_interval(np.array([[0.0], [2.0]]))
+    assert hi[1] - lo[1] > 10 * (hi[0] - lo[0])
+
+
+def test_residuals_are_out_of_fold_and_seeded():
+    X, y = _quadratic(300)
+    knn = KNeighborsRegressor(1)  # in-sample residuals of 1-NN are exactly 0
+    a = BayesRiskRegressor(knn, nuq_target="residual", random_state=0).fit(X, y)
+    b = BayesRiskRegressor(knn, nuq_target="residual", random_state=0).fit(X, y)
+    c = BayesRiskRegressor(knn, nuq_target="residual", random_state=1).fit(X, y)
+    assert np.all(a.residuals_ != 0)
+    np.testing.assert_array_equal(a.residuals_, b.residuals_)
+    assert not np.array_equal(a.residuals_, c.residuals_)
+    # each residual comes from a model without that sample: 1-NN on the other folds
+    train = np.abs(a.residuals_ + y - knn.fit(X, y).predict(X))
+    assert np.all(train > 0)
+    again = pickle.loads(pickle.dumps(a))
+    np.testing.assert_array_equal(again.predict_uncertainty(X[:20]).model, a.predict_uncertainty(X[:20]).model)
+    refit = clone(a).fit(X, y)
+    np.testing.assert_array_equal(refit.residuals_, a.residuals_)
+    assert clone(a).get_params()["nuq_target"] == "residual"
+
+
+def test_residuals_of_a_prefit_regressor_are_its_own():
+    X, y = _quadratic(300)
+    line = LinearRegression().fit(X[:150], y[:150])
+    est = BayesRiskRegressor(line, nuq_target="residual", prefit=True).fit(X[150:], y[150:])
+    np.testing.assert_allclose(est.residuals_, line.predict(X[150:]) - y[150:])
+
+
+class _RecordsWeights(RegressorMixin, BaseEstimator):
+    def fit(self, X, y, sample_weight=None):
+        self.n_weights_ = None if sample_weight is None else len(sample_weight)
+        self.mean_ = float(np.average(y, weights=sample_weight))
+        return self
+
+    def predict(self, X):
+        return np.full(len(X), self.mean_)
+
+
+def test_residual_folds_get_their_sample_weights():
+    X, y = _quadratic(100)
+    w = np.ones(100)
+    w[:50] = 0.0
+    est = BayesRiskRegressor(_RecordsWeights(), nuq_target="residual", residual_cv=4,
+                             random_state=0).fit(X, y, sample_weight=w)
+    assert est.regressor_.n_weights_ == 100
+    # a fold model fitted on weighted rows predicts their weighted mean: residuals of ~ mean(y[50:])
+    assert abs(np.mean(est.residuals_ + y) - np.mean(y[50:])) < 0.05
+
+
+@pytest.mark.parametrize("params, match", [
+    (dict(nuq_target="disparity"), "nuq_target"),
+    (dict(nuq_target="residual", residual_cv=1), "residual_cv"),
+    (dict(nuq_target="residual", residual_cv=2.5), "residual_cv"),
+])
+def test_residual_parameters_are_validated(params, match):
+    X, y = _quadratic(50)
+    with pytest.raises(ValueError, match=match):
+        BayesRiskRegressor(LinearRegression(), **params).fit(X, y)
+
+
+def test_residual_folds_need_enough_samples():
+    X, y = _quadratic(4)
+    with pytest.raises(ValueError, match="at least 5 samples"):
+        BayesRiskRegressor(LinearRegression(), nuq_target="residual").fit(X, y)
