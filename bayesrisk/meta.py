@@ -27,6 +27,7 @@ from sklearn.utils.validation import (
 )
 
 from ._validation import (
+    Constraint,
     Interval,
     StrOptions,
     check_confidence_level,
@@ -42,6 +43,12 @@ __all__ = ["BayesRiskRegressor", "default_regressor"]
 _EMBEDDINGS = ("auto", "transform", "input")
 _DATA_SOURCES = ("auto", "regressor", "nuq")
 _NUQ_TARGETS = ("target", "residual")
+#: candidate ``n_neighbors`` of NUQ on the residuals (``residual_neighbors``' default)
+RESIDUAL_NEIGHBORS = (20, 50, 100, 200)
+_NEIGHBOR_LISTS = Constraint(
+    lambda v: (not isinstance(v, (str, bytes)) and hasattr(v, "__len__") and len(v) > 0
+               and all(isinstance(k, (int, np.integer)) and not isinstance(k, bool) and k >= 1 for k in v)),
+    "a non-empty list of positive integers")
 
 
 def _accepts_return_std(estimator):
@@ -142,7 +149,17 @@ class BayesRiskRegressor(DefaultEstimatorParamsMixin, MetaEstimatorMixin, Regres
           removed). Costs ``residual_cv`` extra fits of the regressor.
     residual_cv : int >= 2, default=5
         Folds (shuffled ``KFold``, seeded by ``random_state``) of the out-of-fold residuals
-        of ``nuq_target="residual"``; unused otherwise and with ``prefit``.
+        of ``nuq_target="residual"`` (not with ``prefit``) and of the choice of
+        ``residual_neighbors``; unused with "target".
+    residual_neighbors : list of int >= 1 or None, default=(20, 50, 100, 200)
+        ``nuq_target="residual"``: candidate ``n_neighbors`` of NUQ on the residuals (with
+        the "knn" bandwidth rule they set the bandwidth too). The candidate whose kernel
+        mean ``b`` predicts held-out residuals best (mean squared error over the
+        ``residual_cv`` folds of the training data) is used: the best estimate of the local
+        bias. Residuals are noisier than targets (noise plus the fold models' variance around
+        a bias that is often small), so they usually need a wider average than the 20
+        neighbours of NUQ's default. ``None``: the ``nuq``'s own ``n_neighbors``. Unused with
+        "target".
     random_state : int, RandomState instance or None, default=None
         Seeds the folds of ``residual_cv``; unused otherwise.
 
@@ -158,6 +175,9 @@ class BayesRiskRegressor(DefaultEstimatorParamsMixin, MetaEstimatorMixin, Regres
     residuals_ : ndarray of shape (n_samples,) or None
         ``nuq_target="residual"``: the residuals ``g_hat(x_i) - y_i`` NUQ was fitted on
         (out-of-fold; target units); ``None`` otherwise.
+    residual_scores_ : dict or None
+        ``nuq_target="residual"`` with ``residual_neighbors``: ``{n_neighbors: held-out mean
+        squared error of b}`` (target units squared); ``nuq_.n_neighbors`` is the minimiser.
     n_features_in_ : int
 
     Notes
@@ -183,7 +203,8 @@ class BayesRiskRegressor(DefaultEstimatorParamsMixin, MetaEstimatorMixin, Regres
     """
 
     def __init__(self, regressor=None, nuq=None, embedding="auto", data_uncertainty="auto",
-                 prefit=False, nuq_target="target", residual_cv=5, random_state=None):
+                 prefit=False, nuq_target="target", residual_cv=5,
+                 residual_neighbors=RESIDUAL_NEIGHBORS, random_state=None):
         self.regressor = regressor
         self.nuq = nuq
         self.embedding = embedding
@@ -191,6 +212,7 @@ class BayesRiskRegressor(DefaultEstimatorParamsMixin, MetaEstimatorMixin, Regres
         self.prefit = prefit
         self.nuq_target = nuq_target
         self.residual_cv = residual_cv
+        self.residual_neighbors = residual_neighbors
         self.random_state = random_state
 
     _param_constraints = {
@@ -199,6 +221,7 @@ class BayesRiskRegressor(DefaultEstimatorParamsMixin, MetaEstimatorMixin, Regres
         "nuq": [None, NUQKernelRegressor],
         "nuq_target": [StrOptions(_NUQ_TARGETS)],
         "residual_cv": [Interval("int", 2, None)],
+        "residual_neighbors": [None, _NEIGHBOR_LISTS],
     }
     #: the estimators that ``regressor=None`` and ``nuq=None`` stand for
     _default_estimators = {"regressor": default_regressor, "nuq": NUQKernelRegressor}
@@ -271,14 +294,44 @@ class BayesRiskRegressor(DefaultEstimatorParamsMixin, MetaEstimatorMixin, Regres
             "nuq" if self.data_uncertainty == "nuq" or source is None else source
         )
         nuq = NUQKernelRegressor() if self.nuq is None else clone(self.nuq)
+        Z = self._embed(X)
+        self.residual_scores_ = None
         if self.nuq_target == "residual":
-            self.residuals_ = self._residuals(regressor, X, y, fit_params)
-            target = self.residuals_
+            self.residuals_ = target = self._residuals(regressor, X, y, fit_params)
+            if self.residual_neighbors is not None:
+                nuq = self._choose_neighbors(nuq, Z, target, sample_weight)
         else:
             self.residuals_ = None
             target = y
-        self.nuq_ = nuq.fit(self._embed(X), target, sample_weight=sample_weight)
+        self.nuq_ = nuq.fit(Z, target, sample_weight=sample_weight)
         return self
+
+    def _folds(self, n):
+        if n < self.residual_cv:
+            raise ValueError(f"nuq_target='residual' with residual_cv={self.residual_cv} folds needs at "
+                             f"least {self.residual_cv} samples, got n_samples={n}")
+        return list(KFold(self.residual_cv, shuffle=True, random_state=self.random_state)
+                    .split(np.zeros((n, 1))))
+
+    def _choose_neighbors(self, nuq, Z, r, sample_weight):
+        """``nuq`` with the ``residual_neighbors`` candidate of least held-out squared error of
+        its kernel mean on the residuals ``r`` (``residual_scores_``); candidates above the
+        smallest fold's size are clipped to it."""
+        folds = self._folds(len(r))
+        top = min(len(train) for train, _ in folds)
+        weights = np.ones(len(r)) if sample_weight is None else sample_weight
+        scores = {}
+        for k in sorted({min(int(k), top) for k in self.residual_neighbors}):
+            err = 0.0
+            for train, test in folds:
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")  # the final fit warns, once
+                    fold = clone(nuq).set_params(n_neighbors=k).fit(
+                        Z[train], r[train], sample_weight=None if sample_weight is None else weights[train])
+                err += float(np.sum(weights[test] * (r[test] - fold.predict(Z[test])) ** 2))
+            scores[k] = err / float(np.sum(weights))
+        self.residual_scores_ = scores
+        return clone(nuq).set_params(n_neighbors=min(scores, key=scores.get))
 
     @staticmethod
     def _with_sample_weight(regressor, fit_params, sample_weight):
@@ -304,12 +357,8 @@ class BayesRiskRegressor(DefaultEstimatorParamsMixin, MetaEstimatorMixin, Regres
         n = len(y)
         if self.prefit:
             return np.asarray(self.regressor_.predict(X), dtype=np.float64).reshape(n) - y
-        if n < self.residual_cv:
-            raise ValueError(f"nuq_target='residual' with residual_cv={self.residual_cv} folds needs at "
-                             f"least {self.residual_cv} samples, got n_samples={n}")
         pred = np.empty(n)
-        folds = KFold(self.residual_cv, shuffle=True, random_state=self.random_state)
-        for train, test in folds.split(np.zeros((n, 1))):
+        for train, test in self._folds(n):
             params = _check_method_params(X, fit_params, indices=train)
             est = clone(regressor).fit(_safe_indexing(X, train), y[train], **params)
             pred[test] = np.asarray(est.predict(_safe_indexing(X, test)), dtype=np.float64).reshape(len(test))

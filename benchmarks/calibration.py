@@ -18,9 +18,12 @@ Scott's rule), ``ours CV+`` (``cv=5``), MAPIE 1.x
 ``SplitConformalRegressor`` (absolute residual score) and ``CrossConformalRegressor(method="plus")``,
 the uncalibrated base (Gaussian ``mean -+ z sqrt(U_d + tau^2)``), ``ours, data only``
 (``components="data"``, the model part switched off), ``ours, no LR test``
-(``test_level=None``: every part kept at its likelihood optimum) and ``ours, shift hold-out``
+(``test_level=None``: every part kept at its likelihood optimum), ``ours, shift hold-out``
 (``shift_holdout=5``: the same split, the scales also fitted on predictions of five k-means
-regions of the training part, each by a model fitted without it).
+regions of the training part, each by a model fitted without it), and ``ours split, residual``
+/ ``ours CV+, residual``: the same two calibrations around
+``BayesRiskRegressor(..., nuq_target="residual")`` (NUQ on the forest's out-of-fold residuals,
+model part b^2 + tau^2, its neighbours chosen by held-out error; docs/algorithms.md section 3).
 
 Run::
 
@@ -127,10 +130,11 @@ def make_forest(seed, quick):
                                  random_state=seed, n_jobs=1)
 
 
-def make_base(seed, quick, bandwidth):
+def make_base(seed, quick, bandwidth, nuq_target="target"):
     nuq = NUQKernelRegressor() if bandwidth == "default" else NUQKernelRegressor(
         bandwidth=float(bandwidth) if bandwidth not in ("scott", "silverman") else bandwidth)
-    return make_pipeline(StandardScaler(), BayesRiskRegressor(make_forest(seed, quick), nuq=nuq))
+    return make_pipeline(StandardScaler(), BayesRiskRegressor(make_forest(seed, quick), nuq=nuq,
+                                                              nuq_target=nuq_target, random_state=seed))
 
 
 def _gaussian_interval(mean, sd, level):
@@ -183,9 +187,15 @@ def run_one(problem, seed, quick, bandwidth, rows, scales):
     shifted = CalibratedUncertaintyRegressor(make_base(seed, quick, bandwidth), cv="split",
                                              calibration_size=0.25, shift_holdout=SHIFT_REGIONS,
                                              random_state=seed).fit(Xtr, ytr)
+    residual = CalibratedUncertaintyRegressor(make_base(seed, quick, bandwidth, "residual"), cv="split",
+                                              calibration_size=0.25, random_state=seed).fit(Xtr, ytr)
+    res_cvplus = CalibratedUncertaintyRegressor(make_base(seed, quick, bandwidth, "residual"), cv=5,
+                                                random_state=seed).fit(Xtr, ytr)
     scales.append(dict(problem=label, seed=seed, a=ours.data_scale_, b=ours.model_scale_,
                        kept=ours.model_part_informative_,
-                       b_free=no_test.model_scale_, b_shift=shifted.model_scale_))
+                       b_free=no_test.model_scale_, b_shift=shifted.model_scale_,
+                       b_residual=residual.model_scale_, b_res_cvplus=res_cvplus.model_scale_,
+                       k_residual=int(residual.estimator_[-1].nuq_.n_neighbors)))
 
     m_split = SplitConformalRegressor(make_pipeline(StandardScaler(), make_forest(seed, quick)),
                                       confidence_level=list(LEVELS), prefit=False)
@@ -197,7 +207,8 @@ def run_one(problem, seed, quick, bandwidth, rows, scales):
     for domain, idx in tests.items():
         Xt, yt = X[idx], y[idx]
         for name, est in (("ours split", ours), ("ours CV+", cvplus), ("ours, data only", data_only),
-                          ("ours, no LR test", no_test), ("ours, shift hold-out", shifted)):
+                          ("ours, no LR test", no_test), ("ours, shift hold-out", shifted),
+                          ("ours split, residual", residual), ("ours CV+, residual", res_cvplus)):
             iv, mean, sd = _ours(est, Xt)
             _record(rows, label, seed, name, yt, iv, mean, sd, domain)
         res = ours.estimator_[-1].predict_uncertainty(ours.estimator_[:-1].transform(Xt))
@@ -219,8 +230,8 @@ def _group(rows, **match):
     return [r for r in rows if all(r[k] == v for k, v in match.items())]
 
 
-INTERVAL_METHODS = ("ours split", "ours, shift hold-out", "ours CV+", "MAPIE split", "MAPIE CV+",
-                    "base, uncalibrated")
+INTERVAL_METHODS = ("ours split", "ours, shift hold-out", "ours CV+", "ours split, residual",
+                    "ours CV+, residual", "MAPIE split", "MAPIE CV+", "base, uncalibrated")
 
 
 def coverage_tables(rows, problems):
@@ -248,7 +259,8 @@ def target_table(rows, problems, extrapolation=None):
     sets = [(p, "test") for p in problems]
     if extrapolation is not None:
         sets.append((extrapolation, "in range"))
-    methods = ("ours split", "ours, shift hold-out", "ours CV+", "MAPIE split", "MAPIE CV+")
+    methods = ("ours split", "ours, shift hold-out", "ours CV+", "ours split, residual",
+               "ours CV+, residual", "MAPIE split", "MAPIE CV+")
     body = []
     for p, domain in sets:
         for level in LEVELS:
@@ -266,7 +278,8 @@ def target_table(rows, problems, extrapolation=None):
 
 
 def proper_table(rows, problems):
-    methods = ("base, uncalibrated", "ours split", "ours, shift hold-out", "ours CV+")
+    methods = ("base, uncalibrated", "ours split", "ours, shift hold-out", "ours CV+",
+               "ours split, residual", "ours CV+, residual")
     body = []
     for p in problems:
         cells = [p]
@@ -284,23 +297,27 @@ def scale_table(scales, problems):
     body = []
     for p in problems:
         g = [s for s in scales if s["problem"] == p]
-        free = [s for s in g if "b_free" in s]
-        shift = [s for s in g if "b_shift" in s]
+        def kept(key):
+            sub = [s for s in g if key in s]
+            return f"{sum(s[key] > 0 for s in sub)}/{len(sub)}" if sub else "n/a"
+        ks = sorted({s["k_residual"] for s in g if "k_residual" in s})
         body.append([p, f"{np.median([s['a'] for s in g]):.3g}", f"{np.median([s['b'] for s in g]):.3g}",
-                     f"{sum(s['kept'] for s in g)}/{len(g)}",
-                     f"{sum(s['b_free'] > 0 for s in free)}/{len(free)}" if free else "n/a",
-                     f"{sum(s['b_shift'] > 0 for s in shift)}/{len(shift)}" if shift else "n/a"])
+                     f"{sum(s['kept'] for s in g)}/{len(g)}", kept("b_free"), kept("b_shift"),
+                     kept("b_residual"), kept("b_res_cvplus"), ", ".join(map(str, ks)) or "n/a"])
     return "**Risk scales** of `ours split` (median over seeds; b kept = model part significant at " \
-           "the LR test, b > 0; then: b > 0 at the likelihood optimum, `test_level=None`, and " \
-           "b kept by `ours, shift hold-out`)\n\n" + \
+           "the LR test, b > 0; then: b > 0 at the likelihood optimum, `test_level=None`, b kept by " \
+           "`ours, shift hold-out`, by `ours split, residual` and by `ours CV+, residual`, and the " \
+           "n_neighbors chosen for NUQ on the residuals)\n\n" + \
         _table(["problem", "a (data)", "b (model)", "b kept", "b > 0, no LR test",
-                "b kept, shift hold-out"], body)
+                "b kept, shift hold-out", "b kept, residual", "b kept, CV+ residual",
+                "residual n_neighbors"], body)
 
 
 def extrapolation_table(rows, label):
     body = []
     for domain in ("in range", "outside"):
         for m in ("ours split", "ours, shift hold-out", "ours, no LR test", "ours, data only",
+                  "ours CV+", "ours split, residual", "ours CV+, residual",
                   "base, uncalibrated", "MAPIE split", "MAPIE CV+"):
             cells = [domain, m]
             for level in LEVELS:

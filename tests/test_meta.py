@@ -364,7 +364,7 @@ def test_residual_model_part_widens_far_from_the_training_data():
                              nuq_target="residual", random_state=0).fit(X, y)
     inside = est.predict_uncertainty(np.linspace(-0.8, 0.8, 9)[:, None]).model
     outside = est.predict_uncertainty(np.array([[1.5], [2.0], [3.0]])).model
-    assert outside.min() > 100 * inside.max(), (inside, outside)
+    assert outside[0] > 10 * inside.max() and outside[1:].min() > 1000 * inside.max(), (inside, outside)
     # and the intervals with it
     lo, hi = est.predict_interval(np.array([[0.0], [2.0]]))
     assert hi[1] - lo[1] > 10 * (hi[0] - lo[0])
@@ -421,11 +421,31 @@ def test_residual_folds_get_their_sample_weights():
     (dict(nuq_target="disparity"), "nuq_target"),
     (dict(nuq_target="residual", residual_cv=1), "residual_cv"),
     (dict(nuq_target="residual", residual_cv=2.5), "residual_cv"),
+    (dict(nuq_target="residual", residual_neighbors=[]), "residual_neighbors"),
+    (dict(nuq_target="residual", residual_neighbors=[20, 0]), "residual_neighbors"),
+    (dict(nuq_target="residual", residual_neighbors=20), "residual_neighbors"),
 ])
 def test_residual_parameters_are_validated(params, match):
     X, y = _quadratic(50)
     with pytest.raises(ValueError, match=match):
         BayesRiskRegressor(LinearRegression(), **params).fit(X, y)
+
+
+def test_residual_neighbors_are_chosen_by_held_out_error():
+    X, y = _quadratic(400)
+    est = BayesRiskRegressor(LinearRegression(), nuq_target="residual", random_state=0,
+                             residual_neighbors=[5, 40, 300]).fit(X, y)
+    scores = est.residual_scores_
+    assert sorted(scores) == [5, 40, 300]  # 300 <= the 320 rows of a training fold
+    assert est.nuq_.n_neighbors == min(scores, key=scores.get)
+    # the line's residual is a smooth parabola: 5 neighbours are noisy, 300 blur it
+    assert scores[40] < scores[5] and scores[40] < scores[300]
+    fixed = BayesRiskRegressor(LinearRegression(), nuq=NUQKernelRegressor(n_neighbors=7), nuq_target="residual",
+                               residual_neighbors=None, random_state=0).fit(X, y)
+    assert fixed.nuq_.n_neighbors == 7 and fixed.residual_scores_ is None
+    # candidates above a training fold's size are clipped to it
+    small = BayesRiskRegressor(LinearRegression(), nuq_target="residual", random_state=0).fit(X[:60], y[:60])
+    assert max(small.residual_scores_) == 48
 
 
 def test_residual_folds_need_enough_samples():
