@@ -124,6 +124,18 @@ def load_problem(name, seed, quick):
     raise ValueError(f"unknown problem {name!r}")
 
 
+def problem_split(name, seed, quick):
+    """``(X, y, label, train_idx, {domain: test_idx})``: a random 75/25 split ("test") of an
+    exchangeable problem, or the extrapolation problem's training rows and its "in range" and
+    "outside" test rows."""
+    X, y, label, split = load_problem(name, seed, quick)
+    if split is None:
+        train, test = train_test_split(np.arange(len(y)), test_size=0.25, random_state=seed)
+        return X, y, label, train, {"test": test}
+    train, test_in, outside = split
+    return X, y, label, train, {"in range": test_in, "outside": outside}
+
+
 # --------------------------------------------------------------------------- methods
 def make_forest(seed, quick):
     return RandomForestRegressor(n_estimators=30 if quick else 100, min_samples_leaf=3,
@@ -165,13 +177,7 @@ def _mapie(est, X):
 def run_one(problem, seed, quick, bandwidth, rows, scales):
     from mapie.regression import CrossConformalRegressor, SplitConformalRegressor
 
-    X, y, label, split = load_problem(problem, seed, quick)
-    if split is None:
-        train, test = train_test_split(np.arange(len(y)), test_size=0.25, random_state=seed)
-        tests = {"test": test}
-    else:
-        train, test_in, outside = split
-        tests = {"in range": test_in, "outside": outside}
+    X, y, label, train, tests = problem_split(problem, seed, quick)
     Xtr, ytr = X[train], y[train]
 
     ours = CalibratedUncertaintyRegressor(make_base(seed, quick, bandwidth), cv="split",
@@ -297,7 +303,7 @@ def scale_table(scales, problems):
     body = []
     for p in problems:
         g = [s for s in scales if s["problem"] == p]
-        def kept(key):
+        def kept(key, g=g):
             sub = [s for s in g if key in s]
             return f"{sum(s[key] > 0 for s in sub)}/{len(sub)}" if sub else "n/a"
         ks = sorted({s["k_residual"] for s in g if "k_residual" in s})
