@@ -248,9 +248,12 @@ class BayesRiskRegressor(DefaultEstimatorParamsMixin, MetaEstimatorMixin, Regres
         sample_weight : array-like of shape (n_samples,) or None, default=None
             Passed to ``regressor.fit`` when it accepts ``sample_weight`` (a
             ``UserWarning`` says so when it does not; not with ``prefit``) and always
-            to ``NUQKernelRegressor.fit`` (weighted kernel sums).
+            to ``NUQKernelRegressor.fit`` (weighted kernel sums). With
+            ``nuq_target="residual"`` also to the fold models (their rows' weights) and to
+            the held-out error that chooses ``residual_neighbors`` (weighted mean).
         **fit_params : dict
-            Passed to ``regressor.fit``.
+            Passed to ``regressor.fit`` (and to the fold models of ``nuq_target="residual"``,
+            per-sample arrays subset to the fold's rows).
 
         Returns
         -------
