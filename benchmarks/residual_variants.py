@@ -148,8 +148,8 @@ def main(argv=None):
     for seed in range(args.seeds):
         rows += run(args.problem, seed, SETS[args.set], args.quick)
     keys = [k for k in rows[0] if k not in ("variant", "seed", "b_kept")]
-    print(f"`python3 benchmarks/residual_variants.py {args.problem} --set {args.set}"
-          f"{' --quick' if args.quick else ''}`: {args.seeds} seeds, mean coverage % and NLL, "
+    print(f"`python3 benchmarks/residual_variants.py {' '.join(argv if argv is not None else sys.argv[1:])}`: "
+          f"{args.seeds} seeds, mean coverage % and NLL, "
           f"{time.time() - t0:.0f} s\n")
     print("| variant | " + " | ".join(keys) + " | b kept |\n|" + "---|" * (len(keys) + 2))
     for name in SETS[args.set]:
