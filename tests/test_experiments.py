@@ -107,9 +107,12 @@ def test_sgbm_range_is_a_profile_field_and_keeps_the_cache_hash():
 
     prof = get_profile("laptop", quick=True)
     assert prof.sgbm_range == prof.max_disp and "sgbm_max_disp" not in prof.to_dict()
-    assert prof.to_dict() == {k: v for k, v in asdict(prof).items() if k != "sgbm_max_disp"}
+    later = ("sgbm_max_disp", "nuq_target")  # fields added later: absent at their defaults
+    assert prof.to_dict() == {k: v for k, v in asdict(prof).items() if k not in later}
     wide = get_profile("laptop", quick=True, sgbm_max_disp=32)
     assert wide.sgbm_range == 32 and wide.to_dict()["sgbm_max_disp"] == 32
+    residual = get_profile("laptop", quick=True, nuq_target="scaled_residual")
+    assert residual.to_dict()["nuq_target"] == "scaled_residual"
 
 
 def test_main_table_sgbm_rows_score_its_uncertainty_on_the_same_pixels():
