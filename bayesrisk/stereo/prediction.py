@@ -26,7 +26,7 @@ class StereoPrediction:
         px**2; calibrated: ``a U_d``.
     model_uncertainty : the model part U_m, px**2 (float64: it can be tiny, see the user guide):
         NUQ's model variance tau**2 (``nuq_target="disparity"``) or the network's estimated squared
-        local bias (residual ``nuq_target``\ s, docs/algorithms.md §3); calibrated: ``b U_m``.
+        local bias (residual ``nuq_target`` values, docs/algorithms.md §3); calibrated: ``b U_m``.
     raw_model_uncertainty : U_m before calibration, px**2 float64, when ``model_uncertainty`` is
         calibrated (None otherwise); :attr:`tau2` reads whichever is raw.
     model_uncertainty_bound : the paper's U_m = 2 sqrt(2/pi) tau, px (of ``model_uncertainty``).
@@ -57,7 +57,7 @@ class StereoPrediction:
     @property
     def tau2(self) -> np.ndarray | None:
         """The model part before any calibration, px**2 (None without one): NUQ's tau**2 for
-        disparity targets, the squared local bias for residual ``nuq_target``\ s (the name is
+        disparity targets, the squared local bias for residual ``nuq_target`` values (the name is
         the older one); what the acquisition tools read, since a calibrated ``b U_m`` is 0 when b = 0."""
         return self.model_uncertainty if self.raw_model_uncertainty is None else self.raw_model_uncertainty
 

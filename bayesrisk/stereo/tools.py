@@ -294,7 +294,7 @@ def shift_values(pipe, left, right, quantity="tau2"):
       embeddings reference either;
     - ``"model"``: the uncalibrated model part on the same grid (``model_uncertainty``, px**2:
       ``tau**2`` for disparity targets, the estimated squared local bias for residual
-      ``nuq_target``\ s), what a user of the decomposition sees as "model uncertainty".
+      ``nuq_target`` values), what a user of the decomposition sees as "model uncertainty".
 
     Parameters
     ----------
