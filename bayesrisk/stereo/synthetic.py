@@ -318,12 +318,13 @@ def render_scene(rng: np.random.Generator, height: int = 128, width: int = 160,
 
     return _compose_views(rng, layers, tex, masks, disp_c, h, w, cx, cy, d_lo, d_hi, photometric)
 
-def _street_ground_texture(rng, sources, h, wc, horizon, x_vp, k, d_bottom) -> np.ndarray:
+def _street_ground_texture(rng, sources, h, wc, horizon, x_vp) -> np.ndarray:
     """Road texture seen in perspective, with lane markings, on the left canvas (h, wc, 3).
 
-    A ground point of lateral offset X and depth Z (both in camera heights) appears at
-    ``y - horizon = 1 / Z`` (times ``1 / k`` px per unit disparity) and ``x - x_vp = X / Z``; the
-    texture is sampled at ``(X, Z)`` so it is foreshortened towards the horizon as a real road.
+    A road point at lateral offset X and depth Z (both in camera heights) appears at
+    ``y - horizon = f / Z`` and ``x - x_vp = f X / Z``; the texture is sampled at
+    ``(X, 1 / (y - horizon))`` = ``(X, Z / f)``, so it is foreshortened towards the horizon as a
+    real road.
     """
     ys = np.arange(h, dtype=np.float32)[:, None]
     xs = np.arange(wc, dtype=np.float32)[None, :]
@@ -385,7 +386,7 @@ def render_street_scene(rng: np.random.Generator, height: int = 128, width: int 
     sky = _flat_texture(rng, h, wc) * 0.4 + rng.uniform(0.5, 0.9)
     add((d_lo, 0.0, 0.0), np.clip(sky, 0, 1), np.ones((h, wc)))
     add((k * (cy - horizon), 0.0, k),
-        _street_ground_texture(rng, sources, h, wc, horizon, x_vp, k, d_bottom),
+        _street_ground_texture(rng, sources, h, wc, horizon, x_vp),
         np.broadcast_to(ys > horizon, (h, wc)))
     for side in (-1.0, 1.0):  # house fronts at lateral distance 2-8 camera heights
         if rng.random() < 0.7:
