@@ -1,6 +1,6 @@
-"""``python -m bayesrisk`` runs the command line (see :mod:`bayesrisk.cli`)."""
+"""``python -m bayesrisk`` runs the command line (see :mod:`bayesrisk.stereo.cli`)."""
 import sys
 
-from .cli import main
+from .stereo.cli import main
 
 sys.exit(main())

@@ -28,10 +28,11 @@ Arguments checked in several places:
   the wrapped estimator untouched (columns by name, string categoricals), as in scikit-learn's
   own meta-estimators.
 
-Arrays of the metrics (:mod:`bayesrisk.metrics`, :mod:`bayesrisk.selection`):
+Arrays of the metrics (:mod:`bayesrisk.metrics`, :mod:`bayesrisk.tools.selection`):
 :func:`as_numeric_array`, :func:`check_same_shape`, :func:`check_mask`,
 :func:`select_valid`, :func:`check_no_nan` and :func:`prepare_arrays` (shapes, masks,
-NaN/inf and empty selections).
+NaN/inf and empty selections), :func:`flat_valid_inputs` (the ``y_true, y_pred,
+uncertainty`` triple) and :func:`check_fraction` (a coverage or fraction in (0, 1]).
 """
 from __future__ import annotations
 
@@ -460,3 +461,26 @@ def prepare_arrays(arrays: dict, mask, allow_inf: tuple = ()):
     for n, a in zip(names, flat):
         check_no_nan(n, a, allow_inf=n in allow_inf)
     return flat, m
+
+
+def flat_valid_inputs(y_true, y_pred, uncertainty, mask):
+    """Validated flat float64 ``(y_true, y_pred, uncertainty)`` of the valid entries.
+
+    ``uncertainty`` may be ``+inf`` (e.g. NUQ without prior far from the data); NaN is an
+    error inside the mask."""
+    flat, _ = prepare_arrays({"y_true": y_true, "y_pred": y_pred, "uncertainty": uncertainty}, mask,
+                          allow_inf=("uncertainty",))
+    return [np.asarray(a, dtype=np.float64) for a in flat]
+
+
+def check_fraction(name, value, *, closed_low=False):
+    """``value`` as a float in (0, 1] (``closed_low``: [0, 1]), or an error that names it."""
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise TypeError(f"{name} must be a number in (0, 1], got {value!r}") from None
+    ok = (0.0 <= v <= 1.0) if closed_low else (0.0 < v <= 1.0)
+    if not ok:
+        interval = "[0, 1]" if closed_low else "(0, 1]"
+        raise ValueError(f"{name} must lie in {interval}, got {value!r}")
+    return v

@@ -43,7 +43,7 @@ from ._validation import (
 )
 from .decomposition import UncertaintyDecomposition
 from .meta import BayesRiskRegressor, DefaultEstimatorParamsMixin, _accepts_return_std
-from .scorers import unwrap_pipeline
+from ._protocol import unwrap_pipeline
 
 __all__ = ["CalibratedUncertaintyRegressor", "fit_risk_scales", "conformal_rank",
            "InfiniteIntervalWarning"]

@@ -10,14 +10,12 @@ regressor's out-of-fold residuals (section 3, "The excess-risk model part").
 """
 from __future__ import annotations
 
-import inspect
 import warnings
 
 import numpy as np
 from sklearn.base import BaseEstimator, MetaEstimatorMixin, RegressorMixin, clone
 from sklearn.ensemble import HistGradientBoostingRegressor
 from sklearn.model_selection import KFold
-from sklearn.pipeline import Pipeline
 from sklearn.utils import _safe_indexing
 from sklearn.utils.validation import (
     _check_method_params,
@@ -35,6 +33,7 @@ from ._validation import (
     validate_params,
 )
 from .decomposition import UncertaintyDecomposition
+from ._protocol import _accepts_return_std
 from .distribution import BinnedDistribution
 from .nuq import NUQKernelRegressor
 
@@ -49,17 +48,6 @@ _NEIGHBOR_LISTS = Constraint(
     lambda v: (not isinstance(v, (str, bytes)) and hasattr(v, "__len__") and len(v) > 0
                and all(isinstance(k, (int, np.integer)) and not isinstance(k, bool) and k >= 1 for k in v)),
     "a non-empty list of positive integers")
-
-
-def _accepts_return_std(estimator):
-    """Whether ``estimator.predict(X, return_std=True)`` works; a Pipeline forwards
-    predict parameters to its last step, so the last step decides."""
-    if isinstance(estimator, Pipeline):
-        return _accepts_return_std(estimator.steps[-1][1])
-    try:
-        return "return_std" in inspect.signature(estimator.predict).parameters
-    except (TypeError, ValueError):
-        return False
 
 
 def default_regressor():

@@ -33,7 +33,8 @@ from ._validation import (
 )
 from .bins import SPACINGS, bin_centers, bin_widths, make_bin_edges
 from .decomposition import UncertaintyDecomposition
-from .distribution import POINT_ESTIMATES, BinnedDistribution, pmf_moments
+from .distribution import BinnedDistribution, POINT_ESTIMATES
+from .pmf import pmf_moments
 from .losses import ordinal_regression_loss, tsud_mask
 
 __all__ = ["OrdinalDistributionRegressor", "OrdinalMLP"]

@@ -47,7 +47,7 @@ from sklearn.utils import check_random_state
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import uncertainty_tools_tabular as T  # noqa: E402
 
-from bayesrisk.acquisition import rank_for_labeling  # noqa: E402
+from bayesrisk.tools.acquisition import rank_for_labeling  # noqa: E402
 from bayesrisk.meta import BayesRiskRegressor  # noqa: E402
 from bayesrisk.nuq import NUQKernelRegressor  # noqa: E402
 
@@ -133,7 +133,7 @@ def _metric_diverse(est, X_pool, n, rng):
 
 
 def _diverse_top_raw(Z, score, n, factor, rng):
-    # as bayesrisk.acquisition._diverse_top (best-scoring candidate per k-means cluster of
+    # as bayesrisk.tools.acquisition._diverse_top (best-scoring candidate per k-means cluster of
     # the factor * n best), but on the given features instead of standardised ones
     from sklearn.cluster import KMeans
 

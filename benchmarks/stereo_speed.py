@@ -77,7 +77,7 @@ def _uncertainty(args, model, out, device):
     logits = out["logits"][-1]
     try:
         from bayesrisk.bins import bin_centers, make_bin_edges
-        from bayesrisk.distribution import pmf_interval, pmf_moments
+        from bayesrisk.pmf import pmf_interval, pmf_moments
     except ImportError as exc:
         res["data_skipped"] = str(exc)
     else:

@@ -124,7 +124,7 @@ def shift_pretrained(data_root, features_out=None):
     import torch
 
     torch.set_num_threads(1)
-    from bayesrisk.shift import CombinedShiftReference, ShiftReference, roc_auc
+    from bayesrisk.tools.shift import CombinedShiftReference, roc_auc, ShiftReference
     from bayesrisk.stereo.pipeline import StereoUncertaintyPipeline
     from bayesrisk.stereo.tools import SHIFT_QUANTITIES, _query_features, shift_reference_from_embeddings, shift_values
 
@@ -259,8 +259,8 @@ def main(argv=None):
     import torch
 
     torch.set_num_threads(1)
-    from bayesrisk.selection import risk_coverage_curve
-    from bayesrisk.shift import roc_auc
+    from bayesrisk.metrics import risk_coverage_curve
+    from bayesrisk.tools.shift import roc_auc
     from bayesrisk.nuq import NUQKernelRegressor
     from bayesrisk.stereo.datasets import BundledMiddlebury
     from bayesrisk.stereo.pipeline import StereoUncertaintyPipeline

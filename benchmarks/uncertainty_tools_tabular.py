@@ -83,7 +83,7 @@ def table(header, rows):
 
 # --------------------------------------------------------------------------- 1. selection
 def bench_selection(seeds, plots):
-    from bayesrisk.selection import risk_coverage_curve
+    from bayesrisk.metrics import risk_coverage_curve
 
     kinds = ("total", "data", "model")
     rows, curves = [], {}
@@ -124,7 +124,7 @@ def bench_selection(seeds, plots):
 
 # --------------------------------------------------------------------------- 2. curation
 def bench_curation(seeds, plots, share=0.05):
-    from bayesrisk.curation import _report, out_of_fold_uncertainty
+    from bayesrisk.tools.curation import _report, out_of_fold_uncertainty
 
     normalizers = ("data", "total", "none")
     rows, means = [], {}
@@ -166,7 +166,7 @@ STRATEGIES = (("model", "diverse"), ("total", "diverse"), ("model", "top"), ("ra
 
 
 def bench_acquisition(seeds, plots, n_start=20, batch_size=10, n_rounds=8):
-    from bayesrisk.acquisition import active_learning_curve
+    from bayesrisk.tools.acquisition import active_learning_curve
 
     results = {}
     for name in PROBLEMS:

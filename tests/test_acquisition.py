@@ -4,7 +4,7 @@ import pytest
 from sklearn.ensemble import RandomForestRegressor
 from sklearn.linear_model import Ridge
 
-from bayesrisk.acquisition import acquisition_scores, active_learning_curve, rank_for_labeling
+from bayesrisk.tools.acquisition import acquisition_scores, active_learning_curve, rank_for_labeling
 from bayesrisk.meta import BayesRiskRegressor
 from bayesrisk.nuq import NUQKernelRegressor
 

@@ -5,7 +5,7 @@ import shutil
 import numpy as np
 import pytest
 
-from bayesrisk.cli import main
+from bayesrisk.stereo.cli import main
 from bayesrisk.stereo.datasets import BUNDLED_MIDDLEBURY_DIR
 
 

@@ -4,8 +4,12 @@ import pytest
 from sklearn.ensemble import RandomForestRegressor
 from sklearn.model_selection import KFold
 
-from bayesrisk.curation import (filter_label_noise, noise_scores, out_of_fold_uncertainty,
-                                rank_label_noise)
+from bayesrisk.tools.curation import (
+    filter_label_noise,
+    noise_scores,
+    out_of_fold_uncertainty,
+    rank_label_noise,
+)
 from bayesrisk.decomposition import UncertaintyDecomposition
 from bayesrisk.meta import BayesRiskRegressor
 from bayesrisk.nuq import NUQKernelRegressor

@@ -7,13 +7,8 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from bayesrisk.bins import bin_centers, bin_widths, make_bin_edges
-from bayesrisk.distribution import (
-    BinnedDistribution,
-    pmf_confidence,
-    pmf_entropy,
-    pmf_interval,
-    pmf_moments,
-)
+from bayesrisk.distribution import BinnedDistribution
+from bayesrisk.pmf import pmf_confidence, pmf_entropy, pmf_interval, pmf_moments
 
 torch.set_num_threads(1)
 LEVELS = (0.5, 0.8, 0.9, 0.95, 0.99)
@@ -231,7 +226,7 @@ def _softmax_moments64(logits, centers, dim, widths=None):
 @pytest.mark.parametrize("case", ["bkhw_sliced", "rows_last", "bins_first_tiled", "vector", "float64"])
 def test_pmf_moments_tiled_path_matches_softmax(case, monkeypatch):
     """Without autograd pmf_moments runs tile by tile; it must equal the softmax formulas."""
-    import bayesrisk.distribution as dist
+    import bayesrisk.pmf as dist
 
     g = torch.Generator().manual_seed(0)
     K = 24
@@ -273,7 +268,7 @@ def test_pmf_moments_keeps_the_autograd_path():
 def test_median_and_mode_stay_on_a_mode_where_the_mean_falls_between():
     import torch
 
-    from bayesrisk.distribution import pmf_median, pmf_mode_mean, pmf_point_estimate
+    from bayesrisk.pmf import pmf_median, pmf_mode_mean, pmf_point_estimate
 
     centers = torch.arange(10, dtype=torch.float64)
     p = torch.full((10,), 1e-9, dtype=torch.float64)
@@ -295,7 +290,7 @@ def test_median_and_mode_stay_on_a_mode_where_the_mean_falls_between():
 def test_point_estimates_agree_on_a_symmetric_unimodal_pmf_and_keep_shapes():
     import torch
 
-    from bayesrisk.distribution import pmf_point_estimate
+    from bayesrisk.pmf import pmf_point_estimate
 
     centers = torch.arange(16, dtype=torch.float32) + 0.5
     logits = -0.5 * ((centers.reshape(1, 16, 1, 1) - 7.5) / 1.5) ** 2 + torch.zeros(2, 16, 3, 4)
@@ -309,7 +304,7 @@ def test_point_estimates_agree_on_a_symmetric_unimodal_pmf_and_keep_shapes():
 def test_mode_window_at_the_edge_of_the_bins_and_bad_settings():
     import torch
 
-    from bayesrisk.distribution import pmf_mode_mean, pmf_point_estimate
+    from bayesrisk.pmf import pmf_mode_mean, pmf_point_estimate
 
     logits = torch.log(torch.tensor([0.6, 0.3, 0.1, 1e-9]))
     assert float(pmf_mode_mean(logits, [0.0, 1.0, 2.0, 3.0], radius=2)) == pytest.approx(0.5, abs=1e-6)
@@ -335,7 +330,7 @@ def _reference_mode_mean(x, centers, dim, radius):
 def test_tiled_mode_paths_match_a_softmax_reference_on_large_and_odd_layouts(uniform):
     import torch
 
-    from bayesrisk.distribution import pmf_mode_mean, pmf_point_estimate
+    from bayesrisk.pmf import pmf_mode_mean, pmf_point_estimate
 
     torch.manual_seed(0)
     for shape, dim in [((2, 40, 30, 50), 1), ((5, 3000, 2), 0), ((3, 7), 1)]:
@@ -364,7 +359,7 @@ def test_tiled_mode_paths_match_a_softmax_reference_on_large_and_odd_layouts(uni
 def test_point_estimate_without_risk_is_the_point_of_each_estimate():
     import torch
 
-    from bayesrisk.distribution import pmf_point_estimate
+    from bayesrisk.pmf import pmf_point_estimate
 
     torch.manual_seed(1)
     x = torch.randn(3, 12, 5, dtype=torch.float64)
@@ -379,7 +374,7 @@ def test_point_estimate_without_risk_is_the_point_of_each_estimate():
 # ------------------------------------------------------------------ numpy point estimates
 @pytest.mark.parametrize("radius", [0, 1, 4, 100])
 def test_numpy_point_estimates_match_the_torch_functions(radius):
-    from bayesrisk.distribution import pmf_median, pmf_mode_mean, pmf_point_estimate
+    from bayesrisk.pmf import pmf_median, pmf_mode_mean, pmf_point_estimate
 
     rng = np.random.RandomState(5)
     K = 12

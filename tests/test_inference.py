@@ -6,7 +6,7 @@ import torch
 import torch.nn.functional as F
 from sklearn.base import clone
 
-from bayesrisk.distribution import pmf_moments
+from bayesrisk.pmf import pmf_moments
 from bayesrisk.stereo import transforms
 from bayesrisk.stereo.baselines.sednet import _all_head_means
 from bayesrisk.stereo.inference import EMBEDDING_STRIDE, head_means, pad_to_multiple, run_network, unpad

@@ -171,9 +171,9 @@ def test_pipeline_grid_search_clone_pickle():
     np.testing.assert_array_equal(refit.predict(X), best.predict(X))
 
 
-@pytest.mark.skipif(find_spec("bayesrisk.scorers") is None, reason="scorers not written yet")
+@pytest.mark.skipif(find_spec("bayesrisk.metrics.scorers") is None, reason="scorers not written yet")
 def test_multi_metric_scoring_with_refit():
-    from bayesrisk.scorers import make_ause_scorer
+    from bayesrisk.metrics import make_ause_scorer
 
     X, y = _data(240)
     est = BayesRiskRegressor(Ridge(), nuq=NUQKernelRegressor())

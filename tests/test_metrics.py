@@ -7,7 +7,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-import bayesrisk.metrics as metrics_module
+import bayesrisk.metrics.sparsification as metrics_module
 from bayesrisk.metrics import (
     ause_score,
     ci95_score,

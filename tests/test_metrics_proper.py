@@ -9,7 +9,7 @@ from sklearn.linear_model import BayesianRidge
 
 from bayesrisk.distribution import BinnedDistribution
 from bayesrisk.metrics import ause_score, coverage_score, crps_score, d1_error, nll_score
-from bayesrisk.scorers import get_scorer, make_crps_scorer, make_nll_scorer
+from bayesrisk.metrics import get_scorer, make_crps_scorer, make_nll_scorer
 
 
 def _crps_numeric(cdf, y, lo, hi):

@@ -3,7 +3,7 @@ numpy brute force."""
 import numpy as np
 import pytest
 
-import bayesrisk.neighbors as nb
+import bayesrisk.neighbors.brute_force as nb
 from bayesrisk.neighbors import TorchBruteForce
 
 
@@ -129,8 +129,8 @@ def test_selection_without_numba_and_bad_values(monkeypatch):
     import bayesrisk
 
     monkeypatch.setitem(sys.modules, "numba", None)  # import numba raises ImportError
-    monkeypatch.delitem(sys.modules, "bayesrisk._select_numba", raising=False)
-    monkeypatch.delattr(bayesrisk, "_select_numba", raising=False)
+    monkeypatch.delitem(sys.modules, "bayesrisk.neighbors._select_numba", raising=False)
+    monkeypatch.delattr(bayesrisk.neighbors, "_select_numba", raising=False)
     monkeypatch.setattr(nb, "AUTO_NUMBA_MIN_PAIRS", 0)
     monkeypatch.setattr(nb, "_numba_loaded", lambda: False)
     X = np.random.default_rng(5).normal(size=(50, 3))

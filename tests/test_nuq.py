@@ -291,9 +291,9 @@ def test_grid_search_bandwidth():
     assert gs.predict(X).shape == (200,)
 
 
-@pytest.mark.skipif(find_spec("bayesrisk.scorers") is None, reason="scorers not written yet")
+@pytest.mark.skipif(find_spec("bayesrisk.metrics.scorers") is None, reason="scorers not written yet")
 def test_grid_search_with_ause_scorers():
-    from bayesrisk.scorers import make_ause_scorer
+    from bayesrisk.metrics import make_ause_scorer
 
     X, y = _data(240)
     scoring = {"ause_model": make_ause_scorer(kind="model"),

@@ -262,7 +262,7 @@ def test_pipeline_load_rejects_checkpoint_and_damage(tiny_pipeline, tmp_path):
 
 
 def test_cli_predict_reports_bad_model_file(tmp_path):
-    from bayesrisk.cli import main
+    from bayesrisk.stereo.cli import main
 
     bad = tmp_path / "m.bayesrisk"
     bad.write_bytes(b"garbage")

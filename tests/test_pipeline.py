@@ -222,7 +222,7 @@ def test_nuq_bandwidth_selected_by_grid_search_with_the_ause_scorer(tiny_stereo,
     from sklearn.model_selection import GridSearchCV
 
     from bayesrisk.nuq import NUQKernelRegressor
-    from bayesrisk.scorers import make_ause_scorer
+    from bayesrisk.metrics import make_ause_scorer
 
     search = GridSearchCV(NUQKernelRegressor(n_neighbors=10), {"bandwidth": ["scott", 5.0]},
                           scoring=make_ause_scorer(kind="model"), cv=2)

@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-from bayesrisk.cli import build_parser, main
+from bayesrisk.stereo.cli import build_parser, main
 
 pytestmark = pytest.mark.filterwarnings("ignore:the .*-th neighbour still has")
 
@@ -276,7 +276,7 @@ def test_cli_resume_may_add_epochs(finished_run, tmp_path):
 def test_shipped_model_record_guards_its_training_scenes(tiny_pipeline, tmp_path, capsys):
     """Issue 24, S3: the guard read only fit's record, not a recipe's provenance, so the shipped
     model was evaluated on its own training scene Cloth3 without a word."""
-    from bayesrisk.cli import _training_overlap
+    from bayesrisk.stereo.cli import _training_overlap
     from bayesrisk.stereo import StereoUncertaintyPipeline
     from bayesrisk.stereo.datasets import make_dataset
 

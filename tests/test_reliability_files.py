@@ -227,7 +227,7 @@ def saved_model(tmp_path_factory):
 
 
 def test_cli_predict_folder_goes_on_after_a_corrupt_pair(tmp_path, saved_model, capsys):
-    from bayesrisk.cli import main
+    from bayesrisk.stereo.cli import main
 
     left, right = tmp_path / "left", tmp_path / "right"
     left.mkdir()
@@ -255,7 +255,7 @@ def test_cli_predict_folder_goes_on_after_a_corrupt_pair(tmp_path, saved_model, 
 
 
 def test_cli_errors_exit_2(tmp_path, saved_model, capsys):
-    from bayesrisk.cli import main
+    from bayesrisk.stereo.cli import main
 
     assert main(["predict", str(tmp_path / "none.bayesrisk"), "a", "b", "--out", str(tmp_path)]) == 2
     assert "none.bayesrisk" in capsys.readouterr().err

@@ -10,7 +10,7 @@ from bayesrisk import metrics as M
 from bayesrisk.meta import BayesRiskRegressor
 from bayesrisk.nuq import NUQKernelRegressor
 from bayesrisk.ordinal import OrdinalDistributionRegressor
-from bayesrisk.scorers import get_scorer
+from bayesrisk.metrics import get_scorer
 
 pytestmark = pytest.mark.filterwarnings("ignore:the .*-th neighbour still has")
 

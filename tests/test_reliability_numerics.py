@@ -19,7 +19,8 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from bayesrisk.bins import make_bin_edges
-from bayesrisk.distribution import BinnedDistribution, pmf_confidence, pmf_entropy, pmf_interval, pmf_moments
+from bayesrisk.distribution import BinnedDistribution
+from bayesrisk.pmf import pmf_confidence, pmf_entropy, pmf_interval, pmf_moments
 from bayesrisk.losses import ordinal_regression_loss
 from bayesrisk.metrics import ause_score, coverage_score, sparsification_curve
 from bayesrisk.nuq import NUQKernelRegressor

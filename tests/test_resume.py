@@ -76,7 +76,7 @@ TINY = ["train", "--dataset", "bundled", "--downscale", "4", "--crop", "32", "64
 
 
 def test_resume_from_damaged_checkpoint_exits_2(tmp_path, capsys):
-    from bayesrisk.cli import main
+    from bayesrisk.stereo.cli import main
 
     (tmp_path / "checkpoint.bayesrisk").write_bytes(b"\x00" * 100)
     assert main([*TINY, "--out", str(tmp_path), "--resume"]) == 2
@@ -86,7 +86,7 @@ def test_resume_from_damaged_checkpoint_exits_2(tmp_path, capsys):
 
 
 def test_resume_with_other_settings_exits_2(tmp_path, capsys):
-    from bayesrisk.cli import main
+    from bayesrisk.stereo.cli import main
     from bayesrisk.persistence import save_checked
     from bayesrisk.stereo.training import TrainConfig
 
@@ -98,7 +98,7 @@ def test_resume_with_other_settings_exits_2(tmp_path, capsys):
 
 
 def test_model_file_of_another_kind_as_checkpoint_exits_2(tmp_path, capsys):
-    from bayesrisk.cli import main
+    from bayesrisk.stereo.cli import main
     from bayesrisk.persistence import save_checked
 
     save_checked({"x": 1}, tmp_path / "checkpoint.bayesrisk", kind="stereo-pipeline")
@@ -107,7 +107,7 @@ def test_model_file_of_another_kind_as_checkpoint_exits_2(tmp_path, capsys):
 
 
 def test_train_refuses_to_overwrite(tmp_path, capsys):
-    from bayesrisk.cli import main
+    from bayesrisk.stereo.cli import main
 
     (tmp_path / "model.bayesrisk").write_bytes(b"old model")
     assert main([*TINY, "--out", str(tmp_path)]) == 2
@@ -123,7 +123,7 @@ def test_train_refuses_to_overwrite(tmp_path, capsys):
     (["--lr", "nan"], "lr must be > 0"),
 ])
 def test_train_bad_arguments_exit_2(tmp_path, capsys, args, match):
-    from bayesrisk.cli import main
+    from bayesrisk.stereo.cli import main
 
     assert main([*TINY, "--out", str(tmp_path / "o"), *args]) == 2
     assert match in capsys.readouterr().err
@@ -131,21 +131,21 @@ def test_train_bad_arguments_exit_2(tmp_path, capsys, args, match):
 
 
 def test_train_zero_crop_exit_2(tmp_path, capsys):
-    from bayesrisk.cli import main
+    from bayesrisk.stereo.cli import main
 
     assert main([*TINY, "--out", str(tmp_path / "o"), "--crop", "0", "0"]) == 2
     assert "crop" in capsys.readouterr().err
 
 
 def test_train_subset_zero_exit_2(tmp_path, capsys):
-    from bayesrisk.cli import main
+    from bayesrisk.stereo.cli import main
 
     assert main([*TINY, "--out", str(tmp_path / "o"), "--subset", "0"]) == 2
     assert "subset" in capsys.readouterr().err
 
 
 def test_train_bad_nuq_pixels_fails_before_training(tmp_path, capsys):
-    from bayesrisk.cli import main
+    from bayesrisk.stereo.cli import main
 
     assert main([*TINY, "--out", str(tmp_path / "o"), "--nuq-pixels", "0"]) == 2
     assert "nuq_pixels_per_image" in capsys.readouterr().err

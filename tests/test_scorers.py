@@ -1,4 +1,4 @@
-"""Tests for bayesrisk.scorers with a small real estimator exposing predict_uncertainty."""
+"""Tests for bayesrisk.metrics.scorers with a small real estimator exposing predict_uncertainty."""
 import pickle
 
 import numpy as np
@@ -10,11 +10,11 @@ from sklearn.neighbors import KNeighborsRegressor
 
 from bayesrisk.decomposition import UncertaintyDecomposition
 from bayesrisk.metrics import ause_score, coverage_score
-from bayesrisk.scorers import (
-    AUSEScorer,
+from bayesrisk.metrics.scorers import (
     ause_data_scorer,
     ause_model_scorer,
     ause_total_scorer,
+    AUSEScorer,
     calibration95_scorer,
     coverage95_scorer,
     get_scorer,
@@ -22,8 +22,8 @@ from bayesrisk.scorers import (
     make_ause_scorer,
     make_coverage_scorer,
     make_interval_width_scorer,
-    predict_interval,
 )
+from bayesrisk._protocol import predict_interval
 
 
 class KNNUncertaintyRegressor(KNeighborsRegressor):
@@ -214,7 +214,7 @@ def test_scorers_reach_through_a_pipeline_with_a_scaler():
 
     from bayesrisk.meta import BayesRiskRegressor
     from bayesrisk.nuq import NUQKernelRegressor
-    from bayesrisk.scorers import make_ause_scorer, make_coverage_scorer
+    from bayesrisk.metrics import make_ause_scorer, make_coverage_scorer
 
     rng = np.random.default_rng(0)
     X = rng.normal(size=(300, 3)) * [1.0, 10.0, 100.0]

@@ -3,10 +3,21 @@ import numpy as np
 import pytest
 
 from bayesrisk.decomposition import UncertaintyDecomposition
-from bayesrisk.selection import (accept_mask, accepted_pixels, aurc_score, excess_aurc_score,
-                                 make_aurc_scorer, make_selective_risk_scorer, reject_fraction,
-                                 risk_coverage_curve, selective_risk, threshold_for_coverage,
-                                 threshold_for_risk)
+from bayesrisk.tools.selection import (
+    accept_mask,
+    accepted_pixels,
+    reject_fraction,
+    threshold_for_coverage,
+    threshold_for_risk,
+)
+from bayesrisk.metrics import (
+    aurc_score,
+    excess_aurc_score,
+    make_aurc_scorer,
+    make_selective_risk_scorer,
+    risk_coverage_curve,
+    selective_risk,
+)
 
 
 @pytest.fixture
@@ -169,7 +180,7 @@ def test_cli_predict_writes_accepted_mask(tiny_pipeline, tmp_path, capsys):
 
     import cv2
 
-    from bayesrisk.cli import main
+    from bayesrisk.stereo.cli import main
     from bayesrisk.stereo.datasets import BUNDLED_MIDDLEBURY_DIR
 
     model = tiny_pipeline.save(tmp_path / "tiny.bayesrisk")

@@ -5,7 +5,13 @@ import warnings
 import numpy as np
 import pytest
 
-from bayesrisk.shift import CombinedShiftReference, ShiftReference, batch_statistics, combine_shift_reports, roc_auc
+from bayesrisk.tools.shift import (
+    batch_statistics,
+    combine_shift_reports,
+    CombinedShiftReference,
+    roc_auc,
+    ShiftReference,
+)
 
 
 @pytest.fixture
@@ -118,7 +124,7 @@ def test_unfitted_reference_raises():
 
 
 def test_stereo_references_and_cli(tiny_pipeline, tiny_stereo, tmp_path, capsys):
-    from bayesrisk.cli import main
+    from bayesrisk.stereo.cli import main
     from bayesrisk.stereo.datasets import BUNDLED_MIDDLEBURY_DIR
     from bayesrisk.stereo.synthetic import SyntheticStereo
     from bayesrisk.stereo.tools import (shift_reference_from_dataset, shift_reference_from_embeddings,
@@ -175,7 +181,7 @@ def test_quantity_label_in_report():
 def test_stereo_shift_quantities(tiny_pipeline, tiny_stereo, tmp_path, capsys):
     import copy
 
-    from bayesrisk.cli import main
+    from bayesrisk.stereo.cli import main
     from bayesrisk.stereo.datasets import BUNDLED_MIDDLEBURY_DIR
     from bayesrisk.stereo.synthetic import SyntheticStereo
     from bayesrisk.stereo.tools import (shift_reference_from_dataset, shift_reference_from_embeddings,
@@ -233,7 +239,7 @@ def test_stereo_shift_quantities(tiny_pipeline, tiny_stereo, tmp_path, capsys):
 def test_predict_line_prints_the_raw_tau2_whatever_the_model_scale(tiny_pipeline, tiny_stereo):
     import copy
 
-    from bayesrisk.cli import _prediction_means
+    from bayesrisk.stereo.cli import _prediction_means
 
     s = tiny_stereo[0]
     raw_pred = tiny_pipeline.predict(s["left"], s["right"])
@@ -276,7 +282,7 @@ def test_stereo_shift_data_quantity(tiny_pipeline, tiny_stereo):
 
 
 def test_stereo_combined_shift_reference(tiny_pipeline, tiny_stereo):
-    from bayesrisk.shift import CombinedShiftReference
+    from bayesrisk.tools.shift import CombinedShiftReference
     from bayesrisk.stereo.synthetic import SyntheticStereo
     from bayesrisk.stereo.tools import (shift_reference_from_dataset, shift_reference_from_embeddings,
                                         shift_report, shift_values)

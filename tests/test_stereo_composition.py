@@ -7,7 +7,7 @@ import pytest
 import torch
 from sklearn.base import clone
 
-from bayesrisk.distribution import pmf_confidence, pmf_entropy, pmf_moments
+from bayesrisk.pmf import pmf_confidence, pmf_entropy, pmf_moments
 from bayesrisk.stereo.pipeline import StereoUncertaintyPipeline
 
 

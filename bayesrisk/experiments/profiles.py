@@ -145,7 +145,7 @@ def nuq_estimator(prof: Profile):
     from sklearn.model_selection import GridSearchCV
 
     from ..nuq import NUQKernelRegressor
-    from ..scorers import make_ause_scorer
+    from ..metrics.scorers import make_ause_scorer
 
     if prof.nuq_target != "disparity":
         return NUQKernelRegressor()

@@ -242,7 +242,7 @@ def kernels_table(ctx):
     """NUQ kernels x bandwidths on the embeddings of the trained ordinal network, plus GridSearchCV."""
     from sklearn.model_selection import GridSearchCV
 
-    from ..scorers import make_ause_scorer
+    from ..metrics.scorers import make_ause_scorer
 
     ours, _ = ctx.ours(None)
     X, y = ours.nuq_train_embeddings_, ours.nuq_train_targets_

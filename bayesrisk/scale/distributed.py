@@ -55,7 +55,7 @@ import torch
 import torch.distributed as dist
 from torch.utils.data import DataLoader
 
-from ..distribution import pmf_moments
+from ..pmf import pmf_moments
 from ..losses import tsud_mask
 from ..stereo.training import (
     EpochSeededCrops,

@@ -7,7 +7,7 @@ uncertainty U_m (px), as in the paper's tables. Aggregates are pixel-weighted me
 
 :data:`RANKING_COLUMNS` add, per uncertainty, two ranking measures in px that do not normalise by
 the method's own EPE (so methods of different accuracy compare on one scale): the AURC (area
-under the risk-coverage curve, :func:`bayesrisk.selection.aurc_score`) and the non-normalised
+under the risk-coverage curve, :func:`bayesrisk.metrics.selective.aurc_score`) and the non-normalised
 sparsification area (``ause_score(..., normalize=False)``: the area between the method's and the
 oracle's mean-error-of-the-kept-pixels curves). They are in every row and summary, not in
 :data:`COLUMNS`; pass ``COLUMNS + RANKING_COLUMNS`` to :func:`format_markdown_table` to show them.
@@ -26,7 +26,7 @@ import numpy as np
 
 from ..decomposition import HALF_GAUSSIAN_FACTOR
 from ..metrics import ause_score, coverage_score, d1_error, epe, sparsification_curve
-from ..selection import aurc_score
+from ..metrics.selective import aurc_score
 
 __all__ = ["evaluate_maps", "evaluate_prediction", "evaluate_predictor", "ground_truth", "StereoEvaluation", "COLUMNS",
            "RANKING_COLUMNS", "PERCENT_KEYS", "format_markdown_table"]

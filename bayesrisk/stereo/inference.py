@@ -22,7 +22,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from ..distribution import pmf_moments
+from ..pmf import pmf_moments
 
 __all__ = ["EMBEDDING_STRIDE", "NetworkOutput", "pad_to_multiple", "unpad", "run_network", "head_means"]
 

@@ -24,7 +24,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from ..distribution import pmf_moments
+from ..pmf import pmf_moments
 
 __all__ = ["resize_images", "resize_map", "resolve_scale", "check_max_auto_scale", "maps_to_input", "disparity_to_input",
            "MAX_SCALE", "AUTO_MAX_ASPECT"]

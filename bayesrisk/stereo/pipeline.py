@@ -22,7 +22,7 @@ from sklearn.base import BaseEstimator
 from sklearn.utils.validation import check_is_fitted
 
 from .._validation import check_confidence_level, check_device
-from ..distribution import pmf_interval
+from ..pmf import pmf_interval
 from .calibration import calibrated_maps, calibration_pixels, fit_calibration, point_setting
 from .config import PipelineConfig, route_params
 from .embeddings import extract_embeddings
@@ -74,7 +74,7 @@ class StereoUncertaintyPipeline(BaseEstimator):
         Data-uncertainty map from the PMF: variance (px**2, default), entropy (nats) or
         1 - max probability. Only "variance" is in px**2 and makes ``total`` a variance.
     point_estimate : {"mean", "median", "mode"}
-        Disparity read from the PMF (:func:`bayesrisk.distribution.pmf_point_estimate`):
+        Disparity read from the PMF (:func:`bayesrisk.pmf.pmf_point_estimate`):
         "mean" (the paper's; Bayes estimate under the squared error), "median" (absolute
         error) or "mode": the PMF's mean over the ``mode_radius`` bins on each side of its most
         probable bin (a point on the main mode; on a depth edge the mean lies between the two

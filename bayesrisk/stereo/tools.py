@@ -1,8 +1,8 @@
 """The uncertainty tools for stereo: accepted pixels, noisy ground truth, pairs to label,
 domain shift (see docs/uncertainty_tools.md).
 
-These wrap the general tools of :mod:`bayesrisk.selection`, :mod:`bayesrisk.curation`,
-:mod:`bayesrisk.acquisition` and :mod:`bayesrisk.shift` around a fitted
+These wrap the general tools of :mod:`bayesrisk.tools.selection`, :mod:`bayesrisk.tools.curation`,
+:mod:`bayesrisk.tools.acquisition` and :mod:`bayesrisk.tools.shift` around a fitted
 :class:`~bayesrisk.stereo.StereoUncertaintyPipeline` and a dataset of stereo samples
 (dicts with ``left``, ``right`` and, for curation, ``disparity``/``valid``).
 """
@@ -14,10 +14,10 @@ import numpy as np
 from sklearn.base import clone
 from sklearn.utils.validation import check_is_fitted
 
-from ..acquisition import check_top_n
-from ..curation import noise_scores
-from ..selection import accepted_pixels
-from ..shift import CombinedShiftReference, ShiftReference
+from ..tools.acquisition import check_top_n
+from ..tools.curation import noise_scores
+from ..tools.selection import accepted_pixels
+from ..tools.shift import CombinedShiftReference, ShiftReference
 
 __all__ = [
     "accepted_pixels",
@@ -143,7 +143,7 @@ def rank_noisy_pixels(pipe, dataset, *, normalize="data", threshold=3.0) -> Ster
     pipe : fitted StereoUncertaintyPipeline
     dataset : samples with ``left``, ``right``, ``disparity`` and ``valid``
     normalize : {"data", "total", "none"}, default="data"
-        See :func:`bayesrisk.curation.noise_scores` ("none": plain |residual|, px).
+        See :func:`bayesrisk.tools.curation.noise_scores` ("none": plain |residual|, px).
     threshold : float, default=3.0
         Score above which a pixel counts as suspicious for ``image_score``.
 
@@ -223,7 +223,7 @@ _NUQ_QUANTITIES = ("tau2", "distance")
 #: the quantities read from the uncalibrated prediction's maps -> its attribute
 _MAP_QUANTITIES = {"data": "data_uncertainty", "model": "model_uncertainty"}
 #: the ``quantity`` of a reference that combines all of SHIFT_QUANTITIES (a pair is as shifted
-#: as its most extreme quantity, :class:`~bayesrisk.shift.CombinedShiftReference`)
+#: as its most extreme quantity, :class:`~bayesrisk.tools.shift.CombinedShiftReference`)
 ANY_QUANTITY = "any"
 
 
@@ -349,7 +349,7 @@ def shift_reference_from_dataset(pipe, dataset, *, quantity="tau2",
     dataset : in-domain samples, ideally not the training images (a validation split)
     quantity : {"tau2", "distance", "data", "model", "any"} or a sequence of the first four, default="tau2"
         What is summarised per image (:func:`shift_values`). "any" or a sequence: a
-        :class:`~bayesrisk.shift.CombinedShiftReference` of those quantities ("any": all
+        :class:`~bayesrisk.tools.shift.CombinedShiftReference` of those quantities ("any": all
         four), whose report scores a pair by its most extreme quantity and flags it by the
         Bonferroni tail (the data uncertainty and ``tau^2`` catch different shifts,
         docs/uncertainty_tools.md §4).

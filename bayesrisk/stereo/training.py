@@ -18,7 +18,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 from .._validation import check_tsud_quantile
-from ..distribution import pmf_moments
+from ..pmf import pmf_moments
 from ..losses import ordinal_regression_loss, smooth_l1_loss, tsud_mask
 from ..persistence import load_checked, save_checked
 

@@ -27,7 +27,8 @@ import torch
 import torch.nn.functional as F
 from sklearn.base import clone
 
-from ..distribution import POINT_ESTIMATES, pmf_confidence, pmf_entropy, pmf_point_estimate
+from ..distribution import POINT_ESTIMATES
+from ..pmf import pmf_confidence, pmf_entropy, pmf_point_estimate
 from ..nuq import NUQKernelRegressor
 from .embeddings import SCALED_RESIDUAL_FLOOR, cell_spread
 
@@ -56,7 +57,7 @@ class UncertaintyMaps(NamedTuple):
 class DataUncertainty(ABC):
     """PMF -> (disparity, data-uncertainty map). Call: ``disparity, data = strategy(logits, centers)``.
 
-    ``point_estimate`` picks the disparity read from the PMF (:func:`~bayesrisk.distribution.pmf_point_estimate`:
+    ``point_estimate`` picks the disparity read from the PMF (:func:`~bayesrisk.pmf.pmf_point_estimate`:
     "mean", "median" or "mode" with ``mode_radius`` bins); the variance the maps see is the
     expected squared error of that disparity under the PMF (the PMF variance for "mean").
     """

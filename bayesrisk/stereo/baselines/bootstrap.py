@@ -16,7 +16,7 @@ from sklearn.base import clone
 from torch.utils.data import Dataset
 
 from ...baselines import combine_members, member_seeds
-from ...distribution import pmf_interval
+from ...pmf import pmf_interval
 from ..evaluation import StereoEvaluation, evaluate_predictor
 from ..prediction import StereoPrediction
 

@@ -20,7 +20,7 @@ from torch import nn
 from torch.utils.data import Dataset
 
 from ..._validation import check_confidence_level, check_tsud_quantile
-from ...distribution import pmf_interval
+from ...pmf import pmf_interval
 from ...losses import laplace_nll_loss
 from ..evaluation import StereoEvaluation, evaluate_predictor
 from ..inference import head_means, run_network

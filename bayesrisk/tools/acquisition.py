@@ -18,7 +18,7 @@ from sklearn.base import clone
 from sklearn.utils import check_random_state
 from sklearn.utils.validation import check_consistent_length, column_or_1d
 
-from .scorers import predict_uncertainty
+from .._protocol import predict_uncertainty
 
 __all__ = [
     "ACQUISITION_KINDS",
@@ -137,7 +137,7 @@ def rank_for_labeling(estimator, X_pool, by="model", n=None, *, batch="top", div
     --------
     >>> import numpy as np
     >>> from sklearn.linear_model import Ridge
-    >>> from bayesrisk.acquisition import rank_for_labeling
+    >>> from bayesrisk.tools.acquisition import rank_for_labeling
     >>> from bayesrisk.meta import BayesRiskRegressor
     >>> from bayesrisk.nuq import NUQKernelRegressor
     >>> rng = np.random.default_rng(0)
@@ -233,7 +233,7 @@ def active_learning_curve(estimator, X_labeled, y_labeled, X_pool, y_pool, X_tes
     --------
     >>> import numpy as np
     >>> from sklearn.ensemble import RandomForestRegressor
-    >>> from bayesrisk.acquisition import active_learning_curve
+    >>> from bayesrisk.tools.acquisition import active_learning_curve
     >>> from bayesrisk.meta import BayesRiskRegressor
     >>> from bayesrisk.nuq import NUQKernelRegressor
     >>> rng = np.random.default_rng(0)

@@ -8,11 +8,12 @@ and ``clone``-free reuse is safe because they hold only their parameters.
 
 Estimators are expected to follow the library contract (``docs/architecture.md``):
 ``predict_uncertainty(X) -> UncertaintyDecomposition`` and, optionally,
-``predict_interval(X, confidence_level=...) -> (lower, upper)``.
+``predict_interval(X, confidence_level=...) -> (lower, upper)``; the protocol that
+reads them from any estimator is :mod:`bayesrisk._protocol`.
 
 Examples
 --------
->>> from bayesrisk.scorers import make_ause_scorer, make_coverage_scorer
+>>> from bayesrisk.metrics.scorers import make_ause_scorer, make_coverage_scorer
 >>> make_ause_scorer("model", n_steps=20)
 make_ause_scorer(kind='model', n_steps=20)
 >>> make_coverage_scorer(0.9)
@@ -25,34 +26,37 @@ Typical use::
                  refit="ause")
 """
 from __future__ import annotations
+from __future__ import annotations
 
 import inspect
 
 import numpy as np
 
-from ._validation import check_confidence_level
-from .decomposition import gaussian_interval
-from .metrics import ause_score, coverage_score, crps_score, mean_interval_width, nll_score
+from .._protocol import KINDS, predict_interval, predict_mean_std, predict_uncertainty
+from .._validation import check_confidence_level, check_fraction
+from .intervals import coverage_score, mean_interval_width
+from .point import ERRORS
+from .proper import crps_score, nll_score
+from .selective import risk_coverage_curve, selective_risk
+from .sparsification import ause_score
 
 __all__ = [
+    "UncertaintyScorer",
     "AUSEScorer",
     "CoverageScorer",
     "CalibrationScorer",
     "IntervalWidthScorer",
     "ProperScorer",
+    "AURCScorer",
+    "SelectiveRiskScorer",
     "make_ause_scorer",
     "make_coverage_scorer",
     "make_calibration_scorer",
     "make_interval_width_scorer",
     "make_nll_scorer",
     "make_crps_scorer",
-    "KINDS",
-    "UncertaintyScorer",
-    "unwrap_pipeline",
-    "predict_uncertainty",
-    "check_has_uncertainty",
-    "predict_interval",
-    "predict_mean_std",
+    "make_aurc_scorer",
+    "make_selective_risk_scorer",
     "get_scorer_dict",
     "get_scorer",
     "ause_total_scorer",
@@ -65,8 +69,6 @@ __all__ = [
     "crps_scorer",
 ]
 
-#: uncertainty components accepted by ``UncertaintyDecomposition.get``
-KINDS = ("total", "data", "model", "model_bound", "total_paper", "std")
 
 # keyword arguments of ause_score that make sense for a scorer (no groups / mask: the
 # cross-validation split would not carry them)
@@ -75,141 +77,6 @@ _AUSE_DEFAULTS = {
     for name, p in inspect.signature(ause_score).parameters.items()
     if name in ("n_steps", "fractions", "error", "normalize", "reduction")
 }
-
-
-def unwrap_pipeline(estimator, X):
-    """For a fitted sklearn Pipeline: its final step and X transformed by the steps before it.
-
-    Lets the scorers reach ``predict_uncertainty``/``predict_interval`` of e.g.
-    ``make_pipeline(StandardScaler(), BayesRiskRegressor(...))``; any other estimator is
-    returned with X unchanged.
-
-    Parameters
-    ----------
-    estimator : fitted estimator or Pipeline
-    X : array-like of shape (n_samples, n_features)
-
-    Returns
-    -------
-    final : the estimator (the Pipeline's last step, recursively)
-    X : X as that estimator receives it
-    """
-    from sklearn.pipeline import Pipeline
-
-    while isinstance(estimator, Pipeline):
-        if len(estimator) > 1:
-            X = estimator[:-1].transform(X)
-        estimator = estimator[-1]
-    return estimator, X
-
-
-def predict_uncertainty(estimator, X):
-    """``predict_uncertainty(X)`` of any estimator with one, a fitted ``Pipeline`` unwrapped.
-
-    Parameters
-    ----------
-    estimator : fitted estimator (or Pipeline whose last step has ``predict_uncertainty``)
-    X : array-like of shape (n_samples, n_features)
-
-    Returns
-    -------
-    UncertaintyDecomposition
-
-    Raises
-    ------
-    TypeError
-        When the (final) estimator has no ``predict_uncertainty``.
-    """
-    estimator, X = unwrap_pipeline(estimator, X)
-    check_has_uncertainty(estimator)
-    return estimator.predict_uncertainty(X)
-
-
-def check_has_uncertainty(estimator):
-    """Refuse an estimator (a Pipeline: its final step) without ``predict_uncertainty``,
-    naming it and the wrapper that adds one. Returns the final step."""
-    from sklearn.pipeline import Pipeline
-
-    final = estimator
-    while isinstance(final, Pipeline):
-        final = final[-1]
-    if not hasattr(final, "predict_uncertainty"):
-        name = type(final).__name__
-        raise TypeError(
-            f"{name} has no predict_uncertainty(X): this needs an estimator returning a bayesrisk "
-            f"UncertaintyDecomposition; wrap it, e.g. BayesRiskRegressor({name}(...)) or "
-            f"CalibratedUncertaintyRegressor({name}(...))"
-        )
-    return final
-
-
-def predict_interval(estimator, X, confidence_level=0.95):
-    """Prediction interval of any estimator, by the first method it supports.
-
-    A fitted ``Pipeline`` is unwrapped: X goes through its transformers, the methods below
-    are those of its final step.
-
-    1. ``estimator.predict_interval(X, confidence_level=...)``;
-    2. a Gaussian interval ``mean -+ z * sqrt(total)`` from ``predict_uncertainty``;
-    3. a Gaussian interval from ``predict(X, return_std=True)`` (GaussianProcessRegressor,
-       BayesianRidge, ...).
-
-    Parameters
-    ----------
-    estimator : fitted estimator
-    X : array-like of shape (n_samples, n_features)
-    confidence_level : float in (0, 1), default 0.95
-        Nominal probability of the central interval.
-
-    Returns
-    -------
-    lower, upper : ndarray of shape (n_samples,)
-        Interval bounds in target units.
-    """
-    level = check_confidence_level(confidence_level, scalar=True)
-    final, Xf = unwrap_pipeline(estimator, X)
-    if hasattr(final, "predict_interval"):
-        lo, hi = final.predict_interval(Xf, confidence_level=level)
-        return np.asarray(lo), np.asarray(hi)
-    mean, std = predict_mean_std(estimator, X)
-    return gaussian_interval(mean, std, level)
-
-
-def predict_mean_std(estimator, X):
-    """Predictive mean and standard deviation ``sqrt(total)`` of any estimator.
-
-    A fitted ``Pipeline`` is unwrapped as in :func:`predict_interval`. The std is
-    ``sqrt(predict_uncertainty(X).total)`` when the estimator has ``predict_uncertainty``,
-    else the ``std`` of ``predict(X, return_std=True)``.
-
-    Parameters
-    ----------
-    estimator : fitted estimator
-    X : array-like of shape (n_samples, n_features)
-
-    Returns
-    -------
-    mean, std : ndarray of shape (n_samples,)
-        Target units.
-    """
-    estimator, X = unwrap_pipeline(estimator, X)
-    if hasattr(estimator, "predict_uncertainty"):
-        res = estimator.predict_uncertainty(X)
-        total = np.asarray(res.get("total"), dtype=np.float64)
-        if np.any(total < 0) or np.any(np.isnan(total)):
-            raise ValueError(
-                f"{type(estimator).__name__}.predict_uncertainty returned a total variance "
-                f"with {int(np.sum(~(total >= 0)))} negative or NaN values; it must be >= 0"
-            )
-        return np.asarray(res.mean), np.sqrt(total)
-    try:
-        mean, std = estimator.predict(X, return_std=True)
-    except TypeError as exc:
-        raise TypeError(
-            f"{type(estimator).__name__} offers no interval or predictive distribution: it has neither "
-            "predict_interval, predict_uncertainty nor predict(X, return_std=True)"
-        ) from exc
-    return np.asarray(mean), np.asarray(std)
 
 
 class UncertaintyScorer:
@@ -470,6 +337,109 @@ def make_interval_width_scorer(confidence_level=0.95) -> IntervalWidthScorer:
     make_interval_width_scorer(confidence_level=0.95)
     """
     return IntervalWidthScorer(confidence_level)
+
+
+class AURCScorer(UncertaintyScorer):
+    """``-AURC`` (or ``-excess AURC``) of one uncertainty component; see :func:`make_aurc_scorer`."""
+
+    _factory = "make_aurc_scorer"
+    _sign = -1
+
+    def __init__(self, kind="total", error="abs", excess=False):
+        if kind not in KINDS:
+            raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
+        if error not in ERRORS:
+            raise ValueError(f"error must be one of {ERRORS}, got {error!r}")
+        self.kind, self.error, self.excess = kind, error, bool(excess)
+
+    def _params(self) -> dict:
+        return {"kind": self.kind, "error": self.error, "excess": self.excess}
+
+    def __call__(self, estimator, X, y, sample_weight=None) -> float:
+        if sample_weight is not None:
+            raise ValueError("AURC scorers do not support sample_weight")
+        res = predict_uncertainty(estimator, X)
+        curve = risk_coverage_curve(self._y(y), res.mean, res.get(self.kind), error=self.error)
+        return -(curve.excess_aurc if self.excess else curve.aurc)
+
+
+class SelectiveRiskScorer(UncertaintyScorer):
+    """``-selective risk`` at a fixed coverage; see :func:`make_selective_risk_scorer`."""
+
+    _factory = "make_selective_risk_scorer"
+    _sign = -1
+
+    def __init__(self, coverage=0.8, kind="total", error="abs"):
+        if kind not in KINDS:
+            raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
+        if error not in ERRORS:
+            raise ValueError(f"error must be one of {ERRORS}, got {error!r}")
+        self.coverage = check_fraction("coverage", coverage)
+        self.kind, self.error = kind, error
+
+    def _params(self) -> dict:
+        return {"coverage": self.coverage, "kind": self.kind, "error": self.error}
+
+    def __call__(self, estimator, X, y, sample_weight=None) -> float:
+        if sample_weight is not None:
+            raise ValueError("selective-risk scorers do not support sample_weight")
+        res = predict_uncertainty(estimator, X)
+        return -selective_risk(self._y(y), res.mean, res.get(self.kind), self.coverage,
+                               error=self.error)
+
+
+def make_aurc_scorer(kind="total", error="abs", excess=False) -> AURCScorer:
+    """Scorer returning ``-AURC`` of one uncertainty component (greater is better).
+
+    Calls ``estimator.predict_uncertainty(X)`` once (a fitted ``Pipeline`` is unwrapped)
+    and ranks the samples by ``kind``. Use it in ``GridSearchCV``/``cross_val_score``.
+
+    Parameters
+    ----------
+    kind : {"total", "data", "model", "model_bound", "total_paper", "std"}, default="total"
+    error : {"abs", "squared"}, default="abs"
+    excess : bool, default=False
+        Score ``-(AURC - oracle AURC)`` instead, which removes the effect of the
+        prediction's overall error and measures the ranking only.
+
+    Returns
+    -------
+    AURCScorer
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from sklearn.ensemble import RandomForestRegressor
+    >>> from sklearn.model_selection import cross_val_score
+    >>> from bayesrisk.meta import BayesRiskRegressor
+    >>> from bayesrisk.nuq import NUQKernelRegressor
+    >>> from bayesrisk.metrics.scorers import make_aurc_scorer
+    >>> rng = np.random.default_rng(0)
+    >>> X = rng.uniform(-2, 2, (200, 1)); y = np.sin(X[:, 0]) + 0.1 * rng.normal(size=200)
+    >>> est = BayesRiskRegressor(RandomForestRegressor(10, random_state=0),
+    ...                          nuq=NUQKernelRegressor(bandwidth="scott"))
+    >>> scores = cross_val_score(est, X, y, cv=3, scoring=make_aurc_scorer("total"))
+    >>> bool(np.all(scores <= 0))
+    True
+    """
+    return AURCScorer(kind=kind, error=error, excess=excess)
+
+
+def make_selective_risk_scorer(coverage=0.8, kind="total", error="abs") -> SelectiveRiskScorer:
+    """Scorer returning ``-(mean error of the least uncertain share coverage)``.
+
+    Parameters
+    ----------
+    coverage : float in (0, 1], default=0.8
+    kind : str, default="total"
+        Uncertainty component that ranks the samples.
+    error : {"abs", "squared"}, default="abs"
+
+    Returns
+    -------
+    SelectiveRiskScorer
+    """
+    return SelectiveRiskScorer(coverage=coverage, kind=kind, error=error)
 
 
 ause_total_scorer = make_ause_scorer("total")

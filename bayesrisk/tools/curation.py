@@ -23,8 +23,8 @@ from sklearn.base import clone
 from sklearn.model_selection import check_cv
 from sklearn.utils.validation import check_consistent_length, column_or_1d
 
-from .decomposition import UncertaintyDecomposition
-from .scorers import check_has_uncertainty, predict_uncertainty
+from ..decomposition import UncertaintyDecomposition
+from .._protocol import check_has_uncertainty, predict_uncertainty
 
 __all__ = [
     "out_of_fold_uncertainty",
@@ -67,7 +67,7 @@ def out_of_fold_uncertainty(estimator, X, y, *, cv=5, random_state=0, fit_params
     --------
     >>> import numpy as np
     >>> from sklearn.ensemble import RandomForestRegressor
-    >>> from bayesrisk.curation import out_of_fold_uncertainty
+    >>> from bayesrisk.tools.curation import out_of_fold_uncertainty
     >>> from bayesrisk.meta import BayesRiskRegressor
     >>> from bayesrisk.nuq import NUQKernelRegressor
     >>> rng = np.random.default_rng(0)
@@ -146,7 +146,7 @@ def noise_scores(y, decomposition, *, normalize="data", floor=1e-6):
     --------
     >>> import numpy as np
     >>> from bayesrisk.decomposition import UncertaintyDecomposition
-    >>> from bayesrisk.curation import noise_scores
+    >>> from bayesrisk.tools.curation import noise_scores
     >>> res = UncertaintyDecomposition(mean=np.zeros(2), data=np.array([4.0, 0.25]))
     >>> noise_scores(np.array([1.0, 1.0]), res).tolist()   # same residual, different noise
     [0.5, 2.0]
@@ -296,7 +296,7 @@ def rank_label_noise(estimator, X, y, *, normalize="data", cv=5, random_state=0,
     --------
     >>> import numpy as np
     >>> from sklearn.ensemble import RandomForestRegressor
-    >>> from bayesrisk.curation import rank_label_noise
+    >>> from bayesrisk.tools.curation import rank_label_noise
     >>> from bayesrisk.meta import BayesRiskRegressor
     >>> from bayesrisk.nuq import NUQKernelRegressor
     >>> rng = np.random.default_rng(0)

@@ -125,7 +125,7 @@ def batch_statistics(values, *, groups=None, masks=None, percentiles=(90, 99)):
     Examples
     --------
     >>> import numpy as np
-    >>> from bayesrisk.shift import batch_statistics
+    >>> from bayesrisk.tools.shift import batch_statistics
     >>> stats, names = batch_statistics([np.arange(101.0)], percentiles=(90,))
     >>> names, stats.tolist()
     (['mean', 'p90'], [[50.0, 90.0]])
@@ -146,7 +146,7 @@ def roc_auc(scores_negative, scores_positive) -> float:
 
     Examples
     --------
-    >>> from bayesrisk.shift import roc_auc
+    >>> from bayesrisk.tools.shift import roc_auc
     >>> roc_auc([0.1, 0.2], [0.3, 0.15])
     0.75
     """
@@ -290,7 +290,7 @@ class ShiftReference(BaseEstimator):
     Examples
     --------
     >>> import numpy as np
-    >>> from bayesrisk.shift import ShiftReference
+    >>> from bayesrisk.tools.shift import ShiftReference
     >>> rng = np.random.default_rng(0)
     >>> reference = [rng.gamma(2.0, 1.0, 500) for _ in range(20)]       # in-domain tau^2 maps
     >>> ref = ShiftReference().fit(reference)
@@ -474,7 +474,7 @@ class CombinedShiftReference(BaseEstimator):
     Examples
     --------
     >>> import numpy as np
-    >>> from bayesrisk.shift import CombinedShiftReference
+    >>> from bayesrisk.tools.shift import CombinedShiftReference
     >>> rng = np.random.default_rng(0)
     >>> ref = CombinedShiftReference(quantities=("a", "b")).fit(
     ...     {"a": [rng.gamma(2.0, 1.0, 500) for _ in range(20)], "b": [rng.gamma(2.0, 1.0, 500) for _ in range(20)]})

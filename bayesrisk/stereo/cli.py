@@ -20,7 +20,7 @@ PNG_MAPS = {"disparity": ("turbo", False, "px"), "data_uncertainty": ("magma", T
 
 
 def _cmd_demo(args) -> int:
-    from .experiments.demo import run_demo
+    from ..experiments.demo import run_demo
 
     run_demo(args.out, quick=args.quick, overwrite=args.overwrite, verbose=0 if args.quiet else 1)
     return 0
@@ -65,8 +65,8 @@ def _check_root(args) -> None:
 
 
 def _cmd_train(args) -> int:
-    from .stereo.datasets import make_dataset
-    from .stereo.pipeline import StereoUncertaintyPipeline
+    from .datasets import make_dataset
+    from .pipeline import StereoUncertaintyPipeline
 
     out = Path(args.out)
     model_path = out / "model.bayesrisk"
@@ -154,9 +154,9 @@ def _pair_outputs(maps: dict, stem: str, out: Path, args) -> dict:
 
     import numpy as np
 
-    from .persistence import atomic_write_bytes
-    from .stereo.io import write_kitti_disparity, write_pfm
-    from .stereo.viz import save_colorized
+    from ..persistence import atomic_write_bytes
+    from .io import write_kitti_disparity, write_pfm
+    from .viz import save_colorized
 
     writers = {}
     for name, arr in maps.items():
@@ -195,7 +195,7 @@ def _interrupted_outputs(out: Path, stem: str) -> tuple[set, list]:
     """
     import json
 
-    from ._files import pid_alive
+    from .._files import pid_alive
 
     files, journals = set(), []
     for journal in out.glob(f".{stem}.pair-incomplete-*"):
@@ -214,7 +214,7 @@ def _write_pair(writers: dict, out: Path, stem: str, overwrite: bool) -> None:
     import json
     import os
 
-    from .persistence import atomic_write_bytes
+    from ..persistence import atomic_write_bytes
 
     leftover, old_journals = _interrupted_outputs(out, stem) if out.is_dir() else (set(), [])
     existing = [p for p in writers if (p.exists() or p.is_symlink()) and p not in leftover]
@@ -254,8 +254,8 @@ def _prediction_means(pipe, pred) -> str:
 
 
 def _cmd_predict(args) -> int:
-    from .stereo.io import read_image
-    from .stereo.pipeline import StereoUncertaintyPipeline
+    from .io import read_image
+    from .pipeline import StereoUncertaintyPipeline
 
     if args.disparity_only and (args.accept_density is not None or args.shift_report):
         raise ValueError("--disparity-only computes no uncertainty: it cannot be combined with "
@@ -271,7 +271,7 @@ def _cmd_predict(args) -> int:
         pipe = StereoUncertaintyPipeline.load(args.model, device=args.device)
     if args.scale is not None:
         pipe.set_params(inference_scale=args.scale)
-    from .stereo import tools
+    from . import tools
 
     reference = (tools.shift_reference_from_embeddings(pipe, quantity=args.shift_quantity)
                  if args.shift_report else None)
@@ -308,10 +308,10 @@ def _cmd_predict(args) -> int:
 
 
 def _cmd_evaluate(args) -> int:
-    from .persistence import atomic_write_bytes
-    from ._files import check_writable_target
-    from .stereo.datasets import make_dataset
-    from .stereo.pipeline import StereoUncertaintyPipeline
+    from ..persistence import atomic_write_bytes
+    from .._files import check_writable_target
+    from .datasets import make_dataset
+    from .pipeline import StereoUncertaintyPipeline
 
     _check_root(args)  # the cheap checks first: the model may take a while to load
     if args.json:
@@ -334,7 +334,7 @@ def _cmd_evaluate(args) -> int:
         print(f"note: {len(overlap)} of the {len(dataset)} pairs are training pairs (--allow-train-overlap)")
     print(evaluation.to_markdown())
     if args.shift_report:
-        from .stereo import tools
+        from . import tools
 
         reference = tools.shift_reference_from_embeddings(pipe, quantity=args.shift_quantity)
         print(tools.shift_report(pipe, reference, dataset).to_markdown())
@@ -400,7 +400,7 @@ def _fraction(text: str) -> float:
 
 def _inference_scale(text: str):
     """argparse type of --scale: 'auto' or a number in (0, MAX_SCALE]."""
-    from .stereo.inference_scale import MAX_SCALE
+    from .inference_scale import MAX_SCALE
 
     if text == "auto":
         return text
@@ -415,7 +415,7 @@ def _inference_scale(text: str):
 
 # Long on purpose (~90 lines): the flat list of the subcommands' argparse declarations, read top to bottom.
 def build_parser() -> argparse.ArgumentParser:
-    from . import __version__
+    from .. import __version__
 
     parser = argparse.ArgumentParser(prog="bayesrisk", description="Disparity with data and model uncertainty.")
     parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
