@@ -21,18 +21,18 @@ import inspect
 import numbers
 import warnings
 from collections.abc import Iterator
+from functools import partial
 
 import numpy as np
 from scipy.optimize import minimize
 from scipy.stats import chi2
-from sklearn.base import BaseEstimator, MetaEstimatorMixin, RegressorMixin, clone
-from sklearn.cluster import KMeans
-from sklearn.model_selection import KFold, check_cv, train_test_split
+from sklearn.base import BaseEstimator, MetaEstimatorMixin, RegressorMixin
+from sklearn.model_selection import train_test_split
 from sklearn.pipeline import Pipeline
-from sklearn.preprocessing import StandardScaler
-from sklearn.utils import _safe_indexing, check_random_state
+from sklearn.utils import check_random_state
 from sklearn.utils.validation import _check_sample_weight, check_is_fitted
 
+from ._crossfit import N_JOBS, check_cv_splits, fit_out_of_fold
 from ._validation import (
     Constraint,
     Interval,
@@ -289,55 +289,6 @@ def _warn_infinite(n, level, interval="(-inf, inf)"):
     )
 
 
-def _fold_indices(name, idx, n):
-    """One side of a user's split as an int array in ``[0, n)``, or a clear error."""
-    arr = np.asarray(idx)
-    if arr.dtype == bool:
-        if arr.shape != (n,):
-            raise ValueError(f"{name} is a boolean mask of shape {arr.shape}; expected ({n},)")
-        return np.flatnonzero(arr)
-    if arr.ndim != 1 or (arr.size and arr.dtype.kind not in "iu"):
-        raise ValueError(f"{name} must be a 1-D array of integer row indices, got dtype {arr.dtype} "
-                         f"and shape {arr.shape}")
-    arr = arr.astype(np.int64)
-    if arr.size and (arr.min() < -n or arr.max() >= n):
-        raise ValueError(f"{name} holds index {int(arr.max() if arr.max() >= n else arr.min())} outside "
-                         f"the {n} samples")
-    return arr % n
-
-
-def _cv_splits(cv, X, y, groups, n, rs):
-    """The ``(train, test)`` index pairs of a cross-fitting ``cv``, each checked: integer rows
-    in range, train and test of a fold disjoint (no in-sample calibration)."""
-    if isinstance(cv, numbers.Integral):
-        if groups is not None:
-            raise ValueError(f"groups are used by a group-aware splitter only: pass cv=GroupKFold({cv}) "
-                             f"(cv={cv} shuffles rows into folds and would ignore the groups)")
-        raw = KFold(cv, shuffle=True, random_state=rs).split(X, y)
-    elif hasattr(cv, "split"):
-        raw = cv.split(X, y, groups)
-    else:
-        if groups is not None:
-            raise ValueError("groups cannot be used with explicit (train, test) splits: they are used as given")
-        raw = check_cv(list(cv)).split(X, y)
-    splits = []
-    for k, pair in enumerate(raw):
-        try:
-            train, test = pair
-        except (TypeError, ValueError):
-            raise ValueError(f"cv split {k} is not a (train, test) pair of index arrays") from None
-        train, test = _fold_indices(f"cv split {k}'s train", train, n), _fold_indices(f"cv split {k}'s test", test, n)
-        both = np.intersect1d(train, test)
-        if both.size:
-            raise ValueError(
-                f"cv split {k}: {both.size} rows are in both train and test (e.g. row {int(both[0])}); "
-                "calibrating on rows the model was fitted on makes the intervals too narrow")
-        if len(test) and not len(train):
-            raise ValueError(f"cv split {k} has an empty training part")
-        splits.append((train, test))
-    return splits
-
-
 def _kth_smallest(values, k, axis=0):
     """``k``-th smallest (1-based) along ``axis``; ``+inf`` when ``k`` exceeds the size."""
     size = values.shape[axis]
@@ -401,25 +352,13 @@ class CalibratedUncertaintyRegressor(DefaultEstimatorParamsMixin, MetaEstimatorM
         A part is kept only if it improves the likelihood significantly at this level
         (likelihood-ratio test, :func:`fit_risk_scales`); otherwise its scale is exactly 0
         and ``calibration_report_`` says so. ``None`` keeps the likelihood optimum.
-    shift_holdout : int >= 2 or None, default=None
-        Also fit the risk scales on predictions *away from* the training data, where an
-        in-distribution calibration split has almost no samples and so cannot tell how much
-        the model part ``tau^2`` is worth. The samples the base models are fitted on (the
-        training part for "split", all samples for cross-fitting) are grouped into
-        ``shift_holdout`` regions (k-means on the standardised inputs, seeded by
-        ``random_state``); each region is held out once, a clone is fitted on the other
-        regions and predicts it. These out-of-region errors join the calibration samples in
-        the likelihood fit of ``a``, ``b`` and ``c`` only: the conformal scores stay those
-        of the calibration samples, so the coverage guarantee on exchangeable data is the
-        same as without it. Costs ``shift_holdout`` extra fits of the base; not available
-        with ``cv="prefit"`` (no training data). ``None``: scales from the calibration
-        samples alone. Experimental: in ``benchmarks/calibration.py`` it raised the coverage
-        outside the training range at small sizes but not at full size
-        (docs/calibration.md).
+    n_jobs : int or None, default=None
+        Cross-fitting: the K base models fitted in parallel (joblib, threads preferred;
+        ``joblib.parallel_config`` chooses another backend). ``None``: one at a time unless
+        a ``parallel_config`` says otherwise. Results do not depend on it.
     random_state : int, RandomState instance or None, default=None
-        Seeds the calibration split (``cv="split"``), the fold shuffling (int ``cv``) and
-        the regions of ``shift_holdout``. The base estimator's own randomness is
-        controlled by its parameters.
+        Seeds the calibration split (``cv="split"``) and the fold shuffling (int ``cv``).
+        The base estimator's own randomness is controlled by its parameters.
 
     Attributes
     ----------
@@ -449,13 +388,8 @@ class CalibratedUncertaintyRegressor(DefaultEstimatorParamsMixin, MetaEstimatorM
     variance_floor_ : float
         ``1e-12`` times the mean calibrated total; variances below it are raised to it when
         scoring and in the intervals (never in ``predict_uncertainty``).
-    shift_regions_ : ndarray of int of shape (n_fitted,) or None
-        With ``shift_holdout``: the region of each sample the base models were fitted on
-        (row order of those samples: the training part for "split", all rows for
-        cross-fitting); ``None`` otherwise.
     calibration_report_ : dict
-        ``n_calibration``, ``n_shift`` (out-of-region samples in the scale fit, 0 without
-        ``shift_holdout``), ``components``, ``data_scale``, ``model_scale``,
+        ``n_calibration``, ``components``, ``data_scale``, ``model_scale``,
         ``variance_offset``, ``model_part_informative``, ``nll`` (per-sample Gaussian NLL
         of the fit, nats), ``nll_without`` (per part, "offset" included: the NLL refitted
         without it), ``cv`` and ``message`` (a sentence for the user).
@@ -496,14 +430,14 @@ class CalibratedUncertaintyRegressor(DefaultEstimatorParamsMixin, MetaEstimatorM
     """
 
     def __init__(self, estimator=None, cv="auto", calibration_size=0.25, components="auto",
-                 fit_offset=True, test_level=0.05, shift_holdout=None, random_state=None):
+                 fit_offset=True, test_level=0.05, n_jobs=None, random_state=None):
         self.estimator = estimator
         self.cv = cv
         self.calibration_size = calibration_size
         self.components = components
         self.fit_offset = fit_offset
         self.test_level = test_level
-        self.shift_holdout = shift_holdout
+        self.n_jobs = n_jobs
         self.random_state = random_state
 
     def __sklearn_tags__(self):
@@ -524,7 +458,7 @@ class CalibratedUncertaintyRegressor(DefaultEstimatorParamsMixin, MetaEstimatorM
         "test_level": [None, Interval("real", 0, 0.5, closed="neither")],
         "cv": [StrOptions(("auto", "split", "prefit")), Interval("int"), _CV_SPLITS],
         "calibration_size": [Interval("real", 0, 1, closed="neither"), Interval("int")],
-        "shift_holdout": [None, Interval("int", 2, None)],
+        "n_jobs": N_JOBS,
     }
 
     def _resolve_cv(self, n_samples):
@@ -542,10 +476,6 @@ class CalibratedUncertaintyRegressor(DefaultEstimatorParamsMixin, MetaEstimatorM
                 raise ValueError(f"cv must be >= 2 folds for cross-fitting, got {cv}")
             if cv > n_samples:
                 raise ValueError(f"cv={cv} folds but only {n_samples} samples")
-        if self.shift_holdout is not None and isinstance(cv, str) and cv == "prefit":
-            raise ValueError(
-                "shift_holdout refits the base on parts of its training data, which "
-                "cv='prefit' does not have; use cv='split' or cross-fitting")
         if not (isinstance(cv, str) and cv == "split"):
             return
         if isinstance(cs, numbers.Integral):
@@ -562,17 +492,19 @@ class CalibratedUncertaintyRegressor(DefaultEstimatorParamsMixin, MetaEstimatorM
                 "and >= 1")
 
     # ------------------------------------------------------------------ fit
-    def _fit_clone(self, base, X, y, sample_weight, fit_params):
-        est = clone(base)
-        params = dict(fit_params)
-        if sample_weight is not None:
-            if isinstance(est, Pipeline):
-                params[f"{est.steps[-1][0]}__sample_weight"] = sample_weight
-            elif _fit_accepts_sample_weight(est):
-                params["sample_weight"] = sample_weight
-            else:
-                raise TypeError(f"{type(est).__name__}.fit does not accept sample_weight")
-        return est.fit(X, y, **params)
+    @staticmethod
+    def _route_sample_weight(base, fit_params, sample_weight):
+        """``fit_params`` with ``sample_weight`` where the base's ``fit`` takes it (the last
+        step of a Pipeline), or a ``TypeError``."""
+        if sample_weight is None:
+            return fit_params
+        if isinstance(base, Pipeline):
+            key = f"{base.steps[-1][0]}__sample_weight"
+        elif _fit_accepts_sample_weight(base):
+            key = "sample_weight"
+        else:
+            raise TypeError(f"{type(base).__name__}.fit does not accept sample_weight")
+        return {**fit_params, key: sample_weight}
 
     def _select(self, parts):
         if self.components == "auto":
@@ -599,7 +531,8 @@ class CalibratedUncertaintyRegressor(DefaultEstimatorParamsMixin, MetaEstimatorM
             Group labels for a group-aware ``cv`` splitter (``GroupKFold``, ...), passed to
             its ``split``; refused with the other ``cv`` values, which would ignore them.
         **fit_params : dict
-            Other arguments of the base's ``fit``.
+            Other arguments of the base's ``fit`` (arrays of one value per sample subset to
+            the rows each base model is fitted on).
 
         Returns
         -------
@@ -624,57 +557,82 @@ class CalibratedUncertaintyRegressor(DefaultEstimatorParamsMixin, MetaEstimatorM
         base = BayesRiskRegressor() if self.estimator is None else self.estimator
         self.uncertainty_method_ = _uncertainty_method(base)
         rs = check_random_state(self.random_state)
-        sw = (lambda idx: None) if sample_weight is None else (lambda idx: sample_weight[idx])
-
-        if isinstance(cv, str):
-            if cv == "prefit":
-                check_is_fitted(base)
-                if sample_weight is not None or fit_params:
-                    raise ValueError(
-                        "cv='prefit' fits nothing: sample_weight and fit parameters cannot be "
-                        "used (the calibration is unweighted)")
-                fitted, cal = base, np.arange(n)
-            else:
-                train, cal = train_test_split(np.arange(n), test_size=self.calibration_size,
-                                              random_state=rs)
-                fitted = self._fit_clone(base, _safe_indexing(X, train), y[train], sw(train), fit_params)
-            self.estimators_ = [fitted]
-            self.estimator_ = fitted
-            folds = np.zeros(len(cal), dtype=np.int64)
-            mean, parts = _base_parts(fitted, _safe_indexing(X, cal), self.uncertainty_method_)
+        if isinstance(cv, str) and cv == "prefit":
+            fitted_rows, cal, folds, mean, parts = self._fit_prefit(base, X, sample_weight, fit_params)
         else:
-            self.estimators_, chunks = [], []
-            for train, test in _cv_splits(cv, X, y, groups, n, rs):
-                if len(test) == 0:
-                    continue
-                est = self._fit_clone(base, _safe_indexing(X, train), y[train], sw(train), fit_params)
-                self.estimators_.append(est)
-                m_k, p_k = _base_parts(est, _safe_indexing(X, test), self.uncertainty_method_)
-                chunks.append((test, np.full(len(test), len(self.estimators_) - 1), m_k, p_k))
-            if not chunks:
-                raise ValueError(f"the splitter {cv!r} produced no test folds")
-            cal = np.concatenate([c[0] for c in chunks])
-            if np.unique(cal).size != cal.size:
-                raise ValueError("the CV splitter's test folds overlap; CV+ needs disjoint folds")
-            folds = np.concatenate([c[1] for c in chunks])
-            mean = np.concatenate([c[2] for c in chunks])
-            names = [p for p in _PARTS if all(p in c[3] for c in chunks)]
-            parts = {p: np.concatenate([c[3][p] for c in chunks]) for p in names}
+            fit_params = self._route_sample_weight(base, fit_params, sample_weight)
+            if isinstance(cv, str):
+                fitted_rows, cal, folds, mean, parts = self._fit_split(base, X, y, fit_params, rs)
+            else:
+                fitted_rows, cal, folds, mean, parts = self._fit_cross(base, X, y, cv, groups, fit_params, rs)
         parts = self._select(parts)
         self.components_ = tuple(p for p in _PARTS if p in parts)
-        err = y[cal] - mean
+        self.calibration_indices_ = cal
+        self.calibration_folds_ = folds
+        extra = self._scale_fit_extra(base, X, y, fitted_rows, fit_params, rs)
+        self._calibrate(y[cal] - mean, parts, extra)
+        return self
+
+    def _predict_parts(self):
+        """``predict`` of :func:`~bayesrisk._crossfit.fit_out_of_fold`: the base's mean and parts."""
+        return partial(_base_parts, method=self.uncertainty_method_)
+
+    def _fit_prefit(self, base, X, sample_weight, fit_params):
+        """``cv="prefit"``: the fitted ``estimator`` scores all rows. Returns ``(fitted_rows,
+        calibration rows, their fold, mean, parts)`` as the other modes (no fitted rows)."""
+        check_is_fitted(base)
+        if sample_weight is not None or fit_params:
+            raise ValueError(
+                "cv='prefit' fits nothing: sample_weight and fit parameters cannot be "
+                "used (the calibration is unweighted)")
+        self.estimators_ = [base]
+        self.estimator_ = base
+        cal = np.arange(len(X))
+        mean, parts = _base_parts(base, X, self.uncertainty_method_)
+        return None, cal, np.zeros(len(cal), dtype=np.int64), mean, parts
+
+    def _fit_split(self, base, X, y, fit_params, rs):
+        """``cv="split"``: a clone fitted on a random ``1 - calibration_size`` part (the fitted
+        rows), the rest scored by it."""
+        train, cal = train_test_split(np.arange(len(y)), test_size=self.calibration_size, random_state=rs)
+        self.estimators_, ((mean, parts),) = fit_out_of_fold(
+            base, X, y, [(train, cal)], predict=self._predict_parts(), fit_params=fit_params, n_jobs=1)
+        self.estimator_ = self.estimators_[0]
+        return train, cal, np.zeros(len(cal), dtype=np.int64), mean, parts
+
+    def _fit_cross(self, base, X, y, cv, groups, fit_params, rs):
+        """Cross-fitting (an int or splitter ``cv``, CV+): a clone per fold, each row scored by
+        the clone whose test fold holds it (calibration rows in fold order)."""
+        splits = check_cv_splits(cv, X, y, groups, random_state=rs)
+        self.estimators_, outputs = fit_out_of_fold(
+            base, X, y, splits, predict=self._predict_parts(), fit_params=fit_params, n_jobs=self.n_jobs)
+        cal = np.concatenate([test for _, test in splits])
+        folds = np.concatenate([np.full(len(test), k) for k, (_, test) in enumerate(splits)])
+        mean = np.concatenate([m for m, _ in outputs])
+        names = [p for p in _PARTS if all(p in prt for _, prt in outputs)]
+        parts = {p: np.concatenate([prt[p] for _, prt in outputs]) for p in names}
+        return np.arange(len(y)), cal, folds, mean, parts
+
+    def _scale_fit_extra(self, base, X, y, fitted_rows, fit_params, rs):
+        """Samples that join the calibration samples in the fit of the risk scales only (not
+        in the conformal scores): ``(errors (m,), {part: (m,)})``, or ``None`` (none here;
+        :class:`bayesrisk.experimental.ShiftHoldoutCalibratedRegressor` adds out-of-region
+        predictions of the ``fitted_rows``)."""
+
+    def _design(self, parts, m):
+        """The columns of :func:`fit_risk_scales`: the parts calibrated, then the offset's ones."""
+        return np.column_stack([parts[p] for p in self.components_] + [np.ones(m)] * self.fit_offset)
+
+    def _calibrate(self, err, parts, extra):
+        """Risk scales from the calibration errors ``err`` (and the ``extra`` samples), the
+        variance floor, the normalised scores and the report."""
         names = self.components_ + (("offset",) if self.fit_offset else ())
-        design = (lambda prt, m: np.column_stack(
-            [prt[p] for p in self.components_] + [np.ones(m)] * self.fit_offset))
-        P = design(parts, len(err))
+        P = self._design(parts, len(err))
         P_fit, e2_fit = P, err**2
-        self.shift_regions_ = None
-        if self.shift_holdout is not None:
-            fitted_rows = train if isinstance(self.cv_, str) else np.arange(n)
-            e_shift, p_shift = self._out_of_region(base, X, y, fitted_rows, sw, fit_params, rs)
-            self._n_shift = len(e_shift)
-            P_fit = np.vstack([P, design(p_shift, len(e_shift))])
-            e2_fit = np.concatenate([e2_fit, e_shift**2])
+        if extra is not None:
+            e_extra, p_extra = extra
+            P_fit = np.vstack([P, self._design(p_extra, len(e_extra))])
+            e2_fit = np.concatenate([e2_fit, e_extra**2])
         scales, info = fit_risk_scales(P_fit, e2_fit, test_level=self.test_level)
         by_name = dict(zip(names, scales))
         self.data_scale_ = float(by_name.get("data", 0.0))
@@ -684,41 +642,9 @@ class CalibratedUncertaintyRegressor(DefaultEstimatorParamsMixin, MetaEstimatorM
         self.model_part_informative_ = bool(self.model_scale_ > 0)
         total = P @ scales
         self.variance_floor_ = float(max(_REL_FLOOR * np.mean(total), np.finfo(float).tiny))
-        self.calibration_indices_ = cal
-        self.calibration_folds_ = folds
         self.calibration_scores_ = np.abs(err) / np.sqrt(np.maximum(total, self.variance_floor_))
         self._sorted_scores = np.sort(self.calibration_scores_)
         self.calibration_report_ = self._report(info)
-        return self
-
-    def _out_of_region(self, base, X, y, rows, sw, fit_params, rs):
-        """Errors ``(m,)`` and parts ``{name: (m,)}`` of ``rows``, each predicted by a clone
-        fitted on the other k-means regions of ``rows`` (``shift_holdout``)."""
-        k = self.shift_holdout
-        if len(rows) < 2 * k:
-            raise ValueError(
-                f"shift_holdout={k} regions need at least {2 * k} samples to fit the base on, "
-                f"got {len(rows)}")
-        Z = StandardScaler().fit_transform(_safe_indexing(X, rows))
-        seed = int(rs.randint(np.iinfo(np.int32).max))
-        regions = KMeans(n_clusters=k, n_init=3, random_state=seed).fit_predict(Z)
-        self.shift_regions_ = regions
-        errors, chunks = [], []
-        for g in range(k):
-            held = regions == g
-            if not held.any() or held.all():
-                continue
-            fit_rows, pred_rows = rows[~held], rows[held]
-            est = self._fit_clone(base, _safe_indexing(X, fit_rows), y[fit_rows], sw(fit_rows), fit_params)
-            m_g, p_g = _base_parts(est, _safe_indexing(X, pred_rows), self.uncertainty_method_)
-            errors.append(y[pred_rows] - m_g)
-            chunks.append(self._select(p_g))
-        if not errors:
-            raise ValueError(
-                f"shift_holdout={k}: k-means found a single region (too few distinct inputs), "
-                "so no region can be held out")
-        return np.concatenate(errors), {p: np.concatenate([c[p] for c in chunks])
-                                        for p in self.components_}
 
     def _report(self, info):
         if "model" not in self.components_:
@@ -729,13 +655,8 @@ class CalibratedUncertaintyRegressor(DefaultEstimatorParamsMixin, MetaEstimatorM
         else:
             msg = ("b = 0: the model part carried no information on this calibration data "
                    "(no significant likelihood gain)")
-        n_shift = 0 if self.shift_regions_ is None else self._n_shift
-        if n_shift:
-            msg += (f"; scales fitted on {self.calibration_scores_.size} calibration and "
-                    f"{n_shift} out-of-region samples")
         return {
             "n_calibration": int(self.calibration_scores_.size),
-            "n_shift": int(n_shift),
             "cv": self.cv_ if isinstance(self.cv_, (str, numbers.Integral)) else type(self.cv_).__name__,
             "components": self.components_,
             "data_scale": self.data_scale_,

@@ -15,15 +15,13 @@ import warnings
 import numpy as np
 from sklearn.base import BaseEstimator, MetaEstimatorMixin, RegressorMixin, clone
 from sklearn.ensemble import HistGradientBoostingRegressor
-from sklearn.model_selection import KFold
-from sklearn.utils import _safe_indexing
 from sklearn.utils.validation import (
-    _check_method_params,
     _check_sample_weight,
     check_is_fitted,
     has_fit_parameter,
 )
 
+from ._crossfit import N_JOBS, check_cv_splits, fit_out_of_fold
 from ._validation import (
     Constraint,
     Interval,
@@ -148,6 +146,11 @@ class BayesRiskRegressor(DefaultEstimatorParamsMixin, MetaEstimatorMixin, Regres
         a bias that is often small), so they usually need a wider average than the 20
         neighbours of NUQ's default. ``None``: the ``nuq``'s own ``n_neighbors``. Unused with
         "target".
+    n_jobs : int or None, default=None
+        ``nuq_target="residual"``: the ``residual_cv`` fold models (and NUQ's fits of the
+        ``residual_neighbors`` choice) fitted in parallel (joblib, threads preferred;
+        ``joblib.parallel_config`` chooses another backend); unused with "target". NUQ's own
+        search threads are its ``n_jobs``. Results do not depend on it.
     random_state : int, RandomState instance or None, default=None
         Seeds the folds of ``residual_cv``; unused otherwise.
 
@@ -192,7 +195,7 @@ class BayesRiskRegressor(DefaultEstimatorParamsMixin, MetaEstimatorMixin, Regres
 
     def __init__(self, regressor=None, nuq=None, embedding="auto", data_uncertainty="auto",
                  prefit=False, nuq_target="target", residual_cv=5,
-                 residual_neighbors=RESIDUAL_NEIGHBORS, random_state=None):
+                 residual_neighbors=RESIDUAL_NEIGHBORS, n_jobs=None, random_state=None):
         self.regressor = regressor
         self.nuq = nuq
         self.embedding = embedding
@@ -201,6 +204,7 @@ class BayesRiskRegressor(DefaultEstimatorParamsMixin, MetaEstimatorMixin, Regres
         self.nuq_target = nuq_target
         self.residual_cv = residual_cv
         self.residual_neighbors = residual_neighbors
+        self.n_jobs = n_jobs
         self.random_state = random_state
 
     _param_constraints = {
@@ -210,6 +214,7 @@ class BayesRiskRegressor(DefaultEstimatorParamsMixin, MetaEstimatorMixin, Regres
         "nuq_target": [StrOptions(_NUQ_TARGETS)],
         "residual_cv": [Interval("int", 2, None)],
         "residual_neighbors": [None, _NEIGHBOR_LISTS],
+        "n_jobs": N_JOBS,
     }
     #: the estimators that ``regressor=None`` and ``nuq=None`` stand for
     _default_estimators = {"regressor": default_regressor, "nuq": NUQKernelRegressor}
@@ -301,8 +306,7 @@ class BayesRiskRegressor(DefaultEstimatorParamsMixin, MetaEstimatorMixin, Regres
         if n < self.residual_cv:
             raise ValueError(f"nuq_target='residual' with residual_cv={self.residual_cv} folds needs at "
                              f"least {self.residual_cv} samples, got n_samples={n}")
-        return list(KFold(self.residual_cv, shuffle=True, random_state=self.random_state)
-                    .split(np.zeros((n, 1))))
+        return check_cv_splits(self.residual_cv, np.zeros((n, 1)), random_state=self.random_state)
 
     def _choose_neighbors(self, nuq, Z, r, sample_weight):
         """``nuq`` with the ``residual_neighbors`` candidate of least held-out squared error of
@@ -311,15 +315,14 @@ class BayesRiskRegressor(DefaultEstimatorParamsMixin, MetaEstimatorMixin, Regres
         folds = self._folds(len(r))
         top = min(len(train) for train, _ in folds)
         weights = np.ones(len(r)) if sample_weight is None else sample_weight
+        fit_params = None if sample_weight is None else {"sample_weight": sample_weight}
         scores = {}
         for k in sorted({min(int(k), top) for k in self.residual_neighbors}):
-            err = 0.0
-            for train, test in folds:
-                with warnings.catch_warnings():
-                    warnings.simplefilter("ignore")  # the final fit warns, once
-                    fold = clone(nuq).set_params(n_neighbors=k).fit(
-                        Z[train], r[train], sample_weight=None if sample_weight is None else weights[train])
-                err += float(np.sum(weights[test] * (r[test] - fold.predict(Z[test])) ** 2))
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # the final fit warns, once
+                _, preds = fit_out_of_fold(clone(nuq).set_params(n_neighbors=k), Z, r, folds,
+                                           fit_params=fit_params, n_jobs=self.n_jobs)
+            err = sum(float(np.sum(weights[test] * (r[test] - pred) ** 2)) for (_, test), pred in zip(folds, preds))
             scores[k] = err / float(np.sum(weights))
         self.residual_scores_ = scores
         return clone(nuq).set_params(n_neighbors=min(scores, key=scores.get))
@@ -348,11 +351,11 @@ class BayesRiskRegressor(DefaultEstimatorParamsMixin, MetaEstimatorMixin, Regres
         n = len(y)
         if self.prefit:
             return np.asarray(self.regressor_.predict(X), dtype=np.float64).reshape(n) - y
+        folds = self._folds(n)
+        _, preds = fit_out_of_fold(regressor, X, y, folds, fit_params=fit_params, n_jobs=self.n_jobs)
         pred = np.empty(n)
-        for train, test in self._folds(n):
-            params = _check_method_params(X, fit_params, indices=train)
-            est = clone(regressor).fit(_safe_indexing(X, train), y[train], **params)
-            pred[test] = np.asarray(est.predict(_safe_indexing(X, test)), dtype=np.float64).reshape(len(test))
+        for (_, test), p in zip(folds, preds):
+            pred[test] = np.asarray(p, dtype=np.float64).reshape(len(test))
         return pred - y
 
     def _embed(self, X):

@@ -19,8 +19,9 @@ Scott's rule), ``ours CV+`` (``cv=5``), MAPIE 1.x
 the uncalibrated base (Gaussian ``mean -+ z sqrt(U_d + tau^2)``), ``ours, data only``
 (``components="data"``, the model part switched off), ``ours, no LR test``
 (``test_level=None``: every part kept at its likelihood optimum), ``ours, shift hold-out``
-(``shift_holdout=5``: the same split, the scales also fitted on predictions of five k-means
-regions of the training part, each by a model fitted without it), and ``ours split, residual``
+(``bayesrisk.experimental.ShiftHoldoutCalibratedRegressor(shift_holdout=5)``: the same split, the
+scales also fitted on predictions of five k-means regions of the training part, each by a model
+fitted without it), and ``ours split, residual``
 / ``ours CV+, residual``: the same two calibrations around
 ``BayesRiskRegressor(..., nuq_target="residual")`` (NUQ on the forest's out-of-fold residuals,
 model part b^2 + tau^2, its neighbours chosen by held-out error; docs/algorithms.md section 3).
@@ -57,12 +58,13 @@ from sklearn.pipeline import make_pipeline  # noqa: E402
 from sklearn.preprocessing import StandardScaler  # noqa: E402
 
 from bayesrisk.calibration import CalibratedUncertaintyRegressor  # noqa: E402
+from bayesrisk.experimental import ShiftHoldoutCalibratedRegressor  # noqa: E402
 from bayesrisk.meta import BayesRiskRegressor  # noqa: E402
 from bayesrisk.metrics import coverage_score, crps_score, mean_interval_width, nll_score  # noqa: E402
 from bayesrisk.nuq import NUQKernelRegressor  # noqa: E402
 
 LEVELS = (0.9, 0.95)
-#: k-means regions of ``ours, shift hold-out`` (``shift_holdout``)
+#: k-means regions of ``ours, shift hold-out`` (``ShiftHoldoutCalibratedRegressor(shift_holdout=...)``)
 SHIFT_REGIONS = 5
 STEREO_TABLE = ROOT / "benchmarks" / "data" / "stereo_embeddings.npz"
 
@@ -190,9 +192,9 @@ def run_one(problem, seed, quick, bandwidth, rows, scales):
     no_test.fit(Xtr[cal], ytr[cal])
     cvplus = CalibratedUncertaintyRegressor(make_base(seed, quick, bandwidth), cv=5,
                                             random_state=seed).fit(Xtr, ytr)
-    shifted = CalibratedUncertaintyRegressor(make_base(seed, quick, bandwidth), cv="split",
-                                             calibration_size=0.25, shift_holdout=SHIFT_REGIONS,
-                                             random_state=seed).fit(Xtr, ytr)
+    shifted = ShiftHoldoutCalibratedRegressor(make_base(seed, quick, bandwidth), cv="split",
+                                              calibration_size=0.25, shift_holdout=SHIFT_REGIONS,
+                                              random_state=seed).fit(Xtr, ytr)
     residual = CalibratedUncertaintyRegressor(make_base(seed, quick, bandwidth, "residual"), cv="split",
                                               calibration_size=0.25, random_state=seed).fit(Xtr, ytr)
     res_cvplus = CalibratedUncertaintyRegressor(make_base(seed, quick, bandwidth, "residual"), cv=5,

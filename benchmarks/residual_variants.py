@@ -6,7 +6,7 @@ NUQ on the targets (the library default, model part tau^2) or on the forest's ou
 residuals with the model part ``b^2 + tau_r^2``, ``b^2`` alone or ``tau_r^2`` alone; the data
 part from the residuals' or the targets' NUQ; NUQ's prior count, "knn" ratio and neighbour
 count; the neighbours chosen by the held-out squared error of ``b`` (what the library does);
-and the calibration (split, no LR test, ``shift_holdout``, CV+). Everything else is
+and the calibration (split, no LR test, the experimental ``shift_holdout``, CV+). Everything else is
 ``benchmarks/calibration.py``'s ``ours split`` (same problems, seeds, forest, split and
 calibration rows), so the "target" row reproduces its numbers. The library's own rows are in
 ``calibration.py`` (``ours split, residual`` / ``ours CV+, residual``).
@@ -38,6 +38,7 @@ from sklearn.preprocessing import StandardScaler  # noqa: E402
 import bayesrisk.nuq as nuq_module  # noqa: E402
 from bayesrisk.calibration import CalibratedUncertaintyRegressor  # noqa: E402
 from bayesrisk.decomposition import UncertaintyDecomposition  # noqa: E402
+from bayesrisk.experimental import ShiftHoldoutCalibratedRegressor  # noqa: E402
 from bayesrisk.metrics import coverage_score, nll_score  # noqa: E402
 from bayesrisk.nuq import NUQKernelRegressor  # noqa: E402
 
@@ -124,7 +125,8 @@ def run(problem, seed, variants, quick):
         kw = dict(kw)
         cal = dict(cv="split", calibration_size=0.25, **kw.pop("cal", {}))
         base = make_pipeline(StandardScaler(), Variant(bench.make_forest(seed, quick), **kw))
-        est = CalibratedUncertaintyRegressor(base, random_state=seed, **cal).fit(X[train], y[train])
+        kind = ShiftHoldoutCalibratedRegressor if "shift_holdout" in cal else CalibratedUncertaintyRegressor
+        est = kind(base, random_state=seed, **cal).fit(X[train], y[train])
         row = dict(variant=name, seed=seed, b_kept=est.model_scale_ > 0)
         for domain, idx in tests.items():
             lo, hi = est.predict_interval(X[idx], confidence_level=[0.9, 0.95])

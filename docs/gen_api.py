@@ -21,6 +21,7 @@ MODULES = [
     ("bayesrisk.nuq", "NUQ kernel regression"),
     ("bayesrisk.meta", "Any regressor + model uncertainty"),
     ("bayesrisk.calibration", "Calibration and conformal intervals"),
+    ("bayesrisk.experimental.shift_holdout", "Experimental: risk scales with a shift hold-out"),
     ("bayesrisk.metrics.point", "Metrics: point accuracy"),
     ("bayesrisk.metrics.sparsification", "Metrics: sparsification and AUSE"),
     ("bayesrisk.metrics.intervals", "Metrics: intervals"),
@@ -83,6 +84,7 @@ NOT_LISTED = {
     "bayesrisk.stereo": "re-exports the stereo modules' main names",
     "bayesrisk.stereo.models": "re-exports bayesrisk.stereo.models.gwcnet and heads",
     "bayesrisk.experiments": "re-exports bayesrisk.experiments.runner and profiles",
+    "bayesrisk.experimental": "re-exports the experimental options (bayesrisk.experimental.shift_holdout)",
     "bayesrisk.experiments.__main__": "entry point of bayesrisk.experiments.runner",
 }
 

@@ -20,6 +20,7 @@ import bayesrisk.calibration as calibration
 from bayesrisk import CalibratedUncertaintyRegressor
 from bayesrisk.calibration import InfiniteIntervalWarning, conformal_rank, fit_risk_scales
 from bayesrisk.decomposition import UncertaintyDecomposition
+from bayesrisk.experimental import ShiftHoldoutCalibratedRegressor
 from bayesrisk.meta import BayesRiskRegressor
 from bayesrisk.metrics import coverage_score
 from bayesrisk.nuq import NUQKernelRegressor
@@ -73,7 +74,7 @@ def _hetero(n, seed, noise_factor=1.0):
     CalibratedUncertaintyRegressor(BayesianRidge(), random_state=0),
     CalibratedUncertaintyRegressor(
         BayesRiskRegressor(Ridge(), nuq=NUQKernelRegressor(n_neighbors=5)), cv=3, random_state=0),
-    CalibratedUncertaintyRegressor(BayesianRidge(), cv="split", shift_holdout=2, random_state=0),
+    ShiftHoldoutCalibratedRegressor(BayesianRidge(), cv="split", shift_holdout=2, random_state=0),
 ])
 def test_sklearn_compatible(estimator, check):
     check(estimator)
@@ -247,7 +248,8 @@ def test_shift_holdout_widens_intervals_off_the_data():
     for seed in range(3):
         X, y, inside, outside = _line_off_the_data(seed)
         for shift in cov:
-            est = CalibratedUncertaintyRegressor(base, cv="split", shift_holdout=shift, random_state=seed).fit(X, y)
+            est = (CalibratedUncertaintyRegressor(base, cv="split", random_state=seed) if shift is None else
+                   ShiftHoldoutCalibratedRegressor(base, cv="split", shift_holdout=shift, random_state=seed)).fit(X, y)
             cov[shift].append([coverage_score(Y, *est.predict_interval(A, 0.9)) for A, Y in (inside, outside)])
     plain, shifted = np.mean(cov[None], axis=0), np.mean(cov[5], axis=0)
     assert plain[1] < 0.3 and shifted[1] > 0.75, (plain, shifted)
@@ -261,13 +263,16 @@ def test_shift_holdout_widens_intervals_off_the_data():
 def test_shift_holdout_with_cross_fitting_and_reproducible():
     X, y, _, (Xo, _) = _line_off_the_data(0, n=300)
     base = BayesRiskRegressor(KNeighborsRegressor(10), nuq=NUQKernelRegressor(n_neighbors=10))
-    a = CalibratedUncertaintyRegressor(base, cv=3, shift_holdout=3, random_state=1).fit(X, y)
+    a = ShiftHoldoutCalibratedRegressor(base, cv=3, shift_holdout=3, random_state=1, n_jobs=2).fit(X, y)
     assert a.calibration_report_["n_shift"] == 300 and a.calibration_scores_.shape == (300,)
     b = clone(a).fit(X, y)
     np.testing.assert_array_equal(a.shift_regions_, b.shift_regions_)
     np.testing.assert_array_equal(a.predict_interval(Xo)[1], b.predict_interval(Xo)[1])
     plain = CalibratedUncertaintyRegressor(base, cv=3, random_state=1).fit(X, y)
-    assert plain.shift_regions_ is None and plain.calibration_report_["n_shift"] == 0
+    assert not hasattr(plain, "shift_regions_") and "n_shift" not in plain.calibration_report_
+    # n_jobs=2 fitted the folds and the regions in threads: the same as one at a time
+    np.testing.assert_array_equal(a.predict_interval(Xo)[1], clone(a).set_params(n_jobs=None).fit(X, y)
+                                  .predict_interval(Xo)[1])
     # same folds with and without: shift_holdout draws its seed after the splits
     np.testing.assert_array_equal(plain.calibration_indices_, a.calibration_indices_)
 
@@ -276,14 +281,19 @@ def test_shift_holdout_refused_with_prefit_or_too_few_samples():
     X, y = _hetero(50, 0)
     fitted = _ToyUncertainty().fit(X, y)
     with pytest.raises(ValueError, match="cv='prefit'"):
-        CalibratedUncertaintyRegressor(fitted, cv="prefit", shift_holdout=3).fit(X, y)
+        ShiftHoldoutCalibratedRegressor(fitted, cv="prefit", shift_holdout=3).fit(X, y)
     with pytest.raises(ValueError, match="shift_holdout=20 regions need at least 40"):
-        CalibratedUncertaintyRegressor(_ToyUncertainty(), cv="split", shift_holdout=20).fit(X, y)
+        ShiftHoldoutCalibratedRegressor(_ToyUncertainty(), cv="split", shift_holdout=20).fit(X, y)
+    with pytest.raises(ValueError, match="shift_holdout must be an integer >= 2"):
+        ShiftHoldoutCalibratedRegressor(_ToyUncertainty(), cv="split", shift_holdout=1).fit(X, y)
+    # not a parameter of the default calibrator any more (issue 25 §4)
+    with pytest.raises(TypeError, match="shift_holdout"):
+        CalibratedUncertaintyRegressor(_ToyUncertainty(), shift_holdout=3)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # k-means: fewer distinct points than clusters
         with pytest.raises(ValueError, match="a single region"):
-            CalibratedUncertaintyRegressor(_ToyUncertainty(), cv="split", shift_holdout=3,
-                                           random_state=0).fit(np.zeros_like(X), y)
+            ShiftHoldoutCalibratedRegressor(_ToyUncertainty(), cv="split", shift_holdout=3,
+                                            random_state=0).fit(np.zeros_like(X), y)
 
 
 # ------------------------------------------------------------------ coverage
@@ -295,9 +305,10 @@ def test_split_coverage_over_many_seeds(components, shift):
     cov = []
     for seed in range(150 if shift is None else 80):
         X, y = _hetero(1200, seed)
-        est = CalibratedUncertaintyRegressor(_ToyUncertainty(model="signal"), cv="split", components=components,
-                                             fit_offset=components == "auto", shift_holdout=shift,
-                                             calibration_size=200, random_state=seed)
+        kind, extra = ((CalibratedUncertaintyRegressor, {}) if shift is None else
+                       (ShiftHoldoutCalibratedRegressor, {"shift_holdout": shift}))
+        est = kind(_ToyUncertainty(model="signal"), cv="split", components=components,
+                   fit_offset=components == "auto", calibration_size=200, random_state=seed, **extra)
         est.fit(X[:400], y[:400])
         lo, hi = est.predict_interval(X[400:], confidence_level=levels)
         cov.append([coverage_score(y[400:], lo[:, j], hi[:, j]) for j in range(3)])
@@ -386,7 +397,7 @@ def test_too_few_calibration_samples_gives_infinite_interval():
     ({"components": "both"}, "components"),
     ({"test_level": 0.7}, "test_level"),
     ({"fit_offset": "yes"}, "fit_offset"),
-    ({"shift_holdout": 1}, "shift_holdout"),
+    ({"n_jobs": 0}, "n_jobs must be None or a non-zero integer"),
 ])
 def test_bad_params(params, match):
     X, y = _hetero(50, 0)

@@ -17,12 +17,13 @@ constant of its own, so rankings and the share-based filter are scale-free.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from types import SimpleNamespace
 
 import numpy as np
-from sklearn.base import clone
-from sklearn.model_selection import check_cv
 from sklearn.utils.validation import check_consistent_length, column_or_1d
 
+from .._crossfit import N_JOBS, check_cv_splits, fit_out_of_fold
+from .._validation import validate_params
 from ..decomposition import UncertaintyDecomposition
 from .._protocol import check_has_uncertainty, predict_uncertainty
 
@@ -37,7 +38,7 @@ __all__ = [
 _NORMALIZERS = ("data", "total", "none")
 
 
-def out_of_fold_uncertainty(estimator, X, y, *, cv=5, random_state=0, fit_params=None):
+def out_of_fold_uncertainty(estimator, X, y, *, cv=5, random_state=0, fit_params=None, n_jobs=None):
     """Out-of-fold ``predict_uncertainty`` of K-fold refits of a clone of ``estimator``.
 
     Like :func:`sklearn.model_selection.cross_val_predict`, but keeping all components of
@@ -49,13 +50,17 @@ def out_of_fold_uncertainty(estimator, X, y, *, cv=5, random_state=0, fit_params
         Cloned for every fold; the original is not fitted.
     X : array-like of shape (n_samples, n_features)
     y : array-like of shape (n_samples,)
-    cv : int or cross-validation splitter, default=5
+    cv : int, cross-validation splitter or iterable of (train, test) pairs, default=5
         An int means ``KFold(cv, shuffle=True, random_state=random_state)``. Every sample
         must be in exactly one test fold.
     random_state : int, RandomState or None, default=0
         Shuffling of the default K-fold.
     fit_params : dict or None
-        Passed to every ``fit``.
+        Passed to every ``fit`` (arrays of one value per sample subset to the fold's
+        training rows).
+    n_jobs : int or None, default=None
+        The fold models fitted in parallel (joblib, threads preferred); ``None``: one at a
+        time unless a ``joblib.parallel_config`` says otherwise.
 
     Returns
     -------
@@ -82,43 +87,24 @@ def out_of_fold_uncertainty(estimator, X, y, *, cv=5, random_state=0, fit_params
     y = column_or_1d(y, warn=True)
     check_consistent_length(X, y)
     n = len(y)
-    if isinstance(cv, (int, np.integer)) and not isinstance(cv, bool):
-        if cv < 2:
-            raise ValueError(f"cv must be >= 2 folds, got {cv}")
-        if cv > n:
-            raise ValueError(f"cv={cv} folds exceed the {n} samples")
-        from sklearn.model_selection import KFold
-
-        cv = KFold(int(cv), shuffle=True, random_state=random_state)
-    else:
-        cv = check_cv(cv)
+    validate_params(SimpleNamespace(n_jobs=n_jobs), {"n_jobs": N_JOBS})
+    splits = check_cv_splits(cv, X, y, random_state=random_state, partition=True)
+    _, results = fit_out_of_fold(estimator, X, y, splits, predict=predict_uncertainty,
+                                 fit_params=fit_params, n_jobs=n_jobs)
     parts = {"mean": np.full(n, np.nan), "data": np.full(n, np.nan), "model": np.full(n, np.nan)}
     missing = set()
-    seen = np.zeros(n, int)
-    for train, test in cv.split(X, y):
-        est = clone(estimator).fit(_take(X, train), y[train], **(fit_params or {}))
-        res = predict_uncertainty(est, _take(X, test))
+    for (_, test), res in zip(splits, results):
         for name in parts:
             value = getattr(res, name)
             if value is None:
                 missing.add(name)
             else:
                 parts[name][test] = np.asarray(value, dtype=np.float64).reshape(len(test))
-        seen[test] += 1
-    if np.any(seen != 1):
-        raise ValueError(
-            f"cv must put every sample in exactly one test fold; {int(np.sum(seen == 0))} samples "
-            f"are never and {int(np.sum(seen > 1))} more than once held out"
-        )
     return UncertaintyDecomposition(
         mean=parts["mean"],
         data=None if "data" in missing else parts["data"],
         model=None if "model" in missing else parts["model"],
     )
-
-
-def _take(X, idx):
-    return X.iloc[idx] if hasattr(X, "iloc") else np.asarray(X)[idx]
 
 
 def noise_scores(y, decomposition, *, normalize="data", floor=1e-6):
@@ -272,7 +258,7 @@ def _report(y, res, normalize, floor):
 
 
 def rank_label_noise(estimator, X, y, *, normalize="data", cv=5, random_state=0, floor=1e-6,
-                     fit_params=None) -> LabelNoiseReport:
+                     fit_params=None, n_jobs=None) -> LabelNoiseReport:
     """Rank training samples by their out-of-fold residual relative to the data uncertainty.
 
     Parameters
@@ -284,7 +270,7 @@ def rank_label_noise(estimator, X, y, *, normalize="data", cv=5, random_state=0,
     y : array-like of shape (n_samples,)
     normalize : {"data", "total", "none"}, default="data"
         See :func:`noise_scores`; "none" ranks by the plain residual (baseline).
-    cv, random_state, fit_params : see :func:`out_of_fold_uncertainty`.
+    cv, random_state, fit_params, n_jobs : see :func:`out_of_fold_uncertainty`.
     floor : float, default=1e-6
         Relative variance floor, see :func:`noise_scores`.
 
@@ -311,12 +297,12 @@ def rank_label_noise(estimator, X, y, *, normalize="data", cv=5, random_state=0,
     """
     y = column_or_1d(y, warn=True).astype(np.float64)
     res = out_of_fold_uncertainty(estimator, X, y, cv=cv, random_state=random_state,
-                                  fit_params=fit_params)
+                                  fit_params=fit_params, n_jobs=n_jobs)
     return _report(y, res, normalize, floor)
 
 
 def filter_label_noise(estimator, X, y, *, fraction=None, threshold=None, normalize="data",
-                       cv=5, random_state=0) -> np.ndarray:
+                       cv=5, random_state=0, n_jobs=None) -> np.ndarray:
     """Indices of the training samples to keep after dropping suspicious labels.
 
     Parameters
@@ -334,5 +320,6 @@ def filter_label_noise(estimator, X, y, *, fraction=None, threshold=None, normal
     """
     if (fraction is None) == (threshold is None):
         raise ValueError("pass exactly one of fraction or threshold")
-    report = rank_label_noise(estimator, X, y, normalize=normalize, cv=cv, random_state=random_state)
+    report = rank_label_noise(estimator, X, y, normalize=normalize, cv=cv, random_state=random_state,
+                              n_jobs=n_jobs)
     return report.keep(fraction=fraction) if threshold is None else report.keep(threshold=threshold)
