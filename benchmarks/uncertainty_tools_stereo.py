@@ -41,6 +41,7 @@ import warnings
 from pathlib import Path
 
 import numpy as np
+from sklearn.metrics import roc_auc_score
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -71,6 +72,14 @@ class Corrupted:
         d[torch.from_numpy(m)] = (d[torch.from_numpy(m)] + shift).clamp(0.5, 30.0)
         s["disparity"] = d
         return s
+
+
+def auroc(scores_in, scores_out):
+    """AUROC of telling out-of-domain (positives) from in-domain by a score: scikit-learn's
+    ``roc_auc_score`` on the labels 0 (in) and 1 (out)."""
+    scores_in, scores_out = np.ravel(scores_in), np.ravel(scores_out)
+    return float(roc_auc_score(np.r_[np.zeros(scores_in.size), np.ones(scores_out.size)],
+                               np.r_[scores_in, scores_out]))
 
 
 def table(header, rows):
@@ -124,7 +133,7 @@ def shift_pretrained(data_root, features_out=None):
     import torch
 
     torch.set_num_threads(1)
-    from bayesrisk.tools.shift import CombinedShiftReference, roc_auc, ShiftReference
+    from bayesrisk.tools.shift import CombinedShiftReference, ShiftReference
     from bayesrisk.stereo.pipeline import StereoUncertaintyPipeline
     from bayesrisk.stereo.tools import SHIFT_QUANTITIES, _query_features, shift_reference_from_embeddings, shift_values
 
@@ -180,14 +189,14 @@ def shift_pretrained(data_root, features_out=None):
                 if ref_label.startswith("stored"):
                     ref = shift_reference_from_embeddings(pipe, quantity=q)
                     r_in, r_out = ref.score([v[i] for i in ind]), ref.score([v[i] for i in idx])
-                    auc = [roc_auc(a, b) for a, b in zip(parts(r_in), parts(r_out))]
+                    auc = [auroc(a, b) for a, b in zip(parts(r_in), parts(r_out))]
                     f_in, f_out = r_in.flagged.mean(), r_out.flagged.mean()
                 else:
                     aucs, f_in, f_out = [], [], []
                     for i in ind:
                         ref = ShiftReference(quantity=label).fit([v[j] for j in ind if j != i])
                         r_in, r_out = ref.score([v[i]]), ref.score([v[j] for j in idx])
-                        aucs.append([roc_auc(a, b) for a, b in zip(parts(r_in), parts(r_out))])
+                        aucs.append([auroc(a, b) for a, b in zip(parts(r_in), parts(r_out))])
                         f_in.append(r_in.flagged[0])
                         f_out.append(r_out.flagged.mean())
                     auc, f_in, f_out = np.mean(aucs, axis=0), np.mean(f_in), np.mean(f_out)
@@ -201,7 +210,7 @@ def shift_pretrained(data_root, features_out=None):
                             for q in ("data", "distance")}
                     s_in = np.mean([refs[q].score([values[q][i]]).score for q in refs], axis=0)
                     s_out = np.mean([refs[q].score([values[q][j] for j in idx]).score for q in refs], axis=0)
-                    aucs.append(roc_auc(s_in, s_out))
+                    aucs.append(auroc(s_in, s_out))
                 rows.append(["data + distance (mean score)", f"{g} ({len(idx)})", f"{np.mean(aucs):.2f}",
                              *["–"] * (len(head) - 3)])
             # what shift_reference_from_dataset(quantity="any") fits: a pair is as shifted as its most
@@ -217,7 +226,7 @@ def shift_pretrained(data_root, features_out=None):
                                                                          for q in qs})
                         r_in = ref.score({q: [values[q][i]] for q in qs})
                         r_out = ref.score({q: [values[q][j] for j in idx] for q in qs})
-                        aucs.append(roc_auc(r_in.score, r_out.score))
+                        aucs.append(auroc(r_in.score, r_out.score))
                         f_in.append(r_in.flagged[0])
                         f_out.append(r_out.flagged.mean())
                     rows.append([combo, f"{g} ({len(idx)})", f"{np.mean(aucs):.2f}", *["–"] * (len(head) - 5),
@@ -260,7 +269,6 @@ def main(argv=None):
 
     torch.set_num_threads(1)
     from bayesrisk.metrics import risk_coverage_curve
-    from bayesrisk.tools.shift import roc_auc
     from bayesrisk.nuq import NUQKernelRegressor
     from bayesrisk.stereo.datasets import BundledMiddlebury
     from bayesrisk.stereo.pipeline import StereoUncertaintyPipeline
@@ -327,9 +335,9 @@ def main(argv=None):
     for label, ref in (("stored NUQ embeddings", shift_reference_from_embeddings(pipe)),
                        ("held-out synthetic (8 pairs)", shift_reference_from_dataset(pipe, synth_val))):
         rep_in, rep_out = shift_report(pipe, ref, synth_test), shift_report(pipe, ref, real)
-        shift_rows.append([label, f"{roc_auc(rep_in.score, rep_out.score):.3f}",
-                           f"{roc_auc(rep_in.exceed_fraction, rep_out.exceed_fraction):.3f}",
-                           f"{roc_auc(rep_in.statistics[:, 0], rep_out.statistics[:, 0]):.3f}",
+        shift_rows.append([label, f"{auroc(rep_in.score, rep_out.score):.3f}",
+                           f"{auroc(rep_in.exceed_fraction, rep_out.exceed_fraction):.3f}",
+                           f"{auroc(rep_in.statistics[:, 0], rep_out.statistics[:, 0]):.3f}",
                            f"{rep_in.flagged.mean():.0%}", f"{rep_out.flagged.mean():.0%}"])
     print(f"\n## Domain shift: AUROC, out-of-domain = {len(real)} Middlebury pairs vs in-domain = "
           f"{len(synth_test)} held-out synthetic pairs\n")

@@ -4,14 +4,19 @@ import warnings
 
 import numpy as np
 import pytest
+from sklearn.metrics import roc_auc_score
 
 from bayesrisk.tools.shift import (
     batch_statistics,
     combine_shift_reports,
     CombinedShiftReference,
-    roc_auc,
     ShiftReference,
 )
+
+
+def _auroc(scores_in, scores_out):
+    """AUROC of telling the out-of-domain scores (positives) from the in-domain ones."""
+    return roc_auc_score(np.r_[np.zeros(len(scores_in)), np.ones(len(scores_out))], np.r_[scores_in, scores_out])
 
 
 @pytest.fixture
@@ -37,7 +42,7 @@ def test_in_domain_typical_shifted_flagged(reference_maps, rng):
     assert 20 < np.median(rep_in.percentile[:, 0]) < 80
     assert rep_out.flagged.all() and rep_in.flagged.mean() < 0.3
     assert np.all(rep_out.percentile == 100)
-    assert roc_auc(rep_in.score, rep_out.score) == 1.0
+    assert _auroc(rep_in.score, rep_out.score) == 1.0
     assert 0.0 <= rep_in.exceed_fraction.mean() < 0.05 < rep_out.exceed_fraction.mean()
     line = rep_out.summary_line(0)
     assert "UNLIKE" in line and "30 reference images" in line
@@ -64,10 +69,10 @@ def test_combined_reference_flags_a_shift_seen_by_one_quantity(reference_maps, r
     np.testing.assert_allclose(rep.score, np.max([r.score / r.score_std for r in singles], axis=0))
     np.testing.assert_allclose(rep.tail_probability,
                                np.minimum(1.0, 2 * np.min([r.tail_probability for r in singles], axis=0)))
-    assert roc_auc(rep.score[:n], rep.score[n:]) == 1.0 and rep.flagged[n:].all()
+    assert _auroc(rep.score[:n], rep.score[n:]) == 1.0 and rep.flagged[n:].all()
     np.testing.assert_array_equal(rep.flagged, rep.tail_probability <= 0.05)
     assert np.median(rep.tail_probability[:n]) > 0.2 and rep.tail_probability[n:].max() < 1e-3
-    assert roc_auc(rep.score[:n], rep.score[n:]) > roc_auc(np.mean([r.score for r in singles], axis=0)[:n],
+    assert _auroc(rep.score[:n], rep.score[n:]) > _auroc(np.mean([r.score for r in singles], axis=0)[:n],
                                                            np.mean([r.score for r in singles], axis=0)[n:]) - 1e-12
     assert rep.statistics.shape == (2 * n, 6) and rep.quantity == ref.quantity == "any of tau^2, U_d"
     line = rep.summary_line(n)
@@ -96,11 +101,6 @@ def test_combined_reference_errors(reference_maps):
         combine_shift_reports([single.score(reference_maps[:2])], alpha=1.0)
 
 
-def test_roc_auc_by_hand():
-    assert roc_auc([0.1, 0.2], [0.3, 0.15]) == 0.75
-    assert roc_auc([1, 1], [1]) == 0.5
-
-
 @pytest.mark.parametrize("call, match", [
     (lambda: ShiftReference().fit([np.ones(3)]), "at least 2"),
     (lambda: ShiftReference().fit(np.ones(10)), "groups"),
@@ -109,7 +109,6 @@ def test_roc_auc_by_hand():
     (lambda: ShiftReference(pixel_quantile=1.0).fit([np.ones(3)] * 2), "pixel_quantile"),
     (lambda: batch_statistics([np.ones(3)], percentiles=(100,)), "percentiles"),
     (lambda: ShiftReference().fit([np.ones(3)] * 2).score([np.ones(3)], names=["a", "b"]), "names"),
-    (lambda: roc_auc([], [1.0]), "at least one"),
 ])
 def test_bad_inputs(call, match):
     with pytest.raises(ValueError, match=match):
@@ -335,7 +334,7 @@ def test_below_every_reference_image_gives_no_verdict(reference_maps):
 
 
 def test_reference_parameters_and_roc_auc_inputs_are_checked(reference_maps):
-    """S12 (max_pooled=1.7 truncated, names="ab" split, roc_auc with NaN) and the weak
+    """S12 (max_pooled=1.7 truncated, names="ab" split, an AUROC of NaN scores) and the weak
     messages of max_pooled=None and percentiles="ab"."""
     for bad in (1.7, None, True, 0):
         with pytest.raises(ValueError, match="max_pooled must be an integer >= 1"):
@@ -346,5 +345,5 @@ def test_reference_parameters_and_roc_auc_inputs_are_checked(reference_maps):
     ref = ShiftReference().fit(reference_maps)
     with pytest.raises(ValueError, match="names must be a sequence"):
         ref.score(reference_maps[:2], names="ab")
-    with pytest.raises(ValueError, match="scores_negative has 1 NaN"):
-        roc_auc([np.nan, 0.1], [0.5])
+    with pytest.raises(ValueError, match="NaN"):  # the library's roc_auc is sklearn's now (issue 25 §4)
+        roc_auc_score([0, 0, 1], [np.nan, 0.1, 0.5])

@@ -29,8 +29,7 @@ from sklearn.base import BaseEstimator
 from sklearn.utils import check_random_state
 from sklearn.utils.validation import check_is_fitted
 
-__all__ = ["batch_statistics", "ShiftReference", "ShiftReport", "CombinedShiftReference", "combine_shift_reports",
-           "roc_auc"]
+__all__ = ["batch_statistics", "ShiftReference", "ShiftReport", "CombinedShiftReference", "combine_shift_reports"]
 
 _TINY = 1e-300
 #: floor of the reference's log-statistic spread (1 %): keeps z finite for identical references
@@ -136,30 +135,6 @@ def batch_statistics(values, *, groups=None, masks=None, percentiles=(90, 99)):
     stats = np.array([[b.mean(), *np.percentile(np.minimum(b, big), pcts)] if pcts else [b.mean()]
                       for b in batches])
     return stats, ["mean", *(f"p{p:g}" for p in pcts)]
-
-
-def roc_auc(scores_negative, scores_positive) -> float:
-    """AUROC of separating positives (e.g. out-of-domain) from negatives by a score.
-
-    The probability that a random positive scores higher than a random negative (ties
-    count one half).
-
-    Examples
-    --------
-    >>> from bayesrisk.tools.shift import roc_auc
-    >>> roc_auc([0.1, 0.2], [0.3, 0.15])
-    0.75
-    """
-    neg = np.asarray(scores_negative, dtype=np.float64).ravel()
-    pos = np.asarray(scores_positive, dtype=np.float64).ravel()
-    if neg.size == 0 or pos.size == 0:
-        raise ValueError("roc_auc needs at least one negative and one positive score")
-    for name, arr in (("scores_negative", neg), ("scores_positive", pos)):
-        if np.isnan(arr).any():
-            raise ValueError(f"roc_auc: {name} has {int(np.isnan(arr).sum())} NaN scores; a NaN ranks nowhere")
-    greater = (pos[:, None] > neg[None, :]).sum()
-    ties = (pos[:, None] == neg[None, :]).sum()
-    return float((greater + 0.5 * ties) / (pos.size * neg.size))
 
 
 @dataclass(frozen=True)
