@@ -197,8 +197,9 @@ class DeepEnsembleRegressor(_MemberEnsemble):
     >>> from bayesrisk.baselines import DeepEnsembleRegressor
     >>> rng = np.random.default_rng(0)
     >>> X = rng.normal(size=(80, 2)); y = X[:, 0]
-    >>> ens = DeepEnsembleRegressor(MLPRegressor((8,), max_iter=50), n_estimators=3, random_state=0)
-    >>> ens.fit(X, y).predict_uncertainty(X[:2]).model.shape  # doctest: +SKIP
+    >>> ens = DeepEnsembleRegressor(MLPRegressor(hidden_layer_sizes=(8,), max_iter=50),
+    ...                             n_estimators=3, random_state=0)
+    >>> ens.fit(X, y).predict_uncertainty(X[:2]).model.shape
     (2,)
     """
 

@@ -69,8 +69,8 @@ class FaissNeighbors:
     --------
     >>> import numpy as np
     >>> X = np.random.default_rng(0).normal(size=(200, 4))
-    >>> sq, idx = FaissNeighbors("flat").fit(X).kneighbors(X[:2], 1)  # doctest: +SKIP
-    >>> idx.ravel().tolist()  # doctest: +SKIP
+    >>> sq, idx = FaissNeighbors("flat").fit(X).kneighbors(X[:2], 1)
+    >>> idx.ravel().tolist()
     [0, 1]
     """
 

@@ -76,10 +76,21 @@ def predict_uncertainty_blockwise(nuq, X, *, row_chunks=None):
 
     Examples
     --------
-    >>> import dask.array as da                                  # doctest: +SKIP
-    >>> Xq = da.from_zarr("queries.zarr")                         # doctest: +SKIP
-    >>> res = predict_uncertainty_blockwise(nuq, Xq, row_chunks=100_000)  # doctest: +SKIP
-    >>> da.to_zarr(res.model, "model_var.zarr")                   # doctest: +SKIP
+    Queries from storage (``da.from_zarr("queries.zarr")``) work the same way, and
+    ``da.to_zarr(res.model, "model_var.zarr")`` writes a result block by block.
+
+    >>> import numpy as np
+    >>> import dask.array as da
+    >>> from bayesrisk.nuq import NUQKernelRegressor
+    >>> rng = np.random.default_rng(0)
+    >>> X = rng.normal(size=(300, 2)); y = X[:, 0] + 0.1 * rng.normal(size=300)
+    >>> nuq = NUQKernelRegressor(n_neighbors=20).fit(X, y)
+    >>> Xq = da.from_array(rng.normal(size=(1000, 2)), chunks=(500, 2))
+    >>> res = predict_uncertainty_blockwise(nuq, Xq, row_chunks=250)
+    >>> res.model.chunks
+    ((250, 250, 250, 250),)
+    >>> bool(np.allclose(res.model.compute(), nuq.predict_uncertainty(np.asarray(Xq)).model))
+    True
     """
     dask, da = _import_dask()
     from dask.delayed import Delayed

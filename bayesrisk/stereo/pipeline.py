@@ -155,10 +155,14 @@ class StereoUncertaintyPipeline(BaseEstimator):
     Examples
     --------
     >>> from bayesrisk.stereo import StereoUncertaintyPipeline, SyntheticStereo
-    >>> pipe = StereoUncertaintyPipeline(epochs=1, max_disp=32, crop_size=None, verbose=0)
-    >>> pipe = pipe.fit(SyntheticStereo(4, height=64, width=96, max_disp=32))  # doctest: +SKIP
-    >>> pred = pipe.predict(left_image, right_image)  # doctest: +SKIP
-    >>> pred.disparity.shape, pred.total_uncertainty.dtype  # doctest: +SKIP
+    >>> data = SyntheticStereo(4, height=32, width=64, max_disp=16, seed=0)
+    >>> pipe = StereoUncertaintyPipeline(epochs=1, max_disp=16, batch_size=2, crop_size=None,
+    ...                                  nuq_pixels_per_image=40, random_state=0, verbose=0)
+    >>> pipe = pipe.fit(data)
+    >>> pair = data[0]
+    >>> pred = pipe.predict(pair["left"], pair["right"])
+    >>> pred.disparity.shape, pred.total_uncertainty.dtype
+    ((32, 64), dtype('float64'))
     """
 
     def __init__(
