@@ -12,9 +12,8 @@ def run_one_thread_workers(work, starts, n_workers):
 
     ``torch.set_num_threads(1)`` is called in the calling thread (restored afterwards) and
     in each worker: OpenMP's thread count is a per-thread setting, and a worker that does
-    not set it runs every GEMM on a team of all cores whose idle members spin (measured
-    with two workers on the 2-core Xeon: 1.7x the CPU time of the bare GEMMs into
-    4096-point blocks, 3.7x into 1024-point ones; docs/performance.md). The workers must
+    not set it runs every GEMM on a team of all cores whose idle members spin, several
+    times the CPU time of the bare GEMMs (docs/performance.md). The workers must
     write disjoint parts of shared outputs: ``require="sharedmem"`` keeps them threads
     even inside ``parallel_config(backend="loky" | ...)``.
     """

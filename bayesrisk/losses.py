@@ -143,8 +143,8 @@ def _cumulative_log_probs(logits, dim):
     """log F_k and log(1 - F_k), k = 1..K-1, fast where that is exact, stable everywhere.
 
     The fast path sums the softmax forward and backward (a sum of positive terms: no
-    cancellation, relative error ~K ulp) and takes logs; it is about 10x faster than
-    logcumsumexp on CPU. Targets whose cumulative probabilities fall below ``1e8 * tiny``
+    cancellation, relative error ~K ulp) and takes logs; it is faster than logcumsumexp on
+    CPU (docs/performance.md). Targets whose cumulative probabilities fall below ``1e8 * tiny``
     (i.e. would underflow: logits spread over more than ~70 nats) are recomputed with
     :func:`_cumulative_log_probs_exact`, so losses and gradients stay finite and exact for
     extreme logits (+-1e4) without clamping any probability.

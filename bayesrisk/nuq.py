@@ -157,8 +157,8 @@ class NUQKernelRegressor(ArraySizeMixin, RegressorMixin, BaseEstimator):
           to ``N``, ``d`` and the spacing of the data. Chosen by
           ``benchmarks/nuq_bandwidth_rule.py`` (five problems, three splits each):
           among the rules that leave the truncation harmless it has the best held-out
-          NLL and RMSE, an AUSE within 0.02 of the best, and ``tau^2`` 7--9 times
-          larger outside the training range than inside; wider bandwidths (a fixed
+          NLL and RMSE, an AUSE close to the best, and ``tau^2`` clearly larger
+          outside the training range than inside; wider bandwidths (a fixed
           1.0, the k-th neighbour distance) improve the NLL but trip the truncation
           warning and leave ``tau^2`` flat off the data; Scott and Silverman are
           narrower in high dimension (worse NLL) and too wide in low dimension (they
@@ -202,8 +202,8 @@ class NUQKernelRegressor(ArraySizeMixin, RegressorMixin, BaseEstimator):
             "faiss-flat", "faiss-ivf", "faiss-hnsw"} or object, default="auto"
         Neighbour search (:mod:`bayesrisk.neighbors`). "auto": a scikit-learn
         KD-tree when ``n_features <= 6`` on the CPU, else the exact blocked torch brute
-        force ("torch"), the faster of the two for those shapes (measured crossover in
-        :func:`bayesrisk.neighbors.make_neighbors`); "torch-ivf": approximate inverted
+        force ("torch"), the faster of the two for those shapes
+        (:func:`bayesrisk.neighbors.make_neighbors`, docs/performance.md); "torch-ivf": approximate inverted
         lists on torch (:class:`~bayesrisk.neighbors.TorchIVF`, no extra dependency;
         exact distances to the neighbours it finds; docs/performance.md measures its
         recall on stereo embeddings); "brute",

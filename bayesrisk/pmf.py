@@ -66,8 +66,8 @@ def pmf_moments(logits, centers, dim=-1, widths=None):
 
     Without autograd (``torch.no_grad()`` or logits that do not require grad) on the CPU,
     float32/float64 logits take a tiled path (:func:`_moments_tiled`: one ``exp`` and one
-    small float64 GEMM per cache-sized tile, no softmax tensor; ~4x faster on a 128-bin
-    KITTI cost volume, docs/performance.md) that returns the same values up to float
+    small float64 GEMM per cache-sized tile, no softmax tensor; faster, see
+    docs/performance.md) that returns the same values up to float
     rounding (more accurately: its sums are float64).
 
     Parameters

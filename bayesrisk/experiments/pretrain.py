@@ -241,8 +241,8 @@ EVAL_GROUPS = {
 TRAIN_SGBM_RANGE = 128  # StereoSGBM range while tuning on the training scenes (Middlebury HalfSize, ETH3D)
 SGBM_BLOCK_SIZES = (3, 5, 7, 9, 11)
 NUQ_SETTINGS = {"nuq_pixels_per_image": 1500, "nuq_max_pixels": 60_000, "nuq_components": 32, "nuq_query_stride": 2}
-#: NUQ's neighbour search in the shipped file: the approximate IVF index (AUSE(model) within 0.003
-#: of the exact search on every val group, 3-5x faster: docs/performance.md)
+#: NUQ's neighbour search in the shipped file: the approximate IVF index (the exact search's
+#: AUSE(model) on every val group, in less time: docs/performance.md)
 SHIPPED_NUQ_ALGORITHM = "torch-ivf"
 #: inference settings chosen on the val-real groups: the disparity read from the PMF
 #: (``point_ablation`` in finalize.json: the mean over +-8 bins around the PMF's most probable
@@ -257,7 +257,7 @@ POINT_ESTIMATE_VARIANTS = {"mean": {"point_estimate": "mean"}, "median": {"point
                            "mode (radius 8)": {"point_estimate": "mode", "mode_radius": 8}}
 
 
-#: the model part of the shipped file (issue 26; chosen on the val-real groups by
+#: the model part of the shipped file (chosen on the val-real groups by
 #: benchmarks/stereo_model_part.py, docs/pretrained.md): NUQ on the network's residuals in units of
 #: its PMF's spread ("scaled_residual") on cells of the real training scenes at the inference scale
 MODEL_PART_SETTINGS = {"nuq_target": "scaled_residual", "nuq_pixels_per_image": 4000}

@@ -8,9 +8,8 @@ from __future__ import annotations
 
 from numba import int64, njit, uint64
 
-#: columns per vectorised "any key below the row's threshold?" check. Measured (256 x 1024
-#: key blocks, 100 000 points, k' = 28): 128 runs SIMD compares; 16--64 were compiled
-#: into gathers (unrolled) and ran 1.5--4x slower
+#: columns per vectorised "any key below the row's threshold?" check: 128 compiles to SIMD
+#: compares, narrower chunks to slower gathers (docs/performance.md)
 CHUNK = 128
 
 

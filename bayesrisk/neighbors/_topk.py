@@ -16,10 +16,9 @@ import numpy as np
 _SELECTIONS = ("auto", "torch", "numba")
 
 #: TorchBruteForce(selection="auto") takes the numba selection for a call of this many
-#: (query, point) pairs or more (and for any call once its kernel is loaded): measured on the
-#: 2-core Xeon (CPU time, N = 10^5, d = 64) it saves ~1.3 ns per pair over the torch selection
-#: and costs ~0.6 s of CPU once per process (import + kernel load): it pays from ~5e8 pairs
-#: (one NUQ predict chunk of 10 000 queries against 50 000 points)
+#: (query, point) pairs or more (and for any call once its kernel is loaded): from here its
+#: per-pair saving over the torch selection repays its once-per-process cost (import + kernel
+#: load); one NUQ predict chunk of 10 000 queries against 50 000 points. See docs/performance.md
 AUTO_NUMBA_MIN_PAIRS = 5 * 10**8
 
 

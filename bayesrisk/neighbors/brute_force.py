@@ -38,12 +38,10 @@ class TorchBruteForce:
         Queries per block.
     index_block : int or None, default=None
         Indexed points per block. ``None``: 4096 with the torch selection (with
-        ``query_block``: a 4 MiB block per worker; measured on a 2-core Xeon at
-        N = 10^5, d = 64: the GEMM alone runs 10--40 % faster into 4 MiB blocks than
-        into 16 MiB ones, and pruning makes the per-block selection cheap enough for
-        the smaller blocks), 1024 with numba (a 1 MiB block that the kernel reads back
-        from L2; 5--7 % less CPU time than 4096 in the same measurement;
-        docs/performance.md).
+        ``query_block``: a 4 MiB block per worker, where the GEMM runs faster than into
+        larger blocks and pruning makes the per-block selection cheap enough), 1024
+        with numba (a 1 MiB block that the kernel reads back from L2); see
+        docs/performance.md.
     margin : int, default=8
         Spare float32 candidates re-ranked in float64.
     group : int, default=16
@@ -62,10 +60,10 @@ class TorchBruteForce:
         compiled loop that checks each row's keys in chunks of 128 against the row's
         current ``k'``-th best and inserts the rare smaller ones into a sorted list
         (``bayesrisk.neighbors._select_numba``; ``group`` is unused); same candidates, ties
-        aside; about half the CPU time of ``"torch"`` at N = 10^5, d = 64
-        (docs/performance.md). Its first use in a process costs about 0.6 s of CPU
-        (importing numba, loading the compiled kernel from numba's disk cache; the
-        first use on a machine compiles it, about 0.4 s more). ``"auto"``: ``"numba"``
+        aside; less CPU time than ``"torch"`` on large searches. Its first use in a
+        process has a fixed cost (importing numba, loading the compiled kernel from
+        numba's disk cache; the first use on a machine compiles it; docs/performance.md).
+        ``"auto"``: ``"numba"``
         for a CPU search when numba is installed and the call has at least
         :data:`AUTO_NUMBA_MIN_PAIRS` (query, point) pairs (where its saving repays that
         cost) or the kernel is already loaded in this process; else ``"torch"``.

@@ -27,12 +27,10 @@ def make_neighbors(algorithm="auto", device="cpu", n_jobs=None, n_features=None)
     ----------
     algorithm : {"auto", "torch", "brute", "kd_tree", "ball_tree"} or object
         ``"auto"``: a scikit-learn KD-tree (:class:`SklearnNeighbors`) on the CPU when
-        ``n_features <= AUTO_TREE_MAX_FEATURES`` (6), else :class:`TorchBruteForce`.
-        Measured with ``benchmarks/nuq_auto_crossover.py`` (2 shared CPU cores, k = 20,
-        N = 500 to 100 000): the tree is 1.5--6x faster at d <= 4, about 2x at
-        d = 5--6 (even at N = 100 000), and 1.5--3x slower from d = 8 on (10--25x at
-        d = 16--64), where the blocked GEMM of the brute force wins; scikit-learn's own
-        "auto" keeps trees up to d = 15, which is too far for this brute force. On a
+        ``n_features <= AUTO_TREE_MAX_FEATURES`` (6), else :class:`TorchBruteForce`:
+        the tree is faster in few dimensions, the blocked GEMM of the brute force from
+        about 8 on (scikit-learn's own "auto" keeps trees up to d = 15, too far for this
+        brute force; benchmarks/nuq_auto_crossover.py, see docs/performance.md). On a
         GPU device it is always the brute force. ``"torch"``: always the brute force.
         ``"torch-ivf"``: :class:`TorchIVF` (approximate, no extra dependency) with its
         default parameters (pass ``TorchIVF(nlist=..., nprobe=...)`` to set them).

@@ -34,14 +34,14 @@ class TorchIVF:
     nprobe : int, default=12
         Cells visited per query (recall and time grow with it). The defaults were chosen
         on the shipped stereo model's 32-dim NUQ embeddings (60 000 points, KITTI
-        queries): recall@20 0.972, ~5x less CPU time than the exact search
+        queries) for a high recall at a fraction of the exact search's CPU time
         (docs/performance.md).
     n_iter : int, default=8
         k-means iterations.
     max_train_per_list : int, default=32
         k-means runs on at most this many points per cell (a seeded subsample). With
-        ``n_iter`` it sets the fit time (0.3 s for 60 000 points on one core; 12 and 64:
-        0.98 s for recall 0.978 instead of 0.972), which a pipeline pays at every load.
+        ``n_iter`` it sets the fit time, which a pipeline pays at every load; larger values
+        buy little recall (docs/performance.md).
     margin : int, default=2
         Spare candidates re-ranked in float64 (float32 near-ties at the k-th place).
     seed : int, default=0

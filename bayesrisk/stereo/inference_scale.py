@@ -11,10 +11,8 @@ gives scenes with small disparities more bins and more feature cells per pixel o
 the disparity to 80 % of ``max_disp``, within ``[max(0.2, 32 / min(H, W)), max_auto_scale]``
 (``max_auto_scale = 1``: never enlarge, the default); factors within 10 % of 1 become 1.
 "auto" never enlarges a pair whose longer side is more than ``AUTO_MAX_ASPECT`` times its shorter
-one (a ``UserWarning`` says so): the network's 3-D convolutions are several times slower per voxel
-on such thin cost volumes (the shipped model: a 64x2000 pair took 36 s at scale 1 against 18 s for
-2000x64, and 101 s at the 1.5 that "auto" chose; docs/performance.md), so an enlargement there costs
-minutes for a marginal gain. Pass a number as ``inference_scale`` to enlarge anyway.
+one (a ``UserWarning`` says so): the network's 3-D convolutions are slower per voxel on such thin
+cost volumes (docs/performance.md), so an enlargement there costs minutes for a marginal gain. Pass a number as ``inference_scale`` to enlarge anyway.
 """
 from __future__ import annotations
 
