@@ -135,11 +135,6 @@ CONVENTIONS = """## Conventions
   `lo, hi`: of shape (n_samples,) for one level, of shape (n_samples, L) for a list or 1-D array
   of L levels, column `j` for level `j` (target units). MAPIE's (n_samples, 2, L) array is
   `np.stack([lo, hi], axis=1)`.
-  *Migration (issue 24):* `CalibratedUncertaintyRegressor.predict_interval` with a list of
-  levels used to return that (n, 2, L) array; replace `out = cal.predict_interval(X, levels)`,
-  `out[:, 0, j]`, `out[:, 1, j]` by `lo, hi = cal.predict_interval(X, levels)`, `lo[:, j]`,
-  `hi[:, j]` (or keep `out = np.stack(cal.predict_interval(X, levels), axis=1)`).
-  A single level is unchanged.
 - **Meta-estimators** (`BayesRiskRegressor`, `CalibratedUncertaintyRegressor`) pass a DataFrame
   to the wrapped estimator untouched and expose `<name>__<param>` of their `None` defaults to
   `set_params` / `GridSearchCV`.

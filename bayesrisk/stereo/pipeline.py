@@ -150,7 +150,7 @@ class StereoUncertaintyPipeline(BaseEstimator):
         What the network was trained on: ``dataset`` and ``names`` (set by :meth:`fit`; the
         ``bayesrisk evaluate`` overlap check) and, for a recipe-trained model, its provenance
         (recipe, scenes, epochs, commits; :mod:`bayesrisk.stereo.model_file`).
-        ``train_data_`` and ``training_info_`` are its two parts under their former names.
+        ``train_data_`` and ``training_info_`` are its two parts.
 
     Examples
     --------
@@ -233,8 +233,8 @@ class StereoUncertaintyPipeline(BaseEstimator):
         self.random_state = random_state
         self.verbose = verbose
 
-    train_data_ = record_part(0, "``dataset`` and ``names`` of ``training_data_`` (the former ``train_data_``).")
-    training_info_ = record_part(1, "The provenance part of ``training_data_`` (the former ``training_info_``).")
+    train_data_ = record_part(0, "``dataset`` and ``names`` of ``training_data_``.")
+    training_info_ = record_part(1, "The provenance part of ``training_data_``.")
 
     # ------------------------------------------------------------------ configuration
     def check_params(self) -> PipelineConfig:

@@ -79,7 +79,7 @@ def fill_disparity_holes(disparity, valid, method="devkit"):
         the two (the devkit leaves these invalid and scores them as -1; here the same
         background rule is applied vertically). A map without a valid pixel becomes zeros.
         "left": the nearest valid disparity to the left on the row, 0 where there is none
-        (the whole left border of ``max_disp`` columns: this project's earlier fill).
+        (the whole left border of ``max_disp`` columns).
         "zero": 0 at every invalid pixel.
 
     Returns
@@ -357,8 +357,8 @@ def sgbm_cost_uncertainty(left, right, disparity, max_disp=64, *, window=9, meas
     ``d_hat`` (rounded to the nearest integer, clipped to ``0 .. max_disp - 1``). The
     defaults (census 7x7, 9x9 box, ``measure="pkrn"``, no ``matched`` mask) had the lowest AUSE
     on the shipped model's training scenes with SGBM's devkit-filled disparity
-    (docs/baselines.md; ``benchmarks/sgbm_fair.py select``); the mask helped only with the
-    former zero fill, whose holes it flagged.
+    (docs/baselines.md; ``benchmarks/sgbm_fair.py select``); the mask helps only with
+    ``fill="zero"``, whose holes it flags.
 
     Parameters
     ----------
