@@ -224,6 +224,15 @@ class StereoDataset(Dataset):
                 f"crop_size={self.crop_size}, downscale={self.downscale})")
 
     # ------------------------------------------------------------------ file lists
+    def _init_listed(self, root, records, file_list, read_disparity, **params):
+        """The end of a file-backed dataset's ``__init__``: ``file_list`` applied to the
+        ``records`` found under ``root`` (:meth:`_apply_file_list`), ``root`` kept as
+        :attr:`root`, then the shared item pipeline (``params``: ``max_disp``, ``subset``,
+        ``seed``, ``crop_size``, ``downscale``, ``augment``, ``transform``)."""
+        records = self._apply_file_list(self.dataset_name, root, records, file_list, read_disparity)
+        self.root = root
+        StereoDataset.__init__(self, records, **params)
+
     @staticmethod
     def _apply_file_list(dataset, root, records, file_list, read_disparity):
         """Restrict/define records from ``file_list``.
@@ -311,12 +320,10 @@ class _KITTI(StereoDataset):
         if not records:
             raise _layout_error(self.dataset_name, root, expected, example,
                                 f"no *_10.png in {base / self._left}")
-        records = self._apply_file_list(self.dataset_name, root, records, file_list,
-                                        io.read_kitti_disparity)
-        self.root, self.split = root, split
-        super().__init__(records, max_disp=max_disp, subset=subset, seed=seed,
-                         crop_size=crop_size, downscale=downscale, augment=augment,
-                         transform=transform)
+        self.split = split
+        self._init_listed(root, records, file_list, io.read_kitti_disparity,
+                          max_disp=max_disp, subset=subset, seed=seed, crop_size=crop_size,
+                          downscale=downscale, augment=augment, transform=transform)
 
 
 class KITTI2012(_KITTI):
@@ -450,12 +457,10 @@ class SceneFlow(StereoDataset):
         if not records:
             raise _layout_error("SceneFlow", root, expected, example,
                                 f"no left/*.png for split {split!r} under {[str(b) for _, b in bases]}")
-        records = self._apply_file_list("SceneFlow", root, records, file_list,
-                                        _read_sceneflow_disparity)
-        self.root, self.split, self.pass_ = root, split, pass_
-        super().__init__(records, max_disp=max_disp, subset=subset, seed=seed,
-                         crop_size=crop_size, downscale=downscale, augment=augment,
-                         transform=transform)
+        self.split, self.pass_ = split, pass_
+        self._init_listed(root, records, file_list, _read_sceneflow_disparity,
+                          max_disp=max_disp, subset=subset, seed=seed, crop_size=crop_size,
+                          downscale=downscale, augment=augment, transform=transform)
 
 
 # =========================================================================== Virtual KITTI 2
@@ -520,12 +525,9 @@ class VirtualKITTI2(StereoDataset):
                                            io.read_vkitti2_depth_as_disparity))
         if not records:
             raise _layout_error(self.dataset_name, root, expected, example, "no rgb_*.jpg frames")
-        records = self._apply_file_list(self.dataset_name, root, records, file_list,
-                                        io.read_vkitti2_depth_as_disparity)
-        self.root = root
-        super().__init__(records, max_disp=max_disp, subset=subset, seed=seed,
-                         crop_size=crop_size, downscale=downscale, augment=augment,
-                         transform=transform)
+        self._init_listed(root, records, file_list, io.read_vkitti2_depth_as_disparity,
+                          max_disp=max_disp, subset=subset, seed=seed, crop_size=crop_size,
+                          downscale=downscale, augment=augment, transform=transform)
 
 
 # =========================================================================== DrivingStereo
@@ -576,12 +578,10 @@ class DrivingStereo(StereoDataset):
         if not records:
             raise _layout_error(self.dataset_name, root, expected, example,
                                 f"no <sequence>/*.jpg in {root / dirs[0]}")
-        records = self._apply_file_list(self.dataset_name, root, records, file_list,
-                                        io.read_drivingstereo_disparity)
-        self.root, self.split = root, split
-        super().__init__(records, max_disp=max_disp, subset=subset, seed=seed,
-                         crop_size=crop_size, downscale=downscale, augment=augment,
-                         transform=transform)
+        self.split = split
+        self._init_listed(root, records, file_list, io.read_drivingstereo_disparity,
+                          max_disp=max_disp, subset=subset, seed=seed, crop_size=crop_size,
+                          downscale=downscale, augment=augment, transform=transform)
 
 
 # =========================================================================== Middlebury
@@ -648,11 +648,10 @@ class Middlebury(StereoDataset):
                 raise _layout_error(self.dataset_name, root, expected, example,
                                     f"scenes {missing} not found (available: {sorted(by)})")
             records = [by[s] for s in scenes]
-        records = self._apply_file_list(self.dataset_name, root, records, file_list, None)
-        self.root, self.layout = root, layout
-        super().__init__(records, max_disp=max_disp, subset=subset, seed=seed,
-                         crop_size=crop_size, downscale=downscale, augment=augment,
-                         transform=transform)
+        self.layout = layout
+        self._init_listed(root, records, file_list, None,
+                          max_disp=max_disp, subset=subset, seed=seed, crop_size=crop_size,
+                          downscale=downscale, augment=augment, transform=transform)
 
     def _find_2014(self, root: Path):
         candidates = [root] + sorted(p for p in root.glob("*") if p.is_dir()) + sorted(
@@ -846,9 +845,9 @@ class RealScenes(StereoDataset):
             if offsets.get(n):
                 rec = _Record(rec.name, rec.left, rec.right, rec.disparity, _OffsetReader(rec.read_disparity, offsets[n]))
             records.append(rec)
-        self.root = root
-        super().__init__(records, max_disp=max_disp, subset=subset, seed=seed, crop_size=crop_size,
-                         downscale=downscale, augment=augment, transform=transform)
+        self._init_listed(root, records, None, None,
+                          max_disp=max_disp, subset=subset, seed=seed, crop_size=crop_size,
+                          downscale=downscale, augment=augment, transform=transform)
 
     @staticmethod
     def _first(folder: Path, names) -> Path | None:
