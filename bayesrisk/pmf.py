@@ -157,7 +157,7 @@ def _tiled(logits, dim, tile_fn, n_out):
     # threads over tiles, one torch thread each (as the NUQ search, bayesrisk.neighbors):
     # torch's own threads on these cache-sized ops stall on a loaded machine (measured
     # 0.14-0.7 s for the same call, against 0.19-0.20 s with these threads)
-    from ._threads import run_one_thread_workers
+    from .scale.backends import run_one_thread_workers
 
     run_one_thread_workers(work, tiles, torch.get_num_threads())
     return tuple(out.view(rest) for out in outs)

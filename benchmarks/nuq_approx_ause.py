@@ -323,14 +323,14 @@ def main(argv=None):
           f"E = {X.shape[1]}; torch threads {torch.get_num_threads()}")
     t0 = time.perf_counter()
     if args.data_root:
-        from bayesrisk.experiments.pretrain import EVAL_GROUPS, _group_dataset
+        from bayesrisk.experiments.pretrain import EVAL_GROUPS, group_dataset
 
         images, scenes = [], []
         for group, (source, group_scenes, _) in EVAL_GROUPS.items():
             if source == "bundled" and not args.with_test:
                 continue
             print(f"network on {group} {list(group_scenes)}, once:")
-            images += evaluation_inputs(pipe, _group_dataset(args.data_root, source, group_scenes), group=group)
+            images += evaluation_inputs(pipe, group_dataset(args.data_root, source, group_scenes), group=group)
             scenes += list(group_scenes)
     else:
         dataset = BundledMiddlebury(scenes, max_disp=pipe.max_disp, downscale=downscale)

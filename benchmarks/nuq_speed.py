@@ -44,7 +44,7 @@ import warnings
 import numpy as np
 from sklearn.neighbors import KNeighborsRegressor
 
-from bayesrisk._threads import run_one_thread_workers
+from bayesrisk.scale.backends import run_one_thread_workers
 from bayesrisk.neighbors import TorchBruteForce
 from bayesrisk.nuq import NUQKernelRegressor, TruncationWarning
 

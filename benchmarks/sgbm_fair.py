@@ -33,7 +33,7 @@ import time
 import numpy as np
 
 from bayesrisk.experiments.pretrain import (
-    BUNDLED_TRAIN_SCENES, EVAL_GROUPS, TRAIN_SCENES, TRAIN_SGBM_RANGE, PretrainRecipe, _group_dataset, _real_sets)
+    BUNDLED_TRAIN_SCENES, EVAL_GROUPS, TRAIN_SCENES, TRAIN_SGBM_RANGE, PretrainRecipe, group_dataset, real_sets)
 from bayesrisk.stereo.evaluation import evaluate_predictor
 from bayesrisk.stereo.sgbm import sgbm_predictor
 
@@ -49,7 +49,7 @@ for _measure in ("pkrn", "cost"):
 def select(data_root):
     from torch.utils.data import ConcatDataset
 
-    real, bundled = _real_sets(data_root, PretrainRecipe())
+    real, bundled = real_sets(data_root, PretrainRecipe())
     data = ConcatDataset([real, bundled])
     print(f"SGBM scores on the training scenes ({len(TRAIN_SCENES)} real + {len(BUNDLED_TRAIN_SCENES)} bundled), "
           f"range {TRAIN_SGBM_RANGE}, block 5, devkit fill; pixel-weighted AUSE / sparsification area (px) / "
@@ -104,7 +104,7 @@ def compare(data_root, max_disp=128, with_model=True):
         pipe.verbose = 0
     results = {}
     for group, (source, scenes, group_range) in EVAL_GROUPS.items():
-        ds = _group_dataset(data_root, source, scenes)
+        ds = group_dataset(data_root, source, scenes)
         r = {"n_valid": None}
         for key, rng, fill in (("sgbm_left", max_disp, "left"), ("sgbm_devkit", max_disp, "devkit"),
                                ("sgbm_devkit_group", group_range, "devkit")):

@@ -126,7 +126,7 @@ def shift_pretrained(data_root, features_out=None):
     torch.set_num_threads(1)
     from bayesrisk.tools.shift import CombinedShiftReference, roc_auc, ShiftReference
     from bayesrisk.stereo.pipeline import StereoUncertaintyPipeline
-    from bayesrisk.stereo.tools import SHIFT_QUANTITIES, _query_features, shift_reference_from_embeddings, shift_values
+    from bayesrisk.stereo.tools import SHIFT_QUANTITIES, query_features, shift_reference_from_embeddings, shift_values
 
     t0 = time.perf_counter()
     pipe = StereoUncertaintyPipeline.pretrained()
@@ -138,7 +138,7 @@ def shift_pretrained(data_root, features_out=None):
     kinds, names, values, diag, feats = [], [], {q: [] for q in quantities}, [], {}
     for kind, name, sample in shift_images(data_root):
         t = time.perf_counter()
-        Z = _query_features(pipe, sample["left"], sample["right"])  # what tools.shift_values computes
+        Z = query_features(pipe, sample["left"], sample["right"])  # what tools.shift_values computes
         dec = nuq.predict_uncertainty(Z)
         dist = nuq.neighbor_distance(Z)
         log_mass = nuq.kernel_mass(Z)

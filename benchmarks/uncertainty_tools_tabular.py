@@ -124,7 +124,7 @@ def bench_selection(seeds, plots):
 
 # --------------------------------------------------------------------------- 2. curation
 def bench_curation(seeds, plots, share=0.05):
-    from bayesrisk.tools.curation import _report, out_of_fold_uncertainty
+    from bayesrisk.tools.curation import label_noise_report, out_of_fold_uncertainty
 
     normalizers = ("data", "total", "none")
     rows, means = [], {}
@@ -141,7 +141,7 @@ def bench_curation(seeds, plots, share=0.05):
             is_bad[bad] = True
             oof = out_of_fold_uncertainty(estimator(), Xtr, ytr, cv=5, random_state=seed)
             for k in normalizers:
-                prec[k].append(_report(ytr, oof, k, 1e-6).precision_recall(is_bad)[0])
+                prec[k].append(label_noise_report(ytr, oof, normalize=k, floor=1e-6).precision_recall(is_bad)[0])
         means[name] = {k: float(np.mean(v)) for k, v in prec.items()}
         rows.append([name] + [f"{means[name][k]:.3f}" for k in normalizers])
     print(f"\n## Label-noise curation: precision (= recall) of the top {share:.0%} of the ranking, "

@@ -6,6 +6,7 @@ from sklearn.model_selection import KFold
 
 from bayesrisk.tools.curation import (
     filter_label_noise,
+    label_noise_report,
     noise_scores,
     out_of_fold_uncertainty,
     rank_label_noise,
@@ -148,3 +149,19 @@ def test_nan_threshold_and_pipelines(heteroscedastic):
     assert piped.score.shape == (60,)
     with pytest.raises(TypeError, match=r"BayesianRidge has no predict_uncertainty.*BayesRiskRegressor\(BayesianRidge"):
         rank_label_noise(make_pipeline(StandardScaler(), BayesianRidge()), X, y)
+
+
+def test_label_noise_report_ranks_given_out_of_fold_predictions(heteroscedastic):
+    """What rank_label_noise returns, from out-of-fold predictions made once."""
+    X, y, _ = heteroscedastic
+    oof = out_of_fold_uncertainty(_estimator(), X, y, cv=4, random_state=0)
+    for normalize in ("data", "total", "none"):
+        report = label_noise_report(y, oof, normalize=normalize)
+        ref = rank_label_noise(_estimator(), X, y, cv=4, random_state=0, normalize=normalize)
+        np.testing.assert_array_equal(report.order, ref.order)
+        np.testing.assert_allclose(report.score, noise_scores(y, oof, normalize=normalize))
+        np.testing.assert_allclose(report.residual, y - oof.mean)
+        assert report.normalize == normalize
+    np.testing.assert_allclose(label_noise_report(y, oof).data_std, np.sqrt(oof.data))
+    with pytest.raises(ValueError, match="normalize"):
+        label_noise_report(y, oof, normalize="model")

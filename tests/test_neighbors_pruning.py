@@ -143,3 +143,40 @@ def test_selection_without_numba_and_bad_values(monkeypatch):
         TorchBruteForce(selection="heap").fit(X)
     with pytest.raises(ValueError, match="CPU only"):
         TorchBruteForce(selection="numba", device="cuda").fit(X)
+
+
+@pytest.mark.parametrize("n_workers", [1, 3])
+def test_run_one_thread_workers_covers_every_part_once_with_one_torch_thread(n_workers):
+    import threading
+
+    import torch
+
+    from bayesrisk.scale.backends import run_one_thread_workers
+
+    seen, threads, lock = [], set(), threading.Lock()
+
+    def work(part):
+        with lock:
+            seen.extend(part)
+            threads.add((threading.get_ident(), torch.get_num_threads()))
+
+    before = torch.get_num_threads()
+    run_one_thread_workers(work, list(range(10)), n_workers)
+    assert sorted(seen) == list(range(10))
+    assert {n for _, n in threads} == {1}  # every worker (and the inline call) ran one torch thread
+    assert len(threads) <= n_workers
+    assert torch.get_num_threads() == before  # the caller's setting is restored
+
+
+def test_run_one_thread_workers_restores_threads_when_work_fails():
+    import torch
+
+    from bayesrisk.scale.backends import run_one_thread_workers
+
+    def work(part):
+        raise RuntimeError("boom")
+
+    before = torch.get_num_threads()
+    with pytest.raises(RuntimeError, match="boom"):
+        run_one_thread_workers(work, [0, 1], 2)
+    assert torch.get_num_threads() == before

@@ -451,3 +451,19 @@ def test_report_shows_sgbm_uncertainty_rows_and_ranking_table():
     # a record of before (no SGBM scores): its table as it was, no ranking table
     old = report_markdown(_hand_result(with_scores=False))
     assert "| G | StereoSGBM, library settings |" in old and "AURC" not in old and "devkit" not in old
+
+
+def test_group_and_training_scene_sets():
+    from bayesrisk.experiments.pretrain import (BUNDLED_TRAIN_SCENES, EVAL_GROUPS, TEST_SCENES, TRAIN_SCENES,
+                                                PretrainRecipe, group_dataset, real_sets)
+    from bayesrisk.stereo.datasets import BundledMiddlebury, RealScenes
+
+    test = group_dataset(None, "bundled", TEST_SCENES)  # bundled scenes need no data root
+    assert isinstance(test, BundledMiddlebury) and [r.name for r in test.records] == list(TEST_SCENES)
+    if not SHARED_REAL.is_dir():
+        pytest.skip("the real scenes (shared/data/real) are not here")
+    source, scenes, _ = EVAL_GROUPS["ETH3D (val-real)"]
+    group = group_dataset(SHARED_REAL.parent, source, scenes)
+    assert isinstance(group, RealScenes) and len(group) == len(scenes)
+    real, bundled = real_sets(SHARED_REAL.parent, PretrainRecipe())
+    assert len(real) == len(TRAIN_SCENES) and len(bundled) == len(BUNDLED_TRAIN_SCENES)

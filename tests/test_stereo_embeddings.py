@@ -92,3 +92,21 @@ def test_prepare_resizes_the_ground_truth_with_the_pair():
                               prepare=double)
     assert len(X) == 4 * 4  # 4 x 6 cells on the enlarged grid, the first two columns invalid
     assert X[:, 1].min() == 2 and np.all(y == 6.0)
+
+
+def test_query_features_are_what_the_shift_values_score(tiny_pipeline, tiny_stereo):
+    import copy
+
+    import pytest
+
+    from bayesrisk.stereo.tools import query_features, shift_values
+
+    s = tiny_stereo[0]
+    Z = query_features(tiny_pipeline, s["left"], s["right"])
+    tau2 = shift_values(tiny_pipeline, s["left"], s["right"], quantity="tau2")
+    assert Z.shape == (len(tau2), tiny_pipeline.nuq_.n_features_in_)
+    np.testing.assert_allclose(tiny_pipeline.nuq_.predict_uncertainty(Z).model, tau2)
+    bare = copy.copy(tiny_pipeline)
+    bare.nuq_ = None
+    with pytest.raises(ValueError, match="no fitted NUQ"):
+        query_features(bare, s["left"], s["right"])

@@ -28,7 +28,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-__all__ = ["PretrainRecipe", "finalize", "calibration_set", "tune_sgbm", "EVAL_GROUPS", "TRAIN_SCENES", "CALIBRATION_SCENES", "VAL_SCENES", "TEST_SCENES", "BUNDLED_TRAIN_SCENES",
+__all__ = ["PretrainRecipe", "finalize", "calibration_set", "real_sets", "group_dataset", "tune_sgbm", "EVAL_GROUPS", "TRAIN_SCENES", "CALIBRATION_SCENES", "VAL_SCENES", "TEST_SCENES", "BUNDLED_TRAIN_SCENES",
            "training_set", "train", "main"]
 
 TRAIN_SCENES = (
@@ -123,7 +123,10 @@ RECIPES = {
 }
 
 
-def _real_sets(data_root, recipe: PretrainRecipe):
+def real_sets(data_root, recipe: PretrainRecipe):
+    """The real training scenes: (``RealScenes`` of :data:`TRAIN_SCENES` under
+    ``data_root/real``, ``BundledMiddlebury`` of :data:`BUNDLED_TRAIN_SCENES`), at the recipe's
+    ``max_disp``."""
     from ..stereo.datasets import BundledMiddlebury, RealScenes
 
     real = RealScenes(Path(data_root) / "real", scenes=TRAIN_SCENES, offsets=GT_OFFSETS, max_disp=recipe.max_disp)
@@ -140,7 +143,7 @@ def training_set(data_root, recipe: PretrainRecipe):
     from ..stereo.synthetic import SyntheticStereo
     from ..stereo.training import CachedDataset
 
-    real, bundled = _real_sets(data_root, recipe)
+    real, bundled = real_sets(data_root, recipe)
     textures = [read_image(r.left) for r in real.records] + [read_image(r.left) for r in bundled.records]
     synthetic = CachedDataset(SyntheticStereo(
         recipe.n_synthetic, height=recipe.synthetic_size[0], width=recipe.synthetic_size[1],
@@ -279,7 +282,7 @@ def fit_model_part(pipe, data_root, recipe: PretrainRecipe, *, factor=1.0) -> di
     bandwidth of these cells (times ``factor``). Returns what was done (for ``finalize.json``)."""
     from torch.utils.data import ConcatDataset
 
-    real, bundled = _real_sets(data_root, recipe)
+    real, bundled = real_sets(data_root, recipe)
     pipe.set_params(**MODEL_PART_SETTINGS, nuq=shipped_nuq())
     t0 = time.perf_counter()
     pipe.fit_uncertainty(ConcatDataset([real, bundled]))  # the cells, their PCA and the "knn" bandwidth
@@ -296,7 +299,10 @@ def shipped_nuq(exact=False):
     return NUQKernelRegressor(algorithm="torch" if exact else SHIPPED_NUQ_ALGORITHM)
 
 
-def _group_dataset(data_root, source, scenes):
+def group_dataset(data_root, source, scenes):
+    """The scenes of one evaluation group (an :data:`EVAL_GROUPS` entry): ``source="bundled"``
+    reads the bundled Middlebury scenes, any other source ``RealScenes`` under ``data_root/real``;
+    no disparity limit (evaluation scores every valid pixel)."""
     from ..stereo.datasets import BundledMiddlebury, RealScenes
 
     if source == "bundled":
@@ -338,7 +344,7 @@ def _sgbm_settings(sgbm_range) -> dict:
 
 def tune_sgbm(data_root, recipe: PretrainRecipe) -> tuple[int, dict]:
     """Block size of StereoSGBM with the lowest EPE on the real training scenes (devkit fill)."""
-    real, bundled = _real_sets(data_root, recipe)
+    real, bundled = real_sets(data_root, recipe)
     from torch.utils.data import ConcatDataset
 
     data = ConcatDataset([real, bundled])
@@ -360,7 +366,7 @@ def _evaluate_groups(pipe, data_root, sgbm_block=None, *, calibrated=True, sgbm_
     label = (getattr(pipe, "training_info_", None) or {}).get("recipe", {}).get("name", "ours")
     rows, per_group = [], {}
     for group, (source, scenes, group_range) in EVAL_GROUPS.items():
-        ds = _group_dataset(data_root, source, scenes)
+        ds = group_dataset(data_root, source, scenes)
         ours = pipe.evaluate(ds, calibrated=calibrated)
         rows.append(_summary_row(ours, name=f"{group}: ours ({label})", group=group, method="ours"))
         per_group[group] = ours.to_markdown(label="all (pixel-weighted)")

@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 from joblib import effective_n_jobs
 
-from .._threads import run_one_thread_workers
+from ..scale.backends import run_one_thread_workers
 from ._topk import (_FLOAT32_SAFE_KEY, _SELECTIONS, AUTO_NUMBA_MIN_PAIRS, _merge_best, _merge_pool,
                     _numba_loaded, _query_aug, _select_numba, _smallest)
 from .base import _check_k, _sort_rows, exact_sq_dist

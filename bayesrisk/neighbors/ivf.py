@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 from joblib import effective_n_jobs
 
-from .._threads import run_one_thread_workers
+from ..scale.backends import run_one_thread_workers
 from ._topk import _FLOAT32_SAFE_KEY, _float32_aug, _query_aug, _smallest
 from .base import _check_k, _sort_rows, exact_sq_dist
 from .brute_force import TorchBruteForce

@@ -28,6 +28,7 @@ __all__ = [
     "rank_pairs_for_labeling",
     "SHIFT_QUANTITIES",
     "ANY_QUANTITY",
+    "query_features",
     "shift_values",
     "shift_reference_from_dataset",
     "shift_reference_from_embeddings",
@@ -252,9 +253,12 @@ def _check_nuq(pipe):
         raise ValueError("the pipeline has no fitted NUQ (fit it with model_uncertainty='nuq')")
 
 
-def _query_features(pipe, left, right):
+def query_features(pipe, left, right):
     """NUQ features (n_cells, d) of one pair: the network's 1/4-grid embeddings at the
-    prediction's inference scale, every ``nuq_query_stride``-th cell, projected as for NUQ."""
+    prediction's inference scale, every ``nuq_query_stride``-th cell, projected as for NUQ.
+
+    What :func:`shift_values` scores with the pipeline's NUQ (``tau2`` or ``distance``); a
+    ``ValueError`` when the pipeline has no fitted NUQ."""
     import torch
 
     from .uncertainty import project
@@ -309,7 +313,7 @@ def shift_values(pipe, left, right, quantity="tau2"):
     names, many = _reference_quantities(quantity)
     out = {}
     if any(q in _NUQ_QUANTITIES for q in names):
-        Z = _query_features(pipe, left, right)
+        Z = query_features(pipe, left, right)
         out.update({q: _cell_values(pipe.nuq_, Z, q) for q in names if q in _NUQ_QUANTITIES})
     maps = [q for q in names if q in _MAP_QUANTITIES]
     if maps:

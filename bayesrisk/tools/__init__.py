@@ -14,7 +14,14 @@ Each works with any estimator that follows the library's uncertainty protocol
 (``predict_uncertainty``); the stereo versions are in :mod:`bayesrisk.stereo.tools`.
 """
 from .acquisition import ACQUISITION_KINDS, ActiveLearningHistory, active_learning_curve, rank_for_labeling
-from .curation import LabelNoiseReport, filter_label_noise, noise_scores, out_of_fold_uncertainty, rank_label_noise
+from .curation import (
+    LabelNoiseReport,
+    filter_label_noise,
+    label_noise_report,
+    noise_scores,
+    out_of_fold_uncertainty,
+    rank_label_noise,
+)
 from .selection import (
     SelectiveThreshold,
     accept_mask,
@@ -36,6 +43,7 @@ __all__ = [
     "noise_scores",
     "LabelNoiseReport",
     "rank_label_noise",
+    "label_noise_report",
     "filter_label_noise",
     "ACQUISITION_KINDS",
     "rank_for_labeling",

@@ -31,6 +31,7 @@ __all__ = [
     "noise_scores",
     "LabelNoiseReport",
     "rank_label_noise",
+    "label_noise_report",
     "filter_label_noise",
 ]
 
@@ -261,6 +262,38 @@ class LabelNoiseReport:
             std = "" if self.data_std is None else f"{self.data_std[i]:.4g}"
             rows.append(f"| {rank} | {i} | {self.score[i]:.3f} | {self.residual[i]:+.4g} | {std} |")
         return "\n".join(rows)
+
+
+def label_noise_report(y, decomposition, *, normalize="data", floor=1e-6) -> LabelNoiseReport:
+    """Rank samples by their noise score from out-of-fold predictions already made.
+
+    What :func:`rank_label_noise` returns, without its refits: for one set of out-of-fold
+    predictions (:func:`out_of_fold_uncertainty`) ranked under several ``normalize`` choices.
+
+    Parameters
+    ----------
+    y : array-like of shape (n_samples,)
+        Labels, target units.
+    decomposition : UncertaintyDecomposition
+        Out-of-fold ``mean`` and variances of each sample.
+    normalize : {"data", "total", "none"}, default="data"
+        See :func:`noise_scores`.
+    floor : float, default=1e-6
+        Relative variance floor, see :func:`noise_scores`.
+
+    Returns
+    -------
+    LabelNoiseReport
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from bayesrisk.decomposition import UncertaintyDecomposition
+    >>> oof = UncertaintyDecomposition(mean=np.zeros(4), data=np.array([1.0, 1.0, 4.0, 1.0]))
+    >>> label_noise_report(np.array([0.5, -3.0, 3.0, 0.1]), oof).order.tolist()
+    [1, 2, 0, 3]
+    """
+    return _report(y, decomposition, normalize, floor)
 
 
 def _report(y, res, normalize, floor):
