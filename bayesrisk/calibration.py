@@ -14,6 +14,10 @@ With ``cv="split"`` a calibration split is held out; with ``cv=K`` (or a scikit-
 splitter) the K fold models give out-of-fold scores and the intervals are CV+ (Barber et
 al., 2021), for small data sets; the default ``cv="auto"`` is ``cv=5`` up to 5000 samples
 and "split" above. See ``docs/calibration.md``.
+
+It stays one module (over 700 lines): the estimator's ``fit`` is one procedure (split or folds,
+the risk-scale fit, the conformal scores, the CV+ intervals) and the helpers here serve only it;
+:func:`fit_risk_scales` and :func:`conformal_rank` are its public building blocks.
 """
 from __future__ import annotations
 

@@ -21,6 +21,11 @@ log(S + p_N))``, so 512-dimensional features and bandwidths from 1e-3 to 1e3
 give finite outputs. Far from the data ``S -> 0``: the prediction tends to
 ``ybar``, ``sigma^2`` to ``v`` and ``tau^2`` to its bounded maximum
 ``c v / p_N``.
+
+It stays one module (over 700 lines): it is the one estimator. The neighbour search is in
+:mod:`bayesrisk.neighbors`, the joblib hooks in :mod:`bayesrisk.scale.backends`, the kernels in
+:mod:`bayesrisk.kernels`; what remains (bandwidth rules, the log-space moments, the truncation
+diagnostic, chunked prediction) works on the estimator's fitted state.
 """
 from __future__ import annotations
 

@@ -8,6 +8,10 @@ bin centres and its variance is the data (aleatoric) uncertainty ``U_d``
 instead, with that point's expected squared error as ``U_d``. Optional TSUD (training on
 small-uncertainty data) drops, in the later epochs, the targets of each batch whose predicted
 ``U_d`` (the PMF variance) is above a quantile.
+
+It stays one module (over 700 lines): almost all of it is the estimator class, whose ``fit``,
+``partial_fit``, epoch loop and predictions share one fitted state (bins, network, optimizer,
+random streams); :class:`OrdinalMLP`, the default network, is the only other part.
 """
 from __future__ import annotations
 

@@ -70,6 +70,7 @@ MODULES = [
     ("bayesrisk.experiments.report", "Experiments: report files"),
     ("bayesrisk.experiments.demo", "Experiments: the demo (`bayesrisk demo`)"),
     ("bayesrisk.experiments.pretrain", "Experiments: the shipped model's recipes"),
+    ("bayesrisk.experiments.pretrain_docs", "Experiments: the shipped model's page (docs/pretrained.md)"),
 ]
 
 #: Public modules that are not sections of their own: packages that re-export names of the

@@ -312,7 +312,7 @@ def test_pretrained_doc_table_is_the_generated_report():
     import json
     import re
 
-    from bayesrisk.experiments.pretrain import report_markdown
+    from bayesrisk.experiments.pretrain_docs import report_markdown
     from bayesrisk.stereo.model_file import DEFAULT_PRETRAINED
 
     root = Path(__file__).resolve().parents[1]
@@ -328,7 +328,7 @@ def test_pretrained_versions_table_is_generated():
     import json
     import re
 
-    from bayesrisk.experiments.pretrain import versions_markdown
+    from bayesrisk.experiments.pretrain_docs import versions_markdown
 
     root = Path(__file__).resolve().parents[1]
     results = {f.parent.name: json.loads(f.read_text()) for f in sorted((root / "pretrain").glob("*/finalize.json"))}
@@ -387,7 +387,7 @@ def test_write_pretrained_docs_rewrites_only_its_blocks(tmp_path):
     import json
     import shutil
 
-    from bayesrisk.experiments.pretrain import report_markdown, write_pretrained_docs
+    from bayesrisk.experiments.pretrain_docs import report_markdown, write_pretrained_docs
 
     root = Path(__file__).resolve().parents[1]
     records = tmp_path / "pretrain"
@@ -434,7 +434,7 @@ def _hand_result(with_scores=True):
 
 
 def test_report_shows_sgbm_uncertainty_rows_and_ranking_table():
-    from bayesrisk.experiments.pretrain import report_markdown
+    from bayesrisk.experiments.pretrain_docs import report_markdown
 
     text = report_markdown(_hand_result())
     # the main table: SGBM's score rows carry its AUSE, the library row none
