@@ -66,8 +66,8 @@ def pmf_moments(logits, centers, dim=-1, widths=None):
 
     Without autograd (``torch.no_grad()`` or logits that do not require grad) on the CPU,
     float32/float64 logits take a tiled path (:func:`_moments_tiled`: one ``exp`` and one
-    small float64 GEMM per cache-sized tile, no softmax tensor; ~4x faster on a 128-bin
-    KITTI cost volume, docs/performance.md) that returns the same values up to float
+    small float64 GEMM per cache-sized tile, no softmax tensor; faster, see
+    docs/performance.md) that returns the same values up to float
     rounding (more accurately: its sums are float64).
 
     Parameters
@@ -157,7 +157,7 @@ def _tiled(logits, dim, tile_fn, n_out):
     # threads over tiles, one torch thread each (as the NUQ search, bayesrisk.neighbors):
     # torch's own threads on these cache-sized ops stall on a loaded machine (measured
     # 0.14-0.7 s for the same call, against 0.19-0.20 s with these threads)
-    from ._threads import run_one_thread_workers
+    from .scale.backends import run_one_thread_workers
 
     run_one_thread_workers(work, tiles, torch.get_num_threads())
     return tuple(out.view(rest) for out in outs)

@@ -28,7 +28,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-__all__ = ["PretrainRecipe", "finalize", "calibration_set", "tune_sgbm", "EVAL_GROUPS", "TRAIN_SCENES", "CALIBRATION_SCENES", "VAL_SCENES", "TEST_SCENES", "BUNDLED_TRAIN_SCENES",
+__all__ = ["PretrainRecipe", "finalize", "calibration_set", "real_sets", "group_dataset", "tune_sgbm", "EVAL_GROUPS", "TRAIN_SCENES", "CALIBRATION_SCENES", "VAL_SCENES", "TEST_SCENES", "BUNDLED_TRAIN_SCENES",
            "training_set", "train", "main"]
 
 TRAIN_SCENES = (
@@ -123,7 +123,10 @@ RECIPES = {
 }
 
 
-def _real_sets(data_root, recipe: PretrainRecipe):
+def real_sets(data_root, recipe: PretrainRecipe):
+    """The real training scenes: (``RealScenes`` of :data:`TRAIN_SCENES` under
+    ``data_root/real``, ``BundledMiddlebury`` of :data:`BUNDLED_TRAIN_SCENES`), at the recipe's
+    ``max_disp``."""
     from ..stereo.datasets import BundledMiddlebury, RealScenes
 
     real = RealScenes(Path(data_root) / "real", scenes=TRAIN_SCENES, offsets=GT_OFFSETS, max_disp=recipe.max_disp)
@@ -140,7 +143,7 @@ def training_set(data_root, recipe: PretrainRecipe):
     from ..stereo.synthetic import SyntheticStereo
     from ..stereo.training import CachedDataset
 
-    real, bundled = _real_sets(data_root, recipe)
+    real, bundled = real_sets(data_root, recipe)
     textures = [read_image(r.left) for r in real.records] + [read_image(r.left) for r in bundled.records]
     synthetic = CachedDataset(SyntheticStereo(
         recipe.n_synthetic, height=recipe.synthetic_size[0], width=recipe.synthetic_size[1],
@@ -241,8 +244,8 @@ EVAL_GROUPS = {
 TRAIN_SGBM_RANGE = 128  # StereoSGBM range while tuning on the training scenes (Middlebury HalfSize, ETH3D)
 SGBM_BLOCK_SIZES = (3, 5, 7, 9, 11)
 NUQ_SETTINGS = {"nuq_pixels_per_image": 1500, "nuq_max_pixels": 60_000, "nuq_components": 32, "nuq_query_stride": 2}
-#: NUQ's neighbour search in the shipped file: the approximate IVF index (AUSE(model) within 0.003
-#: of the exact search on every val group, 3-5x faster: docs/performance.md)
+#: NUQ's neighbour search in the shipped file: the approximate IVF index (the exact search's
+#: AUSE(model) on every val group, in less time: docs/performance.md)
 SHIPPED_NUQ_ALGORITHM = "torch-ivf"
 #: inference settings chosen on the val-real groups: the disparity read from the PMF
 #: (``point_ablation`` in finalize.json: the mean over +-8 bins around the PMF's most probable
@@ -257,7 +260,7 @@ POINT_ESTIMATE_VARIANTS = {"mean": {"point_estimate": "mean"}, "median": {"point
                            "mode (radius 8)": {"point_estimate": "mode", "mode_radius": 8}}
 
 
-#: the model part of the shipped file (issue 26; chosen on the val-real groups by
+#: the model part of the shipped file (chosen on the val-real groups by
 #: benchmarks/stereo_model_part.py, docs/pretrained.md): NUQ on the network's residuals in units of
 #: its PMF's spread ("scaled_residual") on cells of the real training scenes at the inference scale
 MODEL_PART_SETTINGS = {"nuq_target": "scaled_residual", "nuq_pixels_per_image": 4000}
@@ -279,7 +282,7 @@ def fit_model_part(pipe, data_root, recipe: PretrainRecipe, *, factor=1.0) -> di
     bandwidth of these cells (times ``factor``). Returns what was done (for ``finalize.json``)."""
     from torch.utils.data import ConcatDataset
 
-    real, bundled = _real_sets(data_root, recipe)
+    real, bundled = real_sets(data_root, recipe)
     pipe.set_params(**MODEL_PART_SETTINGS, nuq=shipped_nuq())
     t0 = time.perf_counter()
     pipe.fit_uncertainty(ConcatDataset([real, bundled]))  # the cells, their PCA and the "knn" bandwidth
@@ -296,7 +299,10 @@ def shipped_nuq(exact=False):
     return NUQKernelRegressor(algorithm="torch" if exact else SHIPPED_NUQ_ALGORITHM)
 
 
-def _group_dataset(data_root, source, scenes):
+def group_dataset(data_root, source, scenes):
+    """The scenes of one evaluation group (an :data:`EVAL_GROUPS` entry): ``source="bundled"``
+    reads the bundled Middlebury scenes, any other source ``RealScenes`` under ``data_root/real``;
+    no disparity limit (evaluation scores every valid pixel)."""
     from ..stereo.datasets import BundledMiddlebury, RealScenes
 
     if source == "bundled":
@@ -338,7 +344,7 @@ def _sgbm_settings(sgbm_range) -> dict:
 
 def tune_sgbm(data_root, recipe: PretrainRecipe) -> tuple[int, dict]:
     """Block size of StereoSGBM with the lowest EPE on the real training scenes (devkit fill)."""
-    real, bundled = _real_sets(data_root, recipe)
+    real, bundled = real_sets(data_root, recipe)
     from torch.utils.data import ConcatDataset
 
     data = ConcatDataset([real, bundled])
@@ -360,7 +366,7 @@ def _evaluate_groups(pipe, data_root, sgbm_block=None, *, calibrated=True, sgbm_
     label = (getattr(pipe, "training_info_", None) or {}).get("recipe", {}).get("name", "ours")
     rows, per_group = [], {}
     for group, (source, scenes, group_range) in EVAL_GROUPS.items():
-        ds = _group_dataset(data_root, source, scenes)
+        ds = group_dataset(data_root, source, scenes)
         ours = pipe.evaluate(ds, calibrated=calibrated)
         rows.append(_summary_row(ours, name=f"{group}: ours ({label})", group=group, method="ours"))
         per_group[group] = ours.to_markdown(label="all (pixel-weighted)")
@@ -503,171 +509,6 @@ def finalize(data_root, work, recipe: PretrainRecipe | None = None, *, ship=Fals
     return pipe, result
 
 
-def report_markdown(result: dict) -> str:
-    """The generated part of docs/pretrained.md from a ``finalize.json`` result."""
-    from ..stereo.calibration import point_setting
-
-    info, cal = result["training_info"], result["calibration"]
-    lines = [
-        f"Model `{info['recipe']['name']}`: {info['epochs_trained']} epochs "
-        f"({info['training_hours']:.2f} h of training on this machine's CPU), trained at commit "
-        f"`{(info['training_commit'] or '?')[:10]}`, finalized at `{(info['finalize_commit'] or '?')[:10]}`, "
-        f"torch {info['torch']}.",
-        "",
-        "| group | method | EPE (px) | D1 (%) | AUSE data | AUSE model | AUSE total | 95CI (%) | mean U_d (px²) | mean U_m (px) | s / pair |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
-    ]
-    labels = _sgbm_labels(result)
-
-    def cell(v, fmt, pct=False):
-        if v is None or v != v:
-            return "–"
-        return fmt.format(100 * v if pct else v)
-
-    for r in result["rows"]:
-        unc = r["method"] == "ours"
-        lines.append(
-            f"| {r['group']} | {labels[r['method']]} | {cell(r['epe'], '{:.3f}')} | {cell(r['d1'], '{:.2f}', True)} | "
-            + " | ".join(cell(r.get(k), "{:.4f}") if unc or r["method"] in SGBM_SCORE_ROWS else "–"
-                         for k in ("ause_data", "ause_model", "ause_total"))
-            + f" | {cell(r['ci95'], '{:.2f}', True) if unc else '–'} | {cell(r['mean_data'], '{:.4g}') if unc else '–'}"
-            f" | {cell(r['mean_model'], '{:.4g}') if unc else '–'} | {cell(r.get('seconds'), '{:.2f}')} |")
-    lines += [
-        "",
-        f"Calibration on {cal['n_pixels']} pixels of the calibration split: data scale a = {cal['data_scale']:.4g}, "
-        f"model scale b = {cal['model_scale']:.4g}; raw 95 % coverage there {100 * cal['coverage_before']:.1f} %.",
-        f"StereoSGBM block sizes tried on the training scenes (EPE px): "
-        + ", ".join(f"{b}: {e:.3f}" for b, e in result["sgbm_block_epe"].items()) + ".",
-    ]
-    lines += _sgbm_ranking_lines(result)
-    comp = result.get("compression")
-    if comp:
-        lines += ["", f"NUQ compression (AUSE model on each group; exact = raw {comp['embedding_dim']}-dim embeddings, "
-                      f"every 1/4-grid cell; shipped = {comp['shipped_settings']}):", "",
-                  "| group | exact | shipped | difference |", "|---|---|---|---|"]
-        for g, v in comp["exact"].items():
-            lines.append(f"| {g} | {v:.4f} | {comp['shipped'][g]:.4f} | {comp['shipped'][g] - v:+.4f} |")
-        if comp.get("note"):
-            lines += ["", f"({comp['note']}.)"]
-    points = result.get("point_ablation")
-    if points:
-        names = list(points)
-        lines += ["", "Disparity read from the PMF (EPE px / D1 %, uncalibrated; the network and NUQ are the same; "
-                      f"shipped: {point_setting(cal)}):", "",
-                  "| group | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
-        for g in points[names[0]]:
-            lines.append(f"| {g} | " + " | ".join(f"{points[n][g]['epe']:.3f} / {100 * points[n][g]['d1']:.2f}"
-                                                 for n in names) + " |")
-    autos = result.get("auto_scale_ablation")
-    if autos:
-        limits = list(autos)
-        lines += ["", "How far \"auto\" may enlarge a pair (`max_auto_scale`; EPE px / D1 % / s per pair, uncalibrated; "
-                      f"shipped: {result.get('inference_settings', {}).get('max_auto_scale', '?')}):", "",
-                  "| group | " + " | ".join(f"max_auto_scale {v}" for v in limits) + " |", "|---|" + "---|" * len(limits)]
-        for g in autos[limits[0]]:
-            lines.append(f"| {g} | " + " | ".join(
-                f"{autos[v][g]['epe']:.3f} / {100 * autos[v][g]['d1']:.2f} / {cell(autos[v][g].get('seconds'), '{:.2f}')}"
-                for v in limits) + " |")
-    scales = result.get("scale_ablation")
-    if scales:
-        lines += ["", "Inference scale (EPE px / D1 % / s per pair; the network is the same):", "",
-                  "| group | input size (scale 1) | auto |", "|---|---|---|"]
-        for g, v in scales["1.0"].items():
-            a = scales["auto"][g]
-            lines.append(f"| {g} | {v['epe']:.3f} / {100 * v['d1']:.2f} / {cell(v.get('seconds'), '{:.2f}')} | "
-                         f"{a['epe']:.3f} / {100 * a['d1']:.2f} / {cell(a.get('seconds'), '{:.2f}')} |")
-    return "\n".join(lines) + "\n"
-
-
-#: the SGBM rows that carry an uncertainty score (its AUSE goes in the data and total columns)
-SGBM_SCORE_ROWS = ("sgbm_tuned", "sgbm_pkrn")
-
-
-def _sgbm_labels(result: dict) -> dict:
-    block = result["sgbm_block"]
-    if "sgbm_fill" not in result:  # a record of before the devkit fill: rows without a score
-        return {"ours": "ours (shipped)", "sgbm": "StereoSGBM, library settings",
-                "sgbm_tuned": f"StereoSGBM, tuned (block {block})"}
-    return {"ours": "ours (shipped)", "sgbm": "StereoSGBM, library settings",
-            "sgbm_tuned": f"StereoSGBM, tuned (block {block}), score: left-right check",
-            "sgbm_pkrn": f"StereoSGBM, tuned (block {block}), score: census PKRN"}
-
-
-def _sgbm_ranking_lines(result: dict) -> list:
-    """How our uncertainty and StereoSGBM's own scores rank their errors, on the same pixels:
-    AUSE, the non-normalised sparsification area and the AURC (px); [] for an older record."""
-    if "sgbm_fill" not in result:
-        return []
-    rng = result.get("sgbm_range")
-    pkrn = result.get("sgbm_pkrn", {})
-    lines = ["", f"StereoSGBM's holes are filled as the KITTI devkit does (background interpolation); its search range is "
-                 + ("each group's (`EVAL_GROUPS`)" if rng is None else f"{rng} px") + ". Its rows' AUSE is that of its "
-                 "own uncertainty score: the left-right check |d_L(x) − d_R(x − d_L(x))| (a second SGBM run on the "
-                 f"mirrored pair) or the census PKRN ratio ({', '.join(f'{k} {v}' for k, v in pkrn.items())}; chosen on "
-                 "the training scenes by `benchmarks/sgbm_fair.py select`).", "",
-              "Ranking of the errors by each uncertainty on the same valid pixels (lower is better; AUSE divides by "
-              "the method's own EPE, the sparsification area and the AURC are in px):", "",
-              "| group | uncertainty | EPE (px) | AUSE | sparsification area (px) | AURC (px) |", "|---|---|---|---|---|---|"]
-    names = {"sgbm_tuned": "StereoSGBM: left-right check", "sgbm_pkrn": "StereoSGBM: census PKRN"}
-    for r in result["rows"]:
-        if r["method"] == "ours":
-            parts = (("data", "ours: data part U_d"), ("total", "ours: calibrated total"))
-        elif r["method"] in names:
-            parts = (("data", names[r["method"]]),)
-        else:
-            continue
-        for kind, name in parts:
-            lines.append(f"| {r['group']} | {name} | {r['epe']:.3f} | {r.get(f'ause_{kind}', float('nan')):.4f} | "
-                         f"{r.get(f'area_{kind}', float('nan')):.4f} | {r.get(f'aurc_{kind}', float('nan')):.4f} |")
-    return lines
-
-
-def versions_markdown(results: dict) -> str:
-    """Per evaluation group, the rows of several finalized models side by side (``results``:
-    model name -> its ``finalize.json``), with the tuned StereoSGBM of the first for reference."""
-    from ..stereo.calibration import point_setting
-
-    lines = ["| group | model | epochs | disparity | EPE (px) | D1 (%) | AUSE data | AUSE model | 95CI (%) |",
-             "|---|---|---|---|---|---|---|---|---|"]
-    first = next(iter(results.values()))
-    for group in EVAL_GROUPS:
-        for name, result in results.items():
-            row = next(r for r in result["rows"] if r["group"] == group and r["method"] == "ours")
-            lines.append(f"| {group} | {name} | {result['training_info']['epochs_trained']} | "
-                         f"{point_setting(result['calibration'])} | {row['epe']:.3f} | "
-                         f"{100 * row['d1']:.2f} | {row['ause_data']:.4f} | {row['ause_model']:.4f} | "
-                         f"{100 * row['ci95']:.2f} |")
-        sgbm = next(r for r in first["rows"] if r["group"] == group and r["method"] == "sgbm_tuned")
-        lines.append(f"| {group} | StereoSGBM, tuned (block {first['sgbm_block']}) | – | – | {sgbm['epe']:.3f} | "
-                     f"{100 * sgbm['d1']:.2f} | – | – | – |")
-    return "\n".join(lines) + "\n"
-
-
-def write_pretrained_docs(doc="docs/pretrained.md", records="pretrain", shipped=None) -> Path:
-    """Rewrite the generated blocks of ``doc``: ``pretrained`` (:func:`report_markdown` of the
-    shipped model's ``<records>/<name>/finalize.json``) and ``pretrained-versions``
-    (:func:`versions_markdown` of every ``<records>/*/finalize.json``). Returns the doc path."""
-    import re
-
-    from ..stereo.model_file import DEFAULT_PRETRAINED
-
-    doc, records = Path(doc), Path(records)
-    results = {f.parent.name: json.loads(f.read_text()) for f in sorted(records.glob("*/finalize.json"))}
-    shipped = shipped or DEFAULT_PRETRAINED
-    if shipped not in results:
-        raise FileNotFoundError(f"no {records / shipped / 'finalize.json'} for the shipped model {shipped!r}")
-    text = doc.read_text()
-    for tag, body in (("pretrained", report_markdown(results[shipped])), ("pretrained-versions", versions_markdown(results))):
-        pattern = re.compile(rf"(<!-- generated:{tag} -->\n).*?(<!-- /generated:{tag} -->)", flags=re.S)
-        if not pattern.search(text):
-            raise ValueError(f"{doc} has no <!-- generated:{tag} --> block")
-        text = pattern.sub(lambda m: m.group(1) + body + m.group(2), text)
-    from .._files import atomic_write_bytes
-
-    atomic_write_bytes(text.encode(), doc, overwrite=True)
-    return doc
-
-
 def reevaluate(data_root, work, recipe: PretrainRecipe | None = None, *, recalibrate=True, ship=False,
                update_settings=False, sgbm_range=None, model_part=False):
     """Recalibrate (optionally) the finalized model of ``work`` and redo the evaluation table,
@@ -751,6 +592,8 @@ def main(argv=None) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     if args.stage == "docs":
+        from .pretrain_docs import write_pretrained_docs
+
         print(f"wrote {write_pretrained_docs()}")
         return 0
     if args.data_root is None:

@@ -150,15 +150,19 @@ class StereoUncertaintyPipeline(BaseEstimator):
         What the network was trained on: ``dataset`` and ``names`` (set by :meth:`fit`; the
         ``bayesrisk evaluate`` overlap check) and, for a recipe-trained model, its provenance
         (recipe, scenes, epochs, commits; :mod:`bayesrisk.stereo.model_file`).
-        ``train_data_`` and ``training_info_`` are its two parts under their former names.
+        ``train_data_`` and ``training_info_`` are its two parts.
 
     Examples
     --------
     >>> from bayesrisk.stereo import StereoUncertaintyPipeline, SyntheticStereo
-    >>> pipe = StereoUncertaintyPipeline(epochs=1, max_disp=32, crop_size=None, verbose=0)
-    >>> pipe = pipe.fit(SyntheticStereo(4, height=64, width=96, max_disp=32))  # doctest: +SKIP
-    >>> pred = pipe.predict(left_image, right_image)  # doctest: +SKIP
-    >>> pred.disparity.shape, pred.total_uncertainty.dtype  # doctest: +SKIP
+    >>> data = SyntheticStereo(4, height=32, width=64, max_disp=16, seed=0)
+    >>> pipe = StereoUncertaintyPipeline(epochs=1, max_disp=16, batch_size=2, crop_size=None,
+    ...                                  nuq_pixels_per_image=40, random_state=0, verbose=0)
+    >>> pipe = pipe.fit(data)
+    >>> pair = data[0]
+    >>> pred = pipe.predict(pair["left"], pair["right"])
+    >>> pred.disparity.shape, pred.total_uncertainty.dtype
+    ((32, 64), dtype('float64'))
     """
 
     def __init__(
@@ -229,8 +233,8 @@ class StereoUncertaintyPipeline(BaseEstimator):
         self.random_state = random_state
         self.verbose = verbose
 
-    train_data_ = record_part(0, "``dataset`` and ``names`` of ``training_data_`` (the former ``train_data_``).")
-    training_info_ = record_part(1, "The provenance part of ``training_data_`` (the former ``training_info_``).")
+    train_data_ = record_part(0, "``dataset`` and ``names`` of ``training_data_``.")
+    training_info_ = record_part(1, "The provenance part of ``training_data_``.")
 
     # ------------------------------------------------------------------ configuration
     def check_params(self) -> PipelineConfig:
