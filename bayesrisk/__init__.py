@@ -21,7 +21,6 @@ _EXPORTS = {
     "sparsification_curve": "bayesrisk.metrics",
     "ause_score": "bayesrisk.metrics",
     "coverage_score": "bayesrisk.metrics",
-    "ci95_score": "bayesrisk.metrics",
     "mean_interval_width": "bayesrisk.metrics",
     "make_ause_scorer": "bayesrisk.metrics",
     "make_coverage_scorer": "bayesrisk.metrics",

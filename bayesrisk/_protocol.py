@@ -22,7 +22,8 @@ KINDS = ("total", "data", "model", "model_bound", "total_paper", "std")
 
 
 def unwrap_pipeline(estimator, X):
-    """For a fitted sklearn Pipeline: its final step and X transformed by the steps before it.
+    """For a fitted sklearn Pipeline: its final step and X transformed by the steps before it
+    (a ``sklearn.frozen.FrozenEstimator`` is unwrapped too).
 
     Lets the scorers reach ``predict_uncertainty``/``predict_interval`` of e.g.
     ``make_pipeline(StandardScaler(), BayesRiskRegressor(...))``; any other estimator is
@@ -38,9 +39,13 @@ def unwrap_pipeline(estimator, X):
     final : the estimator (the Pipeline's last step, recursively)
     X : X as that estimator receives it
     """
+    from sklearn.frozen import FrozenEstimator
     from sklearn.pipeline import Pipeline
 
-    while isinstance(estimator, Pipeline):
+    while isinstance(estimator, (Pipeline, FrozenEstimator)):
+        if isinstance(estimator, FrozenEstimator):
+            estimator = estimator.estimator
+            continue
         if len(estimator) > 1:
             X = estimator[:-1].transform(X)
         estimator = estimator[-1]

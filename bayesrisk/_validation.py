@@ -41,7 +41,7 @@ import numbers
 import numpy as np
 
 __all__ = [
-    "InvalidParameterError", "Constraint", "Interval", "StrOptions", "Checked", "validate_params",
+    "InvalidParameterError", "Constraint", "Interval", "StrOptions", "Checked", "RANDOM_STATE", "validate_params",
     "check_confidence_level", "check_tsud_quantile", "check_device", "check_meta_input",
     "as_numeric_array", "check_same_shape", "check_mask", "select_valid", "check_no_nan",
     "prepare_arrays",
@@ -146,6 +146,11 @@ _NAMED = {
     "boolean": Constraint(lambda v: isinstance(v, (bool, np.bool_)), "a bool"),
     "callable": Constraint(callable, "a callable"),
 }
+
+
+#: the constraint of every ``random_state`` parameter (scikit-learn's): None, a seed in
+#: [0, 2**32 - 1] or a ``numpy.random.RandomState``
+RANDOM_STATE = [None, Interval("int", 0, 2**32 - 1), np.random.RandomState]
 
 
 def _as_constraint(c) -> Constraint:

@@ -27,6 +27,7 @@ from scipy.optimize import minimize
 from scipy.stats import chi2
 from sklearn.base import BaseEstimator, MetaEstimatorMixin, RegressorMixin, clone
 from sklearn.cluster import KMeans
+from sklearn.frozen import FrozenEstimator
 from sklearn.model_selection import KFold, check_cv, train_test_split
 from sklearn.pipeline import Pipeline
 from sklearn.preprocessing import StandardScaler
@@ -34,6 +35,7 @@ from sklearn.utils import _safe_indexing, check_random_state
 from sklearn.utils.validation import _check_sample_weight, check_is_fitted
 
 from ._validation import (
+    RANDOM_STATE,
     Constraint,
     Interval,
     StrOptions,
@@ -42,7 +44,7 @@ from ._validation import (
     validate_params,
 )
 from .decomposition import UncertaintyDecomposition
-from .meta import BayesRiskRegressor, DefaultEstimatorParamsMixin, _accepts_return_std
+from .meta import _REGRESSORS, BayesRiskRegressor, DefaultEstimatorParamsMixin, _accepts_return_std, is_frozen
 from ._protocol import unwrap_pipeline
 
 __all__ = ["CalibratedUncertaintyRegressor", "fit_risk_scales", "conformal_rank",
@@ -96,10 +98,10 @@ def conformal_rank(n, confidence_level):
 
 
 def _uncertainty_method(estimator):
-    """How ``estimator`` (fitted or not, possibly a Pipeline) reports uncertainty."""
+    """How ``estimator`` (fitted or not, possibly a Pipeline or a FrozenEstimator) reports uncertainty."""
     final = estimator
-    while isinstance(final, Pipeline):
-        final = final[-1]
+    while isinstance(final, (Pipeline, FrozenEstimator)):
+        final = final.estimator if isinstance(final, FrozenEstimator) else final[-1]
     if hasattr(final, "predict_uncertainty"):
         return "predict_uncertainty"
     if _accepts_return_std(final):
@@ -375,13 +377,15 @@ class CalibratedUncertaintyRegressor(DefaultEstimatorParamsMixin, MetaEstimatorM
         ``std**2``, calibrated as the data part (one scale). ``None`` means
         ``BayesRiskRegressor()`` (a ``HistGradientBoostingRegressor(min_samples_leaf=5)`` with
         NUQ on the input features: the recipe with the best NLL on the UCI benchmark,
-        docs/uci_benchmark.md). Cloned at fit unless ``cv="prefit"``.
-    cv : "auto", "split", "prefit", int >= 2, CV splitter or iterable of splits, default="auto"
+        docs/uci_benchmark.md). Cloned at fit. An already fitted estimator is passed as
+        ``sklearn.frozen.FrozenEstimator(fitted)`` (scikit-learn's way to say "already
+        fitted", used by every estimator of the library): nothing is fitted and all of the
+        data passed to ``fit`` calibrate it (``cv`` must then be left at "auto").
+    cv : "auto", "split", int >= 2, CV splitter or iterable of splits, default="auto"
         "auto": 5-fold cross-fitting (CV+, as ``cv=5``) up to 5000 samples, "split" above
         (``AUTO_CV_FOLDS``, ``AUTO_CV_MAX_SAMPLES``; docs/uci_benchmark.md measures why).
         "split": fit a clone on a random ``1 - calibration_size`` part of the data and
-        calibrate on the rest. "prefit": ``estimator`` is already fitted and all of the
-        data passed to ``fit`` calibrates it. An int ``K`` or a splitter (``KFold``, ...):
+        calibrate on the rest. An int ``K`` or a splitter (``KFold``, ...):
         cross-fitting; K clones are fitted, each sample is scored by the clone that did not
         see it, and intervals are CV+ (coverage ``>= 1 - 2(1 - c)`` in theory, about ``c``
         in practice; Barber et al., 2021). An int uses a shuffled ``KFold`` seeded by
@@ -412,7 +416,7 @@ class CalibratedUncertaintyRegressor(DefaultEstimatorParamsMixin, MetaEstimatorM
         the likelihood fit of ``a``, ``b`` and ``c`` only: the conformal scores stay those
         of the calibration samples, so the coverage guarantee on exchangeable data is the
         same as without it. Costs ``shift_holdout`` extra fits of the base; not available
-        with ``cv="prefit"`` (no training data). ``None``: scales from the calibration
+        with a ``FrozenEstimator`` (no training data). ``None``: scales from the calibration
         samples alone. Experimental: in ``benchmarks/calibration.py`` it raised the coverage
         outside the training range at small sizes but not at full size
         (docs/calibration.md).
@@ -424,11 +428,12 @@ class CalibratedUncertaintyRegressor(DefaultEstimatorParamsMixin, MetaEstimatorM
     Attributes
     ----------
     estimators_ : list of estimators
-        The fitted base models: one for "split"/"prefit", K for cross-fitting.
-    cv_ : "split", "prefit", int or splitter
-        The ``cv`` used (``"auto"`` resolved for the number of training samples).
+        The fitted base models: one for "split" and a ``FrozenEstimator``, K for cross-fitting.
+    cv_ : "split", "frozen", int or splitter
+        The ``cv`` used (``"auto"`` resolved for the number of training samples; "frozen" for
+        a ``FrozenEstimator``).
     estimator_ : estimator
-        ``estimators_[0]`` for "split" and "prefit" (absent with cross-fitting).
+        ``estimators_[0]`` for "split" and "frozen" (absent with cross-fitting).
     uncertainty_method_ : {"predict_uncertainty", "return_std"}
     components_ : tuple of str
         The parts calibrated, a subset of ``("data", "model")``.
@@ -440,7 +445,7 @@ class CalibratedUncertaintyRegressor(DefaultEstimatorParamsMixin, MetaEstimatorM
     model_part_informative_ : bool
         Whether the model part was kept (``model_scale_ > 0``).
     calibration_indices_ : ndarray of int
-        Rows of the training data used as calibration samples (all rows for "prefit" and
+        Rows of the training data used as calibration samples (all rows for "frozen" and
         cross-fitting).
     calibration_folds_ : ndarray of int of shape (n_calibration,)
         Which of ``estimators_`` scored each calibration sample.
@@ -495,7 +500,7 @@ class CalibratedUncertaintyRegressor(DefaultEstimatorParamsMixin, MetaEstimatorM
     True
     """
 
-    def __init__(self, estimator=None, cv="auto", calibration_size=0.25, components="auto",
+    def __init__(self, estimator=None, *, cv="auto", calibration_size=0.25, components="auto",
                  fit_offset=True, test_level=0.05, shift_holdout=None, random_state=None):
         self.estimator = estimator
         self.cv = cv
@@ -519,17 +524,26 @@ class CalibratedUncertaintyRegressor(DefaultEstimatorParamsMixin, MetaEstimatorM
     #: what ``estimator=None`` stands for (``estimator__*`` parameters work with it, GridSearchCV)
     _default_estimators = {"estimator": BayesRiskRegressor}
     _param_constraints = {
+        "estimator": [None, _REGRESSORS],
         "components": [StrOptions(_COMPONENTS)],
         "fit_offset": ["boolean"],
         "test_level": [None, Interval("real", 0, 0.5, closed="neither")],
-        "cv": [StrOptions(("auto", "split", "prefit")), Interval("int"), _CV_SPLITS],
+        "cv": [StrOptions(("auto", "split")), Interval("int"), _CV_SPLITS],
         "calibration_size": [Interval("real", 0, 1, closed="neither"), Interval("int")],
         "shift_holdout": [None, Interval("int", 2, None)],
+        "random_state": RANDOM_STATE,
     }
 
     def _resolve_cv(self, n_samples):
-        """``cv`` with "auto" resolved: ``AUTO_CV_FOLDS`` folds (at most one per sample) up to
-        ``AUTO_CV_MAX_SAMPLES`` samples, "split" above."""
+        """``cv`` with "auto" resolved: "frozen" for a ``FrozenEstimator``, else
+        ``AUTO_CV_FOLDS`` folds (at most one per sample) up to ``AUTO_CV_MAX_SAMPLES``
+        samples, "split" above."""
+        if is_frozen(self.estimator):
+            if not (isinstance(self.cv, str) and self.cv == "auto"):
+                raise ValueError(
+                    f"the estimator is a FrozenEstimator (already fitted): all the data passed to fit "
+                    f"calibrate it and nothing is split, so cv must be left at 'auto', got cv={self.cv!r}")
+            return "frozen"
         if isinstance(self.cv, str) and self.cv == "auto":
             return min(AUTO_CV_FOLDS, n_samples) if n_samples <= AUTO_CV_MAX_SAMPLES else "split"
         return self.cv
@@ -542,10 +556,10 @@ class CalibratedUncertaintyRegressor(DefaultEstimatorParamsMixin, MetaEstimatorM
                 raise ValueError(f"cv must be >= 2 folds for cross-fitting, got {cv}")
             if cv > n_samples:
                 raise ValueError(f"cv={cv} folds but only {n_samples} samples")
-        if self.shift_holdout is not None and isinstance(cv, str) and cv == "prefit":
+        if self.shift_holdout is not None and isinstance(cv, str) and cv == "frozen":
             raise ValueError(
                 "shift_holdout refits the base on parts of its training data, which "
-                "cv='prefit' does not have; use cv='split' or cross-fitting")
+                "a FrozenEstimator does not have; pass the unfitted estimator")
         if not (isinstance(cv, str) and cv == "split"):
             return
         if isinstance(cs, numbers.Integral):
@@ -605,11 +619,11 @@ class CalibratedUncertaintyRegressor(DefaultEstimatorParamsMixin, MetaEstimatorM
         -------
         self : CalibratedUncertaintyRegressor
         """
+        validate_params(self)
         X, y = check_meta_input(self, X, y, reset=True)
         n = len(y)
         if n < 3:
             raise ValueError(f"CalibratedUncertaintyRegressor needs at least 3 samples, got {n} sample(s)")
-        validate_params(self)
         self._check_sizes(n)
         if isinstance(self.cv, Iterator):
             raise ValueError(
@@ -627,11 +641,11 @@ class CalibratedUncertaintyRegressor(DefaultEstimatorParamsMixin, MetaEstimatorM
         sw = (lambda idx: None) if sample_weight is None else (lambda idx: sample_weight[idx])
 
         if isinstance(cv, str):
-            if cv == "prefit":
+            if cv == "frozen":
                 check_is_fitted(base)
                 if sample_weight is not None or fit_params:
                     raise ValueError(
-                        "cv='prefit' fits nothing: sample_weight and fit parameters cannot be "
+                        "a FrozenEstimator fits nothing: sample_weight and fit parameters cannot be "
                         "used (the calibration is unweighted)")
                 fitted, cal = base, np.arange(n)
             else:
@@ -807,7 +821,7 @@ class CalibratedUncertaintyRegressor(DefaultEstimatorParamsMixin, MetaEstimatorM
     def predict_interval(self, X, confidence_level=0.95):
         """Conformal prediction intervals.
 
-        Split / prefit: ``y_hat -+ q_c sqrt(total)`` with ``q_c`` the ``ceil((n + 1) c)``-th
+        Split / frozen: ``y_hat -+ q_c sqrt(total)`` with ``q_c`` the ``ceil((n + 1) c)``-th
         smallest calibration score. Cross-fitting: CV+ bounds, the ``ceil((n + 1) c)``-th
         largest of ``y_hat_{-k(i)}(x) - s_i sd_{-k(i)}(x)`` and smallest of
         ``y_hat_{-k(i)}(x) + s_i sd_{-k(i)}(x)`` over the calibration samples ``i``

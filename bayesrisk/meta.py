@@ -15,6 +15,7 @@ import warnings
 import numpy as np
 from sklearn.base import BaseEstimator, MetaEstimatorMixin, RegressorMixin, clone
 from sklearn.ensemble import HistGradientBoostingRegressor
+from sklearn.frozen import FrozenEstimator
 from sklearn.model_selection import KFold
 from sklearn.utils import _safe_indexing
 from sklearn.utils.validation import (
@@ -25,6 +26,7 @@ from sklearn.utils.validation import (
 )
 
 from ._validation import (
+    RANDOM_STATE,
     Constraint,
     Interval,
     StrOptions,
@@ -39,8 +41,18 @@ from .nuq import NUQKernelRegressor
 
 __all__ = ["BayesRiskRegressor", "default_regressor"]
 
+
+def is_frozen(estimator) -> bool:
+    """Whether ``estimator`` is a ``sklearn.frozen.FrozenEstimator`` (already fitted, used as is)."""
+    return isinstance(estimator, FrozenEstimator)
+
+
+#: a wrapped regressor: anything with ``fit`` and ``predict`` (a ``FrozenEstimator`` too)
+_REGRESSORS = Constraint(lambda v: hasattr(v, "fit") and hasattr(v, "predict"),
+                         "an estimator with fit and predict")
+
 _EMBEDDINGS = ("auto", "transform", "input")
-_DATA_SOURCES = ("auto", "regressor", "nuq")
+_DATA_SOURCES = ("auto", "estimator", "nuq")
 _NUQ_TARGETS = ("target", "residual")
 #: candidate ``n_neighbors`` of NUQ on the residuals (``residual_neighbors``' default)
 RESIDUAL_NEIGHBORS = (20, 50, 100, 200)
@@ -92,33 +104,32 @@ class BayesRiskRegressor(DefaultEstimatorParamsMixin, MetaEstimatorMixin, Regres
 
     Parameters
     ----------
-    regressor : estimator, default=None
-        Any scikit-learn regressor, fitted (with ``prefit=True``) or not. ``None``
-        means :func:`default_regressor`, ``HistGradientBoostingRegressor(min_samples_leaf=5,
+    estimator : estimator, default=None
+        Any scikit-learn regressor, cloned and fitted by ``fit``. An already fitted one is
+        passed as ``sklearn.frozen.FrozenEstimator(fitted)`` (scikit-learn's way to say
+        "already fitted", used by every estimator of the library): it is used as is and only
+        NUQ is fitted (``clone`` keeps the frozen object, so a refit on other data does not
+        refit it). ``None`` means :func:`default_regressor`, ``HistGradientBoostingRegressor(min_samples_leaf=5,
         random_state=0)`` (the best of the recipes measured on the UCI benchmark,
         docs/uci_benchmark.md); pass ``LinearRegression()`` for a linear model.
     nuq : NUQKernelRegressor or None, default=None
         The kernel regressor for the model uncertainty (cloned at fit). ``None``
         means ``NUQKernelRegressor()``, whose default bandwidth rule ("knn") adapts
-        to the embedding. ``nuq__<param>`` (and ``regressor__<param>``) parameters
+        to the embedding. ``nuq__<param>`` (and ``estimator__<param>``) parameters
         work with the ``None`` defaults too, e.g.
         ``GridSearchCV(BayesRiskRegressor(ODR), {"nuq__bandwidth": [...]})``: setting
         one replaces ``None`` by the default estimator with that parameter set.
     embedding : {"auto", "transform", "input"}, default="auto"
-        Features NUQ is fitted on: ``regressor.transform(X)`` ("transform"; "auto"
-        when the fitted regressor has ``transform``, e.g.
+        Features NUQ is fitted on: ``estimator.transform(X)`` ("transform"; "auto"
+        when the fitted estimator has ``transform``, e.g.
         ``OrdinalDistributionRegressor``) or ``X`` itself ("input").
-    data_uncertainty : {"auto", "regressor", "nuq"}, default="auto"
-        Source of the data variance. "regressor": ``regressor.predict_uncertainty(X).data``
-        if available, else ``regressor.predict(X, return_std=True)[1] ** 2`` (e.g.
+    data_uncertainty : {"auto", "estimator", "nuq"}, default="auto"
+        Source of the data variance. "estimator": ``estimator.predict_uncertainty(X).data``
+        if available, else ``estimator.predict(X, return_std=True)[1] ** 2`` (e.g.
         ``GaussianProcessRegressor``; note that its std is the noise std only when its
         kernel has a ``WhiteKernel``, and otherwise the posterior std of the latent
-        function). "nuq": NUQ's local kernel variance. "auto": "regressor" when one
+        function). "nuq": NUQ's local kernel variance. "auto": "estimator" when one
         of those methods exists, else "nuq".
-    prefit : bool, default=False
-        If True, ``regressor`` is already fitted and used as is (not cloned); only
-        NUQ is fitted. ``clone`` keeps the fitted regressor object, so do not refit
-        a prefit wrapper on other data expecting the regressor to follow.
     nuq_target : {"target", "residual"}, default="target"
         What NUQ regresses on the embedding, and so what the model part is
         (docs/algorithms.md section 3):
@@ -126,7 +137,7 @@ class BayesRiskRegressor(DefaultEstimatorParamsMixin, MetaEstimatorMixin, Regres
         - "target": the targets ``y``; the model part is NUQ's ``tau^2 = sigma^2 / (S + p_N)``,
           the variance of the kernel mean of ``y``.
         - "residual": the regressor's out-of-fold residuals ``r = g_hat(x) - y``
-          (``residual_cv`` folds; with ``prefit`` the prefit regressor's residuals on the
+          (``residual_cv`` folds; with a ``FrozenEstimator`` its own residuals on the
           data passed to ``fit``, which it must not have been fitted on). NUQ's kernel mean
           ``b(x)`` estimates the regressor's local bias ``E[r | x] = g_hat(x) - g*(x)``, and the
           model part is the posterior expected squared bias ``b^2 + tau_r^2`` (target units
@@ -137,7 +148,7 @@ class BayesRiskRegressor(DefaultEstimatorParamsMixin, MetaEstimatorMixin, Regres
           removed). Costs ``residual_cv`` extra fits of the regressor.
     residual_cv : int >= 2, default=5
         Folds (shuffled ``KFold``, seeded by ``random_state``) of the out-of-fold residuals
-        of ``nuq_target="residual"`` (not with ``prefit``) and of the choice of
+        of ``nuq_target="residual"`` (not with a ``FrozenEstimator``) and of the choice of
         ``residual_neighbors``; unused with "target".
     residual_neighbors : list of int >= 1 or None, default=(20, 50, 100, 200)
         ``nuq_target="residual"``: candidate ``n_neighbors`` of NUQ on the residuals (with
@@ -153,8 +164,8 @@ class BayesRiskRegressor(DefaultEstimatorParamsMixin, MetaEstimatorMixin, Regres
 
     Attributes
     ----------
-    regressor_ : estimator
-        The fitted regressor.
+    estimator_ : estimator
+        The fitted regressor (the ``FrozenEstimator`` itself when one was passed).
     nuq_ : NUQKernelRegressor
         The fitted kernel regressor (on the embedding).
     embedding_ : {"transform", "input"}
@@ -190,29 +201,30 @@ class BayesRiskRegressor(DefaultEstimatorParamsMixin, MetaEstimatorMixin, Regres
     True
     """
 
-    def __init__(self, regressor=None, nuq=None, embedding="auto", data_uncertainty="auto",
-                 prefit=False, nuq_target="target", residual_cv=5,
+    def __init__(self, estimator=None, *, nuq=None, embedding="auto", data_uncertainty="auto",
+                 nuq_target="target", residual_cv=5,
                  residual_neighbors=RESIDUAL_NEIGHBORS, random_state=None):
-        self.regressor = regressor
+        self.estimator = estimator
         self.nuq = nuq
         self.embedding = embedding
         self.data_uncertainty = data_uncertainty
-        self.prefit = prefit
         self.nuq_target = nuq_target
         self.residual_cv = residual_cv
         self.residual_neighbors = residual_neighbors
         self.random_state = random_state
 
     _param_constraints = {
+        "estimator": [None, _REGRESSORS],
         "embedding": [StrOptions(_EMBEDDINGS)],
         "data_uncertainty": [StrOptions(_DATA_SOURCES)],
         "nuq": [None, NUQKernelRegressor],
         "nuq_target": [StrOptions(_NUQ_TARGETS)],
         "residual_cv": [Interval("int", 2, None)],
         "residual_neighbors": [None, _NEIGHBOR_LISTS],
+        "random_state": RANDOM_STATE,
     }
-    #: the estimators that ``regressor=None`` and ``nuq=None`` stand for
-    _default_estimators = {"regressor": default_regressor, "nuq": NUQKernelRegressor}
+    #: the estimators that ``estimator=None`` and ``nuq=None`` stand for
+    _default_estimators = {"estimator": default_regressor, "nuq": NUQKernelRegressor}
 
     def __sklearn_tags__(self):
         tags = super().__sklearn_tags__()
@@ -220,12 +232,12 @@ class BayesRiskRegressor(DefaultEstimatorParamsMixin, MetaEstimatorMixin, Regres
         tags.input_tags.sparse = False
         tags.target_tags.single_output = True
         tags.target_tags.multi_output = False
-        tags.non_deterministic = (self.nuq_target == "residual" and not self.prefit
+        tags.non_deterministic = (self.nuq_target == "residual" and not is_frozen(self.estimator)
                                   and self.random_state is None)
         return tags
 
     def fit(self, X, y, sample_weight=None, **fit_params):
-        """Fit the regressor (unless ``prefit``) and NUQ on ``(embedding(X), y)``.
+        """Fit the estimator (unless a ``FrozenEstimator``) and NUQ on ``(embedding(X), y)``.
 
         Parameters
         ----------
@@ -235,7 +247,7 @@ class BayesRiskRegressor(DefaultEstimatorParamsMixin, MetaEstimatorMixin, Regres
         y : array-like of shape (n_samples,)
         sample_weight : array-like of shape (n_samples,) or None, default=None
             Passed to ``regressor.fit`` when it accepts ``sample_weight`` (a
-            ``UserWarning`` says so when it does not; not with ``prefit``) and always
+            ``UserWarning`` says so when it does not; not with a ``FrozenEstimator``) and always
             to ``NUQKernelRegressor.fit`` (weighted kernel sums). With
             ``nuq_target="residual"`` also to the fold models (their rows' weights) and to
             the held-out error that chooses ``residual_neighbors`` (weighted mean).
@@ -252,33 +264,33 @@ class BayesRiskRegressor(DefaultEstimatorParamsMixin, MetaEstimatorMixin, Regres
         if sample_weight is not None:
             sample_weight = _check_sample_weight(sample_weight, X, dtype=np.float64,
                                                  ensure_non_negative=True)
-        regressor = default_regressor() if self.regressor is None else self.regressor
-        if self.prefit:
+        regressor = default_regressor() if self.estimator is None else self.estimator
+        if is_frozen(regressor):
             check_is_fitted(regressor)
-            self.regressor_ = regressor
+            self.estimator_ = regressor
         else:
             fit_params = self._with_sample_weight(regressor, fit_params, sample_weight)
-            self.regressor_ = clone(regressor).fit(X, y, **fit_params)
+            self.estimator_ = clone(regressor).fit(X, y, **fit_params)
 
-        has_transform = hasattr(self.regressor_, "transform")
+        has_transform = hasattr(self.estimator_, "transform")
         if self.embedding == "transform" and not has_transform:
             raise ValueError(
-                f"embedding='transform' but {type(self.regressor_).__name__} has no transform "
+                f"embedding='transform' but {type(self.estimator_).__name__} has no transform "
                 "method; use embedding='input'"
             )
         self.embedding_ = (
             "transform" if self.embedding == "transform"
             or (self.embedding == "auto" and has_transform) else "input"
         )
-        if hasattr(self.regressor_, "predict_uncertainty"):
+        if hasattr(self.estimator_, "predict_uncertainty"):
             source = "predict_uncertainty"
-        elif _accepts_return_std(self.regressor_):
+        elif _accepts_return_std(self.estimator_):
             source = "return_std"
         else:
             source = None
-        if self.data_uncertainty == "regressor" and source is None:
+        if self.data_uncertainty == "estimator" and source is None:
             raise ValueError(
-                f"data_uncertainty='regressor' but {type(self.regressor_).__name__} has neither "
+                f"data_uncertainty='estimator' but {type(self.estimator_).__name__} has neither "
                 "predict_uncertainty nor predict(X, return_std=True); use 'nuq' or 'auto'"
             )
         self.data_uncertainty_ = (
@@ -343,11 +355,11 @@ class BayesRiskRegressor(DefaultEstimatorParamsMixin, MetaEstimatorMixin, Regres
     def _residuals(self, regressor, X, y, fit_params):
         """Residuals ``g_hat(x_i) - y_i`` (n,) by models not fitted on sample ``i``: out of
         fold over ``residual_cv`` shuffled folds (the per-sample ``fit_params``, with
-        ``sample_weight`` if the regressor takes it, subset per fold), or the prefit
+        ``sample_weight`` if the regressor takes it, subset per fold), or a frozen
         regressor's own."""
         n = len(y)
-        if self.prefit:
-            return np.asarray(self.regressor_.predict(X), dtype=np.float64).reshape(n) - y
+        if is_frozen(self.estimator_):
+            return np.asarray(self.estimator_.predict(X), dtype=np.float64).reshape(n) - y
         pred = np.empty(n)
         for train, test in self._folds(n):
             params = _check_method_params(X, fit_params, indices=train)
@@ -357,7 +369,7 @@ class BayesRiskRegressor(DefaultEstimatorParamsMixin, MetaEstimatorMixin, Regres
 
     def _embed(self, X):
         if self.embedding_ == "transform":
-            Z = self.regressor_.transform(X)
+            Z = self.estimator_.transform(X)
             return np.asarray(Z, dtype=np.float64).reshape(len(X), -1)
         if not isinstance(X, np.ndarray):  # a DataFrame, passed untouched to the regressor
             try:
@@ -366,7 +378,7 @@ class BayesRiskRegressor(DefaultEstimatorParamsMixin, MetaEstimatorMixin, Regres
                 raise ValueError(
                     "embedding='input' fits NUQ on X itself, but X has non-numeric columns; put the "
                     "preprocessing in front of the wrapper instead, make_pipeline(ColumnTransformer(...), "
-                    "BayesRiskRegressor(regressor)), or use a regressor with transform") from None
+                    "BayesRiskRegressor(estimator)), or use a regressor with transform") from None
         return X
 
     def predict(self, X, return_std=False):
@@ -388,7 +400,7 @@ class BayesRiskRegressor(DefaultEstimatorParamsMixin, MetaEstimatorMixin, Regres
             return res.mean, res.std
         check_is_fitted(self)
         X = check_meta_input(self, X, reset=False)
-        return np.asarray(self.regressor_.predict(X)).reshape(len(X))
+        return np.asarray(self.estimator_.predict(X)).reshape(len(X))
 
     def predict_uncertainty(self, X):
         """Prediction with data and model variances.
@@ -410,15 +422,15 @@ class BayesRiskRegressor(DefaultEstimatorParamsMixin, MetaEstimatorMixin, Regres
         nuq_res = self.nuq_.predict_uncertainty(self._embed(X))
         model = self._model_part(nuq_res)
         if self.data_uncertainty_ == "predict_uncertainty":
-            res = self.regressor_.predict_uncertainty(X)
+            res = self.estimator_.predict_uncertainty(X)
             mean, data = res.mean, res.data
             if data is None:
                 data = nuq_res.data
         elif self.data_uncertainty_ == "return_std":
-            mean, std = self.regressor_.predict(X, return_std=True)
+            mean, std = self.estimator_.predict(X, return_std=True)
             data = np.asarray(std, dtype=np.float64) ** 2
         else:
-            mean, data = self.regressor_.predict(X), nuq_res.data
+            mean, data = self.estimator_.predict(X), nuq_res.data
         n = len(X)
         return UncertaintyDecomposition(
             mean=np.asarray(mean, dtype=np.float64).reshape(n),
@@ -461,9 +473,9 @@ class BayesRiskRegressor(DefaultEstimatorParamsMixin, MetaEstimatorMixin, Regres
         """
         levels = check_confidence_level(confidence_level)
         check_is_fitted(self)
-        if hasattr(self.regressor_, "predict_distribution"):
+        if hasattr(self.estimator_, "predict_distribution"):
             X = check_meta_input(self, X, reset=False)
-            dist = self.regressor_.predict_distribution(X)
+            dist = self.estimator_.predict_distribution(X)
             if isinstance(dist, BinnedDistribution):
                 tau2 = self._model_part(self.nuq_.predict_uncertainty(self._embed(X)))
                 return dist.widened_interval(tau2, levels, interpolate=interpolate)

@@ -42,8 +42,9 @@ from ._validation import (
     validate_params,
 )
 from .decomposition import UncertaintyDecomposition
-from .kernels import get_kernel
+from .kernels import KERNELS, Kernel, get_kernel
 from .neighbors import FaissNeighbors, TorchBruteForce, TorchIVF, make_neighbors
+from .neighbors.factory import _ALGORITHMS
 from .scale.backends import ArraySizeMixin, custom_backend_active, map_chunks
 
 __all__ = ["KNN_RULE_RATIO", "TRUNCATION_WARN_THRESHOLD", "NUQKernelRegressor",
@@ -279,6 +280,7 @@ class NUQKernelRegressor(ArraySizeMixin, RegressorMixin, BaseEstimator):
     def __init__(
         self,
         kernel="rbf",
+        *,
         bandwidth="knn",
         degree=3,
         gamma=None,
@@ -305,15 +307,24 @@ class NUQKernelRegressor(ArraySizeMixin, RegressorMixin, BaseEstimator):
         self.device = device
 
     _param_constraints = {
+        "kernel": [Constraint(lambda k: isinstance(k, str) and k.lower() in KERNELS, f"one of {tuple(KERNELS)}"),
+                   Kernel, "callable"],
         "bandwidth": [StrOptions(_BANDWIDTH_RULES), Interval("real", 0, None, closed="neither", finite=True),
-                      Constraint(lambda bw: not isinstance(bw, (str, Real)),
+                      Constraint(lambda bw: not isinstance(bw, (str, Real)) and (np.iterable(bw)
+                                                                                 or hasattr(bw, "__array__")),
                                  "an array-like of n_features positive finite floats")],
+        "degree": [Interval("real", 0, None, closed="neither", finite=True)],
+        "gamma": [None, Interval("real", 0, None, closed="neither", finite=True)],
+        "coef0": [Interval("real", finite=True)],
         "n_neighbors": [Interval("int", 1, None)],
         "prior_count": [Interval("real", 0, None, closed="left", finite=True)],
         "batch_size": [Interval("int", 1, None)],
         "variance_scale": [StrOptions(_VARIANCE_SCALES)],
         "n_jobs": [None, Constraint(lambda j: isinstance(j, Integral) and not isinstance(j, bool) and j != 0,
                                     "a non-zero integer (-1 for all cores)")],
+        "algorithm": [StrOptions(_ALGORITHMS + ("faiss",)),
+                      Constraint(lambda a: not isinstance(a, str) and hasattr(a, "kneighbors"),
+                                 "a neighbour-search object with a kneighbors method")],
         "device": [Checked(check_device)],
     }
     #: the fitted arrays that ``__sizeof__`` counts (bayesrisk.scale.backends.ArraySizeMixin)

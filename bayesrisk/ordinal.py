@@ -22,6 +22,7 @@ from sklearn.utils.validation import _check_feature_names_in, _check_sample_weig
 from torch import nn
 
 from ._validation import (
+    RANDOM_STATE,
     Checked,
     Constraint,
     Interval,
@@ -284,6 +285,7 @@ class OrdinalDistributionRegressor(RegressorMixin, TransformerMixin, BaseEstimat
     def __init__(
         self,
         n_bins=32,
+        *,
         target_range=None,
         spacing="uniform",
         bin_offset=None,
@@ -359,10 +361,12 @@ class OrdinalDistributionRegressor(RegressorMixin, TransformerMixin, BaseEstimat
         "tol": [Interval("real", 0, None, closed="left")],
         "tsud_quantile": [Checked(check_tsud_quantile)],
         "tsud_start": [Interval("real", 0, 1)],
+        "within_bin_variance": ["boolean"],
         "point_estimate": [StrOptions(POINT_ESTIMATES)],
         "mode_radius": [Interval("int", 0, None)],
         "embedding": [StrOptions(_EMBEDDINGS)],
         "device": [Checked(check_device)],
+        "random_state": RANDOM_STATE,
         "verbose": [Interval("int"), "boolean"],
     }
 

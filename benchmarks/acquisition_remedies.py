@@ -67,8 +67,8 @@ class _WeightedNUQ(NUQKernelRegressor):
 class _RelevanceWeighted(BayesRiskRegressor):
     """BayesRiskRegressor whose NUQ metric weights the inputs by the fitted forest's relevance."""
 
-    def __init__(self, regressor=None, nuq=None, weights="sqrt_importance"):
-        super().__init__(regressor, nuq)
+    def __init__(self, estimator=None, *, nuq=None, weights="sqrt_importance"):
+        super().__init__(estimator, nuq=nuq)
         self.weights = weights
 
     def fit(self, X, y):
@@ -81,9 +81,9 @@ class _RelevanceWeighted(BayesRiskRegressor):
         elif self.weights == "permutation":
             from sklearn.inspection import permutation_importance
 
-            w = permutation_importance(self.regressor_, X, y, n_repeats=5, random_state=0).importances_mean
+            w = permutation_importance(self.estimator_, X, y, n_repeats=5, random_state=0).importances_mean
         else:
-            w = np.sqrt(np.clip(self.regressor_.feature_importances_, 0, None))
+            w = np.sqrt(np.clip(self.estimator_.feature_importances_, 0, None))
         w = np.clip(w, 0, None)
         w = w / w.max() if w.max() > 0 else np.ones(d)
         nuq = _WeightedNUQ(**self.nuq_.get_params())
@@ -102,7 +102,7 @@ class _TreeVariance(BayesRiskRegressor):
 
     def predict_uncertainty(self, X):
         res = super().predict_uncertainty(X)
-        trees = np.stack([t.predict(np.asarray(X)) for t in self.regressor_.estimators_])
+        trees = np.stack([t.predict(np.asarray(X)) for t in self.estimator_.estimators_])
         res.model[:] = trees.var(axis=0)
         return res
 

@@ -52,6 +52,7 @@ sys.path.insert(0, str(ROOT))
 from scipy.stats import norm  # noqa: E402
 from sklearn.datasets import fetch_california_housing, load_diabetes, load_wine, make_friedman1  # noqa: E402
 from sklearn.ensemble import RandomForestRegressor  # noqa: E402
+from sklearn.frozen import FrozenEstimator  # noqa: E402
 from sklearn.model_selection import train_test_split  # noqa: E402
 from sklearn.pipeline import make_pipeline  # noqa: E402
 from sklearn.preprocessing import StandardScaler  # noqa: E402
@@ -184,9 +185,9 @@ def run_one(problem, seed, quick, bandwidth, rows, scales):
                                           calibration_size=0.25, random_state=seed).fit(Xtr, ytr)
     cal = ours.calibration_indices_
     fit_rows = np.setdiff1d(np.arange(len(ytr)), cal)
-    data_only = CalibratedUncertaintyRegressor(ours.estimator_, cv="prefit", components="data")
+    data_only = CalibratedUncertaintyRegressor(FrozenEstimator(ours.estimator_), components="data")
     data_only.fit(Xtr[cal], ytr[cal])
-    no_test = CalibratedUncertaintyRegressor(ours.estimator_, cv="prefit", test_level=None)
+    no_test = CalibratedUncertaintyRegressor(FrozenEstimator(ours.estimator_), test_level=None)
     no_test.fit(Xtr[cal], ytr[cal])
     cvplus = CalibratedUncertaintyRegressor(make_base(seed, quick, bandwidth), cv=5,
                                             random_state=seed).fit(Xtr, ytr)

@@ -75,14 +75,14 @@ def _algorithm(name, args):
     from bayesrisk.neighbors import FaissNeighbors, TorchIVF
 
     if name.startswith("torch-ivf:"):  # torch-ivf:NPROBE
-        return TorchIVF(nlist=args.ivf_nlist, nprobe=int(name.split(":")[1]))
+        return TorchIVF(nlist=args.ivf_nlist, nprobe=int(name.split(":")[1]), random_state=0)
     if name == "torch-ivf" and (args.ivf_nlist is not None or args.ivf_nprobe is not None):
-        kw = {"nlist": args.ivf_nlist}
+        kw = {"nlist": args.ivf_nlist, "random_state": 0}
         if args.ivf_nprobe is not None:
             kw["nprobe"] = args.ivf_nprobe
         return TorchIVF(**kw)
     if name == "faiss-ivf" and (args.nlist is not None or args.nprobe is not None):
-        kw = {"nlist": args.nlist}
+        kw = {"nlist": args.nlist, "random_state": 0}
         if args.nprobe is not None:
             kw["nprobe"] = args.nprobe
         return FaissNeighbors("ivf", **kw)

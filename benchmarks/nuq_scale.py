@@ -72,7 +72,7 @@ def _algorithm(name, n):
     from bayesrisk.neighbors import FaissNeighbors
 
     if name == "faiss-ivf":
-        return FaissNeighbors("ivf", nprobe=16, nlist=NLIST)
+        return FaissNeighbors("ivf", nprobe=16, nlist=NLIST, random_state=0)
     if name == "faiss-hnsw":
         return FaissNeighbors("hnsw", M=32, ef_search=64, ef_construction=80)
     return name

@@ -178,14 +178,14 @@ def shift_pretrained(data_root, features_out=None):
             v = values[q]
             for g, idx in groups:
                 if ref_label.startswith("stored"):
-                    ref = shift_reference_from_embeddings(pipe, quantity=q)
+                    ref = shift_reference_from_embeddings(pipe, quantity=q, random_state=0)
                     r_in, r_out = ref.score([v[i] for i in ind]), ref.score([v[i] for i in idx])
                     auc = [roc_auc(a, b) for a, b in zip(parts(r_in), parts(r_out))]
                     f_in, f_out = r_in.flagged.mean(), r_out.flagged.mean()
                 else:
                     aucs, f_in, f_out = [], [], []
                     for i in ind:
-                        ref = ShiftReference(quantity=label).fit([v[j] for j in ind if j != i])
+                        ref = ShiftReference(quantity=label, random_state=0).fit([v[j] for j in ind if j != i])
                         r_in, r_out = ref.score([v[i]]), ref.score([v[j] for j in idx])
                         aucs.append([roc_auc(a, b) for a, b in zip(parts(r_in), parts(r_out))])
                         f_in.append(r_in.flagged[0])
@@ -197,7 +197,7 @@ def shift_pretrained(data_root, features_out=None):
             for g, idx in groups:
                 aucs = []
                 for i in ind:
-                    refs = {q: ShiftReference(quantity=quantities[q]).fit([values[q][j] for j in ind if j != i])
+                    refs = {q: ShiftReference(quantity=quantities[q], random_state=0).fit([values[q][j] for j in ind if j != i])
                             for q in ("data", "distance")}
                     s_in = np.mean([refs[q].score([values[q][i]]).score for q in refs], axis=0)
                     s_out = np.mean([refs[q].score([values[q][j] for j in idx]).score for q in refs], axis=0)
@@ -213,7 +213,7 @@ def shift_pretrained(data_root, features_out=None):
                 for g, idx in groups:
                     aucs, f_in, f_out = [], [], []
                     for i in ind:
-                        ref = CombinedShiftReference(quantities=qs).fit({q: [values[q][j] for j in ind if j != i]
+                        ref = CombinedShiftReference(quantities=qs, reference_params={"random_state": 0}).fit({q: [values[q][j] for j in ind if j != i]
                                                                          for q in qs})
                         r_in = ref.score({q: [values[q][i]] for q in qs})
                         r_out = ref.score({q: [values[q][j] for j in idx] for q in qs})
@@ -324,7 +324,7 @@ def main(argv=None):
 
     # ------------------------------------------------------------- 3. shift
     shift_rows = []
-    for label, ref in (("stored NUQ embeddings", shift_reference_from_embeddings(pipe)),
+    for label, ref in (("stored NUQ embeddings", shift_reference_from_embeddings(pipe, random_state=0)),
                        ("held-out synthetic (8 pairs)", shift_reference_from_dataset(pipe, synth_val))):
         rep_in, rep_out = shift_report(pipe, ref, synth_test), shift_report(pipe, ref, real)
         shift_rows.append([label, f"{roc_auc(rep_in.score, rep_out.score):.3f}",
@@ -336,7 +336,7 @@ def main(argv=None):
     print(table(["reference", "AUROC score (mean log-z)", "AUROC share above ref q99", "AUROC mean tau^2",
                  "in-domain flagged", "out-of-domain flagged"], shift_rows))
     print("\nexample lines (embeddings reference):")
-    ref = shift_reference_from_embeddings(pipe)
+    ref = shift_reference_from_embeddings(pipe, random_state=0)
     print(shift_report(pipe, ref, synth_test).summary_line(0))
     print(shift_report(pipe, ref, real).summary_line(0))
 

@@ -7,13 +7,14 @@ import pytest
 from sklearn.base import BaseEstimator, RegressorMixin, clone
 from sklearn.ensemble import HistGradientBoostingRegressor
 from sklearn.exceptions import NotFittedError
+from sklearn.frozen import FrozenEstimator
 from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import RBF, WhiteKernel
 from sklearn.linear_model import BayesianRidge, LinearRegression, Ridge
 from sklearn.model_selection import KFold
 from sklearn.neighbors import KNeighborsRegressor
 from sklearn.pipeline import make_pipeline
-from sklearn.preprocessing import StandardScaler
+from sklearn.preprocessing import FunctionTransformer, StandardScaler
 from sklearn.utils.estimator_checks import check_estimator, parametrize_with_checks
 
 import bayesrisk.calibration as calibration
@@ -194,15 +195,26 @@ def test_offset_gives_constant_width_when_parts_are_noise():
     assert off.variance_offset_ == 0.0 and off.data_scale_ + off.model_scale_ > 0
 
 
-def test_prefit_uses_all_samples_for_calibration():
+def test_frozen_estimator_uses_all_samples_for_calibration():
     X, y = _hetero(400, 0)
     base = _ToyUncertainty().fit(X[:200], y[:200])
-    est = CalibratedUncertaintyRegressor(base, cv="prefit").fit(X[200:], y[200:])
-    assert est.estimator_ is base and est.calibration_scores_.shape == (200,)
+    frozen = FrozenEstimator(base)
+    est = CalibratedUncertaintyRegressor(frozen).fit(X[200:], y[200:])
+    assert est.estimator_ is frozen and est.cv_ == "frozen" and est.calibration_scores_.shape == (200,)
+    np.testing.assert_allclose(est.predict(X[:5]), base.predict(X[:5]))
+    # the same numbers through a Pipeline inside the FrozenEstimator
+    piped = CalibratedUncertaintyRegressor(FrozenEstimator(make_pipeline(FunctionTransformer(), base).fit(
+        X[:200], y[:200]))).fit(X[200:], y[200:])
+    np.testing.assert_allclose(piped.calibration_scores_, est.calibration_scores_)
+    assert "prefit" not in CalibratedUncertaintyRegressor._param_constraints["cv"][0].options
     with pytest.raises(NotFittedError):
-        CalibratedUncertaintyRegressor(_ToyUncertainty(), cv="prefit").fit(X, y)
-    with pytest.raises(ValueError, match="prefit"):
-        CalibratedUncertaintyRegressor(base, cv="prefit").fit(X, y, sample_weight=np.ones(400))
+        CalibratedUncertaintyRegressor(FrozenEstimator(_ToyUncertainty())).fit(X, y)
+    with pytest.raises(ValueError, match="FrozenEstimator fits nothing"):
+        CalibratedUncertaintyRegressor(frozen).fit(X, y, sample_weight=np.ones(400))
+    with pytest.raises(ValueError, match="cv must be left at 'auto', got cv='split'"):
+        CalibratedUncertaintyRegressor(frozen, cv="split").fit(X, y)
+    with pytest.raises(ValueError, match="cv must be one of"):
+        CalibratedUncertaintyRegressor(base, cv="prefit").fit(X, y)
 
 
 def test_explicit_splits_as_cv():
@@ -272,11 +284,11 @@ def test_shift_holdout_with_cross_fitting_and_reproducible():
     np.testing.assert_array_equal(plain.calibration_indices_, a.calibration_indices_)
 
 
-def test_shift_holdout_refused_with_prefit_or_too_few_samples():
+def test_shift_holdout_refused_with_frozen_or_too_few_samples():
     X, y = _hetero(50, 0)
     fitted = _ToyUncertainty().fit(X, y)
-    with pytest.raises(ValueError, match="cv='prefit'"):
-        CalibratedUncertaintyRegressor(fitted, cv="prefit", shift_holdout=3).fit(X, y)
+    with pytest.raises(ValueError, match="a FrozenEstimator does not have"):
+        CalibratedUncertaintyRegressor(FrozenEstimator(fitted), shift_holdout=3).fit(X, y)
     with pytest.raises(ValueError, match="shift_holdout=20 regions need at least 40"):
         CalibratedUncertaintyRegressor(_ToyUncertainty(), cv="split", shift_holdout=20).fit(X, y)
     with warnings.catch_warnings():
@@ -411,7 +423,7 @@ def test_default_is_cross_fitted_gradient_boosting(monkeypatch):
     X, y = _hetero(120, 0)
     est = CalibratedUncertaintyRegressor(random_state=0).fit(X, y)
     assert est.cv == "auto" and est.cv_ == 5 and len(est.estimators_) == 5
-    reg = est.estimators_[0].regressor_
+    reg = est.estimators_[0].estimator_
     assert isinstance(reg, HistGradientBoostingRegressor) and reg.min_samples_leaf == 5
     again = pickle.loads(pickle.dumps(clone(est).fit(X, y)))
     np.testing.assert_array_equal(est.predict_interval(X[:5])[0], again.predict_interval(X[:5])[0])

@@ -48,7 +48,7 @@ def test_noise_scores_by_hand():
 def test_out_of_fold_never_grades_itself(heteroscedastic):
     X, y, _ = heteroscedastic
     est = _estimator()
-    oof = out_of_fold_uncertainty(est, X, y, cv=4)
+    oof = out_of_fold_uncertainty(est, X, y, cv=4, random_state=0)
     insample = est.fit(X, y).predict_uncertainty(X)
     # out-of-fold residuals are larger than in-sample ones: the sample was not in the fit
     assert np.mean(np.abs(y - oof.mean)) > np.mean(np.abs(y - insample.mean))
@@ -59,8 +59,8 @@ def test_out_of_fold_never_grades_itself(heteroscedastic):
 
 def test_corrupted_labels_rank_first_and_beat_plain_residual(heteroscedastic):
     X, y, is_bad = heteroscedastic
-    report = rank_label_noise(_estimator(), X, y, cv=4)
-    plain = rank_label_noise(_estimator(), X, y, cv=4, normalize="none")
+    report = rank_label_noise(_estimator(), X, y, cv=4, random_state=0)
+    plain = rank_label_noise(_estimator(), X, y, cv=4, normalize="none", random_state=0)
     p, r = report.precision_recall(is_bad)
     p_plain, _ = plain.precision_recall(is_bad)
     assert p == r
@@ -74,13 +74,13 @@ def test_corrupted_labels_rank_first_and_beat_plain_residual(heteroscedastic):
 
 def test_keep_and_filter(heteroscedastic):
     X, y, is_bad = heteroscedastic
-    report = rank_label_noise(_estimator(), X, y, cv=4)
+    report = rank_label_noise(_estimator(), X, y, cv=4, random_state=0)
     keep = report.keep(n=10)
     assert len(keep) == 390 and np.all(np.diff(keep) > 0)
     assert not np.isin(report.top(n=10), keep).any()
     by_threshold = report.keep(threshold=5.0)
     assert np.all(report.score[by_threshold] <= 5.0)
-    kept = filter_label_noise(_estimator(), X, y, fraction=0.025, cv=4)
+    kept = filter_label_noise(_estimator(), X, y, fraction=0.025, cv=4, random_state=0)
     np.testing.assert_array_equal(kept, keep)
     assert is_bad[kept].sum() < is_bad.sum()
 

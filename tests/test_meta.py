@@ -7,6 +7,7 @@ import pytest
 from sklearn.base import BaseEstimator, RegressorMixin, clone
 from sklearn.ensemble import HistGradientBoostingRegressor
 from sklearn.exceptions import NotFittedError
+from sklearn.frozen import FrozenEstimator
 from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import RBF, WhiteKernel
 from sklearn.linear_model import LinearRegression, Ridge
@@ -43,7 +44,7 @@ SAMPLE_WEIGHT_XFAIL = {
 
 
 def _xfails(est):
-    linear = isinstance(est.regressor, (LinearRegression, Ridge))
+    linear = isinstance(est.estimator, (LinearRegression, Ridge))
     return {} if linear else SAMPLE_WEIGHT_XFAIL
 
 
@@ -107,7 +108,7 @@ def test_gaussian_process_return_std_is_data():
     est = BayesRiskRegressor(gpr).fit(X, y)
     assert est.data_uncertainty_ == "return_std"
     res = est.predict_uncertainty(X[:7])
-    mean, std = est.regressor_.predict(X[:7], return_std=True)
+    mean, std = est.estimator_.predict(X[:7], return_std=True)
     np.testing.assert_allclose(res.mean, mean)
     np.testing.assert_allclose(res.data, std ** 2)
 
@@ -116,8 +117,8 @@ def test_knn_and_explicit_choices():
     X, y = _data()
     est = BayesRiskRegressor(KNeighborsRegressor(), data_uncertainty="nuq").fit(X, y)
     assert est.data_uncertainty_ == "nuq"
-    with pytest.raises(ValueError, match="data_uncertainty='regressor'"):
-        BayesRiskRegressor(Ridge(), data_uncertainty="regressor").fit(X, y)
+    with pytest.raises(ValueError, match="data_uncertainty='estimator'"):
+        BayesRiskRegressor(Ridge(), data_uncertainty="estimator").fit(X, y)
     with pytest.raises(ValueError, match="transform"):
         BayesRiskRegressor(Ridge(), embedding="transform").fit(X, y)
     with pytest.raises(ValueError, match="embedding"):
@@ -141,14 +142,17 @@ def test_regressor_with_transform_and_uncertainty():
     assert est.nuq_.n_features_in_ == 3 and est.data_uncertainty_ == "nuq"
 
 
-def test_prefit():
+def test_frozen_estimator_is_used_as_is():
     X, y = _data()
     ridge = Ridge(alpha=3.0).fit(X, y)
-    est = BayesRiskRegressor(ridge, prefit=True).fit(X[:50], y[:50])
-    assert est.regressor_ is ridge
+    frozen = FrozenEstimator(ridge)
+    est = BayesRiskRegressor(frozen).fit(X[:50], y[:50])
+    assert est.estimator_ is frozen and est.estimator_.estimator is ridge
+    assert clone(est).estimator is frozen  # clone keeps the frozen object
     np.testing.assert_allclose(est.predict(X), ridge.predict(X))
+    assert "prefit" not in est.get_params()  # one way to say "already fitted"
     with pytest.raises(NotFittedError):
-        BayesRiskRegressor(Ridge(), prefit=True).fit(X, y)
+        BayesRiskRegressor(FrozenEstimator(Ridge())).fit(X, y)
 
 
 def test_pipeline_grid_search_clone_pickle():
@@ -194,7 +198,7 @@ def test_with_ordinal_distribution_regressor():
     est = BayesRiskRegressor(odr, nuq=NUQKernelRegressor(bandwidth="scott")).fit(X, y)
     assert est.embedding_ == "transform" and est.data_uncertainty_ == "predict_uncertainty"
     res = est.predict_uncertainty(X[:20])
-    own = est.regressor_.predict_uncertainty(X[:20])
+    own = est.estimator_.predict_uncertainty(X[:20])
     np.testing.assert_allclose(res.data, own.data)
     assert all(np.all(np.isfinite(p)) for p in (res.mean, res.data, res.model))
     lo, hi = est.predict_interval(X[:20])
@@ -218,7 +222,7 @@ def test_pipeline_with_gaussian_process_is_seen_as_return_std():
                          GaussianProcessRegressor(RBF() + WhiteKernel(), random_state=0))
     est = BayesRiskRegressor(pipe).fit(X, y)
     assert est.data_uncertainty_ == "return_std"
-    _, std = est.regressor_.predict(X[:5], return_std=True)
+    _, std = est.estimator_.predict(X[:5], return_std=True)
     np.testing.assert_allclose(est.predict_uncertainty(X[:5]).data, std ** 2)
     # a pipeline ending in a regressor without return_std is not
     assert BayesRiskRegressor(make_pipeline(StandardScaler(), Ridge())).fit(
@@ -229,10 +233,10 @@ def test_default_nuq_parameters_are_routed():
     est = BayesRiskRegressor(Ridge())
     params = est.get_params()
     assert params["nuq"] is None and params["nuq__bandwidth"] == "knn"
-    assert "regressor__alpha" in params
+    assert "estimator__alpha" in params and "regressor" not in est.get_params(deep=False)
     est.set_params(nuq__bandwidth=0.3)
     assert isinstance(est.nuq, NUQKernelRegressor) and est.nuq.bandwidth == 0.3
-    assert BayesRiskRegressor().set_params(regressor__max_iter=7).regressor.max_iter == 7
+    assert BayesRiskRegressor().set_params(estimator__max_iter=7).estimator.max_iter == 7
     assert BayesRiskRegressor().get_params()["nuq"] is None  # defaults untouched
     X, y = _data(150)
     gs = GridSearchCV(BayesRiskRegressor(_small_odr(max_epochs=3)),
@@ -245,7 +249,7 @@ def test_sample_weight_reaches_regressor_and_nuq():
     X, y = _data(120)
     sw = np.random.default_rng(0).uniform(0.1, 3.0, size=120)
     est = BayesRiskRegressor(Ridge()).fit(X, y, sample_weight=sw)
-    np.testing.assert_allclose(est.regressor_.coef_, Ridge().fit(X, y, sample_weight=sw).coef_)
+    np.testing.assert_allclose(est.estimator_.coef_, Ridge().fit(X, y, sample_weight=sw).coef_)
     nuq = NUQKernelRegressor().fit(X, y, sample_weight=sw)
     np.testing.assert_allclose(est.predict_uncertainty(X[:5]).model,
                                nuq.predict_uncertainty(X[:5]).model)
@@ -257,14 +261,14 @@ def test_pmf_interval_widened_by_the_model_variance():
     X, y = _data(300)
     est = BayesRiskRegressor(_small_odr()).fit(X, y)
     Q = np.vstack([X[:20], X[:5] + 8.0])  # the last five far from the data
-    own_lo, own_hi = est.regressor_.predict_interval(Q)
+    own_lo, own_hi = est.estimator_.predict_interval(Q)
     lo, hi = est.predict_interval(Q)
     assert not np.allclose(lo, own_lo) or not np.allclose(hi, own_hi)
     assert np.all(lo <= own_lo) and np.all(hi >= own_hi)
     assert np.all((hi - lo)[20:] > 2 * (own_hi - own_lo)[20:])  # tau^2 large off the data
     # exact quantiles of PMF (+) N(0, tau^2), checked by Monte Carlo for one row
     tau2 = est.nuq_.predict_uncertainty(est._embed(Q)).model
-    dist = est.regressor_.predict_distribution(Q)
+    dist = est.estimator_.predict_distribution(Q)
     ilo, ihi = est.predict_interval(Q, confidence_level=0.8, interpolate=True)
     rng = np.random.default_rng(0)
     i = 21
@@ -297,8 +301,8 @@ def test_default_wrapper_runs_without_warning_and_tau2_grows_off_the_data():
 def test_default_regressor_is_gradient_boosting():
     X, y = _data(150)
     est = BayesRiskRegressor().fit(X, y)
-    assert isinstance(est.regressor_, HistGradientBoostingRegressor)
-    assert est.regressor_.min_samples_leaf == 5 and est.regressor is None
+    assert isinstance(est.estimator_, HistGradientBoostingRegressor)
+    assert est.estimator_.min_samples_leaf == 5 and est.estimator is None
     assert est.data_uncertainty_ == "nuq" and est.embedding_ == "input"
 
 
@@ -389,10 +393,10 @@ def test_residuals_are_out_of_fold_and_seeded():
     assert clone(a).get_params()["nuq_target"] == "residual"
 
 
-def test_residuals_of_a_prefit_regressor_are_its_own():
+def test_residuals_of_a_frozen_regressor_are_its_own():
     X, y = _quadratic(300)
     line = LinearRegression().fit(X[:150], y[:150])
-    est = BayesRiskRegressor(line, nuq_target="residual", prefit=True).fit(X[150:], y[150:])
+    est = BayesRiskRegressor(FrozenEstimator(line), nuq_target="residual").fit(X[150:], y[150:])
     np.testing.assert_allclose(est.residuals_, line.predict(X[150:]) - y[150:])
 
 
@@ -412,7 +416,7 @@ def test_residual_folds_get_their_sample_weights():
     w[:50] = 0.0
     est = BayesRiskRegressor(_RecordsWeights(), nuq_target="residual", residual_cv=4,
                              random_state=0).fit(X, y, sample_weight=w)
-    assert est.regressor_.n_weights_ == 100
+    assert est.estimator_.n_weights_ == 100
     # a fold model fitted on weighted rows predicts their weighted mean: residuals of ~ mean(y[50:])
     assert abs(np.mean(est.residuals_ + y) - np.mean(y[50:])) < 0.05
 

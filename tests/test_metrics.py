@@ -10,7 +10,6 @@ from hypothesis.extra.numpy import arrays
 import bayesrisk.metrics.sparsification as metrics_module
 from bayesrisk.metrics import (
     ause_score,
-    ci95_score,
     coverage_score,
     d1_error,
     epe,
@@ -318,7 +317,6 @@ def test_coverage_ci95_width():
     lo = np.array([0.0, 2.5, 2.0, 4.0])
     hi = np.array([2.0, 3.0, 4.0, 5.0])
     assert coverage_score(y, lo, hi) == 0.75  # bounds inclusive (4 in [4, 5])
-    assert ci95_score(y, lo, hi) == 0.75
     assert coverage_score(y, lo, hi, mask=[False, True, True, True]) == pytest.approx(2 / 3)
     assert coverage_score(y, lo, hi, sample_weight=[1, 3, 0, 0]) == pytest.approx(0.25)
     assert mean_interval_width(lo, hi) == pytest.approx((2 + 0.5 + 2 + 1) / 4)

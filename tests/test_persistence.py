@@ -313,7 +313,7 @@ def _estimators():
         "odr": lambda: OrdinalDistributionRegressor(n_bins=8, max_epochs=3, random_state=0),
         "nuq": lambda: NUQKernelRegressor(n_neighbors=10, bandwidth=0.5),
         "brr": lambda: BayesRiskRegressor(
-            regressor=OrdinalDistributionRegressor(n_bins=8, max_epochs=3, random_state=0),
+            estimator=OrdinalDistributionRegressor(n_bins=8, max_epochs=3, random_state=0),
             nuq=NUQKernelRegressor(n_neighbors=10, bandwidth=0.5)),
     }
 

@@ -24,7 +24,7 @@ def _make(name):
         return OrdinalDistributionRegressor(n_bins=8, max_epochs=2, random_state=0)
     if name == "nuq":
         return NUQKernelRegressor(n_neighbors=5)
-    return BayesRiskRegressor(regressor=OrdinalDistributionRegressor(n_bins=8, max_epochs=2, random_state=0),
+    return BayesRiskRegressor(estimator=OrdinalDistributionRegressor(n_bins=8, max_epochs=2, random_state=0),
                               nuq=NUQKernelRegressor(n_neighbors=5))
 
 
@@ -192,7 +192,7 @@ def test_interval_metrics_bad_inputs():
     with pytest.raises(ValueError, match="lower > upper at 50 of 50"):
         M.coverage_score(A, B + 1, B - 1)
     with pytest.raises(ValueError, match=r"shape mismatch: upper has shape \(2,\)"):
-        M.ci95_score(A, B, B[:2])
+        M.coverage_score(A, B, B[:2])
     with pytest.raises(ValueError, match="lower contains NaN"):
         M.mean_interval_width(NAN_A, B)
     with pytest.raises(ValueError, match="uncertainty has 50 negative values"):

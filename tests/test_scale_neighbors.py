@@ -45,7 +45,7 @@ def test_faiss_flat_is_exact(data):
 
 @needs_faiss
 @pytest.mark.parametrize("backend,min_recall", [
-    (FaissNeighbors("ivf", nlist=32, nprobe=8), 0.8),
+    (FaissNeighbors("ivf", nlist=32, nprobe=8, random_state=0), 0.8),
     (FaissNeighbors("hnsw", M=16, ef_search=64), 0.9),
 ])
 def test_approximate_backends(data, backend, min_recall):
@@ -64,7 +64,7 @@ def test_approximate_backends(data, backend, min_recall):
 @needs_faiss
 def test_ivf_short_rows_fall_back_to_exhaustive():
     X = np.random.default_rng(1).normal(size=(400, 4))
-    b = FaissNeighbors("ivf", nlist=40, nprobe=1).fit(X)  # lists of ~10 points, k = 30
+    b = FaissNeighbors("ivf", nlist=40, nprobe=1, random_state=0).fit(X)  # lists of ~10 points, k = 30
     sq, idx = b.kneighbors(X[:20], 30)
     assert (idx >= 0).all() and np.isfinite(sq).all()
     assert len(np.unique(idx[0])) == 30
@@ -183,7 +183,7 @@ def _clustered(n=4000, d=12, n_queries=300, seed=1):
 def test_torch_ivf_probing_every_cell_is_exact():
     X, Q = _clustered()
     sq0, i0 = TorchBruteForce().fit(X).kneighbors(Q, 15)
-    ivf = TorchIVF(nlist=30, nprobe=1000, query_block=128).fit(X)  # every cell, several query blocks
+    ivf = TorchIVF(nlist=30, nprobe=1000, query_block=128, random_state=0).fit(X)  # every cell, several query blocks
     sq, idx = ivf.kneighbors(Q, 15)
     assert ivf.nlist_ >= 30 and ivf.slot_ % 16 == 0
     np.testing.assert_array_equal(idx, i0)
@@ -195,7 +195,7 @@ def test_torch_ivf_is_approximate_with_exact_distances():
     _, i0 = TorchBruteForce().fit(X).kneighbors(Q, 20)
     recalls = {}
     for nprobe in (1, 4, 12):
-        sq, idx = TorchIVF(nlist=64, nprobe=nprobe).fit(X).kneighbors(Q, 20)
+        sq, idx = TorchIVF(nlist=64, nprobe=nprobe, random_state=0).fit(X).kneighbors(Q, 20)
         recalls[nprobe] = _recall(idx, i0)
         np.testing.assert_allclose(sq, ((X[idx] - Q[:, None]) ** 2).sum(-1), rtol=1e-12)  # exact for its set
         assert np.all(np.diff(sq, axis=1) >= 0) and all(len(set(r)) == 20 for r in idx)
@@ -205,7 +205,7 @@ def test_torch_ivf_is_approximate_with_exact_distances():
 def test_torch_ivf_cuts_big_cells_and_falls_back_to_exact_for_short_rows():
     rng = np.random.default_rng(0)
     X = np.concatenate([rng.normal(size=(900, 3)), 50 + rng.normal(size=(20, 3))])  # one dense blob
-    ivf = TorchIVF(nlist=2, nprobe=1, n_iter=5, max_train_per_list=500).fit(X)  # k-means sees both blobs
+    ivf = TorchIVF(nlist=2, nprobe=1, n_iter=5, max_train_per_list=500, random_state=0).fit(X)  # k-means sees both blobs
     sizes = (ivf._slots.reshape(ivf.nlist_, ivf.slot_) >= 0).sum(1)
     assert sizes.max() <= ivf.slot_ and sizes.sum() == len(X) and ivf.nlist_ > 2  # the blob was cut
     Q = np.array([[50.0, 50.0, 50.0]])  # its cell holds 20 points < k: answered exactly
@@ -217,7 +217,7 @@ def test_torch_ivf_cuts_big_cells_and_falls_back_to_exact_for_short_rows():
 
 def test_torch_ivf_pickles_builds_from_strings_and_checks_params():
     X, Q = _clustered(n=1500)
-    ivf = TorchIVF(nprobe=3).fit(X)
+    ivf = TorchIVF(nprobe=3, random_state=0).fit(X)
     sq, idx = ivf.kneighbors(Q, 5)
     sq2, idx2 = pickle.loads(pickle.dumps(ivf)).kneighbors(Q, 5)
     np.testing.assert_array_equal(idx, idx2)
@@ -237,10 +237,10 @@ def test_nuq_torch_ivf_knn_rule_uses_exact_neighbours():
     X, Q = _clustered(n=3000)
     y = X[:, 0] + 0.1 * np.random.default_rng(0).normal(size=len(X))
     exact = NUQKernelRegressor(algorithm="torch").fit(X, y)
-    approx = NUQKernelRegressor(algorithm=TorchIVF(nlist=64, nprobe=1)).fit(X, y)
+    approx = NUQKernelRegressor(algorithm=TorchIVF(nlist=64, nprobe=1, random_state=0)).fit(X, y)
     np.testing.assert_array_equal(approx.bandwidth_, exact.bandwidth_)
     assert isinstance(approx.neighbors_, TorchIVF)
-    close = NUQKernelRegressor(algorithm=TorchIVF(nlist=64, nprobe=16)).fit(X, y)
+    close = NUQKernelRegressor(algorithm=TorchIVF(nlist=64, nprobe=16, random_state=0)).fit(X, y)
     a, e = close.predict_uncertainty(Q), exact.predict_uncertainty(Q)
     assert np.median(np.abs(a.model / e.model - 1)) < 1e-3
     np.testing.assert_allclose(a.mean, e.mean, atol=0.05 * y.std())

@@ -92,8 +92,8 @@ def test_combined_reference_errors(reference_maps):
         combine_shift_reports([ref.score({"a": reference_maps, "b": reference_maps})])
     with pytest.raises(ValueError, match="at least one"):
         combine_shift_reports([])
-    with pytest.raises(ValueError, match="alpha"):
-        combine_shift_reports([single.score(reference_maps[:2])], alpha=1.0)
+    with pytest.raises(ValueError, match="test_level"):
+        combine_shift_reports([single.score(reference_maps[:2])], test_level=1.0)
 
 
 def test_roc_auc_by_hand():

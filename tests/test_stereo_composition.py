@@ -50,9 +50,20 @@ def test_check_params_names_the_bad_parameter(params, match):
 def test_check_params_refuses_a_nuq_without_predict_uncertainty():
     from sklearn.linear_model import Ridge
 
-    with pytest.raises(TypeError, match="predict_uncertainty"):
+    with pytest.raises(TypeError, match="nuq must be .*predict_uncertainty"):
         StereoUncertaintyPipeline(nuq=Ridge()).check_params()
-    StereoUncertaintyPipeline(nuq=Ridge(), model_uncertainty=None).check_params()  # not used: not checked
+    with pytest.raises(TypeError, match="nuq must be"):  # every parameter is checked, used or not (scikit-learn's rule)
+        StereoUncertaintyPipeline(nuq=Ridge(), model_uncertainty=None).check_params()
+
+
+def test_random_state_none_draws_one_seed_per_fit():
+    pipe = StereoUncertaintyPipeline()
+    assert pipe.random_state is None and getattr(pipe, "seed_", None) is None
+    seed = pipe.check_params().training.seed
+    assert seed == pipe.seed_ and pipe.check_params().training.seed == seed  # kept until the next fit
+    assert StereoUncertaintyPipeline(random_state=7).check_params().training.seed == 7
+    with pytest.raises(ValueError, match="random_state must be None or an integer"):
+        StereoUncertaintyPipeline(random_state=np.random.RandomState(0)).check_params()
 
 
 # ----------------------------------------------------------------------------- strategies
@@ -119,39 +130,28 @@ def test_one_training_record_under_three_names(tiny_pipeline, tmp_path):
     assert getattr(StereoUncertaintyPipeline(), "train_data_", "unset") == "unset"  # not fitted: no attribute
 
 
-@pytest.mark.parametrize("train_data, training_info", [
-    ({"dataset": "BundledMiddlebury", "names": ["tsukuba"]}, None),
-    (None, {"recipe": {"name": "real-v1"}}),
-    ({"dataset": "X", "names": None}, {"epochs_trained": 3}),
-    ("absent", "absent"),  # files before 0.1.1
-])
-def test_files_with_the_two_old_records_load_as_one(tiny_pipeline, tiny_stereo, tmp_path, train_data, training_info):
+def test_a_file_without_the_training_record_is_refused(tiny_pipeline, tmp_path):
+    """Files hold one training record, ``training_data``; the two records of early development
+    (``train_data`` + ``training_info``) are no layout any user has, so no translation."""
     from bayesrisk.persistence import load_checked, save_checked
     from bayesrisk.stereo.model_file import PIPELINE_KIND
 
     payload = load_checked(tiny_pipeline.save(tmp_path / "new.bayesrisk"), kind=PIPELINE_KIND)
     payload.pop("_library_version")
     del payload["training_data"]
-    for key, value in (("train_data", train_data), ("training_info", training_info)):
-        if value != "absent":
-            payload[key] = json.dumps(value)
-    old = StereoUncertaintyPipeline.load(save_checked(payload, tmp_path / "old.bayesrisk", kind=PIPELINE_KIND))
-    expected = {**(training_info if isinstance(training_info, dict) else {}),
-                **(train_data if isinstance(train_data, dict) else {})} or None
-    assert old.training_data_ == expected
-    assert old.train_data_ == (train_data if isinstance(train_data, dict) else None)
-    # a load refits NUQ's index: tau**2 agrees to rounding, as for every saved file
-    np.testing.assert_allclose(old.predict(*_pair(tiny_stereo)).model_uncertainty,
-                               tiny_pipeline.predict(*_pair(tiny_stereo)).model_uncertainty, rtol=1e-12, atol=0)
+    payload["train_data"] = json.dumps({"dataset": "X", "names": None})
+    path = save_checked(payload, tmp_path / "old.bayesrisk", kind=PIPELINE_KIND)
+    with pytest.raises(ValueError, match="'training_data' is missing"):
+        StereoUncertaintyPipeline.load(path)
 
 
-def test_the_shipped_file_translates_to_one_record():
+def test_the_shipped_file_holds_one_record():
     from bayesrisk.persistence import load_checked
     from bayesrisk.stereo.model_file import PIPELINE_KIND, pretrained_path
 
     payload = load_checked(pretrained_path("real-v1"), kind=PIPELINE_KIND)
     pipe = StereoUncertaintyPipeline.pretrained()
-    # written before the record: its overlap part (train_data) was null, its provenance is the record
-    stored = payload["training_data"] if "training_data" in payload else payload["training_info"]
-    assert pipe.training_data_ == json.loads(stored)
+    # its overlap part (dataset, names) is null, its provenance is the record
+    assert "train_data" not in payload and "training_info" not in payload
+    assert pipe.training_data_ == json.loads(payload["training_data"])
     assert pipe.train_data_ is None and pipe.training_info_["recipe"]["name"] == "real-v1"

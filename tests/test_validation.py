@@ -108,3 +108,91 @@ def test_array_size_mixin_counts_the_arrays():
     empty = h.__sizeof__()
     h._x = np.zeros(1000)
     assert h.__sizeof__() == empty + 8000
+
+
+# ----------------------------------------------------------------------------- every estimator
+def _library_estimators():
+    """Every public BaseEstimator subclass defined in the bayesrisk package (imported module by module)."""
+    import importlib
+    import inspect
+    import pkgutil
+
+    from sklearn.base import BaseEstimator
+
+    import bayesrisk
+
+    found = set()
+    for info in pkgutil.walk_packages(bayesrisk.__path__, "bayesrisk."):
+        if info.name.rsplit(".", 1)[-1] == "__main__":
+            continue
+        module = importlib.import_module(info.name)
+        for _, obj in inspect.getmembers(module, inspect.isclass):
+            if (issubclass(obj, BaseEstimator) and obj.__module__ == module.__name__
+                    and not obj.__name__.startswith("_")):
+                found.add(obj)
+    return found
+
+
+def _estimator_classes():
+    from bayesrisk.baselines import BootstrapRegressor, DeepEnsembleRegressor, MCDropoutRegressor
+    from bayesrisk.calibration import CalibratedUncertaintyRegressor
+    from bayesrisk.meta import BayesRiskRegressor
+    from bayesrisk.nuq import NUQKernelRegressor
+    from bayesrisk.ordinal import OrdinalDistributionRegressor
+    from bayesrisk.stereo.pipeline import StereoUncertaintyPipeline
+    from bayesrisk.tools.shift import CombinedShiftReference, ShiftReference
+
+    return [BayesRiskRegressor, CalibratedUncertaintyRegressor, NUQKernelRegressor, OrdinalDistributionRegressor,
+            BootstrapRegressor, DeepEnsembleRegressor, MCDropoutRegressor, ShiftReference, CombinedShiftReference,
+            StereoUncertaintyPipeline]
+
+
+ESTIMATORS = _estimator_classes()
+
+
+def _init_params(cls):
+    import inspect
+
+    return [p for name, p in inspect.signature(cls.__init__).parameters.items() if name != "self"]
+
+
+def test_the_estimator_list_is_complete():
+    assert _library_estimators() == set(ESTIMATORS)
+
+
+@pytest.mark.parametrize("cls", ESTIMATORS, ids=lambda c: c.__name__)
+def test_every_parameter_is_declared_and_keyword_only_after_the_first(cls):
+    params = _init_params(cls)
+    assert set(cls._param_constraints) == {p.name for p in params}
+    assert params[0].kind == params[0].POSITIONAL_OR_KEYWORD
+    assert all(p.kind == p.KEYWORD_ONLY for p in params[1:]), [p.name for p in params[1:] if p.kind != p.KEYWORD_ONLY]
+    default = [p.name for p in params if p.name == "random_state" and p.default is not None]
+    assert not default, f"{cls.__name__}: random_state must default to None"
+
+
+class _Bogus:
+    """A value no parameter accepts."""
+
+    def __repr__(self):
+        return "<bogus>"
+
+
+def _params_cases():
+    return [(cls, p.name) for cls in ESTIMATORS for p in _init_params(cls)]
+
+
+@pytest.mark.parametrize("cls, name", _params_cases(), ids=lambda v: v if isinstance(v, str) else v.__name__)
+def test_an_invalid_parameter_is_named_before_the_data_is_looked_at(cls, name):
+    """As scikit-learn's check_param_validation: fit on invalid data (None) with one invalid parameter
+    raises a ValueError/TypeError naming the parameter, not the data."""
+    import inspect
+    import re
+
+    est = cls(**{name: _Bogus()})
+    n_data = sum(1 for p in list(inspect.signature(est.fit).parameters.values())
+                 if p.default is p.empty and p.kind == p.POSITIONAL_OR_KEYWORD)
+    with pytest.raises((ValueError, TypeError)) as err:
+        est.fit(*[None] * n_data)
+    assert re.search(rf"\b{re.escape(name)}\b", str(err.value)), str(err.value)
+    if not isinstance(err.value, InvalidParameterError):  # a Checked constraint's own error
+        assert name in ("device", "percentiles", "tsud_quantile"), repr(err.value)

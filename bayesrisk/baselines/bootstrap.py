@@ -18,7 +18,7 @@ import numpy as np
 from sklearn.base import BaseEstimator, MetaEstimatorMixin, RegressorMixin, clone
 from sklearn.utils.validation import check_is_fitted, has_fit_parameter, validate_data
 
-from .._validation import Interval, StrOptions, validate_params
+from .._validation import RANDOM_STATE, Constraint, Interval, StrOptions, validate_params
 from ._ensemble import EnsembleUncertaintyMixin, _accepts, member_moments, member_seeds, set_seed
 
 __all__ = ["BootstrapRegressor", "DeepEnsembleRegressor"]
@@ -42,8 +42,11 @@ class _MemberEnsemble(EnsembleUncertaintyMixin, MetaEstimatorMixin, RegressorMix
         return tags
 
     _param_constraints = {
+        "estimator": [None, Constraint(lambda v: hasattr(v, "fit") and hasattr(v, "predict"),
+                                       "an estimator with fit and predict")],
         "n_estimators": [Interval("int", 2, None)],
         "data_uncertainty": [StrOptions(_DATA), None],
+        "random_state": RANDOM_STATE,
     }
 
     def _member_outputs(self, X):
@@ -108,7 +111,7 @@ class BootstrapRegressor(_MemberEnsemble):
         "wild_distribution": [StrOptions(_WILD)],
     }
 
-    def __init__(self, estimator=None, n_estimators=10, kind="wild", wild_distribution="rademacher",
+    def __init__(self, estimator=None, *, n_estimators=10, kind="wild", wild_distribution="rademacher",
                  data_uncertainty="auto", random_state=None):
         self.estimator = estimator
         self.n_estimators = n_estimators
@@ -202,7 +205,7 @@ class DeepEnsembleRegressor(_MemberEnsemble):
     (2,)
     """
 
-    def __init__(self, estimator=None, n_estimators=5, data_uncertainty="auto", random_state=None):
+    def __init__(self, estimator=None, *, n_estimators=5, data_uncertainty="auto", random_state=None):
         self.estimator = estimator
         self.n_estimators = n_estimators
         self.data_uncertainty = data_uncertainty

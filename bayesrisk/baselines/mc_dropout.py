@@ -12,7 +12,7 @@ from sklearn.base import BaseEstimator, MetaEstimatorMixin, RegressorMixin, clon
 from sklearn.utils.validation import check_is_fitted, validate_data
 from torch import nn
 
-from .._validation import Interval, validate_params
+from .._validation import RANDOM_STATE, Interval, validate_params
 from ..distribution import BinnedDistribution
 from ..ordinal import OrdinalDistributionRegressor
 from ._ensemble import EnsembleUncertaintyMixin, member_seeds
@@ -30,12 +30,16 @@ class MCDropoutRegressor(EnsembleUncertaintyMixin, MetaEstimatorMixin, Regressor
         default MLP: ``dropout > 0``). ``None``: ``OrdinalDistributionRegressor(dropout=0.1)``.
     n_samples : int, default=20
         Stochastic passes ``T >= 2``.
-    random_state : int or None, default=0
-        Seeds the dropout masks of the passes (the global torch RNG is left untouched).
+    random_state : int, RandomState instance or None, default=None
+        Seeds the dropout masks of the passes (the global torch RNG is left untouched): the
+        pass seeds are drawn at ``fit`` (``pass_seeds_``), so a fitted model predicts the
+        same masks on every call; ``None`` draws new ones at every fit.
 
     Attributes
     ----------
     estimator_ : fitted OrdinalDistributionRegressor
+    pass_seeds_ : list of int, length ``n_samples``
+        The torch seeds of the stochastic passes.
     n_features_in_ : int
 
     Examples
@@ -45,7 +49,7 @@ class MCDropoutRegressor(EnsembleUncertaintyMixin, MetaEstimatorMixin, Regressor
     >>> from bayesrisk.baselines import MCDropoutRegressor
     >>> X = np.linspace(-1, 1, 60)[:, None]; y = X[:, 0] ** 2
     >>> odr = OrdinalDistributionRegressor(n_bins=8, dropout=0.2, max_epochs=2, random_state=0)
-    >>> mc = MCDropoutRegressor(odr, n_samples=4).fit(X, y)
+    >>> mc = MCDropoutRegressor(odr, n_samples=4, random_state=0).fit(X, y)
     >>> bool((mc.predict_uncertainty(X[:3]).model >= 0).all())
     True
     """
@@ -54,9 +58,10 @@ class MCDropoutRegressor(EnsembleUncertaintyMixin, MetaEstimatorMixin, Regressor
     _param_constraints = {
         "n_samples": [Interval("int", 2, None)],
         "estimator": [None, OrdinalDistributionRegressor],
+        "random_state": RANDOM_STATE,
     }
 
-    def __init__(self, estimator=None, n_samples=20, random_state=0):
+    def __init__(self, estimator=None, *, n_samples=20, random_state=None):
         self.estimator = estimator
         self.n_samples = n_samples
         self.random_state = random_state
@@ -74,6 +79,7 @@ class MCDropoutRegressor(EnsembleUncertaintyMixin, MetaEstimatorMixin, Regressor
         self.estimator_ = clone(template).fit(X, y)
         if not any(isinstance(m, nn.modules.dropout._DropoutNd) for m in self.estimator_.module_.modules()):
             raise ValueError("the fitted module has no dropout layer: pass an estimator with dropout > 0")
+        self.pass_seeds_ = member_seeds(self.random_state, int(self.n_samples))
         return self
 
     def _member_outputs(self, X):
@@ -84,7 +90,7 @@ class MCDropoutRegressor(EnsembleUncertaintyMixin, MetaEstimatorMixin, Regressor
         drops = [m for m in module.modules() if isinstance(m, nn.modules.dropout._DropoutNd)]
         # the regressor's own feature standardisation (its fitted x_mean_/x_scale_)
         Xt = torch.from_numpy(((X - est.x_mean_) / est.x_scale_).astype(np.float32))
-        seeds = member_seeds(self.random_state, int(self.n_samples))
+        seeds = self.pass_seeds_
         means, datas = [], []
         was_training = module.training
         try:

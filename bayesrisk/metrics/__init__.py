@@ -34,7 +34,7 @@ name is importable from :mod:`bayesrisk.metrics` itself.
 See ``docs/metrics.md`` for the protocol and how other implementations differ.
 """
 
-from .intervals import ci95_score, coverage_score, mean_interval_width, mean_uncertainty
+from .intervals import coverage_score, mean_interval_width, mean_uncertainty
 from .point import ERRORS, d1_error, epe, pointwise_errors
 from .proper import crps_score, nll_score
 from .scorers import (
@@ -69,7 +69,6 @@ __all__ = [
     "sparsification_curve",
     "ause_score",
     "coverage_score",
-    "ci95_score",
     "mean_interval_width",
     "mean_uncertainty",
     "nll_score",

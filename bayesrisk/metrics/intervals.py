@@ -50,34 +50,6 @@ def coverage_score(y_true, lower, upper, mask=None, sample_weight=None) -> float
     return min(1.0, _weighted_mean(inside, sample_weight, mask, np.shape(y_true)))
 
 
-def ci95_score(y_true, lower, upper, mask=None) -> float:
-    """The paper's "95CI" metric: coverage of given 95 % intervals.
-
-    An alias of :func:`coverage_score` under the paper's name; it does not build the
-    intervals. Pass the bounds of 95 % central intervals, e.g. the bin-edge interval
-    of the predicted distribution (docs/algorithms.md section 2), and compare the result with
-    0.95: higher is not automatically better, since infinitely wide intervals reach 1.
-
-    Parameters
-    ----------
-    y_true, lower, upper : array-like of the same shape
-        Ground truth and the 95 % interval bounds.
-    mask : array-like of bool, optional
-        ``True`` marks valid pixels.
-
-    Returns
-    -------
-    float
-        Fraction of valid ground truths inside their interval.
-
-    Examples
-    --------
-    >>> ci95_score([1.0, 5.0], [0.0, 0.0], [2.0, 2.0])
-    0.5
-    """
-    return coverage_score(y_true, lower, upper, mask=mask)
-
-
 def mean_interval_width(lower, upper, mask=None) -> float:
     """Mean width ``upper - lower`` of prediction intervals (target units).
 

@@ -38,3 +38,12 @@ def _check_k(k, n_samples):
         raise ValueError(
             f"n_neighbors must be an integer in [1, n_samples={n_samples}], got {k!r}"
         )
+
+
+def int_seed(random_state) -> int:
+    """An int seed from ``random_state``: an int as is, else one drawn from it (None: fresh)."""
+    if isinstance(random_state, (int, np.integer)) and not isinstance(random_state, bool):
+        return int(random_state)
+    from sklearn.utils import check_random_state
+
+    return int(check_random_state(random_state).randint(0, 2**31 - 1))

@@ -59,12 +59,12 @@ def make_neighbors(algorithm="auto", device="cpu", n_jobs=None, n_features=None)
         if algorithm == "torch":
             return TorchBruteForce(device=device, n_jobs=n_jobs)
         if algorithm == "torch-ivf":
-            return TorchIVF(device=device, n_jobs=n_jobs)
+            return TorchIVF(device=device, n_jobs=n_jobs, random_state=0)
         if algorithm in ("brute", "kd_tree", "ball_tree"):
             return SklearnNeighbors(algorithm=algorithm, n_jobs=n_jobs)
         if algorithm in _FAISS:
             import_faiss()
-            return FaissNeighbors(_FAISS[algorithm], device=device, n_jobs=n_jobs)
+            return FaissNeighbors(_FAISS[algorithm], device=device, n_jobs=n_jobs, random_state=0)
         raise ValueError(
             f"algorithm={algorithm!r} is not supported; expected one of {_ALGORITHMS} "
             "or an object with a kneighbors method"

@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 from joblib import effective_n_jobs
 
-from .base import _check_k, _sort_rows, exact_sq_dist
+from .base import _check_k, _sort_rows, exact_sq_dist, int_seed
 from .sklearn_neighbors import SklearnNeighbors
 
 
@@ -54,8 +54,9 @@ class FaissNeighbors:
         Extra candidates requested and re-ranked by exact distance.
     max_train : int, default=262144
         IVF: k-means runs on at most this many points (a seeded subsample).
-    seed : int, default=0
-        IVF k-means seed and training subsample.
+    random_state : int, RandomState instance or None, default=None
+        IVF k-means seed and training subsample; ``None``: a new seed at every ``fit``.
+        NUQ's ``algorithm="faiss-ivf"`` passes 0 (deterministic).
     device : str, default="cpu"
         "cuda" moves flat and IVF indexes to the GPU when the installed faiss has
         GPU support (not available with ``faiss-cpu``; HNSW stays on the CPU).
@@ -77,7 +78,7 @@ class FaissNeighbors:
     _INDEXES = ("flat", "ivf", "hnsw")
 
     def __init__(self, index="flat", nlist=None, nprobe=16, M=32, ef_search=None,
-                 ef_construction=80, margin=8, max_train=262144, seed=0, device="cpu",
+                 ef_construction=80, margin=8, max_train=262144, random_state=None, device="cpu",
                  n_jobs=None, batch_size=65536):
         self.index = index
         self.nlist = nlist
@@ -87,7 +88,7 @@ class FaissNeighbors:
         self.ef_construction = ef_construction
         self.margin = margin
         self.max_train = max_train
-        self.seed = seed
+        self.random_state = random_state
         self.device = device
         self.n_jobs = n_jobs
         self.batch_size = batch_size
@@ -118,10 +119,11 @@ class FaissNeighbors:
                 self.nlist_ = nlist = self._resolved_nlist(n)
                 quantizer = faiss.IndexFlatL2(d)
                 index = faiss.IndexIVFFlat(quantizer, d, nlist, faiss.METRIC_L2)
-                index.cp.seed = int(self.seed)
+                seed = int_seed(self.random_state)
+                index.cp.seed = seed
                 rows = np.arange(n)
                 if n > self.max_train:
-                    rows = np.sort(np.random.default_rng(self.seed).choice(n, self.max_train,
+                    rows = np.sort(np.random.default_rng(seed).choice(n, self.max_train,
                                                                            replace=False))
                 index.cp.max_points_per_centroid = max(256, len(rows) // nlist + 1)
                 index.train(self._f32(X[rows]))

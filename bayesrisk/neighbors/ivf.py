@@ -6,7 +6,7 @@ from joblib import effective_n_jobs
 
 from .._threads import run_one_thread_workers
 from ._topk import _FLOAT32_SAFE_KEY, _float32_aug, _query_aug, _smallest
-from .base import _check_k, _sort_rows, exact_sq_dist
+from .base import _check_k, _sort_rows, exact_sq_dist, int_seed
 from .brute_force import TorchBruteForce
 
 
@@ -44,7 +44,9 @@ class TorchIVF:
         0.98 s for recall 0.978 instead of 0.972), which a pipeline pays at every load.
     margin : int, default=2
         Spare candidates re-ranked in float64 (float32 near-ties at the k-th place).
-    seed : int, default=0
+    random_state : int, RandomState instance or None, default=None
+        Seeds the k-means (its training subsample and initial centres); ``None``: a new
+        seed at every ``fit``. NUQ's ``algorithm="torch-ivf"`` passes 0 (deterministic).
     device : str or torch.device, default="cpu"
     n_jobs : int or None, default=None
         CPU: threads over query blocks, each with one torch thread (as
@@ -66,14 +68,14 @@ class TorchIVF:
     _SELECT_GROUP = 8  # groups of the candidate selection (measured: 8 beats 16 on 12 x 192 slots)
     _CAP_FACTOR = 1.5  # slot = this x the mean cell size; bigger cells are cut
 
-    def __init__(self, nlist=None, nprobe=12, n_iter=8, max_train_per_list=32, margin=2, seed=0,
+    def __init__(self, nlist=None, nprobe=12, n_iter=8, max_train_per_list=32, margin=2, random_state=None,
                  device="cpu", n_jobs=None, query_block=2048):
         self.nlist = nlist
         self.nprobe = nprobe
         self.n_iter = n_iter
         self.max_train_per_list = max_train_per_list
         self.margin = margin
-        self.seed = seed
+        self.random_state = random_state
         self.device = device
         self.n_jobs = n_jobs
         self.query_block = query_block
@@ -166,7 +168,7 @@ class TorchIVF:
     def _kmeans(self, Xt, nlist):
         import torch
 
-        g = torch.Generator().manual_seed(int(self.seed))
+        g = torch.Generator().manual_seed(int_seed(self.random_state))
         n = len(Xt)
         m = min(n, int(self.max_train_per_list) * nlist)
         T = Xt[torch.randperm(n, generator=g)[:m].to(Xt.device)] if m < n else Xt

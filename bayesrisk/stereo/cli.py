@@ -273,7 +273,7 @@ def _cmd_predict(args) -> int:
         pipe.set_params(inference_scale=args.scale)
     from . import tools
 
-    reference = (tools.shift_reference_from_embeddings(pipe, quantity=args.shift_quantity)
+    reference = (tools.shift_reference_from_embeddings(pipe, quantity=args.shift_quantity, random_state=0)
                  if args.shift_report else None)
     failures = 0
     for lp, rp in pairs:
@@ -336,7 +336,7 @@ def _cmd_evaluate(args) -> int:
     if args.shift_report:
         from . import tools
 
-        reference = tools.shift_reference_from_embeddings(pipe, quantity=args.shift_quantity)
+        reference = tools.shift_reference_from_embeddings(pipe, quantity=args.shift_quantity, random_state=0)
         print(tools.shift_report(pipe, reference, dataset).to_markdown())
     if args.json:
         atomic_write_bytes(evaluation.to_json().encode(), args.json, overwrite=args.overwrite)

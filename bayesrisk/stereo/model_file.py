@@ -1,4 +1,4 @@
-"""The stereo pipeline's model file: payload build, schema check, old layouts, load and save.
+"""The stereo pipeline's model file: payload build, schema check, load and save.
 
 A model file is one checked file (:mod:`bayesrisk.persistence`, kind ``PIPELINE_KIND``,
 ``torch.load(weights_only=True)``) holding a payload dict:
@@ -15,8 +15,7 @@ The training record (``training_data_``) is one dict. ``dataset`` (class name) a
 (item names or None) are set by ``fit`` and let ``bayesrisk evaluate`` refuse evaluation pairs
 that were trained on (:data:`OVERLAP_KEYS`); a model trained by a recipe adds its provenance
 (``recipe``, ``data`` with the scenes of every split, ``epochs_trained``, commits, ...;
-docs/pretrained.md). Files written before it hold the two halves as ``train_data`` and
-``training_info``: :func:`translate_payload` joins them on load.
+docs/pretrained.md).
 """
 from __future__ import annotations
 
@@ -35,7 +34,7 @@ from ..persistence import load_checked, save_checked
 from .models.gwcnet import GwcNet, GwcNetConfig
 
 __all__ = ["PIPELINE_KIND", "PRETRAINED_DIR", "DEFAULT_PRETRAINED", "OVERLAP_KEYS", "training_record",
-           "split_record", "join_record", "record_part", "build_payload", "check_payload", "translate_payload", "save_pipeline",
+           "split_record", "join_record", "record_part", "build_payload", "check_payload", "save_pipeline",
            "load_pipeline", "pretrained_path", "pipeline_from_checkpoint"]
 
 PIPELINE_KIND = "stereo-pipeline"
@@ -134,20 +133,6 @@ def build_payload(pipe) -> dict:
     return payload
 
 
-def translate_payload(payload: dict) -> dict:
-    """A payload of any earlier layout in the current one (a new dict; checked payloads only).
-
-    Before the training record: ``train_data`` (overlap part, absent before 0.1.1) and
-    ``training_info`` (provenance part) become ``training_data``.
-    """
-    payload = dict(payload)
-    if "training_data" not in payload:
-        overlap = json.loads(payload.pop("train_data", "null"))
-        provenance = json.loads(payload.pop("training_info", "null"))
-        payload["training_data"] = json.dumps(join_record(overlap, provenance))
-    return payload
-
-
 def check_payload(payload: dict, path, cls) -> None:
     """Validate the schema of a stereo-pipeline payload, naming the file and the bad entry.
 
@@ -200,11 +185,9 @@ def check_payload(payload: dict, path, cls) -> None:
         if payload["nuq_X"].ndim != 2 or payload["nuq_y"].ndim != 1 or len(payload["nuq_X"]) != len(payload["nuq_y"]):
             raise bad("nuq_X", f"must be (n, E) with nuq_y (n,), got {tuple(payload['nuq_X'].shape)} and "
                                f"{tuple(payload['nuq_y'].shape)}")
-    for key in ("training_data", "train_data"):  # train_data: the overlap part in files before the record
-        record = json_entry(key, (dict, type(None)), required=False)
-        if record is not None and not isinstance(record.get("names", []) or [], list):
-            raise bad(key, "names must be a list")
-    json_entry("training_info", (dict, type(None)), required=False)
+    record = json_entry("training_data", (dict, type(None)))
+    if record is not None and not isinstance(record.get("names", []) or [], list):
+        raise bad("training_data", "names must be a list")
     calibration = json_entry("calibration", dict, required=False)
     if calibration is not None:
         for key in ("data_scale", "model_scale"):
@@ -238,12 +221,11 @@ def _network(config: GwcNetConfig, state_dict, path) -> GwcNet:
 
 
 def load_pipeline(cls, path, *, device=None):
-    """The ``cls`` pipeline written to ``path`` by :func:`save_pipeline` (any earlier layout)."""
+    """The ``cls`` pipeline written to ``path`` by :func:`save_pipeline`."""
     if device is not None:
         check_device(device)  # before the file is read: an unavailable device is named up front
     payload = load_checked(path, kind=PIPELINE_KIND)
     check_payload(payload, path, cls)
-    payload = translate_payload(payload)
     if payload.get("nuq_class", "NUQKernelRegressor") != "NUQKernelRegressor":
         raise ValueError(f"{path}: unsupported model-uncertainty estimator {payload['nuq_class']!r}")
     params = json.loads(payload["pipeline_params"])

@@ -21,7 +21,10 @@ import torch.nn.functional as F
 from sklearn.base import BaseEstimator
 from sklearn.utils.validation import check_is_fitted
 
-from .._validation import check_confidence_level, check_device
+from .._validation import (Checked, Constraint, Interval, StrOptions, check_confidence_level, check_device,
+                           check_tsud_quantile, validate_params)
+from ..bins import SPACINGS
+from ..distribution import POINT_ESTIMATES
 from ..pmf import pmf_interval
 from .calibration import calibrated_maps, calibration_pixels, fit_calibration, point_setting
 from .config import PipelineConfig, route_params
@@ -29,14 +32,19 @@ from .embeddings import extract_embeddings
 from .evaluation import StereoEvaluation, evaluate_prediction, ground_truth
 from .inference import run_network
 from .inference_scale import check_max_auto_scale, disparity_to_input, maps_to_input, resize_images, resolve_scale
-from .inference_scale import resize_images as _resize, resize_map as _resize_map  # noqa: F401 (old names)
 from .model_file import (DEFAULT_PRETRAINED, PIPELINE_KIND, PRETRAINED_DIR, load_pipeline,  # noqa: F401
                          pipeline_from_checkpoint, pretrained_path, record_part, save_pipeline, training_record)
 from .models.gwcnet import GwcNet
 from .prediction import StereoPrediction, image_pair
 from .training import EpochSeededCrops, check_training_samples, dataset_fingerprint, train_stereo_model
-from .uncertainty import (check_nuq_target, fit_nuq, fit_projection, make_data_uncertainty, make_model_uncertainty,
-                          make_nuq, project)
+from .uncertainty import (DATA_UNCERTAINTIES, NUQ_TARGETS, check_nuq_target, fit_nuq, fit_projection,
+                          make_data_uncertainty, make_model_uncertainty, make_nuq, project)
+from .inference_scale import MAX_SCALE
+
+_POSITIVE_INT = Interval("int", 1, None)
+_INT_SEQUENCE = Constraint(lambda v: not isinstance(v, (str, bytes)) and np.iterable(v)
+                           and all(isinstance(e, (int, np.integer)) and not isinstance(e, bool) for e in v),
+                           "a sequence of integers")
 
 
 __all__ = ["StereoUncertaintyPipeline", "StereoPrediction", "PIPELINE_KIND"]
@@ -134,8 +142,12 @@ class StereoUncertaintyPipeline(BaseEstimator):
         The largest factor "auto" may pick (1: it only shrinks). The shipped model uses 2.
     device : str
         Torch device for training and inference ("cpu", "cuda").
-    random_state : int
-        Seeds weight init, sample order, crops and pixel sampling.
+    random_state : int or None, default=None
+        Seeds weight init, sample order, crops, pixel sampling and the MC-dropout passes.
+        ``None``: a seed is drawn the first time one is needed after :meth:`fit` starts and
+        kept in ``seed_`` (so the stages after fit reuse it; a resumed fit takes the
+        checkpoint's); pass an int for a reproducible run (the shipped recipes,
+        ``bayesrisk demo`` and ``bayesrisk train`` do).
     verbose : int
         0 silent, 1 progress bars and one line per epoch.
 
@@ -146,6 +158,8 @@ class StereoUncertaintyPipeline(BaseEstimator):
     nuq_, nuq_search_, nuq_train_embeddings_, nuq_train_targets_, embedding_projection_ :
         the fitted model-uncertainty stage (None without one).
     calibration_ : dict or None, see :mod:`bayesrisk.stereo.calibration`.
+    seed_ : int or None
+        With ``random_state=None``: the seed drawn for this fit (None with an int ``random_state``).
     training_data_ : dict or None
         What the network was trained on: ``dataset`` and ``names`` (set by :meth:`fit`; the
         ``bayesrisk evaluate`` overlap check) and, for a recipe-trained model, its provenance
@@ -164,6 +178,7 @@ class StereoUncertaintyPipeline(BaseEstimator):
     def __init__(
         self,
         preset="small",
+        *,
         max_disp=64,
         n_bins=None,
         bin_spacing="uniform",
@@ -193,7 +208,7 @@ class StereoUncertaintyPipeline(BaseEstimator):
         inference_scale=1.0,
         max_auto_scale=1.0,
         device="cpu",
-        random_state=0,
+        random_state=None,
         verbose=1,
     ):
         self.preset = preset
@@ -233,11 +248,59 @@ class StereoUncertaintyPipeline(BaseEstimator):
     training_info_ = record_part(1, "The provenance part of ``training_data_`` (the former ``training_info_``).")
 
     # ------------------------------------------------------------------ configuration
+    #: the type and range of every parameter, checked first by :meth:`check_params`; the
+    #: destinations of :mod:`bayesrisk.stereo.config` then check how they combine
+    _param_constraints = {
+        "preset": [StrOptions(("small", "paper"))],
+        "max_disp": [_POSITIVE_INT],
+        "n_bins": [None, Interval("int", 2, None)],
+        "bin_spacing": [StrOptions(SPACINGS)],
+        "model_params": [None, dict],
+        "head": [StrOptions(("ordinal", "regression"))],
+        "data_uncertainty": [StrOptions(tuple(DATA_UNCERTAINTIES))],
+        "point_estimate": [StrOptions(POINT_ESTIMATES)],
+        "mode_radius": [Interval("int", 0, None)],
+        "model_uncertainty": [StrOptions(("nuq", "mc_dropout")), None],
+        "mc_samples": [_POSITIVE_INT],
+        "epochs": [_POSITIVE_INT],
+        "batch_size": [_POSITIVE_INT],
+        "crop_size": [None, Constraint(lambda v: _INT_SEQUENCE.is_satisfied_by(v) and len(v) == 2,
+                                       "two positive multiples of 16 (H, W)")],
+        "lr": [Interval("real", 0, None, closed="neither", finite=True)],
+        "lr_decay_epochs": [None, _INT_SEQUENCE],
+        "optimizer": [StrOptions(("adam", "adamw", "sgd"))],
+        "weight_decay": [Interval("real", 0, None, finite=True)],
+        "tsud_quantile": [Checked(check_tsud_quantile)],
+        "tsud_start": [Interval("real", 0, 1)],
+        "nuq": [None, Constraint(lambda v: hasattr(getattr(v, "estimator", v), "predict_uncertainty"),
+                                 "an estimator with fit and predict_uncertainty (e.g. NUQKernelRegressor) "
+                                 "or a GridSearchCV/RandomizedSearchCV over one")],
+        "nuq_pixels_per_image": [_POSITIVE_INT],
+        "nuq_max_pixels": [_POSITIVE_INT],
+        "nuq_components": [None, _POSITIVE_INT],
+        "nuq_query_stride": [_POSITIVE_INT],
+        "nuq_target": [StrOptions(tuple(NUQ_TARGETS))],
+        "max_forward_pixels": [None, _POSITIVE_INT],
+        "inference_scale": [Interval("real", 0, MAX_SCALE, closed="right"), StrOptions(("auto",))],
+        "max_auto_scale": [Interval("real", 1, MAX_SCALE)],
+        "device": [Checked(check_device)],  # 'cuda' on a CPU-only torch: named here, not mid-run
+        "random_state": [None, Interval("int", 0, 2**32 - 1)],
+        "verbose": [Interval("int", 0, None), "boolean"],
+    }
+
+    def _seed(self) -> int:
+        """``random_state``, or with None the seed drawn for the current fit (``seed_``)."""
+        if self.random_state is not None:
+            return int(self.random_state)
+        if getattr(self, "seed_", None) is None:
+            self.seed_ = int(np.random.SeedSequence().generate_state(1)[0] >> 1)
+        return self.seed_
+
     def check_params(self) -> PipelineConfig:
         """Validate every parameter that needs no data, as :meth:`fit` does first, and return
         the network and training configurations they route to (:mod:`bayesrisk.stereo.config`)."""
-        config = route_params(self.get_params(deep=False))
-        check_device(self.device)  # 'cuda' on a CPU-only torch: named here, not as a traceback mid-run
+        validate_params(self)
+        config = route_params({**self.get_params(deep=False), "random_state": self._seed()})
         self._strategies(config.network)
         check_max_auto_scale(self.max_auto_scale)
         if (check_nuq_target(self.nuq_target) == "scaled_residual" and self.model_uncertainty == "nuq"
@@ -256,7 +319,7 @@ class StereoUncertaintyPipeline(BaseEstimator):
             self.model_uncertainty, nuq=getattr(self, "nuq_", None), projection=getattr(self, "embedding_projection_", None),
             query_stride=self.nuq_query_stride, nuq_target=self.nuq_target, network=getattr(self, "model_", None),
             dropout=config.dropout,
-            mc_samples=self.mc_samples, seed=self.random_state)
+            mc_samples=self.mc_samples, seed=self._seed())
 
     # ------------------------------------------------------------------ fitting
     def fit(self, dataset, *, nuq_dataset=None, calibration_dataset=None, checkpoint_path=None, resume=False,
@@ -280,20 +343,27 @@ class StereoUncertaintyPipeline(BaseEstimator):
         initial_state_dict : dict or None
             Start from these weights instead of a random init (fine-tuning, bootstrap members).
         """
+        # random_state=None: a new seed for this fit, or the checkpoint's when it is resumed
+        self.seed_ = None
+        if resume and self.random_state is None and checkpoint_path is not None and Path(checkpoint_path).exists():
+            from ..persistence import load_checked
+            from .training import CHECKPOINT_KIND
+
+            self.seed_ = int(load_checked(checkpoint_path, kind=CHECKPOINT_KIND)["train_config"]["seed"])
+        config = self.check_params()
         if len(dataset) == 0:
             raise ValueError("dataset is empty")
         first = dataset[0]
         for key in ("left", "right", "disparity", "valid"):
             if key not in first:
                 raise ValueError(f"training samples need a {key!r} entry (stereo sample contract); got {sorted(first)}")
-        config = self.check_params()
         check_training_samples(dataset, nuq_dataset, float(self.max_disp))
-        torch.manual_seed(int(self.random_state))
+        torch.manual_seed(self._seed())
         model = GwcNet(config.network)
         if initial_state_dict is not None:
             model.load_state_dict(initial_state_dict)
         edges = config.network.bin_edges()  # default: make_bin_edges(max_disp, 0, max_disp), one-pixel bins
-        train_set = dataset if self.crop_size is None else EpochSeededCrops(dataset, self.crop_size, int(self.random_state))
+        train_set = dataset if self.crop_size is None else EpochSeededCrops(dataset, self.crop_size, self._seed())
         t0 = time.perf_counter()
         self.history_ = train_stereo_model(
             model, train_set, torch.as_tensor(edges, dtype=torch.float32), config.training, head=config.network.head,
@@ -360,7 +430,7 @@ class StereoUncertaintyPipeline(BaseEstimator):
 
     def _fit_projection(self, X):
         """Fit ``embedding_projection_`` (PCA of ``nuq_components``) on X (n, E); returns X projected."""
-        self.embedding_projection_ = fit_projection(X, self.nuq_components, self.random_state)
+        self.embedding_projection_ = fit_projection(X, self.nuq_components, self._seed())
         return project(X, self.embedding_projection_)
 
     def _fit_nuq(self):
@@ -392,7 +462,7 @@ class StereoUncertaintyPipeline(BaseEstimator):
                 def spread(logits):
                     return data_strategy(logits, centers)[1]
         return extract_embeddings(self._forward, dataset, pixels_per_image=budget, max_pixels=self.nuq_max_pixels,
-                                  seed=self.random_state, verbose=self.verbose, point=point, prepare=prepare,
+                                  seed=self._seed(), verbose=self.verbose, point=point, prepare=prepare,
                                   spread=spread)
 
     # ------------------------------------------------------------------ inference
@@ -513,7 +583,7 @@ class StereoUncertaintyPipeline(BaseEstimator):
             raise ValueError(f"pixels_per_image must be an integer >= 1 (pixels drawn per calibration image), "
                              f"got {pixels_per_image!r}")
         e, Z, names = calibration_pixels(lambda left, right: self.predict(left, right, calibrated=False), dataset,
-                                         pixels_per_image=pixels_per_image, seed=self.random_state)
+                                         pixels_per_image=pixels_per_image, seed=self._seed())
         self.calibration_ = dict(fit_calibration(e, Z, names, test_level=test_level),
                                  point_estimate=self.point_estimate, mode_radius=int(self.mode_radius))
         return self

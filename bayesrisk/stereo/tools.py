@@ -370,7 +370,7 @@ def shift_reference_from_dataset(pipe, dataset, *, quantity="tau2",
 
 
 def shift_reference_from_embeddings(pipe, *, quantity="tau2", block_size=None, max_images=32, pixels_per_image=256,
-                                    n_folds=8, random_state=0, **reference_params) -> ShiftReference:
+                                    n_folds=8, random_state=None, **reference_params) -> ShiftReference:
     """A shift reference from the pipeline's stored NUQ training embeddings (no images needed).
 
     The embeddings are stored image by image (``nuq_pixels_per_image`` cells each when the
@@ -394,7 +394,9 @@ def shift_reference_from_embeddings(pipe, *, quantity="tau2", block_size=None, m
         Cells scored per block.
     n_folds : int, default=8
         Folds over the blocks (at most one block per fold when there are fewer blocks).
-    random_state : int, default=0
+    random_state : int or None, default=None
+        Seeds the choice of blocks, folds and scored cells (and the ``ShiftReference``'s
+        subsample unless ``reference_params`` sets its own).
     **reference_params : passed to ``ShiftReference``.
 
     Returns
@@ -438,7 +440,8 @@ def shift_reference_from_embeddings(pipe, *, quantity="tau2", block_size=None, m
         for b in fold:
             rows = b * size + np.sort(rng.choice(size, min(int(pixels_per_image), size), replace=False))
             maps.append(_cell_values(fitted, X[rows], quantity))
-    return ShiftReference(**{"quantity": SHIFT_QUANTITIES[quantity], **reference_params}).fit(maps)
+    return ShiftReference(**{"quantity": SHIFT_QUANTITIES[quantity], "random_state": random_state,
+                             **reference_params}).fit(maps)
 
 
 def shift_report(pipe, reference, dataset, *, quantity=None):

@@ -37,7 +37,7 @@ __all__ = [
 _NORMALIZERS = ("data", "total", "none")
 
 
-def out_of_fold_uncertainty(estimator, X, y, *, cv=5, random_state=0, fit_params=None):
+def out_of_fold_uncertainty(estimator, X, y, *, cv=5, random_state=None, fit_params=None):
     """Out-of-fold ``predict_uncertainty`` of K-fold refits of a clone of ``estimator``.
 
     Like :func:`sklearn.model_selection.cross_val_predict`, but keeping all components of
@@ -52,7 +52,7 @@ def out_of_fold_uncertainty(estimator, X, y, *, cv=5, random_state=0, fit_params
     cv : int or cross-validation splitter, default=5
         An int means ``KFold(cv, shuffle=True, random_state=random_state)``. Every sample
         must be in exactly one test fold.
-    random_state : int, RandomState or None, default=0
+    random_state : int, RandomState or None, default=None
         Shuffling of the default K-fold.
     fit_params : dict or None
         Passed to every ``fit``.
@@ -271,7 +271,7 @@ def _report(y, res, normalize, floor):
                             data_std=data_std, normalize=normalize)
 
 
-def rank_label_noise(estimator, X, y, *, normalize="data", cv=5, random_state=0, floor=1e-6,
+def rank_label_noise(estimator, X, y, *, normalize="data", cv=5, random_state=None, floor=1e-6,
                      fit_params=None) -> LabelNoiseReport:
     """Rank training samples by their out-of-fold residual relative to the data uncertainty.
 
@@ -305,7 +305,7 @@ def rank_label_noise(estimator, X, y, *, normalize="data", cv=5, random_state=0,
     >>> est = BayesRiskRegressor(RandomForestRegressor(20, min_samples_leaf=5, random_state=0),
     ...                          nuq=NUQKernelRegressor(bandwidth="scott", n_neighbors=40),
     ...                          data_uncertainty="nuq")
-    >>> report = rank_label_noise(est, X, y, cv=4)
+    >>> report = rank_label_noise(est, X, y, cv=4, random_state=0)
     >>> sorted(report.top(n=5).tolist())
     [0, 1, 2, 3, 4]
     """
@@ -316,7 +316,7 @@ def rank_label_noise(estimator, X, y, *, normalize="data", cv=5, random_state=0,
 
 
 def filter_label_noise(estimator, X, y, *, fraction=None, threshold=None, normalize="data",
-                       cv=5, random_state=0) -> np.ndarray:
+                       cv=5, random_state=None) -> np.ndarray:
     """Indices of the training samples to keep after dropping suspicious labels.
 
     Parameters

@@ -22,12 +22,15 @@ fitted :class:`~bayesrisk.stereo.StereoUncertaintyPipeline`.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from types import SimpleNamespace
 
 import numpy as np
 from scipy.stats import norm
 from sklearn.base import BaseEstimator
 from sklearn.utils import check_random_state
 from sklearn.utils.validation import check_is_fitted
+
+from .._validation import RANDOM_STATE, Checked, Constraint, Interval, validate_params
 
 __all__ = ["batch_statistics", "ShiftReference", "ShiftReport", "CombinedShiftReference", "combine_shift_reports",
            "roc_auc"]
@@ -87,6 +90,10 @@ def _as_batches(values, groups=None, masks=None, *, allow_inf=True) -> list:
                 "prior_count=0 far from the data): a reference needs finite statistics; drop those "
                 "values (masks=) or use prior_count > 0")
     return batches
+
+
+#: a significance level (the flag's false-alarm rate on in-domain images)
+_TEST_LEVEL = Interval("real", 0, 1, closed="neither")
 
 
 def _check_percentiles(percentiles) -> tuple:
@@ -188,7 +195,7 @@ class ShiftReport:
         (:func:`combine_shift_reports`): the largest standardized score over the quantities.
     flagged : ndarray of bool, shape (n,)
         Some statistic lies at or above the reference's ``flag_percentile`` (combined: the
-        Bonferroni ``tail_probability`` is at most ``alpha``).
+        Bonferroni ``tail_probability`` is at most ``test_level``).
     score_std : float or None
         Std s of the reference images' own scores (None for a combined report, whose score
         is already standardized).
@@ -268,8 +275,9 @@ class ShiftReference(BaseEstimator):
         An image is flagged when a statistic's percentile rank reaches it.
     max_pooled : int >= 1, default=200_000
         Reference values kept (uniform subsample) for the pooled quantile.
-    random_state : int, RandomState or None, default=0
-        Subsampling of the pooled values.
+    random_state : int, RandomState or None, default=None
+        Subsampling of the pooled values (above ``max_pooled`` only); pass an int for a
+        reproducible ``pixel_threshold_``.
     quantity : str, default="tau^2"
         Name of what the values measure, for the report's text only (any non-negative
         per-pixel quantity works: e.g. the distance to the nearest training embedding,
@@ -299,8 +307,8 @@ class ShiftReference(BaseEstimator):
     [False, True]
     """
 
-    def __init__(self, percentiles=(90, 99), pixel_quantile=0.99, flag_percentile=99.0,
-                 max_pooled=200_000, random_state=0, quantity="tau^2"):
+    def __init__(self, percentiles=(90, 99), *, pixel_quantile=0.99, flag_percentile=99.0,
+                 max_pooled=200_000, random_state=None, quantity="tau^2"):
         self.percentiles = percentiles
         self.pixel_quantile = pixel_quantile
         self.flag_percentile = flag_percentile
@@ -308,17 +316,15 @@ class ShiftReference(BaseEstimator):
         self.random_state = random_state
         self.quantity = quantity
 
-    def _check_params(self):
-        if not isinstance(self.quantity, str) or not self.quantity.strip():
-            raise ValueError(f"quantity must be a non-empty string (a name for the report), got {self.quantity!r}")
-        if not 0 < float(self.pixel_quantile) < 1:
-            raise ValueError(f"pixel_quantile must lie in (0, 1), got {self.pixel_quantile!r}")
-        if not 0 < float(self.flag_percentile) <= 100:
-            raise ValueError(f"flag_percentile must lie in (0, 100], got {self.flag_percentile!r}")
-        mp = self.max_pooled
-        if isinstance(mp, (bool, np.bool_)) or not isinstance(mp, (int, np.integer)) or mp < 1:
-            raise ValueError(f"max_pooled must be an integer >= 1, got {mp!r}")
-        _check_percentiles(self.percentiles)
+    _param_constraints = {
+        "percentiles": [Checked(_check_percentiles)],
+        "pixel_quantile": [Interval("real", 0, 1, closed="neither")],
+        "flag_percentile": [Interval("real", 0, 100, closed="right")],
+        "max_pooled": [Interval("int", 1, None)],
+        "random_state": RANDOM_STATE,
+        "quantity": [Constraint(lambda v: isinstance(v, str) and bool(v.strip()),
+                                "a non-empty string (a name for the report)")],
+    }
 
     def fit(self, values, *, groups=None, masks=None):
         """Store the statistics of the reference images.
@@ -334,7 +340,7 @@ class ShiftReference(BaseEstimator):
         -------
         self
         """
-        self._check_params()
+        validate_params(self)
         _as_batches(values, groups, masks, allow_inf=False)
         stats, names = batch_statistics(values, groups=groups, masks=masks, percentiles=self.percentiles)
         if len(stats) < 2:
@@ -395,14 +401,14 @@ class ShiftReference(BaseEstimator):
         )
 
 
-def combine_shift_reports(reports, *, alpha=0.05) -> ShiftReport:
+def combine_shift_reports(reports, *, test_level=0.05) -> ShiftReport:
     """One report of the same images from the reports of several quantities: a pair is as
     shifted as its most extreme quantity.
 
     Each report's score is standardized by its reference's spread (``score / s``, whose
     Gaussian tail is the report's ``tail_probability``); the combined ``score`` is the largest
     standardized score, ``tail_probability`` the Bonferroni bound ``min(1, m * smallest
-    tail)``, and a pair is ``flagged`` when that bound is at most ``alpha`` (not when any
+    tail)``, and a pair is ``flagged`` when that bound is at most ``test_level`` (not when any
     quantity flags it: the union of the per-quantity percentile flags raises the false
     alarms m-fold, 44 % of the in-domain pairs on the shipped model, docs/uncertainty_tools.md
     §4). The statistic columns are concatenated (``statistic_quantities`` says whose),
@@ -412,8 +418,9 @@ def combine_shift_reports(reports, *, alpha=0.05) -> ShiftReport:
     ----------
     reports : sequence of ShiftReport
         Of the same images in the same order, each from :meth:`ShiftReference.score`.
-    alpha : float in (0, 1), default=0.05
-        Share of in-domain pairs flagged, under the Gaussian model of the scores.
+    test_level : float in (0, 1), default=0.05
+        Significance level of the flag: the share of in-domain pairs flagged, under the
+        Gaussian model of the scores.
 
     Returns
     -------
@@ -423,8 +430,7 @@ def combine_shift_reports(reports, *, alpha=0.05) -> ShiftReport:
     reports = list(reports)
     if not reports:
         raise ValueError("combine_shift_reports needs at least one report")
-    if not 0 < float(alpha) < 1:
-        raise ValueError(f"alpha must lie in (0, 1), got {alpha!r}")
+    validate_params(SimpleNamespace(test_level=test_level), {"test_level": [_TEST_LEVEL]})
     names = reports[0].names
     for r in reports[1:]:
         if r.names != names:
@@ -434,7 +440,7 @@ def combine_shift_reports(reports, *, alpha=0.05) -> ShiftReport:
             raise ValueError(f"report of {r.quantity!r} is not a single-quantity report of ShiftReference.score")
     standardized = np.stack([r.score / r.score_std for r in reports])
     tail = np.minimum(1.0, len(reports) * np.min([r.tail_probability for r in reports], axis=0))
-    inconclusive = (tail > float(alpha)) & np.all(
+    inconclusive = (tail > float(test_level)) & np.all(
         [r.inconclusive if r.inconclusive is not None else np.zeros(len(names), bool) for r in reports], axis=0)
     return ShiftReport(
         names=list(names),
@@ -444,7 +450,7 @@ def combine_shift_reports(reports, *, alpha=0.05) -> ShiftReport:
         zscore=np.hstack([r.zscore for r in reports]),
         exceed_fraction=np.max([r.exceed_fraction for r in reports], axis=0),
         score=standardized.max(axis=0),
-        flagged=tail <= float(alpha),
+        flagged=tail <= float(test_level),
         pixel_quantile=reports[0].pixel_quantile,
         n_reference=min(r.n_reference for r in reports),
         quantity="any of " + ", ".join(r.quantity for r in reports),
@@ -464,8 +470,8 @@ class CombinedShiftReference(BaseEstimator):
         Names of the quantities (keys of the values passed to ``fit`` and ``score``).
     reference_params : dict or None
         Parameters of every :class:`ShiftReference` (not ``quantity``).
-    alpha : float in (0, 1), default=0.05
-        Bonferroni level of the combined flag.
+    test_level : float in (0, 1), default=0.05
+        Significance level of the combined (Bonferroni) flag, as in :func:`combine_shift_reports`.
 
     Attributes
     ----------
@@ -484,10 +490,17 @@ class CombinedShiftReference(BaseEstimator):
     [False, True]
     """
 
-    def __init__(self, quantities=("tau^2", "U_d"), reference_params=None, alpha=0.05):
+    def __init__(self, quantities=("tau^2", "U_d"), *, reference_params=None, test_level=0.05):
         self.quantities = quantities
         self.reference_params = reference_params
-        self.alpha = alpha
+        self.test_level = test_level
+
+    _param_constraints = {
+        "quantities": [Constraint(lambda v: not isinstance(v, (str, bytes)) and np.iterable(v),
+                                  "a sequence of names")],
+        "reference_params": [None, dict],
+        "test_level": [_TEST_LEVEL],
+    }
 
     @property
     def quantity(self) -> str:
@@ -515,6 +528,7 @@ class CombinedShiftReference(BaseEstimator):
         -------
         self
         """
+        validate_params(self)
         params = dict(self.reference_params or {})
         if "quantity" in params:
             raise ValueError("reference_params must not set 'quantity' (it comes from quantities)")
@@ -536,4 +550,4 @@ class CombinedShiftReference(BaseEstimator):
         check_is_fitted(self, "references_")
         values = self._values(values)
         return combine_shift_reports([self.references_[q].score(v, names=names) for q, v in values.items()],
-                                     alpha=self.alpha)
+                                     test_level=self.test_level)
