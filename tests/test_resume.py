@@ -116,11 +116,11 @@ def test_train_refuses_to_overwrite(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("args, match", [
-    (["--epochs", "0"], "epochs must be >= 1"),
-    (["--batch-size", "0"], "batch_size must be >= 1"),
+    (["--epochs", "0"], "epochs must be an integer >= 1"),
+    (["--batch-size", "0"], "batch_size must be an integer >= 1"),
     (["--max-disp", "20"], "max_disp must be a positive multiple of 16"),
     (["--downscale", "-1"], "downscale factor must be >= 1"),
-    (["--lr", "nan"], "lr must be > 0"),
+    (["--lr", "nan"], "lr must be a finite number > 0"),
 ])
 def test_train_bad_arguments_exit_2(tmp_path, capsys, args, match):
     from bayesrisk.stereo.cli import main
