@@ -31,6 +31,7 @@ import numpy as np
 from scipy.optimize import minimize
 from scipy.stats import chi2
 from sklearn.base import BaseEstimator, MetaEstimatorMixin, RegressorMixin
+from sklearn.frozen import FrozenEstimator
 from sklearn.model_selection import train_test_split
 from sklearn.pipeline import Pipeline
 from sklearn.utils import check_random_state
@@ -38,6 +39,7 @@ from sklearn.utils.validation import _check_sample_weight, check_is_fitted
 
 from ._crossfit import N_JOBS, check_cv_splits, fit_out_of_fold
 from ._validation import (
+    RANDOM_STATE,
     Constraint,
     Interval,
     StrOptions,
@@ -46,7 +48,7 @@ from ._validation import (
     validate_params,
 )
 from .decomposition import UncertaintyDecomposition
-from .meta import BayesRiskRegressor, DefaultEstimatorParamsMixin, _accepts_return_std
+from .meta import _REGRESSORS, BayesRiskRegressor, DefaultEstimatorParamsMixin, _accepts_return_std, is_frozen
 from ._protocol import unwrap_pipeline
 
 __all__ = ["CalibratedUncertaintyRegressor", "fit_risk_scales", "conformal_rank",
@@ -100,10 +102,10 @@ def conformal_rank(n, confidence_level):
 
 
 def _uncertainty_method(estimator):
-    """How ``estimator`` (fitted or not, possibly a Pipeline) reports uncertainty."""
+    """How ``estimator`` (fitted or not, possibly a Pipeline or a FrozenEstimator) reports uncertainty."""
     final = estimator
-    while isinstance(final, Pipeline):
-        final = final[-1]
+    while isinstance(final, (Pipeline, FrozenEstimator)):
+        final = final.estimator if isinstance(final, FrozenEstimator) else final[-1]
     if hasattr(final, "predict_uncertainty"):
         return "predict_uncertainty"
     if _accepts_return_std(final):
@@ -330,13 +332,15 @@ class CalibratedUncertaintyRegressor(DefaultEstimatorParamsMixin, MetaEstimatorM
         ``std**2``, calibrated as the data part (one scale). ``None`` means
         ``BayesRiskRegressor()`` (a ``HistGradientBoostingRegressor(min_samples_leaf=5)`` with
         NUQ on the input features: the recipe with the best NLL on the UCI benchmark,
-        docs/uci_benchmark.md). Cloned at fit unless ``cv="prefit"``.
-    cv : "auto", "split", "prefit", int >= 2, CV splitter or iterable of splits, default="auto"
+        docs/uci_benchmark.md). Cloned at fit. An already fitted estimator is passed as
+        ``sklearn.frozen.FrozenEstimator(fitted)`` (scikit-learn's way to say "already
+        fitted", used by every estimator of the library): nothing is fitted and all of the
+        data passed to ``fit`` calibrate it (``cv`` must then be left at "auto").
+    cv : "auto", "split", int >= 2, CV splitter or iterable of splits, default="auto"
         "auto": 5-fold cross-fitting (CV+, as ``cv=5``) up to 5000 samples, "split" above
         (``AUTO_CV_FOLDS``, ``AUTO_CV_MAX_SAMPLES``; docs/uci_benchmark.md measures why).
         "split": fit a clone on a random ``1 - calibration_size`` part of the data and
-        calibrate on the rest. "prefit": ``estimator`` is already fitted and all of the
-        data passed to ``fit`` calibrates it. An int ``K`` or a splitter (``KFold``, ...):
+        calibrate on the rest. An int ``K`` or a splitter (``KFold``, ...):
         cross-fitting; K clones are fitted, each sample is scored by the clone that did not
         see it, and intervals are CV+ (coverage ``>= 1 - 2(1 - c)`` in theory, about ``c``
         in practice; Barber et al., 2021). An int uses a shuffled ``KFold`` seeded by
@@ -367,11 +371,12 @@ class CalibratedUncertaintyRegressor(DefaultEstimatorParamsMixin, MetaEstimatorM
     Attributes
     ----------
     estimators_ : list of estimators
-        The fitted base models: one for "split"/"prefit", K for cross-fitting.
-    cv_ : "split", "prefit", int or splitter
-        The ``cv`` used (``"auto"`` resolved for the number of training samples).
+        The fitted base models: one for "split" and a ``FrozenEstimator``, K for cross-fitting.
+    cv_ : "split", "frozen", int or splitter
+        The ``cv`` used (``"auto"`` resolved for the number of training samples; "frozen" for
+        a ``FrozenEstimator``).
     estimator_ : estimator
-        ``estimators_[0]`` for "split" and "prefit" (absent with cross-fitting).
+        ``estimators_[0]`` for "split" and "frozen" (absent with cross-fitting).
     uncertainty_method_ : {"predict_uncertainty", "return_std"}
     components_ : tuple of str
         The parts calibrated, a subset of ``("data", "model")``.
@@ -383,7 +388,7 @@ class CalibratedUncertaintyRegressor(DefaultEstimatorParamsMixin, MetaEstimatorM
     model_part_informative_ : bool
         Whether the model part was kept (``model_scale_ > 0``).
     calibration_indices_ : ndarray of int
-        Rows of the training data used as calibration samples (all rows for "prefit" and
+        Rows of the training data used as calibration samples (all rows for "frozen" and
         cross-fitting).
     calibration_folds_ : ndarray of int of shape (n_calibration,)
         Which of ``estimators_`` scored each calibration sample.
@@ -433,7 +438,7 @@ class CalibratedUncertaintyRegressor(DefaultEstimatorParamsMixin, MetaEstimatorM
     True
     """
 
-    def __init__(self, estimator=None, cv="auto", calibration_size=0.25, components="auto",
+    def __init__(self, estimator=None, *, cv="auto", calibration_size=0.25, components="auto",
                  fit_offset=True, test_level=0.05, n_jobs=None, random_state=None):
         self.estimator = estimator
         self.cv = cv
@@ -457,17 +462,26 @@ class CalibratedUncertaintyRegressor(DefaultEstimatorParamsMixin, MetaEstimatorM
     #: what ``estimator=None`` stands for (``estimator__*`` parameters work with it, GridSearchCV)
     _default_estimators = {"estimator": BayesRiskRegressor}
     _param_constraints = {
+        "estimator": [None, _REGRESSORS],
         "components": [StrOptions(_COMPONENTS)],
         "fit_offset": ["boolean"],
         "test_level": [None, Interval("real", 0, 0.5, closed="neither")],
-        "cv": [StrOptions(("auto", "split", "prefit")), Interval("int"), _CV_SPLITS],
+        "cv": [StrOptions(("auto", "split")), Interval("int"), _CV_SPLITS],
         "calibration_size": [Interval("real", 0, 1, closed="neither"), Interval("int")],
         "n_jobs": N_JOBS,
+        "random_state": RANDOM_STATE,
     }
 
     def _resolve_cv(self, n_samples):
-        """``cv`` with "auto" resolved: ``AUTO_CV_FOLDS`` folds (at most one per sample) up to
-        ``AUTO_CV_MAX_SAMPLES`` samples, "split" above."""
+        """``cv`` with "auto" resolved: "frozen" for a ``FrozenEstimator``, else
+        ``AUTO_CV_FOLDS`` folds (at most one per sample) up to ``AUTO_CV_MAX_SAMPLES``
+        samples, "split" above."""
+        if is_frozen(self.estimator):
+            if not (isinstance(self.cv, str) and self.cv == "auto"):
+                raise ValueError(
+                    f"the estimator is a FrozenEstimator (already fitted): all the data passed to fit "
+                    f"calibrate it and nothing is split, so cv must be left at 'auto', got cv={self.cv!r}")
+            return "frozen"
         if isinstance(self.cv, str) and self.cv == "auto":
             return min(AUTO_CV_FOLDS, n_samples) if n_samples <= AUTO_CV_MAX_SAMPLES else "split"
         return self.cv
@@ -542,11 +556,11 @@ class CalibratedUncertaintyRegressor(DefaultEstimatorParamsMixin, MetaEstimatorM
         -------
         self : CalibratedUncertaintyRegressor
         """
+        validate_params(self)
         X, y = check_meta_input(self, X, y, reset=True)
         n = len(y)
         if n < 3:
             raise ValueError(f"CalibratedUncertaintyRegressor needs at least 3 samples, got {n} sample(s)")
-        validate_params(self)
         self._check_sizes(n)
         if isinstance(self.cv, Iterator):
             raise ValueError(
@@ -561,8 +575,8 @@ class CalibratedUncertaintyRegressor(DefaultEstimatorParamsMixin, MetaEstimatorM
         base = BayesRiskRegressor() if self.estimator is None else self.estimator
         self.uncertainty_method_ = _uncertainty_method(base)
         rs = check_random_state(self.random_state)
-        if isinstance(cv, str) and cv == "prefit":
-            fitted_rows, cal, folds, mean, parts = self._fit_prefit(base, X, sample_weight, fit_params)
+        if isinstance(cv, str) and cv == "frozen":
+            fitted_rows, cal, folds, mean, parts = self._fit_frozen(base, X, sample_weight, fit_params)
         else:
             fit_params = self._route_sample_weight(base, fit_params, sample_weight)
             if isinstance(cv, str):
@@ -581,13 +595,13 @@ class CalibratedUncertaintyRegressor(DefaultEstimatorParamsMixin, MetaEstimatorM
         """``predict`` of :func:`~bayesrisk._crossfit.fit_out_of_fold`: the base's mean and parts."""
         return partial(_base_parts, method=self.uncertainty_method_)
 
-    def _fit_prefit(self, base, X, sample_weight, fit_params):
-        """``cv="prefit"``: the fitted ``estimator`` scores all rows. Returns ``(fitted_rows,
+    def _fit_frozen(self, base, X, sample_weight, fit_params):
+        """A ``FrozenEstimator``: the fitted model scores all rows. Returns ``(fitted_rows,
         calibration rows, their fold, mean, parts)`` as the other modes (no fitted rows)."""
         check_is_fitted(base)
         if sample_weight is not None or fit_params:
             raise ValueError(
-                "cv='prefit' fits nothing: sample_weight and fit parameters cannot be "
+                "a FrozenEstimator fits nothing: sample_weight and fit parameters cannot be "
                 "used (the calibration is unweighted)")
         self.estimators_ = [base]
         self.estimator_ = base
@@ -732,7 +746,7 @@ class CalibratedUncertaintyRegressor(DefaultEstimatorParamsMixin, MetaEstimatorM
     def predict_interval(self, X, confidence_level=0.95):
         """Conformal prediction intervals.
 
-        Split / prefit: ``y_hat -+ q_c sqrt(total)`` with ``q_c`` the ``ceil((n + 1) c)``-th
+        Split / frozen: ``y_hat -+ q_c sqrt(total)`` with ``q_c`` the ``ceil((n + 1) c)``-th
         smallest calibration score. Cross-fitting: CV+ bounds, the ``ceil((n + 1) c)``-th
         largest of ``y_hat_{-k(i)}(x) - s_i sd_{-k(i)}(x)`` and smallest of
         ``y_hat_{-k(i)}(x) + s_i sd_{-k(i)}(x)`` over the calibration samples ``i``

@@ -116,7 +116,7 @@ def test_a_dataframe_reaches_the_estimator():
     assert all(f.fit_type_ == f.predict_type_ == "DataFrame" and f.columns_ == ["a", "b"] for f in fitted)
     res = BayesRiskRegressor(_Records(), nuq_target="residual", embedding="input", random_state=0,
                              residual_neighbors=None).fit(df, y)
-    assert res.regressor_.fit_type_ == "DataFrame"
+    assert res.estimator_.fit_type_ == "DataFrame"
 
 
 def test_n_jobs_two_gives_the_results_of_one():

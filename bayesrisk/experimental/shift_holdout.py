@@ -41,7 +41,7 @@ class ShiftHoldoutCalibratedRegressor(CalibratedUncertaintyRegressor):
     calibration samples in the likelihood fit of ``a``, ``b`` and ``c`` only: the conformal
     scores stay those of the calibration samples, so the coverage guarantee on exchangeable
     data is the same as without it. Costs ``shift_holdout`` extra fits of the base (in
-    parallel with ``n_jobs``); not available with ``cv="prefit"`` (no training data).
+    parallel with ``n_jobs``); not available with a ``FrozenEstimator`` (no training data).
 
     Parameters
     ----------
@@ -72,7 +72,7 @@ class ShiftHoldoutCalibratedRegressor(CalibratedUncertaintyRegressor):
     (150, (150,))
     """
 
-    def __init__(self, estimator=None, cv="auto", calibration_size=0.25, components="auto",
+    def __init__(self, estimator=None, *, cv="auto", calibration_size=0.25, components="auto",
                  fit_offset=True, test_level=0.05, shift_holdout=5, n_jobs=None, random_state=None):
         super().__init__(estimator=estimator, cv=cv, calibration_size=calibration_size,
                          components=components, fit_offset=fit_offset, test_level=test_level,
@@ -87,10 +87,10 @@ class ShiftHoldoutCalibratedRegressor(CalibratedUncertaintyRegressor):
     def _check_sizes(self, n_samples):
         super()._check_sizes(n_samples)
         cv = self._resolve_cv(n_samples)
-        if isinstance(cv, str) and cv == "prefit":
+        if isinstance(cv, str) and cv == "frozen":
             raise ValueError(
                 "shift_holdout refits the base on parts of its training data, which "
-                "cv='prefit' does not have; use cv='split' or cross-fitting")
+                "a FrozenEstimator does not have; pass the unfitted estimator")
 
     def _scale_fit_extra(self, base, X, y, fitted_rows, fit_params, rs):
         """Errors ``(m,)`` and parts ``{name: (m,)}`` of ``fitted_rows``, each predicted by a
