@@ -308,41 +308,7 @@ def test_shift_holdout_refused_with_frozen_or_too_few_samples():
                                             random_state=0).fit(np.zeros_like(X), y)
 
 
-# ------------------------------------------------------------------ coverage
-@pytest.mark.parametrize("components, shift", [("data", None), ("auto", None), ("auto", 3)])
-def test_split_coverage_over_many_seeds(components, shift):
-    """"data" without offset: one part, the exact split-conformal case; "auto": 3 parts;
-    with ``shift_holdout`` the scales see out-of-region samples, the scores do not."""
-    levels = [0.8, 0.9, 0.95]
-    cov = []
-    for seed in range(150 if shift is None else 80):
-        X, y = _hetero(1200, seed)
-        kind, extra = ((CalibratedUncertaintyRegressor, {}) if shift is None else
-                       (ShiftHoldoutCalibratedRegressor, {"shift_holdout": shift}))
-        est = kind(_ToyUncertainty(model="signal"), cv="split", components=components,
-                   fit_offset=components == "auto", calibration_size=200, random_state=seed, **extra)
-        est.fit(X[:400], y[:400])
-        lo, hi = est.predict_interval(X[400:], confidence_level=levels)
-        cov.append([coverage_score(y[400:], lo[:, j], hi[:, j]) for j in range(3)])
-    mean = np.mean(cov, axis=0)
-    se = np.std(cov, axis=0) / np.sqrt(len(cov))
-    assert np.all(mean >= np.array(levels) - 3 * se - 0.002), mean
-    # and not trivially wide: within 2 points of the upper bound (k / (n + 1))
-    assert np.all(mean <= np.array(levels) + 0.02), mean
-
-
-def test_cv_plus_coverage_over_seeds():
-    cov = []
-    for seed in range(40):
-        X, y = _hetero(700, seed)
-        est = CalibratedUncertaintyRegressor(_ToyUncertainty(model="signal"), cv=5, random_state=seed)
-        est.fit(X[:100], y[:100])
-        lo, hi = est.predict_interval(X[100:], confidence_level=0.9)
-        cov.append(coverage_score(y[100:], lo, hi))
-    assert len(est.estimators_) == 5 and est.calibration_scores_.shape == (100,)
-    assert np.mean(cov) >= 0.88, np.mean(cov)
-
-
+# ------------------------------------------------------------------ coverage (over many seeds: tests/long/)
 def test_cv_plus_bounds_match_definition():
     X, y = _hetero(60, 1)
     est = CalibratedUncertaintyRegressor(_ToyUncertainty(), cv=KFold(4), test_level=None).fit(X, y)
@@ -369,7 +335,7 @@ def test_level_types_and_shapes():
     lo, hi = est.predict_interval(X[:4], confidence_level=np.float32(0.9))
     assert lo.shape == (4,)
     # a list of levels: the library's (lo, hi) pair of (n, L) arrays, as NUQ, ODR and
-    # BayesRiskRegressor give (issue 24, finding 7; docs/api.md)
+    # BayesRiskRegressor give (docs/api.md)
     lo3, hi3 = est.predict_interval(X[:4], confidence_level=[0.5, 0.9, 0.97])
     assert lo3.shape == hi3.shape == (4, 3)
     np.testing.assert_allclose(lo3[:, 1], lo, rtol=1e-6)
@@ -429,7 +395,7 @@ def test_conformal_rank_rounding():
     assert conformal_rank(18, 0.95) == 19
 
 
-# ------------------------------------------------------------------ the default (issue 21)
+# ------------------------------------------------------------------ the default
 def test_default_is_cross_fitted_gradient_boosting(monkeypatch):
     X, y = _hetero(120, 0)
     est = CalibratedUncertaintyRegressor(random_state=0).fit(X, y)
@@ -463,7 +429,7 @@ def test_default_passes_check_estimator():
             "gradient boosting and the folds are not weight-equals-repeat"})
 
 
-# ------------------------------------------------------------------ issue 24: seams with other components
+# ------------------------------------------------------------------ seams with other components
 def test_cv_plus_low_levels_never_give_lower_above_upper():
     """Finding S2: at low levels the two CV+ bounds cross (an empty CV+ set); the interval is
     then their midpoint, and it still nests inside the higher levels' intervals."""

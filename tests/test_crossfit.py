@@ -1,4 +1,4 @@
-"""The one out-of-fold loop (bayesrisk._crossfit, issue 25 §3) and its four callers."""
+"""The one out-of-fold loop (bayesrisk._crossfit) and its four callers."""
 import numpy as np
 import pytest
 from sklearn.base import BaseEstimator, RegressorMixin
@@ -131,8 +131,8 @@ def test_n_jobs_two_gives_the_results_of_one():
     r2 = BayesRiskRegressor(Ridge(), nuq_target="residual", random_state=0, n_jobs=2).fit(X, y)
     np.testing.assert_array_equal(r1.residuals_, r2.residuals_)
     assert r1.residual_scores_ == r2.residual_scores_
-    o1 = out_of_fold_uncertainty(base, X, y, cv=3)
-    o2 = out_of_fold_uncertainty(base, X, y, cv=3, n_jobs=2)
+    o1 = out_of_fold_uncertainty(base, X, y, cv=3, random_state=0)
+    o2 = out_of_fold_uncertainty(base, X, y, cv=3, n_jobs=2, random_state=0)
     np.testing.assert_array_equal(o1.mean, o2.mean)
     np.testing.assert_array_equal(o1.model, o2.model)
 

@@ -1,13 +1,14 @@
 import numpy as np
 import pytest
-from scipy.special import softmax as scipy_softmax
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
+from scipy.special import softmax as scipy_softmax
 
 from bayesrisk.bins import bin_centers, bin_widths, make_bin_edges
 from bayesrisk.distribution import BinnedDistribution
+from bayesrisk.losses import ordinal_regression_loss
 from bayesrisk.pmf import pmf_confidence, pmf_entropy, pmf_interval, pmf_moments
 
 torch.set_num_threads(1)
@@ -268,7 +269,7 @@ def test_pmf_moments_keeps_the_autograd_path():
 def test_median_and_mode_stay_on_a_mode_where_the_mean_falls_between():
     import torch
 
-    from bayesrisk.pmf import pmf_median, pmf_mode_mean, pmf_point_estimate
+    from bayesrisk.pmf import pmf_median, pmf_point_estimate
 
     centers = torch.arange(10, dtype=torch.float64)
     p = torch.full((10,), 1e-9, dtype=torch.float64)
@@ -443,3 +444,69 @@ def test_point_estimate_properties(d, radius):
         assert np.all(point >= d.edges[0]) and np.all(point <= d.edges[-1])
         assert np.all(d.risk(point, within_bin=True) >= var * (1 - 1e-9) - 1e-12)
     np.testing.assert_allclose(d.cdf(d.median()), 0.5, atol=1e-9)
+
+
+# --------------------------------------------------------------------------- torch PMF statistics: properties and extreme logits
+@settings(max_examples=40, deadline=None)
+@given(st.integers(2, 256), st.sampled_from([1.0, 30.0, 1e4]), st.integers(0, 2**31 - 1),
+       st.sampled_from(["uniform", "log"]))
+def test_torch_pmf_statistics_properties(K, scale, seed, spacing):
+    g = torch.Generator().manual_seed(seed)
+    edges = torch.from_numpy(make_bin_edges(K, 0.0, float(K), spacing=spacing)).float()
+    centers = 0.5 * (edges[1:] + edges[:-1])
+    logits = scale * torch.randn(5, K, generator=g)
+    mean, var = pmf_moments(logits, centers)
+    for t in (mean, var, pmf_entropy(logits), pmf_confidence(logits)):
+        assert torch.isfinite(t).all()
+    assert (mean >= centers[0] - 1e-3).all() and (mean <= centers[-1] + 1e-3).all()
+    assert (var >= 0).all()
+    assert (var <= (edges[-1] - edges[0]) ** 2 / 4 + 1e-2).all()  # Popoviciu bound
+    prev = None
+    for level in (0.5, 0.8, 0.95, 0.99):
+        lo, hi = pmf_interval(logits, edges, level)
+        assert (lo < hi).all() and (lo >= edges[0]).all() and (hi <= edges[-1]).all()
+        if prev is not None:
+            assert (lo <= prev[0]).all() and (hi >= prev[1]).all()
+        prev = (lo, hi)
+
+
+@pytest.mark.parametrize("K", [2, 64, 256])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_or_loss_and_pmf_finite_at_extreme_logits(K, dtype):
+    g = torch.Generator().manual_seed(K)
+    edges = make_bin_edges(K, 0.0, float(K))
+    centers = torch.from_numpy(0.5 * (edges[1:] + edges[:-1])).to(dtype)
+    for logits in (1e4 * torch.randn(8, K, generator=g, dtype=dtype),
+                   torch.full((8, K), 1e4, dtype=dtype), torch.full((8, K), -1e4, dtype=dtype),
+                   torch.where(torch.arange(K) % 2 == 0, 1e4, -1e4).to(dtype).expand(8, K).clone()):
+        logits.requires_grad_()
+        target = torch.linspace(-1.0, K + 1.0, 8, dtype=dtype)
+        loss = ordinal_regression_loss(logits, target, edges)
+        mean, var = pmf_moments(logits, centers)
+        (loss + mean.sum() + var.sum() + pmf_entropy(logits).sum()).backward()
+        assert torch.isfinite(loss) and loss >= 0
+        assert torch.isfinite(mean).all() and torch.isfinite(var).all() and (var >= 0).all()
+        assert torch.isfinite(logits.grad).all()
+
+
+def test_numpy_distribution_finite_at_extreme_logits():
+    for K in (2, 256):
+        edges = make_bin_edges(K, 0.0, float(K))
+        logits = 1e4 * np.random.default_rng(K).normal(size=(6, K))
+        d = BinnedDistribution.from_logits(logits, edges)
+        for v in (d.mean(), d.var(), d.var(within_bin=True), d.entropy(), *d.interval(0.95), d.ppf(0.3)):
+            assert np.isfinite(v).all()
+        assert np.allclose(d.pmf.sum(-1), 1)
+
+
+def test_bfloat16_and_float16_logits_statistics():
+    """Statistics of low-precision logits are computed in float32 or stay finite."""
+    K = 192
+    edges = torch.from_numpy(make_bin_edges(K, 0.0, float(K))).float()
+    centers = 0.5 * (edges[1:] + edges[:-1])
+    ref = 20 * torch.randn(4, K, generator=torch.Generator().manual_seed(0))
+    m32, v32 = pmf_moments(ref, centers)
+    for dt in (torch.bfloat16, torch.float16):
+        m, v = pmf_moments(ref.to(dt), centers)
+        assert torch.isfinite(m).all() and torch.isfinite(v).all() and (v >= 0).all()
+        assert (m.float() - m32).abs().max() < 2.0

@@ -92,7 +92,7 @@ def test_callable_kernel_and_registry():
 
 
 def test_polynomial_even_degree_matches_sklearn_on_negative_bases():
-    """Issue 24, S12: degree 2, coef0 0 on a negative inner product weighs (-1)^2 = 1 like
+    """(docs/reliability.md S12) degree 2, coef0 0 on a negative inner product weighs (-1)^2 = 1 like
     scikit-learn's polynomial_kernel; an odd degree still clips a negative weight to 0."""
     from sklearn.metrics.pairwise import polynomial_kernel
 

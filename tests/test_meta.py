@@ -205,7 +205,7 @@ def test_with_ordinal_distribution_regressor():
     assert np.all(lo <= hi)
 
 
-# ---------------------------------------------------------------- issue 10, section 2
+# ---------------------------------------------------------------- predict(return_std=True), the predictive distribution
 def test_predict_return_std_is_sqrt_total():
     X, y = _data()
     est = BayesRiskRegressor(Ridge()).fit(X, y)
@@ -312,7 +312,7 @@ def test_default_passes_check_estimator():
 
 
 def test_dataframe_reaches_a_wrapped_pipeline_untouched():
-    """Issue 24, C1: a ColumnTransformer selecting columns by name gets the DataFrame."""
+    """(docs/reliability.md C1) a ColumnTransformer selecting columns by name gets the DataFrame."""
     pd = pytest.importorskip("pandas")
     from sklearn.compose import ColumnTransformer
     from sklearn.linear_model import BayesianRidge

@@ -423,7 +423,7 @@ def test_kernels_with_infinite_weights_are_refused():
 
 @pytest.mark.parametrize("algorithm", ["auto", "torch"])
 def test_float32_overflowing_scaled_features(algorithm):
-    # |x/h| ~ 1e20: the float32 ranking key would overflow (issue 13, item 7)
+    # |x/h| ~ 1e20: the float32 ranking key would overflow
     rng = np.random.default_rng(0)
     X = rng.normal(size=(300, 3))
     y = X[:, 0] + 0.1 * rng.normal(size=300)
@@ -461,3 +461,54 @@ def test_torch_search_inside_process_backends(backend):
         res = est.predict_uncertainty(Q)
     np.testing.assert_allclose(res.mean, ref.mean, rtol=1e-12)
     np.testing.assert_allclose(res.model, ref.model, rtol=1e-10)
+
+
+# --------------------------------------------------------------------------- numerics: high dimension, extreme bandwidths, duplicates
+@pytest.fixture(scope="module")
+def embeddings512():
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(300, 512)).astype(np.float32)
+    y = X[:, 0] * 2 + rng.normal(size=300) * 0.1
+    return X, y
+
+
+@pytest.mark.parametrize("kernel", ["rbf", "epanechnikov"])
+@pytest.mark.parametrize("bandwidth", [1e-3, 1e-1, 1.0, 10.0, 1e3])
+def test_nuq_finite_high_dim_all_bandwidths(embeddings512, kernel, bandwidth):
+    X, y = embeddings512
+    rng = np.random.default_rng(1)
+    queries = np.concatenate([X[:5] + 1e-4, rng.normal(size=(5, 512)), 1e6 * rng.normal(size=(3, 512)),
+                              np.full((1, 512), 1e9)]).astype(np.float64)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        nuq = NUQKernelRegressor(kernel=kernel, bandwidth=bandwidth, n_neighbors=20).fit(X, y)
+        u = nuq.predict_uncertainty(queries)
+    for part in (u.mean, u.data, u.model):
+        assert np.isfinite(part).all(), (kernel, bandwidth)
+    assert (u.data >= 0).all() and (u.model >= 0).all()
+    # far from every training point: shrunk to the training mean, large but bounded model variance
+    far = slice(10, 14)
+    assert np.allclose(u.mean[far], y.mean(), atol=1e-6 + 1e-6 * abs(y.mean()))
+    near_model = u.model[:5].max()
+    assert (u.model[far] >= near_model - 1e-9).all()
+
+
+def test_nuq_per_dimension_bandwidth_and_polynomial_finite(embeddings512):
+    X, y = embeddings512
+    q = np.concatenate([X[:3], 1e6 * np.ones((2, 512))])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        bw = np.geomspace(1e-3, 1e3, 512)
+        u = NUQKernelRegressor(bandwidth=bw, n_neighbors=10).fit(X, y).predict_uncertainty(q)
+        assert np.isfinite(u.mean).all() and np.isfinite(u.model).all()
+        u = NUQKernelRegressor(kernel="polynomial", degree=3, n_neighbors=10).fit(X, y).predict_uncertainty(q)
+        assert np.isfinite(u.mean).all() and np.isfinite(u.model).all() and (u.model >= 0).all()
+
+
+def test_nuq_duplicate_points_and_constant_target():
+    X = np.zeros((50, 64))
+    y = np.full(50, 4.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        u = NUQKernelRegressor(bandwidth=1e-3).fit(X, y).predict_uncertainty(np.vstack([X[:2], X[:2] + 1]))
+    assert np.allclose(u.mean, 4.0) and np.isfinite(u.model).all() and (u.model >= 0).all()

@@ -24,7 +24,7 @@ def _small(**kwargs):
 # One expected failure (poor_score is not needed: 20 epochs at lr=1e-2 reach R^2 > 0.5
 # on check_regressors_train's data): mini-batch training sees repeated samples in other
 # batches than weighted ones, so weights are not exactly repeats.
-# check_methods_subset_invariance passes: inference runs in float64 (issue 13).
+# check_methods_subset_invariance passes: inference runs in float64.
 SAMPLE_WEIGHT_XFAIL = {
     "check_sample_weight_equivalence_on_dense_data":
         "stochastic mini-batches: a repeated sample lands in other batches than a weighted one",
@@ -298,7 +298,7 @@ def test_partial_fit_keeps_bins_and_warns_outside_learned_range():
         fixed.partial_fit(X, y * 10)
 
 
-# --------------------------------------------------------------- issue 10: weights, levels
+# --------------------------------------------------------------- weights, levels
 def test_sample_weight_weights_the_loss():
     rng = np.random.RandomState(0)
     X = rng.uniform(-1, 1, size=(400, 1))
@@ -426,7 +426,7 @@ def test_point_estimate_is_inference_only_and_matches_the_distribution(bimodal_f
 
 
 def test_feature_names_out_checks_the_fitted_names():
-    """Issue 24, S12: input_features that differ from feature_names_in_ are refused (as by
+    """(docs/reliability.md S12) input_features that differ from feature_names_in_ are refused (as by
     scikit-learn's transformers), not silently accepted."""
     pd = pytest.importorskip("pandas")
     X, y = _toy()
@@ -438,3 +438,36 @@ def test_feature_names_out_checks_the_fitted_names():
         reg.get_feature_names_out(["x"] * X.shape[1])
     with pytest.raises(ValueError, match="input_features should have length"):
         _small(max_epochs=1, random_state=0).fit(X, y).get_feature_names_out(["f0"])
+
+
+# --------------------------------------------------------------------------- float32 limits: targets, far queries, weight decay
+def test_odr_refuses_targets_float32_cannot_hold():
+    from bayesrisk.ordinal import OrdinalDistributionRegressor
+
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(30, 2))
+    y = X[:, 0] + 3
+    with pytest.raises(ValueError, match=r"y \(or target_range\) reaches magnitude .*e\+39.*float32"):
+        OrdinalDistributionRegressor(n_bins=8, max_epochs=1).fit(X, y * 1e39)
+    with pytest.raises(ValueError, match=r"reaches magnitude 1e\+20"):
+        OrdinalDistributionRegressor(n_bins=8, max_epochs=1, target_range=(0, 1e20)).fit(X, y)
+    odr = OrdinalDistributionRegressor(n_bins=8, max_epochs=1).fit(X, y * 1e15)  # within the limit: finite
+    assert np.isfinite(odr.predict(X)).all()
+
+
+def test_odr_predict_far_outside_float32_names_the_input():
+    from bayesrisk.ordinal import OrdinalDistributionRegressor
+
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(30, 2))
+    odr = OrdinalDistributionRegressor(n_bins=8, max_epochs=1).fit(X, X[:, 0])
+    with pytest.raises(ValueError, match=r"X has values too far from the training data .* 1 row\(s\) .*1e\+300"):
+        odr.predict(np.array([[1e300, 0.0], [0.0, 0.0]]))
+
+
+@pytest.mark.parametrize("wd", [float("inf"), float("nan")])
+def test_odr_weight_decay_must_be_finite(wd):
+    from bayesrisk.ordinal import OrdinalDistributionRegressor
+
+    with pytest.raises(ValueError, match="weight_decay must be a finite number >= 0"):
+        OrdinalDistributionRegressor(weight_decay=wd).fit(np.ones((4, 1)), np.arange(4.0))

@@ -9,6 +9,7 @@ import io
 import os
 import pickle
 import re
+import stat
 from pathlib import Path
 
 import joblib
@@ -18,7 +19,13 @@ import torch
 
 import bayesrisk
 from bayesrisk import persistence
-from bayesrisk.persistence import FORMAT_VERSION, atomic_write_bytes, load_checked, save_checked
+from bayesrisk.persistence import (
+    FORMAT_VERSION,
+    atomic_write_bytes,
+    load_checked,
+    save_checked,
+)
+from bayesrisk.stereo import io as stereo_io
 
 PACKAGE = Path(bayesrisk.__file__).parent
 
@@ -348,10 +355,105 @@ def test_estimator_same_random_state_bitwise(name):
 
 @pytest.mark.parametrize("value", [np.zeros(3), np.float64(1.5), np.int64(2)])
 def test_save_refuses_what_load_refuses(tmp_path, value):
-    """Issue 24, S10: a payload load_checked would refuse is refused at save, by its place."""
+    """(docs/reliability.md S10) a payload load_checked would refuse is refused at save, by its place."""
     path = tmp_path / "x.bayesrisk"
     with pytest.raises(TypeError, match=r"payload\['a'\]\['b'\] is a numpy\."):
         save_checked({"a": {"b": value}, "ok": torch.zeros(2)}, path, kind="t")
     assert not path.exists()
     save_checked({"a": {"b": [1, 2.0, "s", None, torch.ones(1)]}}, path, kind="t")
     assert load_checked(path, kind="t")["a"]["b"][:4] == [1, 2.0, "s", None]
+
+
+# --------------------------------------------------------------------------- atomic writes: symlinks, special files, modes, stale temporaries
+def test_overwrite_through_a_symlink_keeps_the_link(tmp_path):
+    target = save_checked({"v": 1}, tmp_path / "real.bayesrisk", kind="t")
+    link = tmp_path / "link.bayesrisk"
+    link.symlink_to(target.name)
+    save_checked({"v": 2}, link, kind="t", overwrite=True)
+    assert link.is_symlink() and os.readlink(link) == "real.bayesrisk"
+    assert load_checked(target, kind="t")["v"] == 2
+    with pytest.raises(FileExistsError, match=r"link\.bayesrisk already exists"):
+        save_checked({"v": 3}, link, kind="t")
+    # the same for the stereo writers
+    stereo_io.write_pfm(tmp_path / "a.pfm", np.zeros((2, 2)))
+    (tmp_path / "b.pfm").symlink_to("a.pfm")
+    stereo_io.write_pfm(tmp_path / "b.pfm", np.ones((2, 2)), overwrite=True)
+    assert (tmp_path / "b.pfm").is_symlink() and stereo_io.read_pfm(tmp_path / "a.pfm").sum() == 4
+
+
+def test_special_files_are_never_replaced(tmp_path):
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)
+    with pytest.raises(ValueError, match=r"fifo exists and is not a regular file"):
+        save_checked({"v": 1}, fifo, kind="t", overwrite=True)
+    assert stat.S_ISFIFO(os.stat(fifo).st_mode)
+    (tmp_path / "dev").symlink_to("/dev/null")  # a link to a device: refused too
+    with pytest.raises(ValueError, match=r"dev exists and is not a regular file"):
+        stereo_io.write_pfm(tmp_path / "dev", np.zeros((2, 2)), overwrite=True)
+    assert os.path.islink(tmp_path / "dev")
+
+
+def test_new_files_get_umask_mode_and_replaced_files_keep_theirs(tmp_path):
+    old = os.umask(0o022)
+    try:
+        p = save_checked({"v": 1}, tmp_path / "m.bayesrisk", kind="t")
+        q = stereo_io.write_pfm(tmp_path / "m.pfm", np.zeros((2, 2)))
+        r = stereo_io.write_kitti_disparity(tmp_path / "m.png", np.ones((2, 2)))
+        for f in (p, q, r):
+            assert stat.S_IMODE(os.stat(f).st_mode) == 0o644, f
+        os.chmod(p, 0o600)
+        save_checked({"v": 2}, p, kind="t", overwrite=True)
+        assert stat.S_IMODE(os.stat(p).st_mode) == 0o600
+    finally:
+        os.umask(old)
+
+
+def test_stale_temporaries_of_dead_processes_are_removed(tmp_path):
+    dead = tmp_path / ".m.bayesrisk.tmp-999999999"  # above Linux's pid_max: no such process
+    dead.write_bytes(b"half")
+    alive = tmp_path / f".m.bayesrisk.tmp-{os.getppid()}"
+    alive.write_bytes(b"another writer")
+    save_checked({"v": 1}, tmp_path / "m.bayesrisk", kind="t")
+    assert not dead.exists() and alive.exists()
+
+
+# --------------------------------------------------------------------------- messages for files that are not bayesrisk files
+class _Code:
+    def __reduce__(self):
+        return (os.system, ("true",))
+
+
+def test_pickled_file_refusal_never_advises_turning_protection_off(tmp_path):
+    p = tmp_path / "evil.bayesrisk"
+    torch.save({"x": _Code()}, p)
+    with pytest.raises(ValueError) as err:
+        load_checked(p, kind="t")
+    text = str(err.value)
+    assert "evil.bayesrisk" in text and "could run code" in text
+    assert "weights_only" not in text and "False" not in text
+    env = {"format": "bayesrisk", "kind": "t", "format_version": 1, "library_version": "x"}
+    inner = __import__("io").BytesIO()
+    torch.save({"x": _Code()}, inner)
+    data = inner.getvalue()
+    env.update(sha256=__import__("hashlib").sha256(data).hexdigest(),
+               payload=torch.frombuffer(bytearray(data), dtype=torch.uint8))
+    torch.save(env, p)
+    with pytest.raises(ValueError) as err:
+        load_checked(p, kind="t")
+    assert "could run code" in str(err.value) and "weights_only" not in str(err.value)
+
+
+def test_non_model_files_get_a_plain_message(tmp_path):
+    p = tmp_path / "report.md"
+    p.write_text("# report\n\nEPE 1.2 px\n")
+    with pytest.raises(ValueError) as err:
+        load_checked(p, kind="t")
+    assert "report.md is not a readable bayesrisk file: not a torch archive" in str(err.value)
+    assert "weights_only" not in str(err.value) and "torch.load" not in str(err.value)
+
+
+def test_model_path_that_is_a_directory(tmp_path):
+    save_checked({"v": 1}, tmp_path / "model.bayesrisk", kind="t")
+    with pytest.raises(IsADirectoryError, match=r"is a directory, expected a bayesrisk file; did you mean .*model\.bayesrisk"):
+        load_checked(tmp_path, kind="t")
+    assert persistence.atomic_write_bytes  # still exported from persistence

@@ -136,6 +136,7 @@ def _library_estimators():
 def _estimator_classes():
     from bayesrisk.baselines import BootstrapRegressor, DeepEnsembleRegressor, MCDropoutRegressor
     from bayesrisk.calibration import CalibratedUncertaintyRegressor
+    from bayesrisk.experimental import ShiftHoldoutCalibratedRegressor
     from bayesrisk.meta import BayesRiskRegressor
     from bayesrisk.nuq import NUQKernelRegressor
     from bayesrisk.ordinal import OrdinalDistributionRegressor
@@ -144,7 +145,7 @@ def _estimator_classes():
 
     return [BayesRiskRegressor, CalibratedUncertaintyRegressor, NUQKernelRegressor, OrdinalDistributionRegressor,
             BootstrapRegressor, DeepEnsembleRegressor, MCDropoutRegressor, ShiftReference, CombinedShiftReference,
-            StereoUncertaintyPipeline]
+            StereoUncertaintyPipeline, ShiftHoldoutCalibratedRegressor]
 
 
 ESTIMATORS = _estimator_classes()

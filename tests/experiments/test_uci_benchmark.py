@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from conftest import load_script
 
-BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "uci.py"
+BENCH = Path(__file__).resolve().parents[2] / "benchmarks" / "uci.py"
 
 
 def _load_benchmark():

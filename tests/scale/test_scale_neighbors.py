@@ -118,7 +118,7 @@ def test_chunked_predict_memory_is_bounded():
     np.testing.assert_allclose(res.model[:5000], ref.model, rtol=1e-12)
 
 
-BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "nuq_approx_ause.py"
+BENCH = Path(__file__).resolve().parents[2] / "benchmarks" / "nuq_approx_ause.py"
 
 
 def _load_benchmark():

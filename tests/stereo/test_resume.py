@@ -9,7 +9,9 @@ import time
 import pytest
 import torch
 
-from bayesrisk.persistence import load_checked
+from bayesrisk.persistence import load_checked, save_checked
+from bayesrisk.stereo import StereoUncertaintyPipeline, SyntheticStereo
+from bayesrisk.stereo.training import TrainConfig, resume_state
 
 ARGS = ["--dataset", "bundled", "--downscale", "2", "--crop", "64", "128", "--max-disp", "32",
         "--epochs", "3", "--batch-size", "2", "--nuq-pixels", "50", "--seed", "5", "--quiet"]
@@ -86,8 +88,8 @@ def test_resume_from_damaged_checkpoint_exits_2(tmp_path, capsys):
 
 
 def test_resume_with_other_settings_exits_2(tmp_path, capsys):
-    from bayesrisk.stereo.cli import main
     from bayesrisk.persistence import save_checked
+    from bayesrisk.stereo.cli import main
     from bayesrisk.stereo.training import TrainConfig
 
     cfg = TrainConfig(epochs=1, batch_size=2, lr=0.5).to_dict()
@@ -98,8 +100,8 @@ def test_resume_with_other_settings_exits_2(tmp_path, capsys):
 
 
 def test_model_file_of_another_kind_as_checkpoint_exits_2(tmp_path, capsys):
-    from bayesrisk.stereo.cli import main
     from bayesrisk.persistence import save_checked
+    from bayesrisk.stereo.cli import main
 
     save_checked({"x": 1}, tmp_path / "checkpoint.bayesrisk", kind="stereo-pipeline")
     assert main([*TINY, "--out", str(tmp_path), "--resume"]) == 2
@@ -150,3 +152,80 @@ def test_train_bad_nuq_pixels_fails_before_training(tmp_path, capsys):
     assert main([*TINY, "--out", str(tmp_path / "o"), "--nuq-pixels", "0"]) == 2
     assert "nuq_pixels_per_image" in capsys.readouterr().err
     assert not (tmp_path / "o" / "checkpoint.bayesrisk").exists()
+
+
+pytestmark = pytest.mark.filterwarnings("ignore:the .*-th neighbour still has")
+
+
+# --------------------------------------------------------------------------- resume refuses a changed configuration (unit level)
+def _resume_with(tmp_path, saved_cfg, now_cfg, saved_extra, now_extra, history=None):
+    model = torch.nn.Linear(2, 2)
+    opt = torch.optim.Adam(model.parameters())
+    path = tmp_path / "checkpoint.bayesrisk"
+    done = len(history) if history is not None else 1
+    save_checked({"model": model.state_dict(), "optimizer": opt.state_dict(), "epoch": done - 1,
+                  "history": history if history is not None else [{"epoch": 0, "tsud": False}],
+                  "train_config": saved_cfg.to_dict(), "extra": saved_extra},
+                 path, kind="stereo-checkpoint", overwrite=True)
+    return resume_state(path, True, now_cfg, model, opt, "cpu", now_extra)
+
+
+def test_resume_names_every_changed_field(tmp_path):
+    cfg = TrainConfig(epochs=3, seed=1, tsud_quantile=None)
+    extra = {"model_config": {"max_disp": 32, "n_bins": None}, "crop_size": [64, 128]}
+    with pytest.raises(ValueError) as err:
+        _resume_with(tmp_path, cfg, TrainConfig(epochs=3, seed=2, tsud_quantile=None),
+                     extra, {"model_config": {"max_disp": 48, "n_bins": None}, "crop_size": [32, 64]})
+    text = str(err.value)
+    assert "model_config.max_disp: checkpoint 32, now 48" in text
+    assert "crop_size: checkpoint [64, 128], now [32, 64]" in text and "seed: checkpoint 1, now 2" in text
+
+
+def test_resume_may_extend_epochs_but_not_move_tsud_or_shrink(tmp_path):
+    extra = {"model_config": {"max_disp": 32}}
+    base = TrainConfig(epochs=2, tsud_quantile=None)
+    history, start = _resume_with(tmp_path, base, TrainConfig(epochs=5, tsud_quantile=None), extra, extra)
+    assert start == 1 and len(history) == 1
+    # TSUD: epochs=4 with tsud_start 0.5 starts TSUD at epoch 2; the two epochs done followed epochs=2 (TSUD at 1)
+    tsud = TrainConfig(epochs=2, tsud_start=0.5)
+    done = [{"epoch": 0, "tsud": False}, {"epoch": 1, "tsud": True}]
+    with pytest.raises(ValueError, match=r"epochs: with epochs=4 TSUD would start at epoch 2"):
+        _resume_with(tmp_path, tsud, TrainConfig(epochs=4, tsud_start=0.5), extra, extra, done)
+    with pytest.raises(ValueError, match=r"the checkpoint has 2 epochs trained, more than the 1 asked for"):
+        _resume_with(tmp_path, base, TrainConfig(epochs=1, tsud_quantile=None), extra, extra,
+                     [{"epoch": 0, "tsud": False}, {"epoch": 1, "tsud": False}])
+
+
+def test_resume_may_reschedule_future_epochs_only(tmp_path):
+    """A continuation may add decay milestones and keep the TSUD start by a new tsud_start, as
+    long as every trained epoch keeps its learning rate and TSUD use."""
+    extra = {"model_config": {"max_disp": 32}}
+    done = [{"epoch": e, "tsud": e >= 1} for e in range(3)]
+    saved = TrainConfig(epochs=3, lr_decay_epochs=(2,), tsud_start=0.2)
+    longer = TrainConfig(epochs=10, lr_decay_epochs=(2, 7), tsud_start=0.1)  # TSUD still from epoch 1
+    history, start = _resume_with(tmp_path, saved, longer, extra, extra, done)
+    assert start == 3 and len(history) == 3
+    with pytest.raises(ValueError, match=r"lr_decay_epochs: checkpoint \[2\], now \[1, 7\] changes the learning "
+                                         r"rate of trained epoch\(s\) \[2\]"):
+        _resume_with(tmp_path, saved, TrainConfig(epochs=10, lr_decay_epochs=(1, 7), tsud_start=0.1),
+                     extra, extra, done)
+    with pytest.raises(ValueError, match=r"TSUD would start at epoch 5"):
+        _resume_with(tmp_path, saved, TrainConfig(epochs=10, lr_decay_epochs=(2,), tsud_start=0.5),
+                     extra, extra, done)
+
+
+def test_pipeline_resume_refuses_other_bins_crop_or_dataset(tmp_path):
+    ckpt = tmp_path / "checkpoint.bayesrisk"
+    data = SyntheticStereo(2, height=32, width=64, max_disp=16, seed=0, with_occluded=False)
+    kw = dict(max_disp=16, epochs=1, crop_size=None, nuq_pixels_per_image=10, verbose=0)
+    StereoUncertaintyPipeline(**kw).fit(data, checkpoint_path=ckpt)
+    other = [(dict(kw, n_bins=8), "model_config.n_bins"), (dict(kw, max_disp=32), "model_config.max_disp"),
+             (dict(kw, crop_size=(32, 32)), "crop_size")]
+    for params, field in other:
+        with pytest.raises(ValueError, match=rf"different training configuration.*{field}"):
+            StereoUncertaintyPipeline(**params).fit(data, checkpoint_path=ckpt, resume=True)
+    bigger = SyntheticStereo(3, height=32, width=64, max_disp=16, seed=0, with_occluded=False)
+    with pytest.raises(ValueError, match=r"dataset.n: checkpoint 2, now 3"):
+        StereoUncertaintyPipeline(**kw).fit(bigger, checkpoint_path=ckpt, resume=True)
+    more = StereoUncertaintyPipeline(**dict(kw, epochs=2)).fit(data, checkpoint_path=ckpt, resume=True)
+    assert [h["epoch"] for h in more.history_] == [0, 1]  # a longer continuation is allowed

@@ -5,7 +5,9 @@ import torch
 from sklearn.base import clone
 
 from bayesrisk.decomposition import HALF_GAUSSIAN_FACTOR
+from bayesrisk.stereo import SyntheticStereo
 from bayesrisk.stereo.pipeline import StereoPrediction, StereoUncertaintyPipeline
+from bayesrisk.stereo.training import TrainConfig
 
 
 def _pair(ds, i=0):
@@ -116,7 +118,7 @@ def test_save_load_roundtrip_identical(tiny_pipeline, tiny_stereo, tmp_path):
 
 
 def test_numpy_scalar_params_save(tiny_pipeline, tmp_path):
-    """Issue 24, C6: parameters as GridSearchCV.best_params_ holds them (numpy ints) save."""
+    """(docs/reliability.md C6) parameters as GridSearchCV.best_params_ holds them (numpy ints) save."""
     import copy
 
     pipe = copy.deepcopy(tiny_pipeline).set_params(batch_size=np.int64(2), lr=np.float64(1e-3))
@@ -221,8 +223,8 @@ def test_predict_disparity_is_the_disparity_of_predict(tiny_pipeline, tiny_stere
 def test_nuq_bandwidth_selected_by_grid_search_with_the_ause_scorer(tiny_stereo, tmp_path):
     from sklearn.model_selection import GridSearchCV
 
-    from bayesrisk.nuq import NUQKernelRegressor
     from bayesrisk.metrics import make_ause_scorer
+    from bayesrisk.nuq import NUQKernelRegressor
 
     search = GridSearchCV(NUQKernelRegressor(n_neighbors=10), {"bandwidth": ["scott", 5.0]},
                           scoring=make_ause_scorer(kind="model"), cv=2)
@@ -508,3 +510,302 @@ def test_scaled_residual_target_is_the_residual_in_units_of_the_pmf_spread(tiny_
         clone(scaled).set_params(data_uncertainty="entropy").check_params()
     # without NUQ the target is not used, so a recipe may carry it (the experiment profiles do)
     clone(scaled).set_params(data_uncertainty="entropy", model_uncertainty=None).check_params()
+
+
+pytestmark = pytest.mark.filterwarnings("ignore:the .*-th neighbour still has")
+
+
+class _Edited(torch.utils.data.Dataset):
+    """SyntheticStereo 64x96 (max_disp 32) samples with ``fn(index, sample)`` applied; counts reads."""
+
+    def __init__(self, fn=None, n=2):
+        self.base, self.fn, self.n, self.reads = SyntheticStereo(n, height=64, width=96, max_disp=32, seed=0), fn, n, 0
+
+    def __len__(self):
+        return self.n
+
+    def __getitem__(self, i):
+        self.reads += 1
+        s = {k: (v.clone() if torch.is_tensor(v) else v) for k, v in self.base[i].items()}
+        return s if self.fn is None else self.fn(i, s)
+
+
+def _corner_1000(i, s):
+    if i == 1:
+        s["disparity"][-2:, -2:] = 1000.0
+        s["valid"][-2:, -2:] = True
+    return s
+
+
+def _pipe(**kw):
+    params = dict(max_disp=32, epochs=1, batch_size=2, crop_size=(32, 48), nuq_pixels_per_image=20, verbose=0)
+    params.update(kw)
+    return StereoUncertaintyPipeline(**params)
+
+
+def _no_training(monkeypatch):
+    import bayesrisk.stereo.pipeline as pl
+
+    def boom(*a, **k):
+        raise AssertionError("training started before the data was checked")
+    monkeypatch.setattr(pl, "train_stereo_model", boom)
+
+
+# --------------------------------------------------------------------------- bad inputs to the pipeline: predict, fit, evaluate
+@pytest.fixture(scope="module")
+def pipe():
+    from bayesrisk.stereo import StereoUncertaintyPipeline, SyntheticStereo
+
+    torch.set_num_threads(1)
+    ds = SyntheticStereo(2, height=32, width=64, max_disp=16, seed=0)
+    return StereoUncertaintyPipeline(max_disp=16, epochs=1, crop_size=None, nuq_pixels_per_image=20,
+                                     verbose=0).fit(ds)
+
+
+IMG = np.random.default_rng(1).integers(0, 256, (32, 64, 3), dtype=np.uint8)
+
+
+@pytest.mark.parametrize("left, right, exc, match", [
+    (np.full((32, 64, 3), np.nan, np.float32), IMG, ValueError, "left contains NaN or inf"),
+    (IMG, np.full((32, 64, 3), np.inf, np.float32), ValueError, "right contains NaN or inf"),
+    (IMG.astype(np.float32), IMG, ValueError, r"left float values of dtype float32 must lie in \[0, 1\].*divide by 255"),
+    (IMG, IMG[:, :48], ValueError, "left and right images differ in shape"),
+    (IMG[:8, :8], IMG[:8, :8], ValueError, "at least 16x16 px, got 8x8"),
+    (IMG.astype(object), IMG, TypeError, "left must be a numeric image array, got dtype object"),
+    (IMG[None], IMG[None], ValueError, r"left must be an \(H, W\) or \(H, W, 3\) image array"),
+    (IMG[:0], IMG[:0], ValueError, "left is empty"),
+    (torch.rand(2, 32, 64), torch.rand(2, 32, 64), ValueError, r"left tensor must be \(3, H, W\)"),
+    (IMG[..., :2], IMG[..., :2], ValueError, "left must be an"),
+])
+def test_pipeline_predict_rejects(pipe, left, right, exc, match):
+    with pytest.raises(exc, match=match):
+        pipe.predict(left, right)
+
+
+def test_pipeline_predict_accepted_variants(pipe):
+    """Grayscale (expanded to 3 channels), float16 in [0, 1], RGBA, odd sizes, bool: finite maps."""
+    ref = pipe.predict(IMG, IMG)
+    gray = IMG[..., 0]
+    for left, right, shape in [
+        (gray, gray, (32, 64)),
+        ((IMG / 255).astype(np.float16), (IMG / 255).astype(np.float16), (32, 64)),
+        (np.dstack([IMG, np.full((32, 64), 255, np.uint8)]), IMG, (32, 64)),
+        (IMG[:17, :33], IMG[:17, :33], (17, 33)),
+    ]:
+        pred = pipe.predict(left, right)
+        for name, arr in pred.maps().items():
+            assert arr.shape == shape and np.isfinite(arr).all(), name
+    assert np.isfinite(ref.total_uncertainty).all() and (ref.total_uncertainty >= 0).all()
+    with pytest.raises(ValueError, match="confidence_level must be in"):
+        pipe.predict(IMG, IMG, confidence_level=1.5)
+
+
+def test_pipeline_unfitted():
+    from sklearn.exceptions import NotFittedError
+
+    from bayesrisk.stereo import StereoUncertaintyPipeline
+
+    with pytest.raises(NotFittedError):
+        StereoUncertaintyPipeline().predict(IMG, IMG)
+
+
+class _Modified(torch.utils.data.Dataset):
+    def __init__(self, fn, n=2):
+        from bayesrisk.stereo import SyntheticStereo
+
+        self.base, self.fn, self.n = SyntheticStereo(n, height=32, width=64, max_disp=16, seed=0), fn, n
+
+    def __len__(self):
+        return self.n
+
+    def __getitem__(self, i):
+        s = {k: (v.clone() if torch.is_tensor(v) else v) for k, v in self.base[i].items()}
+        return self.fn(s)
+
+
+def _gt_value(value):
+    def fn(s):
+        s["disparity"][0, :4] = value
+        s["valid"][0, :4] = True
+        return s
+    return fn
+
+
+def _small(s):
+    for k in ("left", "right"):
+        s[k] = s[k][..., :8, :8]
+    for k in ("disparity", "valid"):
+        s[k] = s[k][:8, :8]
+    return s
+
+
+def _no_valid(s):
+    s["valid"][:] = False
+    return s
+
+
+def _drop_gt(s):
+    del s["disparity"]
+    return s
+
+
+def _tiny():
+    from bayesrisk.stereo import StereoUncertaintyPipeline
+
+    return StereoUncertaintyPipeline(max_disp=16, epochs=1, crop_size=None, nuq_pixels_per_image=20, verbose=0)
+
+
+@pytest.mark.parametrize("fn, exc, match", [
+    (_small, ValueError, "multiples of 16.*8x8"),
+    (_no_valid, ValueError, "no valid ground-truth pixels"),
+    (_drop_gt, ValueError, "need a 'disparity' entry"),
+])
+def test_pipeline_fit_rejects(fn, exc, match):
+    with pytest.raises(exc, match=match):
+        _tiny().fit(_Modified(fn))
+
+
+def test_pipeline_fit_rejects_empty_and_small_crops():
+    with pytest.raises(ValueError, match="dataset is empty"):
+        _tiny().fit([])
+    from bayesrisk.stereo import StereoUncertaintyPipeline
+
+    with pytest.raises(ValueError, match="max_disp must be a positive multiple of 16"):
+        StereoUncertaintyPipeline(max_disp=20, verbose=0).fit(_Modified(lambda s: s))
+    with pytest.raises(ValueError, match=r"smaller than the crop size 64x64"):
+        StereoUncertaintyPipeline(max_disp=16, crop_size=(64, 64), epochs=1, verbose=0).fit(_Modified(lambda s: s))
+
+
+def test_pipeline_fit_nan_image_raises():
+    def nan_left(s):
+        s["left"][0, 0, 0] = float("nan")
+        return s
+    with pytest.raises((ValueError, FloatingPointError), match="(?i)non-finite|nan"):
+        _tiny().fit(_Modified(nan_left))
+
+
+def test_pipeline_fit_nan_gt_marked_valid_named_before_training():
+    with pytest.raises(ValueError, match=r"disparity.*(NaN|non-finite).*valid"):
+        _tiny().fit(_Modified(_gt_value(float("nan"))))
+
+
+def test_pipeline_fit_negative_gt_marked_valid_raises():
+    with pytest.raises(ValueError, match=r"disparity.*negative"):
+        _tiny().fit(_Modified(_gt_value(-3.0)))
+
+
+def test_evaluate_negative_gt_raises(pipe):
+    from bayesrisk.stereo.evaluation import evaluate_prediction
+
+    pred = pipe.predict(IMG, IMG)
+    with pytest.raises(ValueError, match=r"gt.*negative"):
+        evaluate_prediction(pred, np.full((32, 64), -5, np.float32), np.ones((32, 64), bool))
+
+
+def test_evaluate_nonfinite_gt_is_excluded(pipe):
+    """Documented: evaluate_maps drops non-finite ground truth from ``valid``."""
+    from bayesrisk.stereo.evaluation import evaluate_prediction
+
+    pred = pipe.predict(IMG, IMG)
+    gt = np.full((32, 64), 5, np.float32)
+    gt[:4] = np.nan
+    row = evaluate_prediction(pred, gt, np.ones((32, 64), bool))
+    assert row["n_valid"] == 28 * 64 and np.isfinite(row["epe"]) and np.isfinite(row["ause_total"])
+    with pytest.raises(ValueError, match="shape mismatch: gt"):
+        evaluate_prediction(pred, gt[:10], np.ones((10, 64), bool))
+
+
+def test_evaluate_image_without_valid_gt_warns(pipe):
+    from bayesrisk.stereo.evaluation import evaluate_prediction
+
+    pred = pipe.predict(IMG, IMG)
+    with pytest.warns(UserWarning, match="no valid ground truth"):
+        evaluate_prediction(pred, np.zeros((32, 64), np.float32), np.zeros((32, 64), bool), name="x")
+
+
+def test_pipeline_gray_left_colour_right_warns(pipe):
+    with pytest.warns(UserWarning, match="grayscale"):
+        pipe.predict(IMG[..., 0], IMG)
+
+
+def test_pipeline_evaluate_rejects_samples_without_gt(pipe):
+    with pytest.raises(ValueError, match="has no ground truth"):
+        pipe.evaluate(_Modified(_drop_gt))
+
+
+def test_pipeline_image_dtypes_issue24(pipe):
+    """a uint8 tensor is read like a uint8 array (it was told to "pass uint8 images");
+    an int64 array is named as such, not as "float values" (weak messages); a uint16 array of
+    8-bit values warns before it is divided by 65535 (S11)."""
+    ref = pipe.predict(IMG, IMG)
+    t = torch.from_numpy(IMG).permute(2, 0, 1)
+    np.testing.assert_array_equal(pipe.predict(t, t).disparity, ref.disparity)
+    with pytest.raises(ValueError, match=r"values of dtype int64 must lie in \[0, 1\].*as uint8"):
+        pipe.predict(IMG.astype(np.int64), IMG.astype(np.int64))
+    with pytest.warns(UserWarning, match=r"uint16 image whose values are all <= 255.*astype\(np.uint8\)"):
+        pipe.predict(IMG.astype(np.uint16), IMG.astype(np.uint16))
+
+
+def test_pipeline_evaluate_and_calibrate_take_numpy_samples(pipe):
+    """(docs/reliability.md C4) sample dicts holding numpy arrays (not tensors) failed with `.numpy`."""
+    import copy
+
+    from bayesrisk.stereo import SyntheticStereo
+
+    ds = SyntheticStereo(2, height=32, width=64, max_disp=16, seed=3)
+    as_numpy = [{k: (v.permute(1, 2, 0).numpy() if k in ("left", "right") else v.numpy() if torch.is_tensor(v) else v)
+                 for k, v in ds[i].items()} for i in range(2)]  # (H, W, 3) images, (H, W) maps
+    ev = pipe.evaluate(as_numpy)
+    ref = pipe.evaluate(ds)
+    assert ev.summary()["epe"] == pytest.approx(ref.summary()["epe"])
+    copy.copy(pipe).calibrate(as_numpy)
+
+
+# --------------------------------------------------------------------------- every image a step uses is checked before training
+def test_out_of_range_gt_outside_the_crops_is_refused_before_training(monkeypatch):
+    _no_training(monkeypatch)
+    with pytest.raises(ValueError, match=r"dataset sample .*: disparity has 4 values >= max_disp=32"):
+        _pipe().fit(_Edited(_corner_1000))
+
+
+def test_bad_nuq_dataset_is_refused_before_training(monkeypatch):
+    _no_training(monkeypatch)
+    with pytest.raises(ValueError, match=r"nuq_dataset sample .*: disparity has 4 values >= max_disp"):
+        _pipe().fit(_Edited(), nuq_dataset=_Edited(_corner_1000))
+    nan_image = _Edited(lambda i, s: (s["right"].__setitem__((0, 3, 3), float("nan")), s)[1])
+    with pytest.raises(ValueError, match=r"nuq_dataset sample .*: the right image contains NaN"):
+        _pipe().fit(_Edited(), nuq_dataset=nan_image)
+
+
+def test_no_valid_gt_anywhere_is_refused_before_training(monkeypatch):
+    _no_training(monkeypatch)
+
+    def none_valid(i, s):
+        s["valid"][:] = False
+        return s
+    with pytest.raises(ValueError, match=r"no valid ground-truth pixels in the dataset"):
+        _pipe().fit(_Edited(none_valid))
+
+
+def test_nan_gt_at_invalid_pixels_fits():
+    """NaN where valid is False is the documented way to mark unknown ground truth."""
+    def nan_unknown(i, s):
+        s["disparity"][:5] = float("nan")
+        s["valid"][:5] = False
+        return s
+    pipe = _pipe(crop_size=None, max_disp=32).fit(_Edited(nan_unknown))
+    assert np.isfinite(pipe.nuq_train_targets_).all() and len(pipe.nuq_train_targets_) > 0
+
+
+# --------------------------------------------------------------------------- predict on no pairs
+def test_predict_with_zero_pairs_is_refused(tiny_pipeline):
+    empty = torch.zeros(0, 3, 32, 64)
+    with pytest.raises(ValueError, match=r"left holds no images \(a batch of 0"):
+        tiny_pipeline.predict(empty, empty)
+
+
+# --------------------------------------------------------------------------- weight decay must be finite
+@pytest.mark.parametrize("wd", [float("inf"), float("nan"), -1.0])
+def test_weight_decay_must_be_finite(wd):
+    with pytest.raises(ValueError, match="weight_decay must be a finite number >= 0"):
+        TrainConfig(weight_decay=wd)

@@ -155,7 +155,7 @@ def test_enlarged_inference_and_the_auto_upper_limit(tiny_pipeline, tiny_stereo,
 
 
 def test_auto_scale_does_not_enlarge_very_elongated_pairs(tiny_pipeline, monkeypatch):
-    """Issue 24, Also: "auto" enlarged a 4000x64 pair 1.28 times (28 s against 3.5 s): beyond
+    """(docs/reliability.md Also) "auto" enlarged a 4000x64 pair 1.28 times (28 s against 3.5 s): beyond
     AUTO_MAX_ASPECT it runs at 1 with a warning; a normal pair is enlarged as before."""
     from bayesrisk.stereo import inference_scale as isc
 
@@ -228,7 +228,7 @@ def test_calibrate_refuses_non_variance_data_maps(tiny_pipeline, tiny_stereo):
 
 
 def test_too_few_calibration_scores_warn_and_pixels_per_image_is_named(tiny_pipeline, tiny_stereo):
-    """Issue 24: a level the scores cannot support gave [0, inf] silently (S6); the tabular
+    """a level the scores cannot support gave [0, inf] silently (S6); the tabular
     calibrator's InfiniteIntervalWarning now says so. pixels_per_image=0 blamed zero variances."""
     from bayesrisk.calibration import InfiniteIntervalWarning
 
@@ -287,7 +287,7 @@ def test_pretrained_names_what_is_available(monkeypatch, tmp_path):
         StereoUncertaintyPipeline.pretrained("nope")
 
 
-@pytest.mark.skipif(not (Path(__file__).resolve().parents[1] / "bayesrisk" / "stereo" / "data" / "pretrained"
+@pytest.mark.skipif(not (Path(__file__).resolve().parents[2] / "bayesrisk" / "stereo" / "data" / "pretrained"
                          / "real-v1.bayesrisk").is_file(), reason="no shipped model in this checkout")
 def test_shipped_model_loads_and_records_its_training():
     pipe = StereoUncertaintyPipeline.pretrained()
@@ -315,7 +315,7 @@ def test_pretrained_doc_table_is_the_generated_report():
     from bayesrisk.experiments.pretrain_docs import report_markdown
     from bayesrisk.stereo.model_file import DEFAULT_PRETRAINED
 
-    root = Path(__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parents[2]
     result = json.loads((root / "pretrain" / DEFAULT_PRETRAINED / "finalize.json").read_text())
     text = (root / "docs" / "pretrained.md").read_text()
     block = re.search(r"<!-- generated:pretrained -->\n(.*?)<!-- /generated:pretrained -->", text, flags=re.S)
@@ -330,7 +330,7 @@ def test_pretrained_versions_table_is_generated():
 
     from bayesrisk.experiments.pretrain_docs import versions_markdown
 
-    root = Path(__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parents[2]
     results = {f.parent.name: json.loads(f.read_text()) for f in sorted((root / "pretrain").glob("*/finalize.json"))}
     assert len(results) >= 2
     text = (root / "docs" / "pretrained.md").read_text()
@@ -345,7 +345,7 @@ def test_fine_tuning_recipe_starts_from_the_shipped_weights(monkeypatch, tmp_pat
     from bayesrisk.experiments import pretrain
 
     # earlier runs' stored recipes still compare equal (new fields are left out at their defaults)
-    stored = Path(__file__).resolve().parents[1] / "pretrain" / "real-v1" / "recipe.json"
+    stored = Path(__file__).resolve().parents[2] / "pretrain" / "real-v1" / "recipe.json"
     assert pretrain.RECIPES["real-v1"].to_dict() == json.loads(stored.read_text())
     assert pretrain.initial_weights(pretrain.RECIPES["real-v1"]) is None
     v3 = pretrain.RECIPES["real-v3"]
@@ -389,7 +389,7 @@ def test_write_pretrained_docs_rewrites_only_its_blocks(tmp_path):
 
     from bayesrisk.experiments.pretrain_docs import report_markdown, write_pretrained_docs
 
-    root = Path(__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parents[2]
     records = tmp_path / "pretrain"
     for name in ("real-v1", "real-v2"):
         (records / name).mkdir(parents=True)

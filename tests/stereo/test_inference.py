@@ -9,7 +9,13 @@ from sklearn.base import clone
 from bayesrisk.pmf import pmf_moments
 from bayesrisk.stereo import transforms
 from bayesrisk.stereo.baselines.sednet import _all_head_means
-from bayesrisk.stereo.inference import EMBEDDING_STRIDE, head_means, pad_to_multiple, run_network, unpad
+from bayesrisk.stereo.inference import (
+    EMBEDDING_STRIDE,
+    head_means,
+    pad_to_multiple,
+    run_network,
+    unpad,
+)
 from bayesrisk.stereo.synthetic import SyntheticStereo
 
 
@@ -104,3 +110,52 @@ def test_strips_refuse_a_limit_that_would_not_advance():
     left = torch.zeros(1, 3, 160, 64)
     with pytest.raises(ValueError, match="too small"):
         _strips(_Net(), left, left, 64 * 64, "cpu", False)
+
+
+# --------------------------------------------------------------------------- mixed precision: bfloat16 / float16 autocast matches float32
+@pytest.fixture(scope="module")
+def trained_model():
+    from bayesrisk.stereo import StereoUncertaintyPipeline, SyntheticStereo
+
+    torch.set_num_threads(1)
+    ds = SyntheticStereo(3, height=64, width=128, max_disp=32, seed=0)
+    pipe = StereoUncertaintyPipeline(max_disp=32, epochs=2, crop_size=None, nuq_pixels_per_image=50,
+                                     verbose=0).fit(ds)
+    return pipe, ds
+
+
+# Measured on this CPU (torch 2.13, 3 synthetic 64x128 pairs, GwcNet "small", 2 epochs):
+#   bfloat16: mean |d_bf16 - d_fp32| ~ 0.1 px, 99th percentile ~ 0.9 px, max ~ 3 px;
+#             mean relative variance difference ~ 5-6 %
+#   float16:  mean ~ 0.013 px, 99th percentile ~ 0.1 px, max ~ 0.45 px; relative variance ~ 0.5-0.8 %
+# The bounds below leave about a factor 2 of margin (docs/reliability.md).
+TOLERANCES = {
+    torch.bfloat16: {"mean": 0.25, "p99": 1.5, "var_rel": 0.15},
+    torch.float16: {"mean": 0.05, "p99": 0.3, "var_rel": 0.03},
+}
+
+
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16], ids=["bfloat16", "float16"])
+def test_autocast_inference_matches_float32(trained_model, dtype):
+    pipe, ds = trained_model
+    model = pipe.model_.eval()
+    edges = torch.as_tensor(pipe.bin_edges_, dtype=torch.float32)
+    centers = 0.5 * (edges[1:] + edges[:-1])
+    s = ds[0]
+    left, right = s["left"][None], s["right"][None]
+    with torch.no_grad():
+        ref = model(left, right)
+        try:
+            with torch.autocast("cpu", dtype=dtype):
+                low = model(left, right)
+        except RuntimeError as exc:  # pragma: no cover - depends on the CPU build
+            pytest.skip(f"CPU autocast with {dtype} unsupported here: {exc}")
+    m32, v32 = pmf_moments(ref["logits"][-1], centers, dim=1)
+    logits = low["logits"][-1].float()
+    assert torch.isfinite(logits).all() and torch.isfinite(low["embedding"].float()).all()
+    m, v = pmf_moments(logits, centers, dim=1)
+    diff = (m - m32).abs().flatten()
+    tol = TOLERANCES[dtype]
+    assert diff.mean() < tol["mean"], float(diff.mean())
+    assert diff.quantile(0.99) < tol["p99"], float(diff.quantile(0.99))
+    assert ((v - v32).abs() / (v32 + 1e-3)).mean() < tol["var_rel"]

@@ -150,7 +150,7 @@ def test_stereo_pairs_ranked_by_raw_tau2_when_calibration_has_no_model_part(tiny
 
 
 def test_messages_and_nan_labels(fitted):
-    """Issue 24: no "AUSE scorers" in rank_for_labeling's message; NaN labels refused (S12);
+    """no "AUSE scorers" in rank_for_labeling's message; NaN labels refused (S12);
     rank_pairs_for_labeling refuses n above the number of pairs like rank_for_labeling (S12)."""
     from sklearn.linear_model import BayesianRidge
 

@@ -133,7 +133,7 @@ def test_stereo_noisy_ground_truth_patch_stands_out(tiny_pipeline, tiny_stereo):
 
 
 def test_nan_threshold_and_pipelines(heteroscedastic):
-    """Issue 24: threshold=NaN kept everything (S12); a Pipeline the scorers unwrap was refused,
+    """threshold=NaN kept everything (S12); a Pipeline the scorers unwrap was refused,
     and a model without predict_uncertainty is told how to get one (weak message)."""
     from sklearn.linear_model import BayesianRidge
     from sklearn.pipeline import make_pipeline

@@ -205,7 +205,7 @@ def test_cli_predict_writes_accepted_mask(tiny_pipeline, tmp_path, capsys):
 
 
 def test_accepted_pixels_refuses_a_constant_map():
-    """Issue 24, S4: the shipped model's calibrated model map is all 0 (b = 0); ranking it
+    """(docs/reliability.md S4) the shipped model's calibrated model map is all 0 (b = 0); ranking it
     accepted the top rows of the image (raster order). A synthetic prediction with b = 0."""
     from bayesrisk.stereo.prediction import StereoPrediction
 

@@ -1,4 +1,4 @@
-"""NLL and CRPS (Gaussian and PMF), their scorers, and the numeric edge cases of issue 13 item 5."""
+"""NLL and CRPS (Gaussian and PMF), their scorers, and their numeric edge cases."""
 import pickle
 
 import numpy as np
@@ -77,7 +77,7 @@ def test_proper_scorers():
     assert s == make_crps_scorer() and repr(s) == "make_crps_scorer()"
 
 
-# ------------------------------------------------------------------ issue 13 item 5
+# ------------------------------------------------------------------ numeric edge cases
 def test_coverage_with_huge_weights():
     y, lo, hi = [1.0, 2.0, 3.0], [0.0, 0.0, 0.0], [1.5, 2.5, 2.5]
     assert coverage_score(y, lo, hi, sample_weight=[1e308] * 3) == pytest.approx(2 / 3)

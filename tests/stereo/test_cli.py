@@ -1,6 +1,4 @@
-"""Issue 13, command line: inputs checked before anything is written, every output of a pair
-checked before any is written, rerun after a kill, explicit train/evaluation split, resume
-refusing changed settings, messages in the CLI's terms, help, formats and modes."""
+"""The command line: demo --quick, predict (files and folders), evaluate, clear errors."""
 import json
 import os
 import shutil
@@ -9,15 +7,104 @@ import stat
 import cv2
 import numpy as np
 import pytest
+import torch
 
+from bayesrisk.stereo import datasets as sd
 from bayesrisk.stereo.cli import build_parser, main
-
-pytestmark = pytest.mark.filterwarnings("ignore:the .*-th neighbour still has")
+from bayesrisk.stereo.datasets import BUNDLED_MIDDLEBURY_DIR
 
 
 @pytest.fixture(scope="module")
 def saved_model(tiny_pipeline, tmp_path_factory):
-    return tiny_pipeline.save(tmp_path_factory.mktemp("model") / "model.bayesrisk")
+    return tiny_pipeline.save(tmp_path_factory.mktemp("model") / "tiny.bayesrisk")
+
+
+def _tsukuba_pair(tmp_path):
+    src = BUNDLED_MIDDLEBURY_DIR / "tsukuba"
+    (tmp_path / "L").mkdir()
+    (tmp_path / "R").mkdir()
+    shutil.copy(src / "im3.png", tmp_path / "L" / "tsukuba.png")
+    shutil.copy(src / "im4.png", tmp_path / "R" / "tsukuba.png")
+    return tmp_path / "L", tmp_path / "R"
+
+
+def test_predict_single_pair_writes_maps(saved_model, tmp_path, capsys):
+    left, right = _tsukuba_pair(tmp_path)
+    out = tmp_path / "out"
+    rc = main(["predict", str(saved_model), str(left / "tsukuba.png"), str(right / "tsukuba.png"),
+               "--out", str(out), "--formats", "npy,pfm,png"])
+    assert rc == 0
+    disp = np.load(out / "tsukuba_disparity.npy")
+    assert disp.shape == (288, 384) and np.isfinite(disp).all()
+    for name in ("data_uncertainty", "model_uncertainty", "total_uncertainty", "lower", "upper"):
+        assert (out / f"tsukuba_{name}.npy").exists()
+        assert (out / f"tsukuba_{name}.pfm").exists()
+    assert (out / "tsukuba_total_uncertainty.png").exists()
+    # nothing is silently overwritten
+    rc = main(["predict", str(saved_model), str(left / "tsukuba.png"), str(right / "tsukuba.png"), "--out", str(out)])
+    assert rc == 1
+    assert "exists" in capsys.readouterr().err
+
+
+def test_predict_disparity_only_writes_the_disparity_of_the_full_predict(saved_model, tmp_path, capsys):
+    left, right = _tsukuba_pair(tmp_path)
+    full, alone = tmp_path / "full", tmp_path / "alone"
+    pair = [str(left / "tsukuba.png"), str(right / "tsukuba.png")]
+    assert main(["predict", str(saved_model), *pair, "--out", str(full), "--formats", "npy"]) == 0
+    assert main(["predict", str(saved_model), *pair, "--out", str(alone), "--formats", "npy,kitti",
+                 "--disparity-only"]) == 0
+    assert "(disparity only)" in capsys.readouterr().out
+    assert sorted(p.name for p in alone.iterdir()) == ["tsukuba_disparity.npy", "tsukuba_disparity_kitti.png"]
+    np.testing.assert_array_equal(np.load(alone / "tsukuba_disparity.npy"), np.load(full / "tsukuba_disparity.npy"))
+    rc = main(["predict", str(saved_model), *pair, "--out", str(tmp_path / "x"), "--disparity-only",
+               "--accept-density", "0.5"])
+    assert rc != 0 and "--disparity-only computes no uncertainty" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
+
+
+def test_predict_folder_reports_failures_and_goes_on(saved_model, tmp_path, capsys):
+    left, right = _tsukuba_pair(tmp_path)
+    (left / "broken.png").write_bytes(b"\x89PNG\r\n\x1a\n not really a png")
+    (right / "broken.png").write_bytes(b"\x89PNG\r\n\x1a\n not really a png")
+    out = tmp_path / "out"
+    rc = main(["predict", str(saved_model), str(left), str(right), "--out", str(out)])
+    assert rc == 1
+    captured = capsys.readouterr()
+    assert "FAIL broken.png" in captured.err
+    assert "1 of 2 pairs written" in captured.out
+    assert (out / "tsukuba_disparity.npy").exists()
+
+
+def test_evaluate_bundled_writes_json(saved_model, tmp_path, capsys):
+    js = tmp_path / "m.json"
+    rc = main(["evaluate", str(saved_model), "--dataset", "bundled", "--max-disp", "16", "--downscale", "4",
+               "--json", str(js), "--quiet"])
+    assert rc == 0
+    data = json.loads(js.read_text())
+    assert len(data["per_image"]) == 7 and np.isfinite(data["summary"]["epe"])
+    assert "AUSE data" in capsys.readouterr().out
+
+
+def test_clear_errors(tmp_path, capsys):
+    assert main(["predict", str(tmp_path / "missing.bayesrisk"), "a.png", "b.png"]) == 2
+    assert "no bayesrisk file" in capsys.readouterr().err
+    assert main(["train", "--dataset", "kitti2015", "--root", str(tmp_path / "nope"), "--out", str(tmp_path / "o"),
+                 "--quiet"]) == 2
+    assert "kitti" in capsys.readouterr().err.lower()
+    with pytest.raises(SystemExit):
+        main(["predict", "m", "a", "b", "--formats", "jpg"])
+
+
+@pytest.mark.slow
+def test_demo_quick_writes_the_report(tmp_path):
+    out = tmp_path / "report"
+    assert main(["demo", "--quick", "--out", str(out), "--quiet"]) == 0
+    for name in ("report.md", "metrics.json", "metrics.csv", "model.bayesrisk", "figure_tsukuba.png",
+                 "sparsification_tsukuba.png"):
+        assert (out / name).exists(), name
+    results = json.loads((out / "metrics.json").read_text())
+    assert np.isfinite(results["ours"]["summary"]["epe"]) and np.isfinite(results["sgbm"]["summary"]["epe"])
+    assert main(["demo", "--quick", "--out", str(out), "--quiet"]) == 2  # refuses to overwrite
 
 
 @pytest.fixture
@@ -34,7 +121,67 @@ def _predict(model, pair, out, *extra):
     return main(["predict", str(model), str(pair[0]), str(pair[1]), "--out", str(out), *extra])
 
 
-# --------------------------------------------------------------------------- item 3 and --formats
+pytestmark = pytest.mark.filterwarnings("ignore:the .*-th neighbour still has")
+
+
+# --------------------------------------------------------------------------- predict over a folder with a corrupt pair; exit codes
+@pytest.fixture(scope="module")
+def folder_model(tmp_path_factory):
+    from bayesrisk.stereo import StereoUncertaintyPipeline, SyntheticStereo
+
+    torch.set_num_threads(1)
+    ds = SyntheticStereo(2, height=32, width=64, max_disp=16, seed=0)
+    pipe = StereoUncertaintyPipeline(max_disp=16, epochs=1, crop_size=None, nuq_pixels_per_image=20,
+                                     verbose=0).fit(ds)
+    return pipe.save(tmp_path_factory.mktemp("model") / "model.bayesrisk")
+
+
+def test_cli_predict_folder_goes_on_after_a_corrupt_pair(tmp_path, folder_model, capsys):
+    from bayesrisk.stereo.cli import main
+
+    left, right = tmp_path / "left", tmp_path / "right"
+    left.mkdir()
+    right.mkdir()
+    rng = np.random.default_rng(0)
+    for name in ("a.png", "b.png", "c.png"):
+        for d in (left, right):
+            cv2.imwrite(str(d / name), rng.integers(0, 256, (32, 48, 3), dtype=np.uint8))
+    (right / "b.png").write_bytes((right / "b.png").read_bytes()[:60])  # corrupt right view of b
+    cv2.imwrite(str(left / "d.png"), rng.integers(0, 256, (32, 48, 3), dtype=np.uint8))  # no right view
+    out = tmp_path / "out"
+    rc = main(["predict", str(folder_model), str(left), str(right), "--out", str(out), "--formats", "npy"])
+    err = capsys.readouterr().err
+    assert rc == 1
+    assert "FAIL b.png" in err and "b.png" in err.split("FAIL b.png", 1)[1].splitlines()[0]
+    assert "FAIL d.png" in err and "not found" in err
+    for stem in ("a", "c"):
+        d = np.load(out / f"{stem}_disparity.npy")
+        assert d.shape == (32, 48) and np.isfinite(d).all()
+    assert not list(out.glob("b_*")) and not list(out.glob("d_*"))
+    # rerun without --overwrite: existing outputs are not replaced silently
+    rc2 = main(["predict", str(folder_model), str(left / "a.png"), str(right / "a.png"), "--out", str(out),
+                "--formats", "npy"])
+    assert rc2 == 1 and "exists" in capsys.readouterr().err
+
+
+def test_cli_errors_exit_2(tmp_path, folder_model, capsys):
+    from bayesrisk.stereo.cli import main
+
+    assert main(["predict", str(tmp_path / "none.bayesrisk"), "a", "b", "--out", str(tmp_path)]) == 2
+    assert "none.bayesrisk" in capsys.readouterr().err
+    assert main(["evaluate", str(folder_model), "--dataset", "kitti2015", "--root", str(tmp_path / "x")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["predict", str(folder_model), "a", "b", "--formats", "tiff"])
+
+
+def test_dataset_without_root_shows_no_none_path():
+    with pytest.raises(sd.DatasetLayoutError) as err:
+        sd.make_dataset("kitti2015", None)
+    assert "None/" not in str(err.value) and "<root>/" in str(err.value) and "no root given" in str(err.value)
+
+
+# --------------------------------------------------------------------------- --formats
 @pytest.mark.parametrize("formats", [",", " , ", ""])
 def test_empty_formats_are_refused(saved_model, pair, tmp_path, formats, capsys):
     with pytest.raises(SystemExit) as exit_:
@@ -43,7 +190,7 @@ def test_empty_formats_are_refused(saved_model, pair, tmp_path, formats, capsys)
     assert not (tmp_path / "out").exists()
 
 
-# --------------------------------------------------------------------------- item 10
+# --------------------------------------------------------------------------- one existing output blocks the whole pair
 def test_one_existing_output_blocks_the_whole_pair(saved_model, pair, tmp_path, capsys):
     out = tmp_path / "out"
     out.mkdir()
@@ -115,7 +262,7 @@ def test_png_maps_have_a_colour_bar_and_a_fixed_scale_option(saved_model, pair, 
         _predict(saved_model, pair, tmp_path / "x", "--disp-range", "5", "1")
 
 
-# --------------------------------------------------------------------------- inputs before outputs
+# --------------------------------------------------------------------------- inputs checked before outputs are created
 def test_predict_checks_inputs_before_creating_the_folder(saved_model, pair, tmp_path, capsys):
     out = tmp_path / "new"
     assert main(["predict", str(saved_model), str(tmp_path / "nope.png"), str(pair[1]), "--out", str(out)]) == 2
@@ -133,8 +280,9 @@ def test_predict_checks_inputs_before_creating_the_folder(saved_model, pair, tmp
     assert "--out" in err and "is a file, expected a folder" in err and "Errno" not in err
 
 
-def test_model_path_that_is_a_directory(saved_model, pair, capsys):
-    assert main(["predict", str(saved_model.parent), str(pair[0]), str(pair[1])]) == 2
+def test_model_path_that_is_a_directory(tiny_pipeline, pair, tmp_path, capsys):
+    folder = tiny_pipeline.save(tmp_path / "models" / "model.bayesrisk").parent
+    assert main(["predict", str(folder), str(pair[0]), str(pair[1])]) == 2
     err = capsys.readouterr().err
     assert "is a directory, expected a bayesrisk file; did you mean" in err and "model.bayesrisk" in err
 
@@ -206,10 +354,9 @@ def test_every_option_has_help_and_version_is_printed(capsys):
     assert exit_.value.code == 0 and __version__ in capsys.readouterr().out
 
 
-# --------------------------------------------------------------------------- explicit split
+# --------------------------------------------------------------------------- explicit train / evaluation split
 def test_evaluation_on_training_scenes_is_refused(tiny_pipeline, tmp_path, capsys):
     from bayesrisk.stereo import StereoUncertaintyPipeline
-
     from bayesrisk.stereo.datasets import make_dataset
 
     pipe = StereoUncertaintyPipeline.load(tiny_pipeline.save(tmp_path / "m.bayesrisk"))
@@ -233,7 +380,7 @@ def test_evaluation_on_training_scenes_is_refused(tiny_pipeline, tmp_path, capsy
     assert "unknown bundled scene" in capsys.readouterr().err
 
 
-# --------------------------------------------------------------------------- item 1 through the CLI
+# --------------------------------------------------------------------------- resume through the CLI
 TRAIN = ["train", "--dataset", "bundled", "--scenes", "tsukuba,venus", "--downscale", "4", "--crop", "32", "64",
          "--max-disp", "32", "--epochs", "1", "--batch-size", "2", "--nuq-pixels", "10", "--quiet"]
 
@@ -274,10 +421,10 @@ def test_cli_resume_may_add_epochs(finished_run, tmp_path):
 
 
 def test_shipped_model_record_guards_its_training_scenes(tiny_pipeline, tmp_path, capsys):
-    """Issue 24, S3: the guard read only fit's record, not a recipe's provenance, so the shipped
+    """(docs/reliability.md S3) the guard read only fit's record, not a recipe's provenance, so the shipped
     model was evaluated on its own training scene Cloth3 without a word."""
-    from bayesrisk.stereo.cli import _training_overlap
     from bayesrisk.stereo import StereoUncertaintyPipeline
+    from bayesrisk.stereo.cli import _training_overlap
     from bayesrisk.stereo.datasets import make_dataset
 
     shipped = StereoUncertaintyPipeline.pretrained()
@@ -291,7 +438,7 @@ def test_shipped_model_record_guards_its_training_scenes(tiny_pipeline, tmp_path
         in capsys.readouterr().err
 
 
-# --------------------------------------------------------------------------- issue 24
+# --------------------------------------------------------------------------- folder stems, messages in the CLI's terms, devices
 def test_folder_stems_that_collide_are_refused(saved_model, pair, tmp_path, capsys):
     """S8: a.png and a.jpg would write the same outputs; refused before anything is written."""
     left, right = tmp_path / "L", tmp_path / "R"

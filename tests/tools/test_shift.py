@@ -185,7 +185,6 @@ def test_stereo_shift_quantities(tiny_pipeline, tiny_stereo, tmp_path, capsys):
     from bayesrisk.stereo.synthetic import SyntheticStereo
     from bayesrisk.stereo.tools import (shift_reference_from_dataset, shift_reference_from_embeddings,
                                         shift_report, shift_values)
-    from bayesrisk.stereo.uncertainty import project
 
     pipe = copy.deepcopy(tiny_pipeline)
     # a calibration whose model scale is 0 (as the shipped model's): the calibrated tau^2 map is 0,
@@ -307,7 +306,7 @@ def test_stereo_combined_shift_reference(tiny_pipeline, tiny_stereo):
         shift_reference_from_dataset(tiny_pipeline, held_out, quantity=("tau2", "tau2"))
 
 
-# ------------------------------------------------------------------ issue 24
+# ------------------------------------------------------------------ infinite values, parameters, ROC AUC
 def test_reference_refuses_infinite_values(reference_maps):
     """S1: +inf in the reference (NUQ with prior_count=0 far away) is refused at fit; a new
     image with inf values is scored as shifted, never NaN / "within the training range"."""
@@ -345,5 +344,5 @@ def test_reference_parameters_and_roc_auc_inputs_are_checked(reference_maps):
     ref = ShiftReference().fit(reference_maps)
     with pytest.raises(ValueError, match="names must be a sequence"):
         ref.score(reference_maps[:2], names="ab")
-    with pytest.raises(ValueError, match="NaN"):  # the library's roc_auc is sklearn's now (issue 25 §4)
+    with pytest.raises(ValueError, match="NaN"):  # sklearn's roc_auc_score refuses NaN itself
         roc_auc_score([0, 0, 1], [np.nan, 0.1, 0.5])

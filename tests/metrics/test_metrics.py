@@ -8,15 +8,18 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 import bayesrisk.metrics.sparsification as metrics_module
+from bayesrisk import metrics as M
 from bayesrisk.metrics import (
     ause_score,
     coverage_score,
     d1_error,
     epe,
+    get_scorer,
     mean_interval_width,
     mean_uncertainty,
     sparsification_curve,
 )
+from bayesrisk.nuq import NUQKernelRegressor
 
 QUARTERS = [0.0, 0.25, 0.5, 0.75]
 
@@ -367,3 +370,149 @@ def test_type_errors():
         ause_score([0.0, 1.0], [0.0, 1.0], ["a", "b"])
     with pytest.raises(TypeError, match="mask must be a boolean"):
         epe([0.0], [0.0], mask=[0.5])
+
+
+RNG = np.random.default_rng(0)
+
+
+X = RNG.normal(size=(40, 3))
+
+
+Y = X[:, 0] + 0.1 * RNG.normal(size=40)
+
+
+def _with(a, idx, value):
+    a = np.array(a, dtype=np.float64)
+    a[idx] = value
+    return a
+
+
+pytestmark = pytest.mark.filterwarnings("ignore:the .*-th neighbour still has")
+
+
+# --------------------------------------------------------------------------- bad inputs to the metrics and scorers
+A = RNG.normal(size=50)
+B = A + 0.1
+U = np.abs(RNG.normal(size=50)) + 0.01
+NAN_A = _with(A, 0, np.nan)
+
+
+@pytest.mark.parametrize("fn", [M.epe, M.d1_error])
+def test_error_metrics_bad_inputs(fn):
+    with pytest.raises(ValueError, match="y_pred contains NaN or infinite values at 1 of 50"):
+        fn(A, NAN_A)
+    with pytest.raises(ValueError, match="y_true contains NaN or infinite"):
+        fn(_with(A, 3, np.inf), B)
+    with pytest.raises(ValueError, match=r"shape mismatch: y_pred has shape \(49,\) but y_true has shape \(50,\)"):
+        fn(A, B[:-1])
+    with pytest.raises(ValueError, match="no valid entries: y_true is empty"):
+        fn(A[:0], B[:0])
+    with pytest.raises(ValueError, match="no valid entries: mask selects nothing"):
+        fn(A, B, mask=np.zeros(50, bool))
+    with pytest.raises(TypeError, match="y_true must be a numeric array, got dtype object"):
+        fn(A.astype(object), B)
+    with pytest.raises(TypeError, match="y_true must be a numeric array, got dtype <U1"):
+        fn(np.array(["a"] * 50), B)
+    with pytest.raises(TypeError, match="mask must be a boolean array"):
+        fn(A, B, mask=np.ones(50))
+    # NaN under a False mask is fine: the documented way to exclude unknown ground truth
+    assert np.isfinite(fn(NAN_A, B, mask=~np.isnan(NAN_A)))
+    assert np.isfinite(fn(A.astype(np.float16), B.astype(np.float16)))
+
+
+def test_ause_bad_inputs():
+    with pytest.raises(ValueError, match="uncertainty contains NaN at 1 of 50"):
+        M.ause_score(A, B, NAN_A)
+    with pytest.raises(ValueError, match=r"shape mismatch: uncertainty has shape \(3,\)"):
+        M.ause_score(A, B, U[:3])
+    with pytest.raises(ValueError, match="no valid entries"):
+        M.ause_score(A[:0], B[:0], U[:0])
+    # documented: +inf uncertainty is allowed (ranked most uncertain); one sample and constant errors give 0
+    assert np.isfinite(M.ause_score(A, B + RNG.normal(size=50), _with(U, 0, np.inf)))
+    assert M.ause_score(A[:1], B[:1], U[:1]) == 0.0
+    assert M.ause_score(A, A, U) == 0.0
+
+
+def test_interval_metrics_bad_inputs():
+    with pytest.raises(ValueError, match="y_true contains NaN or infinite"):
+        M.coverage_score(NAN_A, B - 1, B + 1)
+    with pytest.raises(ValueError, match="lower > upper at 50 of 50"):
+        M.coverage_score(A, B + 1, B - 1)
+    with pytest.raises(ValueError, match=r"shape mismatch: upper has shape \(2,\)"):
+        M.coverage_score(A, B, B[:2])
+    with pytest.raises(ValueError, match="lower contains NaN"):
+        M.mean_interval_width(NAN_A, B)
+    with pytest.raises(ValueError, match="uncertainty has 50 negative values"):
+        M.mean_uncertainty(-U)
+    with pytest.raises(ValueError, match="uncertainty contains NaN"):
+        M.mean_uncertainty(NAN_A)
+
+
+@pytest.mark.parametrize("scorer", ["ause_total", "ause_model", "coverage95", "calibration95", "interval_width95"])
+def test_scorers_reject_nan_targets(scorer):
+    try:
+        s = get_scorer(scorer)
+    except (KeyError, ValueError):
+        pytest.skip(f"no scorer {scorer!r}")
+    est = NUQKernelRegressor(n_neighbors=5).fit(X, Y)
+    if scorer.startswith("interval_width"):  # documented: y is not used by the width scorer
+        assert np.isfinite(s(est, X, _with(Y, 0, np.nan)))
+        return
+    with pytest.raises(ValueError, match="NaN"):
+        s(est, X, _with(Y, 0, np.nan))
+    with pytest.raises(ValueError, match="shape mismatch|inconsistent"):
+        s(est, X, Y[:-1])
+
+
+# --------------------------------------------------------------------------- properties on continuous data: invariance, bounds, weighted coverage
+finite = st.floats(-1e3, 1e3, allow_nan=False, allow_infinity=False, width=64)
+
+
+@st.composite
+def continuous_problems(draw):
+    n = draw(st.integers(2, 60))
+    y = draw(arrays(np.float64, n, elements=finite))
+    p = draw(arrays(np.float64, n, elements=finite))
+    # uncertainties on a grid: transforms that are strictly monotone in exact arithmetic stay
+    # strictly monotone in floating point (no two values collapse to one)
+    u = draw(arrays(np.float64, n, elements=st.integers(-400, 400).map(lambda k: k / 8)))
+    perm = np.array(draw(st.permutations(range(n))))
+    return y, p, u, perm
+
+
+@settings(max_examples=60, deadline=None)
+@given(continuous_problems())
+def test_ause_invariant_to_monotone_transforms_and_permutations(prob):
+    y, p, u, perm = prob
+    base = ause_score(y, p, u)
+    assert np.isfinite(base)
+    assert ause_score(y[perm], p[perm], u[perm]) == pytest.approx(base, rel=1e-9, abs=1e-12)
+    for f in (lambda v: np.exp(v / 10), lambda v: 3 * v + 7, lambda v: np.arctan(v / 10), lambda v: v ** 3):
+        assert ause_score(y, p, f(u)) == pytest.approx(base, rel=1e-9, abs=1e-12)
+
+
+@settings(max_examples=60, deadline=None)
+@given(continuous_problems(), st.booleans())
+def test_ause_bounds(prob, normalize):
+    """0 <= AUSE <= the area under the curve itself, which is <= max|e| / mean|e| when normalised."""
+    y, p, u, _ = prob
+    err = np.abs(p - y)
+    res = sparsification_curve(y, p, u, normalize=normalize)
+    ause = ause_score(y, p, u, normalize=normalize)
+    assert ause >= -1e-12
+    assert np.all(res.curve >= res.oracle - 1e-9)
+    if err.max() > 0:
+        bound = err.max() / err.mean() if normalize else err.max()
+        assert ause <= bound + 1e-9
+        assert np.all(res.curve <= bound * (1 + 1e-9))
+        if normalize:
+            assert res.curve[0] == pytest.approx(1.0)
+
+
+@settings(max_examples=60, deadline=None)
+@given(arrays(np.float64, st.integers(1, 30), elements=finite), st.floats(0, 100), st.floats(0, 100),
+       st.integers(0, 2**31 - 1))
+def test_weighted_coverage_in_unit_interval(y, shift, width, seed):
+    w = np.random.default_rng(seed).random(len(y)) + 1e-3
+    cov = coverage_score(y, y - shift, y - shift + width, sample_weight=w)
+    assert 0.0 <= cov <= 1.0

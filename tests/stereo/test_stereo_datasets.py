@@ -1,5 +1,6 @@
 """Datasets on tiny fake trees in the official layouts, errors, and the bundled scenes."""
 import json
+import os
 
 import cv2
 import numpy as np
@@ -8,8 +9,14 @@ import torch
 
 from bayesrisk.stereo import datasets as sd
 from bayesrisk.stereo import io
-from bayesrisk.stereo.transforms import (PhotometricAugment, downscale_sample, pad_sample,
-                                         pad_to_multiple, random_crop, unpad)
+from bayesrisk.stereo.transforms import (
+    PhotometricAugment,
+    downscale_sample,
+    pad_sample,
+    pad_to_multiple,
+    random_crop,
+    unpad,
+)
 
 H, W = 12, 20
 
@@ -251,3 +258,100 @@ def test_transforms_contract():
     assert not torch.equal(aug["left"], full["left"]) and torch.equal(aug["disparity"], full["disparity"])
     c = random_crop(full, (400, 500), np.random.default_rng(0))  # larger than the image: padded
     assert c["left"].shape == (3, 400, 500) and not c["valid"][-17:].any()
+
+
+# --------------------------------------------------------------------------- dataset roots with missing, deleted or mismatched files
+H, W = 12, 20
+
+
+def _kitti_tree(root, n=2, value=256 * 5):
+    for i in range(n):
+        for d in ("image_2", "image_3"):
+            p = root / "training" / d / f"{i:06d}_10.png"
+            p.parent.mkdir(parents=True, exist_ok=True)
+            cv2.imwrite(str(p), np.random.default_rng(i).integers(0, 256, (H, W, 3), dtype=np.uint8))
+        p = root / "training" / "disp_occ_0" / f"{i:06d}_10.png"
+        p.parent.mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(p), np.full((H, W), value, np.uint16))
+
+
+def test_kitti_missing_right_image_named(tmp_path):
+    _kitti_tree(tmp_path)
+    os.remove(tmp_path / "training" / "image_3" / "000001_10.png")
+    with pytest.raises(sd.DatasetLayoutError, match=r"right image .*image_3/000001_10\.png missing"):
+        sd.KITTI2015(tmp_path)
+
+
+def test_kitti_missing_ground_truth_named(tmp_path):
+    _kitti_tree(tmp_path)
+    os.remove(tmp_path / "training" / "disp_occ_0" / "000001_10.png")
+    try:
+        ds = sd.KITTI2015(tmp_path)
+    except sd.DatasetLayoutError as err:
+        assert "disp_occ_0" in str(err) and "000001_10" in str(err)
+    else:  # documented alternative: pairs without GT are skipped; the other one stays usable
+        assert len(ds) == 1 and ds.names == ["000000_10"]
+
+
+def test_kitti_file_deleted_after_listing_named(tmp_path):
+    _kitti_tree(tmp_path)
+    ds = sd.KITTI2015(tmp_path)
+    os.remove(tmp_path / "training" / "image_3" / "000001_10.png")
+    with pytest.raises(FileNotFoundError, match=r"image_3/000001_10\.png"):
+        ds[1]
+
+
+def test_kitti_left_right_size_mismatch_named(tmp_path):
+    _kitti_tree(tmp_path)
+    cv2.imwrite(str(tmp_path / "training" / "image_3" / "000000_10.png"), np.zeros((H - 2, W, 3), np.uint8))
+    with pytest.raises((ValueError, io.StereoFileError), match=r"000000_10.*(size|shape)"):
+        sd.KITTI2015(tmp_path)[0]
+
+
+def test_kitti_gt_size_mismatch_named(tmp_path):
+    _kitti_tree(tmp_path)
+    cv2.imwrite(str(tmp_path / "training" / "disp_occ_0" / "000000_10.png"), np.zeros((H, W - 4), np.uint16))
+    with pytest.raises((ValueError, io.StereoFileError), match=r"000000_10.*(size|shape)"):
+        sd.KITTI2015(tmp_path)[0]
+
+
+def test_kitti_gray_right_is_expanded(tmp_path):
+    """Documented: gray images are read as three equal channels, so a gray view still loads."""
+    _kitti_tree(tmp_path)
+    cv2.imwrite(str(tmp_path / "training" / "image_3" / "000000_10.png"), np.zeros((H, W), np.uint8))
+    s = sd.KITTI2015(tmp_path)[0]
+    assert s["right"].shape == s["left"].shape == (3, H, W)
+
+
+def test_sceneflow_nonfinite_and_negative_gt_are_invalid(tmp_path):
+    """Non-finite or negative disparities in a dataset never reach training as valid pixels."""
+    ft = tmp_path / "FlyingThings3D"
+    for side in ("left", "right"):
+        p = ft / "frames_finalpass" / "TRAIN" / "A" / "0000" / side / "0000.png"
+        p.parent.mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(p), np.zeros((H, W, 3), np.uint8))
+    d = np.full((H, W), 5.0, np.float32)
+    d[0, 0], d[0, 1], d[0, 2], d[0, 3] = np.nan, np.inf, -3.0, 40.0
+    p = ft / "disparity" / "TRAIN" / "A" / "0000" / "left" / "0000.pfm"
+    p.parent.mkdir(parents=True)
+    io.write_pfm(p, d)
+    s = sd.SceneFlow(tmp_path, max_disp=32)[0]
+    v, disp = s["valid"], s["disparity"]
+    assert not v[0, :4].any() and v[1:].all() and v[0, 4:].all()
+    assert torch.isfinite(disp).all() and (disp[0, :3] == 0).all()
+    assert disp[0, 3] == 40  # known but >= max_disp: kept, marked invalid
+
+
+def test_middlebury_missing_files_named(tmp_path):
+    scene = tmp_path / "trainingQ" / "Adirondack"
+    scene.mkdir(parents=True)
+    cv2.imwrite(str(scene / "im0.png"), np.zeros((H, W, 3), np.uint8))
+    with pytest.raises((sd.DatasetLayoutError, FileNotFoundError), match=r"im1\.png"):
+        sd.make_dataset("middlebury", tmp_path)[0]
+
+
+def test_unknown_dataset_and_missing_root(tmp_path):
+    with pytest.raises(ValueError, match=r"unknown dataset 'kitty'"):
+        sd.make_dataset("kitty", tmp_path)
+    with pytest.raises(sd.DatasetLayoutError, match=r"does not exist"):
+        sd.make_dataset("sceneflow", tmp_path / "nowhere")
