@@ -49,8 +49,8 @@ class Variant(RegressorMixin, BaseEstimator):
     variance is the data part); ``k``: NUQ neighbours on the residuals, or "mse" to choose
     among 20/50/100/200 by held-out squared error of b; ``ratio``: the "knn" rule's ratio."""
 
-    def __init__(self, regressor=None, part="target", data="r", prior_count=1e-3, ratio=0.03, k=20):
-        self.regressor = regressor
+    def __init__(self, estimator=None, *, part="target", data="r", prior_count=1e-3, ratio=0.03, k=20):
+        self.estimator = estimator
         self.part = part
         self.data = data
         self.prior_count = prior_count
@@ -61,10 +61,10 @@ class Variant(RegressorMixin, BaseEstimator):
         return NUQKernelRegressor(prior_count=self.prior_count, n_neighbors=k)
 
     def fit(self, X, y):
-        self.reg_ = clone(self.regressor).fit(X, y)
+        self.reg_ = clone(self.estimator).fit(X, y)
         self.nuq_y_ = NUQKernelRegressor(prior_count=self.prior_count).fit(X, y)
         if self.part != "target":
-            r = cross_val_predict(clone(self.regressor), X, y, cv=KFold(5, shuffle=True, random_state=0)) - y
+            r = cross_val_predict(clone(self.estimator), X, y, cv=KFold(5, shuffle=True, random_state=0)) - y
             k = self.k
             if k == "mse":
                 folds = list(KFold(5, shuffle=True, random_state=1).split(X))
