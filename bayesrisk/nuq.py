@@ -407,6 +407,12 @@ class NUQKernelRegressor(ArraySizeMixin, RegressorMixin, BaseEstimator):
         -------
         self : NUQKernelRegressor
         """
+        return self._fit(X, y, sample_weight)
+
+    def _fit(self, X, y, sample_weight=None, state=None):
+        """:meth:`fit`; with ``state`` (:meth:`_fit_state` of an estimator with these parameters
+        fitted on the same X and y) the "knn" bandwidth factor and the neighbour index are
+        taken from it instead of being searched and built (a model file's stored NUQ)."""
         validate_params(self)
         X_in = X
         X, y = validate_data(self, X, y, dtype=np.float64, y_numeric=True, reset=True)
@@ -445,6 +451,17 @@ class NUQKernelRegressor(ArraySizeMixin, RegressorMixin, BaseEstimator):
         self.y_mean_ = float(np.average(self._y, weights=w))
         self.y_var_ = float(np.average((self._y - self.y_mean_) ** 2, weights=w))
         self.n_samples_fit_ = n
+        knn_rule = isinstance(self.bandwidth, str) and self.bandwidth == "knn"
+        self._knn_factor_value = None
+        if state is not None:
+            state = _check_fit_state(state, knn_rule)
+            if state["rule_scale"].shape != scale.shape or not np.allclose(scale, state["rule_scale"], rtol=1e-9,
+                                                                           atol=0):
+                raise ValueError("the stored NUQ state was fitted on other data: its bandwidth differs from the "
+                                 "one of these training points")
+            # the stored values, not the recomputed ones: numpy's sums may differ in the last bit
+            # with the memory alignment of X, and the stored ones give the saved estimator exactly
+            scale = state["rule_scale"].copy()
         if X_in is not None and (np.may_share_memory(X, X_in) or not X.flags.c_contiguous):
             Xs = np.divide(X, scale, out=np.empty(X.shape))  # one C-ordered copy
         else:  # X is our own float64 copy: scale it in place (saves N*d*8 bytes)
@@ -457,13 +474,19 @@ class NUQKernelRegressor(ArraySizeMixin, RegressorMixin, BaseEstimator):
                 f"the bandwidth-scaled features reach |x/h| = {top:.3g}: squared distances "
                 "would overflow float64; use a larger bandwidth or rescale the features"
             )
-        knn_rule = isinstance(self.bandwidth, str) and self.bandwidth == "knn"
-        self._fit_index(Xs, exact=knn_rule)
         if knn_rule:
-            factor = self._knn_factor()
+            if state is None:
+                self._fit_index(Xs, exact=True)
+                factor = self._knn_factor()
+            else:
+                factor = state["knn_factor"]
+            self._knn_factor_value = factor
+            self._rule_scale = scale.copy()
             scale = scale * factor
             Xs /= factor
-            self._fit_index(Xs)
+        self._fit_index(Xs, index_state=None if state is None else state["index"])
+        if not knn_rule:
+            self._rule_scale = scale.copy()
         self.bandwidth_ = scale
         self.truncation_ratio_ = self._truncation_diagnostic()
         if self.truncation_ratio_ > TRUNCATION_WARN_THRESHOLD:
@@ -478,16 +501,35 @@ class NUQKernelRegressor(ArraySizeMixin, RegressorMixin, BaseEstimator):
             )
         return self
 
-    def _fit_index(self, Xs, exact=False):
+    def _fit_index(self, Xs, exact=False, index_state=None):
         """Build ``neighbors_`` on the scaled features; ``exact``: an exact brute force
         instead of an approximate backend (the "knn" rule's first pass: its 256 diagnostic
-        searches need the true neighbours, and the index is rebuilt after rescaling)."""
+        searches need the true neighbours, and the index is rebuilt after rescaling);
+        ``index_state``: a stored index of a backend that can restore one (``restore``)."""
         self._X_scaled = Xs
         self.neighbors_ = make_neighbors(self.algorithm, device=self.device, n_jobs=self.n_jobs,
                                          n_features=Xs.shape[1])
         if exact and _is_approximate(self.neighbors_):
             self.neighbors_ = TorchBruteForce(device=self.device, n_jobs=self.n_jobs)
-        self.neighbors_.fit(Xs)
+        if index_state is not None and hasattr(self.neighbors_, "restore"):
+            self.neighbors_.restore(Xs, index_state)
+        else:
+            self.neighbors_.fit(Xs)
+
+    #: version of :meth:`_fit_state`'s layout
+    FIT_STATE_VERSION = 1
+
+    def _fit_state(self):
+        """What :meth:`_fit` needs to skip the bandwidth search and the index build, as plain
+        values: ``{"version", "knn_factor" (float or None), "rule_scale" (d,) float64 (the
+        bandwidth before the "knn" factor), "index" (the backend's ``index_state()`` or None)}``, or None (an estimator unpickled from an
+        older version). For a model file (versioned; a file without it refits)."""
+        check_is_fitted(self)
+        if not hasattr(self, "_rule_scale"):  # unpickled from a version before the state existed
+            return None
+        index = self.neighbors_.index_state() if hasattr(self.neighbors_, "index_state") else None
+        return {"version": self.FIT_STATE_VERSION, "knn_factor": getattr(self, "_knn_factor_value", None),
+                "rule_scale": np.asarray(self._rule_scale, dtype=np.float64).copy(), "index": index}
 
     def _diagnostic_neighbors(self):
         """Squared distances and indices of the k+1 neighbours of up to 256 training
@@ -720,6 +762,19 @@ class NUQKernelRegressor(ArraySizeMixin, RegressorMixin, BaseEstimator):
             sq, _ = self._search(Q, int(k))
             out[s:s + len(Q)] = np.sqrt(np.maximum(sq[:, -1], 0.0))
         return out
+
+
+def _check_fit_state(state, knn_rule):
+    """A :meth:`NUQKernelRegressor._fit_state` dict checked (ValueError naming what is wrong)."""
+    if not isinstance(state, dict) or state.get("version") != NUQKernelRegressor.FIT_STATE_VERSION:
+        raise ValueError(f"unsupported NUQ fit state (version {state.get('version') if isinstance(state, dict) else None!r}, "
+                         f"expected {NUQKernelRegressor.FIT_STATE_VERSION})")
+    factor = state.get("knn_factor")
+    if knn_rule and not (isinstance(factor, Real) and not isinstance(factor, bool) and math.isfinite(factor)
+                         and factor > 0):
+        raise ValueError(f"the NUQ fit state of a bandwidth='knn' estimator needs a positive knn_factor, got {factor!r}")
+    rule_scale = np.asarray(state.get("rule_scale"), dtype=np.float64)
+    return dict(state, knn_factor=None if factor is None else float(factor), rule_scale=rule_scale)
 
 
 def _check_log_weights(log_w, kernel):

@@ -512,3 +512,46 @@ def test_nuq_duplicate_points_and_constant_target():
         warnings.simplefilter("ignore")
         u = NUQKernelRegressor(bandwidth=1e-3).fit(X, y).predict_uncertainty(np.vstack([X[:2], X[:2] + 1]))
     assert np.allclose(u.mean, 4.0) and np.isfinite(u.model).all() and (u.model >= 0).all()
+
+
+# --------------------------------------------------------------------------- a stored fit state (model files)
+@pytest.mark.parametrize("algorithm", ["torch-ivf", "torch"])
+def test_fit_state_restores_the_same_estimator(algorithm, monkeypatch):
+    from bayesrisk.neighbors import TorchIVF
+
+    rng = np.random.default_rng(3)
+    X = rng.normal(size=(3000, 8)) * rng.uniform(0.5, 2.0, size=8)
+    y = X[:, 0] + 0.1 * rng.normal(size=len(X))
+    Q = rng.normal(size=(500, 8))
+    fitted = NUQKernelRegressor(algorithm=algorithm).fit(X, y)
+    state = fitted._fit_state()
+    assert state["knn_factor"] > 0 and (state["index"] is None) == (algorithm == "torch")
+    restored = clone(fitted)
+    monkeypatch.setattr(NUQKernelRegressor, "_knn_factor", lambda self: pytest.fail("the bandwidth search ran"))
+    monkeypatch.setattr(TorchIVF, "_kmeans", lambda self, *a: pytest.fail("the k-means ran"))
+    restored._fit(X, y, state=state)
+    np.testing.assert_array_equal(restored.bandwidth_, fitted.bandwidth_)
+    assert restored.truncation_ratio_ == fitted.truncation_ratio_
+    a, b = fitted.predict_uncertainty(Q), restored.predict_uncertainty(Q)
+    np.testing.assert_array_equal(a.model, b.model)
+    np.testing.assert_array_equal(a.mean, b.mean)
+    if algorithm == "torch-ivf":
+        np.testing.assert_array_equal(fitted.neighbors_._slots, restored.neighbors_._slots)
+
+
+def test_fit_state_of_other_data_or_broken_is_refused():
+    rng = np.random.default_rng(4)
+    X = rng.normal(size=(2000, 6))
+    y = X[:, 0]
+    fitted = NUQKernelRegressor(algorithm="torch-ivf").fit(X, y)
+    state = fitted._fit_state()
+    with pytest.raises(ValueError, match="fitted on other data"):
+        clone(fitted)._fit(2.0 * X, y, state=state)
+    slots = state["index"]["slots"].copy()
+    slots[0, 0] = slots[0, 1]                                   # one point twice, one missing
+    with pytest.raises(ValueError, match="does not partition"):
+        clone(fitted)._fit(X, y, state=dict(state, index=dict(state["index"], slots=slots)))
+    with pytest.raises(ValueError, match="unsupported NUQ fit state"):
+        clone(fitted)._fit(X, y, state=dict(state, version=99))
+    with pytest.raises(ValueError, match="unsupported TorchIVF index state"):
+        clone(fitted)._fit(X, y, state=dict(state, index=dict(state["index"], version=99)))

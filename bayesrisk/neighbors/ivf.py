@@ -96,28 +96,14 @@ class TorchIVF:
                 raise ValueError(f"{name} must be an integer >= {lowest}, got {v!r}")
 
     def fit(self, X):
+        Xc = self._prepare(X)
+        if self._exact_only:
+            return self
         import torch
 
-        self._check_params()
-        X = np.ascontiguousarray(X, dtype=np.float64)
-        self.n_samples_, self.n_features_ = n, d = X.shape
-        self._X = X
-        self._exact = None
-        self._center = X.mean(axis=0)
-        Xc = X - self._center
-        self._max_norm = float(np.sqrt(np.einsum("ij,ij->i", Xc, Xc).max())) if n else 0.0
-        if not np.isfinite(self._max_norm):
-            raise ValueError(
-                "the (bandwidth-scaled) features are too large for a squared distance in "
-                "float64; rescale them or use a larger bandwidth"
-            )
-        self._exact_only = self._max_norm ** 2 >= _FLOAT32_SAFE_KEY
-        if self._exact_only:  # a float32 key would overflow: exact search for every query
-            self._exact = TorchBruteForce(device=self.device, n_jobs=self.n_jobs).fit(X)
-            return self
-        dev = torch.device(self.device)
+        n = self.n_samples_
         nlist = self._resolved_nlist(n)
-        Xt = torch.as_tensor(Xc.astype(np.float32), device=dev)
+        Xt = torch.as_tensor(Xc.astype(np.float32), device=torch.device(self.device))
         labels = self._assign(Xt, self._kmeans(Xt, nlist)).cpu().numpy()
         g = self._GROUP
         cap = max(g, -(-int(np.ceil(self._CAP_FACTOR * n / nlist)) // g) * g)
@@ -131,22 +117,93 @@ class TorchIVF:
                 cells.extend(np.array_split(rows, -(-len(rows) // cap)))
             elif len(rows):
                 cells.append(rows)
-        self.nlist_ = len(cells)
-        self.slot_ = cap
-        pad = np.full((self.nlist_, cap), -1, dtype=np.int64)  # slot position -> point (-1: none)
+        pad = np.full((len(cells), cap), -1, dtype=np.int64)  # slot position -> point (-1: none)
         for c, rows in enumerate(cells):
             pad[c, :len(rows)] = rows
+        self._build(Xc, pad)
+        return self
+
+    def _prepare(self, X):
+        """Store X (float64) and its centring; returns the centred points."""
+        self._check_params()
+        X = np.ascontiguousarray(X, dtype=np.float64)
+        self.n_samples_, self.n_features_ = n, _ = X.shape
+        self._X = X
+        self._exact = None
+        self._center = X.mean(axis=0)
+        Xc = X - self._center
+        self._max_norm = float(np.sqrt(np.einsum("ij,ij->i", Xc, Xc).max())) if n else 0.0
+        if not np.isfinite(self._max_norm):
+            raise ValueError(
+                "the (bandwidth-scaled) features are too large for a squared distance in "
+                "float64; rescale them or use a larger bandwidth"
+            )
+        self._exact_only = self._max_norm ** 2 >= _FLOAT32_SAFE_KEY
+        if self._exact_only:  # a float32 key would overflow: exact search for every query
+            self._exact = TorchBruteForce(device=self.device, n_jobs=self.n_jobs).fit(X)
+        return Xc
+
+    def _build(self, Xc, pad):
+        """The search structures from the (n_cells, slot) table ``pad`` of point indices (-1: empty)."""
+        import torch
+
+        dev = torch.device(self.device)
+        d = Xc.shape[1]
+        self.nlist_, cap = pad.shape
+        self.slot_ = cap
         self._slots = pad.reshape(-1)
         aug = np.zeros((self.nlist_ * cap, d + 1), dtype=np.float32)
         aug[:, -1] = np.inf  # empty positions: key +inf for any query (its last entry is 1)
         filled = self._slots >= 0
         aug[filled] = _float32_aug(Xc[self._slots[filled]].astype(np.float32))
         self._Xaug = torch.as_tensor(aug, device=dev).view(self.nlist_, cap, d + 1)
-        centroids = np.stack([Xc[rows].mean(axis=0) for rows in cells]).astype(np.float32)
+        centroids = np.stack([Xc[rows[rows >= 0]].mean(axis=0) for rows in pad]).astype(np.float32)
+        g = self._GROUP
         caug = np.zeros((-(-self.nlist_ // g) * g, d + 1), dtype=np.float32)  # padded: key +inf
         caug[:, -1] = np.inf
         caug[:self.nlist_] = _float32_aug(centroids)
         self._Caug = torch.as_tensor(caug, device=dev)
+
+    # ------------------------------------------------------------------ a stored index
+    #: version of :meth:`index_state`'s layout (a model file stores it with the index)
+    INDEX_STATE_VERSION = 1
+
+    def index_state(self):
+        """The fitted cell layout as plain arrays, for storing in a model file: ``{"version",
+        "backend": "TorchIVF", "slots": (n_cells, slot) int32 point indices (-1: empty)}``; None when the index is an
+        exact search (features too large for a float32 key). :meth:`restore` rebuilds the same
+        index from it and the same points without the k-means."""
+        if getattr(self, "_exact_only", True) or not hasattr(self, "_slots"):
+            return None
+        return {"version": self.INDEX_STATE_VERSION, "backend": "TorchIVF",
+                "slots": self._slots.reshape(self.nlist_, self.slot_).astype(np.int32)}
+
+    def restore(self, X, state):
+        """Fit on X with the cells of ``state`` (:meth:`index_state` of an index fitted on the
+        same X) instead of the k-means: the same index as that fit, in a fraction of its time.
+        ValueError if ``state`` does not describe a partition of X's rows (a wrong version,
+        shape or index); the search parameters (``nprobe``, ...) are this object's."""
+        if (not isinstance(state, dict) or state.get("backend", "TorchIVF") != "TorchIVF"
+                or state.get("version") != self.INDEX_STATE_VERSION):
+            raise ValueError(f"unsupported TorchIVF index state (version "
+                             f"{state.get('version') if isinstance(state, dict) else None!r}, "
+                             f"expected {self.INDEX_STATE_VERSION})")
+        pad = np.asarray(state.get("slots"))
+        n = len(X)
+        if pad.ndim != 2 or pad.shape[1] < 1 or pad.dtype.kind not in "iu":
+            raise ValueError(f"the TorchIVF index state needs a 2-D integer 'slots' table, got {pad.shape}")
+        pad = pad.astype(np.int64)
+        filled = pad[pad >= 0]
+        if pad.min(initial=0) < -1 or len(filled) != n or (n and (filled.max() >= n or
+                                                            np.bincount(filled, minlength=n).max() != 1)):
+            raise ValueError(f"the TorchIVF index state does not partition the {n} points "
+                             f"(it holds {len(filled)} entries)")
+        if (pad[:, 0] < 0).any():
+            raise ValueError("the TorchIVF index state has an empty cell")
+        Xc = self._prepare(X)
+        if self._exact_only:
+            return self
+        self._build(Xc, pad)
         return self
 
     def _assign(self, T, C, block=16384):

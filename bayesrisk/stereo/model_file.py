@@ -8,6 +8,13 @@ A model file is one checked file (:mod:`bayesrisk.persistence`, kind ``PIPELINE_
 - with a fitted NUQ: ``nuq_class``, ``nuq_params`` (JSON), ``nuq_X`` (n, E) (float16 when
   projected: exact by construction), ``nuq_y`` (n,), and ``embedding_projection`` (tensors
   ``mean``, ``components``) with ``nuq_components``;
+- with a fitted :class:`~bayesrisk.nuq.NUQKernelRegressor` (files written since issue 23)
+  ``nuq_state``: what its fit computed beyond the stored embeddings, so that a load does not
+  search the bandwidth and build the neighbour index again: ``meta`` (JSON: ``version``
+  :data:`NUQ_STATE_VERSION`, ``knn_factor``, ``index`` = the backend's index-state version and
+  name or null), ``rule_scale`` (E,) float64 (NUQ's bandwidth before the "knn" factor) and,
+  for a ``TorchIVF`` index, ``slots`` (n_cells, slot) int32 (its k-means cells). Files without it (older ones) refit NUQ at load
+  as before; a file with a ``nuq_state`` of another version refits too;
 - with a calibration: ``calibration`` (JSON, without the scores) and ``calibration_scores``;
 - ``training_data`` (JSON or null): the record of what the network was trained on (below).
 
@@ -44,6 +51,8 @@ PRETRAINED_DIR = Path(__file__).resolve().parent / "data" / "pretrained"
 DEFAULT_PRETRAINED = "real-v1"
 #: Keys of the training record that name the training pairs (the evaluation-overlap check).
 OVERLAP_KEYS = ("dataset", "names")
+#: Layout version of the payload's ``nuq_state`` (module doc).
+NUQ_STATE_VERSION = 1
 #: Fitted attributes a pipeline without a fitted NUQ or calibration has set to None.
 _EMPTY_STAGES = ("nuq_", "nuq_train_embeddings_", "nuq_train_targets_", "nuq_search_", "embedding_projection_",
                  "calibration_")
@@ -126,11 +135,71 @@ def build_payload(pipe) -> dict:
         })
         if projection is not None:
             payload["embedding_projection"] = {k: torch.from_numpy(v) for k, v in projection.items()}
+        state = _nuq_state(pipe.nuq_)
+        if state is not None:
+            payload["nuq_state"] = state
     calibration = getattr(pipe, "calibration_", None)
     if calibration is not None:
         payload["calibration"] = json.dumps({k: v for k, v in calibration.items() if k != "scores"})
         payload["calibration_scores"] = torch.from_numpy(calibration["scores"])
     return payload
+
+
+def _nuq_state(nuq):
+    """The payload's ``nuq_state`` of a fitted NUQ (None for another estimator)."""
+    if not isinstance(nuq, NUQKernelRegressor):
+        return None
+    state = nuq._fit_state()
+    if state is None:
+        return None
+    index = state["index"]
+    meta = {"version": NUQ_STATE_VERSION, "fit_state_version": state["version"], "knn_factor": state["knn_factor"],
+            "index": None if index is None else {k: v for k, v in index.items() if k != "slots"}}
+    out = {"meta": json.dumps(meta), "rule_scale": torch.from_numpy(state["rule_scale"])}
+    if index is not None:
+        out["slots"] = torch.from_numpy(np.ascontiguousarray(index["slots"], dtype=np.int32))
+    return out
+
+
+def _check_nuq_state(entry, bad):
+    """The decoded ``nuq_state`` entry (a fit state for ``NUQKernelRegressor._fit``), or None
+    for a version this bayesrisk does not know (the NUQ is then refitted)."""
+    if not isinstance(entry, dict) or not isinstance(entry.get("meta"), str):
+        raise bad("nuq_state", "must be a dict with a JSON string 'meta'")
+    try:
+        meta = json.loads(entry["meta"])
+    except json.JSONDecodeError as exc:
+        raise bad("nuq_state", f"has a 'meta' that is not valid JSON ({exc})") from None
+    if not isinstance(meta, dict):
+        raise bad("nuq_state", "must hold a JSON object in 'meta'")
+    if meta.get("version") != NUQ_STATE_VERSION or meta.get("fit_state_version") != NUQKernelRegressor.FIT_STATE_VERSION:
+        return None
+    rule_scale = entry.get("rule_scale")
+    if not torch.is_tensor(rule_scale) or rule_scale.ndim != 1:
+        raise bad("nuq_state", "needs a 1-D tensor 'rule_scale'")
+    index = meta.get("index")
+    if index is not None:
+        if not isinstance(index, dict) or not torch.is_tensor(entry.get("slots")) or entry["slots"].ndim != 2:
+            raise bad("nuq_state", "with an index needs an object 'index' and a 2-D tensor 'slots'")
+        index = dict(index, slots=entry["slots"].numpy())
+    return {"version": meta["fit_state_version"], "knn_factor": meta.get("knn_factor"),
+            "rule_scale": rule_scale.numpy().astype(np.float64), "index": index}
+
+
+def _restore_nuq(nuq, X, y, state, path):
+    """``nuq`` fitted on X, y: from the stored ``state`` when there is one (no bandwidth
+    search, no index build), else refitted as files before ``nuq_state`` are."""
+    with warnings.catch_warnings():
+        # the truncation diagnostic was reported when the pipeline was fitted; a
+        # load only rebuilds the same index, so it does not repeat the warning
+        warnings.simplefilter("ignore", TruncationWarning)
+        if state is None:
+            return clone(nuq).fit(X, y)
+        try:
+            return clone(nuq)._fit(X, y, state=state)
+        except ValueError as exc:
+            raise ValueError(f"{path}: malformed stereo-pipeline file: 'nuq_state' does not fit the stored "
+                             f"NUQ embeddings ({exc})") from None
 
 
 def check_payload(payload: dict, path, cls) -> None:
@@ -185,6 +254,10 @@ def check_payload(payload: dict, path, cls) -> None:
         if payload["nuq_X"].ndim != 2 or payload["nuq_y"].ndim != 1 or len(payload["nuq_X"]) != len(payload["nuq_y"]):
             raise bad("nuq_X", f"must be (n, E) with nuq_y (n,), got {tuple(payload['nuq_X'].shape)} and "
                                f"{tuple(payload['nuq_y'].shape)}")
+    if "nuq_state" in payload:
+        if "nuq_params" not in payload:
+            raise bad("nuq_state", "is present without a fitted NUQ ('nuq_params')")
+        _check_nuq_state(payload["nuq_state"], bad)
     record = json_entry("training_data", (dict, type(None)))
     if record is not None and not isinstance(record.get("names", []) or [], list):
         raise bad("training_data", "names must be a list")
@@ -252,11 +325,11 @@ def load_pipeline(cls, path, *, device=None):
     if nuq is not None:
         pipe.nuq_train_embeddings_ = payload["nuq_X"].numpy().astype(np.float32)
         pipe.nuq_train_targets_ = payload["nuq_y"].numpy()
-        with warnings.catch_warnings():
-            # the truncation diagnostic was reported when the pipeline was fitted; a
-            # load only rebuilds the same index, so it does not repeat the warning
-            warnings.simplefilter("ignore", TruncationWarning)
-            pipe.nuq_ = clone(nuq).fit(pipe.nuq_train_embeddings_, pipe.nuq_train_targets_)
+        state = None
+        if "nuq_state" in payload:
+            state = _check_nuq_state(payload["nuq_state"], lambda key, what: ValueError(
+                f"{path}: malformed stereo-pipeline file: {key!r} {what}"))
+        pipe.nuq_ = _restore_nuq(nuq, pipe.nuq_train_embeddings_, pipe.nuq_train_targets_, state, path)
     pipe.history_ = json.loads(payload["history"])
     if "calibration" in payload:
         pipe.calibration_ = dict(json.loads(payload["calibration"]),

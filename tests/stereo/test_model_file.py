@@ -75,3 +75,65 @@ def test_training_without_resume_support_still_trains_from_scratch(tmp_path):
     assert resume_state(tmp_path / "none.bayesrisk", True, TrainConfig(), model,
                         torch.optim.Adam(model.parameters()), "cpu", {}) == ([], 0)
     assert callable(train_stereo_model)
+
+
+# --------------------------------------------------------------------------- the stored NUQ state (no refit at load)
+@pytest.fixture(scope="module")
+def ivf_pipeline(tiny_pipeline):
+    import copy
+
+    from bayesrisk.nuq import NUQKernelRegressor
+
+    pipe = copy.deepcopy(tiny_pipeline)
+    return pipe.refit_nuq(NUQKernelRegressor(algorithm="torch-ivf"))
+
+
+def test_stored_nuq_state_loads_without_refit_and_predicts_the_same(ivf_pipeline, tmp_path, monkeypatch):
+    import numpy as np
+
+    from bayesrisk.neighbors import TorchIVF
+    from bayesrisk.nuq import NUQKernelRegressor
+    from bayesrisk.stereo import StereoUncertaintyPipeline
+
+    path = ivf_pipeline.save(tmp_path / "m.bayesrisk")
+    payload = load_checked(path, kind="stereo-pipeline")
+    assert "slots" in payload["nuq_state"] and json.loads(payload["nuq_state"]["meta"])["version"] == 1
+    rebuilt = StereoUncertaintyPipeline.load(save_checked(_edit(payload, nuq_state=None, _library_version=None),
+                                                          tmp_path / "old.bayesrisk", kind="stereo-pipeline"))
+    with monkeypatch.context() as m:
+        m.setattr(NUQKernelRegressor, "_knn_factor", lambda self: pytest.fail("the bandwidth search ran at load"))
+        m.setattr(TorchIVF, "_kmeans", lambda self, *a: pytest.fail("the k-means ran at load"))
+        stored = StereoUncertaintyPipeline.load(path)
+    np.testing.assert_array_equal(stored.nuq_.neighbors_._slots, ivf_pipeline.nuq_.neighbors_._slots)
+    rng = np.random.default_rng(0)
+    left = rng.uniform(size=(32, 48, 3)).astype(np.float32)
+    right = np.roll(left, -2, axis=1)
+    ref, a, b = (p.predict(left, right) for p in (ivf_pipeline, stored, rebuilt))
+    np.testing.assert_array_equal(a.model_uncertainty, ref.model_uncertainty)   # the saved estimator exactly
+    np.testing.assert_array_equal(a.disparity, ref.disparity)
+    # the old file (no nuq_state) refits the same seeded index; numpy's std may differ in the
+    # last bit with the memory alignment of the embeddings, hence not bit for bit
+    np.testing.assert_allclose(b.model_uncertainty, ref.model_uncertainty, rtol=1e-10)
+    np.testing.assert_array_equal(b.disparity, ref.disparity)
+
+
+def test_nuq_state_of_another_version_refits_and_a_broken_one_is_named(ivf_pipeline, tmp_path):
+    import numpy as np
+
+    from bayesrisk.stereo import StereoUncertaintyPipeline
+
+    payload = load_checked(ivf_pipeline.save(tmp_path / "m.bayesrisk"), kind="stereo-pipeline")
+    payload.pop("_library_version")
+    state = payload["nuq_state"]
+    newer = dict(state, meta=json.dumps(dict(json.loads(state["meta"]), version=2)))
+    p = save_checked(_edit(payload, nuq_state=newer), tmp_path / "newer.bayesrisk", kind="stereo-pipeline")
+    np.testing.assert_allclose(StereoUncertaintyPipeline.load(p).nuq_.bandwidth_, ivf_pipeline.nuq_.bandwidth_,
+                               rtol=1e-12)
+    slots = state["slots"].clone()
+    slots[0, 0] = slots[0, 1]
+    for name, broken, match in [("dup", dict(state, slots=slots), r"'nuq_state' does not fit the stored NUQ"),
+                                ("meta", dict(state, meta="{no"), r"'nuq_state' has a 'meta' that is not valid JSON"),
+                                ("bw", dict(state, rule_scale=state["rule_scale"] * 2), r"fitted on other data")]:
+        p = save_checked(_edit(payload, nuq_state=broken), tmp_path / f"{name}.bayesrisk", kind="stereo-pipeline")
+        with pytest.raises(ValueError, match=r"malformed stereo-pipeline file: .*" + match):
+            StereoUncertaintyPipeline.load(p)
