@@ -151,10 +151,10 @@ def time_load(model, repeats, label):
     t.wrap(mf, "load_checked", "file read")
     t.wrap(mf, "check_payload", "schema check")
     t.wrap(mf, "_network", "network build")
-    t.wrap(NUQKernelRegressor, "fit", "NUQ fit (index rebuild)")
-    for name in ("restore_nuq", "_restore_nuq"):                    # a stored index, where supported
-        if t.wrap(mf, name, "NUQ restore (stored index)"):
-            break
+    # the NUQ stage: model_file._restore_nuq where it exists (a stored fit state restored, or a
+    # refit for files without one), else NUQKernelRegressor.fit (older versions: always a refit)
+    if not t.wrap(mf, "_restore_nuq", "NUQ stage (stored state restored, else refit)"):
+        t.wrap(NUQKernelRegressor, "fit", "NUQ stage (refit: bandwidth search + index build)")
     rows = []
     pipe = None
     for _ in range(repeats):

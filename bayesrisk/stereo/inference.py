@@ -10,6 +10,8 @@ through :func:`run_network`:
   :func:`pad_to_multiple` / :func:`unpad` are that convention for users' own tensors and samples;
 - **strips**: a padded pair with more than ``max_forward_pixels`` pixels runs in overlapping
   horizontal strips (bounded memory; maps near a seam may differ slightly from one pass);
+- **layout**: on the CPU the network's 3-D part runs in ``channels_last_3d``
+  (:meth:`GwcNet.set_channels_last_3d`; same values up to float rounding, faster);
 - **heads**: ``all_heads=True`` returns every head's logits (pre-hourglass + each hourglass), and
   :func:`head_means` their PMF means (the soft-argmin for the regression head).
 """
@@ -172,6 +174,10 @@ def run_network(model, left: torch.Tensor, right: torch.Tensor, *, device="cpu",
     """
     device = torch.device(device)
     model.to(device).eval()
+    if hasattr(model, "set_channels_last_3d") and model.channels_last_3d != (device.type == "cpu"):
+        # CPU: the 3-D convolutions in channels_last_3d (oneDNN's preferred layout; measured about a
+        # quarter faster on 2 cores, same values up to float rounding; docs/performance.md)
+        model.set_channels_last_3d(device.type == "cpu")
     h, w = left.shape[-2:]
     mult = int(model.size_multiple)
     lp, _ = pad_to_multiple(left, mult)

@@ -159,3 +159,25 @@ def test_autocast_inference_matches_float32(trained_model, dtype):
     assert diff.mean() < tol["mean"], float(diff.mean())
     assert diff.quantile(0.99) < tol["p99"], float(diff.quantile(0.99))
     assert ((v - v32).abs() / (v32 + 1e-3)).mean() < tol["var_rel"]
+
+
+def test_channels_last_3d_inference_matches_the_default_layout(tiny_pipeline, odd_pair):
+    """run_network runs the CPU network's 3-D part in channels_last_3d; the default layout is
+    the reference (same values up to float rounding)."""
+    import copy
+
+    left, right = odd_pair
+    model = copy.deepcopy(tiny_pipeline.model_).eval()
+    out = run_network(model, left, right)
+    assert model.channels_last_3d
+    assert model.aggregation.pre.reduce[0][0].weight.is_contiguous(memory_format=torch.channels_last_3d)
+    model.set_channels_last_3d(False)
+    assert model.aggregation.pre.reduce[0][0].weight.is_contiguous()
+    m = model.size_multiple
+    h, w = left.shape[-2:]
+    pad = (0, (-w) % m, 0, (-h) % m)
+    with torch.no_grad():
+        ref = model(F.pad(left, pad, mode="replicate"), F.pad(right, pad, mode="replicate"))
+    gh, gw = -(-h // EMBEDDING_STRIDE), -(-w // EMBEDDING_STRIDE)
+    torch.testing.assert_close(out.logits[-1], ref["logits"][-1][..., :h, :w], rtol=1e-5, atol=1e-4)
+    torch.testing.assert_close(out.embedding, ref["embedding"][..., :gh, :gw], rtol=1e-5, atol=1e-4)

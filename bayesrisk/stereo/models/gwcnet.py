@@ -257,7 +257,22 @@ class GwcNet(nn.Module):
                               None if config.uses_default_bins else config.bin_edges())
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+        self.channels_last_3d = False
         self.reset_parameters()
+
+    def set_channels_last_3d(self, enabled: bool = True) -> "GwcNet":
+        """Run the 3-D part (cost aggregation and classifiers) in the ``channels_last_3d``
+        memory format (its 3-D convolution weights are converted; the volume is converted
+        before the aggregation). The values are those of the default layout up to float
+        rounding (oneDNN sums in another order); on 2 CPU cores the aggregation of a KITTI-size
+        pair is about a quarter faster (docs/performance.md). Off by default; the inference
+        entry point :func:`bayesrisk.stereo.inference.run_network` turns it on for CPU
+        inference. Returns self."""
+        fmt = torch.channels_last_3d if enabled else torch.contiguous_format
+        for module in (self.aggregation, self.classifiers):
+            module.to(memory_format=fmt)
+        self.channels_last_3d = bool(enabled)
+        return self
 
     # -- properties of the contract ------------------------------------------------------------
     @property
@@ -334,6 +349,7 @@ class GwcNet(nn.Module):
     def _embedding(self, volume: torch.Tensor, costs: torch.Tensor) -> torch.Tensor:
         cfg = self.config
         x = volume if cfg.embedding == "cost_volume" else costs.unsqueeze(1)   # (B, C, D4, h, w)
+        x = x.contiguous()                              # channels_last_3d volumes: the default layout
         b, c, d4, h, w = x.shape
         groups = cfg.embedding_groups
         if groups != d4:
@@ -379,6 +395,8 @@ class GwcNet(nn.Module):
             cat_l, cat_r = feats["concat"][:b], feats["concat"][b:]
         volume = build_cost_volume(gwc_l, gwc_r, self.config.max_disp // 4, self.config.num_groups,
                                    cat_l, cat_r, method=self.config.cost_volume_method)
+        if self.channels_last_3d:
+            volume = volume.contiguous(memory_format=torch.channels_last_3d)
         volumes = self.aggregation(volume)              # 1 + num_hourglasses volumes
         chosen = range(len(volumes)) if all_heads else [len(volumes) - 1]
         out: Dict[str, Any] = {"logits": []}
