@@ -8,7 +8,7 @@ A model file is one checked file (:mod:`bayesrisk.persistence`, kind ``PIPELINE_
 - with a fitted NUQ: ``nuq_class``, ``nuq_params`` (JSON), ``nuq_X`` (n, E) (float16 when
   projected: exact by construction), ``nuq_y`` (n,), and ``embedding_projection`` (tensors
   ``mean``, ``components``) with ``nuq_components``;
-- with a fitted :class:`~bayesrisk.nuq.NUQKernelRegressor` (files written since issue 23)
+- with a fitted :class:`~bayesrisk.nuq.NUQKernelRegressor`
   ``nuq_state``: what its fit computed beyond the stored embeddings, so that a load does not
   search the bandwidth and build the neighbour index again: ``meta`` (JSON: ``version``
   :data:`NUQ_STATE_VERSION`, ``knn_factor``, ``index`` = the backend's index-state version and
