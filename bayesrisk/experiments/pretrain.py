@@ -264,6 +264,10 @@ POINT_ESTIMATE_VARIANTS = {"mean": {"point_estimate": "mean"}, "median": {"point
 #: benchmarks/stereo_model_part.py, docs/pretrained.md): NUQ on the network's residuals in units of
 #: its PMF's spread ("scaled_residual") on cells of the real training scenes at the inference scale
 MODEL_PART_SETTINGS = {"nuq_target": "scaled_residual", "nuq_pixels_per_image": 4000}
+#: the shipped calibration's conformal score |e| / total**g: g chosen on the val-real groups
+#: among 0.5 (the standard deviation), 0.55, ..., 0.7 (docs/model_part_tables.md); a larger g
+#: widens the intervals where the total is large and narrows them where it is small
+SHIPPED_SCORE_EXPONENT = 0.6
 
 
 def mark_former_model_part(result: dict) -> dict:
@@ -484,7 +488,7 @@ def finalize(data_root, work, recipe: PretrainRecipe | None = None, *, ship=Fals
     auto_scales = _auto_scale_ablation(pipe, data_root) if ablation else None
     pipe.set_params(**INFERENCE_SETTINGS)
     model_part = fit_model_part(pipe, data_root, recipe)
-    pipe.calibrate(calibration_set(data_root, recipe))
+    pipe.calibrate(calibration_set(data_root, recipe), score_exponent=SHIPPED_SCORE_EXPONENT)
     scales = _scale_ablation(pipe, data_root) if ablation else None
     pipe.training_info_ = _training_info(pipe, work, recipe, described)
     block, sgbm_scores = tune_sgbm(data_root, recipe)
@@ -543,7 +547,7 @@ def reevaluate(data_root, work, recipe: PretrainRecipe | None = None, *, recalib
         mark_former_model_part(result)
         recalibrate = True
     if recalibrate:
-        pipe.calibrate(calibration_set(data_root, recipe))
+        pipe.calibrate(calibration_set(data_root, recipe), score_exponent=SHIPPED_SCORE_EXPONENT)
     from .report import _source_commit
 
     pipe.training_info_ = dict(pipe.training_info_, finalize_commit=_source_commit())

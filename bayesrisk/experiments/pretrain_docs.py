@@ -47,7 +47,8 @@ def report_markdown(result: dict) -> str:
     lines += [
         "",
         f"Calibration on {cal['n_pixels']} pixels of the calibration split: data scale a = {cal['data_scale']:.4g}, "
-        f"model scale b = {cal['model_scale']:.4g}; raw 95 % coverage there {100 * cal['coverage_before']:.1f} %.",
+        f"model scale b = {cal['model_scale']:.4g}, conformal score |e| / total^{cal.get('score_exponent', 0.5):g}; "
+        f"raw 95 % coverage there {100 * cal['coverage_before']:.1f} %.",
         f"StereoSGBM block sizes tried on the training scenes (EPE px): "
         + ", ".join(f"{b}: {e:.3f}" for b, e in result["sgbm_block_epe"].items()) + ".",
     ]

@@ -3,11 +3,13 @@
 On sampled valid pixels of calibration scenes the raw predictions give errors e, data
 variances U_d and tau**2 (px**2). The core :func:`bayesrisk.calibration.fit_risk_scales` fits
 scales a, b >= 0 with total = a U_d + b tau**2 by Gaussian maximum likelihood, and the sorted
-normalised scores |e| / sqrt(total) give a split-conformal interval
-``mean -/+ q sqrt(total)`` of any level (q: the :func:`~bayesrisk.calibration.conformal_rank`-th
-smallest score). The result is the pipeline's ``calibration_`` dict:
+normalised scores |e| / total**g give a split-conformal interval
+``mean -/+ q total**g`` of any level (q: the :func:`~bayesrisk.calibration.conformal_rank`-th
+smallest score; g the score exponent, 0.5 = the standard deviation). The result is the
+pipeline's ``calibration_`` dict:
 
-``data_scale`` (a), ``model_scale`` (b, 0 without a model part), ``scores`` (sorted float32, at
+``data_scale`` (a), ``model_scale`` (b, 0 without a model part), ``score_exponent`` (g; a
+calibration saved without it has 0.5), ``scores`` (sorted float32, at
 most ``MAX_STORED_SCORES`` evenly spaced order statistics), ``n_pixels``, ``scenes`` (names),
 ``nll`` (per-pixel Gaussian NLL of the fit, nats), ``coverage_before`` (share of errors inside
 the uncalibrated Gaussian 95 % interval), and the pipeline's ``point_estimate`` / ``mode_radius``
@@ -22,7 +24,7 @@ from ..calibration import _warn_infinite, conformal_rank, fit_risk_scales
 from ..decomposition import gaussian_interval
 from .evaluation import ground_truth
 
-__all__ = ["MAX_STORED_SCORES", "calibration_pixels", "fit_calibration", "conformal_quantile", "calibrated_maps",
+__all__ = ["MAX_STORED_SCORES", "check_score_exponent", "calibration_pixels", "fit_calibration", "conformal_quantile", "calibrated_maps",
            "point_setting"]
 
 #: Calibration scores kept (as evenly spaced order statistics): the same quantiles, a small file.
@@ -58,16 +60,29 @@ def calibration_pixels(predict, dataset, *, pixels_per_image, seed):
     return np.concatenate(errors), np.concatenate(parts), names
 
 
-def fit_calibration(e, Z, names, *, test_level=0.05) -> dict:
-    """The ``calibration_`` dict (module doc) of errors e (n,) px and parts Z (n, m) px**2."""
+def check_score_exponent(score_exponent) -> float:
+    """``score_exponent`` checked: a real number in (0, 2] (the interval's half-width grows as
+    total**g; 0.5 is the standard deviation)."""
+    if isinstance(score_exponent, bool) or not isinstance(score_exponent, (int, float, np.integer, np.floating)) \
+            or not 0 < score_exponent <= 2:
+        raise ValueError(f"score_exponent must be a number in (0, 2] (half-width = q * total**score_exponent; "
+                         f"0.5: q standard deviations), got {score_exponent!r}")
+    return float(score_exponent)
+
+
+def fit_calibration(e, Z, names, *, test_level=0.05, score_exponent=0.5) -> dict:
+    """The ``calibration_`` dict (module doc) of errors e (n,) px and parts Z (n, m) px**2;
+    the conformal scores are ``|e| / total**score_exponent``."""
+    g = check_score_exponent(score_exponent)
     scales, info = fit_risk_scales(Z, e ** 2, test_level=test_level)
     total = Z @ scales
-    scores = np.sort(np.abs(e) / np.sqrt(np.maximum(total, 1e-12)))
+    scores = np.sort(np.abs(e) / np.maximum(total, 1e-12) ** g)
     if len(scores) > MAX_STORED_SCORES:
         scores = scores[np.linspace(0, len(scores) - 1, MAX_STORED_SCORES).round().astype(np.int64)]
     return {
         "data_scale": float(scales[0]),
         "model_scale": float(scales[1]) if len(scales) > 1 else 0.0,
+        "score_exponent": g,
         "scores": scores.astype(np.float32),
         "n_pixels": int(len(e)), "scenes": names, "nll": float(info["nll"]),
         "coverage_before": float(np.mean(np.abs(e) <= gaussian_interval(0.0, np.sqrt(Z.sum(axis=1)))[1])),
@@ -95,10 +110,13 @@ def conformal_quantile(scores, confidence_level: float) -> float:
 
 def calibrated_maps(calibration: dict, mean, data, model, confidence_level):
     """Scaled parts ``a U_d``, ``b tau**2`` (px**2) and the conformal bounds
-    ``[max(mean - q sqrt(total), 0), mean + q sqrt(total)]`` (px). Returns (data, model, bounds)."""
+    ``[max(mean - q total**g, 0), mean + q total**g]`` (px; g the calibration's
+    ``score_exponent``). Returns (data, model, bounds)."""
     data = data * calibration["data_scale"]
     if model is not None:
         model = model * calibration["model_scale"]
     q = conformal_quantile(calibration["scores"], confidence_level)
-    half = q * torch.sqrt(data.double() + (0.0 if model is None else model.double())).float()
+    g = float(calibration.get("score_exponent", 0.5))
+    total = data.double() + (0.0 if model is None else model.double())
+    half = q * (torch.sqrt(total) if g == 0.5 else total.clamp_min(0) ** g).float()
     return data, model, [(mean - half).clamp_min(0), mean + half]

@@ -266,6 +266,9 @@ def check_payload(payload: dict, path, cls) -> None:
         for key in ("data_scale", "model_scale"):
             if not isinstance(calibration.get(key), (int, float)) or not calibration[key] >= 0:
                 raise bad("calibration", f"needs a non-negative number {key!r}")
+        g = calibration.get("score_exponent", 0.5)
+        if isinstance(g, bool) or not isinstance(g, (int, float)) or not 0 < g <= 2:
+            raise bad("calibration", f"'score_exponent' must be a number in (0, 2], got {g!r}")
         if not torch.is_tensor(payload.get("calibration_scores")) or payload["calibration_scores"].ndim != 1:
             raise bad("calibration_scores", "must be a 1-D tensor")
     projection = payload.get("embedding_projection")

@@ -26,7 +26,7 @@ from .._validation import (Checked, Constraint, Interval, StrOptions, check_conf
 from ..bins import SPACINGS
 from ..distribution import POINT_ESTIMATES
 from ..pmf import pmf_interval
-from .calibration import calibrated_maps, calibration_pixels, fit_calibration, point_setting
+from .calibration import calibrated_maps, calibration_pixels, check_score_exponent, fit_calibration, point_setting
 from .config import PipelineConfig, route_params
 from .embeddings import extract_embeddings
 from .evaluation import StereoEvaluation, evaluate_prediction, ground_truth
@@ -565,15 +565,16 @@ class StereoUncertaintyPipeline(BaseEstimator):
         return resolve_scale(self.inference_scale, self._forward, lt, rt, centers, self.max_disp, self.max_auto_scale)
 
     @torch.no_grad()
-    def calibrate(self, dataset, *, pixels_per_image=20_000, test_level=0.05):
+    def calibrate(self, dataset, *, pixels_per_image=20_000, test_level=0.05, score_exponent=0.5):
         """Calibrate the uncertainty on held-out scenes (never the evaluation scenes).
 
         On the valid pixels of ``dataset`` (``pixels_per_image`` drawn per image, seeded) the
         raw predictions give errors e, data variances U_d and tau**2. Risk scales a, b >= 0 with
         total = a U_d + b tau**2 are fitted by Gaussian maximum likelihood
         (:func:`bayesrisk.calibration.fit_risk_scales`; b = 0 means the model part carried no
-        information there), and the normalised scores |e| / sqrt(total) are kept for the
-        split-conformal interval of any level (docs/calibration.md, :mod:`bayesrisk.stereo.calibration`).
+        information there), and the normalised scores |e| / total**score_exponent are kept for the
+        split-conformal interval ``mean -/+ q total**score_exponent`` of any level (0.5: q
+        standard deviations; docs/calibration.md, :mod:`bayesrisk.stereo.calibration`).
         Needs ``data_uncertainty="variance"``. Sets ``calibration_`` and returns self.
         """
         check_is_fitted(self, "model_")
@@ -586,9 +587,10 @@ class StereoUncertaintyPipeline(BaseEstimator):
                 or pixels_per_image < 1:
             raise ValueError(f"pixels_per_image must be an integer >= 1 (pixels drawn per calibration image), "
                              f"got {pixels_per_image!r}")
+        check_score_exponent(score_exponent)
         e, Z, names = calibration_pixels(lambda left, right: self.predict(left, right, calibrated=False), dataset,
                                          pixels_per_image=pixels_per_image, seed=self._seed())
-        self.calibration_ = dict(fit_calibration(e, Z, names, test_level=test_level),
+        self.calibration_ = dict(fit_calibration(e, Z, names, test_level=test_level, score_exponent=score_exponent),
                                  point_estimate=self.point_estimate, mode_radius=int(self.mode_radius))
         return self
 

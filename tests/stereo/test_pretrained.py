@@ -220,6 +220,46 @@ def test_calibration_survives_save_load_and_refit_drops_it(tiny_pipeline, tiny_s
     assert back.calibration_ is None
 
 
+def test_score_exponent_sets_the_interval_half_width_and_survives_save_load(tiny_pipeline, tiny_stereo, tmp_path):
+    """calibrate(score_exponent=g): scores |e| / total**g, half-width q total**g; the exponent is
+    stored and saved; a calibration without it (an older file) reads as 0.5."""
+    from bayesrisk.stereo.calibration import calibrated_maps, conformal_quantile
+
+    pipe = copy.copy(tiny_pipeline)
+    pipe.calibrate(tiny_stereo, score_exponent=0.7)
+    cal = pipe.calibration_
+    assert cal["score_exponent"] == 0.7
+    s = tiny_stereo[1]
+    pred = pipe.predict(s["left"], s["right"], confidence_level=0.9)
+    half = (pred.upper - pred.lower) / 2
+    mask = pred.lower > 0
+    q = conformal_quantile(cal["scores"], 0.9)
+    np.testing.assert_allclose(half[mask], q * pred.total_uncertainty[mask] ** 0.7, rtol=1e-4)
+    # in-sample coverage still at least about the nominal share with the other score
+    cover = []
+    for i in range(len(tiny_stereo)):
+        t = tiny_stereo[i]
+        p = pipe.predict(t["left"], t["right"], confidence_level=0.9)
+        cover.append(((t["disparity"].numpy() >= p.lower) & (t["disparity"].numpy() <= p.upper))[t["valid"].numpy()])
+    assert np.concatenate(cover).mean() >= 0.85
+    back = StereoUncertaintyPipeline.load(pipe.save(tmp_path / "g.bayesrisk"))
+    assert back.calibration_["score_exponent"] == 0.7
+    np.testing.assert_allclose(back.predict(s["left"], s["right"]).upper, pipe.predict(s["left"], s["right"]).upper,
+                               rtol=1e-6)
+    old = {k: v for k, v in cal.items() if k != "score_exponent"}
+    mean, data = torch.full((1, 2, 2), 5.0), torch.full((1, 2, 2), 4.0)
+    _, _, (lo, hi) = calibrated_maps(old, mean, data, None, 0.9)
+    q = conformal_quantile(old["scores"], 0.9)
+    np.testing.assert_allclose(hi.numpy(), 5.0 + q * np.sqrt(4.0 * old["data_scale"]), rtol=1e-5)
+
+
+@pytest.mark.parametrize("bad", [0, -0.5, 2.5, True, "0.6", float("nan")])
+def test_score_exponent_out_of_range_is_named(tiny_pipeline, tiny_stereo, bad):
+    pipe = copy.copy(tiny_pipeline)
+    with pytest.raises(ValueError, match=r"score_exponent must be a number in \(0, 2\]"):
+        pipe.calibrate(tiny_stereo, score_exponent=bad)
+
+
 def test_calibrate_refuses_non_variance_data_maps(tiny_pipeline, tiny_stereo):
     pipe = copy.copy(tiny_pipeline)
     pipe.data_uncertainty = "entropy"
