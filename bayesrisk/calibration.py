@@ -65,8 +65,9 @@ _REL_FLOOR = 1e-12
 _CVPLUS_BLOCK = 1 << 22
 #: ``cv="auto"``: cross-fitting with this many folds (CV+) up to AUTO_CV_MAX_SAMPLES samples,
 #: a calibration split above (docs/uci_benchmark.md: on the small UCI sets CV+ beats the split
-#: by 0.08-0.21 nats; above the limit the CV+ interval's n_calibration x n_queries cost grows)
-AUTO_CV_FOLDS = 5
+#: by 0.07-0.26 nats, and 10 folds beat 5 on all four sets by 0.01-0.08 nats with intervals
+#: closer to nominal; above the limit the CV+ interval's n_calibration x n_queries cost grows)
+AUTO_CV_FOLDS = 10
 AUTO_CV_MAX_SAMPLES = 5000
 
 
@@ -337,7 +338,7 @@ class CalibratedUncertaintyRegressor(DefaultEstimatorParamsMixin, MetaEstimatorM
         fitted", used by every estimator of the library): nothing is fitted and all of the
         data passed to ``fit`` calibrate it (``cv`` must then be left at "auto").
     cv : "auto", "split", int >= 2, CV splitter or iterable of splits, default="auto"
-        "auto": 5-fold cross-fitting (CV+, as ``cv=5``) up to 5000 samples, "split" above
+        "auto": 10-fold cross-fitting (CV+, as ``cv=10``) up to 5000 samples, "split" above
         (``AUTO_CV_FOLDS``, ``AUTO_CV_MAX_SAMPLES``; docs/uci_benchmark.md measures why).
         "split": fit a clone on a random ``1 - calibration_size`` part of the data and
         calibrate on the rest. An int ``K`` or a splitter (``KFold``, ...):

@@ -16,18 +16,27 @@ model map read from it (on the cells and upsampled as :class:`bayesrisk.stereo.u
 - scaled residual targets: the residuals divided by the square root of the cell's data variance
   (+ floor), map = that cell variance times b_hat**2 (``nuq_target="scaled_residual"``) or
   times b_hat**2 + tau**2;
-- with ``--factors``, the residual NUQs also with the "knn" bandwidth multiplied by F.
+- with ``--factors``, the residual NUQs also with the "knn" bandwidth multiplied by F;
+- squared scaled residual targets: NUQ's kernel mean of z**2 (z the scaled residual, capped at
+  Z2_CAP), map = cell variance times max(mean - 1, 0): the local excess of the squared error
+  over the data part's prediction (``excess``);
+- held-out cells (issue 26, hypothesis 1): the scaled-residual and squared variants fitted on the
+  cells of the calibration scenes, which the network never trained on (alone, or with the
+  training cells); calibration scene i is mapped by a NUQ fitted without it (cross-fitted).
 
 Each variant is calibrated on the calibration scenes only (risk scales a, b by the likelihood
 with its ratio test, split-conformal 95 % quantile, as ``StereoUncertaintyPipeline.calibrate``)
 and evaluated per group: AUSE of a random ranking, of the data part, of the raw model part and
-of the calibrated total a U_d + b U_m, b, the coverage of the conformal 95 % interval, and the
-mean U_d and U_m (px**2) after calibration. Nothing is chosen on the val-real or test scenes.
+of the calibrated total a U_d + b U_m, b, the coverage of the conformal 95 % interval under
+each of COVERAGE_RULES (score |e| / total**g for several g, as ``calibrate(score_exponent=g)``;
+per-bin quantiles of a binned conformal), and the mean U_d and U_m (px**2) after calibration.
+The shipped score exponent was chosen on the val-real rows; the bundled test rows serve no choice.
 
 Run (about 10 min of network passes on 2 cores, then about a minute per variant)::
 
     OMP_NUM_THREADS=1 nice -n 5 python3 benchmarks/stereo_model_part.py --data-root ../shared/data \\
         --cache /tmp/model_part_cache --out docs/model_part_tables.md
+    ... --variants "scaled residual targets (knn): b2;cross-fitted"   # a subset (';'-separated substrings)
 """
 from __future__ import annotations
 
@@ -54,6 +63,12 @@ GROUP_OF_VAL = {"Middlebury": "Middlebury 2005/06 (val-real)", "ETH3D": "ETH3D (
                 "KITTI2012": "KITTI 2012 (val-real)"}
 CALIBRATION_PIXELS = 20_000  # per calibration scene, as the pipeline's calibrate
 TRAIN_CELLS = 4_000  # residual cells per training scene
+Z2_CAP = 100.0  # squared scaled residuals capped at (10 PMF standard deviations)**2
+HELD_OUT_CELLS = 20_000  # cells per calibration scene in the held-out NUQ variants
+#: the interval rules whose 95 % coverage is reported: (label, score exponent g, bins): the
+#: conformal quantile of |e| / total**g, per ``bins`` quantile bins of the calibrated total
+COVERAGE_RULES = (("g 0.5", 0.5, 1), ("g 0.55", 0.55, 1), ("g 0.6", 0.6, 1), ("g 0.65", 0.65, 1),
+                  ("g 0.7", 0.7, 1), ("3 bins", 0.5, 3), ("10 bins", 0.5, 10))
 
 
 def _splits():
@@ -128,18 +143,22 @@ def _cell_means(z, values):
     return torch.nn.functional.avg_pool2d(padded, 4)[0, 0]
 
 
-def residual_training_set(scenes, *, scaled=False, seed=0):
+def residual_training_set(scenes, *, scaled=False, squared=False, splits=("train", "train_bundled"),
+                          cells=TRAIN_CELLS, seed=0):
     """NUQ features and residuals (network px; ``scaled``: divided by the cell's PMF standard
-    deviation) of up to TRAIN_CELLS cells of each training scene whose pixels are at least half
-    valid (the library's ``extract_embeddings`` rule)."""
+    deviation; ``squared``: the scaled residual squared, capped at Z2_CAP) of up to ``cells``
+    cells of each scene of ``splits`` whose pixels are at least half valid (the library's
+    ``extract_embeddings`` rule)."""
     X, y = [], []
-    for i, z in enumerate(scenes["train"] + scenes["train_bundled"]):
+    for i, z in enumerate(z for split in splits for z in scenes[split]):
         gt, valid = resize_ground_truth(z["gt"].float(), z["valid"].bool(), z["net_mean"].shape)
         mean, frac = cell_targets(torch.where(valid, z["net_mean"] - gt, 0.0), valid)
-        if scaled:
+        if scaled or squared:
             mean = mean / torch.sqrt(cell_spread(z["net_data"][None], tuple(mean.shape))[0]).float()
+        if squared:
+            mean = (mean ** 2).clamp_max(Z2_CAP)
         ok = np.flatnonzero((frac >= 0.5).numpy().ravel())
-        pick = np.sort(np.random.default_rng([seed, i]).choice(ok, min(TRAIN_CELLS, len(ok)), replace=False))
+        pick = np.sort(np.random.default_rng([seed, i]).choice(ok, min(cells, len(ok)), replace=False))
         X.append(z["feats"].numpy().astype(np.float32)[pick])
         y.append(mean.numpy().ravel()[pick])
     return np.concatenate(X), np.concatenate(y).astype(np.float64)
@@ -159,6 +178,8 @@ def _nuq_cells(estimator, z, stride):
     """NUQ's (mean, tau**2) on every ``stride``-th cell of a cached scene, upsampled to the cell
     grid as NUQMaps.tau2 does (memoised per estimator and scene)."""
     key = (id(estimator), z["name"], stride)
+    if key in _QUERIES and _QUERIES[key][0] is not estimator:  # the id of a freed estimator, reused
+        del _QUERIES[key]
     if key not in _QUERIES:
         grid = _cell_grid(z)[:, :, ::stride, ::stride]
         qh, qw = grid.shape[-2:]
@@ -168,20 +189,22 @@ def _nuq_cells(estimator, z, stride):
                                               size=(gh, gw), mode="bilinear", align_corners=False)[0, 0]
               if stride > 1 else torch.from_numpy(np.asarray(v, np.float64)).reshape(gh, gw)
               for v in (u.mean, u.model)]
-        _QUERIES[key] = tuple(up)
-    return _QUERIES[key]
+        _QUERIES[key] = (estimator, tuple(up))  # the estimator kept: its id stays its own
+    return _QUERIES[key][1]
 
 
 def model_map(variant, z, stride):
     """(H, W) model map of one cached scene, px**2 of the input. ``variant`` = (form, estimator):
     form "tau2", "disagreement" ((network disparity - NUQ mean)**2), "b2" (NUQ mean**2),
-    "b2+tau2", each optionally prefixed "scaled " (times the cell's U_d + floor)."""
-    form, estimator = variant
+    "b2+tau2", "excess" (max(NUQ mean - 1, 0): NUQ of the squared scaled residuals), each
+    optionally prefixed "scaled " (times the cell's U_d + floor)."""
+    form, estimator = variant[:2]
     size = tuple(z["net_mean"].shape)
     mean, tau2 = _nuq_cells(estimator, z, stride)
     scaled = form.startswith("scaled ")
     form = form.removeprefix("scaled ")
     cells = {"tau2": lambda: tau2, "b2": lambda: mean ** 2, "b2+tau2": lambda: mean ** 2 + tau2,
+             "excess": lambda: (mean - 1.0).clamp_min(0.0),
              "disagreement": lambda: (_cell_means(z, z["net_mean"]) - mean) ** 2}[form]()
     if scaled:
         cells = cells * cell_spread(z["net_data"][None], tuple(cells.shape))[0]
@@ -191,9 +214,49 @@ def model_map(variant, z, stride):
     return out[0].numpy()
 
 
-def evaluate_variant(name, variant, scenes, stride):
-    """Calibrate on the calibration scenes, evaluate every group: a list of table rows."""
-    maps = {split: [model_map(variant, z, stride) for z in scenes[split]] for split in ("calibration", "val", "test")}
+def held_out_variants(scenes):
+    """Variants whose NUQ also sees cells the network did not train on: the calibration scenes'
+    (every cell at least half valid); calibration scene i is mapped by a NUQ fitted without it.
+    {name: () -> variant}: nothing is fitted until a variant is built."""
+    n_cal = len(scenes["calibration"])
+
+    def fit(keep, squared, with_train):
+        sub = dict(scenes, calibration=[scenes["calibration"][j] for j in keep])
+        parts = [residual_training_set(sub, scaled=True, squared=squared, splits=("calibration",), cells=HELD_OUT_CELLS)]
+        if with_train:
+            parts.append(residual_training_set(sub, scaled=True, squared=squared))
+        X, y = (np.concatenate(v) for v in zip(*parts))
+        return NUQKernelRegressor(algorithm="torch").fit(X, y)
+
+    def build(form, squared, with_train):
+        cross = [fit([j for j in range(n_cal) if j != i], squared, with_train) for i in range(n_cal)]
+        return form, fit(range(n_cal), squared, with_train), cross
+
+    out = {}
+    for squared, form, label in ((False, "scaled b2", "scaled residual"), (True, "scaled excess", "squared scaled residual")):
+        for with_train, where in ((False, "calibration cells"), (True, "training + calibration cells")):
+            out[f"{label} targets, {where} (knn, cross-fitted): {form.split()[1]}"] = \
+                (lambda f=form, q=squared, w=with_train: build(f, q, w))
+    return out
+
+
+def binned_quantiles(total, scores, bins, level=0.95):
+    """Binned (Mondrian) conformal: inner edges of ``bins`` quantile bins of the calibration
+    totals and the conformal quantile of the scores within each bin."""
+    edges = np.quantile(total, np.linspace(0, 1, bins + 1)[1:-1])
+    idx = np.searchsorted(edges, total)
+    return edges, np.array([conformal_quantile(np.sort(scores[idx == k]), level) for k in range(bins)])
+
+
+def evaluate_variant(name, variant, scenes, stride, rules=COVERAGE_RULES):
+    """Calibrate on the calibration scenes, evaluate every group: a list of table rows.
+    ``variant`` = (form, estimator) or (form, estimator, per-calibration-scene estimators):
+    with the third, calibration scene i is mapped by an estimator fitted without it
+    (cross-fitting), the val and test scenes by ``estimator``."""
+    cross = variant[2] if len(variant) > 2 else None
+    maps = {split: [model_map(variant, z, stride) for z in scenes[split]] for split in ("val", "test")}
+    maps["calibration"] = [model_map(variant if cross is None else (variant[0], cross[i]), z, stride)
+                           for i, z in enumerate(scenes["calibration"])]
     e, Z = [], []
     for i, (z, m) in enumerate(zip(scenes["calibration"], maps["calibration"])):
         idx = np.flatnonzero(z["valid"].numpy().ravel())
@@ -202,7 +265,8 @@ def evaluate_variant(name, variant, scenes, stride):
         Z.append(np.stack([z["data"].numpy().ravel()[idx], m.ravel()[idx]], 1))
     e, Z = np.concatenate(e).astype(np.float64), np.concatenate(Z).astype(np.float64)
     (a, b), _ = fit_risk_scales(Z, e ** 2)
-    q = conformal_quantile(np.sort(np.abs(e) / np.sqrt(np.maximum(Z @ [a, b], 1e-12))), 0.95)
+    cal_total = np.maximum(Z @ [a, b], 1e-12)
+    binned = {label: (g, binned_quantiles(cal_total, np.abs(e) / cal_total ** g, k)) for label, g, k in rules}
     groups = {}
     for split in ("val", "test"):
         for z, m in zip(scenes[split], maps[split]):
@@ -210,7 +274,7 @@ def evaluate_variant(name, variant, scenes, stride):
             groups.setdefault("bundled test" if split == "test" else GROUP_OF_VAL[family], []).append((z, m))
     rows = []
     for group, items in groups.items():
-        acc = {k: [] for k in ("random", "data", "model", "total", "cov", "ud", "um")}
+        acc = {k: [] for k in ("random", "data", "model", "total", "ud", "um") + tuple(f"cov {label}" for label, _, _ in rules)}
         weights = []
         for z, m in items:
             v = z["valid"].numpy().astype(bool)
@@ -220,24 +284,29 @@ def evaluate_variant(name, variant, scenes, stride):
             acc["data"].append(ause_score(gt, disp, ud))
             acc["model"].append(ause_score(gt, disp, um))
             acc["total"].append(ause_score(gt, disp, total))
-            acc["cov"].append(float(np.mean(np.abs(disp - gt) <= q * np.sqrt(total))))
+            for label, (g, (edges, q_bins)) in binned.items():
+                q_pixel = q_bins[np.searchsorted(edges, total)]
+                acc[f"cov {label}"].append(float(np.mean(np.abs(disp - gt) <= q_pixel * np.maximum(total, 1e-12) ** g)))
             acc["ud"].append(float(np.mean(a * ud)))
             acc["um"].append(float(np.mean(b * um)))
             weights.append(v.sum())
         w = np.asarray(weights, float)
         row = {k: float(np.sum(np.asarray(v) * w) / w.sum()) for k, v in acc.items()}
-        rows.append(dict(row, variant=name, group=group, a=a, b=b))
+        rows.append(dict(row, variant=name, group=group, a=a, b=b, rules=[label for label, _, _ in rules]))
     return rows
 
 
 def markdown(rows) -> str:
+    rules = rows[0]["rules"]
     lines = ["| variant | group | AUSE random | AUSE data | AUSE model (raw) | AUSE total (calibrated) | "
-             "total / data | model / random | a | b | 95 % coverage | mean a·U_d (px²) | mean b·U_m (px²) |",
+             "total / data | model / random | a | b | 95 % coverage (" + " / ".join(rules) + ") | mean a·U_d (px²) | "
+             "mean b·U_m (px²) |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['variant']} | {r['group']} | {r['random']:.3f} | {r['data']:.3f} | {r['model']:.3f} | "
                      f"{r['total']:.3f} | {r['total'] / r['data']:.3f} | {r['model'] / r['random']:.2f} | "
-                     f"{r['a']:.3f} | {r['b']:.3g} | {100 * r['cov']:.1f} | {r['ud']:.3g} | {r['um']:.3g} |")
+                     f"{r['a']:.3f} | {r['b']:.3g} | " + " / ".join(f"{100 * r[f'cov {label}']:.1f}" for label in rules) + " | "
+                     f"{r['ud']:.3g} | {r['um']:.3g} |")
     return "\n".join(lines)
 
 
@@ -248,6 +317,8 @@ def main(argv=None) -> int:
     parser.add_argument("--cache", default="/tmp/bayesrisk_model_part_cache")
     parser.add_argument("--factors", default="1,4", help="bandwidth factors of the residual NUQs")
     parser.add_argument("--out", default=None, help="write the markdown table here")
+    parser.add_argument("--variants", default=None,
+                        help="';'-separated substrings: run only the variants whose name contains one")
     args = parser.parse_args(argv)
     from bayesrisk.stereo import StereoUncertaintyPipeline
 
@@ -256,28 +327,51 @@ def main(argv=None) -> int:
     stride = int(pipe.nuq_query_stride)
     pipe.set_params(nuq_query_stride=1, nuq_target="disparity")  # the cache holds every cell
     scenes = cache_scenes(pipe, args.data_root, Path(args.cache))
-    shipped = NUQKernelRegressor(algorithm="torch").fit(pipe.nuq_train_embeddings_, pipe.nuq_train_targets_)
-    variants = {"disparity targets: tau2 (the paper's; shipped before)": ("tau2", shipped),
-                "disparity targets: disagreement": ("disagreement", shipped)}
+    memo = {}
+
+    def once(key, make):
+        if key not in memo:
+            memo[key] = make()
+        return memo[key]
+
+    def shipped():
+        return once("shipped", lambda: NUQKernelRegressor(algorithm="torch").fit(pipe.nuq_train_embeddings_,
+                                                                                 pipe.nuq_train_targets_))
+
+    def residual_nuq(kind, factor):
+        def make():
+            X, r = once(("cells", kind), lambda: residual_training_set(scenes, scaled=kind == "scaled residual",
+                                                                        squared=kind == "squared"))
+            if factor == 1:
+                return NUQKernelRegressor(algorithm="torch").fit(X, r)
+            base = residual_nuq(kind, 1.0)
+            return NUQKernelRegressor(algorithm="torch", bandwidth=(base.bandwidth_ * factor).tolist()).fit(X, r)
+        return once(("nuq", kind, factor), make)
+
+    variants = {"disparity targets: tau2 (the paper's; shipped before)": lambda: ("tau2", shipped()),
+                "disparity targets: disagreement": lambda: ("disagreement", shipped())}
     for kind in ("residual", "scaled residual"):
-        X, r = residual_training_set(scenes, scaled=kind != "residual")
-        base = NUQKernelRegressor(algorithm="torch").fit(X, r)
         prefix = "scaled " if kind != "residual" else ""
         for f in (float(v) for v in args.factors.split(",")):
-            est = base if f == 1 else NUQKernelRegressor(algorithm="torch", bandwidth=(base.bandwidth_ * f).tolist()).fit(X, r)
             bw = "knn" if f == 1 else f"knn x {f:g}"
             for form in ("b2", "b2+tau2"):
-                variants[f"{kind} targets ({bw}): {form}"] = (prefix + form, est)
+                variants[f"{kind} targets ({bw}): {form}"] = (lambda k=kind, f=f, form=prefix + form:
+                                                             (form, residual_nuq(k, f)))
+    variants["squared scaled residual targets (knn): excess"] = lambda: ("scaled excess", residual_nuq("squared", 1.0))
+    variants.update(held_out_variants(scenes))
+    if args.variants:
+        keep = [v.strip() for v in args.variants.split(";")]
+        variants = {k: v for k, v in variants.items() if any(w in k for w in keep)}
     rows = []
-    for name, variant in variants.items():
+    for name, build in variants.items():
         t0 = time.perf_counter()
-        rows += evaluate_variant(name, variant, scenes, stride)
+        rows += evaluate_variant(name, build(), scenes, stride)
         print(f"  {name}: {time.perf_counter() - t0:.0f} s", flush=True)
     table = markdown(rows)
     print(table)
     if args.out:
         header = (f"Generated by `benchmarks/stereo_model_part.py --factors {args.factors}` on model "
-                  f"`{args.model}` ({len(X)} residual training cells from the real training scenes; "
+                  f"`{args.model}` ({TRAIN_CELLS} residual training cells per real training scene; "
                   f"calibration on {', '.join(z['name'] for z in scenes['calibration'])}).\n\n")
         Path(args.out).write_text(header + table + "\n")
     return 0

@@ -399,7 +399,7 @@ def test_conformal_rank_rounding():
 def test_default_is_cross_fitted_gradient_boosting(monkeypatch):
     X, y = _hetero(120, 0)
     est = CalibratedUncertaintyRegressor(random_state=0).fit(X, y)
-    assert est.cv == "auto" and est.cv_ == 5 and len(est.estimators_) == 5
+    assert est.cv == "auto" and est.cv_ == 10 and len(est.estimators_) == 10
     reg = est.estimators_[0].estimator_
     assert isinstance(reg, HistGradientBoostingRegressor) and reg.min_samples_leaf == 5
     again = pickle.loads(pickle.dumps(clone(est).fit(X, y)))
