@@ -12,12 +12,17 @@ through :func:`run_network`:
   horizontal strips (bounded memory; maps near a seam may differ slightly from one pass);
 - **layout**: on the CPU the network's 3-D part runs in ``channels_last_3d``
   (:meth:`GwcNet.set_channels_last_3d`; same values up to float rounding, faster);
+- **fast path** (``fast=True``): an inference copy of the network (:func:`inference_copy`: the
+  eval batch norms folded into their convolutions, the x4 cost upsampling in separable linear
+  passes), cached per network and rebuilt when its weights change; same maps up to float
+  rounding (docs/performance.md, "A faster inference path");
 - **heads**: ``all_heads=True`` returns every head's logits (pre-hourglass + each hourglass), and
   :func:`head_means` their PMF means (the soft-argmin for the regression head).
 """
 from __future__ import annotations
 
 import math
+import weakref
 from dataclasses import dataclass
 
 import numpy as np
@@ -26,7 +31,8 @@ import torch.nn.functional as F
 
 from ..pmf import pmf_moments
 
-__all__ = ["EMBEDDING_STRIDE", "NetworkOutput", "pad_to_multiple", "unpad", "run_network", "head_means"]
+__all__ = ["EMBEDDING_STRIDE", "NetworkOutput", "pad_to_multiple", "unpad", "run_network", "inference_copy",
+           "head_means"]
 
 #: Image pixels per embedding cell along each axis (the network's native 1/4 grid).
 EMBEDDING_STRIDE = 4
@@ -149,9 +155,49 @@ def _strips(model, left, right, limit, device, all_heads) -> NetworkOutput:
     return NetworkOutput.cat_rows(parts)
 
 
+#: network -> (weights key, its inference copy); weak keys, so a dropped network frees its copy
+_INFERENCE_COPIES: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+
+
+def _weights_key(model) -> tuple:
+    """Identity of the current weights: storage and in-place version of every tensor of the
+    state dict (an optimiser step, ``load_state_dict`` or ``.to(device)`` changes it)."""
+    return tuple((name, t.data_ptr(), t._version, t.dtype, str(t.device))
+                 for name, t in model.state_dict(keep_vars=True).items())
+
+
+def inference_copy(model):
+    """The fast-path copy of ``model`` (a GwcNet) for eval inference, cached.
+
+    A deep copy in eval mode with every ``Conv -> BatchNorm`` pair folded into one convolution
+    (:func:`~bayesrisk.stereo.models.fold.fold_batch_norms`) and the head's x4 cost upsampling
+    in separable linear passes (:func:`~bayesrisk.stereo.models.heads.upsample_costs_x4`). It is
+    rebuilt when the weights of ``model`` change (checked on every call: storage and in-place
+    version of each tensor) and follows its MC-dropout switches. ``model`` is not changed.
+    """
+    from .models.aggregation import MCDropout
+    from .models.fold import fold_batch_norms
+
+    key = _weights_key(model)
+    cached = _INFERENCE_COPIES.get(model)
+    if cached is None or cached[0] != key:
+        fast = fold_batch_norms(model)
+        head = getattr(fast, "head", None)
+        if head is not None and hasattr(head, "separable_upsampling"):
+            head.separable_upsampling = True
+        _INFERENCE_COPIES[model] = cached = (key, fast)
+    fast = cached[1]
+    for mine, theirs in zip((m for m in model.modules() if isinstance(m, MCDropout)),
+                            (m for m in fast.modules() if isinstance(m, MCDropout))):
+        theirs.p, theirs.mc_dropout = mine.p, mine.mc_dropout
+    if hasattr(model, "config") and hasattr(fast, "config"):
+        fast.config.mc_dropout = model.config.mc_dropout
+    return fast
+
+
 @torch.no_grad()
 def run_network(model, left: torch.Tensor, right: torch.Tensor, *, device="cpu", all_heads: bool = False,
-                max_forward_pixels=None) -> NetworkOutput:
+                max_forward_pixels=None, fast: bool = False) -> NetworkOutput:
     """Run ``model`` (put in eval mode on ``device``) on a (B, 3, H, W) pair of any size.
 
     The pair is padded at the bottom and on the right (:func:`pad_to_multiple`, replicated
@@ -167,6 +213,9 @@ def run_network(model, left: torch.Tensor, right: torch.Tensor, *, device="cpu",
         Every head's logits (pre-hourglass + each hourglass) instead of the final head's only.
     max_forward_pixels : int or None
         Largest padded image (H * W px) run in one pass (None: no limit).
+    fast : bool
+        Run :func:`inference_copy` of ``model`` (folded batch norms, separable upsampling): the
+        same maps up to float rounding, faster on the CPU. False: ``model`` itself (the reference).
 
     Returns
     -------
@@ -174,6 +223,8 @@ def run_network(model, left: torch.Tensor, right: torch.Tensor, *, device="cpu",
     """
     device = torch.device(device)
     model.to(device).eval()
+    if fast:
+        model = inference_copy(model)
     if hasattr(model, "set_channels_last_3d") and model.channels_last_3d != (device.type == "cpu"):
         # CPU: the 3-D convolutions in channels_last_3d (oneDNN's preferred layout; measured about a
         # quarter faster on 2 cores, same values up to float rounding; docs/performance.md)

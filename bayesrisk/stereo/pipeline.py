@@ -42,6 +42,8 @@ from .uncertainty import (DATA_UNCERTAINTIES, NUQ_TARGETS, check_nuq_target, fit
 from .inference_scale import MAX_SCALE
 
 _POSITIVE_INT = Interval("int", 1, None)
+#: the values of ``inference_path``
+INFERENCE_PATHS = ("reference", "fast")
 _INT_SEQUENCE = Constraint(lambda v: not isinstance(v, (str, bytes)) and np.iterable(v)
                            and all(isinstance(e, (int, np.integer)) and not isinstance(e, bool) for e in v),
                            "a sequence of integers")
@@ -140,6 +142,13 @@ class StereoUncertaintyPipeline(BaseEstimator):
         coarse pass (``prediction.inference_scale`` reports it).
     max_auto_scale : float in [1, 4]
         The largest factor "auto" may pick (1: it only shrinks). The shipped model uses 2.
+    inference_path : {"reference", "fast"}
+        How the trained network runs at inference. "reference": the network as trained.
+        "fast": a cached inference copy with the batch norms folded into the convolutions and
+        the x4 cost upsampling in separable passes (:func:`~bayesrisk.stereo.inference.inference_copy`):
+        the same maps up to float rounding (disparity within 1e-3 px but where a mode window's
+        argmax flips between near-equal bins), about 10-15 % faster on the CPU (docs/performance.md).
+        Training always uses the network itself.
     device : str
         Torch device for training and inference ("cpu", "cuda").
     random_state : int or None, default=None
@@ -211,6 +220,7 @@ class StereoUncertaintyPipeline(BaseEstimator):
         max_forward_pixels=None,
         inference_scale=1.0,
         max_auto_scale=1.0,
+        inference_path="reference",
         device="cpu",
         random_state=None,
         verbose=1,
@@ -244,6 +254,7 @@ class StereoUncertaintyPipeline(BaseEstimator):
         self.max_forward_pixels = max_forward_pixels
         self.inference_scale = inference_scale
         self.max_auto_scale = max_auto_scale
+        self.inference_path = inference_path
         self.device = device
         self.random_state = random_state
         self.verbose = verbose
@@ -287,6 +298,7 @@ class StereoUncertaintyPipeline(BaseEstimator):
         "max_forward_pixels": [None, _POSITIVE_INT],
         "inference_scale": [Interval("real", 0, MAX_SCALE, closed="right"), StrOptions(("auto",))],
         "max_auto_scale": [Interval("real", 1, MAX_SCALE)],
+        "inference_path": [StrOptions(INFERENCE_PATHS)],
         "device": [Checked(check_device)],  # 'cuda' on a CPU-only torch: named here, not mid-run
         "random_state": [None, Interval("int", 0, 2**32 - 1)],
         "verbose": [Interval("int", 0, None), "boolean"],
@@ -478,8 +490,16 @@ class StereoUncertaintyPipeline(BaseEstimator):
         (replicated edge), so image pixel (y, x) lies in embedding cell (y // 4, x // 4), and
         run in horizontal strips beyond ``max_forward_pixels``.
         """
-        out = run_network(self.model_, left, right, device=self.device, max_forward_pixels=self.max_forward_pixels)
+        out = run_network(self.model_, left, right, device=self.device, max_forward_pixels=self.max_forward_pixels,
+                          fast=self._fast_inference())
         return out.logits[-1], out.embedding
+
+    def _fast_inference(self) -> bool:
+        """``inference_path`` checked: True for "fast"."""
+        path = self.inference_path
+        if not isinstance(path, str) or path not in INFERENCE_PATHS:
+            raise ValueError(f"inference_path must be one of {INFERENCE_PATHS}, got {path!r}")
+        return path == "fast"
 
     @torch.no_grad()
     def predict(self, left, right, *, confidence_level=0.95, return_pmf=False, calibrated=True) -> StereoPrediction:

@@ -51,7 +51,7 @@ from torch import nn
 
 from .aggregation import conv_bn_3d
 
-__all__ = ["disparity_centers", "CostClassifier", "upsample_costs", "cost_sample_positions",
+__all__ = ["disparity_centers", "CostClassifier", "upsample_costs", "upsample_costs_x4", "cost_sample_positions",
            "sample_costs", "soft_argmin", "OrdinalHead", "RegressionHead", "make_head"]
 
 
@@ -89,6 +89,44 @@ def upsample_costs(costs: torch.Tensor, size: Tuple[int, int, int]) -> torch.Ten
     """
     return F.interpolate(costs.unsqueeze(1), size=tuple(size), mode="trilinear",
                          align_corners=False).squeeze(1)
+
+
+def _linear_x4(x: torch.Tensor, dim: int) -> torch.Tensor:
+    """Linear x4 upsampling of ``x`` along ``dim`` (``align_corners=False``, edges clamped).
+
+    Output ``4 j + r`` samples the input at ``j + (r - 1.5) / 4``: weights 0.625 / 0.875 on ``x[j]``
+    against ``x[j - 1]`` for r = 0, 1 and 0.125 / 0.375 on ``x[j + 1]`` against ``x[j]`` for r = 2, 3
+    (exact binary fractions); ``x[-1]`` and ``x[n]`` are the replicated edges.
+    """
+    n = x.shape[dim]
+    if n == 1:
+        return x.repeat_interleave(4, dim)
+    lower = torch.cat((x.narrow(dim, 0, 1), x.narrow(dim, 0, n - 1)), dim)     # x[j - 1]
+    upper = torch.cat((x.narrow(dim, 1, n - 1), x.narrow(dim, n - 1, 1)), dim)  # x[j + 1]
+    phases = (torch.lerp(lower, x, 0.625), torch.lerp(lower, x, 0.875),
+              torch.lerp(x, upper, 0.125), torch.lerp(x, upper, 0.375))
+    shape = list(x.shape)
+    shape[dim] = 4 * n
+    return torch.stack(phases, dim + 1).reshape(shape)
+
+
+def upsample_costs_x4(costs: torch.Tensor) -> torch.Tensor:
+    """:func:`upsample_costs` to exactly four times each size, as three separable linear passes.
+
+    The same trilinear interpolant (``align_corners=False``) up to float rounding (measured max
+    |diff| 4e-6 on logits of magnitude 18), about a third faster on the CPU (docs/performance.md).
+    Width first, then height, then the disparity planes, so the last and largest pass mixes
+    whole contiguous planes.
+
+    Parameters
+    ----------
+    costs : Tensor (B, D4, H4, W4)
+
+    Returns
+    -------
+    Tensor (B, 4 D4, 4 H4, 4 W4)
+    """
+    return _linear_x4(_linear_x4(_linear_x4(costs, 3), 2), 1)
 
 
 def cost_sample_positions(centers: torch.Tensor, d4: int):
@@ -198,6 +236,9 @@ class OrdinalHead(nn.Module):
             self.register_buffer("sample_upper", upper, persistent=False)
             self.register_buffer("sample_frac", frac.float(), persistent=False)
             self.register_buffer("log_widths", torch.from_numpy(np.log(np.diff(e))).float(), persistent=False)
+        #: default bins only: upsample by :func:`upsample_costs_x4` where the sizes are exactly
+        #: four times the costs' (set on the inference copy of ``run_network(..., fast=True)``)
+        self.separable_upsampling = False
 
     @property
     def num_bins(self) -> int:
@@ -218,7 +259,10 @@ class OrdinalHead(nn.Module):
             ``"logits"``: (B, K, H, W), K = ``num_bins``.
         """
         if self.edges is None:
-            return {"logits": upsample_costs(costs, (self.max_disp, *image_size))}
+            size = (self.max_disp, *image_size)
+            if getattr(self, "separable_upsampling", False) and tuple(size) == tuple(4 * n for n in costs.shape[1:]):
+                return {"logits": upsample_costs_x4(costs)}
+            return {"logits": upsample_costs(costs, size)}
         return {"logits": sample_costs(costs, self.sample_lower, self.sample_upper, self.sample_frac,
                                        image_size, self.log_widths)}
 
