@@ -178,8 +178,11 @@ def _medians(rows, label):
     return med
 
 
-def time_predict(pipe, left, right, repeats):
-    """Medians of predict's stages and of predict_disparity."""
+def time_predict(pipes, left, right, repeats):
+    """Medians of predict's stages and of predict_disparity, per pipeline of ``pipes`` (label ->
+    pipeline): the pipelines alternate within each repeat, so each is timed on the same machine
+    state as the others. Returns ({label: (predict medians, predict_disparity medians, scale)},
+    torch threads)."""
     import torch
 
     import bayesrisk.stereo.pipeline as pipe_mod
@@ -189,8 +192,9 @@ def time_predict(pipe, left, right, repeats):
 
     t = Timers()
     t.wrap(pipe_mod, "image_pair", "image to tensor")
-    t.wrap(pipe, "_resolve_scale", "auto-scale probe")
-    t.wrap(pipe, "_forward", "network forward", skip_if=lambda: t.inside("auto-scale probe"))
+    for pipe in pipes.values():
+        t.wrap(pipe, "_resolve_scale", "auto-scale probe")
+        t.wrap(pipe, "_forward", "network forward", skip_if=lambda: t.inside("auto-scale probe"))
     t.wrap(unc.DataUncertainty, "__call__", "data map (point + variance)")
     t.wrap(unc.DataUncertainty, "point", "point estimate (predict_disparity)")
     t.wrap(unc.NUQMaps, "tau2", "NUQ model map")
@@ -199,29 +203,55 @@ def time_predict(pipe, left, right, repeats):
     t.wrap(pipe_mod, "calibrated_maps", "calibrated interval")
     t.wrap(pipe_mod, "maps_to_input", "maps back to input size")
     t.wrap(StereoPrediction, "from_tensors", "to numpy (from_tensors)")
-    pipe.predict(left, right)                                       # warm-up
-    pipe.predict_disparity(left, right)
-    pred_rows, disp_rows = [], []
-    scale = None
-    for _ in range(repeats):
-        t.reset()
-        t0 = time.perf_counter()
-        pred = pipe.predict(left, right)
-        pred_rows.append(dict(t.acc, total=time.perf_counter() - t0))
-        scale = pred.inference_scale
-        t.reset()
-        t0 = time.perf_counter()
+    for pipe in pipes.values():                                     # warm-up (and the fast path's copy)
+        pipe.predict(left, right)
         pipe.predict_disparity(left, right)
-        disp_rows.append(dict(t.acc, total=time.perf_counter() - t0))
+    rows = {label: ([], [], None) for label in pipes}
+    for _ in range(repeats):
+        for label, pipe in pipes.items():
+            pred_rows, disp_rows, _ = rows[label]
+            t.reset()
+            t0 = time.perf_counter()
+            pred = pipe.predict(left, right)
+            pred_rows.append(dict(t.acc, total=time.perf_counter() - t0))
+            rows[label] = (pred_rows, disp_rows, pred.inference_scale)
+        for label, pipe in pipes.items():
+            t.reset()
+            t0 = time.perf_counter()
+            pipe.predict_disparity(left, right)
+            rows[label][1].append(dict(t.acc, total=time.perf_counter() - t0))
     t.restore()
     sub = "  of which NUQ search + kernel sums"
-    for r in pred_rows:  # nested: not part of the sum of the stages
-        r["_nested"] = r.pop(sub, 0.0)
-    med = _medians(pred_rows, "predict")
-    med[sub] = med.pop("_nested")
-    med["rest"] = float(np.median([r["total"] - sum(v for k, v in r.items() if k not in ("total", "_nested"))
-                                   for r in pred_rows]))
-    return med, _medians(disp_rows, "predict_disparity"), scale, torch.get_num_threads()
+    out = {}
+    for label, (pred_rows, disp_rows, scale) in rows.items():
+        for r in pred_rows:  # nested: not part of the sum of the stages
+            r["_nested"] = r.pop(sub, 0.0)
+        med = _medians(pred_rows, "predict")
+        med[sub] = med.pop("_nested")
+        med["rest"] = float(np.median([r["total"] - sum(v for k, v in r.items() if k not in ("total", "_nested"))
+                                       for r in pred_rows]))
+        med["_runs"] = [r["total"] for r in pred_rows]
+        disp = _medians(disp_rows, "predict_disparity")
+        disp["_runs"] = [r["total"] for r in disp_rows]
+        out[label] = (med, disp, scale)
+    return out, torch.get_num_threads()
+
+
+def _pipelines(pipe, path):
+    """label -> pipeline for ``--inference-path``: the loaded one, or it and a copy sharing its
+    network with the other ``inference_path`` (older versions without the parameter: the loaded one)."""
+    import copy
+
+    if "inference_path" not in pipe.get_params(deep=False):
+        if path != "reference":
+            raise SystemExit(f"--inference-path {path}: this bayesrisk has no inference_path parameter")
+        return {"reference": pipe}
+    out = {}
+    for label in (("reference", "fast") if path == "both" else (path,)):
+        p = copy.copy(pipe)
+        p.set_params(inference_path=label)
+        out[label] = p
+    return out
 
 
 def time_cli(left_path, right_path, repeats, env):
@@ -269,6 +299,9 @@ def main(argv=None):
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--load-repeats", type=int, default=3)
     p.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's own)")
+    p.add_argument("--inference-path", default="reference", choices=("reference", "fast", "both"),
+                   help="the pipeline's inference_path; 'both' times the two alternately in one run and "
+                        "prints their ratios and the differences of their maps")
     p.add_argument("--resave", action="store_true",
                    help="also time loading the model re-saved by this version (new file format)")
     p.add_argument("--cli", action="store_true", help="also time `python -m bayesrisk predict` end to end")
@@ -302,16 +335,44 @@ def main(argv=None):
             loads.append(("model load (re-saved by this version)", med2))
     left, right, what = _load_pair(args)
     print(f"pair: {what}, {left.shape[1]}x{left.shape[0]}")
-    pred_med, disp_med, scale, threads = time_predict(pipe, left, right, args.repeats)
+    pipes = _pipelines(pipe, args.inference_path)
+    timed, threads = time_predict(pipes, left, right, args.repeats)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
     for title, med in loads:
         _print_table(f"{title}, median of {args.load_repeats}", med)
-    _print_table(f"predict (calibrated), median of {args.repeats}; inference scale chosen {scale:.3g}", pred_med)
-    _print_table(f"predict_disparity, median of {args.repeats}", disp_med)
+    for label, (pred_med, disp_med, scale) in timed.items():
+        _print_table(f"[{label}] predict (calibrated), median of {args.repeats}; inference scale chosen {scale:.3g}",
+                     pred_med)
+        _print_table(f"[{label}] predict_disparity, median of {args.repeats}", disp_med)
+    if len(timed) == 2:
+        (la, (pa, da, _)), (lb, (pb, db, _)) = timed.items()
+        for call, a, b in (("predict", pa, pb), ("predict_disparity", da, db)):
+            ratios = np.array(b["_runs"]) / np.array(a["_runs"])
+            print(f"\n{call}: {lb} / {la} per repeat (alternating runs): {', '.join(f'{r:.3f}' for r in ratios)}; "
+                  f"median {np.median(ratios):.3f}")
+        for stage in ("auto-scale probe", "network forward", "data map (point + variance)"):
+            if stage in pa and stage in pb:
+                print(f"  {stage}: {pa[stage]:.3f} -> {pb[stage]:.3f} s (ratio of medians {pb[stage] / pa[stage]:.3f})")
+        print("\nmaps of the two paths (max abs | max abs / max |reference| | mean abs | pixels > 0.5 px):")
+        for tag, (lft, rgt) in (("pair", (left, right)), ("cones", _cones())):
+            ma, mb = _maps(pipes[la].predict(lft, rgt)), _maps(pipes[lb].predict(lft, rgt))
+            ma["predict_disparity"] = pipes[la].predict_disparity(lft, rgt)
+            mb["predict_disparity"] = pipes[lb].predict_disparity(lft, rgt)
+            for k in ma:
+                if ma[k] is None:
+                    continue
+                x, y = ma[k].astype(np.float64), mb[k].astype(np.float64)
+                d = np.abs(x - y)
+                print(f"  {tag + '/' + k:<28} {d.max():.3g} | {d.max() / max(np.abs(x).max(), 1e-300):.3g} | "
+                      f"{d.mean():.3g} | {int((d > 0.5).sum())}")
     print(f"\npeak RSS of this process: {peak:.0f} MiB")
-    result = {"load": [m for _, m in loads], "predict": pred_med, "predict_disparity": disp_med,
-              "inference_scale": scale, "threads": threads, "peak_rss_mib": peak, "pair": what}
+    first = next(iter(timed.values()))
+    result = {"load": [m for _, m in loads], "predict": first[0], "predict_disparity": first[1],
+              "inference_scale": first[2], "threads": threads, "peak_rss_mib": peak, "pair": what,
+              "paths": {label: {"predict": v[0], "predict_disparity": v[1], "inference_scale": v[2]}
+                        for label, v in timed.items()}}
+    pipe = next(iter(pipes.values()))
 
     if args.cli:
         root = _find_data_root()

@@ -271,6 +271,8 @@ def _cmd_predict(args) -> int:
         pipe = StereoUncertaintyPipeline.load(args.model, device=args.device)
     if args.scale is not None:
         pipe.set_params(inference_scale=args.scale)
+    if args.fast:
+        pipe.set_params(inference_path="fast")
     from . import tools
 
     reference = (tools.shift_reference_from_embeddings(pipe, quantity=args.shift_quantity, random_state=0)
@@ -476,6 +478,9 @@ def build_parser() -> argparse.ArgumentParser:
     predict.add_argument("--scale", default=None, type=_inference_scale,
                          help="inference scale in (0, 4] or 'auto' (default: the model's setting); the maps are "
                               "always in px (px^2) of the input images")
+    predict.add_argument("--fast", action="store_true",
+                         help="the pipeline's inference_path='fast': folded batch norms and separable upsampling, "
+                              "the same maps up to float rounding, faster on a CPU (docs/performance.md)")
     predict.add_argument("--accept-density", type=_fraction, metavar="D",
                          help="also write <stem>_accepted.png: the share D in [0, 1] of pixels with the lowest "
                               "total uncertainty")

@@ -62,6 +62,17 @@ def test_predict_disparity_only_writes_the_disparity_of_the_full_predict(saved_m
     assert not (tmp_path / "x").exists()
 
 
+def test_predict_fast_writes_the_reference_maps_up_to_rounding(saved_model, tmp_path):
+    left, right = _tsukuba_pair(tmp_path)
+    pair = [str(left / "tsukuba.png"), str(right / "tsukuba.png")]
+    ref, fast = tmp_path / "ref", tmp_path / "fast"
+    assert main(["predict", str(saved_model), *pair, "--out", str(ref), "--formats", "npy"]) == 0
+    assert main(["predict", str(saved_model), *pair, "--out", str(fast), "--formats", "npy", "--fast"]) == 0
+    assert sorted(p.name for p in fast.iterdir()) == sorted(p.name for p in ref.iterdir())
+    for name in ("tsukuba_disparity.npy", "tsukuba_data_uncertainty.npy"):
+        np.testing.assert_allclose(np.load(fast / name), np.load(ref / name), rtol=0, atol=1e-3)
+
+
 def test_predict_folder_reports_failures_and_goes_on(saved_model, tmp_path, capsys):
     left, right = _tsukuba_pair(tmp_path)
     (left / "broken.png").write_bytes(b"\x89PNG\r\n\x1a\n not really a png")

@@ -118,3 +118,12 @@ def test_bad_inference_path_is_named(tiny_pipeline, tiny_stereo):
         bad.predict(s["left"], s["right"])
     with pytest.raises(ValueError, match="inference_path"):
         bad.check_params()
+
+
+def test_separable_x4_upsampling_has_the_trilinear_gradient():
+    torch.manual_seed(1)
+    costs = torch.randn(1, 3, 4, 5, dtype=torch.float64, requires_grad=True)
+    weights = torch.randn(1, 12, 16, 20, dtype=torch.float64)
+    (g_ref,) = torch.autograd.grad((upsample_costs(costs, (12, 16, 20)) * weights).sum(), costs)
+    (g_sep,) = torch.autograd.grad((upsample_costs_x4(costs) * weights).sum(), costs)
+    torch.testing.assert_close(g_sep, g_ref)

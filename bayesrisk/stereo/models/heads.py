@@ -103,18 +103,27 @@ def _linear_x4(x: torch.Tensor, dim: int) -> torch.Tensor:
         return x.repeat_interleave(4, dim)
     lower = torch.cat((x.narrow(dim, 0, 1), x.narrow(dim, 0, n - 1)), dim)     # x[j - 1]
     upper = torch.cat((x.narrow(dim, 1, n - 1), x.narrow(dim, n - 1, 1)), dim)  # x[j + 1]
-    phases = (torch.lerp(lower, x, 0.625), torch.lerp(lower, x, 0.875),
-              torch.lerp(x, upper, 0.125), torch.lerp(x, upper, 0.375))
+    if torch.is_grad_enabled() and x.requires_grad:
+        out = torch.stack((torch.lerp(lower, x, 0.625), torch.lerp(lower, x, 0.875),
+                           torch.lerp(x, upper, 0.125), torch.lerp(x, upper, 0.375)), dim + 1)
+    else:  # no autograd: written in place, no temporaries of the output's size
+        shape = list(x.shape)
+        shape.insert(dim + 1, 4)
+        out = x.new_empty(shape)  # (..., n, 4, ...): phase r of input j at [j, r]
+        torch.lerp(lower, x, 0.625, out=out.select(dim + 1, 0))
+        torch.lerp(lower, x, 0.875, out=out.select(dim + 1, 1))
+        torch.lerp(x, upper, 0.125, out=out.select(dim + 1, 2))
+        torch.lerp(x, upper, 0.375, out=out.select(dim + 1, 3))
     shape = list(x.shape)
     shape[dim] = 4 * n
-    return torch.stack(phases, dim + 1).reshape(shape)
+    return out.reshape(shape)
 
 
 def upsample_costs_x4(costs: torch.Tensor) -> torch.Tensor:
     """:func:`upsample_costs` to exactly four times each size, as three separable linear passes.
 
     The same trilinear interpolant (``align_corners=False``) up to float rounding (measured max
-    |diff| 4e-6 on logits of magnitude 18), about a third faster on the CPU (docs/performance.md).
+    |diff| 4e-6 on logits of magnitude 18), two to three times faster on the CPU (docs/performance.md).
     Width first, then height, then the disparity planes, so the last and largest pass mixes
     whole contiguous planes.
 
