@@ -48,6 +48,7 @@ MODULES = [
     ("bayesrisk.stereo.models.cost_volume", "Stereo: GwcNet cost volume"),
     ("bayesrisk.stereo.models.aggregation", "Stereo: GwcNet cost aggregation"),
     ("bayesrisk.stereo.models.heads", "Stereo: GwcNet heads"),
+    ("bayesrisk.stereo.models.fold", "Stereo: GwcNet batch-norm folding (inference)"),
     ("bayesrisk.stereo.training", "Stereo: training"),
     ("bayesrisk.stereo.inference", "Stereo: running the network"),
     ("bayesrisk.stereo.inference_scale", "Stereo: inference scale"),

@@ -4,6 +4,7 @@
 - ``cost_volume``  group-wise correlation and concatenation volumes
 - ``aggregation``  pre-hourglass + stacked 3-D hourglasses (optional MC dropout)
 - ``heads``        per-volume classifiers, trilinear upsampling, ordinal / regression heads
+- ``fold``         eval batch-norm folding (the fast inference copy of ``run_network(fast=True)``)
 - ``gwcnet``       ``GwcNetConfig`` (presets) and ``GwcNet`` composing the blocks
 """
 from .gwcnet import GwcNet, GwcNetConfig
