@@ -156,7 +156,7 @@ def _strips(model, left, right, limit, device, all_heads) -> NetworkOutput:
 
 
 #: network -> (weights key, its inference copy); weak keys, so a dropped network frees its copy
-_INFERENCE_COPIES: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+_INFERENCE_COPIES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
 def _weights_key(model) -> tuple:

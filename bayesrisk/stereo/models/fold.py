@@ -3,6 +3,7 @@ one convolution with a bias (the same affine map, so the same values up to float
 from __future__ import annotations
 
 import copy
+import itertools
 
 import torch
 from torch import nn
@@ -49,7 +50,7 @@ def fold_batch_norms(model: nn.Module) -> nn.Module:
         if not isinstance(module, nn.Sequential):
             continue
         names = list(module._modules)
-        for a, b in zip(names, names[1:]):
+        for a, b in itertools.pairwise(names):
             conv, bn = module._modules[a], module._modules[b]
             if (isinstance(conv, _CONVS) and isinstance(bn, _NORMS) and conv.groups == 1
                     and bn.track_running_stats and bn.running_mean is not None):
