@@ -13,8 +13,8 @@ through :func:`run_network`:
 - **layout**: on the CPU the network's 3-D part runs in ``channels_last_3d``
   (:meth:`GwcNet.set_channels_last_3d`; same values up to float rounding, faster);
 - **fast path** (``fast=True``): an inference copy of the network (:func:`inference_copy`: the
-  eval batch norms folded into their convolutions, the x4 cost upsampling in separable linear
-  passes), cached per network and rebuilt when its weights change; same maps up to float
+  eval batch norms folded into their convolutions, the 3-D convolutions on oneDNN, the x4 cost
+  upsampling in separable linear passes), cached per network and rebuilt when its weights change; same maps up to float
   rounding (docs/performance.md, "A faster inference path");
 - **heads**: ``all_heads=True`` returns every head's logits (pre-hourglass + each hourglass), and
   :func:`head_means` their PMF means (the soft-argmin for the regression head).
@@ -170,18 +170,19 @@ def inference_copy(model):
     """The fast-path copy of ``model`` (a GwcNet) for eval inference, cached.
 
     A deep copy in eval mode with every ``Conv -> BatchNorm`` pair folded into one convolution
-    (:func:`~bayesrisk.stereo.models.fold.fold_batch_norms`) and the head's x4 cost upsampling
+    (:func:`~bayesrisk.stereo.models.fold.fold_batch_norms`), its 3-D convolutions on oneDNN on
+    the CPU (:func:`~bayesrisk.stereo.models.fold.use_onednn_conv3d`) and the head's x4 cost upsampling
     in separable linear passes (:func:`~bayesrisk.stereo.models.heads.upsample_costs_x4`). It is
     rebuilt when the weights of ``model`` change (checked on every call: storage and in-place
     version of each tensor) and follows its MC-dropout switches. ``model`` is not changed.
     """
     from .models.aggregation import MCDropout
-    from .models.fold import fold_batch_norms
+    from .models.fold import fold_batch_norms, use_onednn_conv3d
 
     key = _weights_key(model)
     cached = _INFERENCE_COPIES.get(model)
     if cached is None or cached[0] != key:
-        fast = fold_batch_norms(model)
+        fast = use_onednn_conv3d(fold_batch_norms(model))
         head = getattr(fast, "head", None)
         if head is not None and hasattr(head, "separable_upsampling"):
             head.separable_upsampling = True

@@ -127,3 +127,21 @@ def test_separable_x4_upsampling_has_the_trilinear_gradient():
     (g_ref,) = torch.autograd.grad((upsample_costs(costs, (12, 16, 20)) * weights).sum(), costs)
     (g_sep,) = torch.autograd.grad((upsample_costs_x4(costs) * weights).sum(), costs)
     torch.testing.assert_close(g_sep, g_ref)
+
+
+def test_onednn_conv3d_is_the_conv3d():
+    from bayesrisk.stereo.models.fold import OneDNNConv3d, use_onednn_conv3d
+
+    torch.manual_seed(4)
+    for kernel, stride in [(3, 1), (1, 1), (3, 2)]:
+        conv = torch.nn.Conv3d(6, 5, kernel, stride=stride, padding=kernel // 2, bias=True).eval()
+        fast = use_onednn_conv3d(copy.deepcopy(torch.nn.Sequential(conv)))[0]
+        assert type(fast) is OneDNNConv3d and fast.state_dict().keys() == conv.state_dict().keys()
+        x = torch.randn(1, 6, 4, 6, 10)
+        with torch.no_grad():
+            _assert_close(fast(x), conv(x))
+            xc = x.contiguous(memory_format=torch.channels_last_3d)
+            _assert_close(fast.to(memory_format=torch.channels_last_3d)(xc), conv(x))
+        y = x.clone().requires_grad_()
+        fast(y).sum().backward()                    # autograd: the nn.Conv3d path
+        assert y.grad is not None

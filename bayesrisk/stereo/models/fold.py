@@ -1,5 +1,11 @@
-"""Eval-mode batch-norm folding: each ``Conv -> BatchNorm`` pair of a ``nn.Sequential`` becomes
-one convolution with a bias (the same affine map, so the same values up to float rounding)."""
+"""Inference rewrites of a trained network (same values up to float rounding).
+
+- :func:`fold_batch_norms`: each eval ``Conv -> BatchNorm`` pair of a ``nn.Sequential`` becomes
+  one convolution with a bias (the same affine map);
+- :func:`use_onednn_conv3d`: 3-D convolutions call oneDNN directly on the CPU. torch's backend
+  heuristic sends some of GwcNet's (the 1x1x1 shortcuts, the 64-channel 3x3x3 of the hourglass'
+  coarsest level) to its slow reference kernel, 2.5-3x slower there (docs/performance.md).
+"""
 from __future__ import annotations
 
 import copy
@@ -8,7 +14,7 @@ import itertools
 import torch
 from torch import nn
 
-__all__ = ["fold_batch_norms"]
+__all__ = ["fold_batch_norms", "use_onednn_conv3d", "OneDNNConv3d"]
 
 _CONVS = (nn.Conv1d, nn.Conv2d, nn.Conv3d, nn.ConvTranspose1d, nn.ConvTranspose2d, nn.ConvTranspose3d)
 _NORMS = (nn.BatchNorm1d, nn.BatchNorm2d, nn.BatchNorm3d)
@@ -57,3 +63,28 @@ def fold_batch_norms(model: nn.Module) -> nn.Module:
                 _fold(conv, bn)
                 module._modules[b] = nn.Identity()
     return folded
+
+
+class OneDNNConv3d(nn.Conv3d):
+    """``nn.Conv3d`` that runs ``torch.mkldnn_convolution`` for float32 CPU inputs without
+    autograd (zero padding given as numbers), and ``nn.Conv3d.forward`` otherwise."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, C_in, D, H, W) -> (B, C_out, D', H', W')."""
+        if (x.device.type == "cpu" and x.dtype == torch.float32 and self.weight.dtype == torch.float32
+                and self.padding_mode == "zeros" and not isinstance(self.padding, str)
+                and not (torch.is_grad_enabled() and (x.requires_grad or self.weight.requires_grad))
+                and torch.backends.mkldnn.is_available()):
+            return torch.mkldnn_convolution(x, self.weight, self.bias, list(self.padding), list(self.stride),
+                                            list(self.dilation), self.groups)
+        return super().forward(x)
+
+
+def use_onednn_conv3d(model: nn.Module) -> nn.Module:
+    """Make every ``nn.Conv3d`` of ``model`` (an inference copy: changed in place, returned) an
+    :class:`OneDNNConv3d` (same parameters and state-dict keys). Transposed convolutions are
+    left alone (``torch.mkldnn_convolution`` has no transposed form)."""
+    for module in model.modules():
+        if type(module) is nn.Conv3d:
+            module.__class__ = OneDNNConv3d
+    return model
