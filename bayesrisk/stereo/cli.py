@@ -479,8 +479,9 @@ def build_parser() -> argparse.ArgumentParser:
                          help="inference scale in (0, 4] or 'auto' (default: the model's setting); the maps are "
                               "always in px (px^2) of the input images")
     predict.add_argument("--fast", action="store_true",
-                         help="the pipeline's inference_path='fast': folded batch norms and separable upsampling, "
-                              "the same maps up to float rounding, faster on a CPU (docs/performance.md)")
+                         help="the pipeline's inference_path='fast' (folded batch norms, oneDNN 3-D convolutions, "
+                              "separable upsampling): the same maps up to float rounding, faster on a CPU "
+                              "(docs/performance.md)")
     predict.add_argument("--accept-density", type=_fraction, metavar="D",
                          help="also write <stem>_accepted.png: the share D in [0, 1] of pixels with the lowest "
                               "total uncertainty")

@@ -144,10 +144,11 @@ class StereoUncertaintyPipeline(BaseEstimator):
         The largest factor "auto" may pick (1: it only shrinks). The shipped model uses 2.
     inference_path : {"reference", "fast"}
         How the trained network runs at inference. "reference": the network as trained.
-        "fast": a cached inference copy with the batch norms folded into the convolutions and
-        the x4 cost upsampling in separable passes (:func:`~bayesrisk.stereo.inference.inference_copy`):
-        the same maps up to float rounding (disparity within 1e-3 px but where a mode window's
-        argmax flips between near-equal bins), about 10-15 % faster on the CPU (docs/performance.md).
+        "fast": a cached inference copy with the batch norms folded into the convolutions, the
+        3-D convolutions on oneDNN and the x4 cost upsampling in separable passes
+        (:func:`~bayesrisk.stereo.inference.inference_copy`): the same maps up to float rounding
+        (disparity within 1e-3 px but where a mode window's argmax flips between near-equal
+        bins); the network forward about 20 % faster on a CPU (docs/performance.md).
         Training always uses the network itself.
     device : str
         Torch device for training and inference ("cpu", "cuda").
