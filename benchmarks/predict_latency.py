@@ -29,6 +29,11 @@ attributes for wrapping; an attribute that does not exist in the checked-out ver
 (its time stays in "rest"), so the same script times an older checkout (``PYTHONPATH=...``) for a
 before/after comparison on the same machine state.
 
+``--inference-path fast`` times the pipeline with ``inference_path="fast"``; ``both`` times it and
+the reference alternately in one process (each repeat: predict of each, then predict_disparity of
+each), prints the per-repeat ratios fast / reference and the largest differences between the two
+paths' maps on the pair and the bundled ``cones`` (the tolerance of the fast path).
+
 ``--maps OUT.npz`` writes the prediction maps (KITTI pair and the bundled Middlebury ``cones``)
 for a tolerance check; ``--compare REF.npz`` prints the largest differences to such a file.
 
@@ -37,6 +42,7 @@ Usage::
     python benchmarks/predict_latency.py --repeats 5 --cli --resave
     PYTHONPATH=/path/to/other/checkout python benchmarks/predict_latency.py --repeats 5   # same script, older code
     python benchmarks/predict_latency.py --repeats 1 --maps after.npz --compare before.npz
+    python benchmarks/predict_latency.py --threads 1 --repeats 5 --load-repeats 1 --inference-path both
 
 Targets (issue 23, 2-core CPU, quiet machine): predict <= 1.2 s, predict_disparity <= 1.0 s,
 CLI end to end <= 3 s, model load <= 0.5 s, peak memory <= 800 MB.
