@@ -9,13 +9,14 @@ mean width of the 95 % interval, and the seconds of fit + predict.
 
 Methods (one run, the same splits, all seeded by the split index; one thread each):
 
-- ``default``: ``CalibratedUncertaintyRegressor()`` with no arguments (``cv="auto"``: 5-fold
+- ``default``: ``CalibratedUncertaintyRegressor()`` with no arguments (``cv="auto"``: 10-fold
   CV+ at these sizes, around ``BayesRiskRegressor()``, i.e. ``HistGradientBoostingRegressor(
   min_samples_leaf=5)`` with NUQ on the inputs);
 - ``default (no model part)``: the default refitted with the same seed (same folds, same
   deterministic base models) and the model part switched off (``components="data"``): what
   ``b tau^2`` adds;
 - ``default with cv=split``: the same base with a 25 % calibration split instead of CV+;
+- ``default with cv=5``: 5-fold instead of the default's 10-fold cross-fitting;
 - ``Cal(BRR(HGB()))``: the default calibration around scikit-learn's
   ``HistGradientBoostingRegressor()`` defaults (``min_samples_leaf=20``);
 - ``Cal(BRR(ODR())) split``: ``cv="split"`` around ``OrdinalDistributionRegressor()`` defaults
@@ -40,6 +41,7 @@ Run::
 
 ``--datasets yacht,energy`` restricts the datasets, ``--methods`` the methods (names as above,
 comma-separated), ``--first-split K`` starts at split K; ``--merge a.json,b.json --out c.json``
+(a row of b replaces a's row of the same dataset, split and method)
 joins runs made in separate processes. ``--out`` with ``.csv`` writes the per-split rows.
 """
 from __future__ import annotations
@@ -174,6 +176,7 @@ METHODS = {
     "default": (_default, "ours"),
     "default (no model part)": (None, "ours"),  # derived from "default" in run_split
     "default with cv=split": (lambda s: _cal(_brr(None), s, cv="split"), "ours"),
+    "default with cv=5": (lambda s: _default(s).set_params(cv=5), "ours"),
     "Cal(BRR(HGB()))": (lambda s: _cal(_brr(_hgb(s)), s), "ours"),
     "Cal(BRR(ODR())) split": (lambda s: _cal(_brr(_odr(s)), s, cv="split"), "ours"),
     "old default": (lambda s: _cal(_brr(_linear(s)), s, cv="split"), "ours"),
@@ -337,7 +340,9 @@ def main(argv=None):
 
     if args.merge:
         parts = [json.loads(Path(p).read_text()) for p in args.merge.split(",")]
-        rows = [r for p in parts for r in p["rows"]]
+        # a later file's row replaces an earlier one of the same dataset, split and method
+        by_key = {(r["dataset"], r["split"], r["method"]): r for p in parts for r in p["rows"]}
+        rows = list(by_key.values())
         meta = {**parts[0]["meta"], "command": "python3 benchmarks/uci.py " + " ".join(argv or sys.argv[1:]),
                 "merged": [p["meta"]["command"] for p in parts],
                 "wall_seconds": sum(p["meta"]["wall_seconds"] for p in parts)}
