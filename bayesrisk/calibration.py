@@ -65,7 +65,7 @@ _REL_FLOOR = 1e-12
 _CVPLUS_BLOCK = 1 << 22
 #: ``cv="auto"``: cross-fitting with this many folds (CV+) up to AUTO_CV_MAX_SAMPLES samples,
 #: a calibration split above (docs/uci_benchmark.md: on the small UCI sets CV+ beats the split
-#: by 0.07-0.26 nats, and 10 folds beat 5 on all four sets by 0.01-0.08 nats with intervals
+#: by 0.08-0.34 nats, and 10 folds beat 5 on all four sets by 0.01-0.08 nats with intervals
 #: closer to nominal; above the limit the CV+ interval's n_calibration x n_queries cost grows)
 AUTO_CV_FOLDS = 10
 AUTO_CV_MAX_SAMPLES = 5000
