@@ -83,3 +83,23 @@ def test_benchmark_refuses_unknown_methods_and_datasets(tmp_path):
         uci.main(["--data", str(tmp_path / "data"), "--methods", "nope"])
     with pytest.raises(FileNotFoundError, match="dataset 'missing' not found"):
         uci.main(["--data", str(tmp_path / "data"), "--datasets", "missing", "--methods", "HGB alone"])
+
+
+def test_merge_lets_a_later_run_replace_rows_of_the_same_method(tmp_path):
+    uci = _load_benchmark()
+
+    def run_file(name, rows):
+        meta = {"command": name, "machine": "m", "versions": {}, "wall_seconds": 1.0, "level": 0.95}
+        path = tmp_path / f"{name}.json"
+        path.write_text(json.dumps({"meta": meta, "rows": rows, "summary": []}))
+        return str(path)
+
+    row = (lambda method, split, nll: {"dataset": "toy", "method": method, "split": split, "nll": nll})
+    first = run_file("first", [row("a", 0, 1.0), row("a", 1, 1.0), row("b", 0, 5.0)])
+    second = run_file("second", [row("a", 0, 2.0), row("a", 1, 4.0)])
+    out = tmp_path / "merged.json"
+    uci.main(["--merge", f"{first},{second}", "--out", str(out)])
+    merged = json.loads(out.read_text())
+    summary = {s["method"]: s for s in merged["summary"]}
+    assert summary["a"]["nll"] == 3.0 and summary["a"]["n_splits"] == 2 and summary["b"]["nll"] == 5.0
+    assert merged["meta"]["merged"] == ["first", "second"] and merged["meta"]["wall_seconds"] == 2.0
