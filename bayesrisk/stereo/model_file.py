@@ -38,6 +38,7 @@ from .. import __version__
 from ..nuq import NUQKernelRegressor, TruncationWarning
 from .._validation import check_device
 from ..persistence import load_checked, save_checked
+from .calibration import check_score_exponent
 from .models.gwcnet import GwcNet, GwcNetConfig
 
 __all__ = ["PIPELINE_KIND", "PRETRAINED_DIR", "DEFAULT_PRETRAINED", "OVERLAP_KEYS", "training_record",
@@ -266,9 +267,10 @@ def check_payload(payload: dict, path, cls) -> None:
         for key in ("data_scale", "model_scale"):
             if not isinstance(calibration.get(key), (int, float)) or not calibration[key] >= 0:
                 raise bad("calibration", f"needs a non-negative number {key!r}")
-        g = calibration.get("score_exponent", 0.5)
-        if isinstance(g, bool) or not isinstance(g, (int, float)) or not 0 < g <= 2:
-            raise bad("calibration", f"'score_exponent' must be a number in (0, 2], got {g!r}")
+        try:
+            check_score_exponent(calibration.get("score_exponent", 0.5))
+        except ValueError as err:
+            raise bad("calibration", f"has a bad 'score_exponent': {err}") from None
         if not torch.is_tensor(payload.get("calibration_scores")) or payload["calibration_scores"].ndim != 1:
             raise bad("calibration_scores", "must be a 1-D tensor")
     projection = payload.get("embedding_projection")

@@ -42,7 +42,7 @@ def _edit(payload, **changes):
     ({"nuq_params": json.dumps({"bandwith": 1})}, r"'nuq_params' has .*does not know: \['bandwith'\]"),
     ({"nuq_X": torch.zeros(3, 2)}, r"'nuq_X' must be \(n, E\) with nuq_y"),
     ({"calibration": json.dumps({"data_scale": 1.0, "model_scale": 0.0, "score_exponent": 3}),
-      "calibration_scores": torch.ones(4)}, r"'calibration' 'score_exponent' must be a number in \(0, 2\], got 3"),
+      "calibration_scores": torch.ones(4)}, r"'calibration' has a bad 'score_exponent': score_exponent must be a number in \(0, 2\]"),
 ])
 def test_malformed_payload_is_named(model_payload, tmp_path, changes, match):
     from bayesrisk.stereo import StereoUncertaintyPipeline
