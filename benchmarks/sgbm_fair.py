@@ -30,7 +30,6 @@ import argparse
 import json
 import time
 
-import numpy as np
 
 from bayesrisk.experiments.pretrain import (
     BUNDLED_TRAIN_SCENES, EVAL_GROUPS, TRAIN_SCENES, TRAIN_SGBM_RANGE, PretrainRecipe, group_dataset, real_sets)

@@ -49,7 +49,7 @@ def report_markdown(result: dict) -> str:
         f"Calibration on {cal['n_pixels']} pixels of the calibration split: data scale a = {cal['data_scale']:.4g}, "
         f"model scale b = {cal['model_scale']:.4g}, conformal score |e| / total^{cal.get('score_exponent', 0.5):g}; "
         f"raw 95 % coverage there {100 * cal['coverage_before']:.1f} %.",
-        f"StereoSGBM block sizes tried on the training scenes (EPE px): "
+        "StereoSGBM block sizes tried on the training scenes (EPE px): "
         + ", ".join(f"{b}: {e:.3f}" for b, e in result["sgbm_block_epe"].items()) + ".",
     ]
     lines += _sgbm_ranking_lines(result)
@@ -113,7 +113,7 @@ def _sgbm_ranking_lines(result: dict) -> list:
         return []
     rng = result.get("sgbm_range")
     pkrn = result.get("sgbm_pkrn", {})
-    lines = ["", f"StereoSGBM's holes are filled as the KITTI devkit does (background interpolation); its search range is "
+    lines = ["", "StereoSGBM's holes are filled as the KITTI devkit does (background interpolation); its search range is "
                  + ("each group's (`EVAL_GROUPS`)" if rng is None else f"{rng} px") + ". Its rows' AUSE is that of its "
                  "own uncertainty score: the left-right check |d_L(x) − d_R(x − d_L(x))| (a second SGBM run on the "
                  f"mirrored pair) or the census PKRN ratio ({', '.join(f'{k} {v}' for k, v in pkrn.items())}; chosen on "
