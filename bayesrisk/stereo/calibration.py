@@ -20,7 +20,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from ..calibration import _warn_infinite, conformal_rank, fit_risk_scales
+from .._risk_scales import _warn_infinite, conformal_rank, fit_risk_scales
 from ..decomposition import gaussian_interval
 from .evaluation import ground_truth
 
