@@ -120,7 +120,7 @@ def trained_model():
     torch.set_num_threads(1)
     ds = SyntheticStereo(3, height=64, width=128, max_disp=32, seed=0)
     pipe = StereoUncertaintyPipeline(max_disp=32, epochs=2, crop_size=None, nuq_pixels_per_image=50,
-                                     verbose=0).fit(ds)
+                                     random_state=0, verbose=0).fit(ds)  # seeded: the tolerances below were measured on it
     return pipe, ds
 
 
