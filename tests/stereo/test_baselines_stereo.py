@@ -19,7 +19,7 @@ from bayesrisk.stereo.training import EpochSeededCrops
 @pytest.fixture(scope="module")
 def tiny():
     ds = SyntheticStereo(2, height=32, width=64, max_disp=16, seed=0)
-    base = make_recipe("gwcnet_var", max_disp=16, epochs=1, crop_size=None, batch_size=2, verbose=0)
+    base = make_recipe("gwcnet_var", max_disp=16, epochs=1, crop_size=None, batch_size=2, random_state=0, verbose=0)
     return ds, base.fit(ds)
 
 
