@@ -142,7 +142,7 @@ def folder_model(tmp_path_factory):
 
     torch.set_num_threads(1)
     ds = SyntheticStereo(2, height=32, width=64, max_disp=16, seed=0)
-    pipe = StereoUncertaintyPipeline(max_disp=16, epochs=1, crop_size=None, nuq_pixels_per_image=20,
+    pipe = StereoUncertaintyPipeline(random_state=0, max_disp=16, epochs=1, crop_size=None, nuq_pixels_per_image=20,
                                      verbose=0).fit(ds)
     return pipe.save(tmp_path_factory.mktemp("model") / "model.bayesrisk")
 

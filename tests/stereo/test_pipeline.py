@@ -135,7 +135,7 @@ def test_same_random_state_gives_identical_predictions(tiny_stereo, tiny_pipelin
 
 
 def test_regression_head_with_entropy_and_no_model_uncertainty(tiny_stereo):
-    pipe = StereoUncertaintyPipeline(max_disp=16, epochs=1, crop_size=(32, 48), head="regression",
+    pipe = StereoUncertaintyPipeline(random_state=0, max_disp=16, epochs=1, crop_size=(32, 48), head="regression",
                                      data_uncertainty="entropy", model_uncertainty=None, verbose=0)
     pipe.fit(tiny_stereo)
     pred = pipe.predict(*_pair(tiny_stereo))
@@ -146,7 +146,7 @@ def test_regression_head_with_entropy_and_no_model_uncertainty(tiny_stereo):
 
 
 def test_mc_dropout_gives_positive_model_uncertainty(tiny_stereo):
-    pipe = StereoUncertaintyPipeline(max_disp=16, epochs=1, crop_size=None, model_uncertainty="mc_dropout",
+    pipe = StereoUncertaintyPipeline(random_state=0, max_disp=16, epochs=1, crop_size=None, model_uncertainty="mc_dropout",
                                      mc_samples=3, model_params={"dropout": 0.3}, verbose=0)
     pipe.fit(tiny_stereo)
     a = pipe.predict(*_pair(tiny_stereo))
@@ -228,7 +228,7 @@ def test_nuq_bandwidth_selected_by_grid_search_with_the_ause_scorer(tiny_stereo,
 
     search = GridSearchCV(NUQKernelRegressor(n_neighbors=10), {"bandwidth": ["scott", 5.0]},
                           scoring=make_ause_scorer(kind="model"), cv=2)
-    pipe = StereoUncertaintyPipeline(max_disp=16, epochs=1, crop_size=None, nuq=search, nuq_pixels_per_image=40,
+    pipe = StereoUncertaintyPipeline(random_state=0, max_disp=16, epochs=1, crop_size=None, nuq=search, nuq_pixels_per_image=40,
                                      verbose=0).fit(tiny_stereo)
     assert isinstance(pipe.nuq_, NUQKernelRegressor)
     assert pipe.nuq_.bandwidth == pipe.nuq_search_.best_params_["bandwidth"]
@@ -350,7 +350,7 @@ def test_files_without_the_bins_parameters_load_as_default_bins(tiny_pipeline, t
 
 
 def test_k_bins_with_mc_dropout(tiny_stereo):
-    pipe = StereoUncertaintyPipeline(max_disp=16, n_bins=8, bin_spacing="log", epochs=1, crop_size=None,
+    pipe = StereoUncertaintyPipeline(random_state=0, max_disp=16, n_bins=8, bin_spacing="log", epochs=1, crop_size=None,
                                      model_uncertainty="mc_dropout", mc_samples=2, model_params={"dropout": 0.3},
                                      verbose=0).fit(tiny_stereo)
     pred = pipe.predict(*_pair(tiny_stereo))
@@ -425,7 +425,7 @@ def test_refit_nuq_on_raw_embeddings_fits_a_new_projection(tiny_pipeline, tiny_s
 
 
 def test_refit_nuq_needs_stored_embeddings(tiny_stereo):
-    pipe = StereoUncertaintyPipeline(max_disp=16, epochs=1, crop_size=None, model_uncertainty=None, verbose=0)
+    pipe = StereoUncertaintyPipeline(random_state=0, max_disp=16, epochs=1, crop_size=None, model_uncertainty=None, verbose=0)
     with pytest.raises(ValueError, match="model_uncertainty='nuq'"):
         pipe.fit(tiny_stereo).refit_nuq()
 
@@ -538,7 +538,7 @@ def _corner_1000(i, s):
 
 
 def _pipe(**kw):
-    params = dict(max_disp=32, epochs=1, batch_size=2, crop_size=(32, 48), nuq_pixels_per_image=20, verbose=0)
+    params = dict(max_disp=32, epochs=1, batch_size=2, crop_size=(32, 48), nuq_pixels_per_image=20, random_state=0, verbose=0)
     params.update(kw)
     return StereoUncertaintyPipeline(**params)
 
@@ -558,7 +558,7 @@ def pipe():
 
     torch.set_num_threads(1)
     ds = SyntheticStereo(2, height=32, width=64, max_disp=16, seed=0)
-    return StereoUncertaintyPipeline(max_disp=16, epochs=1, crop_size=None, nuq_pixels_per_image=20,
+    return StereoUncertaintyPipeline(random_state=0, max_disp=16, epochs=1, crop_size=None, nuq_pixels_per_image=20,
                                      verbose=0).fit(ds)
 
 
@@ -652,7 +652,7 @@ def _drop_gt(s):
 def _tiny():
     from bayesrisk.stereo import StereoUncertaintyPipeline
 
-    return StereoUncertaintyPipeline(max_disp=16, epochs=1, crop_size=None, nuq_pixels_per_image=20, verbose=0)
+    return StereoUncertaintyPipeline(random_state=0, max_disp=16, epochs=1, crop_size=None, nuq_pixels_per_image=20, verbose=0)
 
 
 @pytest.mark.parametrize("fn, exc, match", [
@@ -673,7 +673,7 @@ def test_pipeline_fit_rejects_empty_and_small_crops():
     with pytest.raises(ValueError, match="max_disp must be a positive multiple of 16"):
         StereoUncertaintyPipeline(max_disp=20, verbose=0).fit(_Modified(lambda s: s))
     with pytest.raises(ValueError, match=r"smaller than the crop size 64x64"):
-        StereoUncertaintyPipeline(max_disp=16, crop_size=(64, 64), epochs=1, verbose=0).fit(_Modified(lambda s: s))
+        StereoUncertaintyPipeline(random_state=0, max_disp=16, crop_size=(64, 64), epochs=1, verbose=0).fit(_Modified(lambda s: s))
 
 
 def test_pipeline_fit_nan_image_raises():
