@@ -128,8 +128,11 @@ def shift_images(data_root):
         yield "random-dot", f"random-dot {i}", random_dot_pair(i)
 
 
-def shift_pretrained(data_root, features_out=None):
-    """Domain-shift AUROC of the shipped model (see the module docstring)."""
+def shift_pretrained(data_root, features_out=None, values_path=None):
+    """Domain-shift AUROC of the shipped model (see the module docstring). ``values_path``: a
+    pickle of the per-image values, read if it exists (no network pass), else written."""
+    import pickle
+
     import torch
 
     torch.set_num_threads(1)
@@ -145,7 +148,12 @@ def shift_pretrained(data_root, features_out=None):
     # confidence score in the manner of Hendrycks & Gimpel 2017) has no embeddings reference
     quantities = dict(SHIFT_QUANTITIES)
     kinds, names, values, diag, feats = [], [], {q: [] for q in quantities}, [], {}
-    for kind, name, sample in shift_images(data_root):
+    stored = values_path is not None and Path(values_path).exists()
+    if stored:
+        with open(values_path, "rb") as f:
+            kinds, names, values, diag = pickle.load(f)
+        print(f"per-image values read from {values_path}")
+    for kind, name, sample in ([] if stored else shift_images(data_root)):
         t = time.perf_counter()
         Z = query_features(pipe, sample["left"], sample["right"])  # what tools.shift_values computes
         dec = nuq.predict_uncertainty(Z)
@@ -166,6 +174,9 @@ def shift_pretrained(data_root, features_out=None):
         print(f"  {kind}: {name} {tuple(sample['left'].shape[1:])} {time.perf_counter() - t:.1f} s", flush=True)
     if features_out:
         np.savez_compressed(features_out, **feats)
+    if values_path is not None and not stored:
+        with open(values_path, "wb") as f:
+            pickle.dump((kinds, names, values, diag), f)
     kinds = np.array(kinds)
     ind = np.flatnonzero(kinds == "in-domain")
     groups = [k for k in dict.fromkeys(kinds) if k != "in-domain"]
@@ -179,39 +190,41 @@ def shift_pretrained(data_root, features_out=None):
     tables = {}
     # held-out reference: leave one in-domain image out, reference = the other 8
     # (ShiftReference(...).fit(their values) is what shift_reference_from_dataset computes)
-    for ref_label in ("held-out indoor Middlebury, leave one out", "stored NUQ embeddings"):
-        rows = []
+    def shift_rows(ref_label, alt):
+        """Table rows of one reference and one ``alternative`` of ShiftReference."""
+        rows, two = [], " (two-sided)" if alt == "two-sided" else ""
         for q, label in quantities.items():
             if q in ("data", "model") and ref_label.startswith("stored"):
                 continue  # the stored embeddings give no reference of the prediction's maps
             v = values[q]
             for g, idx in groups:
                 if ref_label.startswith("stored"):
-                    ref = shift_reference_from_embeddings(pipe, quantity=q, random_state=0)
+                    ref = shift_reference_from_embeddings(pipe, quantity=q, random_state=0, alternative=alt)
                     r_in, r_out = ref.score([v[i] for i in ind]), ref.score([v[i] for i in idx])
                     auc = [auroc(a, b) for a, b in zip(parts(r_in), parts(r_out))]
                     f_in, f_out = r_in.flagged.mean(), r_out.flagged.mean()
                 else:
                     aucs, f_in, f_out = [], [], []
                     for i in ind:
-                        ref = ShiftReference(quantity=label, random_state=0).fit([v[j] for j in ind if j != i])
+                        ref = ShiftReference(quantity=label, random_state=0, alternative=alt).fit(
+                            [v[j] for j in ind if j != i])
                         r_in, r_out = ref.score([v[i]]), ref.score([v[j] for j in idx])
                         aucs.append([auroc(a, b) for a, b in zip(parts(r_in), parts(r_out))])
                         f_in.append(r_in.flagged[0])
                         f_out.append(r_out.flagged.mean())
                     auc, f_in, f_out = np.mean(aucs, axis=0), np.mean(f_in), np.mean(f_out)
-                rows.append([q, f"{g} ({len(idx)})", *(f"{a:.2f}" for a in auc), f"{f_in:.0%}", f"{f_out:.0%}"])
+                rows.append([q + two, f"{g} ({len(idx)})", *(f"{a:.2f}" for a in auc), f"{f_in:.0%}", f"{f_out:.0%}"])
         if not ref_label.startswith("stored"):
             # the two complementary signals together: the mean of their shift scores
             for g, idx in groups:
                 aucs = []
                 for i in ind:
-                    refs = {q: ShiftReference(quantity=quantities[q], random_state=0).fit([values[q][j] for j in ind if j != i])
-                            for q in ("data", "distance")}
+                    refs = {q: ShiftReference(quantity=quantities[q], random_state=0, alternative=alt).fit(
+                        [values[q][j] for j in ind if j != i]) for q in ("data", "distance")}
                     s_in = np.mean([refs[q].score([values[q][i]]).score for q in refs], axis=0)
                     s_out = np.mean([refs[q].score([values[q][j] for j in idx]).score for q in refs], axis=0)
                     aucs.append(auroc(s_in, s_out))
-                rows.append(["data + distance (mean score)", f"{g} ({len(idx)})", f"{np.mean(aucs):.2f}",
+                rows.append(["data + distance (mean score)" + two, f"{g} ({len(idx)})", f"{np.mean(aucs):.2f}",
                              *["–"] * (len(head) - 3)])
             # what shift_reference_from_dataset(quantity="any") fits: a pair is as shifted as its most
             # extreme quantity (largest standardized score; flagged when its Bonferroni tail is <= 0.05)
@@ -222,16 +235,19 @@ def shift_pretrained(data_root, features_out=None):
                 for g, idx in groups:
                     aucs, f_in, f_out = [], [], []
                     for i in ind:
-                        ref = CombinedShiftReference(quantities=qs, reference_params={"random_state": 0}).fit({q: [values[q][j] for j in ind if j != i]
-                                                                         for q in qs})
+                        ref = CombinedShiftReference(quantities=qs, reference_params={"random_state": 0, "alternative": alt}
+                                                     ).fit({q: [values[q][j] for j in ind if j != i] for q in qs})
                         r_in = ref.score({q: [values[q][i]] for q in qs})
                         r_out = ref.score({q: [values[q][j] for j in idx] for q in qs})
                         aucs.append(auroc(r_in.score, r_out.score))
                         f_in.append(r_in.flagged[0])
                         f_out.append(r_out.flagged.mean())
-                    rows.append([combo, f"{g} ({len(idx)})", f"{np.mean(aucs):.2f}", *["–"] * (len(head) - 5),
+                    rows.append([combo + two, f"{g} ({len(idx)})", f"{np.mean(aucs):.2f}", *["–"] * (len(head) - 5),
                                  f"{np.mean(f_in):.0%}", f"{np.mean(f_out):.0%}"])
-        tables[ref_label] = rows
+        return rows
+
+    for ref_label in ("held-out indoor Middlebury, leave one out", "stored NUQ embeddings"):
+        tables[ref_label] = shift_rows(ref_label, "greater") + shift_rows(ref_label, "two-sided")
     print(f"\nshipped model; in-domain = {len(ind)} indoor Middlebury scenes never trained on; "
           f"{time.perf_counter() - t0:.0f} s so far")
     for ref_label, rows in tables.items():
@@ -256,12 +272,14 @@ def main(argv=None):
     parser.add_argument("--data-root", default=None, help="the shared data folder (holds real/), for --model pretrained")
     parser.add_argument("--save-features", default=None, help="--model pretrained: also write the NUQ query "
                         "features of every image to this .npz")
+    parser.add_argument("--values", default=None, help="--model pretrained: a pickle of the per-image values, "
+                        "read if it exists (no network pass), else written")
     args = parser.parse_args(argv)
     if args.model == "pretrained":
         if args.data_root is None:
             parser.error("--model pretrained needs --data-root (the folder that holds real/)")
         warnings.filterwarnings("ignore")
-        shift_pretrained(args.data_root, args.save_features)
+        shift_pretrained(args.data_root, args.save_features, args.values)
         return
     print(f"NUQ bandwidth: {args.bandwidth or 'library default (knn)'}")
     warnings.filterwarnings("ignore")

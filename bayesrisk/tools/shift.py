@@ -8,7 +8,9 @@ NUQ has seen their pixels). The comparison is scale-free: a percentile rank amon
 reference images, a z-score of the *logarithm* of the statistic (a constant factor in
 ``tau^2`` cancels), and the share of the image's values above the reference's pooled
 upper quantile. A pair whose statistics lie above (nearly) all reference images is flagged
-as out of the training domain.
+as out of the training domain; with ``alternative="two-sided"`` also one whose statistics lie
+below (nearly) all of them (an image far *more* familiar or certain than any in-domain image,
+e.g. a random-dot stereogram, is unlike them too).
 
 Several quantities of the same images (say ``tau^2`` and the data uncertainty, which catch
 different kinds of shift) combine in :class:`CombinedShiftReference`: each quantity's score
@@ -30,7 +32,7 @@ from sklearn.base import BaseEstimator
 from sklearn.utils import check_random_state
 from sklearn.utils.validation import check_is_fitted
 
-from .._validation import RANDOM_STATE, Checked, Constraint, Interval, validate_params
+from .._validation import RANDOM_STATE, Checked, Constraint, Interval, StrOptions, validate_params
 
 __all__ = ["batch_statistics", "ShiftReference", "ShiftReport", "CombinedShiftReference", "combine_shift_reports"]
 
@@ -166,18 +168,20 @@ class ShiftReport:
         (about ``1 - pixel_quantile`` in domain).
     score : ndarray of shape (n,)
         The shift score: mean z-score over the statistics (larger = more unlike the
-        training data); use it to rank or threshold images. A combined report
-        (:func:`combine_shift_reports`): the largest standardized score over the quantities.
+        training data; ``alternative="two-sided"``: its absolute value); use it to rank or
+        threshold images. A combined report (:func:`combine_shift_reports`): the largest
+        standardized score over the quantities.
     flagged : ndarray of bool, shape (n,)
-        Some statistic lies at or above the reference's ``flag_percentile`` (combined: the
-        Bonferroni ``tail_probability`` is at most ``test_level``).
+        Some statistic lies at or above the reference's ``flag_percentile`` (two-sided: or at
+        or below ``100 - flag_percentile``; combined: the Bonferroni ``tail_probability`` is
+        at most ``test_level``).
     score_std : float or None
         Std s of the reference images' own scores (None for a combined report, whose score
         is already standardized).
     tail_probability : ndarray of shape (n,) or None
-        One-sided Gaussian tail ``P(Z > score / s)``: about uniform on in-domain images, small
-        when shifted (combined: the Bonferroni bound ``min(1, m * smallest tail)`` over the m
-        quantities).
+        One-sided Gaussian tail ``P(Z > score / s)`` (two-sided: ``P(|Z| > score / s)``):
+        about uniform on in-domain images, small when shifted (combined: the Bonferroni bound
+        ``min(1, m * smallest tail)`` over the m quantities).
     statistic_quantities : list of str or None
         What each statistic column summarises, for a combined report (None: ``quantity``).
     inconclusive : ndarray of bool, shape (n,), or None
@@ -185,7 +189,10 @@ class ShiftReport:
         the image is *less* uncertain than (nearly) every reference image, which happens
         when the reference sits near the ceiling of the quantity (a prior-dominated
         ``tau^2``) or for a degenerate input (a constant image). The score cannot separate
-        there: no verdict either way (``flagged`` is False, the summary says so).
+        there: no verdict either way (``flagged`` is False, the summary says so). Never set
+        with ``alternative="two-sided"``, which flags such an image.
+    alternative : {"greater", "two-sided"}
+        The reference's ``alternative``.
     """
 
     names: list
@@ -203,19 +210,23 @@ class ShiftReport:
     tail_probability: np.ndarray | None = None
     statistic_quantities: list | None = None
     inconclusive: np.ndarray | None = None
+    alternative: str = "greater"
 
     def __len__(self) -> int:
         return len(self.names)
 
     def summary_line(self, i=0) -> str:
         """One human-readable line about image ``i``."""
-        j = int(np.argmax(self.percentile[i]))
+        p = self.percentile[i]
+        two_sided = self.alternative == "two-sided"
+        j = int(np.argmax(np.abs(p - 50.0) if two_sided else p))
         verdict = ("UNLIKE the training data" if self.flagged[i] else
                    "NO VERDICT (below every reference image: the score cannot separate here)"
                    if self._inconclusive(i) else "within the training range")
         quantity = self.quantity if self.statistic_quantities is None else self.statistic_quantities[j]
-        return (f"shift {self.names[i]}: {self.statistic_names[j]} {quantity} above "
-                f"{self.percentile[i, j]:.0f}% of {self.n_reference} reference images "
+        where = (f"below {100.0 - p[j]:.0f}%" if two_sided and p[j] < 50.0 else f"above {p[j]:.0f}%")
+        return (f"shift {self.names[i]}: {self.statistic_names[j]} {quantity} {where} "
+                f"of {self.n_reference} reference images "
                 f"(score {self.score[i]:+.2f}), {100 * self.exceed_fraction[i]:.1f}% of its values above "
                 f"the reference {100 * self.pixel_quantile:g}th percentile: {verdict}")
 
@@ -257,6 +268,11 @@ class ShiftReference(BaseEstimator):
         Name of what the values measure, for the report's text only (any non-negative
         per-pixel quantity works: e.g. the distance to the nearest training embedding,
         :meth:`bayesrisk.nuq.NUQKernelRegressor.neighbor_distance`).
+    alternative : {"greater", "two-sided"}, default="greater"
+        "greater": an image is shifted when its statistics lie above the reference images'
+        (more uncertain, farther from the training data). "two-sided": also when they lie
+        below them: the score is the absolute mean z-score, the tail two-sided, and an image
+        below (nearly) every reference image is flagged instead of getting no verdict.
 
     Attributes
     ----------
@@ -283,13 +299,14 @@ class ShiftReference(BaseEstimator):
     """
 
     def __init__(self, percentiles=(90, 99), *, pixel_quantile=0.99, flag_percentile=99.0,
-                 max_pooled=200_000, random_state=None, quantity="tau^2"):
+                 max_pooled=200_000, random_state=None, quantity="tau^2", alternative="greater"):
         self.percentiles = percentiles
         self.pixel_quantile = pixel_quantile
         self.flag_percentile = flag_percentile
         self.max_pooled = max_pooled
         self.random_state = random_state
         self.quantity = quantity
+        self.alternative = alternative
 
     _param_constraints = {
         "percentiles": [Checked(_check_percentiles)],
@@ -299,6 +316,7 @@ class ShiftReference(BaseEstimator):
         "random_state": RANDOM_STATE,
         "quantity": [Constraint(lambda v: isinstance(v, str) and bool(v.strip()),
                                 "a non-empty string (a name for the report)")],
+        "alternative": [StrOptions({"greater", "two-sided"})],
     }
 
     def fit(self, values, *, groups=None, masks=None):
@@ -349,6 +367,7 @@ class ShiftReference(BaseEstimator):
         ShiftReport
         """
         check_is_fitted(self, "statistics_")
+        validate_params(self)  # alternative may have been set after fit
         batches = _as_batches(values, groups, masks)
         stats, _ = batch_statistics(batches, percentiles=self.percentiles)
         ref = self.statistics_
@@ -357,8 +376,17 @@ class ShiftReference(BaseEstimator):
         percentile = 100.0 * (below + 0.5 * ties) / len(ref)
         z = (np.log(np.maximum(stats, _TINY)) - self.log_mean_) / self.log_std_
         score = z.mean(axis=1)
-        flagged = (percentile >= float(self.flag_percentile)).any(axis=1)
-        inconclusive = ~flagged & (percentile <= 100.0 - float(self.flag_percentile)).all(axis=1)
+        high = percentile >= float(self.flag_percentile)
+        low = percentile <= 100.0 - float(self.flag_percentile)
+        if self.alternative == "two-sided":
+            score = np.abs(score)
+            flagged = (high | low).any(axis=1)
+            inconclusive = np.zeros(len(stats), dtype=bool)
+            tail = np.minimum(1.0, 2.0 * norm.sf(score / self.score_std_))
+        else:
+            flagged = high.any(axis=1)
+            inconclusive = ~flagged & low.all(axis=1)
+            tail = norm.sf(score / self.score_std_)
         exceed = np.array([float(np.mean(b > self.pixel_threshold_)) for b in batches])
         if names is None:
             names = [str(i) for i in range(len(batches))]
@@ -371,8 +399,8 @@ class ShiftReference(BaseEstimator):
             names=names, statistic_names=list(self.statistic_names_), statistics=stats,
             percentile=percentile, zscore=z, exceed_fraction=exceed, score=score,
             flagged=flagged, pixel_quantile=float(self.pixel_quantile), n_reference=int(self.n_reference_),
-            quantity=str(self.quantity), score_std=self.score_std_, tail_probability=norm.sf(score / self.score_std_),
-            inconclusive=inconclusive,
+            quantity=str(self.quantity), score_std=self.score_std_, tail_probability=tail,
+            inconclusive=inconclusive, alternative=str(self.alternative),
         )
 
 
@@ -432,6 +460,7 @@ def combine_shift_reports(reports, *, test_level=0.05) -> ShiftReport:
         tail_probability=tail,
         statistic_quantities=[r.quantity for r in reports for _ in r.statistic_names],
         inconclusive=inconclusive,
+        alternative="greater" if all(r.alternative == "greater" for r in reports) else "two-sided",
     )
 
 

@@ -346,3 +346,26 @@ def test_reference_parameters_and_roc_auc_inputs_are_checked(reference_maps):
         ref.score(reference_maps[:2], names="ab")
     with pytest.raises(ValueError, match="NaN"):  # sklearn's roc_auc_score refuses NaN itself
         roc_auc_score([0, 0, 1], [np.nan, 0.1, 0.5])
+
+
+def test_two_sided_flags_images_below_every_reference_image(reference_maps, rng):
+    """alternative="two-sided": an image far more certain than every reference image (a
+    random-dot stereogram on the shipped model) is flagged, not given "no verdict"; in-domain
+    images keep small scores and the tail is two-sided."""
+    low, high = np.full((16, 16), 1e-3), reference_maps[0] * 50.0
+    in_domain = [rng.gamma(2.0, 1.0, size=(16, 16)) for _ in range(10)]
+    one = ShiftReference().fit(reference_maps).score([low, high] + in_domain)
+    two = ShiftReference(alternative="two-sided").fit(reference_maps).score([low, high] + in_domain)
+    assert one.flagged[:2].tolist() == [False, True] and one.inconclusive[0]
+    assert two.flagged[:2].tolist() == [True, True] and not two.inconclusive.any()
+    np.testing.assert_allclose(two.score, np.abs(one.score))
+    np.testing.assert_allclose(two.tail_probability, np.minimum(1, 2 * np.minimum(one.tail_probability,
+                                                                                   1 - one.tail_probability)))
+    assert _auroc(two.score[2:], two.score[:2]) == 1.0 and two.flagged[2:].mean() < 0.3
+    assert "below 100% of 30 reference images" in two.summary_line(0) and "UNLIKE" in two.summary_line(0)
+    assert "above 100%" in two.summary_line(1)
+    combined = CombinedShiftReference(quantities=("a", "b"), reference_params={"alternative": "two-sided"}).fit(
+        {"a": reference_maps, "b": reference_maps}).score({"a": [low, low], "b": [in_domain[0], low]})
+    assert combined.flagged.all() and combined.alternative == "two-sided"
+    with pytest.raises(ValueError, match="alternative"):
+        ShiftReference(alternative="less").fit(reference_maps)
