@@ -14,8 +14,8 @@ model map read from it (on the cells and upsampled as :class:`bayesrisk.stereo.u
   cells of the real training scenes at the inference scale: map = b_hat**2 (the squared kernel
   mean: the network's local bias; ``nuq_target="residual"``) or b_hat**2 + tau**2;
 - scaled residual targets: the residuals divided by the square root of the cell's data variance
-  (+ floor), map = that cell variance times b_hat**2 (``nuq_target="scaled_residual"``) or
-  times b_hat**2 + tau**2;
+  (+ floor), map = that cell variance times b_hat**2 (``nuq_target="scaled_residual"``),
+  times b_hat**2 + tau**2, or times max(b_hat**2 - tau**2, 0) (debiased);
 - with ``--factors``, the residual NUQs also with the "knn" bandwidth multiplied by F;
 - squared scaled residual targets: NUQ's kernel mean of z**2 (z the scaled residual, capped at
   Z2_CAP), map = cell variance times max(mean - 1, 0): the local excess of the squared error
@@ -37,6 +37,7 @@ Run (about 10 min of network passes on 2 cores, then about a minute per variant)
     OMP_NUM_THREADS=1 nice -n 5 python3 benchmarks/stereo_model_part.py --data-root ../shared/data \\
         --cache /tmp/model_part_cache --out docs/model_part_tables.md
     ... --variants "scaled residual targets (knn): b2;cross-fitted"   # a subset (';'-separated substrings)
+    ... --oracle   # also the best weighting of U_m chosen on each group itself (a bound)
 """
 from __future__ import annotations
 
@@ -196,7 +197,8 @@ def _nuq_cells(estimator, z, stride):
 def model_map(variant, z, stride):
     """(H, W) model map of one cached scene, px**2 of the input. ``variant`` = (form, estimator):
     form "tau2", "disagreement" ((network disparity - NUQ mean)**2), "b2" (NUQ mean**2),
-    "b2+tau2", "excess" (max(NUQ mean - 1, 0): NUQ of the squared scaled residuals), each
+    "b2+tau2", "b2-tau2" (max(mean**2 - tau**2, 0): the squared mean less its own posterior
+    variance, an unbiased estimate of the squared bias where the kernel mean is noise), "excess" (max(NUQ mean - 1, 0): NUQ of the squared scaled residuals), each
     optionally prefixed "scaled " (times the cell's U_d + floor)."""
     form, estimator = variant[:2]
     size = tuple(z["net_mean"].shape)
@@ -204,6 +206,7 @@ def model_map(variant, z, stride):
     scaled = form.startswith("scaled ")
     form = form.removeprefix("scaled ")
     cells = {"tau2": lambda: tau2, "b2": lambda: mean ** 2, "b2+tau2": lambda: mean ** 2 + tau2,
+             "b2-tau2": lambda: (mean ** 2 - tau2).clamp_min(0.0),
              "excess": lambda: (mean - 1.0).clamp_min(0.0),
              "disagreement": lambda: (_cell_means(z, z["net_mean"]) - mean) ** 2}[form]()
     if scaled:
@@ -248,11 +251,17 @@ def binned_quantiles(total, scores, bins, level=0.95):
     return edges, np.array([conformal_quantile(np.sort(scores[idx == k]), level) for k in range(bins)])
 
 
-def evaluate_variant(name, variant, scenes, stride, rules=COVERAGE_RULES):
+#: ``--oracle``: mixing weights of the model part, relative to mean(U_d) / mean(U_m) on the calibration pixels
+ORACLE_WEIGHTS = (0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0)
+
+
+def evaluate_variant(name, variant, scenes, stride, rules=COVERAGE_RULES, oracle=False):
     """Calibrate on the calibration scenes, evaluate every group: a list of table rows.
     ``variant`` = (form, estimator) or (form, estimator, per-calibration-scene estimators):
     with the third, calibration scene i is mapped by an estimator fitted without it
-    (cross-fitting), the val and test scenes by ``estimator``."""
+    (cross-fitting), the val and test scenes by ``estimator``. ``oracle``: also the lowest
+    AUSE(U_d + w U_m) / AUSE(U_d) over ORACLE_WEIGHTS chosen on each group itself — a bound on
+    what any weighting could give there, not a method."""
     cross = variant[2] if len(variant) > 2 else None
     maps = {split: [model_map(variant, z, stride) for z in scenes[split]] for split in ("val", "test")}
     maps["calibration"] = [model_map(variant if cross is None else (variant[0], cross[i]), z, stride)
@@ -266,6 +275,7 @@ def evaluate_variant(name, variant, scenes, stride, rules=COVERAGE_RULES):
     e, Z = np.concatenate(e).astype(np.float64), np.concatenate(Z).astype(np.float64)
     (a, b), _ = fit_risk_scales(Z, e ** 2)
     cal_total = np.maximum(Z @ [a, b], 1e-12)
+    unit = float(np.mean(Z[:, 0]) / max(np.mean(Z[:, 1]), 1e-12))
     binned = {label: (g, binned_quantiles(cal_total, np.abs(e) / cal_total ** g, k)) for label, g, k in rules}
     groups = {}
     for split in ("val", "test"):
@@ -274,7 +284,8 @@ def evaluate_variant(name, variant, scenes, stride, rules=COVERAGE_RULES):
             groups.setdefault("bundled test" if split == "test" else GROUP_OF_VAL[family], []).append((z, m))
     rows = []
     for group, items in groups.items():
-        acc = {k: [] for k in ("random", "data", "model", "total", "ud", "um") + tuple(f"cov {label}" for label, _, _ in rules)}
+        acc = {k: [] for k in ("random", "data", "model", "total", "ud", "um") + tuple(f"cov {label}" for label, _, _ in rules)
+               + (tuple(f"oracle {w}" for w in ORACLE_WEIGHTS) if oracle else ())}
         weights = []
         for z, m in items:
             v = z["valid"].numpy().astype(bool)
@@ -284,6 +295,8 @@ def evaluate_variant(name, variant, scenes, stride, rules=COVERAGE_RULES):
             acc["data"].append(ause_score(gt, disp, ud))
             acc["model"].append(ause_score(gt, disp, um))
             acc["total"].append(ause_score(gt, disp, total))
+            for w in ORACLE_WEIGHTS if oracle else ():
+                acc[f"oracle {w}"].append(ause_score(gt, disp, ud + w * unit * um))
             for label, (g, (edges, q_bins)) in binned.items():
                 q_pixel = q_bins[np.searchsorted(edges, total)]
                 acc[f"cov {label}"].append(float(np.mean(np.abs(disp - gt) <= q_pixel * np.maximum(total, 1e-12) ** g)))
@@ -292,6 +305,9 @@ def evaluate_variant(name, variant, scenes, stride, rules=COVERAGE_RULES):
             weights.append(v.sum())
         w = np.asarray(weights, float)
         row = {k: float(np.sum(np.asarray(v) * w) / w.sum()) for k, v in acc.items()}
+        if oracle:
+            best = min(ORACLE_WEIGHTS, key=lambda c: row[f"oracle {c}"])
+            row["oracle"] = (row[f"oracle {best}"] / row["data"], best)
         rows.append(dict(row, variant=name, group=group, a=a, b=b, rules=[label for label, _, _ in rules]))
     return rows
 
@@ -302,11 +318,15 @@ def markdown(rows) -> str:
              "total / data | model / random | a | b | 95 % coverage (" + " / ".join(rules) + ") | mean a·U_d (px²) | "
              "mean b·U_m (px²) |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    oracle = all("oracle" in r for r in rows)
+    if oracle:
+        lines[0] += " oracle: lowest total / data over the weights (weight w) |"
+        lines[1] += "---|"
     for r in rows:
         lines.append(f"| {r['variant']} | {r['group']} | {r['random']:.3f} | {r['data']:.3f} | {r['model']:.3f} | "
                      f"{r['total']:.3f} | {r['total'] / r['data']:.3f} | {r['model'] / r['random']:.2f} | "
                      f"{r['a']:.3f} | {r['b']:.3g} | " + " / ".join(f"{100 * r[f'cov {label}']:.1f}" for label in rules) + " | "
-                     f"{r['ud']:.3g} | {r['um']:.3g} |")
+                     f"{r['ud']:.3g} | {r['um']:.3g} |" + (f" {r['oracle'][0]:.3f} ({r['oracle'][1]:g}) |" if oracle else ""))
     return "\n".join(lines)
 
 
@@ -317,6 +337,9 @@ def main(argv=None) -> int:
     parser.add_argument("--cache", default="/tmp/bayesrisk_model_part_cache")
     parser.add_argument("--factors", default="1,4", help="bandwidth factors of the residual NUQs")
     parser.add_argument("--out", default=None, help="write the markdown table here")
+    parser.add_argument("--oracle", action="store_true",
+                        help="also the best AUSE(U_d + w U_m) / AUSE(U_d) over ORACLE_WEIGHTS, chosen on each group "
+                             "(a bound, not a method)")
     parser.add_argument("--variants", default=None,
                         help="';'-separated substrings: run only the variants whose name contains one")
     args = parser.parse_args(argv)
@@ -354,7 +377,7 @@ def main(argv=None) -> int:
         prefix = "scaled " if kind != "residual" else ""
         for f in (float(v) for v in args.factors.split(",")):
             bw = "knn" if f == 1 else f"knn x {f:g}"
-            for form in ("b2", "b2+tau2"):
+            for form in ("b2", "b2+tau2", "b2-tau2"):
                 variants[f"{kind} targets ({bw}): {form}"] = (lambda k=kind, f=f, form=prefix + form:
                                                              (form, residual_nuq(k, f)))
     variants["squared scaled residual targets (knn): excess"] = lambda: ("scaled excess", residual_nuq("squared", 1.0))
@@ -365,12 +388,13 @@ def main(argv=None) -> int:
     rows = []
     for name, build in variants.items():
         t0 = time.perf_counter()
-        rows += evaluate_variant(name, build(), scenes, stride)
+        rows += evaluate_variant(name, build(), scenes, stride, oracle=args.oracle)
         print(f"  {name}: {time.perf_counter() - t0:.0f} s", flush=True)
     table = markdown(rows)
     print(table)
     if args.out:
-        header = (f"Generated by `benchmarks/stereo_model_part.py --factors {args.factors}` on model "
+        header = (f"Generated by `benchmarks/stereo_model_part.py --factors {args.factors}"
+                  f"{' --oracle' if args.oracle else ''}` on model "
                   f"`{args.model}` ({TRAIN_CELLS} residual training cells per real training scene; "
                   f"calibration on {', '.join(z['name'] for z in scenes['calibration'])}).\n\n")
         Path(args.out).write_text(header + table + "\n")
