@@ -1,9 +1,10 @@
 """The built-in demo (``bayesrisk demo``): the experiment runner's ``demo`` profile, as a report.
 
-Trains on synthetic + bundled Middlebury scenes, calibrates on a held-out real scene and
-evaluates on the others; needs no download. Its scenes and settings are the ``DEMO_*``
-constants of :mod:`bayesrisk.experiments.profiles`; the data, the NUQ grid search, the run
-metadata and the tables are the runner's (:func:`~.profiles.build_stereo_data`,
+Trains on synthetic + bundled Middlebury scenes, calibrates on a held-out real scene (with the
+profile's ``calibration_holdout``, also on blocks of the training scenes kept out of training) and
+evaluates on the others; needs no download. Its scenes and settings are the ``DEMO_*`` constants
+of :mod:`bayesrisk.experiments.profiles`; the data, the NUQ grid search, the run metadata and the
+tables are the runner's (:func:`~.profiles.build_stereo_data`,
 :func:`~.profiles.pipeline_params`, :func:`~.report.run_metadata`,
 :func:`~bayesrisk.stereo.evaluation.format_markdown_table`). Writes a report folder:
 ``report.md``, ``metrics.json`` and ``metrics.csv``, the Figure-1-style panel and the
@@ -113,7 +114,7 @@ def _report(prof: Profile, meta: dict, evaluations: dict, table: str, figures: l
         f"{', '.join(prof.train_scenes)} (half size); {prof.epochs} epochs, crops {prof.crop_size[0]}x"
         f"{prof.crop_size[1]}, max_disp {prof.max_disp}, TSUD q=0.95 from epoch {int(np.ceil(0.5 * prof.epochs)) + 1}. "
         + _nuq_sentence(prof, meta),
-        f"Calibration (held out from training, never evaluated): {', '.join(prof.calibration_scenes)} (half size), "
+        f"Calibration (never trained on, never evaluated): {_calibration_source(prof)}, "
         f"{cal['n_pixels']} pixels: data scale a = {cal['data_scale']:.3g}, model scale b = {cal['model_scale']:.3g}"
         + (" (b = 0: the model part carried no information on these scenes)" if cal["model_scale"] == 0 else "")
         + f"; 95 % coverage on the calibration pixels before calibration {100 * cal['coverage_before']:.1f} %. "
@@ -153,6 +154,20 @@ def _report(prof: Profile, meta: dict, evaluations: dict, table: str, figures: l
         lines += [f"### {name}", "", f"![{name}]({fig})", "", f"![{name} sparsification]({curve})", ""]
     lines += ["## Training history", "", _history_table(meta["history"])]
     return "\n".join(lines) + "\n"
+
+
+def _calibration_source(prof: Profile) -> str:
+    """Which pixels the report's calibration used (:func:`~.profiles.build_calibration_data`)."""
+    from .profiles import HOLDOUT_BLOCK_SIZE
+
+    parts = []
+    if prof.calibration_holdout > 0 and prof.real_repeats > 0:
+        parts.append(f"{100 * prof.calibration_holdout:.0f} % of the {HOLDOUT_BLOCK_SIZE}x{HOLDOUT_BLOCK_SIZE} px "
+                     f"blocks of the real training scenes (half size), drawn at random before training and kept "
+                     f"out of its loss and of NUQ (bayesrisk.stereo.datasets.BlockHoldout)")
+    if prof.calibration_scenes:
+        parts.append(f"the held-out scenes {', '.join(prof.calibration_scenes)} (half size)")
+    return " and ".join(parts)
 
 
 def _nuq_sentence(prof: Profile, meta: dict) -> str:

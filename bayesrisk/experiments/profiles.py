@@ -6,7 +6,8 @@ for training; cones/teddy/tsukuba/venus for evaluation; NUQ bandwidth chosen by 
 with the AUSE(model) scorer), 12 epochs instead of the demo's 14. ``paper``: GwcNet-gc ("paper" preset), max_disp 64
 (K = 64 one-pixel bins), a real dataset (``dataset``/``root``), CUDA. ``demo``: what
 ``bayesrisk demo`` trains and reports (:mod:`bayesrisk.experiments.demo`; its scenes and
-settings are the ``DEMO_*`` constants below). ``quick``: the same code on tiny settings (32x64
+settings are the ``DEMO_*`` constants below). ``calibration_holdout`` (any profile) keeps a share
+of the real training scenes' blocks out of training and adds them to the calibration set. ``quick``: the same code on tiny settings (32x64
 synthetic scenes, max_disp 16, 1 epoch) to check that every table is produced; the demo has
 its own quick settings (``DEMO_QUICK``).
 """
@@ -67,10 +68,14 @@ class Profile:
     #: fitted on the real training scenes only with the default "knn" bandwidth, as in the
     #: shipped model (docs/algorithms.md, "The excess-risk model part")
     nuq_target: str = "disparity"
+    #: share of the ``HOLDOUT_BLOCK_SIZE`` px blocks of each real training scene kept out of
+    #: training and NUQ (:class:`~bayesrisk.stereo.datasets.BlockHoldout`); those pixels join the
+    #: calibration set. 0: none
+    calibration_holdout: float = 0.0
 
     #: fields added later, left out of :meth:`to_dict` at their defaults (the model cache's hash of a
     #: profile stays that of before)
-    _LATER_DEFAULTS = {"sgbm_max_disp": None, "nuq_target": "disparity"}
+    _LATER_DEFAULTS = {"sgbm_max_disp": None, "nuq_target": "disparity", "calibration_holdout": 0.0}
 
     @property
     def sgbm_range(self) -> int:
@@ -204,7 +209,10 @@ def build_stereo_data(prof: Profile, fraction: float = 1.0):
     parts = [synthetic]
     distinct = [synthetic]
     if prof.real_repeats > 0:
-        real = subset(CachedDataset(BundledMiddlebury(prof.train_scenes, max_disp=prof.max_disp, downscale=2.0)), 3)
+        real = BundledMiddlebury(prof.train_scenes, max_disp=prof.max_disp, downscale=2.0)
+        if prof.calibration_holdout > 0:
+            real = _holdout(real, "train", prof)
+        real = subset(CachedDataset(real), 3)
         parts += [real] * int(prof.real_repeats)
         distinct.append(real)
     if prof.eval_scenes:
@@ -219,10 +227,31 @@ def build_stereo_data(prof: Profile, fraction: float = 1.0):
     return train, nuq, eval_set
 
 
+#: Side (px) of the blocks that ``calibration_holdout`` keeps out of training.
+HOLDOUT_BLOCK_SIZE = 32
+
+
+def _holdout(real, part: str, prof: Profile):
+    """``part`` ("train" or "holdout") of the real training scenes under ``calibration_holdout``."""
+    from ..stereo.datasets import BlockHoldout
+
+    return BlockHoldout(real, part, fraction=prof.calibration_holdout, block_size=HOLDOUT_BLOCK_SIZE, seed=prof.seed)
+
+
 def build_calibration_data(prof: Profile):
-    """The held-out calibration scenes (half size, never trained on), or None without any."""
+    """The calibration set, never trained on, or None without any: the held-out
+    ``calibration_scenes`` and the held-out blocks of the real training scenes
+    (``calibration_holdout``), at half size."""
+    from torch.utils.data import ConcatDataset
+
     from ..stereo.datasets import BundledMiddlebury
 
-    if not prof.calibration_scenes:
+    parts = []
+    if prof.calibration_scenes:
+        parts.append(BundledMiddlebury(prof.calibration_scenes, max_disp=prof.max_disp, downscale=2.0))
+    if prof.calibration_holdout > 0 and prof.real_repeats > 0:
+        real = BundledMiddlebury(prof.train_scenes, max_disp=prof.max_disp, downscale=2.0)
+        parts.append(_holdout(real, "holdout", prof))
+    if not parts:
         return None
-    return BundledMiddlebury(prof.calibration_scenes, max_disp=prof.max_disp, downscale=2.0)
+    return parts[0] if len(parts) == 1 else ConcatDataset(parts)

@@ -107,7 +107,7 @@ def test_sgbm_range_is_a_profile_field_and_keeps_the_cache_hash():
 
     prof = get_profile("laptop", quick=True)
     assert prof.sgbm_range == prof.max_disp and "sgbm_max_disp" not in prof.to_dict()
-    later = ("sgbm_max_disp", "nuq_target")  # fields added later: absent at their defaults
+    later = ("sgbm_max_disp", "nuq_target", "calibration_holdout")  # fields added later: absent at their defaults
     assert prof.to_dict() == {k: v for k, v in asdict(prof).items() if k not in later}
     wide = get_profile("laptop", quick=True, sgbm_max_disp=32)
     assert wide.sgbm_range == 32 and wide.to_dict()["sgbm_max_disp"] == 32
@@ -126,3 +126,19 @@ def test_main_table_sgbm_rows_score_its_uncertainty_on_the_same_pixels():
     for s in (a, b):
         assert all(s[k] == s[k] for k in ("ause_data", "ause_total", "aurc_total", "area_total"))
         assert s["ause_model"] != s["ause_model"]  # no model part
+
+
+def test_calibration_holdout_keeps_blocks_of_the_training_scenes_out_of_training():
+    from bayesrisk.experiments.profiles import build_calibration_data, build_stereo_data
+
+    prof = get_profile("demo", quick=True, calibration_holdout=0.25)
+    _, nuq_set, _ = build_stereo_data(prof)  # residual targets: the real training scenes
+    cal = build_calibration_data(prof)  # the held-out scene(s), then the held-out blocks
+    n_scenes = len(prof.calibration_scenes)
+    assert len(cal) == n_scenes + len(nuq_set) == n_scenes + len(prof.train_scenes)
+    for i in range(len(nuq_set)):
+        trained, held = nuq_set[i]["valid"], cal[n_scenes + i]["valid"]
+        assert trained.sum() > 0 and held.sum() > 0 and not (trained & held).any()
+        assert 0.15 < float(held.sum()) / float((trained | held).sum()) < 0.35
+    assert get_profile("demo").calibration_holdout == 0  # the demo calibrates on its held-out scene
+    assert build_calibration_data(get_profile("laptop", quick=True)) is None

@@ -21,13 +21,15 @@ when a root does not match it. This package never imports the model.
 
 One module per dataset family: :mod:`.base` (:class:`StereoDataset`, the layout errors),
 :mod:`.kitti`, :mod:`.sceneflow`, :mod:`.driving` (Virtual KITTI 2, DrivingStereo),
-:mod:`.middlebury` (with the bundled scenes) and :mod:`.real` (:class:`RealScenes`); every
+:mod:`.middlebury` (with the bundled scenes), :mod:`.real` (:class:`RealScenes`) and
+:mod:`.holdout` (:class:`BlockHoldout`: training and calibration blocks of one dataset); every
 name of ``__all__`` is importable from ``bayesrisk.stereo.datasets``.
 """
 from __future__ import annotations
 
 from .base import DatasetLayoutError, StereoDataset
 from .driving import DrivingStereo, VirtualKITTI2
+from .holdout import BlockHoldout, holdout_block_mask
 from .kitti import KITTI2012, KITTI2015
 from .middlebury import BUNDLED_MIDDLEBURY_DIR, BUNDLED_SCENES, BundledMiddlebury, Middlebury, bundled_left_images
 from .real import RealScenes
@@ -44,6 +46,8 @@ __all__ = [
     "Middlebury",
     "BundledMiddlebury",
     "RealScenes",
+    "BlockHoldout",
+    "holdout_block_mask",
     "BUNDLED_MIDDLEBURY_DIR",
     "BUNDLED_SCENES",
     "bundled_left_images",
