@@ -12,8 +12,8 @@ or ``predict(X, return_std=True)``) and learns, on data the base model was not f
 
 With ``cv="split"`` a calibration split is held out; with ``cv=K`` (or a scikit-learn
 splitter) the K fold models give out-of-fold scores and the intervals are CV+ (Barber et
-al., 2021), for small data sets; the default ``cv="auto"`` is ``cv=5`` up to 5000 samples
-and "split" above. See ``docs/calibration.md``.
+al., 2021), for small data sets; the default ``cv="auto"`` is ``cv=10`` (``AUTO_CV_FOLDS``) up
+to 5000 samples and "split" above. See ``docs/calibration.md``.
 
 It stays one module (over 700 lines): the estimator's ``fit`` is one procedure (split or folds,
 the risk-scale fit, the conformal scores, the CV+ intervals) and the helpers here serve only it;

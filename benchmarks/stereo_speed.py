@@ -206,7 +206,7 @@ def pipeline_speed(args):
         s = SyntheticStereo(1, height=args.height, width=args.width, max_disp=pipe.max_disp, seed=0,
                             ground_prob=1.0)[0]
         left, right = s["left"].permute(1, 2, 0).numpy(), s["right"].permute(1, 2, 0).numpy()
-    lt, rt = to_image_tensor(left, "left"), to_image_tensor(right, "right")
+    lt, _ = to_image_tensor(left, "left"), to_image_tensor(right, "right")  # both checked
     edges = torch.as_tensor(pipe.bin_edges_, dtype=torch.float32)
     centers = 0.5 * (edges[1:] + edges[:-1])
 

@@ -18,7 +18,7 @@ import pytest
 import torch
 
 import bayesrisk
-from bayesrisk import persistence
+from bayesrisk import _files, persistence
 from bayesrisk.persistence import (
     FORMAT_VERSION,
     atomic_write_bytes,
@@ -197,7 +197,7 @@ def test_interrupted_write_keeps_old_file(tmp_path, monkeypatch):
     def boom(*args, **kwargs):
         raise KeyboardInterrupt("killed during fsync")
 
-    monkeypatch.setattr(persistence.os, "fsync", boom)
+    monkeypatch.setattr(_files.os, "fsync", boom)
     with pytest.raises(KeyboardInterrupt):
         save_checked({"new": torch.ones(100)}, p, kind="test", overwrite=True)
     monkeypatch.undo()
@@ -209,7 +209,7 @@ def test_interrupted_write_keeps_old_file(tmp_path, monkeypatch):
 def test_interrupted_rename_keeps_old_file(tmp_path, monkeypatch):
     p = save_checked(_payload(), tmp_path / "f.bayesrisk", kind="test")
     before = p.read_bytes()
-    monkeypatch.setattr(persistence.os, "replace", lambda *a: (_ for _ in ()).throw(OSError("disk full")))
+    monkeypatch.setattr(_files.os, "replace", lambda *a: (_ for _ in ()).throw(OSError("disk full")))
     with pytest.raises(OSError, match="disk full"):
         save_checked({"new": 1}, p, kind="test", overwrite=True)
     monkeypatch.undo()

@@ -226,6 +226,7 @@ class TorchBruteForce:
         best_d = torch.empty((b, 0), dtype=torch.float32, device=dev)
         best_i = torch.empty((b, 0), dtype=torch.int64, device=dev)
         pool, n_pool = [], 0  # (rows (n,), keys (n, g), columns (n, g)) of groups below thr
+        thr = None  # (b,) the k2-th best distance so far, once best_d holds k2 columns
         for s in range(0, N, M):
             e = min(s + M, N)
             m = e - s
