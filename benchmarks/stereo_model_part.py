@@ -198,8 +198,9 @@ def model_map(variant, z, stride):
     """(H, W) model map of one cached scene, px**2 of the input. ``variant`` = (form, estimator):
     form "tau2", "disagreement" ((network disparity - NUQ mean)**2), "b2" (NUQ mean**2),
     "b2+tau2", "b2-tau2" (max(mean**2 - tau**2, 0): the squared mean less its own posterior
-    variance, an unbiased estimate of the squared bias where the kernel mean is noise), "excess" (max(NUQ mean - 1, 0): NUQ of the squared scaled residuals), each
-    optionally prefixed "scaled " (times the cell's U_d + floor)."""
+    variance, an unbiased estimate of the squared bias where the kernel mean is noise),
+    "excess" (max(NUQ mean - 1, 0): NUQ of the squared scaled residuals), each optionally
+    prefixed "scaled " (times the cell's U_d + floor)."""
     form, estimator = variant[:2]
     size = tuple(z["net_mean"].shape)
     mean, tau2 = _nuq_cells(estimator, z, stride)

@@ -278,6 +278,9 @@ def main(argv=None):
     if args.model == "pretrained":
         if args.data_root is None:
             parser.error("--model pretrained needs --data-root (the folder that holds real/)")
+        if args.save_features and args.values and Path(args.values).exists():
+            parser.error(f"--save-features needs the network pass that --values {args.values} (an existing file) "
+                         "skips: drop one of them")
         warnings.filterwarnings("ignore")
         shift_pretrained(args.data_root, args.save_features, args.values)
         return

@@ -161,7 +161,7 @@ def _calibration_source(prof: Profile) -> str:
     from .profiles import HOLDOUT_BLOCK_SIZE
 
     parts = []
-    if prof.calibration_holdout > 0 and prof.real_repeats > 0:
+    if prof.holds_out_blocks:
         parts.append(f"{100 * prof.calibration_holdout:.0f} % of the {HOLDOUT_BLOCK_SIZE}x{HOLDOUT_BLOCK_SIZE} px "
                      f"blocks of the real training scenes (half size), drawn at random before training and kept "
                      f"out of its loss and of NUQ (bayesrisk.stereo.datasets.BlockHoldout)")

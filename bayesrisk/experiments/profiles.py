@@ -78,6 +78,12 @@ class Profile:
     _LATER_DEFAULTS = {"sgbm_max_disp": None, "nuq_target": "disparity", "calibration_holdout": 0.0}
 
     @property
+    def holds_out_blocks(self) -> bool:
+        """Whether blocks of the real training scenes are kept for calibration: a
+        ``calibration_holdout`` share and real scenes in the training set (``real_repeats``)."""
+        return self.calibration_holdout > 0 and self.real_repeats > 0
+
+    @property
     def sgbm_range(self) -> int:
         """StereoSGBM's search range (px): ``sgbm_max_disp``, else ``max_disp``."""
         return self.max_disp if self.sgbm_max_disp is None else int(self.sgbm_max_disp)
@@ -209,9 +215,7 @@ def build_stereo_data(prof: Profile, fraction: float = 1.0):
     parts = [synthetic]
     distinct = [synthetic]
     if prof.real_repeats > 0:
-        real = BundledMiddlebury(prof.train_scenes, max_disp=prof.max_disp, downscale=2.0)
-        if prof.calibration_holdout > 0:
-            real = _holdout(real, "train", prof)
+        real = _training_scenes(prof, "train") if prof.holds_out_blocks else _half_size(prof, prof.train_scenes)
         real = subset(CachedDataset(real), 3)
         parts += [real] * int(prof.real_repeats)
         distinct.append(real)
@@ -231,11 +235,19 @@ def build_stereo_data(prof: Profile, fraction: float = 1.0):
 HOLDOUT_BLOCK_SIZE = 32
 
 
-def _holdout(real, part: str, prof: Profile):
+def _half_size(prof: Profile, scenes):
+    """The bundled ``scenes`` at half size (the size every profile trains and calibrates on)."""
+    from ..stereo.datasets import BundledMiddlebury
+
+    return BundledMiddlebury(scenes, max_disp=prof.max_disp, downscale=2.0)
+
+
+def _training_scenes(prof: Profile, part: str):
     """``part`` ("train" or "holdout") of the real training scenes under ``calibration_holdout``."""
     from ..stereo.datasets import BlockHoldout
 
-    return BlockHoldout(real, part, fraction=prof.calibration_holdout, block_size=HOLDOUT_BLOCK_SIZE, seed=prof.seed)
+    return BlockHoldout(_half_size(prof, prof.train_scenes), part, fraction=prof.calibration_holdout,
+                        block_size=HOLDOUT_BLOCK_SIZE, seed=prof.seed)
 
 
 def build_calibration_data(prof: Profile):
@@ -244,14 +256,11 @@ def build_calibration_data(prof: Profile):
     (``calibration_holdout``), at half size."""
     from torch.utils.data import ConcatDataset
 
-    from ..stereo.datasets import BundledMiddlebury
-
     parts = []
     if prof.calibration_scenes:
-        parts.append(BundledMiddlebury(prof.calibration_scenes, max_disp=prof.max_disp, downscale=2.0))
-    if prof.calibration_holdout > 0 and prof.real_repeats > 0:
-        real = BundledMiddlebury(prof.train_scenes, max_disp=prof.max_disp, downscale=2.0)
-        parts.append(_holdout(real, "holdout", prof))
+        parts.append(_half_size(prof, prof.calibration_scenes))
+    if prof.holds_out_blocks:
+        parts.append(_training_scenes(prof, "holdout"))
     if not parts:
         return None
     return parts[0] if len(parts) == 1 else ConcatDataset(parts)
