@@ -24,6 +24,17 @@ model map read from it (on the cells and upsampled as :class:`bayesrisk.stereo.u
   cells of the calibration scenes, which the network never trained on (alone, or with the
   training cells); calibration scene i is mapped by a NUQ fitted without it (cross-fitted).
 
+- second predictions of the network itself (issue 26, "new information"): ``view`` variants
+  from extra network passes cached per scene (``<split>__<scene>__views.npz``): the right view
+  of the mirrored pair (the library's ``left_right=True`` map,
+  :func:`bayesrisk.stereo.left_right.left_right_disagreement`), the right view read from the
+  left view's own PMF volume without a second pass (p_R(k | x') ∝ p_L(k | x' + k), the same
+  map), and the auto scale's half-size pass (half its squared disagreement with the network,
+  box-averaged); and ``parts`` variants, several model maps calibrated with one scale each
+  (the shipped map with the left-right one, as ``left_right=True`` with NUQ);
+- ``scaled residual targets (knn): b2 alone``: b_hat_z**2 without its U_d factor (what the
+  embeddings add beyond the data part).
+
 Each variant is calibrated on the calibration scenes only (risk scales a, b by the likelihood
 with its ratio test, split-conformal 95 % quantile, as ``StereoUncertaintyPipeline.calibrate``)
 and evaluated per group: AUSE of a random ranking, of the data part, of the raw model part and
@@ -57,7 +68,9 @@ from bayesrisk.metrics import ause_score  # noqa: E402
 from bayesrisk.nuq import NUQKernelRegressor  # noqa: E402
 from bayesrisk.stereo.calibration import conformal_quantile  # noqa: E402
 from bayesrisk.stereo.embeddings import cell_targets, resize_ground_truth  # noqa: E402
-from bayesrisk.stereo.inference_scale import resize_map  # noqa: E402
+from bayesrisk.stereo.inference_scale import resize_images, resize_map, variance_to_input  # noqa: E402
+from bayesrisk.stereo.left_right import LEFT_RIGHT_WINDOW, left_right_disagreement, right_view_disparity  # noqa: E402
+from bayesrisk.stereo.prediction import image_pair  # noqa: E402
 from bayesrisk.stereo.uncertainty import NUQMaps, cell_spread, project  # noqa: E402
 
 GROUP_OF_VAL = {"Middlebury": "Middlebury 2005/06 (val-real)", "ETH3D": "ETH3D (val-real)",
@@ -130,6 +143,72 @@ def cache_scenes(pipe, data_root, cache: Path, verbose=True) -> dict:
     return scenes
 
 
+def _scene_datasets(data_root, splits=("calibration", "val", "test")):
+    """{split: dataset} of the scenes the evaluation reads, as :func:`cache_scenes` builds them."""
+    from bayesrisk.stereo.datasets import BundledMiddlebury, RealScenes
+
+    table, _ = _splits()
+    return {split: (BundledMiddlebury(list(table[split][1]), max_disp=1e4) if table[split][0] == "bundled"
+                    else RealScenes(Path(data_root) / "real", scenes=list(table[split][1]), max_disp=1e4))
+            for split in splits}
+
+
+def volume_right_view(logits):
+    """(B, h, w) right-view disparity (px) read from the left view's (B, K, h, w) logits over
+    1-px bins: p_R(k | x') ∝ p_L(k | x' + k), its most probable bin's centre."""
+    logp = torch.log_softmax(logits.float(), 1)
+    width = logp.shape[-1]
+    shifted = torch.full_like(logp, -float("inf"))
+    for k in range(min(logp.shape[1], width)):
+        shifted[:, k, :, : width - k] = logp[:, k, :, k:]
+    return shifted.argmax(1).float() + 0.5
+
+
+def cache_second_views(pipe, data_root, cache: Path, scenes, verbose=True):
+    """Add to each calibration / val / test scene of ``scenes`` the network's second
+    predictions (network grid, px of the resized pair): ``right`` (the mirrored pair's pass),
+    ``volume_right`` (:func:`volume_right_view`) and ``half`` (the half-size pass, resized to
+    the network grid), cached in ``<split>__<scene>__views.npz``."""
+    data_strategy = pipe._strategies()[0]
+    edges = torch.as_tensor(pipe.bin_edges_, dtype=torch.float32)
+    centers = 0.5 * (edges[1:] + edges[:-1])
+    for split, ds in _scene_datasets(data_root).items():
+        for i, scene in enumerate(ds.names):
+            z = next(z for z in scenes[split] if z["name"] == scene)
+            path = cache / f"{split}__{scene.replace('/', '_')}__views.npz"
+            if not path.exists():
+                s = ds[i]
+                t0 = time.perf_counter()
+                lt, rt = image_pair(s["left"], s["right"])
+                size = tuple(z["net_mean"].shape)
+                half = pipe._forward(resize_images(lt, 0.5), resize_images(rt, 0.5))[0]
+                half = resize_map(data_strategy.point(half, centers), size) * (size[1] / half.shape[-1])
+                scale = float(z["scale"])
+                if scale != 1.0:
+                    lt, rt = resize_images(lt, scale), resize_images(rt, scale)
+                logits = pipe._forward(lt, rt)[0]
+                right = right_view_disparity(lambda a, b: data_strategy.point(pipe._forward(a, b)[0], centers), lt, rt)
+                np.savez_compressed(path, right=right[0].numpy(), volume_right=volume_right_view(logits)[0].numpy(),
+                                    half=half[0].numpy())
+                if verbose:
+                    print(f"  cached second views of {split} {scene} ({time.perf_counter() - t0:.1f} s)", flush=True)
+            z.update({f"view_{k}": torch.from_numpy(v) for k, v in np.load(path).items()})
+
+
+def view_map(kind, z, window=LEFT_RIGHT_WINDOW):
+    """(H, W) model map (px**2 of the input) from a cached second prediction ``kind``
+    ("right", "volume_right": the left-right disagreement; "half": half the squared difference
+    with the half-size pass, box-averaged), on the network grid, then resized to the input."""
+    d = z["net_mean"].double()[None]
+    if kind == "half":
+        sq = 0.5 * (d - z["view_half"].double()[None]) ** 2
+        m = torch.nn.functional.avg_pool2d(sq[:, None], window, 1, window // 2, count_include_pad=False)[:, 0]
+    else:
+        m = left_right_disagreement(d, z[f"view_{kind}"].double()[None], window)
+    shape = tuple(z["disp"].shape)
+    return (m if tuple(m.shape[-2:]) == shape else variance_to_input(m, shape))[0].numpy()
+
+
 def _cell_grid(z):
     """(1, C, h, w) float32 NUQ features of a cached scene's cells."""
     gh, gw = (int(v) for v in z["grid"])
@@ -200,8 +279,13 @@ def model_map(variant, z, stride):
     "b2+tau2", "b2-tau2" (max(mean**2 - tau**2, 0): the squared mean less its own posterior
     variance, an unbiased estimate of the squared bias where the kernel mean is noise),
     "excess" (max(NUQ mean - 1, 0): NUQ of the squared scaled residuals), each optionally
-    prefixed "scaled " (times the cell's U_d + floor)."""
+    prefixed "scaled " (times the cell's U_d + floor); "view KIND" (:func:`view_map`, no
+    estimator); "parts" with a list of variants as the estimator: a list of maps."""
     form, estimator = variant[:2]
+    if form == "parts":  # several maps, one calibration scale each
+        return [model_map(v, z, stride) for v in estimator]
+    if form.startswith("view "):
+        return view_map(form.removeprefix("view "), z)
     size = tuple(z["net_mean"].shape)
     mean, tau2 = _nuq_cells(estimator, z, stride)
     scaled = form.startswith("scaled ")
@@ -244,6 +328,11 @@ def held_out_variants(scenes):
     return out
 
 
+def _parts(m):
+    """A model map or a list of them -> the list."""
+    return m if isinstance(m, list) else [m]
+
+
 def binned_quantiles(total, scores, bins, level=0.95):
     """Binned (Mondrian) conformal: inner edges of ``bins`` quantile bins of the calibration
     totals and the conformal quantile of the scores within each bin."""
@@ -272,11 +361,12 @@ def evaluate_variant(name, variant, scenes, stride, rules=COVERAGE_RULES, oracle
         idx = np.flatnonzero(z["valid"].numpy().ravel())
         idx = np.sort(np.random.default_rng([0, 7, i]).choice(idx, min(CALIBRATION_PIXELS, len(idx)), replace=False))
         e.append(z["disp"].numpy().ravel()[idx] - z["gt"].numpy().ravel()[idx])
-        Z.append(np.stack([z["data"].numpy().ravel()[idx], m.ravel()[idx]], 1))
+        Z.append(np.stack([z["data"].numpy().ravel()[idx]] + [p.ravel()[idx] for p in _parts(m)], 1))
     e, Z = np.concatenate(e).astype(np.float64), np.concatenate(Z).astype(np.float64)
-    (a, b), _ = fit_risk_scales(Z, e ** 2)
-    cal_total = np.maximum(Z @ [a, b], 1e-12)
-    unit = float(np.mean(Z[:, 0]) / max(np.mean(Z[:, 1]), 1e-12))
+    scales, _ = fit_risk_scales(Z, e ** 2)
+    a, b = float(scales[0]), scales[1:]
+    cal_total = np.maximum(Z @ scales, 1e-12)
+    unit = float(np.mean(Z[:, 0]) / max(np.mean(Z[:, 1:].mean(1)), 1e-12))
     binned = {label: (g, binned_quantiles(cal_total, np.abs(e) / cal_total ** g, k)) for label, g, k in rules}
     groups = {}
     for split in ("val", "test"):
@@ -290,8 +380,10 @@ def evaluate_variant(name, variant, scenes, stride, rules=COVERAGE_RULES, oracle
         weights = []
         for z, m in items:
             v = z["valid"].numpy().astype(bool)
-            gt, disp, ud, um = z["gt"].numpy()[v], z["disp"].numpy()[v], z["data"].numpy()[v], m[v]
-            total = a * ud + b * um
+            gt, disp, ud = z["gt"].numpy()[v], z["disp"].numpy()[v], z["data"].numpy()[v]
+            parts = [p[v] for p in _parts(m)]
+            um, scaled_um = np.mean(parts, 0), sum(bj * p for bj, p in zip(b, parts))
+            total = a * ud + scaled_um
             acc["random"].append(ause_score(gt, disp, np.random.default_rng(0).random(v.sum())))
             acc["data"].append(ause_score(gt, disp, ud))
             acc["model"].append(ause_score(gt, disp, um))
@@ -302,14 +394,15 @@ def evaluate_variant(name, variant, scenes, stride, rules=COVERAGE_RULES, oracle
                 q_pixel = q_bins[np.searchsorted(edges, total)]
                 acc[f"cov {label}"].append(float(np.mean(np.abs(disp - gt) <= q_pixel * np.maximum(total, 1e-12) ** g)))
             acc["ud"].append(float(np.mean(a * ud)))
-            acc["um"].append(float(np.mean(b * um)))
+            acc["um"].append(float(np.mean(scaled_um)))
             weights.append(v.sum())
         w = np.asarray(weights, float)
         row = {k: float(np.sum(np.asarray(v) * w) / w.sum()) for k, v in acc.items()}
         if oracle:
             best = min(ORACLE_WEIGHTS, key=lambda c: row[f"oracle {c}"])
             row["oracle"] = (row[f"oracle {best}"] / row["data"], best)
-        rows.append(dict(row, variant=name, group=group, a=a, b=b, rules=[label for label, _, _ in rules]))
+        rows.append(dict(row, variant=name, group=group, a=a, b=[float(v) for v in b],
+                         rules=[label for label, _, _ in rules]))
     return rows
 
 
@@ -326,7 +419,7 @@ def markdown(rows) -> str:
     for r in rows:
         lines.append(f"| {r['variant']} | {r['group']} | {r['random']:.3f} | {r['data']:.3f} | {r['model']:.3f} | "
                      f"{r['total']:.3f} | {r['total'] / r['data']:.3f} | {r['model'] / r['random']:.2f} | "
-                     f"{r['a']:.3f} | {r['b']:.3g} | " + " / ".join(f"{100 * r[f'cov {label}']:.1f}" for label in rules) + " | "
+                     f"{r['a']:.3f} | {' / '.join(f'{v:.3g}' for v in r['b'])} | " + " / ".join(f"{100 * r[f'cov {label}']:.1f}" for label in rules) + " | "
                      f"{r['ud']:.3g} | {r['um']:.3g} |" + (f" {r['oracle'][0]:.3f} ({r['oracle'][1]:g}) |" if oracle else ""))
     return "\n".join(lines)
 
@@ -382,7 +475,20 @@ def main(argv=None) -> int:
                 variants[f"{kind} targets ({bw}): {form}"] = (lambda k=kind, f=f, form=prefix + form:
                                                              (form, residual_nuq(k, f)))
     variants["squared scaled residual targets (knn): excess"] = lambda: ("scaled excess", residual_nuq("squared", 1.0))
+    variants["scaled residual targets (knn): b2 alone"] = lambda: ("b2", residual_nuq("scaled residual", 1.0))
     variants.update(held_out_variants(scenes))
+
+    def view(kind):
+        once("views", lambda: cache_second_views(pipe, args.data_root, Path(args.cache), scenes))
+        return (f"view {kind}", None)
+
+    box = f"box {LEFT_RIGHT_WINDOW}"
+    variants[f"second view: left-right, mirrored pass ({box})"] = lambda: view("right")
+    variants[f"second view: left-right from the left's PMF volume, no second pass ({box})"] = \
+        lambda: view("volume_right")
+    variants[f"second view: the half-size pass ({box})"] = lambda: view("half")
+    variants[f"parts: scaled residual b2 + left-right, mirrored pass ({box})"] = \
+        lambda: ("parts", [("scaled b2", residual_nuq("scaled residual", 1.0)), view("right")])
     if args.variants:
         keep = [v.strip() for v in args.variants.split(";")]
         variants = {k: v for k, v in variants.items() if any(w in k for w in keep)}

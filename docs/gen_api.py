@@ -54,6 +54,7 @@ MODULES = [
     ("bayesrisk.stereo.inference_scale", "Stereo: inference scale"),
     ("bayesrisk.stereo.prediction", "Stereo: prediction result"),
     ("bayesrisk.stereo.uncertainty", "Stereo: uncertainty strategies"),
+    ("bayesrisk.stereo.left_right", "Stereo: left-right disagreement (a second model part)"),
     ("bayesrisk.stereo.embeddings", "Stereo: NUQ training set"),
     ("bayesrisk.stereo.calibration", "Stereo: calibration"),
     ("bayesrisk.stereo.config", "Stereo: parameter routing"),

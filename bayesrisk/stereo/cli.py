@@ -238,7 +238,7 @@ def _prediction_means(pipe, pred) -> str:
     A calibrated pipeline predicts ``a U_d`` and ``b tau**2``; its raw ``tau**2`` is printed too,
     since ``b tau**2`` is 0 everywhere when b = 0 (the shipped model).
     """
-    calibration = getattr(pipe, "calibration_", None)
+    calibration = pipe._calibration_for(pipe._strategies()[1].part_names)
     text = f"mean disparity {pred.disparity.mean():.2f} px, "
     if calibration is None:
         text += f"mean U_d {pred.data_uncertainty.mean():.3f} px² (raw)"
@@ -248,8 +248,8 @@ def _prediction_means(pipe, pred) -> str:
     text += f"mean a·U_d {pred.data_uncertainty.mean():.3f} px² (calibrated, a = {calibration['data_scale']:.3g})"
     if pred.model_uncertainty is None:
         return text
-    b = float(calibration["model_scale"])
-    return text + (f", mean b·τ² {pred.model_uncertainty.mean():.3g} px² (calibrated, b = {b:.3g}), "
+    b = " / ".join(f"{v:.3g}" for v in calibration.get("model_scales") or [calibration["model_scale"]])
+    return text + (f", mean b·τ² {pred.model_uncertainty.mean():.3g} px² (calibrated, b = {b}), "
                    f"mean τ² {pred.tau2.mean():.3g} px² (raw)")
 
 
@@ -257,9 +257,9 @@ def _cmd_predict(args) -> int:
     from .io import read_image
     from .pipeline import StereoUncertaintyPipeline
 
-    if args.disparity_only and (args.accept_density is not None or args.shift_report):
+    if args.disparity_only and (args.accept_density is not None or args.shift_report or args.left_right):
         raise ValueError("--disparity-only computes no uncertainty: it cannot be combined with "
-                         "--accept-density or --shift-report")
+                         "--accept-density, --shift-report or --left-right")
     out = Path(args.out)
     _check_out_folder(out)
     if args.model is not None and not Path(args.model).is_file():  # a missing model (or a folder) is named first
@@ -273,6 +273,13 @@ def _cmd_predict(args) -> int:
         pipe.set_params(inference_scale=args.scale)
     if args.fast:
         pipe.set_params(inference_path="fast")
+    if args.left_right:
+        pipe.set_params(left_right=True)
+        if getattr(pipe, "calibration_", None) is not None:  # refused before any pair is read
+            from .calibration import check_calibration_fits
+
+            parts = pipe._strategies()[1].part_names
+            check_calibration_fits(pipe._calibration_for(parts), pipe.get_params(deep=False), parts)
     from . import tools
 
     reference = (tools.shift_reference_from_embeddings(pipe, quantity=args.shift_quantity, random_state=0)
@@ -490,6 +497,10 @@ def build_parser() -> argparse.ArgumentParser:
     predict.add_argument("--shift-quantity", choices=("tau2", "distance"), default="tau2",
                          help="what --shift-report summarises per cell: NUQ's tau^2 or the distance to the nearest "
                               "training embedding (default: %(default)s; docs/uncertainty_tools.md section 4)")
+    predict.add_argument("--left-right", action="store_true",
+                         help="also estimate the model part from the network's left-right disagreement with itself "
+                              "(a second network pass: about twice the time; needs a calibration for it in the "
+                              "model file, as the shipped one has; docs/stereo.md)")
     predict.add_argument("--disparity-only", action="store_true",
                          help="write the disparity alone: the network and its point estimate, no uncertainty "
                               "maps (faster: no NUQ search, no PMF moments)")

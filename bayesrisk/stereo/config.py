@@ -11,7 +11,8 @@ that routes them, and each destination is the only validator of what it receives
   -> :class:`~bayesrisk.stereo.training.TrainConfig`;
 - sampling: ``crop_size``, ``nuq_pixels_per_image``, ``nuq_max_pixels`` -> :func:`check_sampling_params`;
 - uncertainty: ``data_uncertainty``, ``model_uncertainty``, ``mc_samples``, ``nuq``,
-  ``nuq_components``, ``nuq_query_stride``, ``nuq_target`` -> the strategies of :mod:`bayesrisk.stereo.uncertainty`;
+  ``nuq_components``, ``nuq_query_stride``, ``nuq_target``, ``left_right``, ``left_right_window``
+  -> the strategies of :mod:`bayesrisk.stereo.uncertainty`;
 - inference: ``max_forward_pixels``, ``inference_scale``, ``verbose``: checked where they are used.
 
 The four network fields that are pipeline parameters (``NETWORK_PARAMS``) are the ones a user

@@ -24,7 +24,7 @@ import torch.nn.functional as F
 
 from ..pmf import pmf_moments
 
-__all__ = ["resize_images", "resize_map", "resolve_scale", "check_max_auto_scale", "maps_to_input", "disparity_to_input",
+__all__ = ["resize_images", "resize_map", "resolve_scale", "check_max_auto_scale", "maps_to_input", "disparity_to_input", "variance_to_input",
            "MAX_SCALE", "AUTO_MAX_ASPECT"]
 
 #: the largest resize factor accepted (an enlargement of 4 costs 16x the forward's time and memory)
@@ -61,6 +61,12 @@ def disparity_to_input(disparity: torch.Tensor, size) -> torch.Tensor:
     """A (B, h, w) disparity map (px, or an interval bound) of the resized pair -> (B, H, W) in px
     of the input ``size`` (H, W): resampled and multiplied by the horizontal factor ``W / w``."""
     return resize_map(disparity, size) * (size[1] / disparity.shape[-1])
+
+
+def variance_to_input(variance: torch.Tensor, size) -> torch.Tensor:
+    """A (B, h, w) variance map (px**2 of the resized pair) -> (B, H, W) px**2 of the input
+    ``size`` (H, W): resampled and multiplied by the square of the horizontal factor ``W / w``."""
+    return resize_map(variance, size) * (size[1] / variance.shape[-1]) ** 2
 
 
 def resolve_scale(inference_scale, forward, left, right, centers, max_disp, max_auto_scale=1.0) -> float:
@@ -103,5 +109,5 @@ def maps_to_input(mean, data, model, bounds, size, *, data_is_variance):
     factor = size[1] / mean.shape[-1]  # px of the input per px of the resized pair, horizontally
     mean, *bounds = (disparity_to_input(t, size) for t in (mean, *bounds))
     data = resize_map(data, size) * (factor ** 2 if data_is_variance else 1.0)
-    model = None if model is None else resize_map(model, size) * factor ** 2
+    model = None if model is None else variance_to_input(model, size)
     return mean, data, model, bounds

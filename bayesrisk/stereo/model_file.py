@@ -56,7 +56,7 @@ OVERLAP_KEYS = ("dataset", "names")
 NUQ_STATE_VERSION = 1
 #: Fitted attributes a pipeline without a fitted NUQ or calibration has set to None.
 _EMPTY_STAGES = ("nuq_", "nuq_train_embeddings_", "nuq_train_targets_", "nuq_search_", "embedding_projection_",
-                 "calibration_")
+                 "calibration_", "other_calibrations_")
 
 
 # ------------------------------------------------------------------------------ training record
@@ -143,6 +143,10 @@ def build_payload(pipe) -> dict:
     if calibration is not None:
         payload["calibration"] = json.dumps({k: v for k, v in calibration.items() if k != "scores"})
         payload["calibration_scores"] = torch.from_numpy(calibration["scores"])
+    others = getattr(pipe, "other_calibrations_", None)
+    if others:
+        payload["other_calibrations"] = json.dumps([{k: v for k, v in c.items() if k != "scores"} for c in others])
+        payload["other_calibration_scores"] = [torch.from_numpy(c["scores"]) for c in others]
     return payload
 
 
@@ -264,15 +268,16 @@ def check_payload(payload: dict, path, cls) -> None:
         raise bad("training_data", "names must be a list")
     calibration = json_entry("calibration", dict, required=False)
     if calibration is not None:
-        for key in ("data_scale", "model_scale"):
-            if not isinstance(calibration.get(key), (int, float)) or not calibration[key] >= 0:
-                raise bad("calibration", f"needs a non-negative number {key!r}")
-        try:
-            check_score_exponent(calibration.get("score_exponent", 0.5))
-        except ValueError as err:
-            raise bad("calibration", f"has a bad 'score_exponent': {err}") from None
-        if not torch.is_tensor(payload.get("calibration_scores")) or payload["calibration_scores"].ndim != 1:
-            raise bad("calibration_scores", "must be a 1-D tensor")
+        _check_calibration(calibration, payload.get("calibration_scores"), "calibration", bad)
+    others = json_entry("other_calibrations", list, required=False)
+    if others is not None:
+        scores = payload.get("other_calibration_scores")
+        if not isinstance(scores, list) or len(scores) != len(others):
+            raise bad("other_calibration_scores", "must be a list of one 1-D tensor per other calibration")
+        for other, other_scores in zip(others, scores):
+            if not isinstance(other, dict):
+                raise bad("other_calibrations", "must be a list of dicts")
+            _check_calibration(other, other_scores, "other_calibrations", bad)
     projection = payload.get("embedding_projection")
     if projection is not None:
         if not isinstance(projection, dict) or not all(torch.is_tensor(projection.get(k)) for k in ("mean", "components")):
@@ -280,6 +285,25 @@ def check_payload(payload: dict, path, cls) -> None:
         if "nuq_X" in payload and projection["components"].shape[0] != payload["nuq_X"].shape[1]:
             raise bad("embedding_projection", f"has {projection['components'].shape[0]} components but nuq_X has "
                                               f"{payload['nuq_X'].shape[1]} columns")
+
+
+def _check_calibration(calibration: dict, scores, key: str, bad) -> None:
+    """Raise ``bad(key, ...)`` unless ``calibration`` (a JSON dict) and its ``scores`` are well formed."""
+    for name in ("data_scale", "model_scale"):
+        if not isinstance(calibration.get(name), (int, float)) or not calibration[name] >= 0:
+            raise bad(key, f"needs a non-negative number {name!r}")
+    scales, names = calibration.get("model_scales", []), calibration.get("model_parts", [])
+    if not (isinstance(scales, list) and isinstance(names, list)
+            and all(isinstance(v, (int, float)) and v >= 0 for v in scales)
+            and all(isinstance(v, str) for v in names) and len(scales) in (len(names), 0)):
+        raise bad(key, "needs 'model_parts' (names) and 'model_scales' (one non-negative number "
+                       "each) as lists of one length")
+    try:
+        check_score_exponent(calibration.get("score_exponent", 0.5))
+    except ValueError as err:
+        raise bad(key, f"has a bad 'score_exponent': {err}") from None
+    if not torch.is_tensor(scores) or scores.ndim != 1:
+        raise bad(f"{key} scores" if key != "calibration" else "calibration_scores", "must be a 1-D tensor")
 
 
 # ------------------------------------------------------------------------------ save, load
@@ -339,6 +363,9 @@ def load_pipeline(cls, path, *, device=None):
     if "calibration" in payload:
         pipe.calibration_ = dict(json.loads(payload["calibration"]),
                                  scores=payload["calibration_scores"].numpy().astype(np.float32))
+    if "other_calibrations" in payload:
+        pipe.other_calibrations_ = [dict(c, scores=t.numpy().astype(np.float32)) for c, t in
+                                    zip(json.loads(payload["other_calibrations"]), payload["other_calibration_scores"])]
     pipe.training_data_ = json.loads(payload["training_data"])
     pipe.saved_with_version_ = payload.get("_library_version", __version__)
     return pipe

@@ -25,12 +25,15 @@ from .._validation import (Checked, Constraint, Interval, StrOptions, check_conf
 from ..bins import SPACINGS
 from ..distribution import POINT_ESTIMATES
 from ..pmf import pmf_interval
-from .calibration import calibrated_maps, calibration_pixels, check_score_exponent, fit_calibration, point_setting
+from .calibration import (calibrated_maps, calibration_parts, calibration_pixels, check_calibration_fits,
+                          check_score_exponent, fit_calibration)
 from .config import PipelineConfig, route_params
 from .embeddings import extract_embeddings
 from .evaluation import StereoEvaluation, evaluate_prediction, ground_truth
 from .inference import run_network
-from .inference_scale import check_max_auto_scale, disparity_to_input, maps_to_input, resize_images, resolve_scale
+from .left_right import LEFT_RIGHT_WINDOW
+from .inference_scale import (check_max_auto_scale, disparity_to_input, maps_to_input, resize_images, resolve_scale,
+                              variance_to_input)
 from .model_file import (DEFAULT_PRETRAINED, PIPELINE_KIND, PRETRAINED_DIR, load_pipeline,  # noqa: F401
                          pipeline_from_checkpoint, pretrained_path, record_part, save_pipeline, training_record)
 from .models.gwcnet import GwcNet
@@ -98,6 +101,14 @@ class StereoUncertaintyPipeline(BaseEstimator):
         passes' means, data = mean of their data maps) or None.
     mc_samples : int
         Passes for MC dropout.
+    left_right : bool
+        Also estimate the model part from the network's disagreement with itself on the
+        mirrored pair (:mod:`bayesrisk.stereo.left_right`): a second pass, twice the network's
+        time. With ``model_uncertainty="nuq"`` the model map is the mean of NUQ's map and the
+        left-right one, and ``calibrate`` scales each (recalibrate after changing it); with None
+        the left-right map is the model part. Not with "mc_dropout".
+    left_right_window : odd int
+        Side of the box (px of the network's input) the left-right map is averaged over.
     epochs, batch_size, lr, lr_decay_epochs, optimizer, weight_decay : training settings.
     crop_size : (int, int) or None
         Random training crop (H, W); None trains on whole samples.
@@ -167,6 +178,10 @@ class StereoUncertaintyPipeline(BaseEstimator):
     nuq_, nuq_search_, nuq_train_embeddings_, nuq_train_targets_, embedding_projection_ :
         the fitted model-uncertainty stage (None without one).
     calibration_ : dict or None, see :mod:`bayesrisk.stereo.calibration`.
+    other_calibrations_ : list of dict or None
+        Calibrations of other model-part sets, kept when :meth:`calibrate` fits a new one (e.g.
+        one without and one with ``left_right``); :meth:`predict` uses the one fitted for the
+        parts its parameters give.
     seed_ : int or None
         With ``random_state=None``: the seed drawn for this fit (None with an int ``random_state``).
     training_data_ : dict or None
@@ -202,6 +217,8 @@ class StereoUncertaintyPipeline(BaseEstimator):
         mode_radius=4,
         model_uncertainty="nuq",
         mc_samples=8,
+        left_right=False,
+        left_right_window=LEFT_RIGHT_WINDOW,
         epochs=10,
         batch_size=2,
         crop_size=(128, 160),
@@ -236,6 +253,8 @@ class StereoUncertaintyPipeline(BaseEstimator):
         self.mode_radius = mode_radius
         self.model_uncertainty = model_uncertainty
         self.mc_samples = mc_samples
+        self.left_right = left_right
+        self.left_right_window = left_right_window
         self.epochs = epochs
         self.batch_size = batch_size
         self.crop_size = crop_size
@@ -277,6 +296,9 @@ class StereoUncertaintyPipeline(BaseEstimator):
         "mode_radius": [Interval("int", 0, None)],
         "model_uncertainty": [StrOptions(("nuq", "mc_dropout")), None],
         "mc_samples": [_POSITIVE_INT],
+        "left_right": ["boolean"],
+        "left_right_window": [Constraint(lambda v: isinstance(v, (int, np.integer)) and not isinstance(v, bool)
+                                         and v >= 1 and v % 2 == 1, "an odd integer >= 1 (px)")],
         "epochs": [_POSITIVE_INT],
         "batch_size": [_POSITIVE_INT],
         "crop_size": [None, Constraint(lambda v: _INT_SEQUENCE.is_satisfied_by(v) and len(v) == 2,
@@ -335,7 +357,8 @@ class StereoUncertaintyPipeline(BaseEstimator):
             self.model_uncertainty, nuq=getattr(self, "nuq_", None), projection=getattr(self, "embedding_projection_", None),
             query_stride=self.nuq_query_stride, nuq_target=self.nuq_target, network=getattr(self, "model_", None),
             dropout=config.dropout,
-            mc_samples=self.mc_samples, seed=self._seed())
+            mc_samples=self.mc_samples, seed=self._seed(), left_right=self.left_right,
+            left_right_window=self.left_right_window)
 
     # ------------------------------------------------------------------ fitting
     def fit(self, dataset, *, nuq_dataset=None, calibration_dataset=None, checkpoint_path=None, resume=False,
@@ -404,7 +427,7 @@ class StereoUncertaintyPipeline(BaseEstimator):
         network; the network is not changed. Returns self."""
         check_is_fitted(self, "model_")
         self.nuq_ = self.nuq_train_embeddings_ = self.nuq_train_targets_ = self.nuq_search_ = None
-        self.embedding_projection_ = self.calibration_ = None
+        self.embedding_projection_ = self.calibration_ = self.other_calibrations_ = None
         if self.model_uncertainty == "nuq":
             X, self.nuq_train_targets_ = self.extract_embeddings(nuq_dataset)
             self.nuq_train_embeddings_ = X if self.nuq_components is None else self._fit_projection(X)
@@ -441,7 +464,8 @@ class StereoUncertaintyPipeline(BaseEstimator):
         t0 = time.perf_counter()
         self._fit_nuq()
         self.nuq_seconds_ = time.perf_counter() - t0
-        self.calibration_ = None  # its scales were fitted to the previous tau**2: calibrate again
+        # their scales were fitted to the previous tau**2: calibrate again
+        self.calibration_ = self.other_calibrations_ = None
         return self
 
     def _fit_projection(self, X):
@@ -526,26 +550,25 @@ class StereoUncertaintyPipeline(BaseEstimator):
             raise ValueError("return_pmf=True needs inference_scale=1 (the PMF lives on the bins of the "
                              f"resized pair); this prediction used inference_scale={scale:.3g}")
         data_strategy, model_strategy = self._strategies()
+        calibration = self._calibration_for(model_strategy.part_names) if calibrated else None
+        if calibration is not None:
+            check_calibration_fits(calibration, self.get_params(deep=False), model_strategy.part_names)
         maps = model_strategy.maps(self._forward, lt, rt, data_strategy, centers)
-        mean, data, model, logits = maps.mean, maps.data, maps.model, maps.logits
-        calibration = getattr(self, "calibration_", None) if calibrated else None
-        if calibration is not None and point_setting(calibration) != point_setting(self.get_params(deep=False)):
-            raise ValueError(f"the calibration was fitted for the disparity {point_setting(calibration)}, the pipeline now "
-                             f"reads {point_setting(self.get_params(deep=False))}: call calibrate() again "
-                             "(or predict(..., calibrated=False))")
+        mean, data, model, logits, parts = maps.mean, maps.data, maps.model, maps.logits, maps.model_parts
         # a calibrated pipeline returns the conformal interval below: the PMF's is not needed
         bounds = [] if calibration is not None else list(pmf_interval(logits, edges, confidence_level, dim=1))
         if scale != 1.0:
             mean, data, model, bounds = maps_to_input(mean, data, model, bounds, size,
                                                       data_is_variance=data_strategy.is_variance)
+            parts = None if parts is None else tuple(variance_to_input(part, size) for part in parts)
         raw_model = None
         if calibration is not None:
             raw_model = model
-            data, model, bounds = calibrated_maps(calibration, mean, data, model, confidence_level)
+            data, model, bounds = calibrated_maps(calibration, mean, data, model, confidence_level, model_parts=parts)
         return StereoPrediction.from_tensors(
             mean, data, model, *bounds, confidence_level=confidence_level, inference_scale=scale, single=single,
             pmf=torch.softmax(logits, dim=1) if return_pmf else None, raw_model=raw_model,
-            tau2_cells=maps.tau2_cells)
+            tau2_cells=maps.tau2_cells, model_parts=parts)
 
     @torch.no_grad()
     def predict_disparity(self, left, right) -> np.ndarray:
@@ -595,7 +618,8 @@ class StereoUncertaintyPipeline(BaseEstimator):
         information there), and the normalised scores |e| / total**score_exponent are kept for the
         split-conformal interval ``mean -/+ q total**score_exponent`` of any level (0.5: q
         standard deviations; docs/calibration.md, :mod:`bayesrisk.stereo.calibration`).
-        Needs ``data_uncertainty="variance"``. Sets ``calibration_`` and returns self.
+        Needs ``data_uncertainty="variance"``. Sets ``calibration_`` (a calibration of other
+        model parts moves to ``other_calibrations_``) and returns self.
         """
         check_is_fitted(self, "model_")
         if not make_data_uncertainty(self.data_uncertainty).is_variance:
@@ -610,9 +634,26 @@ class StereoUncertaintyPipeline(BaseEstimator):
         check_score_exponent(score_exponent)
         e, Z, names = calibration_pixels(lambda left, right: self.predict(left, right, calibrated=False), dataset,
                                          pixels_per_image=pixels_per_image, seed=self._seed())
-        self.calibration_ = dict(fit_calibration(e, Z, names, test_level=test_level, score_exponent=score_exponent),
+        parts = self._strategies()[1].part_names
+        params = self.get_params(deep=False)
+        kept = [c for c in (getattr(self, "other_calibrations_", None) or []) + [getattr(self, "calibration_", None)]
+                if c is not None and calibration_parts(c, params) != parts]
+        self.calibration_ = dict(fit_calibration(e, Z, names, test_level=test_level, score_exponent=score_exponent,
+                                                 model_parts=parts),
                                  point_estimate=self.point_estimate, mode_radius=int(self.mode_radius))
+        self.other_calibrations_ = kept or None
         return self
+
+    def _calibration_for(self, part_names):
+        """The calibration fitted for the model parts ``part_names`` (``calibration_`` or one of
+        ``other_calibrations_``); ``calibration_`` when none is (``predict`` then says why it
+        does not fit), None without a calibration."""
+        params = self.get_params(deep=False)
+        candidates = [getattr(self, "calibration_", None)] + (getattr(self, "other_calibrations_", None) or [])
+        for calibration in candidates:
+            if calibration is not None and calibration_parts(calibration, params) == tuple(part_names):
+                return calibration
+        return candidates[0]
 
     def evaluate(self, dataset, *, keep_predictions=False, calibrated=True) -> StereoEvaluation:
         """EPE, D1, AUSE (data/model/total), 95CI and mean uncertainties per image and overall

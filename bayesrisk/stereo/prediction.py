@@ -41,6 +41,9 @@ class StereoPrediction:
         px**2 of the *network's* input (not rescaled by ``inference_scale``): the per-cell values
         that :func:`bayesrisk.stereo.tools.shift_values` gives for ``quantity="tau2"``, so a shift
         score needs no second pass. None without NUQ.
+    model_parts : the raw estimates of U_m that ``model_uncertainty`` combines, px**2 float64, when
+        there are several (``left_right=True``: NUQ's map, then the left-right disagreement; raw,
+        ``model_uncertainty`` is their mean, calibrated their scaled sum); None otherwise.
     """
 
     disparity: np.ndarray
@@ -53,6 +56,7 @@ class StereoPrediction:
     inference_scale: float = 1.0
     raw_model_uncertainty: np.ndarray | None = None
     tau2_cells: np.ndarray | None = None
+    model_parts: tuple | None = None
 
     @property
     def tau2(self) -> np.ndarray | None:
@@ -79,10 +83,10 @@ class StereoPrediction:
 
     @classmethod
     def from_tensors(cls, mean, data, model, lower, upper, *, confidence_level, pmf=None, inference_scale=1.0,
-                     single=False, raw_model=None, tau2_cells=None) -> "StereoPrediction":
+                     single=False, raw_model=None, tau2_cells=None, model_parts=None) -> "StereoPrediction":
         """From (B, H, W) tensors (``pmf`` (B, K, H, W)): float32 maps, float64 model maps
-        (``raw_model``: tau**2 before calibration; ``tau2_cells``: (B, n_cells) ndarray);
-        ``single`` drops the batch axis of B = 1."""
+        (``raw_model``: tau**2 before calibration; ``model_parts``: a tuple of raw model maps;
+        ``tau2_cells``: (B, n_cells) ndarray); ``single`` drops the batch axis of B = 1."""
         def out(t, dtype=np.float32):
             if t is None:
                 return None
@@ -92,7 +96,8 @@ class StereoPrediction:
         return cls(disparity=out(mean), data_uncertainty=out(data), model_uncertainty=out(model, np.float64),
                    lower=out(lower), upper=out(upper), confidence_level=float(confidence_level), pmf=out(pmf),
                    inference_scale=inference_scale, raw_model_uncertainty=out(raw_model, np.float64),
-                   tau2_cells=None if tau2_cells is None else (tau2_cells[0] if single else tau2_cells))
+                   tau2_cells=None if tau2_cells is None else (tau2_cells[0] if single else tau2_cells),
+                   model_parts=None if model_parts is None else tuple(out(t, np.float64) for t in model_parts))
 
     def maps(self) -> dict:
         """The named maps (those that exist), for writing to disk."""

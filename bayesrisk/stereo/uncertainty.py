@@ -11,7 +11,9 @@ is one class, and the pipeline picks one of each from its parameters
   :class:`NoModelUncertainty` (None), :class:`NUQMaps` ("nuq": NUQ on the 1/4-grid embeddings,
   optionally PCA-projected and queried on a strided grid: its tau**2, or with residual targets
   the excess risk), :class:`MCDropoutMaps`
-  ("mc_dropout": seeded stochastic passes, combined by :func:`combine_passes`).
+  ("mc_dropout": seeded stochastic passes, combined by :func:`combine_passes`), and
+  :class:`LeftRightMaps` (``left_right=True``): another strategy's maps with the network's
+  left-right disagreement (:mod:`bayesrisk.stereo.left_right`) as a further model part.
 
 The NUQ stage's fit side lives here too: :func:`make_nuq` / :func:`fit_nuq` (the estimator or a
 search over one) and :func:`fit_projection` / :func:`project` (the PCA of ``nuq_components``).
@@ -31,11 +33,12 @@ from ..distribution import POINT_ESTIMATES
 from ..pmf import pmf_confidence, pmf_entropy, pmf_point_estimate
 from ..nuq import NUQKernelRegressor
 from .embeddings import SCALED_RESIDUAL_FLOOR, cell_spread
+from .left_right import LEFT_RIGHT_WINDOW, check_window, left_right_disagreement, right_view_disparity
 
 __all__ = ["UncertaintyMaps", "DataUncertainty", "PMFVariance", "PMFEntropy", "PMFConfidence",
            "DATA_UNCERTAINTIES", "make_data_uncertainty", "ModelUncertainty", "NoModelUncertainty", "NUQ_TARGETS",
            "check_nuq_target", "SCALED_RESIDUAL_FLOOR", "NUQMaps", "cell_spread",
-           "MCDropoutMaps", "make_model_uncertainty", "combine_passes", "make_nuq", "fit_nuq", "fit_projection",
+           "MCDropoutMaps", "LeftRightMaps", "make_model_uncertainty", "combine_passes", "make_nuq", "fit_nuq", "fit_projection",
            "project"]
 
 #: forward(left, right) -> (logits (B, K, H, W), embeddings (B, E, ceil(H/4), ceil(W/4))), CPU tensors.
@@ -51,6 +54,9 @@ class UncertaintyMaps(NamedTuple):
     logits: torch.Tensor  #: (B, K, H, W) log-PMF whose central interval is the uncalibrated one
     #: (B, n_cells) float64 NUQ tau**2 on its query cells before upsampling, px**2 (None: no NUQ)
     tau2_cells: Optional[np.ndarray] = None
+    #: the (B, H, W) px**2 estimates ``model`` is the mean of, when there are several (names:
+    #: ``ModelUncertainty.part_names``); None: ``model`` is the only one
+    model_parts: Optional[tuple] = None
 
 
 # ------------------------------------------------------------------------------ data maps
@@ -132,6 +138,12 @@ class ModelUncertainty(ABC):
     """A pair -> :class:`UncertaintyMaps`; the strategy runs the network through ``forward``."""
 
     name: ClassVar[Optional[str]]
+
+    @property
+    def part_names(self) -> tuple:
+        """Names of the model parts this strategy's maps hold (() without a model part); a
+        calibration is fitted for these parts (``calibration_["model_parts"]``)."""
+        return () if self.name is None else (self.name,)
 
     @abstractmethod
     def maps(self, forward: Forward, left, right, data: DataUncertainty, centers) -> UncertaintyMaps:
@@ -262,6 +274,37 @@ class MCDropoutMaps(ModelUncertainty):
         return combine_passes(means, datas, prob_sum)
 
 
+class LeftRightMaps(ModelUncertainty):
+    """The maps of ``inner`` plus the network's left-right disagreement as a model part.
+
+    A second pass of the network on the mirrored pair gives the right view's disparity (its
+    ``point_estimate``); :func:`~bayesrisk.stereo.left_right.left_right_disagreement` turns the
+    two views' disagreement into an estimate of the excess risk (px**2, averaged over a
+    ``window`` box). With an inner model part (NUQ's map) the maps hold both
+    (``model_parts``: inner's, then the left-right one) and ``model`` is their mean; a
+    calibration scales each (``calibrate``). Twice the network's time.
+    """
+
+    name = "left_right"
+
+    def __init__(self, inner: ModelUncertainty, window=LEFT_RIGHT_WINDOW):
+        if isinstance(inner, (LeftRightMaps, MCDropoutMaps)):
+            raise ValueError("left_right=True combines with model_uncertainty='nuq' or None, not "
+                             f"{inner.name!r}")
+        self.inner, self.window = inner, check_window(window)
+
+    @property
+    def part_names(self):
+        return self.inner.part_names + (self.name,)
+
+    def maps(self, forward, left, right, data, centers):
+        out = self.inner.maps(forward, left, right, data, centers)
+        right_view = right_view_disparity(lambda lt, rt: data.point(forward(lt, rt)[0], centers), left, right)
+        disagreement = left_right_disagreement(out.mean, right_view, self.window)
+        parts = (disagreement,) if out.model is None else (out.model.double(), disagreement)
+        return out._replace(model=sum(parts) / len(parts), model_parts=parts)
+
+
 def combine_passes(means, datas, prob_sum) -> UncertaintyMaps:
     """Members (passes) -> mean of their means, mean of their data maps, population variance
     of their means (px**2) and the log of their mixture PMF (``prob_sum`` / count)."""
@@ -271,17 +314,24 @@ def combine_passes(means, datas, prob_sum) -> UncertaintyMaps:
 
 
 def make_model_uncertainty(name, *, nuq=None, projection=None, query_stride=1, nuq_target="disparity", network=None,
-                           dropout=0.0, mc_samples=8, seed=0) -> ModelUncertainty:
+                           dropout=0.0, mc_samples=8, seed=0, left_right=False,
+                           left_right_window=LEFT_RIGHT_WINDOW) -> ModelUncertainty:
     """The model strategy called ``name`` ("nuq", "mc_dropout" or None) with its settings:
     NUQ's fitted estimator, projection, query stride and target; MC dropout's network, dropout
-    rate, number of passes and seed."""
+    rate, number of passes and seed; ``left_right``: wrapped in :class:`LeftRightMaps`."""
+    if not isinstance(left_right, (bool, np.bool_)):
+        raise ValueError(f"left_right must be True or False, got {left_right!r}")
+    if left_right and name == "mc_dropout":
+        raise ValueError("left_right=True combines with model_uncertainty='nuq' or None, not 'mc_dropout'")
     if name == "nuq":
-        return NUQMaps(nuq, projection, query_stride, nuq_target)
-    if name == "mc_dropout":
-        return MCDropoutMaps(network, dropout=dropout, n_samples=mc_samples, seed=seed)
-    if name is None:
-        return NoModelUncertainty()
-    raise ValueError(f"model_uncertainty must be 'nuq', 'mc_dropout' or None, got {name!r}")
+        strategy = NUQMaps(nuq, projection, query_stride, nuq_target)
+    elif name == "mc_dropout":
+        strategy = MCDropoutMaps(network, dropout=dropout, n_samples=mc_samples, seed=seed)
+    elif name is None:
+        strategy = NoModelUncertainty()
+    else:
+        raise ValueError(f"model_uncertainty must be 'nuq', 'mc_dropout' or None, got {name!r}")
+    return LeftRightMaps(strategy, left_right_window) if left_right else strategy
 
 
 # ------------------------------------------------------------------------------ the NUQ stage's fit

@@ -1,6 +1,7 @@
 """The command line: demo --quick, predict (files and folders), evaluate, clear errors."""
 import json
 import os
+import re
 import shutil
 import stat
 
@@ -140,10 +141,14 @@ pytestmark = pytest.mark.filterwarnings("ignore:the .*-th neighbour still has")
 def folder_model(tmp_path_factory):
     from bayesrisk.stereo import StereoUncertaintyPipeline, SyntheticStereo
 
-    torch.set_num_threads(1)
-    ds = SyntheticStereo(2, height=32, width=64, max_disp=16, seed=0)
-    pipe = StereoUncertaintyPipeline(random_state=0, max_disp=16, epochs=1, crop_size=None, nuq_pixels_per_image=20,
-                                     verbose=0).fit(ds)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # restored: a global thread count changes other tests' training numerics
+    try:
+        ds = SyntheticStereo(2, height=32, width=64, max_disp=16, seed=0)
+        pipe = StereoUncertaintyPipeline(random_state=0, max_disp=16, epochs=1, crop_size=None,
+                                         nuq_pixels_per_image=20, verbose=0).fit(ds)
+    finally:
+        torch.set_num_threads(threads)
     return pipe.save(tmp_path_factory.mktemp("model") / "model.bayesrisk")
 
 
@@ -496,3 +501,22 @@ def test_unavailable_device_is_named_up_front(saved_model, pair, tmp_path, capsy
     assert "CUDA is not available" in capsys.readouterr().err
     assert main(["train", "--dataset", "bundled", "--out", str(tmp_path / "t"), "--device", "cuda:0"]) == 2
     assert "CUDA is not available" in capsys.readouterr().err and not (tmp_path / "t").exists()
+
+
+def test_predict_left_right_needs_a_calibration_for_it(tiny_pipeline, tiny_stereo, pair, tmp_path, capsys):
+    import copy
+
+    pipe = copy.deepcopy(tiny_pipeline)
+    pipe.calibration_ = pipe.other_calibrations_ = None
+    pipe.calibrate(tiny_stereo, pixels_per_image=200)  # NUQ's map only
+    plain = pipe.save(tmp_path / "plain.bayesrisk")
+    assert _predict(plain, pair, tmp_path / "a", "--left-right") == 2
+    assert "model parts ['nuq']" in capsys.readouterr().err and not (tmp_path / "a").exists()
+    pipe.set_params(left_right=True, left_right_window=3).calibrate(tiny_stereo, pixels_per_image=200)
+    both = pipe.set_params(left_right=False).save(tmp_path / "both.bayesrisk")
+    assert _predict(both, pair, tmp_path / "b", "--left-right", "--formats", "npy") == 0
+    out = capsys.readouterr().out
+    assert "ok " in out and re.search(r"b = [0-9.e+-]+ / [0-9.e+-]+\)", out), out
+    assert _predict(both, pair, tmp_path / "c", "--formats", "npy") == 0
+    lr, alone = (np.load(tmp_path / d / "a_left_model_uncertainty.npy") for d in ("b", "c"))
+    assert lr.shape == alone.shape and not np.allclose(lr, alone)
