@@ -253,6 +253,17 @@ def _prediction_means(pipe, pred) -> str:
                    f"mean τ² {pred.tau2.mean():.3g} px² (raw)")
 
 
+def _use_left_right(pipe) -> None:
+    """``--left-right``: the left-right model part on; a calibrated model must hold a calibration
+    for it (refused before any pair is read)."""
+    pipe.set_params(left_right=True)
+    if getattr(pipe, "calibration_", None) is not None:
+        from .calibration import check_calibration_fits
+
+        parts = pipe._strategies()[1].part_names
+        check_calibration_fits(pipe._calibration_for(parts), pipe.get_params(deep=False), parts)
+
+
 def _cmd_predict(args) -> int:
     from .io import read_image
     from .pipeline import StereoUncertaintyPipeline
@@ -274,12 +285,7 @@ def _cmd_predict(args) -> int:
     if args.fast:
         pipe.set_params(inference_path="fast")
     if args.left_right:
-        pipe.set_params(left_right=True)
-        if getattr(pipe, "calibration_", None) is not None:  # refused before any pair is read
-            from .calibration import check_calibration_fits
-
-            parts = pipe._strategies()[1].part_names
-            check_calibration_fits(pipe._calibration_for(parts), pipe.get_params(deep=False), parts)
+        _use_left_right(pipe)
     from . import tools
 
     reference = (tools.shift_reference_from_embeddings(pipe, quantity=args.shift_quantity, random_state=0)
@@ -328,6 +334,8 @@ def _cmd_evaluate(args) -> int:
         if not Path(args.json).resolve().parent.is_dir():
             raise FileNotFoundError(f"--json {args.json}: folder {Path(args.json).resolve().parent} does not exist")
     pipe = StereoUncertaintyPipeline.load(args.model, device=args.device)
+    if args.left_right:
+        _use_left_right(pipe)
     if args.max_disp is None:
         args.max_disp = pipe.max_disp
     dataset = make_dataset(args.dataset, args.root, **_dataset_kwargs(args, train=False))
@@ -405,6 +413,11 @@ def _fraction(text: str) -> float:
     if not 0 <= value <= 1:
         raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {text!r}")
     return value
+
+
+LEFT_RIGHT_HELP = ("also estimate the model part from the network's left-right disagreement with itself (a second "
+                   "network pass: about twice the time; a calibrated model needs a calibration for it, as the shipped "
+                   "one has; docs/stereo.md)")
 
 
 def _inference_scale(text: str):
@@ -497,10 +510,7 @@ def build_parser() -> argparse.ArgumentParser:
     predict.add_argument("--shift-quantity", choices=("tau2", "distance"), default="tau2",
                          help="what --shift-report summarises per cell: NUQ's tau^2 or the distance to the nearest "
                               "training embedding (default: %(default)s; docs/uncertainty_tools.md section 4)")
-    predict.add_argument("--left-right", action="store_true",
-                         help="also estimate the model part from the network's left-right disagreement with itself "
-                              "(a second network pass: about twice the time; needs a calibration for it in the "
-                              "model file, as the shipped one has; docs/stereo.md)")
+    predict.add_argument("--left-right", action="store_true", help=LEFT_RIGHT_HELP)
     predict.add_argument("--disparity-only", action="store_true",
                          help="write the disparity alone: the network and its point estimate, no uncertainty "
                               "maps (faster: no NUQ search, no PMF moments)")
@@ -521,6 +531,7 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--downscale", type=float, help="shrink images (and disparities) by this factor >= 1")
     evaluate.add_argument("--allow-train-overlap", action="store_true",
                           help="evaluate even on pairs the model was trained on (refused by default)")
+    evaluate.add_argument("--left-right", action="store_true", help=LEFT_RIGHT_HELP)
     evaluate.add_argument("--json", help="also write the per-image and summary metrics as JSON")
     evaluate.add_argument("--device", default=None, help="torch device (default: the one saved with the model)")
     evaluate.add_argument("--shift-report", action="store_true",

@@ -520,3 +520,10 @@ def test_predict_left_right_needs_a_calibration_for_it(tiny_pipeline, tiny_stere
     assert _predict(both, pair, tmp_path / "c", "--formats", "npy") == 0
     lr, alone = (np.load(tmp_path / d / "a_left_model_uncertainty.npy") for d in ("b", "c"))
     assert lr.shape == alone.shape and not np.allclose(lr, alone)
+    # evaluate takes the flag too, and refuses it with the same message
+    bundled = ["evaluate", "--dataset", "bundled", "--scenes", "cones", "--max-disp", "16", "--downscale", "4",
+               "--quiet"]
+    assert main([*bundled[:1], str(both), *bundled[1:], "--left-right"]) == 0
+    assert "AUSE" in capsys.readouterr().out
+    assert main([*bundled[:1], str(plain), *bundled[1:], "--left-right"]) == 2
+    assert "model parts ['nuq']" in capsys.readouterr().err
