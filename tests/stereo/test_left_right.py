@@ -161,3 +161,22 @@ def test_one_calibration_is_kept_per_set_of_parts(left_right_pipeline, tiny_ster
     np.testing.assert_array_equal(back.other_calibrations_[0]["scores"], pipe.other_calibrations_[0]["scores"])
     back.set_params(left_right=False)
     np.testing.assert_allclose(back.predict(s["left"], s["right"]).model_uncertainty, plain.model_uncertainty)
+
+
+def test_batches_and_inference_scales(left_right_pipeline, tiny_stereo):
+    pipe = copy.deepcopy(left_right_pipeline)
+    s0, s1 = tiny_stereo[0], tiny_stereo[1]
+    batch = pipe.predict(torch.stack([s0["left"], s1["left"]]), torch.stack([s0["right"], s1["right"]]),
+                         calibrated=False)
+    one = pipe.predict(s1["left"], s1["right"], calibrated=False)
+    assert batch.model_parts[1].shape == (2, 32, 64)
+    np.testing.assert_allclose(batch.model_parts[1][1], one.model_parts[1], rtol=1e-3, atol=1e-4)  # batched float32
+    # at another inference scale the parts come back at the input size, in px**2 of the input
+    pipe.set_params(inference_scale=2.0)
+    big = pipe.predict(s1["left"], s1["right"], calibrated=False)
+    assert all(part.shape == (32, 64) for part in big.model_parts)
+    np.testing.assert_allclose(big.model_uncertainty, 0.5 * (big.model_parts[0] + big.model_parts[1]), rtol=1e-6)
+    calibrated = pipe.predict(s1["left"], s1["right"])
+    cal = pipe.calibration_
+    np.testing.assert_allclose(calibrated.model_uncertainty,
+                               sum(b * p for b, p in zip(cal["model_scales"], calibrated.model_parts)), rtol=1e-6)
