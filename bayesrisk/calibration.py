@@ -27,11 +27,11 @@ from collections.abc import Iterator
 from functools import partial
 
 import numpy as np
-from sklearn.base import BaseEstimator, MetaEstimatorMixin, RegressorMixin
+from sklearn.base import BaseEstimator, MetaEstimatorMixin, RegressorMixin, clone
 from sklearn.frozen import FrozenEstimator
 from sklearn.model_selection import train_test_split
 from sklearn.pipeline import Pipeline
-from sklearn.utils import check_random_state
+from sklearn.utils import _safe_indexing, check_random_state
 from sklearn.utils.validation import _check_sample_weight, check_is_fitted
 
 from ._crossfit import N_JOBS, check_cv_splits, fit_out_of_fold
@@ -50,7 +50,7 @@ from .meta import _REGRESSORS, BayesRiskRegressor, DefaultEstimatorParamsMixin, 
 from ._protocol import unwrap_pipeline
 
 __all__ = ["CalibratedUncertaintyRegressor", "fit_risk_scales", "conformal_rank",
-           "InfiniteIntervalWarning"]
+           "InfiniteIntervalWarning", "INTERVALS", "AUTO_INTERVAL_MIN_SAMPLES"]
 
 _PARTS = ("data", "model")
 _COMPONENTS = ("auto", "data", "model")
@@ -64,6 +64,16 @@ _CVPLUS_BLOCK = 1 << 22
 #: closer to nominal; above the limit the CV+ interval's n_calibration x n_queries cost grows)
 AUTO_CV_FOLDS = 10
 AUTO_CV_MAX_SAMPLES = 5000
+#: the interval rules of a cross-fitted model (``interval``)
+INTERVALS = ("cv+", "averaged", "auto")
+#: ``interval="auto"`` chooses only from this many samples on (fewer: CV+; two halves of fewer
+#: than 50 samples cannot tell two coverages near 95 % apart)
+AUTO_INTERVAL_MIN_SAMPLES = 100
+#: the level at which ``interval="auto"`` compares the two rules on the inner halves
+AUTO_INTERVAL_LEVEL = 0.95
+#: folds of the clones ``interval="auto"`` fits on the inner halves (at most the model's own):
+#: fewer than the model's 10 keeps the choice's cost near 0.4 of a fit
+AUTO_INTERVAL_FOLDS = 5
 
 
 # --------------------------------------------------------------------------- helpers
@@ -181,6 +191,19 @@ class CalibratedUncertaintyRegressor(DefaultEstimatorParamsMixin, MetaEstimatorM
         (the test folds must be disjoint).
     calibration_size : float in (0, 1) or int >= 2, default=0.25
         Size of the calibration split for ``cv="split"`` (fraction or count).
+    interval : {"cv+", "averaged", "auto"}, default="cv+"
+        The intervals of a cross-fitted model (ignored with "split" and a frozen estimator,
+        which have one). "cv+": CV+ over the K fold models (the coverage guarantee above;
+        it over-covers where the fold models disagree much, e.g. 98.9 % at 95 % on the UCI
+        yacht set; the default: the guarantee, and one fit). "averaged": the average of the fold models ``-/+ q_c sd``, with
+        ``sd**2 = max(total - (1 - 1/K) D, total / K)``, D the fold models' sample variance
+        of their predictions at x (``mean_k (y - f_k)**2 = (y - f_bar)**2 + (1 - 1/K) D``, so
+        this estimates the averaged model's error variance; docs/calibration.md): tighter, no
+        finite-sample guarantee. "auto": the one of the two whose coverage at 95 % is closer
+        to 95 % on two halves of the training data (each half fits a clone with
+        ``AUTO_INTERVAL_FOLDS`` = 5 folds, the other half scores it); CV+ below ``AUTO_INTERVAL_MIN_SAMPLES``
+        samples, with ``groups`` or fit parameters, or with an explicit list of splits. It
+        costs about 2.6 times the fit of "cv+" (docs/uci_benchmark.md measures all three).
     components : {"auto", "data", "model"}, default="auto"
         Parts of the base's uncertainty used: every part it gives ("auto"), or only the data
         part (``b = 0``) or only the model part (``a = 0``), e.g. for ablations.
@@ -230,6 +253,11 @@ class CalibratedUncertaintyRegressor(DefaultEstimatorParamsMixin, MetaEstimatorM
     variance_floor_ : float
         ``1e-12`` times the mean calibrated total; variances below it are raised to it when
         scoring and in the intervals (never in ``predict_uncertainty``).
+    interval_ : {"cv+", "averaged", "split"}
+        The interval rule in use ("split" for "split" and frozen models).
+    interval_coverage_ : dict or None
+        ``interval="auto"`` with a choice made: the two rules' coverage at 95 % on the inner
+        halves; None otherwise.
     calibration_report_ : dict
         ``n_calibration``, ``components``, ``data_scale``, ``model_scale``,
         ``variance_offset``, ``model_part_informative``, ``nll`` (per-sample Gaussian NLL
@@ -271,11 +299,12 @@ class CalibratedUncertaintyRegressor(DefaultEstimatorParamsMixin, MetaEstimatorM
     True
     """
 
-    def __init__(self, estimator=None, *, cv="auto", calibration_size=0.25, components="auto",
+    def __init__(self, estimator=None, *, cv="auto", calibration_size=0.25, interval="cv+", components="auto",
                  fit_offset=True, test_level=0.05, n_jobs=None, random_state=None):
         self.estimator = estimator
         self.cv = cv
         self.calibration_size = calibration_size
+        self.interval = interval
         self.components = components
         self.fit_offset = fit_offset
         self.test_level = test_level
@@ -301,6 +330,7 @@ class CalibratedUncertaintyRegressor(DefaultEstimatorParamsMixin, MetaEstimatorM
         "test_level": [None, Interval("real", 0, 0.5, closed="neither")],
         "cv": [StrOptions(("auto", "split")), Interval("int"), _CV_SPLITS],
         "calibration_size": [Interval("real", 0, 1, closed="neither"), Interval("int")],
+        "interval": [StrOptions(INTERVALS)],
         "n_jobs": N_JOBS,
         "random_state": RANDOM_STATE,
     }
@@ -422,7 +452,34 @@ class CalibratedUncertaintyRegressor(DefaultEstimatorParamsMixin, MetaEstimatorM
         self.calibration_folds_ = folds
         extra = self._scale_fit_extra(base, X, y, fitted_rows, fit_params, rs)
         self._calibrate(y[cal] - mean, parts, extra)
+        self.interval_, self.interval_coverage_ = self._choose_interval(X, y, sample_weight, groups, fit_params, rs)
         return self
+
+    def _choose_interval(self, X, y, sample_weight, groups, fit_params, rs):
+        """``(interval_, interval_coverage_)``: the rule of ``interval``, with "auto" decided on
+        two halves of the training data (class doc)."""
+        if len(self.estimators_) == 1:
+            return "split", None
+        if self.interval != "auto":
+            return self.interval, None
+        explicit_splits = not isinstance(self.cv, (str, numbers.Integral)) and not hasattr(self.cv, "split")
+        if len(y) < AUTO_INTERVAL_MIN_SAMPLES or groups is not None or fit_params or explicit_splits:
+            return "cv+", None
+        perm = rs.permutation(len(y))
+        halves = (perm[: len(y) // 2], perm[len(y) // 2:])
+        folds = self.cv if hasattr(self.cv, "split") else min(AUTO_INTERVAL_FOLDS, len(self.estimators_))
+        inner = clone(self).set_params(interval="cv+", cv=folds)
+        hits = {"cv+": [], "averaged": []}
+        for fit_rows, score_rows in (halves, halves[::-1]):
+            weight = None if sample_weight is None else sample_weight[fit_rows]
+            est = clone(inner).fit(_safe_indexing(X, fit_rows), y[fit_rows], sample_weight=weight)
+            X_score = _safe_indexing(X, score_rows)
+            for rule in hits:
+                lo, hi = est._interval(X_score, [AUTO_INTERVAL_LEVEL], rule)
+                hits[rule].append((lo[:, 0] <= y[score_rows]) & (y[score_rows] <= hi[:, 0]))
+        coverage = {rule: float(np.mean(np.concatenate(v))) for rule, v in hits.items()}
+        # the closer to nominal; a tie keeps CV+ (its guarantee)
+        return min(coverage, key=lambda rule: abs(coverage[rule] - AUTO_INTERVAL_LEVEL)), coverage
 
     def _predict_parts(self):
         """``predict`` of :func:`~bayesrisk._crossfit.fit_out_of_fold`: the base's mean and parts."""
@@ -602,31 +659,41 @@ class CalibratedUncertaintyRegressor(DefaultEstimatorParamsMixin, MetaEstimatorM
         """
         levels = check_confidence_level(confidence_level)
         single = np.ndim(levels) == 0
-        levels = np.atleast_1d(levels)
         X = self._validated(X)
+        lo, hi = self._interval(X, np.atleast_1d(levels), getattr(self, "interval_", "cv+"))
+        if single:
+            return lo[:, 0], hi[:, 0]
+        return lo, hi
+
+    def _interval(self, X, levels, rule):
+        """(n, n_levels) lower and upper bounds of validated ``X`` by ``rule`` ("cv+" or
+        "averaged"; a one-model fit has its one rule)."""
         n_cal = self._sorted_scores.size
         ranks = [conformal_rank(n_cal, c) for c in levels]
         for c, k in zip(levels, ranks):
             if k > n_cal:
                 _warn_infinite(n_cal, c)
+        quantiles = [self._sorted_scores[k - 1] if k <= n_cal else np.inf for k in ranks]
         means, datas, models = self._fold_outputs(X)
         total = sum(v for v in (datas, models) if v is not None)
-        sd = np.sqrt(np.maximum(total, self.variance_floor_))
-        out = np.empty((means.shape[1], 2, levels.size))
-        if len(self.estimators_) == 1:
-            for j, k in enumerate(ranks):
-                q = self._sorted_scores[k - 1] if k <= n_cal else np.inf
-                out[:, 0, j] = means[0] - q * sd[0]
-                out[:, 1, j] = means[0] + q * sd[0]
+        out = np.empty((means.shape[1], 2, len(ranks)))
+        if len(self.estimators_) == 1 or rule == "averaged":
+            if len(self.estimators_) == 1:
+                center, var = means[0], total[0]
+            else:  # the averaged model's error variance (class doc)
+                k_models = len(means)
+                center, total = means.mean(axis=0), total.mean(axis=0)
+                var = np.maximum(total - (1 - 1 / k_models) * means.var(axis=0, ddof=1), total / k_models)
+            sd = np.sqrt(np.maximum(var, self.variance_floor_))
+            for j, q in enumerate(quantiles):
+                out[:, 0, j] = center - q * sd
+                out[:, 1, j] = center + q * sd
         else:
-            self._cv_plus(means, sd, ranks, out)
+            self._cv_plus(means, np.sqrt(np.maximum(total, self.variance_floor_)), ranks, out)
             crossed = out[:, 0] > out[:, 1]  # an empty CV+ set (low levels): its midpoint
             mid = 0.5 * (out[:, 0] + out[:, 1])
             out[:, 0][crossed] = out[:, 1][crossed] = mid[crossed]
-        lo, hi = out[:, 0], out[:, 1]
-        if single:
-            return lo[:, 0], hi[:, 0]
-        return lo, hi
+        return out[:, 0], out[:, 1]
 
     def _cv_plus(self, means, sd, ranks, out):
         s = self.calibration_scores_[:, None]

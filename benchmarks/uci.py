@@ -177,6 +177,8 @@ METHODS = {
     "default (no model part)": (None, "ours"),  # derived from "default" in run_split
     "default with cv=split": (lambda s: _cal(_brr(None), s, cv="split"), "ours"),
     "default with cv=5": (lambda s: _default(s).set_params(cv=5), "ours"),
+    "default with interval=auto": (lambda s: _default(s).set_params(interval="auto"), "ours"),
+    "default with interval=averaged": (lambda s: _default(s).set_params(interval="averaged"), "ours"),
     "Cal(BRR(HGB()))": (lambda s: _cal(_brr(_hgb(s)), s), "ours"),
     "Cal(BRR(ODR())) split": (lambda s: _cal(_brr(_odr(s)), s, cv="split"), "ours"),
     "old default": (lambda s: _cal(_brr(_linear(s)), s, cv="split"), "ours"),

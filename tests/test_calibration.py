@@ -11,7 +11,7 @@ from sklearn.frozen import FrozenEstimator
 from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import RBF, WhiteKernel
 from sklearn.linear_model import BayesianRidge, LinearRegression, Ridge
-from sklearn.model_selection import KFold
+from sklearn.model_selection import GroupKFold, KFold
 from sklearn.neighbors import KNeighborsRegressor
 from sklearn.pipeline import make_pipeline
 from sklearn.preprocessing import FunctionTransformer, StandardScaler
@@ -530,3 +530,55 @@ def test_bad_targets_and_base_outputs_are_named():
 
     with pytest.raises(ValueError, match="data of 11 values .* for 10 samples"):
         CalibratedUncertaintyRegressor(_ShortVariance(), cv="split", calibration_size=10).fit(X, y)
+
+
+# --------------------------------------------------------------------------- interval rules (issue 21)
+def _interval_problem(n=300, seed=0):
+    rng = np.random.default_rng(seed)
+    X = rng.normal(size=(n, 3))
+    return X, X @ [1.0, -2.0, 0.5] + rng.normal(size=n) * (0.5 + np.abs(X[:, 0]))
+
+
+def test_averaged_interval_is_the_fold_average_with_the_spread_taken_out():
+    X, y = _interval_problem()
+    est = CalibratedUncertaintyRegressor(BayesianRidge(), cv=5, interval="averaged", random_state=0).fit(X, y)
+    assert est.interval_ == "averaged" and est.interval_coverage_ is None
+    Xq = X[:20] + 0.3
+    means = np.stack([e.predict(Xq) for e in est.estimators_])
+    total = est.predict_uncertainty(Xq).total
+    var = np.maximum(total - (1 - 1 / 5) * means.var(axis=0, ddof=1), total / 5)
+    q = np.sort(est.calibration_scores_)[conformal_rank(len(y), 0.9) - 1]
+    lo, hi = est.predict_interval(Xq, confidence_level=0.9)
+    np.testing.assert_allclose(lo, means.mean(0) - q * np.sqrt(var))
+    np.testing.assert_allclose(hi, means.mean(0) + q * np.sqrt(var))
+    # narrower than CV+ on the same folds and scores
+    cv_plus = clone(est).set_params(interval="cv+").fit(X, y)
+    lo_c, hi_c = cv_plus.predict_interval(Xq, confidence_level=0.9)
+    assert np.mean(hi - lo) < np.mean(hi_c - lo_c)
+
+
+def test_auto_interval_chooses_on_two_inner_halves_reproducibly():
+    X, y = _interval_problem()
+    est = CalibratedUncertaintyRegressor(BayesianRidge(), cv=5, interval="auto", random_state=0).fit(X, y)
+    assert est.interval_ in ("cv+", "averaged")
+    cov = est.interval_coverage_
+    assert set(cov) == {"cv+", "averaged"} and all(0 <= v <= 1 for v in cov.values())
+    assert est.interval_ == min(cov, key=lambda r: abs(cov[r] - 0.95))
+    again = clone(est).fit(X, y)
+    assert again.interval_coverage_ == cov
+    fixed = clone(est).set_params(interval=est.interval_).fit(X, y)
+    for a, b in zip(est.predict_interval(X[:10]), fixed.predict_interval(X[:10])):
+        np.testing.assert_allclose(a, b)
+
+
+def test_auto_interval_falls_back_to_cv_plus_and_split_has_one_rule():
+    assert CalibratedUncertaintyRegressor().interval == "cv+"  # the default: CV+'s guarantee, one fit
+    X, y = _interval_problem(n=80)
+    small = CalibratedUncertaintyRegressor(BayesianRidge(), cv=5, interval="auto", random_state=0).fit(X, y)
+    assert small.interval_ == "cv+" and small.interval_coverage_ is None  # < AUTO_INTERVAL_MIN_SAMPLES
+    X, y = _interval_problem()
+    groups = np.arange(len(y)) % 7
+    grouped = CalibratedUncertaintyRegressor(BayesianRidge(), cv=GroupKFold(5), interval="auto").fit(X, y, groups=groups)
+    assert grouped.interval_ == "cv+"
+    split = CalibratedUncertaintyRegressor(BayesianRidge(), cv="split", interval="averaged", random_state=0).fit(X, y)
+    assert split.interval_ == "split"

@@ -47,7 +47,7 @@ class ShiftHoldoutCalibratedRegressor(CalibratedUncertaintyRegressor):
     ----------
     shift_holdout : int >= 2, default=5
         Number of k-means regions (5 in the benchmarks).
-    estimator, cv, calibration_size, components, fit_offset, test_level, n_jobs, random_state
+    estimator, cv, calibration_size, interval, components, fit_offset, test_level, n_jobs, random_state
         As in :class:`~bayesrisk.calibration.CalibratedUncertaintyRegressor`.
 
     Attributes
@@ -72,9 +72,9 @@ class ShiftHoldoutCalibratedRegressor(CalibratedUncertaintyRegressor):
     (150, (150,))
     """
 
-    def __init__(self, estimator=None, *, cv="auto", calibration_size=0.25, components="auto",
+    def __init__(self, estimator=None, *, cv="auto", calibration_size=0.25, interval="cv+", components="auto",
                  fit_offset=True, test_level=0.05, shift_holdout=5, n_jobs=None, random_state=None):
-        super().__init__(estimator=estimator, cv=cv, calibration_size=calibration_size,
+        super().__init__(estimator=estimator, cv=cv, calibration_size=calibration_size, interval=interval,
                          components=components, fit_offset=fit_offset, test_level=test_level,
                          n_jobs=n_jobs, random_state=random_state)
         self.shift_holdout = shift_holdout
