@@ -71,8 +71,8 @@ INTERVALS = ("cv+", "averaged", "auto")
 AUTO_INTERVAL_MIN_SAMPLES = 100
 #: the level at which ``interval="auto"`` compares the two rules on the inner halves
 AUTO_INTERVAL_LEVEL = 0.95
-#: folds of the clones ``interval="auto"`` fits on the inner halves (at most the model's own):
-#: fewer than the model's 10 keeps the choice's cost near 0.4 of a fit
+#: folds of the clones ``interval="auto"`` fits on the inner halves (at most the model's own;
+#: the choice still costs about 1.6 fits of the model: small fits cost nearly as much as large ones)
 AUTO_INTERVAL_FOLDS = 5
 
 
@@ -195,7 +195,8 @@ class CalibratedUncertaintyRegressor(DefaultEstimatorParamsMixin, MetaEstimatorM
         The intervals of a cross-fitted model (ignored with "split" and a frozen estimator,
         which have one). "cv+": CV+ over the K fold models (the coverage guarantee above;
         it over-covers where the fold models disagree much, e.g. 98.9 % at 95 % on the UCI
-        yacht set; the default: the guarantee, and one fit). "averaged": the average of the fold models ``-/+ q_c sd``, with
+        yacht set; the default: the guarantee, and one fit). "averaged": the average of the
+        fold models ``-/+ q_c sd``, with
         ``sd**2 = max(total - (1 - 1/K) D, total / K)``, D the fold models' sample variance
         of their predictions at x (``mean_k (y - f_k)**2 = (y - f_bar)**2 + (1 - 1/K) D``, so
         this estimates the averaged model's error variance; docs/calibration.md): tighter, no
@@ -203,7 +204,7 @@ class CalibratedUncertaintyRegressor(DefaultEstimatorParamsMixin, MetaEstimatorM
         to 95 % on two halves of the training data (each half fits a clone with
         ``AUTO_INTERVAL_FOLDS`` = 5 folds, the other half scores it); CV+ below ``AUTO_INTERVAL_MIN_SAMPLES``
         samples, with ``groups`` or fit parameters, or with an explicit list of splits. It
-        costs about 2.6 times the fit of "cv+" (docs/uci_benchmark.md measures all three).
+        costs 2.4–3.0 times the fit of "cv+" on the UCI sets (docs/uci_benchmark.md measures all three).
     components : {"auto", "data", "model"}, default="auto"
         Parts of the base's uncertainty used: every part it gives ("auto"), or only the data
         part (``b = 0``) or only the model part (``a = 0``), e.g. for ablations.
