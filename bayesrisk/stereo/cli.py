@@ -238,7 +238,7 @@ def _prediction_means(pipe, pred) -> str:
     A calibrated pipeline predicts ``a U_d`` and ``b tau**2``; its raw ``tau**2`` is printed too,
     since ``b tau**2`` is 0 everywhere when b = 0 (the shipped model).
     """
-    calibration = pipe._calibration_for(pipe._strategies()[1].part_names)
+    calibration = pipe._calibration()
     text = f"mean disparity {pred.disparity.mean():.2f} px, "
     if calibration is None:
         text += f"mean U_d {pred.data_uncertainty.mean():.3f} px² (raw)"
@@ -256,12 +256,7 @@ def _prediction_means(pipe, pred) -> str:
 def _use_left_right(pipe) -> None:
     """``--left-right``: the left-right model part on; a calibrated model must hold a calibration
     for it (refused before any pair is read)."""
-    pipe.set_params(left_right=True)
-    if getattr(pipe, "calibration_", None) is not None:
-        from .calibration import check_calibration_fits
-
-        parts = pipe._strategies()[1].part_names
-        check_calibration_fits(pipe._calibration_for(parts), pipe.get_params(deep=False), parts)
+    pipe.set_params(left_right=True)._calibration()
 
 
 def _cmd_predict(args) -> int:

@@ -550,9 +550,7 @@ class StereoUncertaintyPipeline(BaseEstimator):
             raise ValueError("return_pmf=True needs inference_scale=1 (the PMF lives on the bins of the "
                              f"resized pair); this prediction used inference_scale={scale:.3g}")
         data_strategy, model_strategy = self._strategies()
-        calibration = self._calibration_for(model_strategy.part_names) if calibrated else None
-        if calibration is not None:
-            check_calibration_fits(calibration, self.get_params(deep=False), model_strategy.part_names)
+        calibration = self._calibration(model_strategy.part_names) if calibrated else None
         maps = model_strategy.maps(self._forward, lt, rt, data_strategy, centers)
         mean, data, model, logits, parts = maps.mean, maps.data, maps.model, maps.logits, maps.model_parts
         # a calibrated pipeline returns the conformal interval below: the PMF's is not needed
@@ -644,16 +642,18 @@ class StereoUncertaintyPipeline(BaseEstimator):
         self.other_calibrations_ = kept or None
         return self
 
-    def _calibration_for(self, part_names):
-        """The calibration fitted for the model parts ``part_names`` (``calibration_`` or one of
-        ``other_calibrations_``); ``calibration_`` when none is (``predict`` then says why it
-        does not fit), None without a calibration."""
+    def _calibration(self, part_names=None):
+        """The calibration fitted for the model parts ``part_names`` (default: those of the
+        current parameters), ``calibration_`` or one of ``other_calibrations_``; None without a
+        calibration. A ValueError says why when none fits (another point estimate or other parts)."""
         params = self.get_params(deep=False)
+        part_names = self._strategies()[1].part_names if part_names is None else tuple(part_names)
         candidates = [getattr(self, "calibration_", None)] + (getattr(self, "other_calibrations_", None) or [])
-        for calibration in candidates:
-            if calibration is not None and calibration_parts(calibration, params) == tuple(part_names):
-                return calibration
-        return candidates[0]
+        chosen = next((c for c in candidates if c is not None and calibration_parts(c, params) == part_names),
+                      candidates[0])
+        if chosen is not None:
+            check_calibration_fits(chosen, params, part_names)
+        return chosen
 
     def evaluate(self, dataset, *, keep_predictions=False, calibrated=True) -> StereoEvaluation:
         """EPE, D1, AUSE (data/model/total), 95CI and mean uncertainties per image and overall
