@@ -12,8 +12,10 @@ or ``predict(X, return_std=True)``) and learns, on data the base model was not f
 
 With ``cv="split"`` a calibration split is held out; with ``cv=K`` (or a scikit-learn
 splitter) the K fold models give out-of-fold scores and the intervals are CV+ (Barber et
-al., 2021), for small data sets; the default ``cv="auto"`` is ``cv=10`` (``AUTO_CV_FOLDS``) up
-to 5000 samples and "split" above. See ``docs/calibration.md``.
+al., 2021) or the averaged model's (``interval``; by default the one of the two that covers
+nearer to 95 % on inner halves of the training data), for small data sets; the default
+``cv="auto"`` is ``cv=10`` (``AUTO_CV_FOLDS``) up to 5000 samples and "split" above. See
+``docs/calibration.md``.
 
 It stays one module (over 700 lines): the estimator's ``fit`` is one procedure (split or folds,
 the risk-scale fit, the conformal scores, the CV+ intervals) and the helpers here serve only it;
@@ -71,8 +73,9 @@ INTERVALS = ("cv+", "averaged", "auto")
 AUTO_INTERVAL_MIN_SAMPLES = 100
 #: the level at which ``interval="auto"`` compares the two rules on the inner halves
 AUTO_INTERVAL_LEVEL = 0.95
-#: folds of the clones ``interval="auto"`` fits on the inner halves (at most the model's own;
-#: the choice still costs about 1.6 fits of the model: small fits cost nearly as much as large ones)
+#: folds of the clones ``interval="auto"`` fits on the inner halves (at most the model's own; 3
+#: folds cost 0.3 fits less on the UCI sets but left energy and concrete nearer 93 %:
+#: docs/uci_benchmark.md)
 AUTO_INTERVAL_FOLDS = 5
 
 
@@ -191,20 +194,21 @@ class CalibratedUncertaintyRegressor(DefaultEstimatorParamsMixin, MetaEstimatorM
         (the test folds must be disjoint).
     calibration_size : float in (0, 1) or int >= 2, default=0.25
         Size of the calibration split for ``cv="split"`` (fraction or count).
-    interval : {"cv+", "averaged", "auto"}, default="cv+"
+    interval : {"auto", "cv+", "averaged"}, default="auto"
         The intervals of a cross-fitted model (ignored with "split" and a frozen estimator,
         which have one). "cv+": CV+ over the K fold models (the coverage guarantee above;
         it over-covers where the fold models disagree much, e.g. 98.9 % at 95 % on the UCI
-        yacht set; the default: the guarantee, and one fit). "averaged": the average of the
-        fold models ``-/+ q_c sd``, with
+        yacht set). "averaged": the average of the fold models ``-/+ q_c sd``, with
         ``sd**2 = max(total - (1 - 1/K) D, total / K)``, D the fold models' sample variance
         of their predictions at x (``mean_k (y - f_k)**2 = (y - f_bar)**2 + (1 - 1/K) D``, so
         this estimates the averaged model's error variance; docs/calibration.md): tighter, no
-        finite-sample guarantee. "auto": the one of the two whose coverage at 95 % is closer
-        to 95 % on two halves of the training data (each half fits a clone with
-        ``AUTO_INTERVAL_FOLDS`` = 5 folds, the other half scores it); CV+ below ``AUTO_INTERVAL_MIN_SAMPLES``
-        samples, with ``groups`` or fit parameters, or with an explicit list of splits. It
-        costs 2.4–3.0 times the fit of "cv+" on the UCI sets (docs/uci_benchmark.md measures all three).
+        finite-sample guarantee (it under-covers a little on the UCI sets). "auto" (the
+        default): the one of the two whose coverage at 95 % is closer to 95 % on two halves
+        of the training data (each half fits a clone with ``AUTO_INTERVAL_FOLDS`` = 5 folds,
+        the other half scores it; a tie keeps CV+); CV+ below ``AUTO_INTERVAL_MIN_SAMPLES``
+        samples, with ``groups`` or fit parameters, or with an explicit list of splits. The
+        choice costs 0.6-1.2 fits of "cv+" on the UCI sets, where it brings the coverage of
+        every set into 93-97 % (docs/uci_benchmark.md measures all three).
     components : {"auto", "data", "model"}, default="auto"
         Parts of the base's uncertainty used: every part it gives ("auto"), or only the data
         part (``b = 0``) or only the model part (``a = 0``), e.g. for ablations.
@@ -300,7 +304,7 @@ class CalibratedUncertaintyRegressor(DefaultEstimatorParamsMixin, MetaEstimatorM
     True
     """
 
-    def __init__(self, estimator=None, *, cv="auto", calibration_size=0.25, interval="cv+", components="auto",
+    def __init__(self, estimator=None, *, cv="auto", calibration_size=0.25, interval="auto", components="auto",
                  fit_offset=True, test_level=0.05, n_jobs=None, random_state=None):
         self.estimator = estimator
         self.cv = cv
@@ -468,7 +472,9 @@ class CalibratedUncertaintyRegressor(DefaultEstimatorParamsMixin, MetaEstimatorM
             return "cv+", None
         perm = rs.permutation(len(y))
         halves = (perm[: len(y) // 2], perm[len(y) // 2:])
-        folds = self.cv if hasattr(self.cv, "split") else min(AUTO_INTERVAL_FOLDS, len(self.estimators_))
+        # a splitter is kept; an int or "auto" (a str, which has a .split method too) gives the inner folds
+        splitter = not isinstance(self.cv, str) and hasattr(self.cv, "split")
+        folds = self.cv if splitter else min(AUTO_INTERVAL_FOLDS, len(self.estimators_))
         inner = clone(self).set_params(interval="cv+", cv=folds)
         hits = {"cv+": [], "averaged": []}
         for fit_rows, score_rows in (halves, halves[::-1]):

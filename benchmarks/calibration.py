@@ -191,7 +191,7 @@ def run_one(problem, seed, quick, bandwidth, rows, scales):
     data_only.fit(Xtr[cal], ytr[cal])
     no_test = CalibratedUncertaintyRegressor(FrozenEstimator(ours.estimator_), test_level=None)
     no_test.fit(Xtr[cal], ytr[cal])
-    cvplus = CalibratedUncertaintyRegressor(make_base(seed, quick, bandwidth), cv=5,
+    cvplus = CalibratedUncertaintyRegressor(make_base(seed, quick, bandwidth), cv=5, interval="cv+",
                                             random_state=seed).fit(Xtr, ytr)
     shifted = ShiftHoldoutCalibratedRegressor(make_base(seed, quick, bandwidth), cv="split",
                                               calibration_size=0.25, shift_holdout=SHIFT_REGIONS,
@@ -199,7 +199,7 @@ def run_one(problem, seed, quick, bandwidth, rows, scales):
     residual = CalibratedUncertaintyRegressor(make_base(seed, quick, bandwidth, "residual"), cv="split",
                                               calibration_size=0.25, random_state=seed).fit(Xtr, ytr)
     res_cvplus = CalibratedUncertaintyRegressor(make_base(seed, quick, bandwidth, "residual"), cv=5,
-                                                random_state=seed).fit(Xtr, ytr)
+                                                interval="cv+", random_state=seed).fit(Xtr, ytr)
     scales.append(dict(problem=label, seed=seed, a=ours.data_scale_, b=ours.model_scale_,
                        kept=ours.model_part_informative_,
                        b_free=no_test.model_scale_, b_shift=shifted.model_scale_,

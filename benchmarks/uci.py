@@ -10,15 +10,17 @@ mean width of the 95 % interval, and the seconds of fit + predict.
 Methods (one run, the same splits, all seeded by the split index; one thread each):
 
 - ``default``: ``CalibratedUncertaintyRegressor()`` with no arguments (``cv="auto"``: 10-fold
-  CV+ at these sizes, around ``BayesRiskRegressor()``, i.e. ``HistGradientBoostingRegressor(
-  min_samples_leaf=5)`` with NUQ on the inputs);
+  cross-fitting at these sizes; ``interval="auto"``: CV+ or the averaged model's interval, chosen
+  on inner halves of the training part; around ``BayesRiskRegressor()``, i.e.
+  ``HistGradientBoostingRegressor(min_samples_leaf=5)`` with NUQ on the inputs);
+- ``default with interval=cv+`` / ``default with interval=averaged``: one interval rule fixed;
 - ``default (no model part)``: the default refitted with the same seed (same folds, same
   deterministic base models) and the model part switched off (``components="data"``): what
-  ``b tau^2`` adds;
+  ``b tau^2`` adds (with CV+ intervals, as first measured; the interval changes no NLL);
 - ``default with cv=split``: the same base with a 25 % calibration split instead of CV+;
-- ``default with cv=5``: 5-fold instead of the default's 10-fold cross-fitting;
+- ``default with cv=5``: 5-fold instead of the default's 10-fold cross-fitting (CV+ intervals);
 - ``Cal(BRR(HGB()))``: the default calibration around scikit-learn's
-  ``HistGradientBoostingRegressor()`` defaults (``min_samples_leaf=20``);
+  ``HistGradientBoostingRegressor()`` defaults (``min_samples_leaf=20``; CV+ intervals);
 - ``Cal(BRR(ODR())) split``: ``cv="split"`` around ``OrdinalDistributionRegressor()`` defaults
   (split, not CV+: five ordinal networks per split would cost five times as much);
 - ``old default``: what ``CalibratedUncertaintyRegressor()`` was before issue 21
@@ -174,12 +176,15 @@ def _mapie(kind):
 #: "mapie-split", "mapie-cv" (interval only)
 METHODS = {
     "default": (_default, "ours"),
-    "default (no model part)": (None, "ours"),  # derived from "default" in run_split
+    # the NLL ablations keep CV+ intervals, as measured before interval="auto" became the default
+    # (the interval changes no NLL, only their coverage and width columns)
+    "default (no model part)": (None, "ours"),  # derived from "default" in run_split, with CV+
     "default with cv=split": (lambda s: _cal(_brr(None), s, cv="split"), "ours"),
-    "default with cv=5": (lambda s: _default(s).set_params(cv=5), "ours"),
-    "default with interval=auto": (lambda s: _default(s).set_params(interval="auto"), "ours"),
+    "default with cv=5": (lambda s: _default(s).set_params(cv=5, interval="cv+"), "ours"),
+    "default with interval=cv+": (lambda s: _default(s).set_params(interval="cv+"), "ours"),
     "default with interval=averaged": (lambda s: _default(s).set_params(interval="averaged"), "ours"),
-    "Cal(BRR(HGB()))": (lambda s: _cal(_brr(_hgb(s)), s), "ours"),
+    # measured with CV+, the default interval before issue 21's interval="auto"
+    "Cal(BRR(HGB()))": (lambda s: _cal(_brr(_hgb(s)), s, interval="cv+"), "ours"),
     "Cal(BRR(ODR())) split": (lambda s: _cal(_brr(_odr(s)), s, cv="split"), "ours"),
     "old default": (lambda s: _cal(_brr(_linear(s)), s, cv="split"), "ours"),
     "HGB alone": (_hgb, "point"),
@@ -273,7 +278,7 @@ def run_split(dataset, X, y, train, test, k, methods):
                 if "default" not in fitted:
                     raise ValueError("'default (no model part)' needs 'default' earlier in --methods")
                 # the same folds and (deterministic) base models, refitted with b = 0
-                est = clone(fitted["default"]).set_params(components="data").fit(Xs, ys)
+                est = clone(fitted["default"]).set_params(components="data", interval="cv+").fit(Xs, ys)
                 mean, std = est.predict(Xts, return_std=True)
                 interval = est.predict_interval(Xts, confidence_level=LEVEL)
             else:

@@ -571,8 +571,21 @@ def test_auto_interval_chooses_on_two_inner_halves_reproducibly():
         np.testing.assert_allclose(a, b)
 
 
+@pytest.mark.parametrize("cv, inner", [("auto", calibration.AUTO_INTERVAL_FOLDS), (10, calibration.AUTO_INTERVAL_FOLDS), (3, 3),
+                                       (KFold(4), 4)])
+def test_auto_interval_inner_clones_use_the_documented_folds(cv, inner, monkeypatch):
+    # "auto" is a str, whose .split method once made the inner clones take the outer 10 folds
+    fits = []
+    original = BayesianRidge.fit
+    monkeypatch.setattr(BayesianRidge, "fit", lambda self, X, y, **kw: fits.append(len(y)) or original(self, X, y, **kw))
+    X, y = _interval_problem()
+    est = CalibratedUncertaintyRegressor(BayesianRidge(), cv=cv, interval="auto", random_state=0).fit(X, y)
+    outer = len(est.estimators_)
+    assert len(fits) == outer + 2 * inner
+
+
 def test_auto_interval_falls_back_to_cv_plus_and_split_has_one_rule():
-    assert CalibratedUncertaintyRegressor().interval == "cv+"  # the default: CV+'s guarantee, one fit
+    assert CalibratedUncertaintyRegressor().interval == "auto"  # the default (docs/uci_benchmark.md)
     X, y = _interval_problem(n=80)
     small = CalibratedUncertaintyRegressor(BayesianRidge(), cv=5, interval="auto", random_state=0).fit(X, y)
     assert small.interval_ == "cv+" and small.interval_coverage_ is None  # < AUTO_INTERVAL_MIN_SAMPLES

@@ -47,8 +47,11 @@ class ShiftHoldoutCalibratedRegressor(CalibratedUncertaintyRegressor):
     ----------
     shift_holdout : int >= 2, default=5
         Number of k-means regions (5 in the benchmarks).
-    estimator, cv, calibration_size, interval, components, fit_offset, test_level, n_jobs, random_state
+    estimator, cv, calibration_size, components, fit_offset, test_level, n_jobs, random_state
         As in :class:`~bayesrisk.calibration.CalibratedUncertaintyRegressor`.
+    interval : {"cv+", "averaged", "auto"}, default="cv+"
+        As there, but CV+ by default: "auto"'s inner clones would each repeat the
+        ``shift_holdout`` extra fits.
 
     Attributes
     ----------
