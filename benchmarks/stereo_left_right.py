@@ -4,23 +4,28 @@
 excess risk: half the squared disagreement of the network with itself on the mirrored pair,
 averaged over a box (:mod:`bayesrisk.stereo.left_right`). This script measures it the way a user
 runs it: the model file (default: the shipped one) as it is (NUQ's map only, its own
-calibration), then with ``left_right=True`` calibrated on the same calibration scenes
-(``bayesrisk.experiments.pretrain.CALIBRATION_SCENES``, the shipped score exponent) for every box
-side of ``--windows``. The side is chosen by the Gaussian NLL of that calibration (its
-``calibration_["nll"]``), never by the evaluation groups. The chosen side is then evaluated
-with NUQ's map and the left-right map (``nuq + left-right``) and with the left-right map alone
-(``model_uncertainty=None``), beside the file as it is, on every evaluation group of
-``pretrain.EVAL_GROUPS`` (val-real groups and the bundled test scenes).
+calibration), then with ``left_right=True`` calibrated (the shipped score exponent) for every box
+side of ``--windows`` on the left-right calibration set (``--calibration real+street``, the
+default: ``pretrain.CALIBRATION_SCENES`` and the procedural street scenes
+``pretrain.CALIBRATION_STREET``; ``real``: the two real calibration scenes alone). The side is
+chosen by the Gaussian NLL of a calibration (its ``calibration_["nll"]``), never by the
+evaluation groups: on the real calibration scenes (``--window-set real``, the default: the box
+is a property of the map on real images; the street scenes, smooth and large, prefer ever
+larger boxes) or on the ``--calibration`` set itself (``--window-set calibration``). The
+chosen side is then evaluated with NUQ's map and the left-right map (``nuq + left-right``), with
+the left-right map alone (``model_uncertainty=None``) and with NUQ's map and the left-right map
+calibrated on the other calibration set, beside the file as it is, on every evaluation group
+of ``pretrain.EVAL_GROUPS`` (val-real groups and the bundled test scenes).
 
 Per group: EPE; AUSE of a random ranking, of the data part, of the raw model part (the mean of
 the parts, before calibration) and of the calibrated model part and total; total / data; the
 scales; the 95 % coverage of the calibrated interval; the mean calibrated parts (px**2); seconds
 per pair (predict with its uncertainty; the left-right map costs a second network pass).
 
-Run (about 15 min on 2 cores)::
+Run (about 25 min on 2 cores)::
 
     OMP_NUM_THREADS=2 python3 benchmarks/stereo_left_right.py --data-root ../shared/data \\
-        --out docs/results/left_right.md
+        --windows 9,15,25,41 --out docs/left_right_tables.md
 """
 from __future__ import annotations
 
@@ -93,41 +98,60 @@ def main(argv=None) -> int:
     parser.add_argument("--model", default="pretrained", help="'pretrained' or a model file")
     parser.add_argument("--data-root", default=str(ROOT.parent / "shared" / "data"))
     parser.add_argument("--windows", default=",".join(map(str, WINDOWS)), help="box sides to choose among (odd px)")
+    parser.add_argument("--calibration", default="real+street", choices=("real+street", "real"),
+                        help="calibration set of the left-right variants (module doc)")
+    parser.add_argument("--window-set", default="real", choices=("real", "calibration"),
+                        help="the set whose calibration NLL chooses the box side: the real calibration scenes "
+                             "(default) or the --calibration set (module doc)")
     parser.add_argument("--out", default=None, help="write the markdown report here")
     args = parser.parse_args(argv)
-    from bayesrisk.experiments.pretrain import SHIPPED_SCORE_EXPONENT, PretrainRecipe, calibration_set
+    from bayesrisk.experiments.pretrain import (SHIPPED_SCORE_EXPONENT, PretrainRecipe, calibration_set,
+                                                left_right_calibration_set)
     from bayesrisk.stereo import StereoUncertaintyPipeline
 
     base = (StereoUncertaintyPipeline.pretrained() if args.model == "pretrained"
             else StereoUncertaintyPipeline.load(args.model))
     base.set_params(verbose=0)
-    cal_set = calibration_set(args.data_root, PretrainRecipe())
+    sets = {"real+street": left_right_calibration_set(args.data_root, PretrainRecipe()),
+            "real": calibration_set(args.data_root, PretrainRecipe())}
+    cal_set = sets[args.calibration]
+    other = next(k for k in sets if k != args.calibration)
+    window_set = sets["real"] if args.window_set == "real" else cal_set
     choice = ["| box side (px) | calibration NLL (nats per pixel) | a | b (NUQ / left-right) |", "|---|---|---|---|"]
     fitted = {}
     for w in (int(v) for v in args.windows.split(",")):
         t0 = time.perf_counter()
         pipe = copy.deepcopy(base).set_params(left_right=True, left_right_window=w)
-        pipe.calibrate(cal_set, score_exponent=SHIPPED_SCORE_EXPONENT)
+        pipe.calibrate(window_set, score_exponent=SHIPPED_SCORE_EXPONENT)
         fitted[w] = pipe
         cal = pipe.calibration_
         choice.append(f"| {w} | {cal['nll']:.4f} | {cal['data_scale']:.3g} | "
                       f"{' / '.join(f'{b:.3g}' for b in cal['model_scales'])} |")
         print(f"  window {w}: NLL {cal['nll']:.4f} ({time.perf_counter() - t0:.0f} s)", flush=True)
     best = min(fitted, key=lambda w: fitted[w].calibration_["nll"])
-    alone = copy.deepcopy(base).set_params(left_right=True, left_right_window=best, model_uncertainty=None)
-    alone.calibrate(cal_set, score_exponent=SHIPPED_SCORE_EXPONENT)
+
+    def calibrated(dataset, **params):
+        if dataset is window_set and not params:
+            return fitted[best]
+        pipe = copy.deepcopy(base).set_params(left_right=True, left_right_window=best, **params)
+        return pipe.calibrate(dataset, score_exponent=SHIPPED_SCORE_EXPONENT)
+
     rows = []
-    for label, pipe in (("as shipped (NUQ's map)", base), (f"nuq + left-right (box {best})", fitted[best]),
-                        (f"left-right alone (box {best})", alone)):
+    for label, pipe in (("as shipped (NUQ's map)", base), (f"nuq + left-right (box {best})", calibrated(cal_set)),
+                        (f"left-right alone (box {best})", calibrated(cal_set, model_uncertainty=None)),
+                        (f"nuq + left-right (box {best}), calibrated on the {other} set", calibrated(sets[other]))):
         t0 = time.perf_counter()
         rows += group_rows(pipe, args.data_root, label)
         print(f"  {label}: {time.perf_counter() - t0:.0f} s", flush=True)
-    report = (f"Box side chosen by the calibration NLL: **{best} px** (calibration scenes "
-              f"{', '.join(cal_set.names)}; score exponent {SHIPPED_SCORE_EXPONENT}).\n\n" + "\n".join(choice)
+    report = (f"Box side chosen by the calibration NLL on the {args.window_set} set: **{best} px** (the table below; "
+              f"calibration set {args.calibration}: "
+              f"{', '.join(cal_set.names)}; the {other} set: {', '.join(sets[other].names)}; score exponent "
+              f"{SHIPPED_SCORE_EXPONENT}).\n\n" + "\n".join(choice)
               + "\n\n" + markdown(rows) + "\n")
     print(report)
     if args.out:
-        header = (f"Generated by `benchmarks/stereo_left_right.py --windows {args.windows}` on model `{args.model}`.\n\n")
+        header = (f"Generated by `benchmarks/stereo_left_right.py --windows {args.windows} --calibration "
+                  f"{args.calibration} --window-set {args.window_set}` on model `{args.model}`.\n\n")
         Path(args.out).write_text(header + report)
     return 0
 

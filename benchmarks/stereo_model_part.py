@@ -69,7 +69,7 @@ from bayesrisk.nuq import NUQKernelRegressor  # noqa: E402
 from bayesrisk.stereo.calibration import conformal_quantile  # noqa: E402
 from bayesrisk.stereo.embeddings import cell_targets, resize_ground_truth  # noqa: E402
 from bayesrisk.stereo.inference_scale import resize_images, resize_map, variance_to_input  # noqa: E402
-from bayesrisk.stereo.left_right import LEFT_RIGHT_WINDOW, left_right_disagreement, right_view_disparity  # noqa: E402
+from bayesrisk.stereo.left_right import left_right_disagreement, right_view_disparity  # noqa: E402
 from bayesrisk.stereo.prediction import image_pair  # noqa: E402
 from bayesrisk.stereo.uncertainty import NUQMaps, cell_spread, project  # noqa: E402
 
@@ -79,6 +79,9 @@ CALIBRATION_PIXELS = 20_000  # per calibration scene, as the pipeline's calibrat
 TRAIN_CELLS = 4_000  # residual cells per training scene
 Z2_CAP = 100.0  # squared scaled residuals capped at (10 PMF standard deviations)**2
 HELD_OUT_CELLS = 20_000  # cells per calibration scene in the held-out NUQ variants
+#: box side (px) of the second-view rows: the pipeline's left_right_window when they were first
+#: measured (docs/left_right_tables.md chooses the pipeline's on its own calibration set)
+SECOND_VIEW_WINDOW = 15
 #: the interval rules whose 95 % coverage is reported: (label, score exponent g, bins): the
 #: conformal quantile of |e| / total**g, per ``bins`` quantile bins of the calibrated total
 COVERAGE_RULES = (("g 0.5", 0.5, 1), ("g 0.55", 0.55, 1), ("g 0.6", 0.6, 1), ("g 0.65", 0.65, 1),
@@ -195,7 +198,7 @@ def cache_second_views(pipe, data_root, cache: Path, scenes, verbose=True):
             z.update({f"view_{k}": torch.from_numpy(v) for k, v in np.load(path).items()})
 
 
-def view_map(kind, z, window=LEFT_RIGHT_WINDOW):
+def view_map(kind, z, window=SECOND_VIEW_WINDOW):
     """(H, W) model map (px**2 of the input) from a cached second prediction ``kind``
     ("right", "volume_right": the left-right disagreement; "half": half the squared difference
     with the half-size pass, box-averaged), on the network grid, then resized to the input."""
@@ -482,7 +485,7 @@ def main(argv=None) -> int:
         once("views", lambda: cache_second_views(pipe, args.data_root, Path(args.cache), scenes))
         return (f"view {kind}", None)
 
-    box = f"box {LEFT_RIGHT_WINDOW}"
+    box = f"box {SECOND_VIEW_WINDOW}"
     variants[f"second view: left-right, mirrored pass ({box})"] = lambda: view("right")
     variants[f"second view: left-right from the left's PMF volume, no second pass ({box})"] = \
         lambda: view("volume_right")

@@ -28,7 +28,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-__all__ = ["PretrainRecipe", "finalize", "calibration_set", "real_sets", "group_dataset", "tune_sgbm", "EVAL_GROUPS", "TRAIN_SCENES", "CALIBRATION_SCENES", "VAL_SCENES", "TEST_SCENES", "BUNDLED_TRAIN_SCENES",
+__all__ = ["PretrainRecipe", "finalize", "calibration_set", "left_right_calibration_set", "CALIBRATION_STREET", "real_sets", "group_dataset", "tune_sgbm", "EVAL_GROUPS", "TRAIN_SCENES", "CALIBRATION_SCENES", "VAL_SCENES", "TEST_SCENES", "BUNDLED_TRAIN_SCENES",
            "training_set", "train", "main"]
 
 TRAIN_SCENES = (
@@ -324,6 +324,29 @@ def calibration_set(data_root, recipe: PretrainRecipe):
     from ..stereo.datasets import RealScenes
 
     return RealScenes(Path(data_root) / "real", scenes=CALIBRATION_SCENES, max_disp=recipe.max_disp)
+
+
+#: procedural street scenes that join :data:`CALIBRATION_SCENES` in the calibration of the
+#: left-right model part (``left_right=True``; issue 26): a scene family the shipped network never
+#: trained on (``render_street_scene``: road, sky, house fronts, cars, poles), rendered with a seed
+#: of their own, so that the weight of the left-right part is learned on more than two indoor
+#: scenes. Disparities up to 63 px, inside the network's 128 px after the auto scale's 1.5x.
+#: docs/left_right_tables.md measures the calibration with and without them.
+CALIBRATION_STREET = {"n_scenes": 4, "height": 240, "width": 720, "max_disp": 64, "seed": 90210}
+
+
+def left_right_calibration_set(data_root, recipe: PretrainRecipe):
+    """The calibration scenes of the left-right model part: :func:`calibration_set` and the
+    :data:`CALIBRATION_STREET` scenes (``names`` lists them all)."""
+    from torch.utils.data import ConcatDataset
+
+    from ..stereo.synthetic import SyntheticStereo
+
+    real = calibration_set(data_root, recipe)
+    street = SyntheticStereo(street_prob=1.0, with_occluded=False, **CALIBRATION_STREET)
+    both = ConcatDataset([real, street])
+    both.names = list(real.names) + [street[i]["name"] for i in range(len(street))]
+    return both
 
 
 #: StereoSGBM's uncertainty baselines of the tables: the left-right check, and the census PKRN

@@ -106,9 +106,14 @@ def calibration_parts(calibration: dict, pipeline_params: dict) -> tuple:
     return () if name is None else (name,)
 
 
+#: the left-right window of a calibration saved before calibrations recorded it (the only one then)
+EARLIER_LEFT_RIGHT_WINDOW = 15
+
+
 def check_calibration_fits(calibration: dict, pipeline_params: dict, part_names) -> None:
-    """Refuse a calibration fitted for another disparity point or other model parts than the
-    pipeline's parameters now give (``part_names``: its model strategy's)."""
+    """Refuse a calibration fitted for another disparity point, other model parts or another
+    left-right window than the pipeline's parameters now give (``part_names``: its model
+    strategy's)."""
     again = "call calibrate() again (or predict(..., calibrated=False))"
     if point_setting(calibration) != point_setting(pipeline_params):
         raise ValueError(f"the calibration was fitted for the disparity {point_setting(calibration)}, the pipeline now "
@@ -117,6 +122,12 @@ def check_calibration_fits(calibration: dict, pipeline_params: dict, part_names)
     if fitted != tuple(part_names):
         raise ValueError(f"the calibration was fitted for the model parts {list(fitted)}, the pipeline now has "
                          f"{list(part_names)} (left_right={pipeline_params.get('left_right', False)}): {again}")
+    if "left_right" in fitted:
+        window = int(calibration.get("left_right_window", EARLIER_LEFT_RIGHT_WINDOW))
+        if window != int(pipeline_params["left_right_window"]):
+            raise ValueError(f"the calibration's left-right part was fitted with left_right_window={window}, the "
+                             f"pipeline now has {pipeline_params['left_right_window']}: "
+                             f"set_params(left_right_window={window}) or {again}")
 
 
 def point_setting(params: dict) -> str:

@@ -638,7 +638,8 @@ class StereoUncertaintyPipeline(BaseEstimator):
                 if c is not None and calibration_parts(c, params) != parts]
         self.calibration_ = dict(fit_calibration(e, Z, names, test_level=test_level, score_exponent=score_exponent,
                                                  model_parts=parts),
-                                 point_estimate=self.point_estimate, mode_radius=int(self.mode_radius))
+                                 point_estimate=self.point_estimate, mode_radius=int(self.mode_radius),
+                                 **({"left_right_window": int(self.left_right_window)} if "left_right" in parts else {}))
         self.other_calibrations_ = kept or None
         return self
 

@@ -121,6 +121,21 @@ def test_a_calibration_of_other_parts_is_refused(left_right_pipeline, tiny_pipel
         plain.set_params(left_right=True).predict(s["left"], s["right"])
 
 
+def test_a_calibration_of_another_window_is_refused(left_right_pipeline, tiny_stereo):
+    s = tiny_stereo[0]
+    assert left_right_pipeline.calibration_["left_right_window"] == 3
+    other = copy.deepcopy(left_right_pipeline).set_params(left_right_window=5)
+    with pytest.raises(ValueError, match=r"left_right_window=3.*set_params\(left_right_window=3\)"):
+        other.predict(s["left"], s["right"])
+    other.predict(s["left"], s["right"], calibrated=False)  # raw maps need no calibration
+    # a calibration saved before the window was recorded was fitted with the window of then, 15
+    old = copy.deepcopy(left_right_pipeline)
+    del old.calibration_["left_right_window"]
+    with pytest.raises(ValueError, match="left_right_window=15"):
+        old.predict(s["left"], s["right"])
+    old.set_params(left_right_window=15).predict(s["left"], s["right"])
+
+
 def test_with_mc_dropout_is_refused(tiny_pipeline):
     pipe = copy.deepcopy(tiny_pipeline).set_params(left_right=True, model_uncertainty="mc_dropout")
     with pytest.raises(ValueError, match="left_right=True combines with"):

@@ -335,6 +335,12 @@ def test_shipped_model_loads_and_records_its_training():
     assert info["epochs_trained"] >= 1 and info["data"]["real_scenes"]
     assert set(info["data"]["validation_scenes"]).isdisjoint(info["data"]["real_scenes"])
     assert pipe.calibration_ is not None and pipe.inference_scale == "auto"
+    # its left-right calibration fits the default window, and none of its scenes is evaluated on
+    from bayesrisk.experiments import pretrain as pt
+
+    left_right = pipe.set_params(left_right=True)._calibration()
+    assert left_right["model_parts"] == ["nuq", "left_right"]
+    assert set(left_right["scenes"]).isdisjoint(pt.VAL_SCENES + pt.TEST_SCENES)
 
 
 def test_recipe_splits_are_disjoint():
