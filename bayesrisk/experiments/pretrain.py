@@ -28,7 +28,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-__all__ = ["PretrainRecipe", "finalize", "calibration_set", "left_right_calibration_set", "CALIBRATION_STREET", "real_sets", "group_dataset", "tune_sgbm", "EVAL_GROUPS", "TRAIN_SCENES", "CALIBRATION_SCENES", "VAL_SCENES", "TEST_SCENES", "BUNDLED_TRAIN_SCENES",
+__all__ = ["PretrainRecipe", "finalize", "calibration_set", "left_right_calibration_set", "calibrate_left_right", "CALIBRATION_STREET", "real_sets", "group_dataset", "tune_sgbm", "EVAL_GROUPS", "TRAIN_SCENES", "CALIBRATION_SCENES", "VAL_SCENES", "TEST_SCENES", "BUNDLED_TRAIN_SCENES",
            "training_set", "train", "main"]
 
 TRAIN_SCENES = (
@@ -349,6 +349,21 @@ def left_right_calibration_set(data_root, recipe: PretrainRecipe):
     return both
 
 
+def calibrate_left_right(pipe, data_root, recipe: PretrainRecipe) -> dict:
+    """Add to ``pipe``, calibrated for its model parts without ``left_right``, the calibration of
+    ``left_right=True`` (its ``left_right_window``) on :func:`left_right_calibration_set`, kept in
+    ``other_calibrations_``; ``calibration_`` and ``left_right`` stay as they were. Returns it."""
+    main = pipe.calibration_
+    pipe.set_params(left_right=True)
+    try:
+        pipe.calibrate(left_right_calibration_set(data_root, recipe), score_exponent=SHIPPED_SCORE_EXPONENT)
+    finally:
+        pipe.set_params(left_right=False)
+    left_right = pipe.calibration_
+    pipe.calibration_, pipe.other_calibrations_ = main, [left_right]
+    return left_right
+
+
 #: StereoSGBM's uncertainty baselines of the tables: the left-right check, and the census PKRN
 #: ratio with the settings of the lowest AUSE on the training scenes (benchmarks/sgbm_fair.py select)
 SGBM_PKRN_SETTINGS = {"measure": "pkrn", "window": 9}
@@ -513,6 +528,7 @@ def finalize(data_root, work, recipe: PretrainRecipe | None = None, *, ship=Fals
     model_part = fit_model_part(pipe, data_root, recipe)
     pipe.calibrate(calibration_set(data_root, recipe), score_exponent=SHIPPED_SCORE_EXPONENT)
     scales = _scale_ablation(pipe, data_root) if ablation else None
+    left_right = calibrate_left_right(pipe, data_root, recipe)
     pipe.training_info_ = _training_info(pipe, work, recipe, described)
     block, sgbm_scores = tune_sgbm(data_root, recipe)
     rows, per_group = _evaluate_groups(pipe, data_root, sgbm_block=block, sgbm_range=sgbm_range)
@@ -522,6 +538,7 @@ def finalize(data_root, work, recipe: PretrainRecipe | None = None, *, ship=Fals
               "compression": compression, "scale_ablation": scales,
               "point_ablation": points, "auto_scale_ablation": auto_scales,
               "inference_settings": dict(INFERENCE_SETTINGS), "calibration": {k: v for k, v in cal.items() if k != "scores"},
+              "left_right_calibration": {k: v for k, v in left_right.items() if k != "scores"},
               "nuq_seconds": nuq_seconds, "training_info": pipe.training_info_, "model_part": model_part}
     mark_former_model_part(result)
     (work / "finalize.json").write_text(json.dumps(result, indent=1, default=float))
@@ -571,6 +588,8 @@ def reevaluate(data_root, work, recipe: PretrainRecipe | None = None, *, recalib
         recalibrate = True
     if recalibrate:
         pipe.calibrate(calibration_set(data_root, recipe), score_exponent=SHIPPED_SCORE_EXPONENT)
+        left_right = calibrate_left_right(pipe, data_root, recipe)
+        result["left_right_calibration"] = {k: v for k, v in left_right.items() if k != "scores"}
     from .report import _source_commit
 
     pipe.training_info_ = dict(pipe.training_info_, finalize_commit=_source_commit())

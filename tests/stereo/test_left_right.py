@@ -136,6 +136,20 @@ def test_a_calibration_of_another_window_is_refused(left_right_pipeline, tiny_st
     old.set_params(left_right_window=15).predict(s["left"], s["right"])
 
 
+def test_pretrain_adds_the_left_right_calibration_beside_the_main_one(tiny_pipeline, tiny_stereo, monkeypatch):
+    from bayesrisk.experiments import pretrain as pt
+
+    pipe = uncalibrated(tiny_pipeline).set_params(left_right_window=3).calibrate(tiny_stereo, pixels_per_image=200)
+    main = pipe.calibration_
+    monkeypatch.setattr(pt, "left_right_calibration_set", lambda root, recipe: tiny_stereo)
+    left_right = pt.calibrate_left_right(pipe, "unused", pt.PretrainRecipe())
+    assert pipe.calibration_ is main and pipe.other_calibrations_ == [left_right] and pipe.left_right is False
+    assert left_right["model_parts"] == ["nuq", "left_right"] and left_right["left_right_window"] == 3
+    s = tiny_stereo[0]
+    pred = pipe.set_params(left_right=True).predict(s["left"], s["right"])  # calibrated for it at once
+    assert pred.model_parts is not None and len(pred.model_parts) == 2
+
+
 def test_with_mc_dropout_is_refused(tiny_pipeline):
     pipe = copy.deepcopy(tiny_pipeline).set_params(left_right=True, model_uncertainty="mc_dropout")
     with pytest.raises(ValueError, match="left_right=True combines with"):
