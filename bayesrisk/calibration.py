@@ -74,7 +74,7 @@ AUTO_INTERVAL_MIN_SAMPLES = 100
 #: the level at which ``interval="auto"`` compares the two rules on the inner halves
 AUTO_INTERVAL_LEVEL = 0.95
 #: folds of the clones ``interval="auto"`` fits on the inner halves (at most the model's own; 3
-#: folds cost 0.3 fits less on the UCI sets but left energy and concrete nearer 93 %:
+#: folds cost 0.3-0.4 fits less on the UCI sets but left energy and concrete nearer 93 %:
 #: docs/uci_benchmark.md)
 AUTO_INTERVAL_FOLDS = 5
 
