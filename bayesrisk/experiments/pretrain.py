@@ -345,7 +345,7 @@ def left_right_calibration_set(data_root, recipe: PretrainRecipe):
     real = calibration_set(data_root, recipe)
     street = SyntheticStereo(street_prob=1.0, with_occluded=False, **CALIBRATION_STREET)
     both = ConcatDataset([real, street])
-    both.names = list(real.names) + [street[i]["name"] for i in range(len(street))]
+    both.names = list(real.names) + street.names
     return both
 
 

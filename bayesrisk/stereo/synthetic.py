@@ -521,6 +521,14 @@ class SyntheticStereo(Dataset):
     def __len__(self) -> int:
         return self.n_scenes
 
+    @property
+    def names(self) -> list[str]:
+        """Names of the items, in order (as the datasets of :mod:`bayesrisk.stereo.datasets`)."""
+        return [self._name(i) for i in range(self.n_scenes)]
+
+    def _name(self, index: int) -> str:
+        return f"synthetic/{self.seed}/{index:06d}"
+
     def render(self, index: int) -> dict:
         """Scene ``index`` as numpy arrays (see :func:`render_scene`)."""
         if not 0 <= index < self.n_scenes:
@@ -542,7 +550,7 @@ class SyntheticStereo(Dataset):
             "disparity": d,
             "valid": torch.isfinite(d) & (d > 0) & (d < self.max_disp),
             "occluded": torch.from_numpy(s["occluded"]),
-            "name": f"synthetic/{self.seed}/{index:06d}",
+            "name": self._name(index),
         }
         if not self.with_occluded:
             del sample["occluded"]

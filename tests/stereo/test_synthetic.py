@@ -29,7 +29,7 @@ def test_contract_and_reproducible():
     assert (a["disparity"] > 0).all() and (a["disparity"] < 32).all()
     for k in ("left", "right", "disparity", "occluded"):
         assert torch.equal(a[k], b[k])
-    assert a["name"] == "synthetic/7/000002"
+    assert a["name"] == "synthetic/7/000002" == ds.names[2] and len(ds.names) == 3
     assert not torch.equal(ds[0]["left"], a["left"])
     assert not torch.equal(SyntheticStereo(3, height=64, width=96, seed=8)[2]["left"],
                            SyntheticStereo(3, height=64, width=96, seed=7)[2]["left"])
