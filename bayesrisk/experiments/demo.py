@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..stereo.calibration import calibration_record
 from ..stereo.evaluation import COLUMNS, RANKING_COLUMNS, format_markdown_table
 from .profiles import Profile, build_calibration_data, build_stereo_data, get_profile, pipeline_params
 from .report import run_metadata, write_text
@@ -188,7 +189,7 @@ def _demo_meta(prof: Profile, pipe, train_seconds, total_seconds) -> dict:
     return run_metadata(prof, total_seconds, extra={
         "train_seconds": train_seconds, "total_seconds": total_seconds,
         "nuq_training_points": int(len(pipe.nuq_train_targets_)),
-        "calibration": {k: v for k, v in pipe.calibration_.items() if k != "scores"},
+        "calibration": calibration_record(pipe.calibration_),
         "nuq_bandwidth": pipe.nuq_.bandwidth,
         "nuq_search": (None if search is None else {"bandwidths": list(prof.nuq_bandwidths),
                                                     "mean_test_score": search.cv_results_["mean_test_score"].tolist()}),

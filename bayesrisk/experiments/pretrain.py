@@ -503,6 +503,7 @@ def finalize(data_root, work, recipe: PretrainRecipe | None = None, *, ship=Fals
     Writes ``<work>/finalize.json`` (every number of docs/pretrained.md) and the model file
     (``<work>/<name>.bayesrisk``; ``ship``: also into the package). Returns (pipeline, result).
     """
+    from ..stereo.calibration import calibration_record
     from ..stereo.evaluation import format_markdown_table
     from ..stereo.pipeline import PRETRAINED_DIR, StereoUncertaintyPipeline
 
@@ -537,8 +538,8 @@ def finalize(data_root, work, recipe: PretrainRecipe | None = None, *, ship=Fals
               "sgbm_block_epe": sgbm_scores, "sgbm_block": block, **_sgbm_settings(sgbm_range),
               "compression": compression, "scale_ablation": scales,
               "point_ablation": points, "auto_scale_ablation": auto_scales,
-              "inference_settings": dict(INFERENCE_SETTINGS), "calibration": {k: v for k, v in cal.items() if k != "scores"},
-              "left_right_calibration": {k: v for k, v in left_right.items() if k != "scores"},
+              "inference_settings": dict(INFERENCE_SETTINGS), "calibration": calibration_record(cal),
+              "left_right_calibration": calibration_record(left_right),
               "nuq_seconds": nuq_seconds, "training_info": pipe.training_info_, "model_part": model_part}
     mark_former_model_part(result)
     (work / "finalize.json").write_text(json.dumps(result, indent=1, default=float))
@@ -562,6 +563,7 @@ def reevaluate(data_root, work, recipe: PretrainRecipe | None = None, *, recalib
     ablations the record lacks) and refit NUQ with :func:`shipped_nuq` on the stored
     embeddings (implies ``recalibrate``). ``model_part``: refit the model part with
     :func:`fit_model_part` (implies ``recalibrate``). Returns (pipeline, result)."""
+    from ..stereo.calibration import calibration_record
     from ..stereo.evaluation import format_markdown_table
     from ..stereo.pipeline import PRETRAINED_DIR, StereoUncertaintyPipeline
 
@@ -589,7 +591,7 @@ def reevaluate(data_root, work, recipe: PretrainRecipe | None = None, *, recalib
     if recalibrate:
         pipe.calibrate(calibration_set(data_root, recipe), score_exponent=SHIPPED_SCORE_EXPONENT)
         left_right = calibrate_left_right(pipe, data_root, recipe)
-        result["left_right_calibration"] = {k: v for k, v in left_right.items() if k != "scores"}
+        result["left_right_calibration"] = calibration_record(left_right)
     from .report import _source_commit
 
     pipe.training_info_ = dict(pipe.training_info_, finalize_commit=_source_commit())
@@ -598,7 +600,7 @@ def reevaluate(data_root, work, recipe: PretrainRecipe | None = None, *, recalib
     result.update(sgbm_block=block, sgbm_block_epe=sgbm_scores, **_sgbm_settings(sgbm_range))
     cal = pipe.calibration_
     result.update(table=format_markdown_table(rows), rows=rows, per_group=per_group,
-                  calibration={k: v for k, v in cal.items() if k != "scores"}, training_info=pipe.training_info_)
+                  calibration=calibration_record(cal), training_info=pipe.training_info_)
     (work / "finalize.json").write_text(json.dumps(result, indent=1, default=float))
     pipe.save(work / f"{recipe.name}.bayesrisk", overwrite=True)
     if ship:

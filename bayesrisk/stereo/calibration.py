@@ -27,7 +27,7 @@ from .._risk_scales import _warn_infinite, conformal_rank, fit_risk_scales
 from ..decomposition import gaussian_interval
 from .evaluation import ground_truth
 
-__all__ = ["MAX_STORED_SCORES", "check_score_exponent", "calibration_parts", "check_calibration_fits", "calibration_pixels", "fit_calibration", "conformal_quantile", "calibrated_maps",
+__all__ = ["MAX_STORED_SCORES", "check_score_exponent", "calibration_parts", "calibration_record", "check_calibration_fits", "calibration_pixels", "fit_calibration", "conformal_quantile", "calibrated_maps",
            "point_setting"]
 
 #: Calibration scores kept (as evenly spaced order statistics): the same quantiles, a small file.
@@ -104,6 +104,12 @@ def calibration_parts(calibration: dict, pipeline_params: dict) -> tuple:
         return tuple(calibration["model_parts"])
     name = pipeline_params.get("model_uncertainty")
     return () if name is None else (name,)
+
+
+def calibration_record(calibration: dict) -> dict:
+    """``calibration`` without its conformal ``scores`` (what the JSON records and the model
+    file's metadata hold)."""
+    return {k: v for k, v in calibration.items() if k != "scores"}
 
 
 #: the left-right window of a calibration saved before calibrations recorded it (the only one then)

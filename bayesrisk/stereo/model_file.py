@@ -38,7 +38,7 @@ from .. import __version__
 from ..nuq import NUQKernelRegressor, TruncationWarning
 from .._validation import check_device
 from ..persistence import load_checked, save_checked
-from .calibration import check_score_exponent
+from .calibration import calibration_record, check_score_exponent
 from .models.gwcnet import GwcNet, GwcNetConfig
 
 __all__ = ["PIPELINE_KIND", "PRETRAINED_DIR", "DEFAULT_PRETRAINED", "OVERLAP_KEYS", "training_record",
@@ -141,11 +141,11 @@ def build_payload(pipe) -> dict:
             payload["nuq_state"] = state
     calibration = getattr(pipe, "calibration_", None)
     if calibration is not None:
-        payload["calibration"] = json.dumps({k: v for k, v in calibration.items() if k != "scores"})
+        payload["calibration"] = json.dumps(calibration_record(calibration))
         payload["calibration_scores"] = torch.from_numpy(calibration["scores"])
     others = getattr(pipe, "other_calibrations_", None)
     if others:
-        payload["other_calibrations"] = json.dumps([{k: v for k, v in c.items() if k != "scores"} for c in others])
+        payload["other_calibrations"] = json.dumps([calibration_record(c) for c in others])
         payload["other_calibration_scores"] = [torch.from_numpy(c["scores"]) for c in others]
     return payload
 

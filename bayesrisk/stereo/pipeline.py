@@ -39,7 +39,7 @@ from .model_file import (DEFAULT_PRETRAINED, PIPELINE_KIND, PRETRAINED_DIR, load
 from .models.gwcnet import GwcNet
 from .prediction import StereoPrediction, image_pair
 from .training import EpochSeededCrops, check_training_samples, dataset_fingerprint, train_stereo_model
-from .uncertainty import (DATA_UNCERTAINTIES, NUQ_TARGETS, check_nuq_target, fit_nuq, fit_projection,
+from .uncertainty import (DATA_UNCERTAINTIES, NUQ_TARGETS, LeftRightMaps, check_nuq_target, fit_nuq, fit_projection,
                           make_data_uncertainty, make_model_uncertainty, make_nuq, project)
 from .inference_scale import MAX_SCALE
 
@@ -639,7 +639,7 @@ class StereoUncertaintyPipeline(BaseEstimator):
         self.calibration_ = dict(fit_calibration(e, Z, names, test_level=test_level, score_exponent=score_exponent,
                                                  model_parts=parts),
                                  point_estimate=self.point_estimate, mode_radius=int(self.mode_radius),
-                                 **({"left_right_window": int(self.left_right_window)} if "left_right" in parts else {}))
+                                 **({"left_right_window": int(self.left_right_window)} if LeftRightMaps.name in parts else {}))
         self.other_calibrations_ = kept or None
         return self
 
