@@ -100,8 +100,12 @@ class Profile:
 #: Bundled scenes the demo trains on (and textures its synthetic scenes with).
 DEMO_TRAIN_SCENES = ("Cloth3", "Reindeer")
 #: Held out from training: the demo calibrates its uncertainty on these (real only: synthetic
-#: pixels would outnumber them and calibrate the intervals for the wrong domain).
-DEMO_CALIBRATION_SCENES = ("Wood2",)
+#: pixels would outnumber them and calibrate the intervals for the wrong domain): Wood2 and the
+#: five scenes bundled for calibration (``BUNDLED_CALIBRATION_SCENES``). Wood2 alone, much harder
+#: for the demo network than other scenes, made the calibrated intervals cover ~100 %; the set was
+#: chosen by the coverage on eight held-out shared Middlebury scenes, not the evaluation scenes
+#: (docs/stereo.md, "The built-in demo").
+DEMO_CALIBRATION_SCENES = ("Wood2", "Books", "Dolls", "Moebius", "Cloth1", "Flowerpots")
 #: The bundled scenes the demo evaluates on (never trained or calibrated on).
 DEMO_EVAL_SCENES = EVAL_SCENES
 #: The demo's run: the laptop recipe with its own scenes and 14 epochs.
@@ -112,7 +116,7 @@ DEMO = Profile(name="demo", preset="small", max_disp=64, epochs=14, batch_size=4
 #: ``bayesrisk demo --quick``: the under-a-minute smoke run.
 DEMO_QUICK = dict(n_synthetic=8, synthetic_size=(64, 96), crop_size=(64, 96), real_repeats=1, epochs=2, batch_size=4,
                   nuq_pixels_per_image=100, nuq_bandwidths=(4.0,), eval_scenes=("tsukuba",), eval_downscale=2.0,
-                  quick=True)
+                  calibration_scenes=DEMO_CALIBRATION_SCENES[:1], quick=True)
 # -----------------------------------------------------------------
 
 #: The named profiles (before ``quick`` and overrides).

@@ -128,6 +128,18 @@ def test_main_table_sgbm_rows_score_its_uncertainty_on_the_same_pixels():
         assert s["ause_model"] != s["ause_model"]  # no model part
 
 
+def test_demo_calibrates_on_bundled_scenes_it_neither_trains_nor_evaluates_on():
+    from bayesrisk.experiments.profiles import build_calibration_data
+    from bayesrisk.stereo.datasets import BUNDLED_CALIBRATION_SCENES
+
+    prof = get_profile("demo")
+    assert set(BUNDLED_CALIBRATION_SCENES) <= set(prof.calibration_scenes)
+    assert not set(prof.calibration_scenes) & (set(prof.train_scenes) | set(prof.eval_scenes))
+    cal = build_calibration_data(prof)
+    assert len(cal) == len(prof.calibration_scenes)
+    assert max(cal[i]["left"].shape[-1] for i in range(len(cal))) < 360  # half of the HalfSize images
+
+
 def test_calibration_holdout_keeps_blocks_of_the_training_scenes_out_of_training():
     from bayesrisk.experiments.profiles import build_calibration_data, build_stereo_data
 

@@ -203,9 +203,15 @@ def _warp_error(s):
     return np.abs(left - warped)[inside].mean(), np.abs(left - right)[v].mean()
 
 
-def test_bundled_middlebury_all_scenes():
-    ds = sd.make_dataset("bundled", max_disp=256)
-    assert ds.names == list(sd.BUNDLED_SCENES)
+@pytest.mark.parametrize("which", ["default", "calibration"])
+def test_bundled_middlebury_all_scenes(which):
+    if which == "default":
+        ds = sd.make_dataset("bundled", max_disp=256)
+        assert ds.names == list(sd.BUNDLED_SCENES)
+    else:
+        ds = sd.BundledMiddlebury(sd.BUNDLED_CALIBRATION_SCENES, max_disp=256)
+        assert ds.names == list(sd.BUNDLED_CALIBRATION_SCENES)
+        assert not set(sd.BUNDLED_CALIBRATION_SCENES) & set(sd.BUNDLED_SCENES)
     for i, name in enumerate(ds.names):
         s = ds[i]
         info = sd.BundledMiddlebury.scene_info(name)
@@ -222,8 +228,8 @@ def test_bundled_files_are_package_data():
     root = sd.BUNDLED_MIDDLEBURY_DIR
     assert (root / "README.md").is_file()
     files = sorted(p.relative_to(root.parent.parent).as_posix() for p in root.glob("*/*"))
-    assert len(files) == 32 and all(p.startswith("data/middlebury/") for p in files)
-    for scene in sd.BUNDLED_SCENES:
+    assert len(files) == 53 and all(p.startswith("data/middlebury/") for p in files)
+    for scene in sd.BUNDLED_SCENES + sd.BUNDLED_CALIBRATION_SCENES:
         json.loads((root / scene / "scene.json").read_text())
 
 

@@ -31,7 +31,7 @@ from .base import DatasetLayoutError, StereoDataset
 from .driving import DrivingStereo, VirtualKITTI2
 from .holdout import BlockHoldout, holdout_block_mask
 from .kitti import KITTI2012, KITTI2015
-from .middlebury import BUNDLED_MIDDLEBURY_DIR, BUNDLED_SCENES, BundledMiddlebury, Middlebury, bundled_left_images
+from .middlebury import BUNDLED_CALIBRATION_SCENES, BUNDLED_MIDDLEBURY_DIR, BUNDLED_SCENES, BundledMiddlebury, Middlebury, bundled_left_images
 from .real import RealScenes
 from .sceneflow import SceneFlow
 
@@ -50,6 +50,7 @@ __all__ = [
     "holdout_block_mask",
     "BUNDLED_MIDDLEBURY_DIR",
     "BUNDLED_SCENES",
+    "BUNDLED_CALIBRATION_SCENES",
     "bundled_left_images",
     "make_dataset",
 ]

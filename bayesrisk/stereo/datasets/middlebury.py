@@ -9,12 +9,17 @@ import numpy as np
 from .. import io
 from .base import StereoDataset, _check_root, _layout_error, _listing, _Record
 
-__all__ = ["Middlebury", "BundledMiddlebury", "BUNDLED_MIDDLEBURY_DIR", "BUNDLED_SCENES", "bundled_left_images"]
+__all__ = ["Middlebury", "BundledMiddlebury", "BUNDLED_MIDDLEBURY_DIR", "BUNDLED_SCENES", "BUNDLED_CALIBRATION_SCENES",
+           "bundled_left_images"]
 
-#: Folder of the seven bundled real Middlebury scenes (terms and citations in its README.md).
+#: Folder of the bundled real Middlebury scenes (terms and citations in its README.md).
 BUNDLED_MIDDLEBURY_DIR = Path(__file__).resolve().parents[1] / "data" / "middlebury"
-#: Names of the bundled scenes.
+#: Names of the seven general bundled scenes (what ``BundledMiddlebury()`` reads by default).
 BUNDLED_SCENES = ("Cloth3", "Reindeer", "Wood2", "cones", "teddy", "tsukuba", "venus")
+#: Five more Middlebury 2005/2006 HalfSize scenes bundled as calibration scenes (the demo's;
+#: read them by name, ``BundledMiddlebury(BUNDLED_CALIBRATION_SCENES)``).
+BUNDLED_CALIBRATION_SCENES = ("Books", "Dolls", "Moebius", "Cloth1", "Flowerpots")
+_ALL_BUNDLED = BUNDLED_SCENES + BUNDLED_CALIBRATION_SCENES
 
 
 # Known 2001-2006 file names: (left, right, left-view GT). Scale must come from scene.json
@@ -147,16 +152,19 @@ class _ScaledReader:
 
 
 class BundledMiddlebury(Middlebury):
-    """The seven real Middlebury 2001-2006 scenes shipped with the package.
+    """The real Middlebury 2001-2006 scenes shipped with the package.
 
-    Scenes: Cloth3, Reindeer, Wood2 (2005/2006 HalfSize), cones, teddy (2003 quarter size),
-    tsukuba, venus (2001). Free to use with citation; terms and the papers to cite are in
+    Scenes (:data:`BUNDLED_SCENES`): Cloth3, Reindeer, Wood2 (2005/2006 HalfSize), cones, teddy
+    (2003 quarter size), tsukuba, venus (2001); and, read only by name, the calibration scenes
+    (:data:`BUNDLED_CALIBRATION_SCENES`): Books, Dolls, Moebius (2005), Cloth1, Flowerpots (2006),
+    HalfSize. Free to use with citation; terms and the papers to cite are in
     ``bayesrisk/stereo/data/middlebury/README.md`` and each ``scene.json``.
 
     Parameters
     ----------
     scenes : sequence of str, optional
-        Subset of :data:`BUNDLED_SCENES` (default all, in that order).
+        Names from :data:`BUNDLED_SCENES` or :data:`BUNDLED_CALIBRATION_SCENES` (default: the
+        seven of :data:`BUNDLED_SCENES`, in that order).
     max_disp : float, default 192
         Note the 2005/2006 scenes reach ~110 px.
     **kwargs
@@ -175,9 +183,9 @@ class BundledMiddlebury(Middlebury):
     def __init__(self, scenes=None, *, max_disp=192, **kwargs):
         if scenes is not None:
             scenes = [scenes] if isinstance(scenes, str) else list(scenes)
-            unknown = [s for s in scenes if s not in BUNDLED_SCENES]
+            unknown = [s for s in scenes if s not in _ALL_BUNDLED]
             if unknown:
-                raise KeyError(f"unknown bundled scene(s) {unknown}; available: {list(BUNDLED_SCENES)}")
+                raise KeyError(f"unknown bundled scene(s) {unknown}; available: {list(_ALL_BUNDLED)}")
         else:
             scenes = list(BUNDLED_SCENES)
         super().__init__(BUNDLED_MIDDLEBURY_DIR, layout="scaled", scenes=scenes,
@@ -186,8 +194,8 @@ class BundledMiddlebury(Middlebury):
     @staticmethod
     def scene_info(scene: str) -> dict:
         """The ``scene.json`` of a bundled scene (provenance, citation, GT statistics)."""
-        if scene not in BUNDLED_SCENES:
-            raise KeyError(f"unknown bundled scene {scene!r}; available: {list(BUNDLED_SCENES)}")
+        if scene not in _ALL_BUNDLED:
+            raise KeyError(f"unknown bundled scene {scene!r}; available: {list(_ALL_BUNDLED)}")
         return json.loads((BUNDLED_MIDDLEBURY_DIR / scene / "scene.json").read_text())
 
 
