@@ -10,7 +10,8 @@ Loads ``StereoUncertaintyPipeline.pretrained()`` (or ``--model PATH``) and times
   by this version: with a stored NUQ index where the version stores one), so the old and the new
   file format are timed in the same run;
 - **predict** (``calibrated=True``, the default) split into: image to tensor (``image_pair``),
-  the ``inference_scale="auto"`` probe (a half-size forward + PMF mean + a quantile; timed apart
+  the ``inference_scale="auto"`` probe (a coarse forward at ``AUTO_PROBE_SCALE`` of the size + PMF mean
+  + a quantile; timed apart
   from the final forward), the network forward at the chosen scale, the data map (the data
   strategy: PMF point estimate + its expected squared error), the NUQ model map
   (``NUQMaps.tau2``: projection, NUQ search, upsampling; of which ``predict_uncertainty``, the

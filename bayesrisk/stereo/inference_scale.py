@@ -7,7 +7,8 @@ images. A factor below 1 fits wide disparity ranges into ``max_disp`` (and is fa
 gives scenes with small disparities more bins and more feature cells per pixel of disparity
 (and costs s**2 the time).
 
-"auto" runs a coarse pass at half size and picks the factor that brings the 98th percentile of
+"auto" runs a coarse pass at a quarter of the size (:data:`AUTO_PROBE_SCALE`; half size for pairs
+whose shorter side is under 128 px, none under 64 px) and picks the factor that brings the 98th percentile of
 the disparity to 80 % of ``max_disp``, within ``[max(0.2, 32 / min(H, W)), max_auto_scale]``
 (``max_auto_scale = 1``: never enlarge, the default); factors within 10 % of 1 become 1.
 "auto" never enlarges a pair whose longer side is more than ``AUTO_MAX_ASPECT`` times its shorter
@@ -25,12 +26,17 @@ import torch.nn.functional as F
 from ..pmf import pmf_moments
 
 __all__ = ["resize_images", "resize_map", "resolve_scale", "check_max_auto_scale", "maps_to_input", "disparity_to_input", "variance_to_input",
-           "MAX_SCALE", "AUTO_MAX_ASPECT"]
+           "MAX_SCALE", "AUTO_MAX_ASPECT", "AUTO_PROBE_SCALE"]
 
 #: the largest resize factor accepted (an enlargement of 4 costs 16x the forward's time and memory)
 MAX_SCALE = 4.0
 #: "auto" does not enlarge pairs more elongated than this (longer side / shorter side)
 AUTO_MAX_ASPECT = 8.0
+#: Size factor of "auto"'s coarse pass (0.5 until 2026-12-24: a quarter of the time at quarter size, the
+#: same choice on the validation groups but Aloe's 1.47 -> 1.41, group EPE +0.2 %; docs/performance.md)
+AUTO_PROBE_SCALE = 0.25
+#: The coarse pass's shorter side is at least this many px (else the next larger factor, 0.5; else none)
+AUTO_PROBE_MIN_SIDE = 32
 
 
 def _is_number(value) -> bool:
@@ -79,8 +85,8 @@ def resolve_scale(inference_scale, forward, left, right, centers, max_disp, max_
             raise ValueError(f"inference_scale must be a number in (0, {MAX_SCALE:g}] or 'auto', got {s!r}")
         upper = check_max_auto_scale(max_auto_scale)
         h, w = left.shape[-2:]
-        coarse = 0.5
-        if min(h, w) * coarse < 32:
+        coarse = next((c for c in (AUTO_PROBE_SCALE, 0.5) if min(h, w) * c >= AUTO_PROBE_MIN_SIDE), None)
+        if coarse is None:
             return 1.0
         logits, _ = forward(resize_images(left, coarse), resize_images(right, coarse))
         mean, _ = pmf_moments(logits, centers, dim=1)

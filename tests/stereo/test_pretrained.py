@@ -171,6 +171,26 @@ def test_auto_scale_does_not_enlarge_very_elongated_pairs(tiny_pipeline, monkeyp
     assert isc.resolve_scale(2.0, tiny_pipeline._forward, wide, wide, centers, 16) == 2.0  # a number is obeyed
 
 
+def test_auto_scale_probe_runs_at_a_quarter_of_the_size(tiny_pipeline):
+    """The coarse pass of "auto" at AUTO_PROBE_SCALE (0.25); half size when the quarter would be under
+    32 px; no pass (factor 1) under 64 px."""
+    from bayesrisk.stereo import inference_scale as isc
+
+    shapes = []
+
+    def forward(lt, rt):
+        shapes.append(tuple(lt.shape[-2:]))
+        return tiny_pipeline._forward(lt, rt)
+
+    centers = torch.as_tensor(tiny_pipeline.bin_edges_[:-1] + 0.5, dtype=torch.float32)
+    for hw, probe in (((160, 256), (40, 64)), ((96, 128), (48, 64)), ((48, 256), None)):
+        shapes.clear()
+        pair = torch.rand(1, 3, *hw)
+        s = isc.resolve_scale("auto", forward, pair, pair, centers, tiny_pipeline.max_disp, 1.5)
+        assert shapes == ([probe] if probe else []), hw
+        assert 0 < s <= 1.5
+
+
 def test_auto_scale_is_one_for_small_images(tiny_pipeline, tiny_stereo):
     pipe = copy.copy(tiny_pipeline)
     pipe.inference_scale = "auto"
