@@ -101,9 +101,9 @@ class Profile:
 DEMO_TRAIN_SCENES = ("Cloth3", "Reindeer")
 #: Held out from training: the demo calibrates its uncertainty on these (real only: synthetic
 #: pixels would outnumber them and calibrate the intervals for the wrong domain): Wood2 and the
-#: five scenes bundled for calibration (``BUNDLED_CALIBRATION_SCENES``). Wood2 alone, much harder
-#: for the demo network than other scenes, made the calibrated intervals cover ~100 %; the set was
-#: chosen by the coverage on eight held-out shared Middlebury scenes, not the evaluation scenes
+#: five scenes bundled for calibration (``BUNDLED_CALIBRATION_SCENES``; Wood2 alone, much harder
+#: for the demo network than other scenes, would set every interval by its difficulty). Chosen by
+#: the coverage on eight held-out shared Middlebury scenes, not on the evaluation scenes
 #: (docs/stereo.md, "The built-in demo").
 DEMO_CALIBRATION_SCENES = ("Wood2", "Books", "Dolls", "Moebius", "Cloth1", "Flowerpots")
 #: The bundled scenes the demo evaluates on (never trained or calibrated on).

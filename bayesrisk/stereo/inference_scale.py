@@ -32,8 +32,8 @@ __all__ = ["resize_images", "resize_map", "resolve_scale", "check_max_auto_scale
 MAX_SCALE = 4.0
 #: "auto" does not enlarge pairs more elongated than this (longer side / shorter side)
 AUTO_MAX_ASPECT = 8.0
-#: Size factor of "auto"'s coarse pass (0.5 until 2026-12-24: a quarter of the time at quarter size, the
-#: same choice on the validation groups but Aloe's 1.47 -> 1.41, group EPE +0.2 %; docs/performance.md)
+#: Size factor of "auto"'s coarse pass (its choices against a half-size pass on the validation
+#: groups, and its time: docs/performance.md)
 AUTO_PROBE_SCALE = 0.25
 #: The coarse pass's shorter side is at least this many px (else the next larger factor, 0.5; else none)
 AUTO_PROBE_MIN_SIDE = 32
