@@ -251,7 +251,9 @@ SHIPPED_NUQ_ALGORITHM = "torch-ivf"
 #: (``point_ablation`` in finalize.json: the mean over +-8 bins around the PMF's most probable
 #: bin) and how far "auto" may enlarge a pair with small disparities (``auto_scale_ablation``:
 #: 1.5 and 2 tie on the validation groups, 1.5 costs about half the time of 2 where it enlarges)
-INFERENCE_SETTINGS = {"point_estimate": "mode", "mode_radius": 8, "max_auto_scale": 1.5}
+#: and the fast inference path (the reference's maps up to float rounding, 0.73-0.84x its time:
+#: docs/performance.md)
+INFERENCE_SETTINGS = {"point_estimate": "mode", "mode_radius": 8, "max_auto_scale": 1.5, "inference_path": "fast"}
 #: the ``max_auto_scale`` values compared by the ablation
 AUTO_SCALE_VARIANTS = (1.0, 1.5, 2.0)
 #: the point estimates compared by the ablation (pipeline parameters)

@@ -277,8 +277,8 @@ def _cmd_predict(args) -> int:
         pipe = StereoUncertaintyPipeline.load(args.model, device=args.device)
     if args.scale is not None:
         pipe.set_params(inference_scale=args.scale)
-    if args.fast:
-        pipe.set_params(inference_path="fast")
+    if args.fast or args.reference:
+        pipe.set_params(inference_path="fast" if args.fast else "reference")
     if args.left_right:
         _use_left_right(pipe)
     from . import tools
@@ -493,10 +493,14 @@ def build_parser() -> argparse.ArgumentParser:
     predict.add_argument("--scale", default=None, type=_inference_scale,
                          help="inference scale in (0, 4] or 'auto' (default: the model's setting); the maps are "
                               "always in px (px^2) of the input images")
-    predict.add_argument("--fast", action="store_true",
-                         help="the pipeline's inference_path='fast' (folded batch norms, oneDNN 3-D convolutions, "
-                              "separable upsampling): the same maps up to float rounding, faster on a CPU "
-                              "(docs/performance.md)")
+    path = predict.add_mutually_exclusive_group()
+    path.add_argument("--fast", action="store_true",
+                      help="the pipeline's inference_path='fast' (folded batch norms, oneDNN 3-D convolutions, "
+                           "separable upsampling): the same maps up to float rounding, faster on a CPU; the "
+                           "shipped model's own setting (docs/performance.md)")
+    path.add_argument("--reference", action="store_true",
+                      help="inference_path='reference': the network exactly as trained (default: the model's "
+                           "setting)")
     predict.add_argument("--accept-density", type=_fraction, metavar="D",
                          help="also write <stem>_accepted.png: the share D in [0, 1] of pixels with the lowest "
                               "total uncertainty")

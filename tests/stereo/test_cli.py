@@ -74,6 +74,30 @@ def test_predict_fast_writes_the_reference_maps_up_to_rounding(saved_model, tmp_
         np.testing.assert_allclose(np.load(fast / name), np.load(ref / name), rtol=0, atol=1e-3)
 
 
+def test_predict_reference_overrides_a_fast_model_and_excludes_fast(saved_model, tmp_path, monkeypatch, capsys):
+    """--reference runs the network as trained even when the model file says inference_path='fast'
+    (the shipped one does); --fast and --reference together are refused."""
+    from bayesrisk.stereo import StereoUncertaintyPipeline
+
+    fast_model = StereoUncertaintyPipeline.load(saved_model).set_params(inference_path="fast").save(tmp_path / "f.bayesrisk")
+    seen = []
+    real_predict = StereoUncertaintyPipeline.predict
+
+    def spy(self, *a, **k):
+        seen.append(self.inference_path)
+        return real_predict(self, *a, **k)
+
+    monkeypatch.setattr(StereoUncertaintyPipeline, "predict", spy)
+    left, right = _tsukuba_pair(tmp_path)
+    pair = [str(left / "tsukuba.png"), str(right / "tsukuba.png")]
+    assert main(["predict", str(fast_model), *pair, "--out", str(tmp_path / "a"), "--formats", "npy"]) == 0
+    assert main(["predict", str(fast_model), *pair, "--out", str(tmp_path / "b"), "--formats", "npy", "--reference"]) == 0
+    assert seen == ["fast", "reference"]
+    with pytest.raises(SystemExit):
+        main(["predict", str(fast_model), *pair, "--out", str(tmp_path / "c"), "--fast", "--reference"])
+    assert "not allowed with argument" in capsys.readouterr().err
+
+
 def test_predict_folder_reports_failures_and_goes_on(saved_model, tmp_path, capsys):
     left, right = _tsukuba_pair(tmp_path)
     (left / "broken.png").write_bytes(b"\x89PNG\r\n\x1a\n not really a png")

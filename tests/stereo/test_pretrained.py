@@ -355,6 +355,9 @@ def test_shipped_model_loads_and_records_its_training():
     assert info["epochs_trained"] >= 1 and info["data"]["real_scenes"]
     assert set(info["data"]["validation_scenes"]).isdisjoint(info["data"]["real_scenes"])
     assert pipe.calibration_ is not None and pipe.inference_scale == "auto"
+    from bayesrisk.experiments.pretrain import INFERENCE_SETTINGS
+
+    assert {k: pipe.get_params()[k] for k in INFERENCE_SETTINGS} == INFERENCE_SETTINGS  # fast path included
     # its left-right calibration fits the default window, and none of its scenes is evaluated on
     from bayesrisk.experiments import pretrain as pt
 
